@@ -1,0 +1,51 @@
+"""The ``vmci`` command: one sub-command per module, imported only when used.
+
+Each command module exposes ``add_arguments(parser)`` and ``main(args) -> int``.
+Importing lazily keeps ``vmci evaluate`` free of Zenoh and start-up fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("vmci_stream.commands.simulate", "write labelled synthetic demonstrations (QTM TSV + label JSON)"),
+    "evaluate": ("vmci_stream.commands.evaluate", "segment demonstrations and score them with the paper protocol"),
+    "bench": ("vmci_stream.commands.bench", "per-sample time and state memory of the online segmenter"),
+    "import": ("vmci_stream.commands.import_tsv", "convert a QTM TSV + label JSON into an MCAP recording"),
+    "replay": ("services.replay", "publish a recording's frames and labels over Zenoh"),
+    "serve": ("services.serve", "segmenter service: frames in, segment events and metrics out"),
+    "record": ("services.record", "write what flows on the Zenoh keys into MCAP"),
+    "demo": ("services.demo", "replayer + segmenter + evaluator over loopback Zenoh"),
+    "router": ("services.router", "run a Zenoh router for multi-host set-ups"),
+    "qualisys": ("services.qualisys", "bridge a Qualisys QTM real-time stream onto Zenoh"),
+    "qtm-emulator": ("services.qtm_emulator", "serve a recording over the QTM RT protocol"),
+    "soak": ("services.soak", "hours of accelerated stream through the real service path"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vmci", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_text) in COMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] not in COMMANDS:
+        build_parser().parse_args(argv or ["--help"])
+        return 2
+    name = argv[0]
+    module = importlib.import_module(COMMANDS[name][0])
+    parser = argparse.ArgumentParser(prog=f"vmci {name}", description=COMMANDS[name][1])
+    module.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    return int(module.main(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,126 @@
+"""Reader and writer of Qualisys Track Manager (QTM) 3D TSV exports.
+
+Layout: 10 ``KEY<TAB>value...`` header lines (``NO_OF_FRAMES``, ``FREQUENCY``,
+``MARKER_NAMES`` ...), a column header row (``Frame``, ``Time``,
+``<marker> X/Y/Z`` ...), then one row per frame; occluded values are ``null``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vmci_stream.errors import FileFormatError
+
+HEADER_LINES = 10
+
+
+@dataclass(frozen=True)
+class QtmRecording:
+    """Marker trajectories of one recording, positions in millimetres, NaN where occluded."""
+
+    frame_numbers: np.ndarray
+    time_s: np.ndarray
+    markers: dict[str, np.ndarray]
+    rate_hz: float
+    header: dict[str, list[str]] = field(default_factory=dict)
+
+    def marker(self, name: str) -> np.ndarray:
+        """The (n, 3) trajectory of the marker ``name``."""
+        try:
+            return self.markers[name]
+        except KeyError:
+            raise KeyError(f"no marker {name!r}; markers are {sorted(self.markers)}") from None
+
+
+def read_tsv(path: str | Path) -> QtmRecording:
+    """Read a QTM TSV export; a malformed file raises :class:`FileFormatError` naming file and line."""
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8", errors="strict").splitlines()
+    except (OSError, UnicodeDecodeError) as error:
+        raise FileFormatError(path, f"cannot read: {error}") from error
+    if len(lines) < HEADER_LINES + 1:
+        raise FileFormatError(path, f"expected {HEADER_LINES} header lines and a column header, found {len(lines)} lines")
+    header: dict[str, list[str]] = {}
+    for number, line in enumerate(lines[:HEADER_LINES], start=1):
+        key, *values = line.rstrip("\r\n").split("\t")
+        if not key or not key.isupper():
+            raise FileFormatError(path, f"header line should be 'KEY<TAB>value', got {line[:60]!r}", number)
+        header[key] = values
+    for required in ("FREQUENCY", "MARKER_NAMES"):
+        if required not in header:
+            raise FileFormatError(path, f"header has no {required} line")
+    try:
+        rate_hz = float(header["FREQUENCY"][0])
+    except (IndexError, ValueError):
+        raise FileFormatError(path, f"FREQUENCY is not a number: {header['FREQUENCY']!r}") from None
+    if not rate_hz > 0:
+        raise FileFormatError(path, f"FREQUENCY must be positive, got {rate_hz}")
+    names = [name for name in header["MARKER_NAMES"] if name]
+    columns = lines[HEADER_LINES].rstrip("\r\n").split("\t")
+    expected = ["Frame", "Time"] + [f"{name} {axis}" for name in names for axis in "XYZ"]
+    if columns[: len(expected)] != expected:
+        raise FileFormatError(
+            path, f"column header does not match MARKER_NAMES: expected {expected[:5]}..., got {columns[:5]}...",
+            HEADER_LINES + 1,
+        )
+    width = len(expected)
+    values = np.empty((len(lines) - HEADER_LINES - 1, width), dtype=np.float64)
+    row_count = 0
+    for number, line in enumerate(lines[HEADER_LINES + 1 :], start=HEADER_LINES + 2):
+        cells = line.rstrip("\r\n").split("\t")
+        while cells and cells[-1] == "" and len(cells) > width:
+            cells.pop()
+        if not line.strip():
+            continue
+        if len(cells) != width:
+            raise FileFormatError(path, f"expected {width} tab-separated values, found {len(cells)}", number)
+        try:
+            values[row_count] = [np.nan if cell == "null" else float(cell) for cell in cells]
+        except ValueError as error:
+            raise FileFormatError(path, f"not a number: {error}", number) from None
+        row_count += 1
+    values = values[:row_count]
+    if row_count == 0:
+        raise FileFormatError(path, "no data rows")
+    frames, times = values[:, 0], values[:, 1]
+    if not (np.all(np.isfinite(frames)) and np.all(frames == np.round(frames))):
+        raise FileFormatError(path, "Frame column must hold integers")
+    if not np.all(np.isfinite(times)):
+        raise FileFormatError(path, "Time column has missing values")
+    backwards = np.flatnonzero(np.diff(times) <= 0)
+    if backwards.size:
+        raise FileFormatError(path, "Time does not increase", HEADER_LINES + 3 + int(backwards[0]))
+    markers = {name: values[:, 2 + 3 * i : 5 + 3 * i].copy() for i, name in enumerate(names)}
+    return QtmRecording(frames.astype(np.int64), times.copy(), markers, rate_hz, header)
+
+
+def write_tsv(path: str | Path, recording: QtmRecording, description: str = "--") -> None:
+    """Write ``recording`` in QTM's TSV layout (the inverse of :func:`read_tsv`)."""
+    names = list(recording.markers)
+    n = len(recording.time_s)
+    header = [
+        ("NO_OF_FRAMES", str(n)),
+        ("NO_OF_CAMERAS", "0"),
+        ("NO_OF_MARKERS", str(len(names))),
+        ("FREQUENCY", f"{recording.rate_hz:g}"),
+        ("NO_OF_ANALOG", "0"),
+        ("ANALOG_FREQUENCY", "0"),
+        ("DESCRIPTION", description),
+        ("TIME_STAMP", "1970-01-01, 00:00:00\t0.0"),
+        ("DATA_INCLUDED", "3D"),
+        ("MARKER_NAMES", "\t".join(names)),
+    ]
+    columns = ["Frame", "Time"] + [f"{name} {axis}" for name in names for axis in "XYZ"]
+    with Path(path).open("w", encoding="utf-8", newline="\n") as out:
+        for key, value in header:
+            out.write(f"{key}\t{value}\n")
+        out.write("\t".join(columns) + "\n")
+        for i in range(n):
+            cells = [str(int(recording.frame_numbers[i])), f"{recording.time_s[i]:.5f}"]
+            for name in names:
+                cells.extend("null" if np.isnan(v) else f"{v:.3f}" for v in recording.markers[name][i])
+            out.write("\t".join(cells) + "\n")
