@@ -1,16 +1,58 @@
 """Wire messages of vmci-stream (pydantic models) and the frame encoding.
 
-Owned by the streaming-service work (issue 3): this first version fixes the
-Python API the other parts rely on. ``encode_frame``/``decode_frame`` are the
-only way frames are put on or taken off the wire.
+Frames (hundreds per second per rig) travel in a compact binary layout, the
+``VMF1`` layout below; every other message is JSON (one object with a
+``kind`` discriminator), low-rate and readable by Foxglove and by hand.
+``schemas/README.md`` documents both and the measurement behind the choice.
+``encode_frame``/``decode_frame`` are the only way frames are put on or
+taken off the wire; ``frame_to_json``/``frame_from_json`` are the JSON form
+MCAP recordings store (Foxglove can show it, the binary layout it cannot).
+
+``VMF1`` frame layout, little-endian, no padding::
+
+    offset  size  field
+    0       4     magic  b"VMF1" (format and version)
+    4       8     i64    time_ns       source timestamp, integer nanoseconds
+    12      4     u32    frame_number
+    16      8     f64    rate_hz       source frame rate; 0 = not given
+    24      1     u8     rig_len       (1..255)
+    25      1     u8     marker_count  (0..255)
+    26      ...   rig    UTF-8, rig_len bytes
+    ...     ...   marker_count x (u8 name_len, UTF-8 name)
+    ...     24*n  marker_count x 3 x f64 positions in mm, NaN where occluded
+
+The size is fully determined by the header and the names: a payload of any
+other size is rejected as ``wrong_size``.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import struct
+from itertools import chain
+from typing import Annotated, Literal, NamedTuple
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
+
+from vmci_stream.events import ChangePoint
+
+FRAME_MAGIC = b"VMF1"
+_FRAME_HEADER = struct.Struct("<4sqIdBB")
+_FIXED_FIELDS = struct.Struct("<4sqId")
+_NAMES_CACHE_LIMIT = 4096
+
+PAYLOAD_ERROR_KINDS: dict[str, str] = {
+    "wrong_type": "not a vmci message: unknown magic, not JSON, or JSON of another kind",
+    "wrong_size": "binary frame whose length does not match its header",
+    "malformed": "decodable bytes with invalid content (bad UTF-8, field out of range, invalid JSON fields)",
+    "non_finite": "a coordinate is +-inf, or a marker is only partly NaN (occlusion is all three NaN)",
+    "missing_marker": "the frame lacks the hand marker the segmenter is configured for",
+    "rig_mismatch": "the frame's rig differs from the rig in its key expression",
+    "time_backwards": "frame time not after the previous frame's time of the same rig",
+    "rejected_by_engine": "the segmenter refused the sample (its message says why)",
+}
+"""Every ``PayloadError.kind`` and ``vmci serve`` rejection kind, with what it means."""
 
 
 class PayloadError(ValueError):
@@ -21,31 +63,333 @@ class PayloadError(ValueError):
         self.kind = kind
 
 
+def _nan_for_null(value: object) -> object:
+    # JSON has no NaN: the JSON form writes occluded coordinates as null.
+    if isinstance(value, dict):
+        return {name: [math.nan if c is None else c for c in xyz] if isinstance(xyz, (list, tuple)) else xyz
+                for name, xyz in value.items()}
+    return value
+
+
+Coordinate = Annotated[float, WithJsonSchema({"type": ["number", "null"], "description": "mm; null where occluded"})]
+
+
 class MocapFrame(BaseModel):
     """One motion-capture frame: marker positions in millimetres, NaN where occluded."""
 
     model_config = ConfigDict(frozen=True)
 
-    rig: str = Field(min_length=1)
-    frame_number: int = Field(ge=0)
-    time_ns: int = Field(description="source timestamp of the frame, integer nanoseconds")
-    markers: dict[str, tuple[float, float, float]]
+    rig: str = Field(min_length=1, max_length=255)
+    frame_number: int = Field(ge=0, lt=2**32)
+    time_ns: int = Field(ge=-(2**63), lt=2**63, description="source timestamp of the frame, integer nanoseconds")
+    markers: Annotated[dict[str, tuple[Coordinate, Coordinate, Coordinate]], BeforeValidator(_nan_for_null)] = Field(
+        max_length=255, description="marker name -> (x, y, z) in mm"
+    )
+    rate_hz: float | None = Field(default=None, gt=0, description="source frame rate, when the source knows it")
+
+
+class MarkerSample(NamedTuple):
+    """The one marker the segmenter needs from a frame, decoded without building a :class:`MocapFrame`."""
+
+    rig: str
+    frame_number: int
+    time_ns: int
+    rate_hz: float | None
+    position_mm: tuple[float, float, float]
+
+
+_prefix_cache: dict[tuple[str, tuple[str, ...]], bytes] = {}
+
+
+def _names_prefix(rig: str, names: tuple[str, ...]) -> bytes:
+    prefix = _prefix_cache.get((rig, names))
+    if prefix is None:
+        encoded = [name.encode() for name in names]
+        if any(not 0 < len(name) < 256 for name in encoded):
+            raise PayloadError("malformed", "marker names must be 1..255 bytes of UTF-8")
+        rig_bytes = rig.encode()
+        if not 0 < len(rig_bytes) < 256 or len(encoded) > 255:
+            raise PayloadError("malformed", "rig must be 1..255 bytes of UTF-8, at most 255 markers")
+        prefix = bytes((len(rig_bytes), len(encoded))) + rig_bytes + b"".join(bytes((len(n),)) + n for n in encoded)
+        if len(_prefix_cache) >= _NAMES_CACHE_LIMIT:
+            _prefix_cache.clear()
+        _prefix_cache[(rig, names)] = prefix
+    return prefix
 
 
 def encode_frame(frame: MocapFrame) -> bytes:
-    payload = frame.model_dump()
-    payload["markers"] = {
-        name: [None if math.isnan(c) else c for c in xyz] for name, xyz in frame.markers.items()
-    }
-    return json.dumps(payload, separators=(",", ":")).encode()
+    """The ``VMF1`` binary payload of ``frame``."""
+    names = tuple(frame.markers)
+    return b"".join((
+        _FIXED_FIELDS.pack(FRAME_MAGIC, frame.time_ns, frame.frame_number, frame.rate_hz or 0.0),
+        _names_prefix(frame.rig, names),
+        struct.pack(f"<{3 * len(names)}d", *chain.from_iterable(frame.markers.values())),
+    ))
+
+
+class _Names(NamedTuple):
+    rig: str
+    names: tuple[str, ...]
+    index: dict[str, int]
+
+
+# A stream repeats the same rig and marker names in every frame: parsing them once per distinct
+# name block keeps the per-frame decode at a few microseconds.
+_names_cache: dict[bytes, _Names] = {}
+_NAMES_AT = 24  # rig_len, marker_count, rig, names follow the fixed fields
+
+
+def _parse_names(block: bytes, size: int) -> _Names:
+    rig_len, count = block[0], block[1]
+    at = 2
+    try:
+        rig = block[at : at + rig_len].decode()
+        at += rig_len
+        names = []
+        for _ in range(count):
+            name_len = block[at]
+            names.append(block[at + 1 : at + 1 + name_len].decode())
+            at += 1 + name_len
+    except IndexError:
+        raise PayloadError("wrong_size", f"{size} bytes, truncated inside the names") from None
+    except UnicodeDecodeError as error:
+        raise PayloadError("malformed", f"rig or marker name is not UTF-8: {error}") from None
+    if at != len(block):
+        raise PayloadError("wrong_size", f"{size} bytes, the header and names say {size - len(block) + at}")
+    if not rig:
+        raise PayloadError("malformed", "empty rig name")
+    if len(set(names)) != len(names):
+        raise PayloadError("malformed", f"duplicate marker names {names}")
+    return _Names(rig, tuple(names), {name: i for i, name in enumerate(names)})
+
+
+def _parse_layout(data: bytes) -> tuple[int, int, float | None, _Names, int]:
+    size = len(data)
+    if data[:4] != FRAME_MAGIC:
+        raise PayloadError("wrong_type", f"not a VMF1 frame (starts with {bytes(data[:8])!r})")
+    if size < _FRAME_HEADER.size:
+        raise PayloadError("wrong_size", f"{size} bytes, shorter than the {_FRAME_HEADER.size}-byte header")
+    _, time_ns, frame_number, rate_hz, _, count = _FRAME_HEADER.unpack_from(data)
+    coordinates_at = size - 24 * count
+    if coordinates_at < _FRAME_HEADER.size:
+        raise PayloadError("wrong_size", f"{size} bytes, too short for {count} markers")
+    block = bytes(data[_NAMES_AT:coordinates_at])
+    names = _names_cache.get(block)
+    if names is None:
+        names = _parse_names(block, size)
+        if len(_names_cache) >= _NAMES_CACHE_LIMIT:
+            _names_cache.clear()
+        _names_cache[block] = names
+    if not (math.isfinite(rate_hz) and rate_hz >= 0):
+        raise PayloadError("malformed", f"rate_hz {rate_hz} is not a non-negative number")
+    return time_ns, frame_number, rate_hz or None, names, coordinates_at
+
+
+def _check_marker(x: float, y: float, z: float, name: str) -> None:
+    # Occlusion is all three NaN; inf, or a marker only partly NaN, is a corrupt payload.
+    if math.isinf(x) or math.isinf(y) or math.isinf(z) or (x != x) + (y != y) + (z != z) in (1, 2):
+        raise PayloadError("non_finite", f"marker {name!r}: {[x, y, z]}")
 
 
 def decode_frame(data: bytes) -> MocapFrame:
+    """The frame in a ``VMF1`` payload; :class:`PayloadError` names what is wrong with a bad one."""
+    time_ns, frame_number, rate_hz, names, at = _parse_layout(data)
+    values = struct.unpack_from(f"<{3 * len(names.names)}d", data, at)
+    triples = iter(values)
+    markers = dict(zip(names.names, zip(triples, triples, triples)))
+    if not math.isfinite(sum(values)):  # a finite sum proves every coordinate finite: one check per frame
+        for name, xyz in markers.items():
+            _check_marker(*xyz, name)
+    # Every field has been checked above; validating again would double the cost per frame.
+    return MocapFrame.model_construct(
+        rig=names.rig, frame_number=frame_number, time_ns=time_ns, markers=markers, rate_hz=rate_hz
+    )
+
+
+_XYZ = struct.Struct("<3d")
+
+
+def decode_marker(data: bytes, marker: str) -> MarkerSample:
+    """Only ``marker`` of a ``VMF1`` payload: the segmenter's per-frame path, a few microseconds."""
+    time_ns, frame_number, rate_hz, names, at = _parse_layout(data)
+    index = names.index.get(marker)
+    if index is None:
+        raise PayloadError("missing_marker", f"no marker {marker!r} in frame {frame_number}; "
+                           f"markers are {list(names.names)}")
+    xyz = _XYZ.unpack_from(data, at + 24 * index)
+    _check_marker(*xyz, marker)
+    return MarkerSample(names.rig, frame_number, time_ns, rate_hz, xyz)
+
+
+def frame_to_json(frame: MocapFrame) -> bytes:
+    """The JSON form of a frame (occluded coordinates as null), as MCAP recordings store it."""
+    return frame.model_dump_json(exclude_none=True).encode()
+
+
+def frame_from_json(data: bytes | str) -> MocapFrame:
+    try:
+        return MocapFrame.model_validate_json(data)
+    except ValueError as error:
+        raise PayloadError("malformed", str(error)) from None
+
+
+# ---------------------------------------------------------------- JSON messages
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class LabelSegmentModel(_Message):
+    start_frame: int = Field(description="first source frame number of the segment (QTM Frame column), inclusive")
+    end_frame: int = Field(description="last source frame number, inclusive")
+    label: str
+
+
+class Labels(_Message):
+    """Manual segment labels of one demonstration, published before its frames."""
+
+    kind: Literal["labels"] = "labels"
+    rig: str = Field(min_length=1)
+    demo: str = Field(description="demonstration name, e.g. the TSV's stem")
+    rate_hz: float = Field(gt=0, description="source frame rate of the demonstration")
+    first_frame: int = Field(description="frame number of the demonstration's first frame")
+    segments: list[LabelSegmentModel]
+
+
+class EndOfStream(_Message):
+    """Sent after a demonstration's last frame on the frames key, and by the segmenter on the segments key
+    once every change point of that stream is published."""
+
+    kind: Literal["end_of_stream"] = "end_of_stream"
+    rig: str = Field(min_length=1)
+    demo: str | None = None
+    frames: int = Field(ge=0, description="frames the sender published (replayer) or accepted (segmenter)")
+    epoch: int = Field(default=0, ge=0, description="segmenter restart counter of the stream that ended")
+
+
+class SegmentEvent(_Message):
+    """One change point as the segmenter publishes it (design §5)."""
+
+    kind: Literal["segment_event"] = "segment_event"
+    rig: str = Field(min_length=1)
+    sequence: int = Field(ge=0, description="per rig, +1 for every event the service publishes")
+    epoch: int = Field(ge=0, description="segmenter restart counter: +1 after every end of stream")
+    status: Literal["final", "tentative", "retracted"]
+    sample_index: int = Field(ge=0, description="segmentation-rate sample index of the change point")
+    time_s: float = Field(description="stream time of the change point")
+    segment_start_index: int = Field(ge=0)
+    segment_start_s: float
+    segment_end_index: int = Field(ge=0, description="exclusive end of the closed segment (= sample_index)")
+    segment_end_s: float
+    centre: int = Field(ge=0, le=3, description="winning speed-model centre (1, 2, 3 = 1/4, 1/2, 3/4; 0 for MCI)")
+    posterior: float = Field(ge=0, le=1)
+    forced: bool = Field(description="nothing settled within the maximum segment length")
+    emitted_at_s: float = Field(description="stream time of the sample whose arrival decided the event")
+    detection_delay_s: float = Field(description="emitted_at_s - time_s")
+    sample_rate_hz: float = Field(gt=0, description="segmentation rate the indices count")
+    trigger_frame_number: int = Field(ge=0, description="source frame whose arrival decided the event")
+    processing_latency_ms: float = Field(
+        ge=0, description="wall clock from the triggering frame's arrival to just before publication"
+    )
+
+    @classmethod
+    def from_change_point(
+        cls, point: ChangePoint, *, rig: str, sequence: int, epoch: int, sample_rate_hz: float,
+        trigger_frame_number: int, processing_latency_ms: float,
+    ) -> SegmentEvent:
+        return cls(
+            rig=rig, sequence=sequence, epoch=epoch, status=point.status, sample_index=point.sample_index,
+            time_s=point.time_s, segment_start_index=point.segment_start_index,
+            segment_start_s=point.segment_start_s, segment_end_index=point.sample_index,
+            segment_end_s=point.time_s, centre=point.centre, posterior=min(max(point.posterior, 0.0), 1.0),
+            forced=point.forced, emitted_at_s=point.emitted_at_s, detection_delay_s=point.detection_delay_s,
+            sample_rate_hz=sample_rate_hz, trigger_frame_number=trigger_frame_number,
+            processing_latency_ms=max(processing_latency_ms, 0.0),
+        )
+
+
+class Percentiles(_Message):
+    count: int = Field(ge=0)
+    p50: float | None = None
+    p99: float | None = None
+    max: float | None = None
+
+
+class Metrics(_Message):
+    """Periodic health of one rig's stream in the segmenter; counters are totals since the service started."""
+
+    kind: Literal["metrics"] = "metrics"
+    rig: str = Field(min_length=1)
+    sequence: int = Field(ge=0)
+    wall_time_ns: int
+    interval_s: float = Field(ge=0, description="wall time the percentiles cover")
+    epoch: int = Field(ge=0)
+    frames_in: int = Field(ge=0, description="payloads received on the rig's frames key")
+    frames_accepted: int = Field(ge=0)
+    dropped: int = Field(ge=0, description="frames dropped from the full queue (oldest first)")
+    gaps: int = Field(ge=0, description="occluded hand frames (NaN), bridged or ending a segment")
+    rejected: dict[str, int] = Field(description="rejected payloads by kind (see schemas/README.md)")
+    queue_depth: int = Field(ge=0, description="service-wide frames waiting when the metrics were taken")
+    queue_capacity: int = Field(ge=1)
+    events_published: int = Field(ge=0)
+    processing_us: Percentiles = Field(description="per-frame decode + segmenter time over the interval")
+    latency_ms: Percentiles = Field(description="frame arrival to event publication over the interval")
+    state_bytes: int = Field(ge=0, description="segmenter state memory of the rig")
+
+
+class DemoScore(_Message):
+    true_positives: int
+    false_positives: int
+    false_negatives: int
+    precision: float
+    recall: float
+    f1: float
+
+
+class EvaluationReport(_Message):
+    """Scores of one demonstration with the paper protocol, published and written by the evaluator."""
+
+    kind: Literal["evaluation_report"] = "evaluation_report"
+    rig: str
+    demo: str | None
+    epoch: int
+    tolerance_samples: int
+    sample_rate_hz: float
+    truth: list[int] = Field(description="scored true change points (segmentation-rate samples)")
+    detected: list[int] = Field(description="scored detected change points (final events)")
+    score: DemoScore
+    events: int = Field(ge=0, description="final events received")
+    missing_sequences: int = Field(ge=0, description="gaps in the event sequence numbers (lost events)")
+    processing_latency_ms: Percentiles
+    detection_delay_s: Percentiles
+    plot: str | None = Field(default=None, description="path of the PNG the evaluator wrote")
+
+
+JSON_MESSAGES: dict[str, type[BaseModel]] = {
+    "labels": Labels,
+    "end_of_stream": EndOfStream,
+    "segment_event": SegmentEvent,
+    "metrics": Metrics,
+    "evaluation_report": EvaluationReport,
+}
+
+
+def encode_message(message: BaseModel) -> bytes:
+    return message.model_dump_json().encode()
+
+
+def decode_message(data: bytes | str) -> Labels | EndOfStream | SegmentEvent | Metrics | EvaluationReport:
+    """Any JSON message, chosen by its ``kind``; :class:`PayloadError` says why a payload is not one."""
     try:
         payload = json.loads(data)
-        payload["markers"] = {
-            name: tuple(math.nan if c is None else c for c in xyz) for name, xyz in payload["markers"].items()
-        }
-        return MocapFrame.model_validate(payload)
-    except (ValueError, TypeError, KeyError, AttributeError) as error:
-        raise PayloadError("malformed_frame", str(error)) from error
+    except (ValueError, UnicodeDecodeError) as error:
+        raise PayloadError("wrong_type", f"not JSON: {error}") from None
+    kind = payload.get("kind") if isinstance(payload, dict) else None
+    model = JSON_MESSAGES.get(kind) if isinstance(kind, str) else None
+    if model is None:
+        raise PayloadError("wrong_type", f"JSON without a known 'kind' (got {kind!r})")
+    try:
+        return model.model_validate(payload)  # type: ignore[return-value]
+    except ValueError as error:
+        raise PayloadError("malformed", str(error)) from None

@@ -1,0 +1,117 @@
+from __future__ import annotations
+
+import json
+import math
+import struct
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vmci_stream.events import ChangePoint
+from vmci_stream.messages import (
+    PAYLOAD_ERROR_KINDS, EndOfStream, Labels, LabelSegmentModel, MocapFrame, PayloadError, SegmentEvent,
+    decode_frame, decode_marker, decode_message, encode_frame, encode_message, frame_from_json, frame_to_json,
+)
+from vmci_stream.schemas import REPO_SCHEMAS, schema_files
+
+coordinate = st.one_of(st.floats(-1e6, 1e6, allow_nan=False), st.just(math.nan))
+marker = st.one_of(st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6), st.floats(-1e6, 1e6)),
+                   st.just((math.nan, math.nan, math.nan)))
+names = st.text(st.characters(codec="utf-8", exclude_categories=["Cs"]), min_size=1, max_size=20)
+frames = st.builds(
+    MocapFrame,
+    rig=names,
+    frame_number=st.integers(0, 2**32 - 1),
+    time_ns=st.integers(-(2**63), 2**63 - 1),
+    markers=st.dictionaries(names, marker, max_size=20),
+    rate_hz=st.one_of(st.none(), st.sampled_from([60.0, 500.0, 59.94, 100.5])),
+)
+
+
+def same_frame(a: MocapFrame, b: MocapFrame) -> bool:
+    # NaN != NaN, so compare with NaN made comparable.
+    def key(frame: MocapFrame) -> tuple[object, ...]:
+        markers = {n: tuple("nan" if math.isnan(c) else c for c in xyz) for n, xyz in frame.markers.items()}
+        return frame.rig, frame.frame_number, frame.time_ns, frame.rate_hz, list(markers.items())
+
+    return key(a) == key(b)
+
+
+@settings(max_examples=200, deadline=None)
+@given(frames)
+def test_binary_and_json_round_trip_exactly(frame: MocapFrame) -> None:
+    assert same_frame(decode_frame(encode_frame(frame)), frame)
+    assert same_frame(frame_from_json(frame_to_json(frame)), frame)
+
+
+def qtm_frame(**changes: object) -> MocapFrame:
+    fields: dict[str, object] = dict(rig="lab", frame_number=690, time_ns=11_483_330_000, rate_hz=60.0,
+                                     markers={"Shoulder": (1.0, 2.0, 3.0), "Hand top": (373.477, 249.861, -421.439)})
+    fields.update(changes)
+    return MocapFrame(**fields)  # type: ignore[arg-type]
+
+
+def test_decode_marker_reads_one_marker() -> None:
+    sample = decode_marker(encode_frame(qtm_frame()), "Hand top")
+    assert sample == ("lab", 690, 11_483_330_000, 60.0, (373.477, 249.861, -421.439))
+    occluded = decode_marker(encode_frame(qtm_frame(markers={"Hand top": (math.nan,) * 3})), "Hand top")
+    assert all(math.isnan(c) for c in occluded.position_mm)
+
+
+def corrupt(payload: bytes, offset: int, value: bytes) -> bytes:
+    return payload[:offset] + value + payload[offset + len(value):]
+
+
+@pytest.mark.parametrize(
+    ("payload", "kind"),
+    [
+        (b"", "wrong_type"),
+        (b'{"rig": "lab"}', "wrong_type"),
+        (b"VMF2" + encode_frame(qtm_frame())[4:], "wrong_type"),
+        (encode_frame(qtm_frame())[:20], "wrong_size"),
+        (encode_frame(qtm_frame())[:-1], "wrong_size"),
+        (encode_frame(qtm_frame()) + b"\0", "wrong_size"),
+        (corrupt(encode_frame(qtm_frame()), 25, b"\x09"), "wrong_size"),
+        (corrupt(encode_frame(qtm_frame()), 26, b"\xff"), "malformed"),
+        (corrupt(encode_frame(qtm_frame()), 16, struct.pack("<d", math.nan)), "malformed"),
+        (encode_frame(qtm_frame(markers={"Hand top": (math.inf, 0.0, 0.0)})), "non_finite"),
+        (encode_frame(qtm_frame(markers={"Hand top": (math.nan, 0.0, 0.0)})), "non_finite"),
+        (encode_frame(qtm_frame(markers={"Hand left": (1.0, 0.0, 0.0)})), "missing_marker"),
+    ],
+)
+def test_bad_payloads_name_their_kind(payload: bytes, kind: str) -> None:
+    assert kind in PAYLOAD_ERROR_KINDS
+    with pytest.raises(PayloadError) as error:
+        decode_marker(payload, "Hand top")
+    assert error.value.kind == kind
+    if kind != "missing_marker":
+        with pytest.raises(PayloadError) as error:
+            decode_frame(payload)
+        assert error.value.kind == kind
+
+
+def test_json_messages_round_trip_and_reject_strangers() -> None:
+    labels = Labels(rig="lab", demo="subject1_run1", rate_hz=60.0, first_frame=690,
+                    segments=[LabelSegmentModel(start_frame=690, end_frame=734, label="approach")])
+    point = ChangePoint("final", 12, 3.2, 4, 2.8, 2, 0.9, 3.6)
+    event = SegmentEvent.from_change_point(point, rig="lab", sequence=7, epoch=1, sample_rate_hz=20.0,
+                                           trigger_frame_number=1000, processing_latency_ms=0.4)
+    assert event.segment_end_index == 12 and event.detection_delay_s == pytest.approx(0.4)
+    for message in (labels, event, EndOfStream(rig="lab", demo="d", frames=10)):
+        assert decode_message(encode_message(message)) == message
+    for payload, kind in [(b"\xff", "wrong_type"), (b"[1]", "wrong_type"), (b'{"kind": "nope"}', "wrong_type"),
+                          (json.dumps({"kind": "end_of_stream", "rig": "", "frames": 1}).encode(), "malformed")]:
+        with pytest.raises(PayloadError) as error:
+            decode_message(payload)
+        assert error.value.kind == kind
+
+
+def test_schema_files_are_up_to_date() -> None:
+    expected = schema_files()
+    stale = [name for name, text in expected.items()
+             if not (REPO_SCHEMAS / name).is_file() or (REPO_SCHEMAS / name).read_text(encoding="utf-8") != text]
+    extra = sorted(p.name for p in REPO_SCHEMAS.glob("*.schema.json") if p.name not in expected)
+    assert not stale and not extra, (
+        f"schemas/ is stale ({stale}, unexpected {extra}): run `python -m vmci_stream.schemas`"
+    )
