@@ -42,6 +42,25 @@ _FRAME_HEADER = struct.Struct("<4sqIdBB")
 _FIXED_FIELDS = struct.Struct("<4sqId")
 _NAMES_CACHE_LIMIT = 4096
 
+KEY_PREFIX = "vmci"
+CHANNELS = ("frames", "labels", "segments", "metrics", "report")
+"""Per-rig key layout: ``vmci/<rig>/<channel>`` (Zenoh keys and MCAP topics alike)."""
+
+
+def key_for(rig: str, channel: str, prefix: str = KEY_PREFIX) -> str:
+    return f"{prefix}/{rig}/{channel}"
+
+
+def rig_of_key(key: str, channel: str, prefix: str = KEY_PREFIX) -> str | None:
+    """The rig in ``<prefix>/<rig>/<channel>``, or None for a key of another layout."""
+    head, tail = f"{prefix}/", f"/{channel}"
+    if key.startswith(head) and key.endswith(tail):
+        rig = key[len(head) : len(key) - len(tail)]
+        if rig and "/" not in rig:
+            return rig
+    return None
+
+
 PAYLOAD_ERROR_KINDS: dict[str, str] = {
     "wrong_type": "not a vmci message: unknown magic, not JSON, or JSON of another kind",
     "wrong_size": "binary frame whose length does not match its header",

@@ -1,0 +1,132 @@
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from vmci_stream.cli import main as vmci
+from vmci_stream.errors import FileFormatError
+from vmci_stream.labels import read_labels
+from vmci_stream.messages import EndOfStream, Labels, MocapFrame
+from vmci_stream.qtm_tsv import read_tsv
+from vmci_stream.recording import RecordingWriter, read_recording
+
+
+def test_import_keeps_every_value_and_label(dataset_dir: Path, tmp_path: Path) -> None:
+    tsv = dataset_dir / "subject2_run1.tsv"
+    output = tmp_path / "demo.mcap"
+    assert vmci(["import", str(tsv), "-o", str(output), "--rig", "lab"]) == 0
+    recording = read_recording(output)
+    assert not recording.truncated and recording.skipped == 0
+    source = read_tsv(tsv)
+    frames = recording.frames()
+    assert [f.frame_number for f in frames] == source.frame_numbers.tolist()
+    assert [f.time_ns / 1e9 for f in frames] == source.time_s.tolist()
+    hand = np.array([f.markers["Hand top"] for f in frames])
+    np.testing.assert_array_equal(hand, source.marker("Hand top"))
+    assert {f.rig for f in frames} == {"lab"} and frames[0].rate_hz == 60.0
+    (labels,) = recording.labels()
+    assert labels.first_frame == source.frame_numbers[0] and labels.demo == "subject2_run1"
+    truth = read_labels(dataset_dir / "subject2_run1_manually_segmented.json")
+    assert [(s.start_frame, s.end_frame, s.label) for s in labels.segments] == [
+        (s.start_frame, s.end_frame, s.label) for s in truth]
+    assert recording.messages[0].message == labels
+    assert recording.messages[-1].message == EndOfStream(rig="lab", demo="subject2_run1", frames=len(frames))
+
+
+def test_channels_are_json_with_json_schemas_foxglove_can_show(dataset_dir: Path, tmp_path: Path) -> None:
+    output = tmp_path / "demo.mcap"
+    assert vmci(["import", str(dataset_dir / "subject2_run3.tsv"), "-o", str(output), "--markers", "Hand top"]) == 0
+    with output.open("rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None
+    topics = {channel.topic for channel in summary.channels.values()}
+    assert topics == {"vmci/rig1/frames", "vmci/rig1/labels"}
+    for channel in summary.channels.values():
+        schema = summary.schemas[channel.schema_id]
+        assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+        assert json.loads(schema.data)["$schema"].startswith("https://json-schema.org/")
+    assert set(read_recording(output).frames()[0].markers) == {"Hand top"}
+
+
+def frame(i: int) -> MocapFrame:
+    hand = (math.nan,) * 3 if i % 50 == 7 else (float(i), 2.5 * i, -1.0)
+    return MocapFrame(rig="r", frame_number=i, time_ns=i * 2_000_000, rate_hz=500.0, markers={"Hand top": hand})
+
+
+def test_truncated_file_gives_every_whole_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "full.mcap"
+    with RecordingWriter(path, chunk_bytes=4096) as writer:
+        for i in range(2000):
+            writer.write(frame(i), i * 2_000_000)
+    data = path.read_bytes()
+    complete = read_recording(path)
+    assert not complete.truncated and len(complete.frames()) == 2000
+    previous = -1
+    for cut in (len(data) // 3, len(data) // 2, len(data) - 100, len(data) - 2):
+        damaged = tmp_path / f"cut{cut}.mcap"
+        damaged.write_bytes(data[:cut])
+        recovered = read_recording(damaged)
+        assert recovered.truncated and recovered.problem
+        frames = recovered.frames()
+        assert [f.frame_number for f in frames] == list(range(len(frames)))
+        assert len(frames) >= previous
+        previous = len(frames)
+    # A 4 KiB chunk holds ~40 frames: a cut in the middle of the file loses only the chunk it hits.
+    recovered_half = read_recording(tmp_path / f"cut{len(data) // 2}.mcap")
+    assert len(recovered_half.frames()) > 800
+
+
+def test_crashed_writer_loses_at_most_the_chunk_in_progress(tmp_path: Path) -> None:
+    path = tmp_path / "crash.mcap"
+    script = f"""
+import os, math
+from vmci_stream.recording import RecordingWriter
+from vmci_stream.messages import MocapFrame
+writer = RecordingWriter({str(path)!r}, chunk_bytes=1 << 20)
+for i in range(300):
+    writer.write(MocapFrame(rig="r", frame_number=i, time_ns=i, markers={{"Hand top": (1.0, 2.0, 3.0)}}), i)
+    if i == 199:
+        writer.flush()
+os._exit(3)  # no close, no finish: as if the process was killed
+"""
+    result = subprocess.run([sys.executable, "-c", script], timeout=60)
+    assert result.returncode == 3
+    recovered = read_recording(path)
+    assert recovered.truncated
+    assert [f.frame_number for f in recovered.frames()] == list(range(200))
+
+
+def test_not_an_mcap_file_is_named(tmp_path: Path) -> None:
+    bogus = tmp_path / "bogus.mcap"
+    bogus.write_text("hello")
+    with pytest.raises(FileFormatError, match="bogus.mcap: not an MCAP file"):
+        read_recording(bogus)
+    with pytest.raises(FileFormatError, match="cannot read"):
+        read_recording(tmp_path / "missing.mcap")
+
+
+def test_import_reports_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tsv = tmp_path / "broken.tsv"
+    tsv.write_text("not a tsv\n")
+    assert vmci(["import", str(tsv), "-o", str(tmp_path / "x.mcap")]) == 1
+    assert "broken.tsv" in capsys.readouterr().out
+
+
+def test_labels_survive_and_other_messages_keep_their_topics(tmp_path: Path) -> None:
+    path = tmp_path / "mixed.mcap"
+    labels = Labels(rig="r", demo="d", rate_hz=500.0, first_frame=0, segments=[])
+    with RecordingWriter(path) as writer:
+        writer.write(labels, 0)
+        writer.write(frame(1), 1)
+        writer.write(EndOfStream(rig="r", frames=1), 2, topic="vmci/r/segments")
+    recording = read_recording(path)
+    assert [(m.topic, type(m.message).__name__) for m in recording.messages] == [
+        ("vmci/r/labels", "Labels"), ("vmci/r/frames", "MocapFrame"), ("vmci/r/segments", "EndOfStream")]
+    assert read_recording(path, topics=["vmci/r/labels"]).labels() == [labels]

@@ -1,0 +1,43 @@
+"""``vmci import DEMO.tsv -o DEMO.mcap``: a QTM TSV export and its labels as an MCAP recording."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vmci_stream.errors import InputError
+from vmci_stream.labels import labels_path_for, read_labels
+from vmci_stream.qtm_tsv import read_tsv
+from vmci_stream.recording import write_demonstration
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("tsv", type=Path, help="QTM 3D TSV export")
+    parser.add_argument("-o", "--output", type=Path, help="MCAP file to write (default: the TSV's name, .mcap)")
+    parser.add_argument("--labels", type=Path,
+                        help="label JSON (default: <stem>_manually_segmented.json beside the TSV, when it exists)")
+    parser.add_argument("--no-labels", action="store_true", help="write no labels channel")
+    parser.add_argument("--rig", default="rig1", help="rig name of the frames (Zenoh key vmci/<rig>/frames)")
+    parser.add_argument("--demo", help="demonstration name (default: the TSV's stem)")
+    parser.add_argument("--markers", nargs="+", metavar="NAME", help="markers to keep (default: all)")
+
+
+def main(args: argparse.Namespace) -> int:
+    output = args.output or args.tsv.with_suffix(".mcap")
+    try:
+        recording = read_tsv(args.tsv)
+        labels = None
+        if not args.no_labels:
+            labels_path = args.labels or labels_path_for(args.tsv)
+            if args.labels is not None or labels_path.is_file():
+                labels = read_labels(labels_path)
+        for name in args.markers or []:
+            recording.marker(name)
+        frames = write_demonstration(output, recording, labels, rig=args.rig, demo=args.demo or args.tsv.stem,
+                                     markers=args.markers)
+    except (InputError, KeyError) as error:
+        print(f"vmci import: {error}")
+        return 1
+    print(f"{output}: {frames} frames at {recording.rate_hz:g} Hz, "
+          f"{'no labels' if labels is None else f'{len(labels)} labelled segments'}")
+    return 0

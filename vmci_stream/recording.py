@@ -1,0 +1,252 @@
+"""MCAP recordings: frames, labels, end-of-stream markers, segment events, metrics and reports.
+
+Topics are the Zenoh keys the messages flow on (``vmci/<rig>/frames`` ...);
+every channel is JSON with a ``jsonschema`` schema generated from the message
+model, so Foxglove shows every channel as it is. A key carrying two kinds
+(frames and their end-of-stream marker) gets one channel per kind.
+
+The writer compresses chunk by chunk (zstd) and writes each finished chunk
+straight to the operating system, so a crashed writer loses at most the chunk
+it was filling. The reader walks the file front to back, so it reads a
+truncated file up to the damage and says it did (``Recording.truncated``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import struct
+
+import numpy as np
+import zstandard
+from mcap.exceptions import McapError
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
+from pydantic import BaseModel
+
+from vmci_stream.errors import FileFormatError, InputError
+from vmci_stream.labels import LabelSegment
+from vmci_stream.messages import (
+    JSON_MESSAGES, EndOfStream, EvaluationReport, Labels, LabelSegmentModel, Metrics, MocapFrame, PayloadError, SegmentEvent,
+    frame_from_json, frame_to_json, key_for,
+)
+from vmci_stream.qtm_tsv import QtmRecording
+from vmci_stream.schemas import MODELS, schema_bytes
+
+RecordedMessage = MocapFrame | Labels | EndOfStream | SegmentEvent | Metrics | EvaluationReport
+
+SCHEMA_PREFIX = "vmci."
+DEFAULT_CHUNK_BYTES = 1 << 20
+_KIND_OF_MODEL: dict[type[BaseModel], str] = {model: kind for kind, model in MODELS.items()}
+_DEFAULT_CHANNEL = {"frame": "frames", "end_of_stream": "frames", "labels": "labels",
+                    "segment_event": "segments", "metrics": "metrics", "evaluation_report": "report"}
+
+
+@dataclass(frozen=True, slots=True)
+class Recorded:
+    topic: str
+    log_time_ns: int
+    message: RecordedMessage
+
+
+@dataclass
+class Recording:
+    """Every message of a file in file order (which is arrival order for a live recording)."""
+
+    path: Path
+    messages: list[Recorded]
+    truncated: bool = False
+    """True when the file ended early (a crashed writer): ``messages`` holds what came before the damage."""
+    skipped: int = 0
+    """Messages on channels without a vmci schema, or that failed to decode."""
+    problem: str | None = None
+
+    def of_type(self, kind: type[RecordedMessage]) -> list[Recorded]:
+        return [item for item in self.messages if isinstance(item.message, kind)]
+
+    def frames(self, rig: str | None = None) -> list[MocapFrame]:
+        return [item.message for item in self.messages
+                if isinstance(item.message, MocapFrame) and (rig is None or item.message.rig == rig)]
+
+    def labels(self) -> list[Labels]:
+        return [item.message for item in self.messages if isinstance(item.message, Labels)]
+
+    def rigs(self) -> list[str]:
+        seen: dict[str, None] = {}
+        for item in self.messages:
+            seen.setdefault(item.message.rig, None)
+        return list(seen)
+
+
+class RecordingWriter:
+    """Appends vmci messages to a new MCAP file; use as a context manager or call :meth:`close`."""
+
+    def __init__(self, path: str | Path, chunk_bytes: int = DEFAULT_CHUNK_BYTES, profile: str = "vmci") -> None:
+        self.path = Path(path)
+        self._file = self.path.open("wb")
+        # The writer never closes a chunk by itself: this class does, and flushes the file with it,
+        # so a finished chunk reaches the OS at once and only the chunk in progress is at risk.
+        self._writer = Writer(self._file, chunk_size=1 << 62, compression=CompressionType.ZSTD)
+        self._chunk_bytes = chunk_bytes
+        self._pending_bytes = 0
+        self._writer.start(profile=profile, library="vmci-stream")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._sequence = 0
+        self.messages_written = 0
+        self._closed = False
+
+    def _channel(self, topic: str, kind: str) -> int:
+        channel = self._channels.get((topic, kind))
+        if channel is None:
+            schema = self._schemas.get(kind)
+            if schema is None:
+                schema = self._writer.register_schema(SCHEMA_PREFIX + kind, "jsonschema", schema_bytes(MODELS[kind]))
+                self._schemas[kind] = schema
+            channel = self._writer.register_channel(topic, "json", schema, {"vmci_kind": kind})
+            self._channels[(topic, kind)] = channel
+        return channel
+
+    def write(self, message: RecordedMessage, log_time_ns: int, topic: str | None = None) -> None:
+        """Append ``message`` at ``log_time_ns`` (>= 0) on ``topic`` (default: its usual key)."""
+        kind = _KIND_OF_MODEL[type(message)]
+        topic = topic or key_for(message.rig, _DEFAULT_CHANNEL[kind])
+        data = frame_to_json(message) if isinstance(message, MocapFrame) else message.model_dump_json().encode()
+        self._writer.add_message(self._channel(topic, kind), log_time=log_time_ns, data=data,
+                                 publish_time=log_time_ns, sequence=self._sequence)
+        self._sequence += 1
+        self.messages_written += 1
+        self._pending_bytes += len(data) + len(topic)
+        if self._pending_bytes >= self._chunk_bytes:
+            self.flush()
+
+    def flush(self) -> None:
+        """End the chunk in progress and hand it to the OS: what is written survives a crash from now on."""
+        self._writer.flush()
+        self._pending_bytes = 0
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._writer.finish()
+            self._file.close()
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None, trace: TracebackType | None) -> None:
+        self.close()
+
+
+def _decode(kind: str, data: bytes) -> RecordedMessage:
+    if kind == "frame":
+        return frame_from_json(data)
+    model = JSON_MESSAGES[kind]
+    try:
+        return model.model_validate_json(data)  # type: ignore[return-value]
+    except ValueError as error:
+        raise PayloadError("malformed", str(error)) from None
+
+
+def _records(path: Path) -> Iterator[object]:
+    with path.open("rb") as stream:
+        # Chunks whole: a chunk cut off by a crash fails as a unit instead of yielding half its messages.
+        for record in StreamReader(stream, emit_chunks=True).records:
+            if isinstance(record, Chunk):
+                yield from breakup_chunk(record)
+            else:
+                yield record
+
+
+def read_recording(path: str | Path, topics: Iterable[str] | None = None) -> Recording:
+    """Every vmci message of an MCAP file, recovering a truncated one up to the damage."""
+    path = Path(path)
+    wanted = None if topics is None else set(topics)
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str | None]] = {}
+    recording = Recording(path, [])
+    complete = False
+    records = _records(path)
+    try:
+        for record in records:
+            if isinstance(record, Schema):
+                schemas[record.id] = record.name.removeprefix(SCHEMA_PREFIX) if record.name.startswith(SCHEMA_PREFIX) else ""
+            elif isinstance(record, Channel):
+                kind = schemas.get(record.schema_id)
+                channels[record.id] = (record.topic, kind if kind in MODELS and record.message_encoding == "json" else None)
+            elif isinstance(record, Message):
+                topic, kind = channels.get(record.channel_id, ("", None))
+                if wanted is not None and topic not in wanted:
+                    continue
+                if kind is None:
+                    recording.skipped += 1
+                    continue
+                try:
+                    recording.messages.append(Recorded(topic, record.log_time, _decode(kind, record.data)))
+                except PayloadError:
+                    recording.skipped += 1
+            elif isinstance(record, (DataEnd, Footer)):
+                complete = True
+    except FileNotFoundError as error:
+        raise FileFormatError(path, f"cannot read: {error}") from None
+    except (McapError, struct.error, ValueError, IndexError, KeyError, zstandard.ZstdError) as error:
+        # Damage past the last whole chunk (a crashed writer) ends the readable part.
+        if not recording.messages and not schemas and not complete and _not_mcap(path):
+            raise FileFormatError(path, "not an MCAP file") from None
+        recording.problem = f"{type(error).__name__}: {error}"
+        recording.truncated = True
+    if not complete and not recording.truncated:
+        recording.truncated, recording.problem = True, "file ends before the MCAP data-end record"
+    return recording
+
+
+def _not_mcap(path: Path) -> bool:
+    with path.open("rb") as stream:
+        return stream.read(8) != b"\x89MCAP0\r\n"
+
+
+def demonstration_frames(recording: QtmRecording, rig: str, markers: Iterable[str] | None = None) -> Iterator[MocapFrame]:
+    """The frames of a QTM recording as wire messages (times in integer ns, NaN kept for occlusions)."""
+    names = list(recording.markers) if markers is None else list(markers)
+    trajectories = [recording.marker(name) for name in names]
+    time_ns = np.round(recording.time_s * 1e9).astype(np.int64)
+    for i in range(len(time_ns)):
+        yield MocapFrame(
+            rig=rig, frame_number=int(recording.frame_numbers[i]), time_ns=int(time_ns[i]), rate_hz=recording.rate_hz,
+            markers={name: tuple(trajectory[i].tolist()) for name, trajectory in zip(names, trajectories)},
+        )
+
+
+def write_demonstration(
+    path: str | Path,
+    recording: QtmRecording,
+    labels: list[LabelSegment] | None,
+    *,
+    rig: str,
+    demo: str,
+    markers: Iterable[str] | None = None,
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+) -> int:
+    """Write one demonstration as an MCAP recording: its labels, its frames, an end-of-stream marker.
+
+    Returns the number of frames written.
+    """
+    if recording.time_s[0] < 0:
+        raise InputError(f"{demo}: MCAP log times cannot be negative, the first frame is at {recording.time_s[0]} s")
+    first_ns = int(round(recording.time_s[0] * 1e9))
+    count, last_ns = 0, first_ns
+    with RecordingWriter(path, chunk_bytes=chunk_bytes) as writer:
+        if labels is not None:
+            writer.write(Labels(rig=rig, demo=demo, rate_hz=recording.rate_hz,
+                                first_frame=int(recording.frame_numbers[0]),
+                                segments=[LabelSegmentModel(start_frame=s.start_frame, end_frame=s.end_frame,
+                                                            label=s.label) for s in labels]), first_ns)
+        for frame in demonstration_frames(recording, rig, markers):
+            writer.write(frame, frame.time_ns)
+            count, last_ns = count + 1, frame.time_ns
+        writer.write(EndOfStream(rig=rig, demo=demo, frames=count), last_ns)
+    return count
