@@ -83,6 +83,11 @@ class VmciSegmenter:
     tentative
         Also emit the current MAP's newest change point as tentative, and retract it
         when the MAP moves.
+    position_frame
+        ``"origin"``: the AR(1) position model ``p_k = B' p_k-1`` in the coordinates given
+        (the reference). ``"goal"``: the same model in coordinates centred on the segment's
+        newest sample, ``p_k - g = B' (p_k-1 - g)``: a goal-directed movement converges on
+        where it ends, and the fit no longer depends on where the world origin is.
 
     Examples
     --------
@@ -112,6 +117,7 @@ class VmciSegmenter:
         centres: int = 3,
         seed: int = 0,
         tentative: bool = False,
+        position_frame: str = "origin",
     ) -> None:
         if not 0 < hazard < 1:
             raise ValueError(f"hazard must be in (0, 1), got {hazard}")
@@ -127,6 +133,9 @@ class VmciSegmenter:
             )
         if not (isinstance(centres, int) and centres >= 1):
             raise ValueError(f"centres must be a positive integer, got {centres!r}")
+        if position_frame not in ("origin", "goal"):
+            raise ValueError(f"position_frame must be 'origin' or 'goal', got {position_frame!r}")
+        self.position_frame = position_frame
         self.priors = priors
         self.d = priors.position.d
         self.centres = centres if priors.speed is not None else 1
@@ -157,6 +166,8 @@ class VmciSegmenter:
         self._slot_HH = np.zeros((slots, d, d))
         self._slot_HY = np.zeros((slots, d, d))
         self._slot_YY = np.zeros((slots, d, d))
+        self._slot_H = np.zeros((slots, d))  # sums of regressors and targets, to re-centre on the goal
+        self._slot_Y = np.zeros((slots, d))
         self._slot_speed_sum = np.zeros(slots)
         self._slot_speed_sq = np.zeros(slots)
         self._n_slots = 0
@@ -261,6 +272,8 @@ class VmciSegmenter:
         self._slot_HH[s] = 0.0
         self._slot_HY[s] = 0.0
         self._slot_YY[s] = 0.0
+        self._slot_H[s] = 0.0
+        self._slot_Y[s] = 0.0
         self._slot_speed_sum[s] = 0.0
         self._slot_speed_sq[s] = 0.0
         self._n_slots = s + 1
@@ -274,6 +287,8 @@ class VmciSegmenter:
         self._slot_HH[:s] += np.outer(regressor, regressor)
         self._slot_HY[:s] += np.outer(regressor, position)
         self._slot_YY[:s] += np.outer(position, position)
+        self._slot_H[:s] += regressor
+        self._slot_Y[:s] += position
         self._slot_speed_sum[:s] += speed
         self._slot_speed_sq[:s] += speed * speed
 
@@ -281,11 +296,19 @@ class VmciSegmenter:
         s = self._n_slots
         prior = self.priors.position
         d = self.d
-        A = self._slot_HH[:s] + self._position_D_inv
-        HY = self._slot_HY[:s]
+        HH, HY, YY = self._slot_HH[:s], self._slot_HY[:s], self._slot_YY[:s]
+        if self.position_frame == "goal":
+            # sum (h - g)(y - g)' = sum h y' - (sum h) g' - g (sum y)' + n g g', with g the newest sample
+            g = self._previous_position
+            H, Y, m = self._slot_H[:s], self._slot_Y[:s], n[:, None, None] * np.outer(g, g)
+            Hg, Yg, gH, gY = H[:, :, None] * g, Y[:, :, None] * g, g[:, None] * H[:, None, :], g[:, None] * Y[:, None, :]
+            HH = HH - Hg - gH + m
+            HY = HY - Hg - gY + m
+            YY = YY - Yg - gY + m
+        A = HH + self._position_D_inv
         L = np.linalg.cholesky(A)
         Z = np.linalg.solve(L, HY)
-        YPY = self._slot_YY[:s] - np.swapaxes(Z, -1, -2) @ Z
+        YPY = YY - np.swapaxes(Z, -1, -2) @ Z
         log_det_A = 2 * np.log(np.diagonal(L, axis1=-2, axis2=-1)).sum(axis=-1)
         sign, log_det_post = np.linalg.slogdet(prior.S + YPY)
         log_det_post = np.where(sign > 0, log_det_post, np.inf)  # cancellation made it indefinite: no support
@@ -297,8 +320,9 @@ class VmciSegmenter:
             + self._position_constant
         )
 
-    def _speed_evidence(self, n_part: np.ndarray) -> np.ndarray:
-        """Speed-model log evidence per particle; -inf where the bump weight is negative (no bell)."""
+    def _speed_evidence(self, n_part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Speed-model log evidence per particle: -inf where the bump weight is negative (no bell),
+        and the same without that rejection (a growing segment is often not a bell yet)."""
         P = self._n_parts
         slot = self._part_slot[:P]
         q = self._part_q[:P]
@@ -323,7 +347,8 @@ class VmciSegmenter:
                 + log_multivariate_gamma((n_part + nu) / 2, 1)
                 + self._speed_constant
             )
-        return np.where((w1 >= 0) & (post > 0), log_p, NEG_INF)
+        log_p = np.where(post > 0, log_p, NEG_INF)
+        return np.where(w1 >= 0, log_p, NEG_INF), log_p
 
     def _scores(self, t: int) -> tuple[np.ndarray, np.ndarray]:
         P = self._n_parts
@@ -332,8 +357,11 @@ class VmciSegmenter:
         slot_fit = self._slot_prior[: self._n_slots] + self._position_evidence(n_slot)
         n_part = (t - self._slot_start[slot] + 1)
         scores = slot_fit[slot] + self._log_hazard + (n_part - 1) * self._log_stay
+        self._potential = scores
         if self.priors.speed is not None:
-            scores = scores + self._speed_evidence(n_part)
+            speed, unrejected = self._speed_evidence(n_part)
+            self._potential = scores + unrejected
+            scores = scores + speed
         return scores, n_part
 
     def _record_map(self, t: int, scores: np.ndarray, n_part: np.ndarray) -> None:
@@ -354,10 +382,11 @@ class VmciSegmenter:
         slot = self._part_slot[:P][keep]
         q = self._part_q[:P][keep]
         self._scores_now = self._scores_now[keep]
+        self._potential = self._potential[keep]
         used, remap = np.unique(slot, return_inverse=True)
         s = used.size
         for array in (self._slot_start, self._slot_prior, self._slot_HH, self._slot_HY, self._slot_YY,
-                      self._slot_speed_sum, self._slot_speed_sq):
+                      self._slot_H, self._slot_Y, self._slot_speed_sum, self._slot_speed_sq):
             array[:s] = array[used]
         self._n_slots = s
         self._n_parts = slot.size
@@ -370,40 +399,40 @@ class VmciSegmenter:
             self._keep(~full)
 
     def _resample(self) -> None:
-        """Keep at most N hypotheses: those above the threshold outright, the rest by stratified resampling.
+        """Keep at most N hypotheses: the heaviest outright, the rest by stratified resampling.
 
-        Unlike a filtering particle filter, kept hypotheses keep their exact Viterbi
-        scores (the reference overwrites resampled scores with log alpha, which is
-        what makes it lose the MAP path).
+        Survival is judged on each hypothesis' *potential*: its score with the speed
+        evidence taken without the no-bell rejection. A segment that is still growing
+        is often not bell-shaped yet, so its score is -inf for a while even on the
+        final MAP path; the reference drops such hypotheses, which is how it loses
+        the MAP. Kept hypotheses keep their exact Viterbi scores (no reweighting).
         """
         N = self.particles
         P = self._n_parts
         if N is None or P <= N:
             return
-        scores = self._scores_now
-        finite = np.isfinite(scores)
+        potential = self._potential
+        finite = np.isfinite(potential)
         if finite.sum() <= N:
             self._keep(finite)
             return
-        top = scores[finite].max()
-        weights = np.where(finite, np.exp(scores - top), 0.0)
+        weights = np.where(finite, np.exp(potential - potential[finite].max()), 0.0)
         weights /= weights.sum()
         threshold = max(self.alpha, _stratified_threshold(weights, N))
         keep = weights >= threshold
         rest = np.flatnonzero(~keep & finite)
         budget = N - int(keep.sum())
-        if budget > 0 and rest.size:
+        if budget < 0:
+            keep[:] = False
+            keep[np.argsort(-potential, kind="stable")[:N]] = True
+        elif budget > 0 and rest.size:
             # One uniform offset for the whole grid: each hypothesis below the threshold
             # survives iff its cumulative weight crosses a grid point (at most one, as w < c).
             grid = np.floor(np.cumsum(weights[rest]) / threshold + self._rng.random())
             chosen = rest[np.diff(grid, prepend=0.0) >= 1]
             if chosen.size > budget:
-                chosen = chosen[np.argsort(-scores[chosen], kind="stable")[:budget]]
-                chosen.sort()
+                chosen = np.sort(chosen[np.argsort(-potential[chosen], kind="stable")[:budget]])
             keep[chosen] = True
-        elif budget < 0:
-            keep[:] = False
-            keep[np.argsort(-scores, kind="stable")[:N]] = True
         self._keep(keep)
 
     # ------------------------------------------------------------ read-out
@@ -441,6 +470,8 @@ class VmciSegmenter:
     def _force(self) -> list[ChangePoint]:
         """Nothing settled within L_max: make the MAP chain's oldest unsettled change point final."""
         chain = self._chain(self._t, stop=self._last_final)
+        if not chain:  # the MAP segment itself starts at the last final change point: nothing to force
+            return []
         forced = chain[0]
         starts = self._slot_start[: self._n_slots]
         through = np.zeros(self._n_slots, dtype=bool)

@@ -1,0 +1,354 @@
+"""From source frames to change points: the whole online path of one stream.
+
+:class:`StreamSegmenter` chains the signal path (gap bridging, anti-aliasing and
+decimation, hand speed), the causal normalisation and the :class:`~vmci_stream.engine.VmciSegmenter`.
+Services and ``vmci evaluate`` both use it, so a recording replayed over Zenoh
+and the same TSV evaluated offline give the same change points.
+
+Causal normalisation (no statistic of the future): the first ``warmup_s``
+seconds of segmentation-rate samples are buffered; from them the origin (the
+first sample), the per-axis scale (RMS of the sample-to-sample steps, floored
+at ``min_step_mm_s / rate``) and the speed prior are fixed, the buffer is run
+through the engine, and from then on every sample goes straight through.
+Change points inside the warm-up are therefore emitted at its end.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from vmci_stream.engine import ModelPriors, VmciSegmenter
+from vmci_stream.errors import InputError
+from vmci_stream.events import ChangePoint
+from vmci_stream.evidence import RegressionPrior
+from vmci_stream.signal import DownsampleMode, Downsampler
+
+
+class SegmenterParams(BaseModel):
+    """Model, filter and signal-path parameters of one stream (defaults are the product's defaults)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    method: Literal["vmci", "mci"] = "vmci"
+    rate_hz: float = Field(20.0, gt=0, le=500, description="segmentation rate")
+    particles: int | None = Field(100, ge=1, description="hypotheses kept per step (None: exact MAP)")
+    alpha: float = Field(1e-20, gt=0, lt=1, description="relative weight kept without resampling")
+    seed: int = 0
+    mean_segment_s: float = Field(2.0, gt=0, description="mean of the geometric segment-length prior")
+    max_segment_s: float = Field(10.0, gt=0, description="L_max: longest segment, also the settling horizon")
+    min_segment_s: float = Field(0.1, ge=0, description="shortest segment the MAP may choose")
+    warmup_s: float = Field(5.0, gt=0, description="samples used to fix the causal normalisation")
+    min_step_mm_s: float = Field(50.0, gt=0, description="floor of the per-axis hand speed scale (mm/s)")
+    position_prior_delta: float = Field(10.0, gt=0, description="AR weights prior: D = delta^2 I")
+    position_frame: Literal["goal", "origin"] = Field(
+        "goal", description="AR(1) position model centred on the segment's newest sample, or on the world origin"
+    )
+    downsample: DownsampleMode = "filter"
+    bridge_gap_s: float = Field(0.25, ge=0, description="occlusion gaps up to this long are interpolated")
+    tentative: bool = False
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SegmenterParams:
+        if self.max_segment_samples < 2:
+            raise ValueError(f"max_segment_s = {self.max_segment_s} gives fewer than 2 samples at {self.rate_hz} Hz")
+        if self.min_segment_samples >= self.max_segment_samples:
+            raise ValueError("min_segment_s must be shorter than max_segment_s")
+        return self
+
+    @property
+    def max_segment_samples(self) -> int:
+        return int(round(self.max_segment_s * self.rate_hz))
+
+    @property
+    def min_segment_samples(self) -> int:
+        return max(1, int(round(self.min_segment_s * self.rate_hz)))
+
+    @property
+    def hazard(self) -> float:
+        return min(0.5, 1.0 / (self.mean_segment_s * self.rate_hz))
+
+
+class CausalNormaliser:
+    """Warm-up estimate of origin, scale and speed prior, then a fixed affine map (see module docstring)."""
+
+    def __init__(self, params: SegmenterParams) -> None:
+        self.params = params
+        self._warmup_samples = max(3, int(round(params.warmup_s * params.rate_hz)))
+        self._buffer: list[tuple[float, np.ndarray]] = []
+        self.origin: np.ndarray | None = None
+        self.scale: np.ndarray | None = None
+        self.priors: ModelPriors | None = None
+        self._previous: np.ndarray | None = None
+
+    @property
+    def ready(self) -> bool:
+        return self.priors is not None
+
+    def push(self, time_s: float, hand_position_mm: np.ndarray) -> list[tuple[float, np.ndarray, float]]:
+        """Return the (time, normalised position, speed) samples that can go to the engine now."""
+        if self.ready:
+            return [self._normalise(time_s, hand_position_mm)]
+        self._buffer.append((time_s, hand_position_mm))
+        if len(self._buffer) < self._warmup_samples:
+            return []
+        return self.fix()
+
+    def fix(self) -> list[tuple[float, np.ndarray, float]]:
+        """Fix the normalisation from what is buffered (also used at end of a short stream)."""
+        if self.ready or not self._buffer:
+            return []
+        positions = np.array([p for _, p in self._buffer])
+        floor = self.params.min_step_mm_s / self.params.rate_hz
+        steps = np.diff(positions, axis=0) if len(positions) > 1 else np.zeros((1, positions.shape[1]))
+        self.origin = positions[0].copy()
+        self.scale = np.maximum(np.sqrt(np.mean(steps**2, axis=0)), floor)
+        samples = [self._normalise(t, p) for t, p in self._buffer]
+        self._buffer.clear()
+        normalised = np.array([p for _, p, _ in samples])
+        speeds = np.array([s for _, _, s in samples])
+        d = normalised.shape[1]
+        step_var = np.var(np.diff(normalised, axis=0), axis=0, ddof=1) if len(samples) > 2 else np.ones(d)
+        speed_var = float(np.var(np.diff(speeds), ddof=1)) if len(samples) > 2 else 1.0
+        # Floors keep the priors proper when the warm-up saw (almost) no movement.
+        step_var = np.maximum(step_var, 1e-2)
+        speed_peak = max(float(speeds.max()), 1.0)
+        delta = self.params.position_prior_delta
+        position = RegressionPrior(D=delta**2 * np.eye(d), nu=d + 2.0, S=np.diag(step_var))
+        speed = None
+        if self.params.method == "vmci":
+            speed = RegressionPrior(D=speed_peak**2 * np.eye(2), nu=3.0, S=np.array([[max(speed_var, 1e-2)]]))
+        self.priors = ModelPriors(position, speed)
+        return samples
+
+    def _normalise(self, time_s: float, hand_position_mm: np.ndarray) -> tuple[float, np.ndarray, float]:
+        position = (hand_position_mm - self.origin) / self.scale
+        speed = 0.0 if self._previous is None else float(np.linalg.norm(position - self._previous))
+        self._previous = position
+        return time_s, position, speed
+
+    @property
+    def state_bytes(self) -> int:
+        return sum(p.nbytes + 8 for _, p in self._buffer) + 64
+
+
+class StreamSegmenter:
+    """Online segmentation of one stream of source frames (time, 3-D hand position in mm).
+
+    Parameters
+    ----------
+    params
+        Model and signal-path parameters.
+    source_rate_hz
+        Frame rate of the source; an integer multiple of ``params.rate_hz``.
+
+    Occluded frames (NaN) are bridged by linear interpolation when the gap is at most
+    ``bridge_gap_s``; a longer gap ends the current segment (its change points are
+    flushed) and restarts the engine with fresh state, keeping the normalisation.
+    Sample indices and times of the emitted change points are those of the whole stream.
+
+    Examples
+    --------
+    >>> from vmci_stream.simulate import SimulationParams, simulate_demonstration, HAND_MARKER
+    >>> recording, labels = simulate_demonstration(SimulationParams(rate_hz=60, reaches=6), seed=0)
+    >>> seg = StreamSegmenter(source_rate_hz=recording.rate_hz)
+    >>> hand = recording.marker(HAND_MARKER)
+    >>> points = [cp for t, p in zip(recording.time_s, hand) for cp in seg.push(t, p)]
+    >>> points += seg.finish()
+    >>> len([cp for cp in points if cp.status == "final"]) >= 6
+    True
+    """
+
+    def __init__(self, params: SegmenterParams | None = None, *, source_rate_hz: float) -> None:
+        self.params = params or SegmenterParams()
+        self.source_rate_hz = float(source_rate_hz)
+        self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample)
+        self._frame_period = 1.0 / self.source_rate_hz
+        self._normaliser = CausalNormaliser(self.params)
+        self._engine: VmciSegmenter | None = None
+        self._engine_offset = 0  # stream sample index of the current engine's sample 0
+        self._samples = 0  # segmentation-rate samples produced so far
+        self._last_time: float | None = None
+        self._last_valid: tuple[float, np.ndarray] | None = None
+        self._gap_started: float | None = None
+        self.frames_in = 0
+        self.frames_bridged = 0
+        self.gaps_bridged = 0
+        self.restarts = 0
+        self._finished = False
+
+    @property
+    def state_bytes(self) -> int:
+        engine = self._engine.state_bytes if self._engine is not None else 0
+        return engine + self._normaliser.state_bytes + self._downsampler.state_bytes
+
+    @property
+    def alive_particles(self) -> int:
+        return self._engine.alive_particles if self._engine is not None else 0
+
+    def push(self, time_s: float, hand_position_mm: np.ndarray) -> list[ChangePoint]:
+        """One source frame; NaN coordinates mark an occluded hand marker."""
+        if self._finished:
+            raise InputError("push() after finish(): use a new StreamSegmenter for a new stream")
+        position = np.asarray(hand_position_mm, dtype=np.float64)
+        if position.shape != (3,):
+            raise InputError(f"hand position must be 3 coordinates, got shape {position.shape}")
+        if not np.isfinite(time_s):
+            raise InputError(f"frame time must be finite, got {time_s}")
+        if np.any(np.isinf(position)):
+            raise InputError(f"hand position must be finite or NaN (occluded), got {position}")
+        if self._last_time is not None and not time_s > self._last_time:
+            raise InputError(f"frame time must increase: {time_s} s after {self._last_time} s")
+        self._last_time = float(time_s)
+        self.frames_in += 1
+        if np.any(np.isnan(position)):
+            if self._gap_started is None:
+                self._gap_started = float(time_s)
+            return []
+        emitted: list[ChangePoint] = []
+        if self._last_valid is not None:
+            missing = int(round((time_s - self._last_valid[0]) / self._frame_period)) - 1
+            if missing > 0:
+                emitted += self._bridge(time_s, position, missing)
+        self._gap_started = None
+        emitted += self._frame(time_s, position)
+        return emitted
+
+    def finish(self) -> list[ChangePoint]:
+        """End of stream: flush every remaining change point as final."""
+        if self._finished:
+            return []
+        self._finished = True
+        return self._end_engine()
+
+    # ----------------------------------------------------------------
+    def _bridge(self, time_s: float, position: np.ndarray, missing: int) -> list[ChangePoint]:
+        last_time, last_position = self._last_valid
+        if (time_s - last_time) <= self.params.bridge_gap_s + 0.5 * self._frame_period:
+            self.gaps_bridged += 1
+            self.frames_bridged += missing
+            emitted = []
+            for i in range(1, missing + 1):
+                w = i / (missing + 1)
+                emitted += self._frame(last_time + w * (time_s - last_time), (1 - w) * last_position + w * position)
+            return emitted
+        # A long gap: the movement across it is unknown, so segmentation restarts after it.
+        self.restarts += 1
+        emitted = self._end_engine()
+        self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample)
+        self._normaliser._previous = None
+        return emitted
+
+    def _frame(self, time_s: float, position: np.ndarray) -> list[ChangePoint]:
+        self._last_valid = (time_s, position)
+        sample = self._downsampler.push(position)
+        if sample is None:
+            return []
+        self._samples += 1
+        emitted = []
+        for t, normalised, speed in self._normaliser.push(time_s, sample):
+            emitted += self._to_engine(t, normalised, speed)
+        return emitted
+
+    def _to_engine(self, time_s: float, position: np.ndarray, speed: float) -> list[ChangePoint]:
+        if self._engine is None:
+            p = self.params
+            self._engine = VmciSegmenter(
+                self._normaliser.priors,
+                hazard=p.hazard,
+                max_segment_samples=p.max_segment_samples,
+                particles=p.particles,
+                alpha=p.alpha,
+                min_segment_samples=p.min_segment_samples,
+                seed=p.seed,
+                tentative=p.tentative,
+                position_frame=p.position_frame,
+            )
+        return self._globalise(self._engine.update(time_s, position, speed))
+
+    def _end_engine(self) -> list[ChangePoint]:
+        emitted = []
+        for t, normalised, speed in self._normaliser.fix():
+            emitted += self._to_engine(t, normalised, speed)
+        if self._engine is not None:
+            emitted += self._globalise(self._engine.finish())
+            self._engine = None
+        self._engine_offset = self._samples
+        return emitted
+
+    def _globalise(self, change_points: list[ChangePoint]) -> list[ChangePoint]:
+        if self._engine_offset == 0:
+            return change_points
+        k = self._engine_offset
+        return [
+            dataclasses.replace(cp, sample_index=cp.sample_index + k, segment_start_index=cp.segment_start_index + k)
+            for cp in change_points
+        ]
+
+
+@dataclasses.dataclass(frozen=True)
+class Segmentation:
+    """Result of :func:`segment`: change points as sample indices, including the sequence start and end."""
+
+    change_points: list[int]
+    events: list[ChangePoint]
+    samples: int
+    time_s: np.ndarray
+
+
+def segment(
+    time_s: np.ndarray,
+    hand_position_mm: np.ndarray,
+    params: SegmenterParams | None = None,
+    *,
+    source_rate_hz: float,
+    reference: bool = False,
+) -> Segmentation:
+    """Segment a whole recording of source frames.
+
+    ``reference=False`` pushes the frames one by one through :class:`StreamSegmenter`
+    (so the result is exactly the online one). ``reference=True`` reproduces the
+    published implementation: plain decimation, whole-recording normalisation and
+    priors, ``p = 1/T``, no length limit, length-1 merge, the last sample unused;
+    ``params.particles``, ``alpha``, ``seed`` and ``method`` still apply
+    (``particles=None`` gives the exact MAP of ``reference_unfiltered_map.json``).
+
+    Examples
+    --------
+    >>> from vmci_stream.simulate import SimulationParams, simulate_demonstration, HAND_MARKER
+    >>> recording, labels = simulate_demonstration(SimulationParams(rate_hz=60, reaches=6), seed=0)
+    >>> result = segment(recording.time_s, recording.marker(HAND_MARKER), source_rate_hz=60.0)
+    >>> result.change_points[0], result.change_points[-1] == result.samples - 1
+    (0, True)
+    """
+    from vmci_stream.reference import reference_inputs
+
+    params = params or SegmenterParams()
+    time_s = np.asarray(time_s, dtype=np.float64)
+    hand_position_mm = np.asarray(hand_position_mm, dtype=np.float64)
+    if time_s.ndim != 1 or hand_position_mm.shape != (time_s.size, 3):
+        raise InputError(f"need times (n,) and hand positions (n, 3), got {time_s.shape} and {hand_position_mm.shape}")
+    if time_s.size < 2:
+        raise InputError(f"a recording needs at least 2 frames, got {time_s.size}")
+    if not reference:
+        seg = StreamSegmenter(params, source_rate_hz=source_rate_hz)
+        events = [cp for t, p in zip(time_s, hand_position_mm) for cp in seg.push(float(t), p)]
+        events += seg.finish()
+        finals = [cp.sample_index for cp in events if cp.status == "final"]
+        samples = seg._samples
+        times = time_s[:: seg._downsampler.factor][:samples]
+        return Segmentation([0, *finals, samples - 1], events, samples, times)
+    factor = Downsampler(source_rate_hz, params.rate_hz, "pick").factor
+    times, hand = time_s[::factor], hand_position_mm[::factor]
+    inputs = reference_inputs(times, hand, with_speed=params.method == "vmci")
+    T = times.size
+    engine = VmciSegmenter(
+        inputs.priors, hazard=inputs.hazard, max_segment_samples=T, particles=params.particles,
+        alpha=params.alpha, min_segment_samples=1, seed=params.seed,
+    )
+    events = [cp for k in range(T - 1) for cp in engine.update(times[k], inputs.position[k], inputs.speed_scaled[k])]
+    events += engine.finish()
+    return Segmentation([engine.segmentation_start, *[cp.sample_index for cp in events], T - 1], events, T, times)

@@ -1,0 +1,105 @@
+"""The paper's evaluation protocol (pick-and-place, Table 3), exactly as ``shared/reference`` defines it.
+
+Ground truth: every labelled start and end frame, deduplicated and sorted,
+mapped to segmentation-rate samples as ``round(F / k) - round(F_0 / k)`` (k the
+decimation factor), last one minus 1. Sequence start and end are not scored.
+A detection within the tolerance of a true point is a true positive; pairs
+are matched greedily, nearest first, each point at most once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from vmci_stream.labels import LabelSegment, change_point_frames
+
+
+@dataclass(frozen=True, slots=True)
+class Score:
+    tp: int
+    fp: int
+    fn: int
+    precision: float
+    recall: float
+    f1: float
+    matches: tuple[tuple[int, int], ...]
+
+    def as_dict(self) -> dict:
+        result = asdict(self)
+        result["matches"] = [list(m) for m in self.matches]
+        return result
+
+
+def ground_truth_indices(segments: Sequence[LabelSegment], first_frame: int, decimation: int) -> list[int]:
+    """True change points in segmentation-rate samples (including sequence start and end)."""
+    frames = change_point_frames(list(segments))
+    if not frames:
+        return []
+    # Python's round() is round-half-even; exact halves cannot occur for k = 3 and integer frames
+    # beyond 1.5, and numpy's rint agrees with it, so the protocol's "round to nearest" is met.
+    truth = [int(np.rint(f / decimation)) - int(np.rint(first_frame / decimation)) for f in frames]
+    truth[-1] -= 1
+    return truth
+
+
+def inner(points: Sequence[int]) -> list[int]:
+    """Drop the sequence start and end (the first and last entry)."""
+    return list(points[1:-1])
+
+
+def score_detections(detected: Sequence[int], truth: Sequence[int], tolerance: int) -> Score:
+    """Greedy nearest one-to-one matching within ``tolerance`` samples (both lists already inner).
+
+    Examples
+    --------
+    >>> score_detections([10, 30], [12, 50], tolerance=6).f1
+    0.5
+    """
+    pairs = sorted(
+        (abs(d - g), gi, di)
+        for gi, g in enumerate(truth)
+        for di, d in enumerate(detected)
+        if abs(d - g) <= tolerance
+    )
+    used_truth: set[int] = set()
+    used_detected: set[int] = set()
+    matches = []
+    for _, gi, di in pairs:
+        if gi in used_truth or di in used_detected:
+            continue
+        used_truth.add(gi)
+        used_detected.add(di)
+        matches.append((detected[di], truth[gi]))
+    tp = len(matches)
+    fp = len(detected) - tp
+    fn = len(truth) - tp
+    precision = tp / (tp + fp) if detected else 0.0
+    recall = tp / (tp + fn) if truth else 0.0
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return Score(tp, fp, fn, precision, recall, f1, tuple(matches))
+
+
+def mean_scores(scores: Sequence[Score]) -> dict[str, float]:
+    """Arithmetic mean of the per-demonstration counts and ratios (F1 averaged, not recomputed)."""
+    if not scores:
+        return {key: 0.0 for key in ("tp", "fp", "fn", "precision", "recall", "f1")}
+    return {key: float(np.mean([getattr(s, key) for s in scores])) for key in ("tp", "fp", "fn", "precision", "recall", "f1")}
+
+
+def pooled_scores(scores: Sequence[Score]) -> dict[str, float]:
+    tp, fp, fn = (sum(getattr(s, key) for s in scores) for key in ("tp", "fp", "fn"))
+    precision = tp / (tp + fp) if tp + fp else 0.0
+    recall = tp / (tp + fn) if tp + fn else 0.0
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+    return {"tp": tp, "fp": fp, "fn": fn, "precision": precision, "recall": recall, "f1": f1}
+
+
+def delay_summary(delays_s: Sequence[float]) -> dict[str, float | None]:
+    """Median, 90th percentile and maximum detection delay (None when there is no true positive)."""
+    if not delays_s:
+        return {"median": None, "p90": None, "max": None}
+    values = np.asarray(delays_s, dtype=np.float64)
+    return {"median": float(np.median(values)), "p90": float(np.percentile(values, 90)), "max": float(values.max())}
