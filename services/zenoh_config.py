@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import argparse
+import asyncio
 import json
 import socket
+import time
+from collections import Counter, deque
 
 import zenoh
 
-from vmci_stream.messages import key_for
+from vmci_stream.messages import DEFAULT_ENDPOINT, key_for
 
 
 def frames_key(rig: str) -> str:
@@ -58,3 +62,73 @@ def free_loopback_endpoint() -> str:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
         probe.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, *, listens: bool) -> None:
+    """``--listen``/``--connect``/``--mode``: the service that ``listens`` takes the default endpoint."""
+    group = parser.add_argument_group("Zenoh")
+    group.add_argument("--listen", action="append", metavar="ENDPOINT",
+                       help=f"endpoint to listen on, repeatable (default: {DEFAULT_ENDPOINT if listens else 'none'})")
+    group.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       help=f"endpoint to connect to, repeatable (default: {'none' if listens else DEFAULT_ENDPOINT})")
+    group.add_argument("--mode", choices=["peer", "client"], default="peer", help="Zenoh mode (default: peer)")
+
+
+def config_from_args(args: argparse.Namespace, *, listens: bool) -> zenoh.Config:
+    listen = args.listen if args.listen is not None else ([DEFAULT_ENDPOINT] if listens else [])
+    connect = args.connect if args.connect is not None else ([] if listens else [DEFAULT_ENDPOINT])
+    # A client waits for its router instead of failing at once when it is not up yet.
+    return session_config(listen, connect, args.mode, connect_timeout_ms=10_000 if args.mode == "client" else None)
+
+
+async def wait_matched(publishers: list[zenoh.Publisher], timeout_s: float) -> bool:
+    """Wait until every publisher has a subscriber: what is published before that is lost."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while not all(publisher.matching_status.matching for publisher in publishers):
+        if loop.time() >= deadline:
+            return False
+        await asyncio.sleep(0.005)
+    return True
+
+
+class Inbox:
+    """Zenoh callbacks into asyncio without blocking Zenoh's threads.
+
+    The callback (on a Zenoh thread) stamps the arrival time and hands the
+    sample to the event loop with ``call_soon_threadsafe``; the loop appends
+    it to a bounded deque. When the deque is full the oldest sample is
+    dropped and counted by key: under overload the newest data wins and the
+    loss is visible in the metrics, while Zenoh's receive thread never waits.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, capacity: int) -> None:
+        self.capacity = capacity
+        self.dropped: Counter[str] = Counter()
+        self._loop = loop
+        self._items: deque[tuple[str, bytes, int]] = deque()
+        self._ready = asyncio.Event()
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        item = (str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter_ns())
+        try:
+            self._loop.call_soon_threadsafe(self._push, item)
+        except RuntimeError:  # the loop closed while Zenoh was still delivering: nobody is left to read it
+            pass
+
+    def _push(self, item: tuple[str, bytes, int]) -> None:
+        if len(self._items) >= self.capacity:
+            self.dropped[self._items.popleft()[0]] += 1
+        self._items.append(item)
+        self._ready.set()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    async def take(self, limit: int) -> list[tuple[str, bytes, int]]:
+        """Up to ``limit`` samples (key, payload, arrival perf_counter_ns), waiting for at least one."""
+        while not self._items:
+            self._ready.clear()
+            await self._ready.wait()
+        count = min(limit, len(self._items))
+        return [self._items.popleft() for _ in range(count)]

@@ -43,6 +43,8 @@ _FIXED_FIELDS = struct.Struct("<4sqId")
 _NAMES_CACHE_LIMIT = 4096
 
 KEY_PREFIX = "vmci"
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where ``vmci serve`` (or ``vmci router``) listens and the other commands connect by default: loopback."""
 CHANNELS = ("frames", "labels", "segments", "metrics", "report")
 """Per-rig key layout: ``vmci/<rig>/<channel>`` (Zenoh keys and MCAP topics alike)."""
 
@@ -347,13 +349,16 @@ class Metrics(_Message):
     frames_in: int = Field(ge=0, description="payloads received on the rig's frames key")
     frames_accepted: int = Field(ge=0)
     dropped: int = Field(ge=0, description="frames dropped from the full queue (oldest first)")
-    gaps: int = Field(ge=0, description="occluded hand frames (NaN), bridged or ending a segment")
+    occluded_frames: int = Field(ge=0, description="accepted frames whose hand marker was occluded (NaN)")
+    gaps: int = Field(ge=0, description="occlusion gaps: bridged, or long enough to restart the segmenter")
     rejected: dict[str, int] = Field(description="rejected payloads by kind (see schemas/README.md)")
     queue_depth: int = Field(ge=0, description="service-wide frames waiting when the metrics were taken")
     queue_capacity: int = Field(ge=1)
     events_published: int = Field(ge=0)
     processing_us: Percentiles = Field(description="per-frame decode + segmenter time over the interval")
-    latency_ms: Percentiles = Field(description="frame arrival to event publication over the interval")
+    frame_latency_ms: Percentiles = Field(description="frame arrival to the end of its processing (queueing included)")
+    latency_ms: Percentiles = Field(description="triggering frame's arrival to event publication over the interval")
+    alive_particles: int = Field(ge=0, description="hypotheses the rig's segmenter keeps now")
     state_bytes: int = Field(ge=0, description="segmenter state memory of the rig")
 
 

@@ -1,0 +1,109 @@
+"""``vmci replay REC.mcap``: publish a recording's labels, frames and end-of-stream marker over Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from services.zenoh_config import add_zenoh_arguments, config_from_args, frames_key, labels_key, wait_matched
+from vmci_stream.errors import InputError
+from vmci_stream.messages import encode_message
+from vmci_stream.recording import ReplayPlan, read_recording, replay_plan
+
+log = logging.getLogger("vmci.replay")
+
+# Frames published before yielding to the event loop when running flat out.
+_BURST = 64
+
+
+@dataclass(frozen=True)
+class ReplaySummary:
+    frames: int
+    rigs: list[str]
+    wall_s: float
+    late_s: float
+    """How far the last frame was behind its schedule (0 when the replayer kept up)."""
+
+
+async def replay(
+    session: zenoh.Session,
+    plan: ReplayPlan,
+    *,
+    speed: float = 1.0,
+    wait_for: tuple[str, ...] = ("frames",),
+    wait_s: float = 10.0,
+) -> ReplaySummary:
+    """Publish ``plan`` at ``speed`` x the recorded pace (``math.inf``: as fast as possible).
+
+    First waits up to ``wait_s`` for a subscriber on each rig's ``wait_for``
+    keys (``frames``, ``labels``): publications before that are lost.
+    Publishers block rather than drop under congestion, so every frame arrives.
+    """
+    frames_pubs = {rig: session.declare_publisher(frames_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
+                   for rig in plan.rigs}
+    labels_pubs = {rig: session.declare_publisher(labels_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
+                   for rig in {label.rig for label in plan.labels} | set(plan.rigs)}
+    try:
+        required = ([*frames_pubs.values()] if "frames" in wait_for else []) + (
+            [*labels_pubs.values()] if "labels" in wait_for else [])
+        if not await wait_matched(required, wait_s):
+            raise InputError(f"no subscriber on {'/'.join(wait_for)} of rig(s) {plan.rigs} within {wait_s:g} s")
+        for labels in plan.labels:
+            labels_pubs[labels.rig].put(encode_message(labels))
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        late = 0.0
+        for count, item in enumerate(plan.items):
+            due = start + item.offset_s / speed if math.isfinite(speed) else start
+            ahead = due - loop.time()
+            if ahead > 0:
+                await asyncio.sleep(ahead)
+            elif count % _BURST == 0:
+                await asyncio.sleep(0)
+            late = max(0.0, loop.time() - due)
+            frames_pubs[item.rig].put(item.payload)
+        return ReplaySummary(plan.frames, plan.rigs, loop.time() - start, late if math.isfinite(speed) else 0.0)
+    finally:
+        for publisher in [*frames_pubs.values(), *labels_pubs.values()]:
+            publisher.undeclare()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", type=Path, help="MCAP recording (vmci import / vmci record)")
+    pace = parser.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="multiple of the recorded pace (default 1)")
+    pace.add_argument("--max", action="store_true", help="publish as fast as the subscribers take it")
+    parser.add_argument("--rig", help="publish a single-rig recording under this rig name")
+    parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames (then end of stream)")
+    parser.add_argument("--wait", type=float, default=30.0, metavar="S",
+                        help="seconds to wait for a frames subscriber before giving up (default 30)")
+    add_zenoh_arguments(parser, listens=False)
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    if not args.max and not args.speed > 0:
+        print("vmci replay: --speed must be positive")
+        return 2
+    try:
+        plan = replay_plan(read_recording(args.recording), rig=args.rig, frame_limit=args.frames)
+    except InputError as error:
+        print(f"vmci replay: {error}")
+        return 1
+    session = zenoh.open(config_from_args(args, listens=False))
+    try:
+        summary = asyncio.run(replay(session, plan, speed=math.inf if args.max else args.speed, wait_s=args.wait))
+    except InputError as error:
+        print(f"vmci replay: {error}")
+        return 1
+    finally:
+        session.close()
+    print(f"replayed {summary.frames} frames of {', '.join(summary.rigs)} in {summary.wall_s:.2f} s"
+          f"{f' (last frame {summary.late_s * 1e3:.1f} ms late)' if summary.late_s > 0.001 else ''}")
+    return 0

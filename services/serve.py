@@ -1,0 +1,175 @@
+"""``vmci serve``: the segmenter service. Frames in on ``vmci/<rig>/frames``; segment events and metrics out.
+
+Zenoh delivers samples on its own threads; :class:`~services.zenoh_config.Inbox`
+hands them to the event loop (bounded, drop-oldest, counted) so those threads
+never wait on the segmenter. Each rig has its own :class:`~vmci_stream.rig_stream.RigStream`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+from pathlib import Path
+
+import zenoh
+
+from services.zenoh_config import Inbox, session_config
+from vmci_stream.errors import FileFormatError
+from vmci_stream.messages import encode_message, key_for, rig_of_key
+from vmci_stream.rig_stream import RigStream
+from vmci_stream.service_config import ServiceConfig, load_config, parse_config
+
+log = logging.getLogger("vmci.serve")
+
+# Payloads taken from the inbox per turn of the event loop: big enough to amortise the wake-up,
+# small enough that the callbacks filling the inbox (and the metrics timer) get their turn.
+_BATCH = 256
+
+
+class SegmenterService:
+    """Segments every rig matching the configuration's key expressions, each with its own state."""
+
+    def __init__(self, session: zenoh.Session, config: ServiceConfig) -> None:
+        self.session = session
+        self.config = config
+        self.streams: dict[str, RigStream] = {}
+        self._publishers: dict[str, tuple[zenoh.Publisher, zenoh.Publisher]] = {}
+        self.inbox: Inbox | None = None
+        self.ready = asyncio.Event()
+        """Set once the subscribers are declared: frames published from then on are received."""
+
+    def _stream(self, rig: str) -> tuple[RigStream, zenoh.Publisher, zenoh.Publisher]:
+        stream = self.streams.get(rig)
+        if stream is None:
+            stream = RigStream(rig, self.config.segmenter, self.config.hand_marker, self.config.source_rate_hz)
+            self.streams[rig] = stream
+            prefix = self.config.key_prefix
+            # Events must not be lost to congestion: the publisher waits instead (events are rare).
+            self._publishers[rig] = (
+                self.session.declare_publisher(key_for(rig, "segments", prefix),
+                                               congestion_control=zenoh.CongestionControl.BLOCK),
+                self.session.declare_publisher(key_for(rig, "metrics", prefix)),
+            )
+            log.info("rig %s: first payload, segmenting", rig)
+        segments, metrics = self._publishers[rig]
+        return stream, segments, metrics
+
+    async def run(self) -> None:
+        """Serve until cancelled."""
+        loop = asyncio.get_running_loop()
+        self.inbox = inbox = Inbox(loop, self.config.queue_capacity)
+        subscribers = [self.session.declare_subscriber(key, inbox.callback)
+                       for key in self.config.frames_key_expressions()]
+        metrics_task = asyncio.create_task(self._publish_metrics())
+        self.ready.set()
+        try:
+            while True:
+                for key, payload, arrival in await inbox.take(_BATCH):
+                    self._handle(key, payload, arrival)
+                await asyncio.sleep(0)
+        finally:
+            metrics_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await metrics_task
+            for subscriber in subscribers:
+                subscriber.undeclare()
+            for segments, metrics in self._publishers.values():
+                segments.undeclare()
+                metrics.undeclare()
+
+    def _handle(self, key: str, payload: bytes, arrival: int) -> None:
+        rig = rig_of_key(key, "frames", self.config.key_prefix)
+        if rig is None:
+            return
+        stream, segments, _ = self._stream(rig)
+        try:
+            outcome = stream.handle(payload, arrival)
+        except Exception:  # a segmenter bug must not take the other rigs down with it
+            log.exception("rig %s: segmenter failed; restarting its stream", rig)
+            stream.abandon()
+            return
+        if outcome.rejected is not None and outcome.first_of_kind:
+            log.warning("rig %s: rejected payload (%s); further ones of this kind are only counted",
+                        rig, outcome.rejected)
+        for event in outcome.events:
+            segments.put(encode_message(event))
+        if outcome.events:
+            stream.published(arrival, len(outcome.events))
+        if outcome.end is not None:
+            segments.put(encode_message(outcome.end))
+            log.info("rig %s: end of stream %s after %d frames", rig, outcome.end.demo or "", outcome.end.frames)
+
+    async def _publish_metrics(self) -> None:
+        interval = self.config.metrics_interval_s
+        loop = asyncio.get_running_loop()
+        last = loop.time()
+        while True:
+            await asyncio.sleep(interval)
+            now = loop.time()
+            self.publish_metrics(now - last)
+            last = now
+
+    def publish_metrics(self, interval_s: float) -> None:
+        assert self.inbox is not None
+        for key in list(self.inbox.dropped):
+            rig = rig_of_key(key, "frames", self.config.key_prefix)
+            if rig is not None:
+                self._stream(rig)
+        for rig, stream in self.streams.items():
+            metrics = stream.metrics(
+                interval_s=interval_s, queue_depth=len(self.inbox), queue_capacity=self.inbox.capacity,
+                dropped=self.inbox.dropped[key_for(rig, "frames", self.config.key_prefix)],
+            )
+            self._publishers[rig][1].put(encode_message(metrics))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, help="service configuration (.toml or .json); default: defaults")
+    parser.add_argument("--rig", action="append", metavar="RIG",
+                        help="rig name or key-expression chunk, repeatable (overrides the config's rigs)")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="overrides the config's zenoh.listen")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="overrides the config's zenoh.connect")
+    parser.add_argument("--mode", choices=["peer", "client"], help="overrides the config's zenoh.mode")
+
+
+def config_with_overrides(args: argparse.Namespace) -> ServiceConfig:
+    config = load_config(args.config) if args.config else ServiceConfig()
+    zenoh_settings = config.zenoh.model_copy(update={
+        name: value for name, value in (("listen", args.listen), ("connect", args.connect), ("mode", args.mode))
+        if value is not None})
+    return parse_config({**config.model_dump(), "zenoh": zenoh_settings.model_dump(),
+                         **({"rigs": args.rig} if args.rig else {})}, args.config or "command line")
+
+
+async def _serve_until_signalled(config: ServiceConfig) -> None:
+    settings = config.zenoh
+    session = zenoh.open(session_config(settings.listen, settings.connect, settings.mode,
+                                        connect_timeout_ms=10_000 if settings.mode == "client" else None))
+    service = SegmenterService(session, config)
+    task = asyncio.create_task(service.run())
+    loop = asyncio.get_running_loop()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(signum, task.cancel)
+    await service.ready.wait()
+    log.info("segmenting %s; listening on %s, connecting to %s", ", ".join(config.frames_key_expressions()),
+             settings.listen or "nothing", settings.connect or "nothing")
+    try:
+        await task
+    except asyncio.CancelledError:
+        pass
+    finally:
+        session.close()
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    try:
+        config = config_with_overrides(args)
+    except FileFormatError as error:
+        print(f"vmci serve: {error}")
+        return 2
+    asyncio.run(_serve_until_signalled(config))
+    return 0

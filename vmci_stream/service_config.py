@@ -1,0 +1,122 @@
+"""Configuration of the segmenter service (``vmci serve --config FILE``), validated by pydantic.
+
+A TOML or JSON file; every field has a default, so an empty file is a valid
+configuration. Errors name the file and the bad field, e.g.
+``serve.toml: segmenter.rate_hz: Input should be greater than 0 (got -5)``.
+
+Example (TOML)::
+
+    rigs = ["lab-a", "lab-b"]      # or ["*"]: every rig on vmci/*/frames
+    hand_marker = "Hand top"
+    source_rate_hz = 500           # used when frames do not carry their rate
+    queue_capacity = 8192
+    metrics_interval_s = 1.0
+
+    [zenoh]
+    mode = "peer"
+    listen = ["tcp/127.0.0.1:7447"]
+    connect = []
+
+    [segmenter]                    # vmci_stream.pipeline.SegmenterParams
+    rate_hz = 20
+    tentative = false
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from vmci_stream.errors import FileFormatError
+from vmci_stream.messages import DEFAULT_ENDPOINT, KEY_PREFIX
+from vmci_stream.pipeline import SegmenterParams
+
+_ENDPOINT = re.compile(r"^[a-z0-9]+/\S+$")
+# A rig is one key chunk: no '/', and the wildcards and verbatim marker only as key expressions allow.
+_RIG = re.compile(r"^(\*|[^/*$#?@]*(\$\*[^/*$#?@]*)*)$")
+
+
+class ZenohSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    connect: list[str] = Field(default_factory=list)
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, endpoints: list[str]) -> list[str]:
+        for endpoint in endpoints:
+            if not _ENDPOINT.match(endpoint):
+                raise ValueError(f"{endpoint!r} is not a Zenoh endpoint like 'tcp/127.0.0.1:7447'")
+        return endpoints
+
+
+class ServiceConfig(BaseModel):
+    """What ``vmci serve`` runs: which rigs, which marker, how much buffering, which model."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    key_prefix: str = Field(KEY_PREFIX, min_length=1, pattern=r"^[^*$#?@]+$")
+    rigs: list[str] = Field(
+        default_factory=lambda: ["*"], min_length=1,
+        description="rig names or key-expression chunks ('*', 'lab-$*'): one subscriber on <prefix>/<rig>/frames each",
+    )
+    hand_marker: str = Field("Hand top", min_length=1)
+    source_rate_hz: float | None = Field(None, gt=0, description="source rate for frames that do not carry it")
+    queue_capacity: int = Field(8192, ge=1, description="frames buffered between Zenoh and the segmenter (all rigs)")
+    metrics_interval_s: float = Field(1.0, gt=0)
+    segmenter: SegmenterParams = Field(default_factory=SegmenterParams)
+
+    @field_validator("rigs")
+    @classmethod
+    def _rigs(cls, rigs: list[str]) -> list[str]:
+        for rig in rigs:
+            if not rig or not _RIG.match(rig):
+                raise ValueError(f"{rig!r} is not a rig name or a one-chunk key expression like '*' or 'lab-$*'")
+        return rigs
+
+    def frames_key_expressions(self) -> list[str]:
+        return [f"{self.key_prefix}/{rig}/frames" for rig in self.rigs]
+
+
+def describe_validation_error(error: ValidationError) -> str:
+    """One line per bad field: ``segmenter.rate_hz: Input should be greater than 0 (got -5)``."""
+    lines = []
+    for problem in error.errors():
+        where = ".".join(str(part) for part in problem["loc"]) or "(top level)"
+        got = f" (got {problem['input']!r})" if problem["type"] != "missing" and "input" in problem else ""
+        if problem["type"] == "extra_forbidden":
+            lines.append(f"{where}: unknown field")
+        else:
+            lines.append(f"{where}: {problem['msg']}{got}")
+    return "; ".join(lines)
+
+
+def parse_config(payload: object, source: object = "<config>") -> ServiceConfig:
+    try:
+        return ServiceConfig.model_validate(payload)
+    except ValidationError as error:
+        raise FileFormatError(source, describe_validation_error(error)) from None
+
+
+def load_config(path: str | Path) -> ServiceConfig:
+    """Read a ``.toml`` or ``.json`` service configuration; errors name the file and the field."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise FileFormatError(path, f"cannot read: {error}") from None
+    try:
+        payload = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+    except json.JSONDecodeError as error:
+        raise FileFormatError(path, f"invalid JSON: {error.msg}", error.lineno) from None
+    except tomllib.TOMLDecodeError as error:
+        raise FileFormatError(path, f"invalid TOML: {error}") from None
+    return parse_config(payload, path)
