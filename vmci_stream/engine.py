@@ -12,6 +12,7 @@ entries, and nothing else grows with the stream.
 
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -152,22 +153,27 @@ class VmciSegmenter:
         self._log_stay = float(np.log1p(-self.hazard))
         self._position_D_inv = priors.position.D_inv
         self._position_constant = priors.position.constant()
+        lengths = np.arange(self.max_len + 1)
+        self._position_gamma = log_multivariate_gamma((lengths + priors.position.nu) / 2, self.d)
         if priors.speed is not None:
             self._reversed_phi, self._sum_phi, self._sum_phi_sq = _speed_tables(self.max_len, self.centres)
             self._speed_D_inv = priors.speed.D_inv
             self._speed_S = float(priors.speed.S[0, 0])
             self._speed_constant = priors.speed.constant()
+            self._speed_gamma = log_multivariate_gamma((lengths + priors.speed.nu) / 2, 1)
         # Distinct segment starts ("slots") carry the statistics shared by their particles.
         slots = self.max_len if particles is None else min(particles + 1, self.max_len)
         capacity = slots * self.centres if particles is None else particles + self.centres
         d = self.d
         self._slot_start = np.zeros(slots, dtype=np.int64)
         self._slot_prior = np.zeros(slots)
-        self._slot_HH = np.zeros((slots, d, d))
-        self._slot_HY = np.zeros((slots, d, d))
-        self._slot_YY = np.zeros((slots, d, d))
-        self._slot_H = np.zeros((slots, d))  # sums of regressors and targets, to re-centre on the goal
-        self._slot_Y = np.zeros((slots, d))
+        # Position statistics as one moment matrix sum z z' of z = [h, y, 1] (regressor, target, 1):
+        # H'H, H'Y, Y'Y are its blocks, and the sums in the last row re-centre them on the goal.
+        self._slot_moments = np.zeros((slots, 2 * d + 1, 2 * d + 1))
+        self._moment = np.ones(2 * d + 1)
+        self._prior_block = np.zeros((2 * d, 2 * d))
+        self._prior_block[:d, :d] = priors.position.D_inv
+        self._prior_block[d:, d:] = priors.position.S
         self._slot_speed_sum = np.zeros(slots)
         self._slot_speed_sq = np.zeros(slots)
         self._n_slots = 0
@@ -269,11 +275,7 @@ class VmciSegmenter:
         s = self._n_slots
         self._slot_start[s] = t
         self._slot_prior[s] = self._log_map[t % self._window] + self._log_model_prior
-        self._slot_HH[s] = 0.0
-        self._slot_HY[s] = 0.0
-        self._slot_YY[s] = 0.0
-        self._slot_H[s] = 0.0
-        self._slot_Y[s] = 0.0
+        self._slot_moments[s] = 0.0
         self._slot_speed_sum[s] = 0.0
         self._slot_speed_sq[s] = 0.0
         self._n_slots = s + 1
@@ -284,11 +286,10 @@ class VmciSegmenter:
 
     def _absorb(self, regressor: np.ndarray, position: np.ndarray, speed: float) -> None:
         s = self._n_slots
-        self._slot_HH[:s] += np.outer(regressor, regressor)
-        self._slot_HY[:s] += np.outer(regressor, position)
-        self._slot_YY[:s] += np.outer(position, position)
-        self._slot_H[:s] += regressor
-        self._slot_Y[:s] += position
+        z = self._moment
+        z[: self.d] = regressor
+        z[self.d : 2 * self.d] = position
+        self._slot_moments[:s] += np.outer(z, z)
         self._slot_speed_sum[:s] += speed
         self._slot_speed_sq[:s] += speed * speed
 
@@ -296,27 +297,21 @@ class VmciSegmenter:
         s = self._n_slots
         prior = self.priors.position
         d = self.d
-        HH, HY, YY = self._slot_HH[:s], self._slot_HY[:s], self._slot_YY[:s]
+        moments = self._slot_moments[:s]
         if self.position_frame == "goal":
-            # sum (h - g)(y - g)' = sum h y' - (sum h) g' - g (sum y)' + n g g', with g the newest sample
-            g = self._previous_position
-            H, Y, m = self._slot_H[:s], self._slot_Y[:s], n[:, None, None] * np.outer(g, g)
-            Hg, Yg, gH, gY = H[:, :, None] * g, Y[:, :, None] * g, g[:, None] * H[:, None, :], g[:, None] * Y[:, None, :]
-            HH = HH - Hg - gH + m
-            HY = HY - Hg - gY + m
-            YY = YY - Yg - gY + m
-        A = HH + self._position_D_inv
-        L = np.linalg.cholesky(A)
-        Z = np.linalg.solve(L, HY)
-        YPY = YY - np.swapaxes(Z, -1, -2) @ Z
-        log_det_A = 2 * np.log(np.diagonal(L, axis1=-2, axis2=-1)).sum(axis=-1)
-        sign, log_det_post = np.linalg.slogdet(prior.S + YPY)
-        log_det_post = np.where(sign > 0, log_det_post, np.inf)  # cancellation made it indefinite: no support
+            # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample
+            K = np.zeros((2 * d, 2 * d + 1))
+            K[:, : 2 * d] = np.eye(2 * d)
+            K[:d, -1] = K[d:, -1] = -self._previous_position
+            centred = K @ moments @ K.T
+        else:
+            centred = moments[:, : 2 * d, : 2 * d]
+        log_det_A, log_det_post = _mniw_log_dets(centred + self._prior_block, d)
         return (
             -n * d / 2 * LOG_PI
             - d / 2 * log_det_A
             - (n + prior.nu) / 2 * log_det_post
-            + log_multivariate_gamma((n + prior.nu) / 2, d)
+            + self._position_gamma[n.astype(np.int64)]
             + self._position_constant
         )
 
@@ -344,7 +339,7 @@ class VmciSegmenter:
                 -n_part / 2 * LOG_PI
                 - 0.5 * np.log(det)
                 - (n_part + nu) / 2 * np.log(post)
-                + log_multivariate_gamma((n_part + nu) / 2, 1)
+                + self._speed_gamma[n_part]
                 + self._speed_constant
             )
         log_p = np.where(post > 0, log_p, NEG_INF)
@@ -385,8 +380,7 @@ class VmciSegmenter:
         self._potential = self._potential[keep]
         used, remap = np.unique(slot, return_inverse=True)
         s = used.size
-        for array in (self._slot_start, self._slot_prior, self._slot_HH, self._slot_HY, self._slot_YY,
-                      self._slot_H, self._slot_Y, self._slot_speed_sum, self._slot_speed_sq):
+        for array in (self._slot_start, self._slot_prior, self._slot_moments, self._slot_speed_sum, self._slot_speed_sq):
             array[:s] = array[used]
         self._n_slots = s
         self._n_parts = slot.size
@@ -448,18 +442,23 @@ class VmciSegmenter:
 
     def _settle(self) -> list[ChangePoint]:
         """Emit every change point that all alive hypotheses' chains pass through."""
-        nodes = set(self._slot_start[: self._n_slots].tolist())
-        nodes.add(self._t)
         floor = self._last_final
-        while len(nodes) > 1:
-            newest = max(nodes)
-            nodes.discard(newest)
-            parent = int(self._bp[newest % self._window])
+        bp, window = self._bp, self._window
+        members = set(self._slot_start[: self._n_slots].tolist())
+        members.add(self._t)
+        newest_first = [-node for node in members]
+        heapq.heapify(newest_first)
+        # Lowest common ancestor in a tree whose parents are older: keep replacing the newest node by its parent.
+        while len(newest_first) > 1:
+            newest = -heapq.heappop(newest_first)
+            parent = int(bp[newest % window])
             if parent <= floor:
-                nodes = {floor}
+                newest_first = [-floor]
                 break
-            nodes.add(parent)
-        common = nodes.pop()
+            if parent not in members:
+                members.add(parent)
+                heapq.heappush(newest_first, -parent)
+        common = -newest_first[0]
         emitted: list[ChangePoint] = []
         if common > floor:
             emitted = self._emit(self._chain(common, stop=floor) + [common], forced=False)
@@ -531,6 +530,23 @@ class VmciSegmenter:
             emitted_at_s=float(self._time[(self._t - 1) % self._window]),
             forced=forced,
         )
+
+
+def _mniw_log_dets(joint: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """``log|A|`` and ``log|S + Y'PY|`` from the joint matrix ``[[A, H'Y], [Y'H, S + Y'Y]]`` of a batch.
+
+    ``S + Y'PY`` is the Schur complement of ``A = H'H + D^-1`` in the joint matrix, so one
+    Cholesky factor gives both determinants. Where rounding made a block indefinite
+    (near-stationary segments cancel ~11 digits) the segment gets no support (+inf).
+    """
+    try:
+        diagonal = np.log(np.diagonal(np.linalg.cholesky(joint), axis1=-2, axis2=-1))
+        return 2 * diagonal[:, :d].sum(axis=1), 2 * diagonal[:, d:].sum(axis=1)
+    except np.linalg.LinAlgError:
+        sign_A, log_det_A = np.linalg.slogdet(joint[:, :d, :d])
+        sign_J, log_det_J = np.linalg.slogdet(joint)
+        valid = (sign_A > 0) & (sign_J > 0)
+        return np.where(valid, log_det_A, 0.0), np.where(valid, log_det_J - log_det_A, np.inf)
 
 
 def _stratified_threshold(weights: np.ndarray, budget: int) -> float:
