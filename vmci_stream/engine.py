@@ -73,7 +73,7 @@ class VmciSegmenter:
     particles
         ``N``, most hypotheses kept after each step; ``None`` keeps all (exact MAP).
     alpha
-        Relative weight below which a hypothesis is resampled rather than kept outright.
+        Relative weight (of the best hypothesis) below which a hypothesis is dropped.
     min_segment_samples
         Shortest segment the MAP may choose (1 reproduces the reference, which merges
         length-1 segments in its read-out; this class does the same merge when it is 1).
@@ -149,6 +149,7 @@ class VmciSegmenter:
         self.seed = seed
         self._rng = np.random.default_rng(seed)
         self._log_model_prior = -float(np.log(self.centres))
+        self._log_alpha = float(np.log(self.alpha))
         self._log_hazard = float(np.log(self.hazard))
         self._log_stay = float(np.log1p(-self.hazard))
         self._position_D_inv = priors.position.D_inv
@@ -393,28 +394,30 @@ class VmciSegmenter:
             self._keep(~full)
 
     def _resample(self) -> None:
-        """Keep at most N hypotheses: the heaviest outright, the rest by stratified resampling.
+        """Stratified rejection control: drop hypotheses below relative weight alpha, and keep at
+        most N, the heaviest outright and the rest by stratified resampling.
 
-        Survival is judged on each hypothesis' *potential*: its score with the speed
+        Weights are taken from each hypothesis' *potential*: its score with the speed
         evidence taken without the no-bell rejection. A segment that is still growing
         is often not bell-shaped yet, so its score is -inf for a while even on the
         final MAP path; the reference drops such hypotheses, which is how it loses
         the MAP. Kept hypotheses keep their exact Viterbi scores (no reweighting).
         """
         N = self.particles
-        P = self._n_parts
-        if N is None or P <= N:
-            return
         potential = self._potential
         finite = np.isfinite(potential)
-        if finite.sum() <= N:
-            self._keep(finite)
+        if N is None or not finite.any():  # no filter: the exact MAP recursion
             return
-        weights = np.where(finite, np.exp(potential - potential[finite].max()), 0.0)
+        alive = finite & (potential >= potential[finite].max() + self._log_alpha)
+        if alive.sum() <= N:
+            if not alive.all():
+                self._keep(alive)
+            return
+        weights = np.where(alive, np.exp(potential - potential[finite].max()), 0.0)
         weights /= weights.sum()
-        threshold = max(self.alpha, _stratified_threshold(weights, N))
+        threshold = _stratified_threshold(weights, N)
         keep = weights >= threshold
-        rest = np.flatnonzero(~keep & finite)
+        rest = np.flatnonzero(~keep & alive)
         budget = N - int(keep.sum())
         if budget < 0:
             keep[:] = False

@@ -1,0 +1,62 @@
+"""``vmci evaluate``: segment labelled demonstrations and score them with the paper protocol."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from vmci_stream.errors import InputError
+from vmci_stream.evaluation import DemoResult, EvaluationProtocol, evaluate_demos, format_table
+from vmci_stream.pipeline import SegmenterParams
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("demos", nargs="*", type=Path, metavar="DEMO.tsv",
+                        help="QTM TSV exports; labels are read from <stem>_manually_segmented.json beside each")
+    parser.add_argument("--method", choices=["vmci", "mci", "locmin"], default="vmci")
+    parser.add_argument("--offline", action="store_true",
+                        help="whole-recording preprocessing and priors of the published implementation (not causal)")
+    parser.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="segmentation rate (default 20)")
+    parser.add_argument("--margin", type=float, default=0.3, metavar="S", help="true-positive margin (default 0.3 s)")
+    parser.add_argument("--window", type=float, default=0.2, metavar="S", help="locMin window (default 0.2 s)")
+    parser.add_argument("--hand-marker", default="Hand top", help="marker used as the hand (default 'Hand top')")
+    parser.add_argument("--particles", type=int, default=100, help="particles N; 0 keeps all (exact MAP)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path, metavar="PATH", help="write the full report as JSON ('-' for stdout)")
+    parser.add_argument("--live", action="store_true",
+                        help="score segment events arriving over Zenoh instead (see services.evaluator)")
+
+
+def _progress(i: int, total: int, result: DemoResult) -> None:
+    print(f"[{i}/{total}] {result.name}: F1 {result.score.f1:.3f} ({result.seconds:.2f} s)", file=sys.stderr, flush=True)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.live:
+        from services.evaluator import main_live
+
+        return main_live(args)
+    if not args.demos:
+        print("vmci evaluate: give at least one DEMO.tsv", file=sys.stderr)
+        return 2
+    try:
+        params = SegmenterParams(particles=args.particles or None, seed=args.seed, rate_hz=args.rate)
+        protocol = EvaluationProtocol(args.hand_marker, args.rate, args.margin, args.window)
+        report = evaluate_demos(args.demos, args.method, online=not args.offline, params=params,
+                                protocol=protocol, progress=_progress)
+    except (InputError, KeyError, ValidationError, OSError) as error:
+        print(f"vmci evaluate: {error}", file=sys.stderr)
+        return 2
+    if args.json is not None and str(args.json) == "-":
+        json.dump(report, sys.stdout, indent=1)
+        print()
+        return 0
+    print(format_table(report))
+    if args.json is not None:
+        args.json.write_text(json.dumps(report, indent=1))
+        print(f"wrote {args.json}", file=sys.stderr)
+    return 0

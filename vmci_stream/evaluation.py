@@ -1,0 +1,154 @@
+"""Segment labelled demonstrations and score them with the paper protocol (``vmci evaluate``)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from vmci_stream.baselines import LocalMinimumDetector
+from vmci_stream.labels import labels_path_for, read_labels
+from vmci_stream.pipeline import SegmenterParams, segment
+from vmci_stream.qtm_tsv import read_tsv
+from vmci_stream.reference import paper_speed
+from vmci_stream.scoring import Score, delay_summary, ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
+from vmci_stream.signal import decimation_factor
+
+Method = Literal["vmci", "mci", "locmin"]
+HAND_MARKER = "Hand top"
+
+
+@dataclass(frozen=True)
+class EvaluationProtocol:
+    """The paper's protocol: hand marker, segmentation rate, margin, locMin window."""
+
+    hand_marker: str = HAND_MARKER
+    rate_hz: float = 20.0
+    margin_s: float = 0.3
+    locmin_window_s: float = 0.2
+
+    @property
+    def tolerance(self) -> int:
+        return int(round(self.margin_s * self.rate_hz))
+
+
+@dataclass
+class DemoResult:
+    name: str
+    samples: int
+    change_points: list[int]
+    truth: list[int]
+    score: Score
+    delays_s: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def as_dict(self) -> dict:
+        s = self.score
+        return {
+            "name": self.name, "samples": self.samples,
+            "tp": s.tp, "fp": s.fp, "fn": s.fn, "precision": s.precision, "recall": s.recall, "f1": s.f1,
+            "change_points": self.change_points, "ground_truth": self.truth,
+            "matches": [list(m) for m in s.matches], "detection_delays_s": self.delays_s, "seconds": self.seconds,
+        }
+
+
+def evaluate_demo(
+    tsv_path: str | Path,
+    method: Method = "vmci",
+    *,
+    online: bool = True,
+    params: SegmenterParams | None = None,
+    protocol: EvaluationProtocol = EvaluationProtocol(),
+) -> DemoResult:
+    """Segment one demonstration (labels from ``<stem>_manually_segmented.json`` beside it) and score it."""
+    started = time.perf_counter()
+    tsv_path = Path(tsv_path)
+    recording = read_tsv(tsv_path)
+    labels = read_labels(labels_path_for(tsv_path))
+    hand = recording.marker(protocol.hand_marker)
+    factor = decimation_factor(recording.rate_hz, protocol.rate_hz)
+    truth = ground_truth_indices(labels, int(recording.frame_numbers[0]), factor)
+    params = (params or SegmenterParams()).model_copy(update={"rate_hz": protocol.rate_hz})
+    delays: dict[int, float] = {}
+    if method == "locmin":
+        times, positions = recording.time_s[::factor], hand[::factor]
+        speed = paper_speed(times, positions)
+        half = int(round(protocol.locmin_window_s * protocol.rate_hz / 2))
+        detector = LocalMinimumDetector(half)
+        hits = [k for v in speed for k in detector.update(float(v))] + detector.finish()
+        samples = len(times)
+        detected = [k for k in hits if 0 < k < samples - 1]
+        change_points = [0, *detected, samples - 1]
+        delays = {k: half / protocol.rate_hz for k in detected}
+    else:
+        params = params.model_copy(update={"method": method})
+        result = segment(recording.time_s, hand, params, source_rate_hz=recording.rate_hz, reference=not online)
+        samples = result.samples
+        change_points = result.change_points
+        detected = inner(change_points)
+        if online:
+            delays = {cp.sample_index: cp.detection_delay_s for cp in result.events if cp.status == "final"}
+    score = score_detections(detected, inner(truth), protocol.tolerance)
+    matched_delays = [delays[d] for d, _ in score.matches if d in delays]
+    return DemoResult(tsv_path.stem, samples, change_points, truth, score, matched_delays,
+                      time.perf_counter() - started)
+
+
+def evaluate_demos(
+    tsv_paths: Sequence[str | Path],
+    method: Method = "vmci",
+    *,
+    online: bool = True,
+    params: SegmenterParams | None = None,
+    protocol: EvaluationProtocol = EvaluationProtocol(),
+    progress: Callable[[int, int, DemoResult], None] | None = None,
+) -> dict:
+    """Evaluate several demonstrations; returns the report of ``vmci evaluate --json``."""
+    started = time.perf_counter()
+    results = []
+    for i, path in enumerate(tsv_paths, start=1):
+        result = evaluate_demo(path, method, online=online, params=params, protocol=protocol)
+        results.append(result)
+        if progress is not None:
+            progress(i, len(tsv_paths), result)
+    scores = [r.score for r in results]
+    delays = [d for r in results for d in r.delays_s]
+    params = params or SegmenterParams()
+    return {
+        "method": method,
+        "online": online,
+        "protocol": {"hand_marker": protocol.hand_marker, "rate_hz": protocol.rate_hz, "margin_s": protocol.margin_s,
+                     "tolerance_samples": protocol.tolerance,
+                     **({"locmin_window_s": protocol.locmin_window_s} if method == "locmin" else {})},
+        "params": params.model_dump() if method != "locmin" else None,
+        "demos": [r.as_dict() for r in results],
+        "mean": mean_scores(scores),
+        "pooled": pooled_scores(scores),
+        "detection_delay_s": delay_summary(delays) if online else {"median": None, "p90": None, "max": None},
+        "seconds": time.perf_counter() - started,
+    }
+
+
+def format_table(report: dict) -> str:
+    """A plain-text table of a report, one line per demonstration and the mean."""
+    lines = [f"{'demo':<24} {'TP':>3} {'FP':>3} {'FN':>3} {'P':>6} {'R':>6} {'F1':>6}"]
+    for demo in report["demos"]:
+        lines.append(f"{demo['name']:<24} {demo['tp']:>3} {demo['fp']:>3} {demo['fn']:>3} "
+                     f"{demo['precision']:>6.3f} {demo['recall']:>6.3f} {demo['f1']:>6.3f}")
+    m = report["mean"]
+    lines.append(f"{'mean':<24} {m['tp']:>3.1f} {m['fp']:>3.1f} {m['fn']:>3.1f} "
+                 f"{m['precision']:>6.3f} {m['recall']:>6.3f} {m['f1']:>6.3f}")
+    delay = report["detection_delay_s"]
+    mode = "online (causal)" if report["online"] else "offline (whole-recording preprocessing)"
+    lines.append(f"method {report['method']}, {mode}, {report['seconds']:.1f} s")
+    if delay["median"] is not None:
+        lines.append(f"detection delay s: median {delay['median']:.2f}, p90 {delay['p90']:.2f}, max {delay['max']:.2f}")
+    return "\n".join(lines)
+
+
+def delays_array(report: dict) -> np.ndarray:
+    return np.array([d for demo in report["demos"] for d in demo["detection_delays_s"]])
