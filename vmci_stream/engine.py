@@ -549,7 +549,8 @@ def _mniw_log_dets(joint: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
         sign_A, log_det_A = np.linalg.slogdet(joint[:, :d, :d])
         sign_J, log_det_J = np.linalg.slogdet(joint)
         valid = (sign_A > 0) & (sign_J > 0)
-        return np.where(valid, log_det_A, 0.0), np.where(valid, log_det_J - log_det_A, np.inf)
+        with np.errstate(invalid="ignore"):
+            return np.where(valid, log_det_A, 0.0), np.where(valid, log_det_J - log_det_A, np.inf)
 
 
 def _stratified_threshold(weights: np.ndarray, budget: int) -> float:

@@ -1,0 +1,250 @@
+"""Online segmenter: online equals offline, bounded state, clear errors, generic estimator checks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vmci_stream.baselines import LocalMinimumDetector
+from vmci_stream.engine import ModelPriors, VmciSegmenter
+from vmci_stream.errors import InputError
+from vmci_stream.evidence import RegressionPrior
+from vmci_stream.pipeline import SegmenterParams, StreamSegmenter, segment
+from vmci_stream.qtm_tsv import read_tsv
+from vmci_stream.simulate import HAND_MARKER, SimulationParams, iter_demonstration_chunks, simulate_demonstration
+
+PRIORS = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.eye(3)), RegressionPrior(4 * np.eye(2), 3.0, np.eye(1)))
+
+
+def _push_all(segmenter: StreamSegmenter, times: np.ndarray, hand: np.ndarray) -> list:
+    events = [cp for t, p in zip(times, hand) for cp in segmenter.push(float(t), p)]
+    return events + segmenter.finish()
+
+
+@pytest.mark.parametrize("demo", ["subject1_run1", "subject2_run4"])
+@pytest.mark.parametrize("method", ["vmci", "mci"])
+def test_online_equals_offline(dataset_dir, demo, method):
+    recording = read_tsv(dataset_dir / f"{demo}.tsv")
+    hand = recording.marker("Hand top")
+    params = SegmenterParams(method=method, seed=3)
+    offline = segment(recording.time_s, hand, params, source_rate_hz=recording.rate_hz)
+    events = _push_all(StreamSegmenter(params, source_rate_hz=recording.rate_hz), recording.time_s, hand)
+    assert [cp.sample_index for cp in events if cp.status == "final"] == offline.change_points[1:-1]
+    assert len(offline.change_points) > 4
+
+
+def test_final_change_points_equal_the_full_traceback():
+    """Without a particle limit, what is emitted online is exactly the offline MAP traceback."""
+    recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=10), seed=5)
+    params = SegmenterParams(particles=None, max_segment_s=30.0, warmup_s=2.0)
+    events = _push_all(StreamSegmenter(params, source_rate_hz=20), recording.time_s, recording.marker(HAND_MARKER))
+    finals = [cp for cp in events if cp.status == "final"]
+    assert finals and not any(cp.forced for cp in finals)
+    assert [cp.sample_index for cp in finals] == sorted({cp.sample_index for cp in finals})
+    # Each event closes the segment that the previous one opened.
+    for previous, current in zip(finals, finals[1:]):
+        assert current.segment_start_index == previous.sample_index
+    assert all(cp.emitted_at_s >= cp.time_s for cp in finals)
+
+
+def test_state_is_bounded_over_a_long_stream():
+    params = SegmenterParams()
+    segmenter = StreamSegmenter(params, source_rate_hz=20.0)
+    sizes = []
+    simulation = SimulationParams(rate_hz=20.0, duration_s=1200.0)
+    for times, hand, _ in iter_demonstration_chunks(simulation, seed=1, chunk_s=60.0):
+        for t, p in zip(times, hand):
+            segmenter.push(float(t), p)
+        sizes.append(segmenter.state_bytes)
+    assert segmenter.alive_particles <= params.particles
+    assert max(sizes[1:]) <= 1.1 * sizes[1]
+
+
+def test_engine_respects_the_particle_budget():
+    recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=6), seed=2)
+    segmenter = StreamSegmenter(SegmenterParams(particles=12, warmup_s=1.0), source_rate_hz=20)
+    for t, p in zip(recording.time_s, recording.marker(HAND_MARKER)):
+        segmenter.push(float(t), p)
+        assert segmenter.alive_particles <= 12 + 3  # N after resampling, plus the Q new ones of a step
+
+
+def test_long_idle_forces_change_points_and_stays_finite():
+    segmenter = StreamSegmenter(SegmenterParams(max_segment_s=3.0, warmup_s=1.0), source_rate_hz=20)
+    rng = np.random.default_rng(0)
+    events = []
+    for k in range(20 * 60):  # a minute of a hand at rest
+        events += segmenter.push(k / 20, np.array([400.0, 250.0, -300.0]) + rng.normal(0, 0.2, 3))
+    events += segmenter.finish()
+    assert any(cp.forced for cp in events)
+    assert all(math.isfinite(cp.posterior) and cp.time_s >= 0 for cp in events)
+
+
+def test_tentative_change_points_are_confirmed_or_retracted():
+    recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=8), seed=4)
+    segmenter = StreamSegmenter(SegmenterParams(tentative=True, warmup_s=2.0), source_rate_hz=20)
+    events = _push_all(segmenter, recording.time_s, recording.marker(HAND_MARKER))
+    statuses = {cp.status for cp in events}
+    assert {"final", "tentative"} <= statuses
+    finals = {cp.sample_index for cp in events if cp.status == "final"}
+    open_tentative: set[int] = set()
+    for cp in events:
+        if cp.status == "tentative":
+            open_tentative.add(cp.sample_index)
+        elif cp.status == "retracted":
+            assert cp.sample_index in open_tentative
+            open_tentative.discard(cp.sample_index)
+    # Whatever was announced and never retracted became final.
+    assert open_tentative <= finals
+
+
+def test_occlusion_gaps_are_bridged_or_restart():
+    recording, _ = simulate_demonstration(SimulationParams(rate_hz=60, reaches=8), seed=6)
+    hand = recording.marker(HAND_MARKER).copy()
+    middle = len(hand) // 2
+    assert len(hand) > middle + 200
+    hand[300:306] = np.nan  # 0.1 s: bridged
+    hand[middle : middle + 100] = np.nan  # 1.7 s: segmentation restarts after it
+    segmenter = StreamSegmenter(SegmenterParams(warmup_s=2.0), source_rate_hz=60)
+    events = _push_all(segmenter, recording.time_s, hand)
+    assert segmenter.gaps_bridged == 1 and segmenter.frames_bridged == 6
+    assert segmenter.restarts == 1
+    finals = [cp.sample_index for cp in events if cp.status == "final"]
+    assert finals == sorted(finals) and len(set(finals)) == len(finals)
+    assert all(np.isfinite([cp.time_s for cp in events]))
+
+
+# ------------------------------------------------------------------ bad input
+@pytest.mark.parametrize("position, message", [
+    (np.array([1.0, 2.0]), "3 coordinates"),
+    (np.array([1.0, np.inf, 0.0]), "finite or NaN"),
+    (np.array([[1.0, 2.0, 3.0]]), "3 coordinates"),
+])
+def test_stream_rejects_bad_frames(position, message):
+    segmenter = StreamSegmenter(source_rate_hz=20)
+    with pytest.raises(InputError, match=message):
+        segmenter.push(0.0, position)
+
+
+def test_stream_rejects_time_going_backwards_and_keeps_working():
+    segmenter = StreamSegmenter(source_rate_hz=20)
+    segmenter.push(1.0, np.zeros(3))
+    for bad_time in (1.0, 0.5):
+        with pytest.raises(InputError, match="must increase"):
+            segmenter.push(bad_time, np.zeros(3))
+    with pytest.raises(InputError, match="finite"):
+        segmenter.push(float("nan"), np.zeros(3))
+    assert segmenter.push(1.05, np.ones(3)) == []
+
+
+def test_empty_and_one_sample_streams_give_no_change_points():
+    assert StreamSegmenter(source_rate_hz=20).finish() == []
+    one = StreamSegmenter(source_rate_hz=20)
+    assert one.push(0.0, np.zeros(3)) == []
+    assert one.finish() == []
+    with pytest.raises(InputError, match="at least 2 frames"):
+        segment(np.zeros(1), np.zeros((1, 3)), source_rate_hz=20)
+    with pytest.raises(InputError, match=r"\(n, 3\)"):
+        segment(np.arange(5.0), np.zeros((5, 2)), source_rate_hz=20)
+
+
+def test_rates_must_be_integer_multiples():
+    with pytest.raises(InputError, match="integer multiple"):
+        StreamSegmenter(source_rate_hz=50.0)
+
+
+def test_reference_mode_refuses_occluded_recordings():
+    t = np.arange(30) / 60
+    hand = np.column_stack([t, t, t])
+    hand[6] = np.nan  # a frame the plain decimation keeps
+    with pytest.raises(InputError, match="finite"):
+        segment(t, hand, source_rate_hz=60, reference=True)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("particles", 0), ("alpha", 0.0), ("rate_hz", 0.0), ("max_segment_s", 0.05), ("method", "hmm"),
+    ("downsample", "every-third"), ("unknown_field", 1),
+])
+def test_params_name_the_bad_field(field, value):
+    with pytest.raises(ValueError, match=field if field != "max_segment_s" else "max_segment"):
+        SegmenterParams(**{field: value})
+
+
+# ---------------------------------------------- generic checks on every estimator
+def _engine(**overrides):
+    return VmciSegmenter(PRIORS, **{"hazard": 0.05, "max_segment_samples": 40, **overrides})
+
+
+ESTIMATORS = {
+    "vmci": lambda seed=0: _engine(seed=seed),
+    "mci": lambda seed=0: VmciSegmenter(ModelPriors(PRIORS.position, None), hazard=0.05, max_segment_samples=40, seed=seed),
+    "exact": lambda seed=0: _engine(particles=None, seed=seed),
+}
+
+
+def _feed(estimator, samples):
+    out = []
+    for t, p, v in samples:
+        out += estimator.update(t, p, v)
+    return out + estimator.finish()
+
+
+@pytest.fixture(scope="module")
+def samples():
+    recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=5), seed=9)
+    hand = recording.marker(HAND_MARKER) / 20.0
+    speed = np.r_[0.0, np.linalg.norm(np.diff(hand, axis=0), axis=1)]
+    return [(float(t), hand[k], float(speed[k])) for k, t in enumerate(recording.time_s)]
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_estimator_is_deterministic_for_a_seed(name, samples):
+    first = _feed(ESTIMATORS[name](seed=1), samples)
+    second = _feed(ESTIMATORS[name](seed=1), samples)
+    assert first == second and first
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_estimator_refuses_bad_samples_and_use_after_finish(name, samples):
+    estimator = ESTIMATORS[name]()
+    t, p, v = samples[0]
+    with pytest.raises(InputError, match="shape"):
+        estimator.update(t, p[:2], v)
+    with pytest.raises(InputError, match="non-finite"):
+        estimator.update(t, p, float("nan"))
+    estimator.update(t, p, v)
+    with pytest.raises(InputError, match="time must increase"):
+        estimator.update(t, p, v)
+    estimator.finish()
+    assert estimator.finish() == []
+    with pytest.raises(InputError, match="after finish"):
+        estimator.update(t + 1, p, v)
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_estimator_state_does_not_grow(name, samples):
+    estimator = ESTIMATORS[name]()
+    estimator.update(*samples[0])
+    first = estimator.state_bytes
+    for sample in samples[1:]:
+        estimator.update(*sample)
+    assert estimator.state_bytes <= 1.1 * first + 16 * 1024
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (dict(hazard=1.5), "hazard"), (dict(particles=0), "particles"), (dict(alpha=2.0), "alpha"),
+    (dict(min_segment_samples=40), "min_segment_samples"), (dict(position_frame="world"), "position_frame"),
+    (dict(centres=0), "centres"),
+])
+def test_estimator_validates_parameters(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        _engine(**overrides)
+
+
+def test_local_minimum_detector_validates_and_matches_batch():
+    with pytest.raises(ValueError, match="half_window"):
+        LocalMinimumDetector(-1)
+    detector = LocalMinimumDetector(2)
+    with pytest.raises(InputError, match="non-finite"):
+        detector.update(float("inf"))

@@ -1,0 +1,110 @@
+"""Paper-protocol scoring, locMin reproduction, ``vmci evaluate`` and ``vmci bench`` end to end."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from vmci_stream.baselines import LocalMinimumDetector, local_minima
+from vmci_stream.benchmark import run_engine_bench
+from vmci_stream.cli import main as vmci
+from vmci_stream.evaluation import EvaluationProtocol, evaluate_demos
+from vmci_stream.labels import labels_path_for, read_labels
+from vmci_stream.qtm_tsv import read_tsv
+from vmci_stream.scoring import ground_truth_indices, inner, score_detections
+
+
+@pytest.fixture(scope="module")
+def runs(reference_dir):
+    return json.loads((reference_dir / "reference_runs.json").read_text())
+
+
+def test_ground_truth_matches_the_protocol(runs, dataset_dir):
+    for demo in runs["demos"]:
+        recording = read_tsv(dataset_dir / f"{demo['name']}.tsv")
+        labels = read_labels(labels_path_for(dataset_dir / f"{demo['name']}.tsv"))
+        assert ground_truth_indices(labels, int(recording.frame_numbers[0]), 3) == demo["gt"]
+
+
+def test_scoring_reproduces_every_reference_score(runs):
+    for demo in runs["demos"]:
+        for algorithm in ("vmci_seed0", "mci", "locmin"):
+            expected = demo["scores"][algorithm]
+            score = score_detections(expected["inner_detections"], expected["inner_gt"], tolerance=6)
+            assert (score.tp, score.fp, score.fn) == (expected["TP"], expected["FP"], expected["FN"])
+            assert score.f1 == pytest.approx(expected["F1"], abs=1e-11)
+            assert set(score.matches) == {tuple(m) for m in expected["matches"]}
+
+
+def test_scoring_edge_cases():
+    assert score_detections([], [], 6).f1 == 0.0
+    assert score_detections([5], [], 6).precision == 0.0
+    nearest = score_detections([10, 12], [11], 6)
+    assert nearest.tp == 1 and nearest.matches == ((10, 11),)  # tie on distance: first detection wins
+    assert inner([0, 4, 9]) == [4]
+
+
+def test_locmin_reproduces_the_reference_exactly(runs, dataset_dir):
+    report = evaluate_demos(sorted(dataset_dir.glob("*.tsv")), "locmin")
+    by_name = {demo["name"]: demo for demo in report["demos"]}
+    for demo in runs["demos"]:
+        mine = by_name[demo["name"]]
+        assert mine["change_points"][1:-1] == [k for k in demo["locmin"] if 0 < k < demo["T"] - 1]
+        ref = demo["scores"]["locmin"]
+        assert (mine["tp"], mine["fp"], mine["fn"]) == (ref["TP"], ref["FP"], ref["FN"])
+    summary = runs["summary"]["locmin"]
+    assert report["mean"]["f1"] == pytest.approx(summary["mean_F1"], abs=1e-10)
+    assert report["mean"]["precision"] == pytest.approx(summary["mean_P"], abs=1e-10)
+
+
+def test_online_local_minimum_equals_batch():
+    speed = np.abs(np.sin(np.linspace(0, 12, 300))) + 0.01 * np.cos(np.linspace(0, 40, 300))
+    for half in (0, 1, 2, 4):
+        detector = LocalMinimumDetector(half)
+        online = [k for v in speed for k in detector.update(float(v))] + detector.finish()
+        assert online == local_minima(speed, half)
+
+
+def test_online_vmci_meets_the_accuracy_floor(dataset_dir):
+    """Regression guard for the issue's acceptance (the figure itself comes from `vmci evaluate`)."""
+    report = evaluate_demos(sorted(dataset_dir.glob("*.tsv")), "vmci", online=True)
+    assert report["mean"]["f1"] >= 0.70
+    assert report["detection_delay_s"]["median"] > 0
+
+
+def test_evaluate_command_writes_the_report(tmp_path, dataset_dir, capsys):
+    out = tmp_path / "report.json"
+    demos = [str(dataset_dir / "subject2_run1.tsv"), str(dataset_dir / "subject2_run2.tsv")]
+    assert vmci(["evaluate", *demos, "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert {"method", "online", "demos", "mean", "detection_delay_s", "seconds"} <= report.keys()
+    assert {"name", "tp", "fp", "fn", "precision", "recall", "f1", "change_points"} <= report["demos"][0].keys()
+    assert {"tp", "fp", "fn", "precision", "recall", "f1"} <= report["mean"].keys()
+    assert {"median", "p90", "max"} == report["detection_delay_s"].keys()
+    captured = capsys.readouterr()
+    assert "subject2_run1" in captured.out and "[2/2]" in captured.err
+
+
+def test_evaluate_command_reports_bad_input(tmp_path, capsys):
+    broken = tmp_path / "broken.tsv"
+    broken.write_text("NO_OF_FRAMES\t1\n")
+    assert vmci(["evaluate", str(broken)]) == 2
+    assert "broken.tsv" in capsys.readouterr().err
+    assert vmci(["evaluate"]) == 2
+
+
+def test_offline_protocol_options_change_the_tolerance():
+    assert EvaluationProtocol(rate_hz=20, margin_s=0.3).tolerance == 6
+    assert EvaluationProtocol(rate_hz=60, margin_s=0.5).tolerance == 30
+
+
+def test_bench_reports_the_required_fields(dataset_dir):
+    result = run_engine_bench(dataset_dir, hours=0.02)
+    names = [run["name"] for run in result["runs"]]
+    assert len(names) == 3 and "60 Hz" in names[1]
+    for run in result["runs"]:
+        assert {"name", "rate_hz", "samples", "per_sample_us", "samples_per_s", "state_bytes_start", "state_bytes_end"} <= run.keys()
+        assert run["samples"] > 0 and run["state_bytes_end"] > 0
+        assert run["per_sample_us"]["p50"] <= run["per_sample_us"]["p99"] <= run["per_sample_us"]["max"]

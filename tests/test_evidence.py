@@ -1,0 +1,86 @@
+"""Segment evidences against the golden values read out of the reference implementation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from vmci_stream.evidence import RegressionPrior, log_evidence, rbf_basis_table, rbf_design
+
+
+@pytest.fixture(scope="module")
+def cases(reference_dir):
+    return json.loads((reference_dir / "evidence_cases.json").read_text())["demos"]
+
+
+def _priors(hyper: dict) -> tuple[RegressionPrior, RegressionPrior]:
+    position = RegressionPrior(np.array(hyper["position"]["D"]), hyper["position"]["nu"], np.array(hyper["position"]["gamma"]))
+    speed = RegressionPrior(np.array(hyper["velocity"]["D"]), hyper["velocity"]["nu"], np.array(hyper["velocity"]["gamma"]))
+    return position, speed
+
+
+def _design(position: np.ndarray, j: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+    targets = position[j:t]
+    regressors = position[j - 1 : t - 1] if j > 0 else np.vstack([position[:1], position[: t - 1]])
+    return regressors, targets
+
+
+@pytest.mark.parametrize("demo", ["subject2_run1", "subject1_run6", "subject2_run4"])
+def test_evidences_match_the_reference(cases, demo):
+    data = cases[demo]
+    x = np.array(data["inputs"]["x"])
+    position = np.array(data["inputs"]["position"])
+    speed = np.array(data["inputs"]["speed_scaled"])
+    position_prior, speed_prior = _priors(data["hyperparameters"])
+    for case in data["cases"]:
+        j, t, q = case["j"], case["t"], case["q"]
+        H, Y = _design(position, j, t)
+        log_p, beta = log_evidence(position_prior, H.T @ H, H.T @ Y, Y.T @ Y, np.array(t - j))
+        # The README's tolerance: 1e-6 absolute for the ill-conditioned position model.
+        assert abs(float(log_p) - case["exact_log_evidence_position"]) < 1e-6
+        assert np.allclose(beta, case["beta_position"], atol=1e-9, rtol=1e-9)
+        Hv = rbf_design(x[j:t], q)
+        Yv = speed[j:t, None]
+        log_v, alpha = log_evidence(speed_prior, Hv.T @ Hv, Hv.T @ Yv, Yv.T @ Yv, np.array(t - j))
+        expected = case["log_evidence_velocity_unrejected"]
+        # 1e-10 plus the 12-significant-digit rounding of the stored value.
+        assert abs(float(log_v) - expected) <= 1e-10 + 1e-11 * abs(expected)
+        assert np.allclose(alpha[:, 0], case["alpha_velocity"], atol=1e-9, rtol=1e-9)
+        assert (alpha[0, 0] < 0) == case["velocity_rejected"]
+
+
+def test_evidence_is_vectorised_over_segments(cases):
+    data = cases["subject2_run1"]
+    position = np.array(data["inputs"]["position"])
+    position_prior, _ = _priors(data["hyperparameters"])
+    segments = [(c["j"], c["t"]) for c in data["cases"][::3]]
+    stats = [(_design(position, j, t)) for j, t in segments]
+    HH = np.stack([H.T @ H for H, _ in stats])
+    HY = np.stack([H.T @ Y for H, Y in stats])
+    YY = np.stack([Y.T @ Y for _, Y in stats])
+    n = np.array([t - j for j, t in segments])
+    batched, _ = log_evidence(position_prior, HH, HY, YY, n)
+    expected = [c["exact_log_evidence_position"] for c in data["cases"][::3]]
+    assert np.allclose(batched, expected, atol=1e-6, rtol=0)
+
+
+def test_basis_table_equals_design_on_a_uniform_grid():
+    table = rbf_basis_table(12, centres=3)
+    for n in (1, 2, 5, 12):
+        x = 3.0 + 0.05 * np.arange(n)
+        for q in (1, 2, 3):
+            assert np.allclose(table[q - 1, n, :n], rbf_design(x, q)[:, 0], atol=1e-12)
+            assert np.all(table[q - 1, n, n:] == 0)
+
+
+@pytest.mark.parametrize("bad", [
+    dict(D=-np.eye(2), nu=3.0, S=np.eye(1)),
+    dict(D=np.eye(2), nu=0.5, S=np.eye(2)),
+    dict(D=np.ones((2, 3)), nu=3.0, S=np.eye(1)),
+    dict(D=np.eye(2), nu=3.0, S=np.array([[np.nan]])),
+])
+def test_improper_priors_are_refused(bad):
+    with pytest.raises(ValueError, match="prior"):
+        RegressionPrior(**bad)

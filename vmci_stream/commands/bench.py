@@ -1,0 +1,49 @@
+"""``vmci bench``: per-sample time and state memory of the online segmenter; ``--stream``/``--qualisys``
+measure the Zenoh service path and the Qualisys bridge."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+DEFAULT_DATASET = Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "pick_and_place"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", type=Path, metavar="PATH", help="also write the result as JSON")
+    parser.add_argument("--dataset", type=Path, default=DEFAULT_DATASET, help="folder of QTM TSV demos")
+    parser.add_argument("--hours", type=float, default=1.0, help="length of the simulated stream (default 1 h)")
+    parser.add_argument("--stream", action="store_true", help="500 Hz through Zenoh: latency, drops, rigs per process")
+    parser.add_argument("--qualisys", action="store_true", help="60 s at 500 Hz through the QTM emulator and bridge")
+
+
+def _progress(name: str, stream_s: float) -> None:
+    print(f"  {name}: {stream_s / 60:.1f} min of stream", file=sys.stderr, flush=True)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.hours <= 0:
+        print("vmci bench: --hours must be positive", file=sys.stderr)
+        return 2
+    if args.stream:
+        from services.stream_bench import main_bench as stream_main
+
+        result = stream_main()
+    elif args.qualisys:
+        from services.qualisys_bench import main_bench as qualisys_main
+
+        result = qualisys_main()
+    else:
+        from vmci_stream.benchmark import run_engine_bench
+
+        if not args.dataset.is_dir():
+            print(f"vmci bench: no dataset folder {args.dataset} (use --dataset)", file=sys.stderr)
+            return 2
+        result = run_engine_bench(args.dataset, hours=args.hours, progress=_progress)
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.json is not None:
+        args.json.write_text(text)
+    return 0
