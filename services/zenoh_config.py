@@ -64,18 +64,30 @@ def free_loopback_endpoint() -> str:
         return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
 
 
+ANY_LOOPBACK_PORT = "tcp/127.0.0.1:0"
+"""A peer that only connects still listens here (a port the OS picks): Zenoh's gossip then tells the
+other peers where it is and they connect to each other directly, so that e.g. a replayer's labels reach
+an evaluator although both only know the segmenter's endpoint. Peers do not route for each other."""
+
+
 def add_zenoh_arguments(parser: argparse.ArgumentParser, *, listens: bool) -> None:
     """``--listen``/``--connect``/``--mode``: the service that ``listens`` takes the default endpoint."""
     group = parser.add_argument_group("Zenoh")
     group.add_argument("--listen", action="append", metavar="ENDPOINT",
-                       help=f"endpoint to listen on, repeatable (default: {DEFAULT_ENDPOINT if listens else 'none'})")
+                       help="endpoint to listen on, repeatable "
+                            f"(default: {DEFAULT_ENDPOINT if listens else ANY_LOOPBACK_PORT + ' in peer mode'})")
     group.add_argument("--connect", action="append", metavar="ENDPOINT",
                        help=f"endpoint to connect to, repeatable (default: {'none' if listens else DEFAULT_ENDPOINT})")
     group.add_argument("--mode", choices=["peer", "client"], default="peer", help="Zenoh mode (default: peer)")
 
 
 def config_from_args(args: argparse.Namespace, *, listens: bool) -> zenoh.Config:
-    listen = args.listen if args.listen is not None else ([DEFAULT_ENDPOINT] if listens else [])
+    if args.listen is not None:
+        listen = args.listen
+    elif listens:
+        listen = [DEFAULT_ENDPOINT]
+    else:
+        listen = [ANY_LOOPBACK_PORT] if args.mode == "peer" else []
     connect = args.connect if args.connect is not None else ([] if listens else [DEFAULT_ENDPOINT])
     # A client waits for its router instead of failing at once when it is not up yet.
     return session_config(listen, connect, args.mode, connect_timeout_ms=10_000 if args.mode == "client" else None)
@@ -125,10 +137,20 @@ class Inbox:
     def __len__(self) -> int:
         return len(self._items)
 
-    async def take(self, limit: int) -> list[tuple[str, bytes, int]]:
-        """Up to ``limit`` samples (key, payload, arrival perf_counter_ns), waiting for at least one."""
+    async def take(self, limit: int, timeout_s: float | None = None) -> list[tuple[str, bytes, int]]:
+        """Up to ``limit`` samples (key, payload, arrival perf_counter_ns), waiting for at least one
+        (or ``timeout_s``, then none)."""
         while not self._items:
             self._ready.clear()
-            await self._ready.wait()
+            try:
+                await asyncio.wait_for(self._ready.wait(), timeout_s)
+            except TimeoutError:
+                return []
         count = min(limit, len(self._items))
         return [self._items.popleft() for _ in range(count)]
+
+    def drain(self) -> list[tuple[str, bytes, int]]:
+        """Everything still queued, without waiting (at shutdown)."""
+        items = list(self._items)
+        self._items.clear()
+        return items

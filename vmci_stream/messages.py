@@ -363,9 +363,11 @@ class Metrics(_Message):
 
 
 class DemoScore(_Message):
-    true_positives: int
-    false_positives: int
-    false_negatives: int
+    """The paper protocol's counts and ratios of one demonstration (``vmci_stream.scoring.Score``)."""
+
+    tp: int = Field(ge=0, description="true positives")
+    fp: int = Field(ge=0, description="false positives")
+    fn: int = Field(ge=0, description="false negatives")
     precision: float
     recall: float
     f1: float
@@ -380,9 +382,9 @@ class EvaluationReport(_Message):
     epoch: int
     tolerance_samples: int
     sample_rate_hz: float
-    truth: list[int] = Field(description="scored true change points (segmentation-rate samples)")
+    truth: list[int] = Field(description="scored true change points (segmentation-rate samples); [] unlabelled")
     detected: list[int] = Field(description="scored detected change points (final events)")
-    score: DemoScore
+    score: DemoScore | None = Field(description="None when no labels were published for the demonstration")
     events: int = Field(ge=0, description="final events received")
     missing_sequences: int = Field(ge=0, description="gaps in the event sequence numbers (lost events)")
     processing_latency_ms: Percentiles

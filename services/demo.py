@@ -1,0 +1,139 @@
+"""``vmci demo``: replayer, segmenter and evaluator together over loopback Zenoh, scores and latency printed.
+
+Three Zenoh sessions in one process, as three services would be: the
+segmenter listens on a free loopback port, the replayer and the evaluator
+connect to it (and find each other by gossip); multicast scouting is off. Replays the embedded recording
+(``recordings/default.mcap``, 75 s at 500 Hz, simulated and labelled) or the
+given ones, one after the other.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import math
+from pathlib import Path
+
+import zenoh
+
+from services.evaluator import LiveEvaluationResult, run_live_evaluation
+from services.replay import ReplaySummary, replay
+from services.serve import SegmenterService
+from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_stream.default_recording import DEFAULT_RECORDING
+from vmci_stream.errors import InputError
+from vmci_stream.recording import ReplayPlan, read_recording, replay_plan
+from vmci_stream.rig_stream import percentiles
+from vmci_stream.service_config import ServiceConfig
+
+log = logging.getLogger("vmci.demo")
+
+
+async def run_demo(plans: list[ReplayPlan], *, speed: float, output_dir: Path | None,
+                   config: ServiceConfig | None = None) -> tuple[LiveEvaluationResult, SegmenterService, list[ReplaySummary]]:
+    """Segment and score ``plans`` over loopback Zenoh; returns the evaluation, the service and the replays."""
+    endpoint = free_loopback_endpoint()
+    config = (config or ServiceConfig()).model_copy(update={
+        "zenoh": ServiceConfig().zenoh.model_copy(update={"listen": [endpoint], "connect": []})})
+    sessions = [zenoh.open(session_config([endpoint], [])),
+                zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint])),
+                zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))]
+    segmenter_session, replay_session, evaluator_session = sessions
+    service = SegmenterService(segmenter_session, config)
+    service_task = asyncio.create_task(service.run())
+    evaluator_ready = asyncio.Event()
+    demos = sum(1 for plan in plans for item in plan.items if not item.is_frame)
+    duration = sum(plan.items[-1].offset_s for plan in plans if plan.items)
+    evaluation = asyncio.create_task(run_live_evaluation(
+        evaluator_session, demos=demos, ready=evaluator_ready, output_dir=output_dir,
+        hand_marker=config.hand_marker, sample_rate_hz=config.segmenter.rate_hz,
+        timeout_s=60.0 + 2 * (duration / speed if math.isfinite(speed) else duration)))
+    replays = []
+    try:
+        await asyncio.wait_for(asyncio.gather(service.ready.wait(), evaluator_ready.wait()), 30)
+        for plan in plans:
+            replays.append(await replay(replay_session, plan, speed=speed, wait_for=("frames", "labels")))
+        result = await evaluation
+    finally:
+        evaluation.cancel()
+        service_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await service_task
+        for session in sessions:
+            session.close()
+    return result, service, replays
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recordings", nargs="*", type=Path, metavar="RECORDING",
+                        help=f"MCAP recordings to replay (default: the embedded {DEFAULT_RECORDING.name})")
+    pace = parser.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="multiple of the recorded pace (default 1: real time)")
+    pace.add_argument("--max", action="store_true", help="replay as fast as the segmenter takes it")
+    parser.add_argument("--output", type=Path, default=Path("out/demo"),
+                        help="where the reports go (JSON, PNG, summary.json; default out/demo)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _print_summary(result: LiveEvaluationResult, service: SegmenterService, replays: list[ReplaySummary],
+                   output: Path) -> None:
+    for report in result.reports:
+        score = report.score
+        line = (f"F1 {score.f1:.3f}  P {score.precision:.3f}  R {score.recall:.3f}  "
+                f"TP {score.tp}  FP {score.fp}  FN {score.fn}" if score is not None else "no labels")
+        print(f"{report.rig} {report.demo or report.epoch}: {line}  ({report.events} events)")
+    summary = result.summary()
+    mean = summary["mean"]
+    assert isinstance(mean, dict)
+    print(f"mean F1 over {summary['scored']} demonstration(s): {mean['f1']:.3f}")
+    frames = sum(s.frames_accepted for s in service.streams.values())
+    dropped = sum(service.inbox.dropped.values()) if service.inbox else 0
+    rejected = sum(sum(s.rejected.values()) for s in service.streams.values())
+    processing = percentiles([v for s in service.streams.values() for v in s.run_processing_us.values()])
+    frame_latency = percentiles([v for s in service.streams.values() for v in s.run_frame_latency_ms.values()])
+    latency = percentiles(result.latencies_ms)
+    print(f"frames: {frames} segmented, {dropped} dropped, {rejected} rejected "
+          f"(replayed in {sum(r.wall_s for r in replays):.1f} s)")
+    if latency.count:
+        print(f"event latency, frame arrival to publication (ms): p50 {latency.p50:.3f}  p99 {latency.p99:.3f}  "
+              f"max {latency.max:.3f}  ({latency.count} events)")
+    if processing.count:
+        print(f"per-frame processing (us): p50 {processing.p50:.1f}  p99 {processing.p99:.1f}  max {processing.max:.1f}; "
+              f"frame arrival to processed (ms): p50 {frame_latency.p50:.3f}  p99 {frame_latency.p99:.3f}")
+    print(f"reports: {output}/")
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    speed = math.inf if args.max else args.speed
+    if not speed > 0:
+        print("vmci demo: --speed must be positive")
+        return 2
+    try:
+        recordings = [read_recording(path) for path in args.recordings or [DEFAULT_RECORDING]]
+        for recording in recordings:
+            if recording.truncated:
+                print(f"vmci demo: {recording.path} is truncated ({recording.problem}); replaying what is readable")
+        plans = [replay_plan(recording) for recording in recordings]
+    except InputError as error:
+        print(f"vmci demo: {error}")
+        return 1
+    if not any(plan.frames for plan in plans):
+        print("vmci demo: no frames to replay")
+        return 1
+    print(f"replaying {sum(p.frames for p in plans)} frames of {len(plans)} recording(s) over loopback Zenoh"
+          f"{' as fast as possible' if math.isinf(speed) else f' at {speed:g}x the recorded pace'} ...", flush=True)
+    result, service, replays = asyncio.run(run_demo(plans, speed=speed, output_dir=args.output))
+    if args.json:
+        print(json.dumps(result.summary(), indent=1))
+    else:
+        _print_summary(result, service, replays, args.output)
+    expected = sum(1 for plan in plans for item in plan.items if not item.is_frame)
+    dropped = sum(service.inbox.dropped.values()) if service.inbox else 0
+    if len(result.reports) != expected:
+        print(f"vmci demo: only {len(result.reports)} of {expected} demonstrations were scored")
+        return 1
+    return 0 if dropped == 0 else 1

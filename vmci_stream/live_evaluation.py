@@ -1,0 +1,151 @@
+"""Scoring of segment events as they arrive: what the live evaluator computes, free of Zenoh and asyncio.
+
+Per rig, the evaluator sees three keys: labels (before a demonstration),
+frames (for the figure's hand trajectory, ended by the replayer's
+end-of-stream marker) and segments (events, ended by the segmenter's
+end-of-stream marker once every change point of that stream is out). A
+demonstration is scored when its segments end arrives, with the paper
+protocol of :mod:`vmci_stream.scoring`.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from vmci_stream.labels import LabelSegment
+from vmci_stream.messages import (
+    FRAME_MAGIC, DemoScore, EndOfStream, EvaluationReport, Labels, PayloadError, SegmentEvent, decode_marker,
+    decode_message,
+)
+from vmci_stream.rig_stream import percentiles
+from vmci_stream.scoring import Score, ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
+from vmci_stream.signal import decimation_factor
+
+PAPER_TOLERANCE_S = 0.3
+
+
+@dataclass
+class Trajectory:
+    """The hand marker of one demonstration as the frames key carried it."""
+
+    demo: str | None = None
+    time_s: list[float] = field(default_factory=list)
+    position_mm: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    report: EvaluationReport
+    trajectory: Trajectory
+    true_boundaries_s: list[float]
+    detected_boundaries_s: list[float]
+    latencies_ms: list[float]
+    """Processing latency of each final event (frame arrival to publication, as the segmenter measured it)."""
+
+
+class RigEvaluation:
+    """Collects one rig's labels, hand trajectory and events; scores each stream at its end."""
+
+    def __init__(self, rig: str, *, hand_marker: str, sample_rate_hz: float,
+                 tolerance_s: float = PAPER_TOLERANCE_S) -> None:
+        self.rig = rig
+        self.hand_marker = hand_marker
+        self.sample_rate_hz = sample_rate_hz
+        self.tolerance_s = tolerance_s
+        self.labels: dict[str | None, Labels] = {}
+        self.undecodable = 0
+        self._trajectory = Trajectory()
+        self._ended: deque[Trajectory] = deque()
+        self._events: dict[int, list[SegmentEvent]] = {}
+        self._last_sequence: int | None = None
+        self._missing: dict[int, int] = {}
+
+    def on_labels(self, payload: bytes) -> None:
+        try:
+            message = decode_message(payload)
+        except PayloadError:
+            self.undecodable += 1
+            return
+        if isinstance(message, Labels):
+            self.labels[message.demo] = message
+
+    def on_frame(self, payload: bytes) -> None:
+        try:
+            if payload[:4] == FRAME_MAGIC:
+                sample = decode_marker(payload, self.hand_marker)
+                self._trajectory.time_s.append(sample.time_ns / 1e9)
+                self._trajectory.position_mm.append(sample.position_mm)
+                return
+            message = decode_message(payload)
+        except PayloadError:
+            self.undecodable += 1
+            return
+        if isinstance(message, EndOfStream):
+            self._trajectory.demo = message.demo
+            self._ended.append(self._trajectory)
+            self._trajectory = Trajectory()
+
+    def on_segments(self, payload: bytes) -> DemoResult | None:
+        """An event (kept) or the segmenter's end of a stream (scored: the result)."""
+        try:
+            message = decode_message(payload)
+        except PayloadError:
+            self.undecodable += 1
+            return None
+        if isinstance(message, SegmentEvent):
+            if self._last_sequence is not None and message.sequence > self._last_sequence + 1:
+                self._missing[message.epoch] = (self._missing.get(message.epoch, 0)
+                                                + message.sequence - self._last_sequence - 1)
+            self._last_sequence = max(message.sequence, self._last_sequence or 0)
+            self._events.setdefault(message.epoch, []).append(message)
+            return None
+        if isinstance(message, EndOfStream):
+            return self._score(message)
+        return None
+
+    def _score(self, end: EndOfStream) -> DemoResult:
+        events = [e for e in self._events.pop(end.epoch, []) if e.status == "final"]
+        trajectory = self._ended.popleft() if self._ended else Trajectory(demo=end.demo)
+        demo = end.demo if end.demo is not None else trajectory.demo
+        rate = events[0].sample_rate_hz if events else self.sample_rate_hz
+        tolerance = int(round(self.tolerance_s * rate))
+        detected = sorted(e.sample_index for e in events)
+        labels = self.labels.pop(demo, None)
+        truth: list[int] = []
+        score = None
+        true_times: list[float] = []
+        if labels is not None:
+            segments = [LabelSegment(s.start_frame, s.end_frame, s.label) for s in labels.segments]
+            truth = inner(ground_truth_indices(segments, labels.first_frame, decimation_factor(labels.rate_hz, rate)))
+            result = score_detections(detected, truth, tolerance)
+            score = DemoScore(tp=result.tp, fp=result.fp, fn=result.fn, precision=result.precision,
+                              recall=result.recall, f1=result.f1)
+            start = trajectory.time_s[0] if trajectory.time_s else 0.0
+            true_times = sorted({start + (frame - labels.first_frame) / labels.rate_hz
+                                 for s in labels.segments for frame in (s.start_frame, s.end_frame)})
+        report = EvaluationReport(
+            rig=self.rig, demo=demo, epoch=end.epoch, tolerance_samples=tolerance, sample_rate_hz=rate,
+            truth=truth, detected=detected, score=score, events=len(events),
+            missing_sequences=self._missing.pop(end.epoch, 0),
+            processing_latency_ms=percentiles([e.processing_latency_ms for e in events]),
+            detection_delay_s=percentiles([e.detection_delay_s for e in events]),
+        )
+        return DemoResult(report, trajectory, true_times, [e.time_s for e in events],
+                          [e.processing_latency_ms for e in events])
+
+
+def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]) -> dict[str, object]:
+    """Mean (per demonstration, the paper's figure) and pooled scores, and the latency over all events."""
+    scores = [Score(r.score.tp, r.score.fp, r.score.fn, r.score.precision, r.score.recall, r.score.f1, ())
+              for r in reports if r.score is not None]
+    return {
+        "demonstrations": len(reports),
+        "scored": len(scores),
+        "mean": mean_scores(scores),
+        "pooled": pooled_scores(scores),
+        "events": sum(r.events for r in reports),
+        "missing_sequences": sum(r.missing_sequences for r in reports),
+        "processing_latency_ms": percentiles(list(latencies_ms)).model_dump(),
+    }

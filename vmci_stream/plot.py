@@ -1,0 +1,74 @@
+"""A demonstration's segmentation as a PNG, like the paper's Fig. 8.
+
+Top: hand speed over time; bottom: hand position (x, y, z) over time; both
+with the true boundaries (dashed) and the detected ones (solid).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: no display, no GUI toolkit
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def hand_speed(time_s: np.ndarray, position_mm: np.ndarray, span_s: float = 0.05) -> np.ndarray:
+    """Speed in mm/s over ``span_s`` (central differences), one value per frame, NaN across occlusions.
+
+    Over 50 ms, as at the 20 Hz segmentation rate: frame-to-frame differences at 500 Hz would show
+    mostly sensor noise (0.5 mm in 2 ms is already 250 mm/s).
+    """
+    n = len(time_s)
+    speed = np.full(n, np.nan)
+    if n > 1:
+        rate = (n - 1) / (time_s[-1] - time_s[0])
+        half = max(1, int(round(span_s * rate / 2)))
+        ahead = np.minimum(np.arange(n) + half, n - 1)
+        behind = np.maximum(np.arange(n) - half, 0)
+        distance = np.linalg.norm(position_mm[ahead] - position_mm[behind], axis=1)
+        speed = distance / (time_s[ahead] - time_s[behind])
+    return speed
+
+
+def plot_segmentation(
+    path: str | Path,
+    time_s: np.ndarray,
+    position_mm: np.ndarray,
+    true_boundaries_s: Sequence[float],
+    detected_boundaries_s: Sequence[float],
+    title: str,
+) -> Path:
+    """Write the figure to ``path`` (PNG) and return the path."""
+    path = Path(path)
+    time_s = np.asarray(time_s, dtype=np.float64)
+    position_mm = np.asarray(position_mm, dtype=np.float64).reshape(-1, 3)
+    figure, (speed_axes, position_axes) = plt.subplots(2, 1, sharex=True, figsize=(10, 5.5), dpi=100)
+    try:
+        speed_axes.plot(time_s, hand_speed(time_s, position_mm), color="black", linewidth=0.8)
+        speed_axes.set_ylabel("hand speed (mm/s)")
+        for axis, colour in zip(range(3), ("tab:blue", "tab:orange", "tab:green")):
+            position_axes.plot(time_s, position_mm[:, axis], color=colour, linewidth=0.8, label="xyz"[axis])
+        position_axes.set_ylabel("hand position (mm)")
+        position_axes.set_xlabel("time (s)")
+        position_axes.legend(loc="upper right", ncols=3, fontsize="small")
+        for axes in (speed_axes, position_axes):
+            for i, t in enumerate(true_boundaries_s):
+                axes.axvline(t, color="tab:green", linestyle="--", linewidth=1.0,
+                             label="true" if axes is speed_axes and i == 0 else None)
+            for i, t in enumerate(detected_boundaries_s):
+                axes.axvline(t, color="tab:red", linewidth=1.0,
+                             label="detected" if axes is speed_axes and i == 0 else None)
+        if len(true_boundaries_s) or len(detected_boundaries_s):
+            speed_axes.legend(loc="upper right", fontsize="small")
+        speed_axes.set_title(title)
+        figure.tight_layout()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        figure.savefig(path, format="png")
+    finally:
+        plt.close(figure)
+    return path
