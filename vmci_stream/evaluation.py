@@ -45,6 +45,7 @@ class DemoResult:
     score: Score
     delays_s: list[float] = field(default_factory=list)
     seconds: float = 0.0
+    exact_map_change_points: list[int] | None = None
 
     def as_dict(self) -> dict:
         s = self.score
@@ -53,6 +54,10 @@ class DemoResult:
             "tp": s.tp, "fp": s.fp, "fn": s.fn, "precision": s.precision, "recall": s.recall, "f1": s.f1,
             "change_points": self.change_points, "ground_truth": self.truth,
             "matches": [list(m) for m in s.matches], "detection_delays_s": self.delays_s, "seconds": self.seconds,
+            **({} if self.exact_map_change_points is None else {
+                "exact_map_change_points": self.exact_map_change_points,
+                "same_as_exact_map": self.exact_map_change_points == self.change_points,
+            }),
         }
 
 
@@ -63,8 +68,13 @@ def evaluate_demo(
     online: bool = True,
     params: SegmenterParams | None = None,
     protocol: EvaluationProtocol = EvaluationProtocol(),
+    compare_exact: bool = False,
 ) -> DemoResult:
-    """Segment one demonstration (labels from ``<stem>_manually_segmented.json`` beside it) and score it."""
+    """Segment one demonstration (labels from ``<stem>_manually_segmented.json`` beside it) and score it.
+
+    ``compare_exact`` also runs the same preprocessing with the particle filter off, to
+    tell whether the filter kept the exact MAP segmentation.
+    """
     started = time.perf_counter()
     tsv_path = Path(tsv_path)
     recording = read_tsv(tsv_path)
@@ -74,6 +84,7 @@ def evaluate_demo(
     truth = ground_truth_indices(labels, int(recording.frame_numbers[0]), factor)
     params = (params or SegmenterParams()).model_copy(update={"rate_hz": protocol.rate_hz})
     delays: dict[int, float] = {}
+    exact_change_points: list[int] | None = None
     if method == "locmin":
         times, positions = recording.time_s[::factor], hand[::factor]
         speed = paper_speed(times, positions)
@@ -92,10 +103,14 @@ def evaluate_demo(
         detected = inner(change_points)
         if online:
             delays = {cp.sample_index: cp.detection_delay_s for cp in result.events if cp.status == "final"}
+        if compare_exact and params.particles is not None:
+            exact = params.model_copy(update={"particles": None})
+            exact_change_points = segment(recording.time_s, hand, exact, source_rate_hz=recording.rate_hz,
+                                          reference=not online).change_points
     score = score_detections(detected, inner(truth), protocol.tolerance)
     matched_delays = [delays[d] for d, _ in score.matches if d in delays]
     return DemoResult(tsv_path.stem, samples, change_points, truth, score, matched_delays,
-                      time.perf_counter() - started)
+                      time.perf_counter() - started, exact_change_points)
 
 
 def evaluate_demos(
@@ -106,12 +121,14 @@ def evaluate_demos(
     params: SegmenterParams | None = None,
     protocol: EvaluationProtocol = EvaluationProtocol(),
     progress: Callable[[int, int, DemoResult], None] | None = None,
+    compare_exact: bool = False,
 ) -> dict:
     """Evaluate several demonstrations; returns the report of ``vmci evaluate --json``."""
     started = time.perf_counter()
     results = []
     for i, path in enumerate(tsv_paths, start=1):
-        result = evaluate_demo(path, method, online=online, params=params, protocol=protocol)
+        result = evaluate_demo(path, method, online=online, params=params, protocol=protocol,
+                               compare_exact=compare_exact)
         results.append(result)
         if progress is not None:
             progress(i, len(tsv_paths), result)
@@ -129,6 +146,8 @@ def evaluate_demos(
         "mean": mean_scores(scores),
         "pooled": pooled_scores(scores),
         "detection_delay_s": delay_summary(delays) if online else {"median": None, "p90": None, "max": None},
+        **({"demos_equal_to_exact_map": sum(r.exact_map_change_points == r.change_points for r in results)}
+           if compare_exact and method != "locmin" and params.particles is not None else {}),
         "seconds": time.perf_counter() - started,
     }
 
@@ -145,6 +164,9 @@ def format_table(report: dict) -> str:
     delay = report["detection_delay_s"]
     mode = "online (causal)" if report["online"] else "offline (whole-recording preprocessing)"
     lines.append(f"method {report['method']}, {mode}, {report['seconds']:.1f} s")
+    if "demos_equal_to_exact_map" in report:
+        lines.append(f"particle filter kept the exact MAP segmentation on {report['demos_equal_to_exact_map']}"
+                     f" of {len(report['demos'])} demos")
     if delay["median"] is not None:
         lines.append(f"detection delay s: median {delay['median']:.2f}, p90 {delay['p90']:.2f}, max {delay['max']:.2f}")
     return "\n".join(lines)

@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hand-marker", default="Hand top", help="marker used as the hand (default 'Hand top')")
     parser.add_argument("--particles", type=int, default=100, help="particles N; 0 keeps all (exact MAP)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--compare-exact", action="store_true",
+                        help="also run with the filter off and report whether the filter kept the exact MAP")
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the full report as JSON ('-' for stdout)")
     parser.add_argument("--live", action="store_true",
                         help="score segment events arriving over Zenoh instead (see services.evaluator)")
@@ -47,7 +49,8 @@ def main(args: argparse.Namespace) -> int:
         params = SegmenterParams(particles=args.particles or None, seed=args.seed, rate_hz=args.rate)
         protocol = EvaluationProtocol(args.hand_marker, args.rate, args.margin, args.window)
         report = evaluate_demos(args.demos, args.method, online=not args.offline, params=params,
-                                protocol=protocol, progress=_progress)
+                                protocol=protocol, progress=_progress,
+                                compare_exact=args.compare_exact)
     except (InputError, KeyError, ValidationError, OSError) as error:
         print(f"vmci evaluate: {error}", file=sys.stderr)
         return 2
