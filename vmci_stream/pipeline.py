@@ -40,7 +40,7 @@ class SegmenterParams(BaseModel):
     seed: int = 0
     mean_segment_s: float = Field(2.0, gt=0, description="mean of the geometric segment-length prior")
     max_segment_s: float = Field(10.0, gt=0, description="L_max: longest segment, also the settling horizon")
-    min_segment_s: float = Field(0.1, ge=0, description="shortest segment the MAP may choose")
+    min_segment_s: float = Field(0.3, ge=0, description="shortest segment the MAP may choose (a reach lasts longer)")
     warmup_s: float = Field(5.0, gt=0, description="samples used to fix the causal normalisation")
     min_step_mm_s: float = Field(50.0, gt=0, description="floor of the per-axis hand speed scale (mm/s)")
     position_prior_delta: float = Field(10.0, gt=0, description="AR weights prior: D = delta^2 I")
