@@ -46,6 +46,8 @@ class SegmenterService:
         if stream is None:
             stream = RigStream(rig, self.config.segmenter, self.config.hand_marker, self.config.source_rate_hz)
             self.streams[rig] = stream
+            log.info("rig %s: first payload, segmenting", rig)
+        if rig not in self._publishers:
             prefix = self.config.key_prefix
             # Events must not be lost to congestion: the publisher waits instead (events are rare).
             self._publishers[rig] = (
@@ -53,7 +55,6 @@ class SegmenterService:
                                                congestion_control=zenoh.CongestionControl.BLOCK),
                 self.session.declare_publisher(key_for(rig, "metrics", prefix)),
             )
-            log.info("rig %s: first payload, segmenting", rig)
         segments, metrics = self._publishers[rig]
         return stream, segments, metrics
 
@@ -79,6 +80,7 @@ class SegmenterService:
             for segments, metrics in self._publishers.values():
                 segments.undeclare()
                 metrics.undeclare()
+            self._publishers.clear()
 
     def _handle(self, key: str, payload: bytes, arrival: int) -> None:
         rig = rig_of_key(key, "frames", self.config.key_prefix)

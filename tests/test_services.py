@@ -1,0 +1,294 @@
+"""The services over real loopback Zenoh sessions, with real MCAP files (no mocks)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections.abc import AsyncIterator, Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from services.record import Recorder
+from services.replay import replay
+from services.serve import SegmenterService, config_with_overrides
+from services.serve import add_arguments as add_serve_arguments
+from services.serve import main as serve_main
+from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_stream.cli import main as vmci
+from vmci_stream.messages import (
+    EndOfStream, Metrics, MocapFrame, SegmentEvent, decode_message, encode_frame, encode_message,
+)
+from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.qtm_tsv import read_tsv
+from vmci_stream.plot import hand_speed
+from vmci_stream.recording import RecordingWriter, read_recording, replay_plan
+from vmci_stream.service_config import ServiceConfig
+
+DEMOS = [f"subject1_run{r}" for r in range(1, 10)] + [f"subject2_run{r}" for r in range(1, 7)]
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return free_loopback_endpoint()
+
+
+@pytest.fixture
+def open_session() -> Iterator[Callable[..., zenoh.Session]]:
+    opened: list[zenoh.Session] = []
+
+    def open_(listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Session:
+        session = zenoh.open(session_config(listen or [ANY_LOOPBACK_PORT], connect or []))
+        opened.append(session)
+        return session
+
+    yield open_
+    for session in opened:
+        session.close()
+
+
+@contextlib.asynccontextmanager
+async def running(service: SegmenterService | Recorder) -> AsyncIterator[None]:
+    task = asyncio.create_task(service.run())
+    await asyncio.wait_for(service.ready.wait(), 10)
+    try:
+        yield
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+class Sink:
+    """Every message on ``vmci/*/segments`` and ``vmci/*/metrics``, in arrival order."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.messages: list[object] = []
+        self._loop = asyncio.get_running_loop()
+        self._changed = asyncio.Event()
+        self._subscribers = [session.declare_subscriber(key, self._callback)
+                             for key in ("vmci/*/segments", "vmci/*/metrics")]
+
+    def _callback(self, sample: zenoh.Sample) -> None:
+        message = decode_message(sample.payload.to_bytes())
+        self._loop.call_soon_threadsafe(self._add, message)
+
+    def _add(self, message: object) -> None:
+        self.messages.append(message)
+        self._changed.set()
+
+    async def wait_for(self, condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
+        async def wait() -> None:
+            while not condition():
+                self._changed.clear()
+                await self._changed.wait()
+        await asyncio.wait_for(wait(), timeout_s)
+
+    def ends(self, rig: str | None = None) -> list[EndOfStream]:
+        return [m for m in self.messages if isinstance(m, EndOfStream) and (rig is None or m.rig == rig)]
+
+    def events(self, rig: str) -> list[SegmentEvent]:
+        return [m for m in self.messages if isinstance(m, SegmentEvent) and m.rig == rig]
+
+    def metrics(self, rig: str) -> list[Metrics]:
+        return [m for m in self.messages if isinstance(m, Metrics) and m.rig == rig]
+
+
+def direct_change_points(tsv: Path) -> list[tuple[str, int, int, int]]:
+    """What ``vmci evaluate`` online computes: the TSV's frames of ``Hand top`` through one StreamSegmenter."""
+    recording = read_tsv(tsv)
+    segmenter = StreamSegmenter(SegmenterParams(), source_rate_hz=recording.rate_hz)
+    points = []
+    for time_s, position in zip(recording.time_s, recording.marker("Hand top")):
+        points += segmenter.push(float(time_s), position)
+    points += segmenter.finish()
+    return [(p.status, p.sample_index, p.segment_start_index, p.centre) for p in points]
+
+
+@pytest.fixture(scope="module")
+def imported(dataset_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    directory = tmp_path_factory.mktemp("imported")
+    for demo in DEMOS:
+        assert vmci(["import", str(dataset_dir / f"{demo}.tsv"), "-o", str(directory / f"{demo}.mcap")]) == 0
+    return {demo: directory / f"{demo}.mcap" for demo in DEMOS}
+
+
+async def test_every_shared_demo_through_zenoh_gives_the_change_points_of_the_tsv(
+    dataset_dir: Path, imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session]
+) -> None:
+    service = SegmenterService(open_session([endpoint]), ServiceConfig(queue_capacity=1 << 16))
+    client = open_session(connect=[endpoint])
+    sink = Sink(client)
+    async with running(service):
+        # Two rigs at once, each with its own segmenter state: demos alternate between them.
+        async def replay_all(rig: str, demos: list[str]) -> None:
+            for demo in demos:
+                await replay(client, replay_plan(read_recording(imported[demo]), rig=rig), speed=math.inf)
+
+        await asyncio.wait_for(asyncio.gather(replay_all("left", DEMOS[0::2]), replay_all("right", DEMOS[1::2])), 120)
+        await sink.wait_for(lambda: len(sink.ends()) == len(DEMOS), 120)
+    for rig, demos in (("left", DEMOS[0::2]), ("right", DEMOS[1::2])):
+        ends = sink.ends(rig)
+        assert [end.demo for end in ends] == demos and [end.epoch for end in ends] == list(range(len(demos)))
+        events = sink.events(rig)
+        assert [e.sequence for e in events] == list(range(len(events)))
+        for end in ends:
+            got = [(e.status, e.sample_index, e.segment_start_index, e.centre) for e in events if e.epoch == end.epoch]
+            assert got == direct_change_points(dataset_dir / f"{end.demo}.tsv"), end.demo
+            assert end.frames == len(read_tsv(dataset_dir / f"{end.demo}.tsv").time_s)
+    assert service.inbox is not None and sum(service.inbox.dropped.values()) == 0
+
+
+def frame_payload(rig: str, i: int, hand: tuple[float, float, float] | None = None, time_ns: int | None = None) -> bytes:
+    position = hand if hand is not None else (400.0 + 100.0 * math.sin(i / 30), 250.0, -300.0 + i * 0.1)
+    return encode_frame(MocapFrame(rig=rig, frame_number=i, time_ns=time_ns if time_ns is not None else i * 2_000_000,
+                                   rate_hz=500.0, markers={"Hand top": position}))
+
+
+async def test_bad_payloads_are_counted_by_kind_logged_once_and_the_service_keeps_running(
+    endpoint: str, open_session: Callable[..., zenoh.Session], caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.WARNING, logger="vmci.serve")
+    service = SegmenterService(open_session([endpoint]), ServiceConfig(metrics_interval_s=0.1))
+    client = open_session(connect=[endpoint])
+    sink = Sink(client)
+    good = frame_payload("bad", 0)
+    bad = {
+        "wrong_size": good[:-3],
+        "wrong_type": b"hello",
+        "malformed": b'{"kind": "end_of_stream", "rig": "bad", "frames": -1}',
+        "non_finite": frame_payload("bad", 1, hand=(math.nan, 1.0, 2.0)),
+        "missing_marker": encode_frame(MocapFrame(rig="bad", frame_number=1, time_ns=1, markers={"Elbow": (0, 0, 0)})),
+        "rig_mismatch": frame_payload("other", 1),
+        "time_backwards": frame_payload("bad", 1, time_ns=0),
+    }
+    async with running(service):
+        publisher = client.declare_publisher("vmci/bad/frames", congestion_control=zenoh.CongestionControl.BLOCK)
+        while not publisher.matching_status.matching:
+            await asyncio.sleep(0.005)
+        publisher.put(good)
+        for payload in bad.values():
+            publisher.put(payload)
+            publisher.put(payload)
+        publisher.put(frame_payload("bad", 1, hand=(math.inf, 0.0, 0.0)))
+        for i in range(1, 200):  # still segmenting after all that
+            publisher.put(frame_payload("bad", i))
+        publisher.put(encode_message(EndOfStream(rig="bad", demo="after", frames=200)))
+        await sink.wait_for(lambda: bool(sink.ends("bad")))
+        await sink.wait_for(lambda: any(m.frames_accepted == 200 for m in sink.metrics("bad")))
+        publisher.undeclare()
+    expected = {kind: 2 for kind in bad} | {"non_finite": 3}
+    metrics = sink.metrics("bad")[-1]
+    assert metrics.rejected == expected
+    assert metrics.frames_in == 1 + 2 * len(bad) + 1 + 199 + 1
+    assert sink.ends("bad")[0].frames == 200 and sink.ends("bad")[0].demo == "after"
+    warnings = [r.getMessage() for r in caplog.records if "rejected payload" in r.getMessage()]
+    assert len(warnings) == len(bad) and all(any(kind in w for w in warnings) for kind in bad)
+
+
+async def test_full_queue_drops_the_oldest_and_counts_it(
+    endpoint: str, open_session: Callable[..., zenoh.Session]
+) -> None:
+    service = SegmenterService(open_session([endpoint]), ServiceConfig(queue_capacity=50, metrics_interval_s=0.1))
+    client = open_session(connect=[endpoint])
+    sink = Sink(client)
+    async with running(service):
+        publisher = client.declare_publisher("vmci/busy/frames", congestion_control=zenoh.CongestionControl.BLOCK)
+        while not publisher.matching_status.matching:
+            await asyncio.sleep(0.005)
+        publisher.put(frame_payload("busy", 0))
+        await sink.wait_for(lambda: bool(sink.metrics("busy")))
+        # Occupy the event loop as a slow segmenter would, while Zenoh keeps delivering.
+        for i in range(1, 301):
+            publisher.put(frame_payload("busy", i))
+        time.sleep(1.0)
+        await sink.wait_for(lambda: bool(sink.metrics("busy")) and sink.metrics("busy")[-1].dropped == 250)
+        await sink.wait_for(lambda: sink.metrics("busy")[-1].frames_in == 51)
+        publisher.undeclare()
+    last = sink.metrics("busy")[-1]
+    assert (last.frames_in, last.dropped, last.queue_capacity) == (51, 250, 50)
+    assert service.streams["busy"].rejected == {}  # only the newest 50 were kept, still in order
+
+
+async def test_only_configured_rigs_are_segmented_each_with_its_own_state(
+    imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session]
+) -> None:
+    config = ServiceConfig(rigs=["lab-$*"], metrics_interval_s=0.2)
+    service = SegmenterService(open_session([endpoint]), config)
+    client = open_session(connect=[endpoint])
+    sink = Sink(client)
+    plan = replay_plan(read_recording(imported["subject2_run3"]), rig="lab-a")
+    other = replay_plan(read_recording(imported["subject2_run3"]), rig="office")
+    async with running(service):
+        await replay(client, plan, speed=math.inf)
+        with pytest.raises(Exception, match="no subscriber"):
+            await replay(client, other, speed=math.inf, wait_s=0.3)
+        await sink.wait_for(lambda: bool(sink.ends("lab-a")))
+    assert set(service.streams) == {"lab-a"}
+
+
+async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
+    imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session], tmp_path: Path
+) -> None:
+    service = SegmenterService(open_session([endpoint]), ServiceConfig(metrics_interval_s=0.2))
+    client = open_session(connect=[endpoint])
+    sink = Sink(client)
+    output = tmp_path / "live.mcap"
+    writer = RecordingWriter(output, chunk_bytes=16 * 1024)
+    recorder = Recorder(open_session(connect=[endpoint]), writer, ["*"], flush_interval_s=0.2)
+    source = read_recording(imported["subject2_run1"])
+    async with running(service), running(recorder):
+        await asyncio.sleep(0.3)  # let the recorder's subscriptions reach the replayer's session
+        await replay(client, replay_plan(source), speed=20.0, wait_for=("frames", "labels"))
+        await sink.wait_for(lambda: len(sink.ends()) == 1)
+        await sink.wait_for(lambda: any(m.events_published == len(sink.events("rig1")) for m in sink.metrics("rig1")))
+        await asyncio.sleep(0.3)
+    writer.close()
+    recorded = read_recording(output)
+    assert not recorded.truncated and recorded.skipped == 0
+    topics = {item.topic for item in recorded.messages}
+    assert {"vmci/rig1/frames", "vmci/rig1/labels", "vmci/rig1/segments", "vmci/rig1/metrics"} <= topics
+    assert recorded.frames() == source.frames() and recorded.labels() == source.labels()
+    assert [m.message for m in recorded.of_type(SegmentEvent)] == sink.events("rig1")
+    log_times = [item.log_time_ns for item in recorded.messages]
+    assert log_times == sorted(log_times)
+
+    # The live recording, replayed, segments the same way again (the events in it are not replayed).
+    sink.messages.clear()
+    async with running(service):
+        await replay(client, replay_plan(recorded), speed=math.inf)
+        await sink.wait_for(lambda: len(sink.ends()) == 1)
+    again = [(e.sample_index, e.segment_start_index) for e in sink.events("rig1")]
+    first = [(e.message.sample_index, e.message.segment_start_index) for e in recorded.of_type(SegmentEvent)]
+    assert again == first
+
+
+def test_serve_config_errors_name_the_field(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    config = tmp_path / "serve.toml"
+    config.write_text('hand_marker = "Hand top"\n[segmenter]\nrate_hz = -5\n')
+    assert serve_main(_serve_args(["--config", str(config)])) == 2
+    assert "serve.toml: segmenter.rate_hz: Input should be greater than 0 (got -5)" in capsys.readouterr().out
+    config.write_text('rigz = ["a"]\n')
+    assert serve_main(_serve_args(["--config", str(config)])) == 2
+    assert "rigz: unknown field" in capsys.readouterr().out
+    config.write_text('rigs = ["a"]\n[zenoh]\nlisten = ["tcp/127.0.0.1:7999"]\n')
+    merged = config_with_overrides(_serve_args(["--config", str(config), "--rig", "b", "--listen", "tcp/127.0.0.1:1"]))
+    assert merged.rigs == ["b"] and merged.zenoh.listen == ["tcp/127.0.0.1:1"]
+
+
+def _serve_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_serve_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def test_hand_speed_is_finite_where_the_marker_is_seen() -> None:
+    t = np.arange(100) / 500.0
+    position = np.column_stack([t * 1000.0, np.zeros(100), np.zeros(100)])
+    np.testing.assert_allclose(hand_speed(t, position), 1000.0)
