@@ -1,0 +1,49 @@
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vmci_stream.cli import main as vmci
+from vmci_stream.default_recording import DEFAULT_RECORDING, DEMO, RIG, SIMULATION, default_demonstration
+from vmci_stream.recording import read_recording
+
+
+def test_embedded_recording_is_what_its_recipe_makes() -> None:
+    recording = read_recording(DEFAULT_RECORDING)
+    assert not recording.truncated and DEFAULT_RECORDING.stat().st_size < 4e6
+    source, labels = default_demonstration()
+    frames = recording.frames()
+    assert len(frames) == len(source.time_s) >= 60 * SIMULATION.rate_hz == 60 * 500
+    assert {f.rig for f in frames} == {RIG} and frames[0].rate_hz == 500.0
+    for name, trajectory in source.markers.items():
+        np.testing.assert_array_equal(np.array([f.markers[name] for f in frames]), trajectory)
+    assert [f.time_ns for f in frames] == np.round(source.time_s * 1e9).astype(np.int64).tolist()
+    (recorded_labels,) = recording.labels()
+    assert recorded_labels.demo == DEMO
+    assert [(s.start_frame, s.end_frame, s.label) for s in recorded_labels.segments] == [
+        (s.start_frame, s.end_frame, s.label) for s in labels]
+    assert any(math.isnan(f.markers["Hand top"][0]) for f in frames), "the demo should show occlusion gaps"
+
+
+def test_demo_replays_segments_and_scores_the_embedded_recording(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert vmci(["demo", "--max", "--output", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f"{RIG} {DEMO}: F1 " in out and "37500 segmented, 0 dropped, 0 rejected" in out
+    assert "event latency, frame arrival to publication (ms): p50" in out
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    (report,) = summary["reports"]
+    assert report["demo"] == DEMO and report["events"] > 20 and report["score"]["f1"] > 0.4
+    png = Path(report["plot"])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert json.loads((tmp_path / f"{RIG}_{DEMO}.json").read_text())["truth"] == report["truth"]
+
+
+def test_demo_names_a_missing_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert vmci(["demo", str(tmp_path / "nope.mcap")]) == 1
+    assert "nope.mcap" in capsys.readouterr().out
