@@ -235,7 +235,7 @@ def test_estimator_state_does_not_grow(name, samples):
 @pytest.mark.parametrize("overrides, message", [
     (dict(hazard=1.5), "hazard"), (dict(particles=0), "particles"), (dict(alpha=2.0), "alpha"),
     (dict(min_segment_samples=40), "min_segment_samples"), (dict(position_frame="world"), "position_frame"),
-    (dict(centres=0), "centres"),
+    (dict(peaks=()), "peaks"), (dict(peaks=(0.5, 1.0)), "peaks"), (dict(speed_profile="box"), "speed_profile"),
 ])
 def test_estimator_validates_parameters(overrides, message):
     with pytest.raises(ValueError, match=message):

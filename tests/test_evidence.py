@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from vmci_stream.evidence import RegressionPrior, log_evidence, rbf_basis_table, rbf_design
+from vmci_stream.evidence import RegressionPrior, log_evidence, rbf_design, speed_basis_table
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +67,7 @@ def test_evidence_is_vectorised_over_segments(cases):
 
 
 def test_basis_table_equals_design_on_a_uniform_grid():
-    table = rbf_basis_table(12, centres=3)
+    table = speed_basis_table(12)
     for n in (1, 2, 5, 12):
         x = 3.0 + 0.05 * np.arange(n)
         for q in (1, 2, 3):
@@ -84,3 +84,13 @@ def test_basis_table_equals_design_on_a_uniform_grid():
 def test_improper_priors_are_refused(bad):
     with pytest.raises(ValueError, match="prior"):
         RegressionPrior(**bad)
+
+
+def test_minimum_jerk_bells_vanish_at_the_ends_and_peak_where_asked():
+    table = speed_basis_table(41, peaks=(0.25, 0.5, 0.75), profile="minimum_jerk")
+    for q, peak in enumerate((0.25, 0.5, 0.75)):
+        bell = table[q, 41, :41]
+        assert bell[0] == 0 and bell[-1] == 0
+        assert np.argmax(bell) == round(peak * 40) and bell.max() == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="peaks"):
+        speed_basis_table(5, peaks=(0.0,), profile="minimum_jerk")

@@ -20,7 +20,14 @@ import numpy as np
 
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
-from vmci_stream.evidence import LOG_PI, RegressionPrior, log_multivariate_gamma, rbf_basis_table
+from vmci_stream.evidence import (
+    LOG_PI,
+    PAPER_PEAKS,
+    RegressionPrior,
+    SpeedProfile,
+    log_multivariate_gamma,
+    speed_basis_table,
+)
 
 NEG_INF = -np.inf
 
@@ -40,13 +47,15 @@ class ModelPriors:
 
 
 @lru_cache(maxsize=8)
-def _speed_tables(max_length: int, centres: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _speed_tables(
+    max_length: int, peaks: tuple[float, ...], profile: SpeedProfile
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """RBF tables shared by every stream with the same maximum length (read-only).
 
     ``reversed_phi[q, n, m]`` weights the m-th newest sample of an n-sample segment,
     so a segment ending now gets ``sum phi * v`` as one dot product with the newest-first speeds.
     """
-    phi = rbf_basis_table(max_length, centres)
+    phi = speed_basis_table(max_length, peaks, profile)
     n = np.arange(max_length + 1)
     m = np.arange(max_length)
     source = np.clip(n[:, None] - 1 - m[None, :], 0, max_length - 1)
@@ -77,8 +86,12 @@ class VmciSegmenter:
     min_segment_samples
         Shortest segment the MAP may choose (1 reproduces the reference, which merges
         length-1 segments in its read-out; this class does the same merge when it is 1).
-    centres
-        Number of speed-model centres ``Q`` (3: 1/4, 1/2, 3/4 of the span); ignored for MCI.
+    peaks
+        Where in the segment each of the ``Q`` speed models peaks (the paper: 1/4, 1/2, 3/4
+        of the span); ignored for MCI.
+    speed_profile
+        ``"rbf"``: the paper's Gaussian bump; ``"minimum_jerk"``: a bell that vanishes at the
+        segment's ends (see :func:`~vmci_stream.evidence.speed_basis_table`).
     seed
         Seed of the resampling RNG.
     tentative
@@ -115,7 +128,8 @@ class VmciSegmenter:
         particles: int | None = 100,
         alpha: float = 1e-20,
         min_segment_samples: int = 1,
-        centres: int = 3,
+        peaks: tuple[float, ...] = PAPER_PEAKS,
+        speed_profile: SpeedProfile = "rbf",
         seed: int = 0,
         tentative: bool = False,
         position_frame: str = "origin",
@@ -132,14 +146,17 @@ class VmciSegmenter:
             raise ValueError(
                 f"min_segment_samples must be an integer in [1, max_segment_samples), got {min_segment_samples!r}"
             )
-        if not (isinstance(centres, int) and centres >= 1):
-            raise ValueError(f"centres must be a positive integer, got {centres!r}")
+        peaks = tuple(float(m) for m in peaks)
+        if not peaks or not all(0 < m < 1 for m in peaks):
+            raise ValueError(f"peaks must be fractions strictly inside (0, 1), got {peaks!r}")
+        if speed_profile not in ("rbf", "minimum_jerk"):
+            raise ValueError(f"speed_profile must be 'rbf' or 'minimum_jerk', got {speed_profile!r}")
         if position_frame not in ("origin", "goal"):
             raise ValueError(f"position_frame must be 'origin' or 'goal', got {position_frame!r}")
         self.position_frame = position_frame
         self.priors = priors
         self.d = priors.position.d
-        self.centres = centres if priors.speed is not None else 1
+        self.centres = len(peaks) if priors.speed is not None else 1
         self.hazard = float(hazard)
         self.max_len = max_segment_samples
         self.particles = particles
@@ -157,7 +174,7 @@ class VmciSegmenter:
         lengths = np.arange(self.max_len + 1)
         self._position_gamma = log_multivariate_gamma((lengths + priors.position.nu) / 2, self.d)
         if priors.speed is not None:
-            self._reversed_phi, self._sum_phi, self._sum_phi_sq = _speed_tables(self.max_len, self.centres)
+            self._reversed_phi, self._sum_phi, self._sum_phi_sq = _speed_tables(self.max_len, peaks, speed_profile)
             self._speed_D_inv = priors.speed.D_inv
             self._speed_S = float(priors.speed.S[0, 0])
             self._speed_constant = priors.speed.constant()

@@ -13,7 +13,9 @@ likelihood depends on the segment only through the sufficient statistics
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy.special import gammaln
@@ -126,16 +128,42 @@ def rbf_design(time_s: np.ndarray, centre_index: int) -> np.ndarray:
     return np.column_stack([np.exp(-((centre - time_s) ** 2) / width**2), np.ones_like(time_s)])
 
 
-def rbf_basis_table(max_length: int, centres: int = 3) -> np.ndarray:
-    """``phi[q-1, n, k]`` of a segment of ``n`` uniformly spaced samples, for ``n <= max_length``.
+SpeedProfile = Literal["rbf", "minimum_jerk"]
+PAPER_PEAKS = (0.25, 0.5, 0.75)
 
-    On a uniform grid ``(c - x_k)^2 / r^2 = (q - 4 k / (n - 1))^2`` does not depend
-    on the sample period, so one table serves every rate. Entries with ``k >= n`` are 0.
+
+def speed_basis_table(max_length: int, peaks: Sequence[float] = PAPER_PEAKS, profile: SpeedProfile = "rbf") -> np.ndarray:
+    """``phi[q, n, k]``: the speed model's bell for a segment of ``n`` uniformly spaced samples.
+
+    ``u = k / (n - 1)`` is the position in the segment, ``m = peaks[q]`` where the bell peaks.
+
+    - ``"rbf"`` (the paper): ``exp(-((m - u) / (1/4))^2)``, width a quarter of the span. On a
+      uniform grid this does not depend on the sample period, so one table serves every rate.
+    - ``"minimum_jerk"``: ``u^a (1 - u)^b`` scaled to peak 1, with ``a = 4m``, ``b = 4(1 - m)``:
+      for ``m = 1/2`` the minimum-jerk speed profile ``u^2 (1 - u)^2`` (Flash & Hogan), skewed
+      for the other peaks. Unlike the RBF it vanishes at both ends of the segment, as the
+      speed of a goal-directed movement does.
+
+    A one-sample segment has ``phi = 1``; entries with ``k >= n`` are 0.
+
+    Examples
+    --------
+    >>> table = speed_basis_table(5, profile="minimum_jerk")
+    >>> [round(float(v), 3) for v in table[1, 5, :5]]
+    [0.0, 0.562, 1.0, 0.562, 0.0]
     """
+    if profile not in ("rbf", "minimum_jerk"):
+        raise ValueError(f"speed profile must be 'rbf' or 'minimum_jerk', got {profile!r}")
+    if not peaks or not all(0 < m < 1 for m in peaks):
+        raise ValueError(f"speed-model peaks must lie strictly inside (0, 1), got {peaks!r}")
     n = np.arange(max_length + 1)[:, None]
     k = np.arange(max_length)[None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.where(n > 1, 4.0 * k / np.maximum(n - 1, 1), 0.0)
-    q = np.arange(1, centres + 1)[:, None, None]
-    phi = np.where(n[None] > 1, np.exp(-((q - u[None]) ** 2)), 1.0)
+    u = np.clip(k / np.maximum(n - 1, 1), 0.0, 1.0)[None]
+    m = np.asarray(peaks, dtype=np.float64)[:, None, None]
+    if profile == "rbf":
+        phi = np.exp(-(((m - u) * 4.0) ** 2))
+    else:
+        a, b = 4.0 * m, 4.0 * (1.0 - m)
+        phi = u**a * (1.0 - u) ** b / (m**a * (1.0 - m) ** b)
+    phi = np.where(n[None] > 1, phi, 1.0)
     return np.where(k[None] < n[None], phi, 0.0)

@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from vmci_stream.engine import ModelPriors, VmciSegmenter
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
-from vmci_stream.evidence import RegressionPrior
+from vmci_stream.evidence import PAPER_PEAKS, RegressionPrior, SpeedProfile
 from vmci_stream.signal import DownsampleMode, Downsampler
 
 
@@ -47,6 +47,10 @@ class SegmenterParams(BaseModel):
     position_frame: Literal["goal", "origin"] = Field(
         "goal", description="AR(1) position model centred on the segment's newest sample, or on the world origin"
     )
+    speed_profile: SpeedProfile = Field(
+        "minimum_jerk", description="bell of the speed model: the paper's RBF, or one vanishing at the segment ends"
+    )
+    speed_peaks: tuple[float, ...] = Field(PAPER_PEAKS, min_length=1, description="where the Q speed bells peak")
     downsample: DownsampleMode = "filter"
     bridge_gap_s: float = Field(0.25, ge=0, description="occlusion gaps up to this long are interpolated")
     tentative: bool = False
@@ -55,6 +59,8 @@ class SegmenterParams(BaseModel):
     def _consistent(self) -> SegmenterParams:
         if self.max_segment_samples < 2:
             raise ValueError(f"max_segment_s = {self.max_segment_s} gives fewer than 2 samples at {self.rate_hz} Hz")
+        if not all(0 < m < 1 for m in self.speed_peaks):
+            raise ValueError(f"speed_peaks must lie strictly inside (0, 1), got {self.speed_peaks}")
         if self.min_segment_samples >= self.max_segment_samples:
             raise ValueError("min_segment_s must be shorter than max_segment_s")
         return self
@@ -266,6 +272,8 @@ class StreamSegmenter:
                 seed=p.seed,
                 tentative=p.tentative,
                 position_frame=p.position_frame,
+                peaks=p.speed_peaks,
+                speed_profile=p.speed_profile,
             )
         return self._globalise(self._engine.update(time_s, position, speed))
 
