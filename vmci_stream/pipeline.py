@@ -16,6 +16,8 @@ Change points inside the warm-up are therefore emitted at its end.
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
@@ -178,7 +180,7 @@ class StreamSegmenter:
         self._engine_offset = 0  # stream sample index of the current engine's sample 0
         self._samples = 0  # segmentation-rate samples produced so far
         self._last_time: float | None = None
-        self._last_valid: tuple[float, np.ndarray] | None = None
+        self._last_valid: tuple[float, tuple[float, float, float]] | None = None
         self._gap_started: float | None = None
         self.frames_in = 0
         self.frames_bridged = 0
@@ -195,30 +197,33 @@ class StreamSegmenter:
     def alive_particles(self) -> int:
         return self._engine.alive_particles if self._engine is not None else 0
 
-    def push(self, time_s: float, hand_position_mm: np.ndarray) -> list[ChangePoint]:
+    def push(self, time_s: float, hand_position_mm: Sequence[float]) -> list[ChangePoint]:
         """One source frame; NaN coordinates mark an occluded hand marker."""
         if self._finished:
             raise InputError("push() after finish(): use a new StreamSegmenter for a new stream")
-        position = np.asarray(hand_position_mm, dtype=np.float64)
-        if position.shape != (3,):
-            raise InputError(f"hand position must be 3 coordinates, got shape {position.shape}")
-        if not np.isfinite(time_s):
+        try:
+            x, y, z = (float(c) for c in hand_position_mm)
+        except (TypeError, ValueError):
+            shape = np.shape(hand_position_mm)
+            raise InputError(f"hand position must be 3 coordinates, got shape {shape}") from None
+        time_s = float(time_s)
+        if not math.isfinite(time_s):
             raise InputError(f"frame time must be finite, got {time_s}")
-        if np.any(np.isinf(position)):
-            raise InputError(f"hand position must be finite or NaN (occluded), got {position}")
+        if math.isinf(x) or math.isinf(y) or math.isinf(z):
+            raise InputError(f"hand position must be finite or NaN (occluded), got {[x, y, z]}")
         if self._last_time is not None and not time_s > self._last_time:
             raise InputError(f"frame time must increase: {time_s} s after {self._last_time} s")
-        self._last_time = float(time_s)
+        self._last_time = time_s
         self.frames_in += 1
-        if np.any(np.isnan(position)):
+        position = (x, y, z)
+        if math.isnan(x) or math.isnan(y) or math.isnan(z):
             if self._gap_started is None:
-                self._gap_started = float(time_s)
+                self._gap_started = time_s
             return []
         emitted: list[ChangePoint] = []
-        if self._last_valid is not None:
+        if self._last_valid is not None and time_s - self._last_valid[0] > 1.5 * self._frame_period:
             missing = int(round((time_s - self._last_valid[0]) / self._frame_period)) - 1
-            if missing > 0:
-                emitted += self._bridge(time_s, position, missing)
+            emitted += self._bridge(time_s, np.array(position), missing)
         self._gap_started = None
         emitted += self._frame(time_s, position)
         return emitted
@@ -239,7 +244,8 @@ class StreamSegmenter:
             emitted = []
             for i in range(1, missing + 1):
                 w = i / (missing + 1)
-                emitted += self._frame(last_time + w * (time_s - last_time), (1 - w) * last_position + w * position)
+                bridged = (1 - w) * np.asarray(last_position) + w * position
+                emitted += self._frame(last_time + w * (time_s - last_time), tuple(bridged.tolist()))
             return emitted
         # A long gap: the movement across it is unknown, so segmentation restarts after it.
         self.restarts += 1
@@ -248,7 +254,7 @@ class StreamSegmenter:
         self._normaliser._previous = None
         return emitted
 
-    def _frame(self, time_s: float, position: np.ndarray) -> list[ChangePoint]:
+    def _frame(self, time_s: float, position: tuple[float, float, float]) -> list[ChangePoint]:
         self._last_valid = (time_s, position)
         sample = self._downsampler.push(position)
         if sample is None:

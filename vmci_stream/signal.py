@@ -7,6 +7,7 @@ gives on the whole recording at once.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
@@ -34,41 +35,55 @@ class Downsampler:
     """Anti-aliasing low-pass + decimation with state across frames, or plain decimation.
 
     ``mode="filter"``: a causal 2nd-order Butterworth low-pass at 0.4 x the target
-    rate (8 Hz for 20 Hz), run with ``sosfilt`` and its state ``zi``, then every
-    ``factor``-th frame, starting with the first. ``mode="pick"`` keeps every
+    rate (8 Hz for 20 Hz), one biquad in transposed direct form II (scipy's
+    ``sosfilt`` recurrence) whose state carries over from frame to frame, then
+    every ``factor``-th frame, starting with the first. ``mode="pick"`` keeps every
     ``factor``-th frame unfiltered: the paper protocol's rows 0, 3, 6, ...
+
+    The biquad runs on Python floats: for one 3-D frame that is ~10x cheaper than a
+    numpy/scipy call, and at 500 Hz per rig this is the cost of every frame.
 
     Examples
     --------
     >>> down = Downsampler(60.0, 20.0, mode="pick")
-    >>> [down.push(np.array([float(k), 0.0, 0.0])) is not None for k in range(4)]
+    >>> [down.push((float(k), 0.0, 0.0)) is not None for k in range(4)]
     [True, False, False, True]
     """
 
     def __init__(self, source_rate_hz: float, target_rate_hz: float, mode: DownsampleMode = "filter") -> None:
         self.factor = decimation_factor(source_rate_hz, target_rate_hz)
-        self.mode = mode
         if mode not in ("filter", "pick"):
             raise ValueError(f"downsample mode must be 'filter' or 'pick', got {mode!r}")
-        self._sos = None
-        if mode == "filter" and self.factor > 1:
-            self._sos = scipy_signal.butter(2, 0.4 * target_rate_hz, fs=source_rate_hz, output="sos")
-        self._zi: np.ndarray | None = None
+        self.mode = mode
+        self._filtered = mode == "filter" and self.factor > 1
+        if self._filtered:
+            sos = scipy_signal.butter(2, 0.4 * target_rate_hz, fs=source_rate_hz, output="sos")
+            self._b0, self._b1, self._b2, _, self._a1, self._a2 = (float(c) for c in sos[0])
+            self._zi = tuple(float(c) for c in scipy_signal.sosfilt_zi(sos)[0])
+        self._z1: list[float] | None = None
+        self._z2: list[float] | None = None
         self._phase = 0
 
     @property
     def state_bytes(self) -> int:
-        return 0 if self._zi is None else int(self._zi.nbytes)
+        return 0 if self._z1 is None else 6 * 8
 
-    def push(self, hand_position: np.ndarray) -> np.ndarray | None:
-        """One source frame in; the filtered position when a segmentation-rate sample is due, else None."""
-        value = hand_position
-        if self._sos is not None:
-            if self._zi is None:
+    def push(self, hand_position: Sequence[float]) -> np.ndarray | None:
+        """One source frame in; the (filtered) position when a segmentation-rate sample is due, else None."""
+        if self._filtered:
+            if self._z1 is None:
                 # Start in steady state at the first frame, so the filter does not ring up from zero.
-                self._zi = scipy_signal.sosfilt_zi(self._sos)[:, :, None] * hand_position[None, None, :]
-            out, self._zi = scipy_signal.sosfilt(self._sos, hand_position[None, :], axis=0, zi=self._zi)
-            value = out[0]
+                self._z1 = [self._zi[0] * x for x in hand_position]
+                self._z2 = [self._zi[1] * x for x in hand_position]
+            b0, b1, b2, a1, a2, z1, z2 = self._b0, self._b1, self._b2, self._a1, self._a2, self._z1, self._z2
+            out = []
+            for c, x in enumerate(hand_position):
+                y = b0 * x + z1[c]
+                z1[c] = b1 * x - a1 * y + z2[c]
+                z2[c] = b2 * x - a2 * y
+                out.append(y)
+        else:
+            out = hand_position
         due = self._phase == 0
         self._phase = (self._phase + 1) % self.factor
-        return value if due else None
+        return np.array(out, dtype=np.float64) if due else None
