@@ -26,11 +26,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hand-marker", default="Hand top", help="marker used as the hand (default 'Hand top')")
     parser.add_argument("--particles", type=int, default=100, help="particles N; 0 keeps all (exact MAP)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="set a segmenter parameter (JSON value or plain string), e.g. warmup_s=1e6 "
+                             "(whole-recording normalisation), speed_profile=rbf, position_frame=origin; repeatable")
     parser.add_argument("--compare-exact", action="store_true",
                         help="also run with the filter off and report whether the filter kept the exact MAP")
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the full report as JSON ('-' for stdout)")
     parser.add_argument("--live", action="store_true",
                         help="score segment events arriving over Zenoh instead (see services.evaluator)")
+
+
+def parse_params(assignments: list[str]) -> dict[str, object]:
+    """``NAME=VALUE`` pairs; VALUE is read as JSON when it parses, else taken as a string."""
+    values: dict[str, object] = {}
+    for assignment in assignments:
+        name, sep, text = assignment.partition("=")
+        if not sep or not name:
+            raise InputError(f"--param wants NAME=VALUE, got {assignment!r}")
+        try:
+            values[name] = json.loads(text)
+        except json.JSONDecodeError:
+            values[name] = text
+    return values
 
 
 def _progress(i: int, total: int, result: DemoResult) -> None:
@@ -46,7 +63,8 @@ def main(args: argparse.Namespace) -> int:
         print("vmci evaluate: give at least one DEMO.tsv", file=sys.stderr)
         return 2
     try:
-        params = SegmenterParams(particles=args.particles or None, seed=args.seed, rate_hz=args.rate)
+        params = SegmenterParams(particles=args.particles or None, seed=args.seed, rate_hz=args.rate,
+                                 **parse_params(args.param))
         protocol = EvaluationProtocol(args.hand_marker, args.rate, args.margin, args.window)
         report = evaluate_demos(args.demos, args.method, online=not args.offline, params=params,
                                 protocol=protocol, progress=_progress,
