@@ -6,6 +6,7 @@ import argparse
 import asyncio
 import json
 import socket
+import threading
 import time
 from collections import Counter, deque
 
@@ -107,11 +108,13 @@ async def wait_matched(publishers: list[zenoh.Publisher], timeout_s: float) -> b
 class Inbox:
     """Zenoh callbacks into asyncio without blocking Zenoh's threads.
 
-    The callback (on a Zenoh thread) stamps the arrival time and hands the
-    sample to the event loop with ``call_soon_threadsafe``; the loop appends
-    it to a bounded deque. When the deque is full the oldest sample is
-    dropped and counted by key: under overload the newest data wins and the
-    loss is visible in the metrics, while Zenoh's receive thread never waits.
+    The callback (on a Zenoh thread) stamps the arrival time and appends the
+    sample to a bounded deque; when the deque is full the oldest sample is
+    dropped and counted by key: under overload the newest data wins, the
+    loss is visible in the metrics, and Zenoh's receive thread never waits
+    for the consumer. The event loop is woken (``call_soon_threadsafe``)
+    only when the consumer is idle: under load one wake-up serves a whole
+    batch, which is most of the bridge's cost per frame.
     """
 
     def __init__(self, loop: asyncio.AbstractEventLoop, capacity: int) -> None:
@@ -119,20 +122,22 @@ class Inbox:
         self.dropped: Counter[str] = Counter()
         self._loop = loop
         self._items: deque[tuple[str, bytes, int]] = deque()
+        self._lock = threading.Lock()
         self._ready = asyncio.Event()
+        self._idle = False
 
     def callback(self, sample: zenoh.Sample) -> None:
         item = (str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter_ns())
-        try:
-            self._loop.call_soon_threadsafe(self._push, item)
-        except RuntimeError:  # the loop closed while Zenoh was still delivering: nobody is left to read it
-            pass
-
-    def _push(self, item: tuple[str, bytes, int]) -> None:
-        if len(self._items) >= self.capacity:
-            self.dropped[self._items.popleft()[0]] += 1
-        self._items.append(item)
-        self._ready.set()
+        with self._lock:
+            if len(self._items) >= self.capacity:
+                self.dropped[self._items.popleft()[0]] += 1
+            self._items.append(item)
+            wake, self._idle = self._idle, False
+        if wake:
+            try:
+                self._loop.call_soon_threadsafe(self._ready.set)
+            except RuntimeError:  # the loop closed while Zenoh was still delivering: nobody is left to read it
+                pass
 
     def __len__(self) -> int:
         return len(self._items)
@@ -140,17 +145,21 @@ class Inbox:
     async def take(self, limit: int, timeout_s: float | None = None) -> list[tuple[str, bytes, int]]:
         """Up to ``limit`` samples (key, payload, arrival perf_counter_ns), waiting for at least one
         (or ``timeout_s``, then none)."""
-        while not self._items:
-            self._ready.clear()
+        while True:
+            with self._lock:
+                if self._items:
+                    count = min(limit, len(self._items))
+                    return [self._items.popleft() for _ in range(count)]
+                self._idle = True
+                self._ready.clear()
             try:
                 await asyncio.wait_for(self._ready.wait(), timeout_s)
             except TimeoutError:
                 return []
-        count = min(limit, len(self._items))
-        return [self._items.popleft() for _ in range(count)]
 
     def drain(self) -> list[tuple[str, bytes, int]]:
         """Everything still queued, without waiting (at shutdown)."""
-        items = list(self._items)
-        self._items.clear()
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
         return items

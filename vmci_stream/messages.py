@@ -140,11 +140,19 @@ def _names_prefix(rig: str, names: tuple[str, ...]) -> bytes:
 
 def encode_frame(frame: MocapFrame) -> bytes:
     """The ``VMF1`` binary payload of ``frame``."""
-    names = tuple(frame.markers)
+    return encode_frame_values(frame.rig, frame.frame_number, frame.time_ns, frame.rate_hz, tuple(frame.markers),
+                               list(chain.from_iterable(frame.markers.values())))
+
+
+def encode_frame_values(rig: str, frame_number: int, time_ns: int, rate_hz: float | None, names: tuple[str, ...],
+                        coordinates: list[float]) -> bytes:
+    """``VMF1`` payload from plain values (x, y, z per name, in order), for senders that skip the model."""
+    if len(coordinates) != 3 * len(names):
+        raise PayloadError("malformed", f"{len(coordinates)} coordinates for {len(names)} markers")
     return b"".join((
-        _FIXED_FIELDS.pack(FRAME_MAGIC, frame.time_ns, frame.frame_number, frame.rate_hz or 0.0),
-        _names_prefix(frame.rig, names),
-        struct.pack(f"<{3 * len(names)}d", *chain.from_iterable(frame.markers.values())),
+        _FIXED_FIELDS.pack(FRAME_MAGIC, time_ns, frame_number, rate_hz or 0.0),
+        _names_prefix(rig, names),
+        struct.pack(f"<{len(coordinates)}d", *coordinates),
     ))
 
 

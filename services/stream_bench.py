@@ -1,0 +1,197 @@
+"""Stream benchmark: 500 Hz rigs in real time through Zenoh into one segmenter process.
+
+The segmenter service runs in this process, exactly as ``vmci serve`` runs
+it; the frames come from a separate publisher process (``--publish``), paced
+in real time, over loopback TCP. First one rig for ``duration_s``
+(drops, latencies, where the time goes), then the largest number of
+concurrent rigs the process sustains: zero drops, every frame processed, and
+the per-frame arrival-to-processed p99 under ``SUSTAINED_FRAME_P99_MS``.
+``vmci bench --stream`` calls :func:`run_stream_bench`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import zenoh
+
+from services.serve import SegmenterService
+from services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
+from vmci_stream.messages import EndOfStream, encode_message
+from vmci_stream.rig_stream import percentiles
+from vmci_stream.service_config import ServiceConfig
+from vmci_stream.stream_load import LoadSource, merged_percentiles, next_rig_count, per_frame
+
+SUSTAINED_FRAME_P99_MS = 20.0
+"""Frame arrival to processed, p99, for a rig count to count as sustained (10 frame periods at 500 Hz)."""
+_PREFIX = "bench"
+
+
+# ---------------------------------------------------------------- publisher process
+def publish(endpoint: str, rigs: int, rate_hz: float, duration_s: float) -> dict[str, float]:
+    """Publish ``rigs`` rigs at ``rate_hz`` for ``duration_s`` in real time, frames spread over each period."""
+    source = LoadSource(rate_hz)
+    session = zenoh.open(session_config([], [endpoint]))
+    names = [f"r{k:03d}" for k in range(rigs)]
+    publishers = [session.declare_publisher(f"{_PREFIX}/{name}/frames",
+                                            congestion_control=zenoh.CongestionControl.BLOCK) for name in names]
+    try:
+        if not asyncio.run(wait_matched(publishers, 15.0)):
+            raise SystemExit("publisher: no subscriber")
+        frames = int(duration_s * rate_hz)
+        period = 1.0 / rate_hz
+        slot = period / rigs
+        start = time.perf_counter() + 0.05
+        max_lag = 0.0
+        for i in range(frames):
+            for k, publisher in enumerate(publishers):
+                due = start + i * period + k * slot
+                ahead = due - time.perf_counter()
+                if ahead > 2e-4:
+                    time.sleep(ahead)
+                else:
+                    max_lag = max(max_lag, -ahead)
+                publisher.put(source.payload(names[k], k, i))
+        wall = time.perf_counter() - start
+        for name, publisher in zip(names, publishers):
+            publisher.put(encode_message(EndOfStream(rig=name, frames=frames)))
+        return {"published": frames * rigs, "wall_s": wall, "max_lag_ms": max_lag * 1e3}
+    finally:
+        for publisher in publishers:
+            publisher.undeclare()
+        session.close()
+
+
+# ---------------------------------------------------------------- one trial
+async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, object]:
+    endpoint = free_loopback_endpoint()
+    config = ServiceConfig(key_prefix=_PREFIX, queue_capacity=1 << 15, metrics_interval_s=3600.0)
+    session = zenoh.open(session_config([endpoint], []))
+    service = SegmenterService(session, config)
+    task = asyncio.create_task(service.run())
+    try:
+        await service.ready.wait()
+        cpu_before, wall_before = time.process_time(), time.perf_counter()
+        publisher = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "services.stream_bench", "--publish", endpoint, "--rigs", str(rigs),
+            "--rate", str(rate_hz), "--duration", str(duration_s), stdout=asyncio.subprocess.PIPE)
+        out, _ = await asyncio.wait_for(publisher.communicate(), duration_s + 60)
+        if publisher.returncode != 0:
+            raise RuntimeError(f"publisher failed with exit code {publisher.returncode}")
+        sent = json.loads(out.decode().strip().splitlines()[-1])
+        deadline = time.perf_counter() + 5.0
+        while (sum(s.frames_in for s in service.streams.values()) < sent["published"] + rigs
+               and sum(service.inbox.dropped.values()) == 0 and time.perf_counter() < deadline):
+            await asyncio.sleep(0.01)
+        cpu, wall = time.process_time() - cpu_before, time.perf_counter() - wall_before
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        session.close()
+    streams = list(service.streams.values())
+    assert service.inbox is not None
+    accepted = sum(s.frames_accepted for s in streams)
+    dropped = sum(service.inbox.dropped.values())
+    processing = merged_percentiles([s.run_processing_us.values() for s in streams])
+    frame_latency = merged_percentiles([s.run_frame_latency_ms.values() for s in streams])
+    events = merged_percentiles([s.run_latency_ms.values() for s in streams])
+    rejected = sum(sum(s.rejected.values()) for s in streams)
+    sustained = (dropped == 0 and rejected == 0 and accepted == sent["published"]
+                 and frame_latency.p99 is not None and frame_latency.p99 < SUSTAINED_FRAME_P99_MS)
+    mean_processing = per_frame(sum(sum(s.run_processing_us.values()) for s in streams),
+                                sum(len(s.run_processing_us.values()) for s in streams))
+    return {
+        "rigs": rigs, "rate_hz": rate_hz, "duration_s": duration_s, "frames": accepted, "published": sent["published"],
+        "dropped": dropped, "rejected": rejected, "sustained": sustained,
+        "publisher_max_lag_ms": sent["max_lag_ms"],
+        "latency_ms": _rounded(events), "frame_latency_ms": _rounded(frame_latency),
+        "processing_us": _rounded(processing),
+        "cpu": {
+            "segmenter_process_cpu_s": cpu, "wall_s": wall,
+            "cpu_us_per_frame": per_frame(cpu * 1e6, accepted),
+            "segmenter_us_per_frame": mean_processing,
+        },
+        "events": events.count,
+    }
+
+
+def _rounded(summary: object) -> dict[str, float | int | None]:
+    values = summary.model_dump()  # type: ignore[attr-defined]
+    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in values.items()}
+
+
+# ---------------------------------------------------------------- the benchmark
+async def run_stream_bench(
+    *, rate_hz: float = 500.0, duration_s: float = 30.0, rig_trial_s: float = 8.0, max_rigs: int = 64,
+    search_rigs: bool = True,
+) -> dict[str, object]:
+    """One rig for ``duration_s`` in real time, then the rig-count search (trials of ``rig_trial_s``).
+
+    Returns ``{"stream": {"rate_hz", "frames", "dropped", "latency_ms": {"p50", "p99", "max"},
+    "max_rigs_without_drops", ...}}``; ``latency_ms`` is frame arrival to event publication.
+    """
+    single = await _trial(1, rate_hz, duration_s)
+    trials: dict[int, dict[str, object]] = {}
+    if search_rigs:
+        sustained: dict[int, bool] = {}
+        count = next_rig_count(sustained, max_rigs)
+        while count is not None:
+            trials[count] = await _trial(count, rate_hz, rig_trial_s)
+            sustained[count] = bool(trials[count]["sustained"])
+            count = next_rig_count(sustained, max_rigs)
+    best = max((n for n, t in trials.items() if t["sustained"]), default=0)
+    cpu = single["cpu"]
+    assert isinstance(cpu, dict)
+    return {"stream": {
+        "rate_hz": rate_hz,
+        "frames": single["frames"],
+        "dropped": single["dropped"],
+        "latency_ms": single["latency_ms"],
+        "frame_latency_ms": single["frame_latency_ms"],
+        "processing_us": single["processing_us"],
+        "events": single["events"],
+        "where_the_time_goes": {
+            "cpu_us_per_frame": cpu["cpu_us_per_frame"],
+            "segmenter_us_per_frame": cpu["segmenter_us_per_frame"],
+            "note": "cpu_us_per_frame: all of the segmenter process (Zenoh's threads, the asyncio bridge, decoding, "
+                    "the segmenter); segmenter_us_per_frame: RigStream.handle only (decode + StreamSegmenter.push)",
+        },
+        "max_rigs_without_drops": best if search_rigs else None,
+        "sustained_criterion": f"0 dropped, every frame processed, frame arrival-to-processed p99 < "
+                               f"{SUSTAINED_FRAME_P99_MS:g} ms",
+        "rig_trials": [trials[n] for n in sorted(trials)],
+        "single_rig_trial": single,
+    }}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--publish", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    parser.add_argument("--rigs", type=int, default=1, help=argparse.SUPPRESS)
+    parser.add_argument("--rate", type=float, default=500.0, help="source rate in Hz (default 500)")
+    parser.add_argument("--duration", type=float, default=30.0, help="single-rig run in seconds (default 30)")
+    parser.add_argument("--rig-trial", type=float, default=8.0, help="seconds per rig-count trial (default 8)")
+    parser.add_argument("--max-rigs", type=int, default=64)
+    parser.add_argument("--no-search", action="store_true", help="single rig only")
+    parser.add_argument("--json", type=Path, help="also write the result here")
+    args = parser.parse_args()
+    if args.publish:
+        print(json.dumps(publish(args.publish, args.rigs, args.rate, args.duration)), flush=True)
+        return
+    result = asyncio.run(run_stream_bench(rate_hz=args.rate, duration_s=args.duration, rig_trial_s=args.rig_trial,
+                                          max_rigs=args.max_rigs, search_rigs=not args.no_search))
+    text = json.dumps(result, indent=1)
+    if args.json:
+        args.json.write_text(text + "\n", encoding="utf-8")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
