@@ -23,6 +23,7 @@ import zenoh
 from qtm_rt import QRTCommandException, QRTEvent
 
 from services.qtm_emulator import QTM_VERSION, MeasurementState, QtmEmulator
+from services.qualisys_bench import run_qualisys_bench
 from services.qualisys import (
     BridgeSettings,
     BridgeStatus,
@@ -405,3 +406,10 @@ async def test_bridge_command_reports_an_unknown_marker(unused_tcp_port: int) ->
         _, stderr = await asyncio.wait_for(process.communicate(), 20)
     assert process.returncode == 2
     assert "has no marker(s) ['Wrist']; its 3D labels are ['Hand top', 'Thumb', 'Box left']" in stderr.decode()
+
+
+async def test_bench_streams_every_frame_and_times_it() -> None:
+    result = (await run_qualisys_bench(seconds=1.0, rate_hz=500.0))["qualisys"]
+    assert (result["rate_hz"], result["frames_sent"], result["frames"], result["lost"]) == (500.0, 500, 500, 0)
+    latency = result["latency_ms"]
+    assert 0 < latency["p50"] <= latency["p99"] <= latency["max"]

@@ -1,0 +1,110 @@
+"""Benchmark of the live Qualisys path: QTM emulator -> qtm-rt bridge -> Zenoh subscriber, on loopback.
+
+One process, three parties: the emulator serves a synthetic recording at
+``rate_hz``; the bridge streams it with ``qtm-rt`` and publishes on its own
+Zenoh session; a second session, connected over loopback TCP, subscribes.
+Latency runs from the emulator's write of a frame (its ``on_frame_sent``
+hook) to the subscriber's callback, both on this host's monotonic clock.
+``lost`` counts frames the emulator sent that never reached the subscriber.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from services.qtm_emulator import QtmEmulator
+from services.qualisys import BridgeSettings, QualisysBridge
+from services.zenoh_config import frames_key, free_loopback_endpoint, session_config
+from vmci_stream.messages import FRAME_MAGIC, decode_frame
+from vmci_stream.qtm_tsv import QtmRecording
+
+RIG = "bench"
+MARKERS = ("Hand top", "Hand right", "Hand left", "Thumb", "Index", "Middle", "Back top", "Back right", "Back left",
+           "Shoulder", "Elbow", "Box back", "Box left")
+"""The pick-and-place rig's 13 labelled markers, so frames have the size of that rig's."""
+
+
+def bench_recording(seconds: float, rate_hz: float) -> QtmRecording:
+    """A hand circling at 0.5 Hz with the other markers at fixed offsets from it."""
+    frames = round(seconds * rate_hz)
+    time_s = np.arange(frames) / rate_hz
+    angle = 2 * np.pi * 0.5 * time_s
+    hand = np.stack([400 + 200 * np.cos(angle), 250 + 200 * np.sin(angle), np.full(frames, -420.0)], axis=1)
+    markers = {name: hand + [10.0 * i, -5.0 * i, 3.0 * i] for i, name in enumerate(MARKERS)}
+    return QtmRecording(frame_numbers=np.arange(1, frames + 1), time_s=time_s, markers=markers, rate_hz=rate_hz)
+
+
+async def run_qualisys_bench(seconds: float = 60, rate_hz: float = 500) -> dict:
+    sent_ns: dict[int, int] = {}
+    emulator = QtmEmulator(bench_recording(seconds, rate_hz), on_frame_sent=sent_ns.__setitem__)
+    arrivals: list[tuple[int, bytes]] = []
+    endpoint = free_loopback_endpoint()
+    bridge_side = zenoh.open(session_config(listen=[endpoint]))
+    subscriber_side = zenoh.open(session_config(connect=[endpoint]))
+    try:
+        subscriber = subscriber_side.declare_subscriber(
+            frames_key(RIG), lambda sample: arrivals.append((time.monotonic_ns(), sample.payload.to_bytes()))
+        )
+        port = await emulator.start()
+        bridge = QualisysBridge(BridgeSettings("127.0.0.1", port, rig=RIG, wait_for_subscriber_s=10), bridge_side)
+        running = asyncio.create_task(bridge.run())
+        try:
+            await asyncio.wait_for(emulator.wait_finished(), seconds + 30)
+            # The end-of-stream message is the last publication on the frames key.
+            async with asyncio.timeout(10):
+                while not (arrivals and not arrivals[-1][1].startswith(FRAME_MAGIC)):
+                    await asyncio.sleep(0.01)
+        finally:
+            bridge.stop()
+            await asyncio.wait_for(running, 10)
+            await emulator.stop()
+            subscriber.undeclare()
+    finally:
+        subscriber_side.close()
+        bridge_side.close()
+    received = {}
+    for arrival_ns, payload in arrivals:
+        if payload.startswith(FRAME_MAGIC):
+            received[decode_frame(payload).frame_number] = arrival_ns
+    latency_ms = np.array([(arrival_ns - sent_ns[number]) / 1e6 for number, arrival_ns in received.items()])
+    return {"qualisys": {
+        "rate_hz": rate_hz,
+        "seconds": seconds,
+        "markers": len(MARKERS),
+        "frames_sent": len(sent_ns),
+        "frames": len(received),
+        "lost": len(sent_ns.keys() - received.keys()),
+        "gaps": bridge.counters.gaps,
+        "dropped": bridge.counters.dropped,
+        "latency_ms": {
+            "p50": float(np.percentile(latency_ms, 50)),
+            "p99": float(np.percentile(latency_ms, 99)),
+            "max": float(latency_ms.max()),
+        },
+    }}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.qualisys_bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--rate", type=float, default=500.0, metavar="HZ")
+    parser.add_argument("--json", type=Path, metavar="PATH", help="also write the result here")
+    args = parser.parse_args(argv)
+    result = asyncio.run(run_qualisys_bench(args.seconds, args.rate))
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json is not None:
+        args.json.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
