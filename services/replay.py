@@ -82,7 +82,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig", help="publish a single-rig recording under this rig name")
     parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames (then end of stream)")
     parser.add_argument("--wait", type=float, default=30.0, metavar="S",
-                        help="seconds to wait for a frames subscriber before giving up (default 30)")
+                        help="seconds to wait for the subscribers before giving up (default 30)")
+    parser.add_argument("--wait-for", nargs="+", choices=["frames", "labels"], default=["frames"],
+                        help="keys that must have a subscriber before publishing starts (default: frames; "
+                             "add labels when an evaluator must get them)")
     add_zenoh_arguments(parser, listens=False)
 
 
@@ -92,13 +95,18 @@ def main(args: argparse.Namespace) -> int:
         print("vmci replay: --speed must be positive")
         return 2
     try:
-        plan = replay_plan(read_recording(args.recording), rig=args.rig, frame_limit=args.frames)
+        recording = read_recording(args.recording)
+        if recording.truncated:
+            log.warning("%s is truncated (%s): replaying the %d messages before the damage",
+                        args.recording, recording.problem, len(recording.messages))
+        plan = replay_plan(recording, rig=args.rig, frame_limit=args.frames)
     except InputError as error:
         print(f"vmci replay: {error}")
         return 1
     session = zenoh.open(config_from_args(args, listens=False))
     try:
-        summary = asyncio.run(replay(session, plan, speed=math.inf if args.max else args.speed, wait_s=args.wait))
+        summary = asyncio.run(replay(session, plan, speed=math.inf if args.max else args.speed,
+                                     wait_for=tuple(args.wait_for), wait_s=args.wait))
     except InputError as error:
         print(f"vmci replay: {error}")
         return 1

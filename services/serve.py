@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import logging
 import signal
+import time
 from pathlib import Path
 
 import zenoh
@@ -29,6 +30,42 @@ log = logging.getLogger("vmci.serve")
 _BATCH = 256
 
 
+MATCH_GRACE_S = 2.0
+"""How long a new rig's events wait for a subscriber to match before they are published anyway."""
+
+
+class EventOutput:
+    """A rig's segments publisher that holds events until a subscriber has matched.
+
+    Zenoh drops what is published before the publisher knows of a subscriber
+    (through a router that takes a moment after the declaration). The service
+    must not wait for it, so early events are held, in order, and sent once
+    matched, or after ``MATCH_GRACE_S`` when nobody listens.
+    """
+
+    def __init__(self, publisher: zenoh.Publisher, now: float) -> None:
+        self.publisher = publisher
+        self._pending: list[bytes] = []
+        self._declared = now
+
+    @property
+    def holding(self) -> bool:
+        return bool(self._pending)
+
+    def put(self, payload: bytes, now: float) -> None:
+        if not self._pending and self.publisher.matching_status.matching:
+            self.publisher.put(payload)
+            return
+        self._pending.append(payload)
+        self.flush(now)
+
+    def flush(self, now: float) -> None:
+        if self._pending and (self.publisher.matching_status.matching or now - self._declared > MATCH_GRACE_S):
+            for payload in self._pending:
+                self.publisher.put(payload)
+            self._pending.clear()
+
+
 class SegmenterService:
     """Segments every rig matching the configuration's key expressions, each with its own state."""
 
@@ -36,12 +73,12 @@ class SegmenterService:
         self.session = session
         self.config = config
         self.streams: dict[str, RigStream] = {}
-        self._publishers: dict[str, tuple[zenoh.Publisher, zenoh.Publisher]] = {}
+        self._publishers: dict[str, tuple[EventOutput, zenoh.Publisher]] = {}
         self.inbox: Inbox | None = None
         self.ready = asyncio.Event()
         """Set once the subscribers are declared: frames published from then on are received."""
 
-    def _stream(self, rig: str) -> tuple[RigStream, zenoh.Publisher, zenoh.Publisher]:
+    def _stream(self, rig: str) -> tuple[RigStream, EventOutput, zenoh.Publisher]:
         stream = self.streams.get(rig)
         if stream is None:
             stream = RigStream(rig, self.config.segmenter, self.config.hand_marker, self.config.source_rate_hz)
@@ -51,8 +88,9 @@ class SegmenterService:
             prefix = self.config.key_prefix
             # Events must not be lost to congestion: the publisher waits instead (events are rare).
             self._publishers[rig] = (
-                self.session.declare_publisher(key_for(rig, "segments", prefix),
-                                               congestion_control=zenoh.CongestionControl.BLOCK),
+                EventOutput(self.session.declare_publisher(key_for(rig, "segments", prefix),
+                                                           congestion_control=zenoh.CongestionControl.BLOCK),
+                            time.monotonic()),
                 self.session.declare_publisher(key_for(rig, "metrics", prefix)),
             )
         segments, metrics = self._publishers[rig]
@@ -68,8 +106,13 @@ class SegmenterService:
         self.ready.set()
         try:
             while True:
-                for key, payload, arrival in await inbox.take(_BATCH):
+                holding = any(output.holding for output, _ in self._publishers.values())
+                for key, payload, arrival in await inbox.take(_BATCH, timeout_s=0.05 if holding else None):
                     self._handle(key, payload, arrival)
+                if holding:
+                    now = time.monotonic()
+                    for output, _ in self._publishers.values():
+                        output.flush(now)
                 await asyncio.sleep(0)
         finally:
             metrics_task.cancel()
@@ -77,8 +120,10 @@ class SegmenterService:
                 await metrics_task
             for subscriber in subscribers:
                 subscriber.undeclare()
+            now = time.monotonic() + MATCH_GRACE_S
             for segments, metrics in self._publishers.values():
-                segments.undeclare()
+                segments.flush(now)
+                segments.publisher.undeclare()
                 metrics.undeclare()
             self._publishers.clear()
 
@@ -96,12 +141,13 @@ class SegmenterService:
         if outcome.rejected is not None and outcome.first_of_kind:
             log.warning("rig %s: rejected payload (%s); further ones of this kind are only counted",
                         rig, outcome.rejected)
+        now = time.monotonic()
         for event in outcome.events:
-            segments.put(encode_message(event))
+            segments.put(encode_message(event), now)
         if outcome.events:
             stream.published(arrival, len(outcome.events))
         if outcome.end is not None:
-            segments.put(encode_message(outcome.end))
+            segments.put(encode_message(outcome.end), now)
             log.info("rig %s: end of stream %s after %d frames", rig, outcome.end.demo or "", outcome.end.frames)
 
     async def _publish_metrics(self) -> None:
@@ -148,7 +194,9 @@ def config_with_overrides(args: argparse.Namespace) -> ServiceConfig:
 
 async def _serve_until_signalled(config: ServiceConfig) -> None:
     settings = config.zenoh
-    session = zenoh.open(session_config(settings.listen, settings.connect, settings.mode,
+    # A client does not listen: it reaches everything through its router.
+    listen = settings.listen if settings.mode == "peer" else []
+    session = zenoh.open(session_config(listen, settings.connect, settings.mode,
                                         connect_timeout_ms=10_000 if settings.mode == "client" else None))
     service = SegmenterService(session, config)
     task = asyncio.create_task(service.run())
@@ -157,7 +205,7 @@ async def _serve_until_signalled(config: ServiceConfig) -> None:
         loop.add_signal_handler(signum, task.cancel)
     await service.ready.wait()
     log.info("segmenting %s; listening on %s, connecting to %s", ", ".join(config.frames_key_expressions()),
-             settings.listen or "nothing", settings.connect or "nothing")
+             listen or "nothing", settings.connect or "nothing")
     try:
         await task
     except asyncio.CancelledError:

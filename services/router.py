@@ -1,0 +1,46 @@
+"""``vmci router``: a Zenoh router, for set-ups where rigs, segmenters and evaluators run on several hosts.
+
+The eclipse-zenoh wheel routes by itself when opened in ``mode: "router"``;
+no ``zenohd`` is needed. Every other vmci command reaches it with
+``--mode client --connect tcp/ROUTER_HOST:7447`` (see docs/multi-host.md).
+Multicast scouting stays off: clients name the router explicitly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+
+import zenoh
+
+from services.zenoh_config import session_config
+from vmci_stream.messages import DEFAULT_ENDPOINT
+
+log = logging.getLogger("vmci.router")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
+                        help=f"endpoint to listen on, repeatable (default {DEFAULT_ENDPOINT}; "
+                             "tcp/0.0.0.0:7447 or a LAN address for other hosts)")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", default=[],
+                        help="another router to connect to, repeatable")
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    listen = args.listen or [DEFAULT_ENDPOINT]
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    session = zenoh.open(session_config(listen, args.connect, mode="router"))
+    try:
+        log.info("routing; listening on %s%s", ", ".join(listen),
+                 f", connected to {', '.join(args.connect)}" if args.connect else "")
+        print(f"router {session.zid()} listening on {', '.join(listen)}", flush=True)
+        stop.wait()
+    finally:
+        session.close()
+    return 0
