@@ -10,13 +10,16 @@ seconds of segmentation-rate samples are buffered; from them the origin (the
 first sample), the per-axis scale (RMS of the sample-to-sample steps, floored
 at ``min_step_mm_s / rate``) and the speed prior are fixed, the buffer is run
 through the engine, and from then on every sample goes straight through.
-Change points inside the warm-up are therefore emitted at its end.
+Change points inside the warm-up are therefore emitted after it: the buffered
+samples go through the engine two per incoming frame (plus the frame's own), so
+no single frame pays for the whole warm-up.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from collections.abc import Sequence
 from typing import Literal
 
@@ -28,6 +31,9 @@ from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
 from vmci_stream.evidence import PAPER_PEAKS, RegressionPrior, SpeedProfile
 from vmci_stream.signal import DownsampleMode, Downsampler
+
+
+CATCH_UP_SAMPLES_PER_FRAME = 2
 
 
 class SegmenterParams(BaseModel):
@@ -178,6 +184,7 @@ class StreamSegmenter:
         self._normaliser = CausalNormaliser(self.params)
         self._engine: VmciSegmenter | None = None
         self._engine_offset = 0  # stream sample index of the current engine's sample 0
+        self._backlog: deque[tuple[float, np.ndarray, float]] = deque()
         self._samples = 0  # segmentation-rate samples produced so far
         self._last_time: float | None = None
         self._last_valid: tuple[float, tuple[float, float, float]] | None = None
@@ -191,7 +198,8 @@ class StreamSegmenter:
     @property
     def state_bytes(self) -> int:
         engine = self._engine.state_bytes if self._engine is not None else 0
-        return engine + self._normaliser.state_bytes + self._downsampler.state_bytes
+        backlog = sum(p.nbytes + 16 for _, p, _ in self._backlog)
+        return engine + backlog + self._normaliser.state_bytes + self._downsampler.state_bytes
 
     @property
     def alive_particles(self) -> int:
@@ -257,13 +265,21 @@ class StreamSegmenter:
     def _frame(self, time_s: float, position: tuple[float, float, float]) -> list[ChangePoint]:
         self._last_valid = (time_s, position)
         sample = self._downsampler.push(position)
-        if sample is None:
-            return []
-        self._samples += 1
-        emitted = []
-        for t, normalised, speed in self._normaliser.push(time_s, sample):
+        if sample is not None:
+            self._samples += 1
+            self._backlog.extend(self._normaliser.push(time_s, sample))
+        return self._drain(time_s, CATCH_UP_SAMPLES_PER_FRAME) if self._backlog else []
+
+    def _drain(self, now_s: float, limit: int | None) -> list[ChangePoint]:
+        """Run backlogged samples through the engine; at most ``limit`` per frame, so that the
+        warm-up's backlog is caught up over the next frames instead of stalling one of them."""
+        emitted: list[ChangePoint] = []
+        count = 0
+        while self._backlog and (limit is None or count < limit):
+            t, normalised, speed = self._backlog.popleft()
             emitted += self._to_engine(t, normalised, speed)
-        return emitted
+            count += 1
+        return [dataclasses.replace(cp, emitted_at_s=now_s) for cp in emitted]
 
     def _to_engine(self, time_s: float, position: np.ndarray, speed: float) -> list[ChangePoint]:
         if self._engine is None:
@@ -284,11 +300,11 @@ class StreamSegmenter:
         return self._globalise(self._engine.update(time_s, position, speed))
 
     def _end_engine(self) -> list[ChangePoint]:
-        emitted = []
-        for t, normalised, speed in self._normaliser.fix():
-            emitted += self._to_engine(t, normalised, speed)
+        self._backlog.extend(self._normaliser.fix())
+        now_s = self._last_valid[0] if self._last_valid is not None else 0.0
+        emitted = self._drain(now_s, limit=None)
         if self._engine is not None:
-            emitted += self._globalise(self._engine.finish())
+            emitted += [dataclasses.replace(cp, emitted_at_s=now_s) for cp in self._globalise(self._engine.finish())]
             self._engine = None
         self._engine_offset = self._samples
         return emitted
