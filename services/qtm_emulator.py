@@ -200,7 +200,8 @@ class QtmEmulator:
             if client.selection is not None:
                 client.send(build_no_more_data())
         self._finished.set()
-        LOG.info("measurement finished after %d frames", self.frames_played)
+        LOG.info("measurement finished: %d of its %d frames played while serving", self.frames_played,
+                 self.frame_count)
 
     def _broadcast(self, packet: bytes) -> None:
         for client in self._clients:

@@ -179,7 +179,7 @@ class _CheckedProtocol(QTMProtocol):
 async def open_connection(
     host: str, port: int, *, version: str, timeout_s: float, on_event: EventHandler
 ) -> tuple[QRTConnection, _CheckedProtocol]:
-    """What ``qtm_rt.connect`` does, on a checked protocol, raising :class:`QtmUnavailable` instead of returning None."""
+    """What ``qtm_rt.connect`` does, on a checked protocol; raises :class:`QtmUnavailable` where it returns None."""
     loop = asyncio.get_running_loop()
     try:
         _, protocol = await asyncio.wait_for(
@@ -236,7 +236,7 @@ class _QtmEventNote:
 
 
 class QualisysBridge:
-    """QTM -> Zenoh. ``await run()`` until ``stop()``; an unknown marker name ends ``run`` with :class:`UnknownMarkerError`.
+    """QTM -> Zenoh: ``await run()`` until ``stop()``; an unknown marker ends it with :class:`UnknownMarkerError`.
 
     The caller owns the Zenoh session. Frames, QTM events and status notes go
     through one queue, so their publications keep the order they happened in.
@@ -318,30 +318,33 @@ class QualisysBridge:
             on_event=self._on_event,
         )
         where = f"QTM at {settings.host}:{settings.port}"
+        connected = False
         try:
             parameters = parse_parameters(await connection.get_parameters(["general", "3d"]))
             if parameters.labels is None or parameters.frequency_hz is None:
                 raise QtmProtocolError(f"{where} sent parameters without a General or a 3D section")
             self._subscription = self._subscribe(parameters.labels, parameters.frequency_hz, where)
-            # Not qtm-rt's get_state: the state comes back as an event, and on_event is where the bridge
-            # follows events; get_state's own wait for it races with cancellation.
-            protocol.send_command("getstate", callback=False)
             frames = "allframes" if settings.frequency_hz is None else f"frequency:{settings.frequency_hz}"
-            await connection.stream_frames(frames=frames, components=["3d"], on_packet=self._on_packet)
+            connected = True
             self.counters.connections += 1
             self._queue.put_nowait(_StatusNote(
                 "connected", f"{where}, {len(parameters.labels)} markers at {parameters.frequency_hz:g} Hz, {frames}"
             ))
+            # Not qtm-rt's get_state: the state comes back as an event, and on_event is where the bridge
+            # follows events; get_state's own wait for it races with cancellation.
+            protocol.send_command("getstate", callback=False)
+            await connection.stream_frames(frames=frames, components=["3d"], on_packet=self._on_packet)
             LOG.info("streaming %s from %s", frames, where)
             await protocol.closed
-            self.counters.disconnections += 1
-            self._queue.put_nowait(_StatusNote("disconnected", where))
             if protocol.error is not None:
                 raise protocol.error
             LOG.warning("%s closed the connection", where)
         finally:
             if connection.has_transport():
                 connection.disconnect()
+            if connected:
+                self.counters.disconnections += 1
+                self._queue.put_nowait(_StatusNote("disconnected", where))
 
     def _subscribe(self, labels: tuple[str, ...], capture_rate_hz: float, where: str) -> _Subscription:
         names = self.settings.markers or labels
@@ -396,7 +399,7 @@ class QualisysBridge:
             rig=self.settings.rig,
             frame_number=frame.frame_number,
             time_ns=frame.timestamp_us * 1000,
-            markers={name: tuple(xyz) for name, xyz in zip(subscription.names, positions)},
+            markers={name: tuple(xyz) for name, xyz in zip(subscription.names, positions, strict=True)},
             rate_hz=subscription.rate_hz,
         )))
         self.counters.frames += 1
@@ -448,8 +451,10 @@ class QualisysBridge:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", required=True, help="address of the computer running QTM")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="QTM's little-endian RT port (default: %(default)s)")
-    parser.add_argument("--rig", default="qualisys", help="rig name in the Zenoh keys vmci/<rig>/... (default: %(default)s)")
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT,
+                        help="QTM's little-endian RT port (default: %(default)s)")
+    parser.add_argument("--rig", default="qualisys",
+                        help="rig name in the Zenoh keys vmci/<rig>/... (default: %(default)s)")
     parser.add_argument("--markers", default=None,
                         help='comma-separated marker labels to publish, e.g. "Hand top,Thumb" (default: all)')
     parser.add_argument("--frequency", type=int, default=None, metavar="N",

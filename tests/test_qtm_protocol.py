@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 
@@ -38,7 +39,7 @@ def decode_all(data: bytes, chunks: list[int] | None = None) -> list[Packet]:
     decoder = PacketDecoder()
     packets: list[Packet] = []
     cuts = [0, *sorted(chunks or []), len(data)]
-    for start, end in zip(cuts, cuts[1:]):
+    for start, end in itertools.pairwise(cuts):
         decoder.feed(data[start:end])
         packets.extend(decoder.packets())
     decoder.close()

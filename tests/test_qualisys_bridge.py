@@ -7,6 +7,7 @@ broadcast) is never used. Every wait has a timeout.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import os
 import signal
@@ -23,7 +24,6 @@ import zenoh
 from qtm_rt import QRTCommandException, QRTEvent
 
 from services.qtm_emulator import QTM_VERSION, MeasurementState, QtmEmulator
-from services.qualisys_bench import run_qualisys_bench
 from services.qualisys import (
     BridgeSettings,
     BridgeStatus,
@@ -34,6 +34,7 @@ from services.qualisys import (
     open_connection,
     status_key,
 )
+from services.qualisys_bench import run_qualisys_bench
 from services.zenoh_config import frames_key, session_config
 from vmci_stream.messages import FRAME_MAGIC, EndOfStream, MocapFrame, decode_frame, decode_message
 from vmci_stream.qtm.framing import HEADER
@@ -94,7 +95,9 @@ class Received:
         self.statuses: list[BridgeStatus] = []
         # Status first: once the frames subscriber matches, the status one already has.
         self._subscribers = [
-            session.declare_subscriber(status_key(rig), lambda s: self.statuses.append(decode_status(s.payload.to_bytes()))),
+            session.declare_subscriber(
+                status_key(rig), lambda sample: self.statuses.append(decode_status(sample.payload.to_bytes()))
+            ),
             session.declare_subscriber(frames_key(rig), self._on_frames),
         ]
 
@@ -163,12 +166,12 @@ async def test_qtm_rt_client_speaks_with_the_emulator() -> None:
             assert await asyncio.wait_for(connection.get_state(), 5) is QRTEvent.EventConnected
             assert parse_parameters(await connection.get_parameters(["3d"])) == Parameters(None, LABELS)
             assert parse_parameters(await connection.get_parameters(["general"])) == Parameters(250.0, None)
-            assert (await other.get_parameters(["all"])).startswith(b'<?xml version="1.0" encoding="UTF-8"?>\n<QTM_Parameters_Ver_1.20>')
+            assert b"\n<QTM_Parameters_Ver_1.20><General>" in await other.get_parameters(["all"])
             with pytest.raises(QRTCommandException, match="not available from the QTM emulator: 6d"):
                 await connection.get_parameters(["6d"])
             with pytest.raises(QRTCommandException, match="not supported by the QTM emulator: 'takecontrol secret'"):
                 await connection.take_control("secret")
-            with pytest.raises(QRTCommandException, match="components not supported .*: 6d"):
+            with pytest.raises(QRTCommandException, match=r"components not supported .*: 6d"):
                 await connection.stream_frames(components=["6d"], on_packet=print)
 
             every: list[qtm_rt.QRTPacket] = []
@@ -210,7 +213,10 @@ async def test_bridge_publishes_qtm_frames_on_zenoh(sessions: tuple[zenoh.Sessio
         assert_positions(frame, recording, first_frame=1000)
     assert set(np.diff([frame.time_ns for frame in received.frames])) == {2_000_000}
     assert received.ends == [EndOfStream(rig="rig1", frames=400)]
-    assert [s.event for s in received.statuses if s.event != "stats"] == ["stream_started", "connected", "end_of_stream"]
+    events = [s.event for s in received.statuses if s.event != "stats"]
+    # "disconnected" comes when the bridge stops, and may still be on its way.
+    assert events in (["connected", "stream_started", "end_of_stream"],
+                      ["connected", "stream_started", "end_of_stream", "disconnected"])
     assert bridge.counters.lost == bridge.counters.gaps == bridge.counters.dropped == 0
     assert bridge.counters.frames == 400
 
@@ -264,7 +270,7 @@ async def test_bridge_survives_an_emulator_restart_and_counts_the_gap(
             await asyncio.wait_for(emulator.wait_finished(), 10)
             await wait_until(received.ended)
     numbers = [frame.frame_number for frame in received.frames]
-    jumps = [(before, after) for before, after in zip(numbers, numbers[1:]) if after != before + 1]
+    jumps = [(before, after) for before, after in itertools.pairwise(numbers) if after != before + 1]
     assert len(jumps) == 1
     (before, after), lost = jumps[0], jumps[0][1] - jumps[0][0] - 1
     assert lost >= 0.3 * 500 * 0.8
@@ -272,9 +278,10 @@ async def test_bridge_survives_an_emulator_restart_and_counts_the_gap(
     (gap,) = received.events("gap")
     assert (gap.lost, gap.frame_number, gap.detail) == (lost, after, f"after frame {before}")
     counters = bridge.counters
-    assert (counters.gaps, counters.lost, counters.connections, counters.disconnections) == (1, lost, 2, 1)
+    # The second disconnection is the bridge's own, when it stopped.
+    assert (counters.gaps, counters.lost, counters.connections, counters.disconnections) == (1, lost, 2, 2)
     assert received.events("stats")[-1].counters.lost == lost
-    assert [s.event for s in received.statuses if s.event in ("connected", "disconnected")] == [
+    assert [s.event for s in received.statuses if s.event in ("connected", "disconnected")][:3] == [
         "connected", "disconnected", "connected"]
     assert any("cannot connect to QTM" in s.detail for s in received.events("error"))
     assert received.ends == [EndOfStream(rig="rig1", frames=len(numbers))]
@@ -299,7 +306,8 @@ class FakeQtm:
                 if command.startswith("version"):
                     writer.write(build_command("Version set to 1.25"))
                 elif command.startswith("getparameters"):
-                    writer.write(build_xml(build_parameters_xml("1.25", frequency_hz=100, labels=("Hand top", "Thumb"))))
+                    document = build_parameters_xml("1.25", frequency_hz=100, labels=("Hand top", "Thumb"))
+                    writer.write(build_xml(document))
                 elif command == "getstate":
                     writer.write(build_event(QtmEvent.CONNECTED))
                 elif command.startswith("streamframes"):
@@ -315,8 +323,12 @@ class FakeQtm:
 
 GREETING = build_command("QTM RT Interface connected")
 GOOD_FRAME = build_data_3d(Frame3D(0, 1, np.zeros((2, 3), np.float32)))
-SHORT_3D = HEADER.pack(8 + DATA_HEADER.size + COMPONENT_HEADER.size + MARKERS_3D_HEADER.size, 3) + DATA_HEADER.pack(
-    0, 2, 1) + COMPONENT_HEADER.pack(COMPONENT_HEADER.size + MARKERS_3D_HEADER.size, 1) + MARKERS_3D_HEADER.pack(5, 0, 0)
+SHORT_3D = b"".join((  # a 3D component that declares 5 markers and holds none
+    HEADER.pack(HEADER.size + DATA_HEADER.size + COMPONENT_HEADER.size + MARKERS_3D_HEADER.size, 3),
+    DATA_HEADER.pack(0, 2, 1),
+    COMPONENT_HEADER.pack(COMPONENT_HEADER.size + MARKERS_3D_HEADER.size, 1),
+    MARKERS_3D_HEADER.pack(5, 0, 0),
+))
 
 
 @pytest.mark.parametrize(
@@ -326,7 +338,8 @@ SHORT_3D = HEADER.pack(8 + DATA_HEADER.size + COMPONENT_HEADER.size + MARKERS_3D
         (FakeQtm(GREETING + HEADER.pack(1 << 30, 2)), f"declares size {1 << 30}, above the limit"),
         (FakeQtm(GREETING, HEADER.pack(12, 42) + b"abcd"), "has unknown type 42"),
         (FakeQtm(GREETING, GOOD_FRAME[:30], hang_up=True), f"30 of {len(GOOD_FRAME)} bytes received"),
-        (FakeQtm(GREETING, GOOD_FRAME + SHORT_3D), "frame 2: 3D component declares 5 markers (68 bytes) but holds 8 bytes"),
+        (FakeQtm(GREETING, GOOD_FRAME + SHORT_3D),
+         "frame 2: 3D component declares 5 markers (68 bytes) but holds 8 bytes"),
         (FakeQtm(GREETING, build_data_3d(Frame3D(0, 3, np.zeros((3, 3), np.float32)))),
          "frame 3 has 3 3D markers, the parameters label 2"),
         (FakeQtm(GREETING, HEADER.pack(8, 6)), "malformed packet from QTM: unpack requires a buffer of 1 bytes"),
@@ -356,9 +369,11 @@ async def test_a_silent_qtm_times_out_instead_of_hanging() -> None:
     server = await asyncio.start_server(silent, "127.0.0.1", 0)
     port = server.sockets[0].getsockname()[1]
     try:
-        with pytest.raises(QtmUnavailable, match=f"QTM at 127.0.0.1:{port} did not answer 'version 1.25': TimeoutError"):
-            await asyncio.wait_for(open_connection("127.0.0.1", port, version="1.25", timeout_s=0.2,
-                                                   on_event=print), 5)
+        expected = f"QTM at 127.0.0.1:{port} did not answer 'version 1.25': TimeoutError"
+        with pytest.raises(QtmUnavailable, match=expected):
+            await asyncio.wait_for(
+                open_connection("127.0.0.1", port, version="1.25", timeout_s=0.2, on_event=print), 5
+            )
     finally:
         server.close()
 

@@ -123,7 +123,9 @@ def build_data_3d(frame: Frame3D) -> bytes:
 def parse_data_3d(payload: bytes) -> Frame3D:
     """The 3D component of a data packet; other components are skipped, a missing 3D one is an error."""
     if len(payload) < DATA_HEADER.size:
-        raise QtmProtocolError(f"data payload of {len(payload)} bytes is shorter than its {DATA_HEADER.size}-byte header")
+        raise QtmProtocolError(
+            f"data payload of {len(payload)} bytes is shorter than its {DATA_HEADER.size}-byte header"
+        )
     timestamp_us, frame_number, component_count = DATA_HEADER.unpack_from(payload, 0)
     position = DATA_HEADER.size
     for index in range(component_count):
