@@ -34,6 +34,8 @@ from vmci_stream.signal import DownsampleMode, Downsampler
 
 
 CATCH_UP_SAMPLES_PER_FRAME = 2
+# A million kilometres: far beyond any rig, far below where squared sums overflow float64.
+MAX_COORDINATE_MM = 1e12
 
 
 class SegmenterParams(BaseModel):
@@ -219,6 +221,8 @@ class StreamSegmenter:
             raise InputError(f"frame time must be finite, got {time_s}")
         if math.isinf(x) or math.isinf(y) or math.isinf(z):
             raise InputError(f"hand position must be finite or NaN (occluded), got {[x, y, z]}")
+        if abs(x) > MAX_COORDINATE_MM or abs(y) > MAX_COORDINATE_MM or abs(z) > MAX_COORDINATE_MM:
+            raise InputError(f"hand position {[x, y, z]} is beyond {MAX_COORDINATE_MM:g} mm: not a motion-capture value")
         if self._last_time is not None and not time_s > self._last_time:
             raise InputError(f"frame time must increase: {time_s} s after {self._last_time} s")
         self._last_time = time_s
