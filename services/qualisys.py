@@ -17,7 +17,8 @@ It reports on ``vmci/<rig>/status`` (JSON, :class:`BridgeStatus`):
 ``gap`` (frame numbers skipped: frames lost, ``lost`` says how many; this
 includes the frames QTM produced while the connection was down),
 ``frame_numbers_restarted`` (numbers went backwards without an end of stream),
-``error`` (a protocol error or a refused command), and ``stats`` every
+``error`` (QTM unreachable, a refused command, a protocol error: the detail
+says which and what), and ``stats`` every
 ``--status-interval`` seconds. Every message carries the cumulative
 :class:`BridgeCounters`.
 
@@ -49,7 +50,7 @@ from qtm_rt.protocol import QTMProtocol
 
 from services.zenoh_config import add_zenoh_arguments, config_from_args, frames_key, wait_matched
 from vmci_stream.errors import InputError
-from vmci_stream.messages import EndOfStream, MocapFrame, encode_frame, encode_message
+from vmci_stream.messages import EndOfStream, MocapFrame, encode_frame, encode_message, key_for
 from vmci_stream.qtm.framing import PacketDecoder, QtmProtocolError, encode_packet
 from vmci_stream.qtm.packets import Frame3D, QtmEvent, parse_data_3d
 from vmci_stream.qtm.parameters import parse_parameters
@@ -68,7 +69,7 @@ StatusEvent = Literal[
 
 
 def status_key(rig: str) -> str:
-    return f"vmci/{rig}/status"
+    return key_for(rig, "status")
 
 
 class UnknownMarkerError(InputError):
