@@ -83,20 +83,22 @@ def test_long_idle_forces_change_points_and_stays_finite():
 
 def test_tentative_change_points_are_confirmed_or_retracted():
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=8), seed=4)
-    segmenter = StreamSegmenter(SegmenterParams(tentative=True, warmup_s=2.0), source_rate_hz=20)
+    params = SegmenterParams(tentative=True, warmup_s=2.0)
+    segmenter = StreamSegmenter(params, source_rate_hz=20)
     events = _push_all(segmenter, recording.time_s, recording.marker(HAND_MARKER))
-    statuses = {cp.status for cp in events}
-    assert {"final", "tentative"} <= statuses
-    finals = {cp.sample_index for cp in events if cp.status == "final"}
-    open_tentative: set[int] = set()
-    for cp in events:
-        if cp.status == "tentative":
-            open_tentative.add(cp.sample_index)
-        elif cp.status == "retracted":
-            assert cp.sample_index in open_tentative
-            open_tentative.discard(cp.sample_index)
-    # Whatever was announced and never retracted became final.
-    assert open_tentative <= finals
+    finals = [cp for cp in events if cp.status == "final"]
+    tentative = [cp for cp in events if cp.status == "tentative"]
+    retracted = {cp.sample_index for cp in events if cp.status == "retracted"}
+    assert finals and tentative
+    reach = params.min_segment_samples
+    for announced in tentative:
+        confirmed = [f for f in finals if abs(f.sample_index - announced.sample_index) <= reach]
+        # Every announcement ends either confirmed by a nearby final event or retracted, not both.
+        assert bool(confirmed) != (announced.sample_index in retracted)
+    assert retracted <= {cp.sample_index for cp in tentative}
+    # Announcements come earlier than the final decisions they anticipate.
+    early = [t.emitted_at_s for t in tentative if t.sample_index not in retracted]
+    assert np.median(early) <= np.median([f.emitted_at_s for f in finals])
 
 
 def test_occlusion_gaps_are_bridged_or_restart():

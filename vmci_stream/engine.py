@@ -95,8 +95,13 @@ class VmciSegmenter:
     seed
         Seed of the resampling RNG.
     tentative
-        Also emit the current MAP's newest change point as tentative, and retract it
-        when the MAP moves.
+        Also announce the current MAP's newest change point as tentative once it has stayed
+        within ``min_segment_samples`` of where it first appeared for ``tentative_hold``
+        samples. When the settled chain passes it, a final change point within that distance
+        confirms it (its final event is the confirmation); otherwise a retracted event
+        withdraws it.
+    tentative_hold
+        Samples a MAP change point must stay put before it is announced as tentative.
     position_frame
         ``"origin"``: the AR(1) position model ``p_k = B' p_k-1`` in the coordinates given
         (the reference). ``"goal"``: the same model in coordinates centred on the segment's
@@ -132,6 +137,7 @@ class VmciSegmenter:
         speed_profile: SpeedProfile = "rbf",
         seed: int = 0,
         tentative: bool = False,
+        tentative_hold: int = 5,
         position_frame: str = "origin",
     ) -> None:
         if not 0 < hazard < 1:
@@ -163,6 +169,9 @@ class VmciSegmenter:
         self.alpha = float(alpha)
         self.min_len = min_segment_samples
         self.tentative = tentative
+        if not (isinstance(tentative_hold, int) and tentative_hold >= 1):
+            raise ValueError(f"tentative_hold must be a positive integer, got {tentative_hold!r}")
+        self.tentative_hold = tentative_hold
         self.seed = seed
         self._rng = np.random.default_rng(seed)
         self._log_model_prior = -float(np.log(self.centres))
@@ -216,7 +225,9 @@ class VmciSegmenter:
         # too, so that a first segment of length 1 moves the start rather than adding a boundary.
         self._held: int | None = 0 if self.min_len == 1 else None
         self._start = 0
-        self._last_tentative: int | None = None
+        self._announced: list[int] = []  # tentative change points neither confirmed nor retracted yet
+        self._candidate = 0
+        self._candidate_steps = 0
         self._finished = False
 
     # ----------------------------------------------------------------- public
@@ -278,8 +289,8 @@ class VmciSegmenter:
         chain = self._chain(self._t, stop=self._last_final)
         emitted = self._emit([c for c in chain if c > self._last_final], forced=False)
         emitted += self._release_held(end=self._t)
-        if self.tentative and self._last_tentative is not None and self._last_tentative not in chain:
-            emitted.append(self._change_point(self._last_tentative, "retracted", False))
+        if self.tentative:
+            emitted += self._resolve_announcements(everything=True)
         return emitted
 
     def map_trace(self) -> tuple[float, int, int]:
@@ -523,17 +534,33 @@ class VmciSegmenter:
             return []
         return [self._change_point(held, "final", False)]
 
-    def _tentative_change(self) -> list[ChangePoint]:
-        newest = int(self._bp[self._t % self._window])
-        candidate = newest if newest > self._last_final else None
-        if candidate == self._last_tentative:
+    def _resolve_announcements(self, everything: bool = False) -> list[ChangePoint]:
+        """Retract each tentative change point the settled chain has passed without a final one near it."""
+        reach = self.min_len
+        settled = [a for a in self._announced if everything or a + reach <= self._last_final]
+        if not settled:
             return []
-        emitted = []
-        if self._last_tentative is not None and self._last_tentative > self._last_final:
-            emitted.append(self._change_point(self._last_tentative, "retracted", False))
-        if candidate is not None:
-            emitted.append(self._change_point(candidate, "tentative", False))
-        self._last_tentative = candidate
+        self._announced = [a for a in self._announced if a not in settled]
+        finals = set()
+        c = self._last_final
+        while c > 0 and c >= settled[0] - reach:
+            finals.add(c)
+            c = int(self._bp[c % self._window])
+        return [self._change_point(a, "retracted", False) for a in settled
+                if not any(abs(f - a) <= reach for f in finals)]
+
+    def _tentative_change(self) -> list[ChangePoint]:
+        emitted = self._resolve_announcements()
+        newest = int(self._bp[self._t % self._window])
+        reach = self.min_len
+        if abs(newest - self._candidate) <= reach:
+            self._candidate_steps += 1
+        else:
+            self._candidate, self._candidate_steps = newest, 1
+        if (self._candidate_steps == self.tentative_hold and newest > self._last_final
+                and not any(abs(newest - a) <= reach for a in self._announced)):
+            emitted.append(self._change_point(newest, "tentative", False))
+            self._announced.append(newest)
         return emitted
 
     def _change_point(self, c: int, status: str, forced: bool) -> ChangePoint:

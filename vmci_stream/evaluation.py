@@ -11,6 +11,7 @@ from typing import Literal
 import numpy as np
 
 from vmci_stream.baselines import LocalMinimumDetector
+from vmci_stream.events import ChangePoint
 from vmci_stream.labels import labels_path_for, read_labels
 from vmci_stream.pipeline import SegmenterParams, segment
 from vmci_stream.qtm_tsv import read_tsv
@@ -46,6 +47,8 @@ class DemoResult:
     delays_s: list[float] = field(default_factory=list)
     seconds: float = 0.0
     exact_map_change_points: list[int] | None = None
+    tentative_delays_s: list[float] = field(default_factory=list)
+    retracted: int = 0
 
     def as_dict(self) -> dict:
         s = self.score
@@ -54,6 +57,8 @@ class DemoResult:
             "tp": s.tp, "fp": s.fp, "fn": s.fn, "precision": s.precision, "recall": s.recall, "f1": s.f1,
             "change_points": self.change_points, "ground_truth": self.truth,
             "matches": [list(m) for m in s.matches], "detection_delays_s": self.delays_s, "seconds": self.seconds,
+            **({} if not self.tentative_delays_s else {
+                "tentative_delays_s": self.tentative_delays_s, "retracted": self.retracted}),
             **({} if self.exact_map_change_points is None else {
                 "exact_map_change_points": self.exact_map_change_points,
                 "same_as_exact_map": self.exact_map_change_points == self.change_points,
@@ -85,6 +90,8 @@ def evaluate_demo(
     params = (params or SegmenterParams()).model_copy(update={"rate_hz": protocol.rate_hz})
     delays: dict[int, float] = {}
     exact_change_points: list[int] | None = None
+    announced: list[ChangePoint] = []
+    retracted = 0
     if method == "locmin":
         times, positions = recording.time_s[::factor], hand[::factor]
         speed = paper_speed(times, positions)
@@ -103,14 +110,23 @@ def evaluate_demo(
         detected = inner(change_points)
         if online:
             delays = {cp.sample_index: cp.detection_delay_s for cp in result.events if cp.status == "final"}
+            announced = [cp for cp in result.events if cp.status == "tentative"]
+            retracted = sum(cp.status == "retracted" for cp in result.events)
         if compare_exact and params.particles is not None:
             exact = params.model_copy(update={"particles": None})
             exact_change_points = segment(recording.time_s, hand, exact, source_rate_hz=recording.rate_hz,
                                           reference=not online).change_points
     score = score_detections(detected, inner(truth), protocol.tolerance)
     matched_delays = [delays[d] for d, _ in score.matches if d in delays]
+    # How early a true positive was first announced: the first tentative within the shortest segment of it.
+    reach = params.min_segment_samples
+    tentative_delays = []
+    for d, _ in score.matches if announced else []:
+        near = [cp for cp in announced if abs(cp.sample_index - d) <= reach]
+        if near:
+            tentative_delays.append(min(cp.emitted_at_s for cp in near) - result.time_s[d])
     return DemoResult(tsv_path.stem, samples, change_points, truth, score, matched_delays,
-                      time.perf_counter() - started, exact_change_points)
+                      time.perf_counter() - started, exact_change_points, tentative_delays, retracted)
 
 
 def evaluate_demos(
@@ -146,6 +162,12 @@ def evaluate_demos(
         "mean": mean_scores(scores),
         "pooled": pooled_scores(scores),
         "detection_delay_s": delay_summary(delays) if online else {"median": None, "p90": None, "max": None},
+        **({"tentative": {
+            "announced_true_positives": sum(len(r.tentative_delays_s) for r in results),
+            "true_positives": sum(r.score.tp for r in results),
+            "retracted": sum(r.retracted for r in results),
+            "delay_s": delay_summary([d for r in results for d in r.tentative_delays_s]),
+        }} if online and params.tentative and method != "locmin" else {}),
         **({"demos_equal_to_exact_map": sum(r.exact_map_change_points == r.change_points for r in results)}
            if compare_exact and method != "locmin" and params.particles is not None else {}),
         "seconds": time.perf_counter() - started,
@@ -169,6 +191,10 @@ def format_table(report: dict) -> str:
                      f" of {len(report['demos'])} demos")
     if delay["median"] is not None:
         lines.append(f"detection delay s: median {delay['median']:.2f}, p90 {delay['p90']:.2f}, max {delay['max']:.2f}")
+    if "tentative" in report and report["tentative"]["delay_s"]["median"] is not None:
+        t = report["tentative"]
+        lines.append(f"tentative: {t['announced_true_positives']} of {t['true_positives']} true positives announced, "
+                     f"median {t['delay_s']['median']:.2f} s, p90 {t['delay_s']['p90']:.2f} s; {t['retracted']} retracted")
     return "\n".join(lines)
 
 

@@ -64,6 +64,7 @@ class SegmenterParams(BaseModel):
     downsample: DownsampleMode = "filter"
     bridge_gap_s: float = Field(0.25, ge=0, description="occlusion gaps up to this long are interpolated")
     tentative: bool = False
+    tentative_hold_s: float = Field(0.25, gt=0, description="a MAP boundary stable this long is announced as tentative")
 
     @model_validator(mode="after")
     def _consistent(self) -> SegmenterParams:
@@ -297,6 +298,7 @@ class StreamSegmenter:
                 min_segment_samples=p.min_segment_samples,
                 seed=p.seed,
                 tentative=p.tentative,
+                tentative_hold=max(1, int(round(p.tentative_hold_s * p.rate_hz))),
                 position_frame=p.position_frame,
                 peaks=p.speed_peaks,
                 speed_profile=p.speed_profile,

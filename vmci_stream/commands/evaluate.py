@@ -29,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="set a segmenter parameter (JSON value or plain string), e.g. warmup_s=1e6 "
                              "(whole-recording normalisation), speed_profile=rbf, position_frame=origin; repeatable")
+    parser.add_argument("--tentative", action="store_true",
+                        help="also announce tentative change points and report how early they come")
     parser.add_argument("--compare-exact", action="store_true",
                         help="also run with the filter off and report whether the filter kept the exact MAP")
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the full report as JSON ('-' for stdout)")
@@ -64,6 +66,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     try:
         params = SegmenterParams(particles=args.particles or None, seed=args.seed, rate_hz=args.rate,
+                                 tentative=args.tentative,
                                  **parse_params(args.param))
         protocol = EvaluationProtocol(args.hand_marker, args.rate, args.margin, args.window)
         report = evaluate_demos(args.demos, args.method, online=not args.offline, params=params,
