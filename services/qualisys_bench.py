@@ -92,13 +92,18 @@ async def run_qualisys_bench(seconds: float = 60, rate_hz: float = 500) -> dict:
     }}
 
 
+def main_bench(seconds: float = 60.0, rate_hz: float = 500.0) -> dict:
+    """``vmci bench --qualisys``: 60 s at 500 Hz through emulator and bridge."""
+    return asyncio.run(run_qualisys_bench(seconds, rate_hz))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.qualisys_bench", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--rate", type=float, default=500.0, metavar="HZ")
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write the result here")
     args = parser.parse_args(argv)
-    result = asyncio.run(run_qualisys_bench(args.seconds, args.rate))
+    result = main_bench(args.seconds, args.rate)
     text = json.dumps(result, indent=2)
     print(text)
     if args.json is not None:
