@@ -92,8 +92,8 @@ def _print_summary(result: LiveEvaluationResult, service: SegmenterService, repl
     frames = sum(s.frames_accepted for s in service.streams.values())
     dropped = sum(service.inbox.dropped.values()) if service.inbox is not None else 0
     rejected = sum(sum(s.rejected.values()) for s in service.streams.values())
-    processing = percentiles([v for s in service.streams.values() for v in s.run_processing_us.values()])
-    frame_latency = percentiles([v for s in service.streams.values() for v in s.run_frame_latency_ms.values()])
+    processing = percentiles([v for s in service.streams.values() for v in s.processing_us.run_values()])
+    frame_latency = percentiles([v for s in service.streams.values() for v in s.frame_latency_ms.run_values()])
     latency = percentiles(result.latencies_ms)
     print(f"frames: {frames} segmented, {dropped} dropped, {rejected} rejected "
           f"(replayed in {sum(r.wall_s for r in replays):.1f} s)")

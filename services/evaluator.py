@@ -217,6 +217,42 @@ def main(args: argparse.Namespace) -> int:
     return 0 if args.demos is None or summary["demonstrations"] == args.demos else 1
 
 
+def main_live(args: argparse.Namespace) -> int:
+    """``vmci evaluate --live``: the evaluator with ``vmci evaluate``'s options.
+
+    Uses ``args.rate`` (segmentation rate), ``args.margin``, ``args.hand_marker``,
+    ``args.json`` (the summary and reports, also written to ``out/evaluation``)
+    and, when ``args.demos`` names demonstrations, stops after that many are
+    scored (else at Ctrl-C); Zenoh options default to connecting to
+    ``vmci serve`` on this host.
+    """
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    zenoh_args = argparse.Namespace(listen=getattr(args, "listen", None), connect=getattr(args, "connect", None),
+                                    mode=getattr(args, "mode", None) or "peer")
+    output = getattr(args, "output", None) or Path("out/evaluation")
+    demos = len(args.demos) if getattr(args, "demos", None) else None
+    session = zenoh.open(config_from_args(zenoh_args, listens=False))
+
+    async def evaluate() -> LiveEvaluationResult:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(signum, stop.set)
+        return await run_live_evaluation(session, demos=demos, stop=stop, output_dir=output,
+                                         hand_marker=args.hand_marker, sample_rate_hz=args.rate,
+                                         tolerance_s=args.margin)
+
+    try:
+        result = asyncio.run(evaluate())
+    finally:
+        session.close()
+    text = json.dumps({"summary": result.summary(), "reports": [r.model_dump() for r in result.reports]}, indent=1)
+    if getattr(args, "json", None) is not None and str(args.json) != "-":
+        Path(args.json).write_text(text + "\n", encoding="utf-8")
+    print(text)
+    return 0 if demos is None or len(result.reports) == demos else 1
+
+
 if __name__ == "__main__":
     cli = argparse.ArgumentParser(prog="python -m services.evaluator", description=__doc__.splitlines()[0])
     add_arguments(cli)

@@ -20,7 +20,7 @@ import zenoh
 from services.zenoh_config import Inbox, session_config
 from vmci_stream.errors import FileFormatError
 from vmci_stream.messages import encode_message, key_for, rig_of_key
-from vmci_stream.rig_stream import RigStream
+from vmci_stream.rig_stream import NOTHING, RigStream
 from vmci_stream.service_config import ServiceConfig, load_config, parse_config
 
 log = logging.getLogger("vmci.serve")
@@ -74,6 +74,8 @@ class SegmenterService:
         self.config = config
         self.streams: dict[str, RigStream] = {}
         self._publishers: dict[str, tuple[EventOutput, zenoh.Publisher]] = {}
+        self._routes: dict[str, tuple[str, RigStream, EventOutput, zenoh.Publisher]] = {}
+        """Frames key -> its rig, stream and publishers: one lookup per frame."""
         self.inbox: Inbox | None = None
         self.ready = asyncio.Event()
         """Set once the subscribers are declared: frames published from then on are received."""
@@ -126,17 +128,23 @@ class SegmenterService:
                 segments.publisher.undeclare()
                 metrics.undeclare()
             self._publishers.clear()
+            self._routes.clear()
 
     def _handle(self, key: str, payload: bytes, arrival: int) -> None:
-        rig = rig_of_key(key, "frames", self.config.key_prefix)
-        if rig is None:
-            return
-        stream, segments, _ = self._stream(rig)
+        route = self._routes.get(key)
+        if route is None:
+            rig = rig_of_key(key, "frames", self.config.key_prefix)
+            if rig is None:
+                return
+            route = self._routes[key] = (rig, *self._stream(rig))
+        rig, stream, segments, _ = route
         try:
             outcome = stream.handle(payload, arrival)
         except Exception:  # a segmenter bug must not take the other rigs down with it
             log.exception("rig %s: segmenter failed; restarting its stream", rig)
             stream.abandon()
+            return
+        if outcome is NOTHING:
             return
         if outcome.rejected is not None and outcome.first_of_kind:
             log.warning("rig %s: rejected payload (%s); further ones of this kind are only counted",

@@ -5,7 +5,7 @@ it; the frames come from a separate publisher process (``--publish``), paced
 in real time, over loopback TCP. First one rig for ``duration_s``
 (drops, latencies, where the time goes), then the largest number of
 concurrent rigs the process sustains: zero drops, every frame processed, and
-the per-frame arrival-to-processed p99 under ``SUSTAINED_FRAME_P99_MS``.
+what is queued when the publisher stops processed within ``SUSTAINED_BACKLOG_S``.
 ``vmci bench --stream`` calls :func:`run_stream_bench`.
 """
 
@@ -17,6 +17,7 @@ import contextlib
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -28,8 +29,9 @@ from vmci_stream.rig_stream import percentiles
 from vmci_stream.service_config import ServiceConfig
 from vmci_stream.stream_load import LoadSource, merged_percentiles, next_rig_count, per_frame
 
-SUSTAINED_FRAME_P99_MS = 20.0
-"""Frame arrival to processed, p99, for a rig count to count as sustained (10 frame periods at 500 Hz)."""
+SUSTAINED_BACKLOG_S = 1.0
+"""A rig count is sustained when, besides no drops, the backlog left when the publisher stops is
+processed within this time: a segmenter that falls behind on average would drop frames in a longer run."""
 _PREFIX = "bench"
 
 
@@ -71,7 +73,7 @@ def publish(endpoint: str, rigs: int, rate_hz: float, duration_s: float) -> dict
 # ---------------------------------------------------------------- one trial
 async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, object]:
     endpoint = free_loopback_endpoint()
-    config = ServiceConfig(key_prefix=_PREFIX, queue_capacity=1 << 15, metrics_interval_s=3600.0)
+    config = ServiceConfig(key_prefix=_PREFIX)  # the service's defaults: queue, metrics every second
     session = zenoh.open(session_config([endpoint], []))
     service = SegmenterService(session, config)
     task = asyncio.create_task(service.run())
@@ -85,10 +87,12 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
         if publisher.returncode != 0:
             raise RuntimeError(f"publisher failed with exit code {publisher.returncode}")
         sent = json.loads(out.decode().strip().splitlines()[-1])
-        deadline = time.perf_counter() + 5.0
+        publisher_done = time.perf_counter()
+        deadline = publisher_done + 10.0
         while (sum(s.frames_in for s in service.streams.values()) < sent["published"] + rigs
                and sum(service.inbox.dropped.values()) == 0 and time.perf_counter() < deadline):
-            await asyncio.sleep(0.01)
+            await asyncio.sleep(0.005)
+        backlog_s = time.perf_counter() - publisher_done
         cpu, wall = time.process_time() - cpu_before, time.perf_counter() - wall_before
     finally:
         task.cancel()
@@ -99,19 +103,24 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
     assert service.inbox is not None
     accepted = sum(s.frames_accepted for s in streams)
     dropped = sum(service.inbox.dropped.values())
-    processing = merged_percentiles([s.run_processing_us.values() for s in streams])
-    frame_latency = merged_percentiles([s.run_frame_latency_ms.values() for s in streams])
-    events = merged_percentiles([s.run_latency_ms.values() for s in streams])
+    processing = merged_percentiles([s.processing_us.run_values() for s in streams])
+    frame_latency = merged_percentiles([s.frame_latency_ms.run_values() for s in streams])
+    # Every rig finishes its warm-up at the same moment here (all start together: the worst case);
+    # the frames from a second after it show the steady state.
+    skip = int((config.segmenter.warmup_s + 1.0) * rate_hz)
+    steady_latency = merged_percentiles([s.frame_latency_ms.run_values()[skip:] for s in streams])
+    events = merged_percentiles([s.latency_ms.run_values() for s in streams])
     rejected = sum(sum(s.rejected.values()) for s in streams)
     sustained = (dropped == 0 and rejected == 0 and accepted == sent["published"]
-                 and frame_latency.p99 is not None and frame_latency.p99 < SUSTAINED_FRAME_P99_MS)
-    mean_processing = per_frame(sum(sum(s.run_processing_us.values()) for s in streams),
-                                sum(len(s.run_processing_us.values()) for s in streams))
+                 and backlog_s <= SUSTAINED_BACKLOG_S)
+    mean_processing = per_frame(sum(sum(s.processing_us.run_values()) for s in streams),
+                                sum(len(s.processing_us.run_values()) for s in streams))
     return {
         "rigs": rigs, "rate_hz": rate_hz, "duration_s": duration_s, "frames": accepted, "published": sent["published"],
-        "dropped": dropped, "rejected": rejected, "sustained": sustained,
+        "dropped": dropped, "rejected": rejected, "sustained": sustained, "backlog_s": round(backlog_s, 3),
         "publisher_max_lag_ms": sent["max_lag_ms"],
         "latency_ms": _rounded(events), "frame_latency_ms": _rounded(frame_latency),
+        "frame_latency_after_warmup_ms": _rounded(steady_latency),
         "processing_us": _rounded(processing),
         "cpu": {
             "segmenter_process_cpu_s": cpu, "wall_s": wall,
@@ -129,15 +138,17 @@ def _rounded(summary: object) -> dict[str, float | int | None]:
 
 # ---------------------------------------------------------------- the benchmark
 async def run_stream_bench(
-    *, rate_hz: float = 500.0, duration_s: float = 30.0, rig_trial_s: float = 8.0, max_rigs: int = 64,
-    search_rigs: bool = True,
+    *, rate_hz: float = 500.0, duration_s: float = 30.0, rig_trial_s: float = 10.0, max_rigs: int = 64,
+    search_rigs: bool = True, progress: Callable[[str], None] | None = None,
 ) -> dict[str, object]:
     """One rig for ``duration_s`` in real time, then the rig-count search (trials of ``rig_trial_s``).
 
     Returns ``{"stream": {"rate_hz", "frames", "dropped", "latency_ms": {"p50", "p99", "max"},
     "max_rigs_without_drops", ...}}``; ``latency_ms`` is frame arrival to event publication.
     """
+    report = progress or (lambda line: None)
     single = await _trial(1, rate_hz, duration_s)
+    report(f"1 rig for {duration_s:g} s: {single['dropped']} dropped, event latency {single['latency_ms']}")
     trials: dict[int, dict[str, object]] = {}
     if search_rigs:
         sustained: dict[int, bool] = {}
@@ -145,6 +156,10 @@ async def run_stream_bench(
         while count is not None:
             trials[count] = await _trial(count, rate_hz, rig_trial_s)
             sustained[count] = bool(trials[count]["sustained"])
+            trial = trials[count]
+            report(f"{count} rigs: {'sustained' if sustained[count] else 'not sustained'} ({trial['dropped']} dropped, "
+                   f"frame latency p99 {trial['frame_latency_ms']['p99']} ms, after warm-up "
+                   f"{trial['frame_latency_after_warmup_ms']['p99']} ms)")
             count = next_rig_count(sustained, max_rigs)
     best = max((n for n, t in trials.items() if t["sustained"]), default=0)
     cpu = single["cpu"]
@@ -155,6 +170,7 @@ async def run_stream_bench(
         "dropped": single["dropped"],
         "latency_ms": single["latency_ms"],
         "frame_latency_ms": single["frame_latency_ms"],
+        "frame_latency_after_warmup_ms": single["frame_latency_after_warmup_ms"],
         "processing_us": single["processing_us"],
         "events": single["events"],
         "where_the_time_goes": {
@@ -164,11 +180,17 @@ async def run_stream_bench(
                     "the segmenter); segmenter_us_per_frame: RigStream.handle only (decode + StreamSegmenter.push)",
         },
         "max_rigs_without_drops": best if search_rigs else None,
-        "sustained_criterion": f"0 dropped, every frame processed, frame arrival-to-processed p99 < "
-                               f"{SUSTAINED_FRAME_P99_MS:g} ms",
+        "sustained_criterion": f"0 dropped (queue {ServiceConfig().queue_capacity} frames), every frame processed, "
+                               f"backlog at the publisher's end processed within {SUSTAINED_BACKLOG_S:g} s",
         "rig_trials": [trials[n] for n in sorted(trials)],
         "single_rig_trial": single,
     }}
+
+
+def main_bench() -> dict[str, object]:
+    """``vmci bench --stream``: the default benchmark (30 s single rig, then the rig search)."""
+    return asyncio.run(run_stream_bench(progress=lambda line: print(f"  stream bench: {line}", file=sys.stderr,
+                                                                    flush=True)))
 
 
 def main() -> None:
@@ -177,7 +199,7 @@ def main() -> None:
     parser.add_argument("--rigs", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, default=500.0, help="source rate in Hz (default 500)")
     parser.add_argument("--duration", type=float, default=30.0, help="single-rig run in seconds (default 30)")
-    parser.add_argument("--rig-trial", type=float, default=8.0, help="seconds per rig-count trial (default 8)")
+    parser.add_argument("--rig-trial", type=float, default=10.0, help="seconds per rig-count trial (default 10)")
     parser.add_argument("--max-rigs", type=int, default=64)
     parser.add_argument("--no-search", action="store_true", help="single rig only")
     parser.add_argument("--json", type=Path, help="also write the result here")
@@ -186,7 +208,8 @@ def main() -> None:
         print(json.dumps(publish(args.publish, args.rigs, args.rate, args.duration)), flush=True)
         return
     result = asyncio.run(run_stream_bench(rate_hz=args.rate, duration_s=args.duration, rig_trial_s=args.rig_trial,
-                                          max_rigs=args.max_rigs, search_rigs=not args.no_search))
+                                          max_rigs=args.max_rigs, search_rigs=not args.no_search,
+                                          progress=lambda line: print(line, file=sys.stderr, flush=True)))
     text = json.dumps(result, indent=1)
     if args.json:
         args.json.write_text(text + "\n", encoding="utf-8")

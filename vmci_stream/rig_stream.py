@@ -9,8 +9,10 @@ publishes what comes back.
 from __future__ import annotations
 
 import time
+from array import array
 from collections import Counter
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -22,51 +24,63 @@ from vmci_stream.messages import (
 from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
 
 
-def percentiles(values: list[float] | np.ndarray) -> Percentiles:
+def percentiles(values: Sequence[float] | np.ndarray, scale: float = 1.0) -> Percentiles:
     if len(values) == 0:
         return Percentiles(count=0)
-    p50, p99 = np.percentile(values, [50, 99])
-    return Percentiles(count=len(values), p50=float(p50), p99=float(p99), max=float(np.max(values)))
+    array = np.asarray(values, dtype=np.float64) * scale
+    p50, p99 = np.percentile(array, [50, 99])
+    return Percentiles(count=len(array), p50=float(p50), p99=float(p99), max=float(array.max()))
 
 
-class LatencyWindow:
-    """The values of one metrics interval (bounded: beyond ``limit`` only every other value is kept)."""
+class Samples:
+    """Per-frame measurements: those of the current metrics interval, and a bounded record of the run.
 
-    def __init__(self, limit: int = 1 << 16) -> None:
-        self._values: list[float] = []
-        self._limit = limit
+    Adding is one append (it happens for every frame) to a typed array: unlike
+    a list of ints, it is one object for the garbage collector, whose full
+    passes would otherwise walk millions of entries and stall every rig for
+    tens of milliseconds. The run record takes the interval's values when the
+    interval ends and beyond ``limit`` keeps every other value, so the
+    percentiles of a long run stay representative in bounded memory.
+    """
+
+    def __init__(self, scale: float = 1.0, limit: int = 1 << 17) -> None:
+        self.scale = scale
+        self.interval = array("q")
+        self._run = array("q")
         self._stride = 1
-        self._seen = 0
+        self._limit = limit
 
-    def add(self, value: float) -> None:
-        self._seen += 1
-        if self._seen % self._stride == 0:
-            self._values.append(value)
-            if len(self._values) >= self._limit:
-                self._values = self._values[::2]
-                self._stride *= 2
-
-    def summary(self) -> Percentiles:
-        return percentiles(self._values)
-
-    def values(self) -> list[float]:
-        return list(self._values)
+    def add(self, value: int) -> None:
+        if len(self.interval) < self._limit:
+            self.interval.append(value)
 
     def take(self) -> Percentiles:
-        """Percentiles of the interval; starts the next one."""
-        summary = percentiles(self._values)
-        self._values, self._stride, self._seen = [], 1, 0
+        """Percentiles of the interval (scaled); starts the next one."""
+        summary = percentiles(self.interval, self.scale)
+        self._run.extend(self.interval[:: self._stride])
+        while len(self._run) > self._limit:
+            self._run = self._run[::2]
+            self._stride *= 2
+        self.interval = array("q")
         return summary
 
+    def run_values(self) -> list[float]:
+        """Scaled values of the whole run so far, the current interval included."""
+        return [v * self.scale for v in (*self._run, *self.interval[:: self._stride])]
 
-@dataclass
+
+@dataclass(frozen=True)
 class Outcome:
     """What one payload produced: events to publish in order, then possibly the stream's end marker."""
 
-    events: list[SegmentEvent] = field(default_factory=list)
+    events: tuple[SegmentEvent, ...] = ()
     end: EndOfStream | None = None
     rejected: PayloadError | None = None
     first_of_kind: bool = False
+
+
+NOTHING = Outcome()
+"""The outcome of most frames; shared, so that the per-frame path allocates nothing for it."""
 
 
 class RigStream:
@@ -83,13 +97,13 @@ class RigStream:
         self.occluded_frames = 0
         self.events_published = 0
         self.rejected: Counter[str] = Counter()
-        self.processing_us = LatencyWindow()
-        self.frame_latency_ms = LatencyWindow()
-        self.latency_ms = LatencyWindow()
-        # Whole-run counterparts of the interval windows, for summaries at the end (demo, bench).
-        self.run_processing_us = LatencyWindow()
-        self.run_frame_latency_ms = LatencyWindow()
-        self.run_latency_ms = LatencyWindow()
+        # perf_counter_ns differences, scaled when summarised.
+        self.processing_us = Samples(1e-3)
+        """Per frame: decoding and segmenting it."""
+        self.frame_latency_ms = Samples(1e-6)
+        """Per frame: from its arrival (Zenoh callback) to the end of its processing, queueing included."""
+        self.latency_ms = Samples(1e-6)
+        """Per event: from the triggering frame's arrival to the event's publication."""
         self._segmenter: StreamSegmenter | None = None
         self._epoch_frames = 0
         self._last_time_ns: int | None = None
@@ -113,10 +127,8 @@ class RigStream:
             self.rejected[error.kind] += 1
             outcome = Outcome(rejected=error, first_of_kind=first)
         done = time.perf_counter_ns()
-        self.processing_us.add((done - started) / 1e3)
-        self.run_processing_us.add((done - started) / 1e3)
-        self.frame_latency_ms.add((done - arrival_ns) / 1e6)
-        self.run_frame_latency_ms.add((done - arrival_ns) / 1e6)
+        self.processing_us.add(done - started)
+        self.frame_latency_ms.add(done - arrival_ns)
         return outcome
 
     def _frame(self, payload: bytes, arrival_ns: int) -> Outcome:
@@ -129,7 +141,7 @@ class RigStream:
             raise PayloadError("time_backwards", f"frame {sample.frame_number} at {sample.time_ns} ns, "
                                                  f"not after the previous frame's {self._last_time_ns} ns")
         segmenter = self._segmenter_for(sample.rate_hz or self.default_rate_hz)
-        position = np.array(sample.position_mm)
+        position = sample.position_mm
         try:
             points = segmenter.push(sample.time_ns / 1e9, position)
         except InputError as error:
@@ -138,9 +150,9 @@ class RigStream:
         self._last_frame_number = sample.frame_number
         self.frames_accepted += 1
         self._epoch_frames += 1
-        if np.isnan(position).any():
+        if position[0] != position[0]:  # NaN: occluded (decode_marker admits all three NaN or none)
             self.occluded_frames += 1
-        return Outcome(events=self._events(points, arrival_ns))
+        return Outcome(events=self._events(points, arrival_ns)) if points else NOTHING
 
     def _segmenter_for(self, rate_hz: float | None) -> StreamSegmenter:
         if rate_hz is None:
@@ -171,7 +183,7 @@ class RigStream:
         self.epoch += 1
         return Outcome(events=events, end=end)
 
-    def _events(self, points: list[ChangePoint], arrival_ns: int) -> list[SegmentEvent]:
+    def _events(self, points: list[ChangePoint], arrival_ns: int) -> tuple[SegmentEvent, ...]:
         events = []
         for point in points:
             events.append(SegmentEvent.from_change_point(
@@ -180,15 +192,14 @@ class RigStream:
                 processing_latency_ms=(time.perf_counter_ns() - arrival_ns) / 1e6,
             ))
             self._sequence += 1
-        return events
+        return tuple(events)
 
     # ------------------------------------------------------------ after publication, metrics
     def published(self, arrival_ns: int, events: int) -> None:
         """``events`` events triggered by the payload that arrived at ``arrival_ns`` are out now."""
-        latency = (time.perf_counter_ns() - arrival_ns) / 1e6
+        latency = time.perf_counter_ns() - arrival_ns
         for _ in range(events):
             self.latency_ms.add(latency)
-            self.run_latency_ms.add(latency)
         self.events_published += events
 
     def abandon(self) -> None:

@@ -9,7 +9,7 @@ Example (TOML)::
     rigs = ["lab-a", "lab-b"]      # or ["*"]: every rig on vmci/*/frames
     hand_marker = "Hand top"
     source_rate_hz = 500           # used when frames do not carry their rate
-    queue_capacity = 8192
+    queue_capacity = 32768
     metrics_interval_s = 1.0
 
     [zenoh]
@@ -70,7 +70,10 @@ class ServiceConfig(BaseModel):
     )
     hand_marker: str = Field("Hand top", min_length=1)
     source_rate_hz: float | None = Field(None, gt=0, description="source rate for frames that do not carry it")
-    queue_capacity: int = Field(8192, ge=1, description="frames buffered between Zenoh and the segmenter (all rigs)")
+    queue_capacity: int = Field(
+        32768, ge=1,
+        description="frames buffered between Zenoh and the segmenter, all rigs together: 0.65 s of 50 rigs at 500 Hz, "
+                    "enough to ride out every rig finishing its warm-up at once (~11 ms each)")
     metrics_interval_s: float = Field(1.0, gt=0)
     segmenter: SegmenterParams = Field(default_factory=SegmenterParams)
 
