@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from services.evaluator import run_live_evaluation
 from services.record import Recorder
 from services.replay import replay
 from services.serve import SegmenterService, config_with_overrides
@@ -22,6 +23,7 @@ from services.serve import add_arguments as add_serve_arguments
 from services.serve import main as serve_main
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.cli import main as vmci
+from vmci_stream.evaluation import evaluate_demo, evaluate_demos
 from vmci_stream.messages import (
     EndOfStream, Metrics, MocapFrame, SegmentEvent, decode_message, encode_frame, encode_message,
 )
@@ -29,6 +31,7 @@ from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.qtm_tsv import read_tsv
 from vmci_stream.plot import hand_speed
 from vmci_stream.recording import RecordingWriter, read_recording, replay_plan
+from vmci_stream.scoring import inner
 from vmci_stream.service_config import ServiceConfig
 
 DEMOS = [f"subject1_run{r}" for r in range(1, 10)] + [f"subject2_run{r}" for r in range(1, 7)]
@@ -125,22 +128,37 @@ async def test_every_shared_demo_through_zenoh_gives_the_change_points_of_the_ts
     service = SegmenterService(open_session([endpoint]), ServiceConfig(queue_capacity=1 << 16))
     client = open_session(connect=[endpoint])
     sink = Sink(client)
+    evaluator_ready = asyncio.Event()
+    evaluation = asyncio.create_task(run_live_evaluation(open_session(connect=[endpoint]), demos=len(DEMOS),
+                                                         ready=evaluator_ready, timeout_s=180))
     async with running(service):
+        await asyncio.wait_for(evaluator_ready.wait(), 10)
         # Two rigs at once, each with its own segmenter state: demos alternate between them.
         async def replay_all(rig: str, demos: list[str]) -> None:
             for demo in demos:
-                await replay(client, replay_plan(read_recording(imported[demo]), rig=rig), speed=math.inf)
+                await replay(client, replay_plan(read_recording(imported[demo]), rig=rig), speed=math.inf,
+                             wait_for=("frames", "labels"))
 
         await asyncio.wait_for(asyncio.gather(replay_all("left", DEMOS[0::2]), replay_all("right", DEMOS[1::2])), 120)
         await sink.wait_for(lambda: len(sink.ends()) == len(DEMOS), 120)
+        live = await evaluation
+    # The live evaluator scores them as `vmci evaluate` does.
+    offline = evaluate_demos([dataset_dir / f"{demo}.tsv" for demo in DEMOS])
+    assert sorted(r.demo or "" for r in live.reports) == sorted(DEMOS)
+    summary = live.summary()
+    assert summary["mean"] == pytest.approx(offline["mean"]) and summary["pooled"] == offline["pooled"]
     for rig, demos in (("left", DEMOS[0::2]), ("right", DEMOS[1::2])):
         ends = sink.ends(rig)
         assert [end.demo for end in ends] == demos and [end.epoch for end in ends] == list(range(len(demos)))
         events = sink.events(rig)
         assert [e.sequence for e in events] == list(range(len(events)))
         for end in ends:
+            tsv = dataset_dir / f"{end.demo}.tsv"
             got = [(e.status, e.sample_index, e.segment_start_index, e.centre) for e in events if e.epoch == end.epoch]
-            assert got == direct_change_points(dataset_dir / f"{end.demo}.tsv"), end.demo
+            assert got == direct_change_points(tsv), end.demo
+            # ... and the final ones are exactly what `vmci evaluate` (online) detects on the TSV.
+            finals = [e.sample_index for e in events if e.epoch == end.epoch and e.status == "final"]
+            assert finals == inner(evaluate_demo(tsv).change_points), end.demo
             assert end.frames == len(read_tsv(dataset_dir / f"{end.demo}.tsv").time_s)
     assert service.inbox is not None and sum(service.inbox.dropped.values()) == 0
 

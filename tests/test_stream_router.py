@@ -12,8 +12,8 @@ from pathlib import Path
 
 from services.zenoh_config import free_loopback_endpoint
 from vmci_stream.cli import main as vmci
-from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
-from vmci_stream.qtm_tsv import read_tsv
+from vmci_stream.evaluation import evaluate_demo
+from vmci_stream.scoring import inner
 
 
 def wait_listening(endpoint: str, timeout_s: float) -> None:
@@ -76,10 +76,9 @@ def test_router_segmenter_evaluator_and_replayer_as_separate_processes(dataset_d
                 process.wait()
     summary = json.loads((output / "summary.json").read_text())
     (report,) = summary["reports"]
-    source = read_tsv(tsv)
-    segmenter = StreamSegmenter(SegmenterParams(), source_rate_hz=source.rate_hz)
-    points = [p for t, x in zip(source.time_s, source.marker("Hand top")) for p in segmenter.push(float(t), x)]
-    points += segmenter.finish()
-    assert report["detected"] == sorted(p.sample_index for p in points if p.status == "final")
-    assert report["demo"] == "subject2_run3" and report["score"] is not None and report["missing_sequences"] == 0
+    offline = evaluate_demo(tsv)  # what `vmci evaluate` (online) says about the same TSV
+    assert report["detected"] == inner(offline.change_points)
+    assert report["truth"] == inner(offline.truth)
+    assert report["score"]["f1"] == offline.score.f1 and report["score"]["tp"] == offline.score.tp
+    assert report["demo"] == "subject2_run3" and report["missing_sequences"] == 0
     assert Path(report["plot"]).is_file()
