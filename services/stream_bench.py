@@ -25,7 +25,6 @@ import zenoh
 from services.serve import SegmenterService
 from services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
 from vmci_stream.messages import EndOfStream, encode_message
-from vmci_stream.rig_stream import percentiles
 from vmci_stream.service_config import ServiceConfig
 from vmci_stream.stream_load import LoadSource, merged_percentiles, next_rig_count, per_frame
 
