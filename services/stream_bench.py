@@ -5,7 +5,7 @@ it; the frames come from a separate publisher process (``--publish``), paced
 in real time, over loopback TCP. First one rig for ``duration_s``
 (drops, latencies, where the time goes), then the largest number of
 concurrent rigs the process sustains: zero drops, every frame processed, and
-what is queued when the publisher stops processed within ``SUSTAINED_BACKLOG_S``.
+and no queue building up after the warm-up (see ``SUSTAINED_STEADY_P99_MS``).
 ``vmci bench --stream`` calls :func:`run_stream_bench`.
 """
 
@@ -26,11 +26,14 @@ from services.serve import SegmenterService
 from services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
 from vmci_stream.messages import EndOfStream, encode_message
 from vmci_stream.service_config import ServiceConfig
-from vmci_stream.stream_load import LoadSource, merged_percentiles, next_rig_count, per_frame
+from vmci_stream.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
 
 SUSTAINED_BACKLOG_S = 1.0
-"""A rig count is sustained when, besides no drops, the backlog left when the publisher stops is
-processed within this time: a segmenter that falls behind on average would drop frames in a longer run."""
+SUSTAINED_STEADY_P99_MS = 50.0
+"""A rig count is sustained when no frame is dropped, the backlog left when the publisher stops is
+processed within ``SUSTAINED_BACKLOG_S``, and after the warm-up the frame arrival-to-processed p99
+stays under ``SUSTAINED_STEADY_P99_MS``: a queue that keeps growing (a segmenter falling behind on
+average) would drop frames in a longer run even when a short trial shows none."""
 _PREFIX = "bench"
 
 
@@ -111,7 +114,8 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
     events = merged_percentiles([s.latency_ms.run_values() for s in streams])
     rejected = sum(sum(s.rejected.values()) for s in streams)
     sustained = (dropped == 0 and rejected == 0 and accepted == sent["published"]
-                 and backlog_s <= SUSTAINED_BACKLOG_S)
+                 and backlog_s <= SUSTAINED_BACKLOG_S
+                 and steady_latency.p99 is not None and steady_latency.p99 < SUSTAINED_STEADY_P99_MS)
     mean_processing = per_frame(sum(sum(s.processing_us.run_values()) for s in streams),
                                 sum(len(s.processing_us.run_values()) for s in streams))
     return {
@@ -125,6 +129,7 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
             "segmenter_process_cpu_s": cpu, "wall_s": wall,
             "cpu_us_per_frame": per_frame(cpu * 1e6, accepted),
             "segmenter_us_per_frame": mean_processing,
+            "zenoh_and_bridge_us_per_frame": difference(per_frame(cpu * 1e6, accepted), mean_processing),
         },
         "events": events.count,
     }
@@ -161,8 +166,8 @@ async def run_stream_bench(
                    f"{trial['frame_latency_after_warmup_ms']['p99']} ms)")
             count = next_rig_count(sustained, max_rigs)
     best = max((n for n, t in trials.items() if t["sustained"]), default=0)
-    cpu = single["cpu"]
-    assert isinstance(cpu, dict)
+    no_drops = max((n for n, t in trials.items() if t["dropped"] == 0), default=0)
+    busiest = trials.get(best, single)
     return {"stream": {
         "rate_hz": rate_hz,
         "frames": single["frames"],
@@ -173,14 +178,19 @@ async def run_stream_bench(
         "processing_us": single["processing_us"],
         "events": single["events"],
         "where_the_time_goes": {
-            "cpu_us_per_frame": cpu["cpu_us_per_frame"],
-            "segmenter_us_per_frame": cpu["segmenter_us_per_frame"],
-            "note": "cpu_us_per_frame: all of the segmenter process (Zenoh's threads, the asyncio bridge, decoding, "
-                    "the segmenter); segmenter_us_per_frame: RigStream.handle only (decode + StreamSegmenter.push)",
+            "single_rig": single["cpu"],
+            f"{busiest['rigs']}_rigs": busiest["cpu"],
+            "note": "CPU of the segmenter process per frame: segmenter_us_per_frame is RigStream.handle (decode + "
+                    "StreamSegmenter.push, the engine); zenoh_and_bridge_us_per_frame is the rest (Zenoh's threads "
+                    "and its Python callback, the inbox, the event loop). At one rig most of it is waking up for "
+                    "every frame; under load wake-ups are shared by batches. The publisher process shares the "
+                    "machine's 2 cores.",
         },
         "max_rigs_without_drops": best if search_rigs else None,
+        "max_rigs_without_drops_in_a_trial": no_drops if search_rigs else None,
         "sustained_criterion": f"0 dropped (queue {ServiceConfig().queue_capacity} frames), every frame processed, "
-                               f"backlog at the publisher's end processed within {SUSTAINED_BACKLOG_S:g} s",
+                               f"backlog at the publisher's end processed within {SUSTAINED_BACKLOG_S:g} s, frame "
+                               f"arrival-to-processed p99 after the warm-up < {SUSTAINED_STEADY_P99_MS:g} ms",
         "rig_trials": [trials[n] for n in sorted(trials)],
         "single_rig_trial": single,
     }}

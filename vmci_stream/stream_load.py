@@ -39,6 +39,10 @@ def per_frame(total: float, frames: int) -> float | None:
     return total / frames if frames else None
 
 
+def difference(total: float | None, part: float | None) -> float | None:
+    return None if total is None or part is None else total - part
+
+
 def merged_percentiles(groups: Sequence[Sequence[float]]) -> Percentiles:
     return percentiles(list(chain.from_iterable(groups)))
 
