@@ -24,7 +24,8 @@ import zenoh
 
 from services.serve import SegmenterService
 from services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
-from vmci_stream.messages import EndOfStream, encode_message
+from vmci_stream.messages import EndOfStream, SegmentEvent, decode_message, encode_message
+from vmci_stream.rig_stream import percentiles
 from vmci_stream.service_config import ServiceConfig
 from vmci_stream.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
 
@@ -78,6 +79,9 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
     config = ServiceConfig(key_prefix=_PREFIX)  # the service's defaults: queue, metrics every second
     session = zenoh.open(session_config([endpoint], []))
     service = SegmenterService(session, config)
+    events: list[SegmentEvent] = []
+    # As a consumer sees them (list.append is atomic: the callback may run on any Zenoh thread).
+    listener = session.declare_subscriber(f"{_PREFIX}/*/segments", lambda sample: _keep_event(sample, events))
     task = asyncio.create_task(service.run())
     try:
         await service.ready.wait()
@@ -100,6 +104,7 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+        listener.undeclare()
         session.close()
     streams = list(service.streams.values())
     assert service.inbox is not None
@@ -111,7 +116,9 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
     # the frames from a second after it show the steady state.
     skip = int((config.segmenter.warmup_s + 1.0) * rate_hz)
     steady_latency = merged_percentiles([s.frame_latency_ms.run_values()[skip:] for s in streams])
-    events = merged_percentiles([s.latency_ms.run_values() for s in streams])
+    steady_events = percentiles([e.processing_latency_ms for e in events
+                                 if e.emitted_at_s > config.segmenter.warmup_s + 1.0])
+    event_latency = merged_percentiles([s.latency_ms.run_values() for s in streams])
     rejected = sum(sum(s.rejected.values()) for s in streams)
     sustained = (dropped == 0 and rejected == 0 and accepted == sent["published"]
                  and backlog_s <= SUSTAINED_BACKLOG_S
@@ -122,7 +129,8 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
         "rigs": rigs, "rate_hz": rate_hz, "duration_s": duration_s, "frames": accepted, "published": sent["published"],
         "dropped": dropped, "rejected": rejected, "sustained": sustained, "backlog_s": round(backlog_s, 3),
         "publisher_max_lag_ms": sent["max_lag_ms"],
-        "latency_ms": _rounded(events), "frame_latency_ms": _rounded(frame_latency),
+        "latency_ms": _rounded(event_latency), "latency_after_warmup_ms": _rounded(steady_events),
+        "frame_latency_ms": _rounded(frame_latency),
         "frame_latency_after_warmup_ms": _rounded(steady_latency),
         "processing_us": _rounded(processing),
         "cpu": {
@@ -131,8 +139,14 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
             "segmenter_us_per_frame": mean_processing,
             "zenoh_and_bridge_us_per_frame": difference(per_frame(cpu * 1e6, accepted), mean_processing),
         },
-        "events": events.count,
+        "events": event_latency.count,
     }
+
+
+def _keep_event(sample: zenoh.Sample, events: list[SegmentEvent]) -> None:
+    message = decode_message(sample.payload.to_bytes())
+    if isinstance(message, SegmentEvent):
+        events.append(message)
 
 
 def _rounded(summary: object) -> dict[str, float | int | None]:
@@ -148,7 +162,9 @@ async def run_stream_bench(
     """One rig for ``duration_s`` in real time, then the rig-count search (trials of ``rig_trial_s``).
 
     Returns ``{"stream": {"rate_hz", "frames", "dropped", "latency_ms": {"p50", "p99", "max"},
-    "max_rigs_without_drops", ...}}``; ``latency_ms`` is frame arrival to event publication.
+    "max_rigs_without_drops", ...}}``; ``latency_ms`` is frame arrival to event publication
+    (``latency_after_warmup_ms``: the events decided after the warm-up, which flushes its samples
+    through the engine at once).
     """
     report = progress or (lambda line: None)
     single = await _trial(1, rate_hz, duration_s)
@@ -173,6 +189,7 @@ async def run_stream_bench(
         "frames": single["frames"],
         "dropped": single["dropped"],
         "latency_ms": single["latency_ms"],
+        "latency_after_warmup_ms": single["latency_after_warmup_ms"],
         "frame_latency_ms": single["frame_latency_ms"],
         "frame_latency_after_warmup_ms": single["frame_latency_after_warmup_ms"],
         "processing_us": single["processing_us"],
