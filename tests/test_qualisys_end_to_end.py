@@ -1,0 +1,111 @@
+"""QTM emulator (500 Hz) -> qtm-rt bridge -> Zenoh -> segmenter service -> segment events, on loopback,
+with the QTM connection dropped and restored mid-stream."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+
+import zenoh
+
+from services.qtm_emulator import QtmEmulator
+from services.qualisys import BridgeSettings, BridgeStatus, QualisysBridge, decode_status, status_key
+from services.serve import SegmenterService
+from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_stream.messages import FRAME_MAGIC, EndOfStream, Metrics, MocapFrame, SegmentEvent, decode_frame, decode_message
+from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.service_config import ServiceConfig
+from vmci_stream.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
+
+RATE_HZ = 500.0
+PARAMS = SegmenterParams(warmup_s=1.0)
+
+
+class Observer:
+    """Everything of rig1 that crosses Zenoh: frames, status, events, metrics, ends (in arrival order)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.frames: list[MocapFrame] = []
+        self.statuses: list[BridgeStatus] = []
+        self.messages: list[object] = []
+        self._subscribers = [
+            session.declare_subscriber(status_key("rig1"), lambda s: self.statuses.append(decode_status(s.payload.to_bytes()))),
+            session.declare_subscriber("vmci/rig1/frames", self._on_frame),
+            session.declare_subscriber("vmci/rig1/segments", lambda s: self.messages.append(decode_message(s.payload.to_bytes()))),
+            session.declare_subscriber("vmci/rig1/metrics", lambda s: self.messages.append(decode_message(s.payload.to_bytes()))),
+        ]
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        if payload.startswith(FRAME_MAGIC):
+            self.frames.append(decode_frame(payload))
+
+    def of(self, kind: type) -> list:
+        return [m for m in self.messages if isinstance(m, kind)]
+
+
+async def _until(condition, timeout_s: float) -> None:
+    async with asyncio.timeout(timeout_s):
+        while not condition():
+            await asyncio.sleep(0.02)
+
+
+async def test_emulator_bridge_segmenter_with_a_dropped_connection() -> None:
+    recording, _ = simulate_demonstration(SimulationParams(rate_hz=RATE_HZ, duration_s=9.0), seed=21)
+    endpoint = free_loopback_endpoint()
+    service_side = zenoh.open(session_config(listen=[endpoint]))
+    # Peers do not route for each other: each also listens, so that gossip meshes them.
+    bridge_side = zenoh.open(session_config(listen=[ANY_LOOPBACK_PORT], connect=[endpoint]))
+    observer_side = zenoh.open(session_config(listen=[ANY_LOOPBACK_PORT], connect=[endpoint]))
+    emulator = QtmEmulator(recording)
+    port = await emulator.start()
+    service = SegmenterService(service_side, ServiceConfig(segmenter=PARAMS, metrics_interval_s=0.2))
+    service_task = asyncio.create_task(service.run())
+    bridge = QualisysBridge(BridgeSettings(host="127.0.0.1", port=port, rig="rig1", backoff_initial_s=0.05,
+                                           backoff_max_s=0.4, status_interval_s=0.2, wait_for_subscriber_s=5.0,
+                                           command_timeout_s=2.0), bridge_side)
+    try:
+        await asyncio.wait_for(service.ready.wait(), 10)
+        observer = Observer(observer_side)
+        bridge_task = asyncio.create_task(bridge.run())
+        await _until(lambda: len(observer.frames) >= 2000, 20)
+        await emulator.stop()  # QTM goes away mid-stream ...
+        await asyncio.sleep(0.4)
+        await emulator.start(port=port)  # ... and comes back; the bridge reconnects
+        await asyncio.wait_for(emulator.wait_finished(), 20)
+        await _until(lambda: bool(observer.of(EndOfStream)), 20)
+        await asyncio.sleep(0.5)  # the last metrics interval
+        bridge.stop()
+        await asyncio.wait_for(bridge_task, 10)
+    finally:
+        service_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await service_task
+        await emulator.stop()
+        for session in (observer_side, bridge_side, service_side):
+            session.close()
+
+    numbers = [frame.frame_number for frame in observer.frames]
+    jumps = [(a, b) for a, b in itertools.pairwise(numbers) if b != a + 1]
+    assert len(jumps) == 1, jumps
+    lost = jumps[0][1] - jumps[0][0] - 1
+    assert lost > 0.3 * RATE_HZ  # the outage is a real hole in the stream ...
+    gaps = [s for s in observer.statuses if s.event == "gap"]
+    assert len(gaps) == 1 and gaps[0].lost == lost  # ... that the bridge reports ...
+    metrics = observer.of(Metrics)[-1]
+    assert metrics.gaps >= 1  # ... and the segmenter counts (it restarted cleanly after it)
+    assert metrics.frames_accepted == len(numbers) and metrics.dropped == 0 and not metrics.rejected
+
+    events = observer.of(SegmentEvent)
+    assert [e.sequence for e in events] == list(range(len(events)))
+    finals = [e for e in events if e.status == "final"]
+    assert len(finals) >= 4
+    # The segmenter saw exactly these frames: the same frames through one StreamSegmenter give the same events.
+    direct = StreamSegmenter(PARAMS, source_rate_hz=RATE_HZ)
+    points = [p for f in observer.frames for p in direct.push(f.time_ns / 1e9, f.markers[HAND_MARKER])]
+    points += direct.finish()
+    assert [(e.sample_index, e.segment_start_index) for e in finals] == [
+        (p.sample_index, p.segment_start_index) for p in points if p.status == "final"]
+    (end,) = observer.of(EndOfStream)
+    assert end.frames == len(numbers)
