@@ -24,15 +24,28 @@ from vmci_stream.scoring import Score, ground_truth_indices, inner, mean_scores,
 from vmci_stream.signal import decimation_factor
 
 PAPER_TOLERANCE_S = 0.3
+PLOT_RATE_HZ = 100.0
 
 
 @dataclass
 class Trajectory:
-    """The hand marker of one demonstration as the frames key carried it."""
+    """The hand marker of one demonstration as the frames key carried it, at most ``PLOT_RATE_HZ``.
+
+    Enough for the figure (the segmentation itself runs at 20 Hz), and a
+    stream that never ends costs 100 points per second, not 500.
+    """
 
     demo: str | None = None
     time_s: list[float] = field(default_factory=list)
     position_mm: list[tuple[float, float, float]] = field(default_factory=list)
+    frames: int = 0
+
+    def add(self, time_s: float, position_mm: tuple[float, float, float], rate_hz: float | None) -> None:
+        step = max(1, int((rate_hz or PLOT_RATE_HZ) // PLOT_RATE_HZ))
+        if self.frames % step == 0:
+            self.time_s.append(time_s)
+            self.position_mm.append(position_mm)
+        self.frames += 1
 
 
 @dataclass(frozen=True)
@@ -75,8 +88,7 @@ class RigEvaluation:
         try:
             if payload[:4] == FRAME_MAGIC:
                 sample = decode_marker(payload, self.hand_marker)
-                self._trajectory.time_s.append(sample.time_ns / 1e9)
-                self._trajectory.position_mm.append(sample.position_mm)
+                self._trajectory.add(sample.time_ns / 1e9, sample.position_mm, sample.rate_hz)
                 return
             message = decode_message(payload)
         except PayloadError:
