@@ -34,8 +34,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--compare-exact", action="store_true",
                         help="also run with the filter off and report whether the filter kept the exact MAP")
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the full report as JSON ('-' for stdout)")
-    parser.add_argument("--live", action="store_true",
-                        help="score segment events arriving over Zenoh instead (see services.evaluator)")
+    live = parser.add_argument_group("live (--live: score the segment events of a running `vmci serve` over Zenoh)")
+    live.add_argument("--live", action="store_true", help="score events arriving over Zenoh instead of segmenting")
+    live.add_argument("--output", type=Path, help="folder of the per-demo JSON + PNG reports (default out/evaluation)")
+    live.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on, repeatable")
+    live.add_argument("--connect", action="append", metavar="ENDPOINT",
+                      help="Zenoh endpoint to connect to, repeatable (default: the local vmci serve)")
+    live.add_argument("--mode", choices=["peer", "client"], default="peer", help="Zenoh mode (default: peer)")
 
 
 def parse_params(assignments: list[str]) -> dict[str, object]:
