@@ -102,6 +102,11 @@ class VmciSegmenter:
         withdraws it.
     tentative_hold
         Samples a MAP change point must stay put before it is announced as tentative.
+    refine_samples
+        Report each change point at the slowest sample within this many samples of the MAP
+        boundary (0: as inferred). The AR(1) position model sees a movement's smooth onset
+        as rest for a few samples, so its boundaries trail the speed minimum that separates
+        two building blocks; the inference itself is unchanged.
     position_frame
         ``"origin"``: the AR(1) position model ``p_k = B' p_k-1`` in the coordinates given
         (the reference). ``"goal"``: the same model in coordinates centred on the segment's
@@ -138,6 +143,7 @@ class VmciSegmenter:
         seed: int = 0,
         tentative: bool = False,
         tentative_hold: int = 5,
+        refine_samples: int = 0,
         position_frame: str = "origin",
     ) -> None:
         if not 0 < hazard < 1:
@@ -172,6 +178,9 @@ class VmciSegmenter:
         if not (isinstance(tentative_hold, int) and tentative_hold >= 1):
             raise ValueError(f"tentative_hold must be a positive integer, got {tentative_hold!r}")
         self.tentative_hold = tentative_hold
+        if not (isinstance(refine_samples, int) and 0 <= refine_samples < max_segment_samples):
+            raise ValueError(f"refine_samples must be an integer in [0, max_segment_samples), got {refine_samples!r}")
+        self.refine_samples = refine_samples
         self.seed = seed
         self._rng = np.random.default_rng(seed)
         self._log_model_prior = -float(np.log(self.centres))
@@ -225,6 +234,8 @@ class VmciSegmenter:
         # too, so that a first segment of length 1 moves the start rather than adding a boundary.
         self._held: int | None = 0 if self.min_len == 1 else None
         self._start = 0
+        self._final_anchor = 0  # the newest final change point as inferred ...
+        self._reported_final = 0  # ... and where it was reported (after refinement)
         self._announced: list[int] = []  # tentative change points neither confirmed nor retracted yet
         self._candidate = 0
         self._candidate_steps = 0
@@ -563,15 +574,35 @@ class VmciSegmenter:
             self._announced.append(newest)
         return emitted
 
+    def _refined(self, c: int, floor: int) -> int:
+        """The slowest sample within ``refine_samples`` of c that is after ``floor`` and still buffered."""
+        k = self.refine_samples
+        if k == 0 or c == 0:
+            return c
+        low = max(c - k, floor + 1, self._t - self.max_len)
+        high = min(c + k, self._t - 1)
+        if high < low:
+            return c
+        window = np.arange(low, high + 1)
+        return int(window[np.argmin(self._speed_ring[window % self.max_len])])
+
     def _change_point(self, c: int, status: str, forced: bool) -> ChangePoint:
         k = c % self._window
         start = int(self._bp[k])
+        # A segment that starts at the newest final change point starts where that one was reported.
+        if start == self._final_anchor:
+            reported_start = self._reported_final
+        else:
+            reported_start = self._refined(start, floor=self._reported_final)
+        reported = self._refined(c, floor=reported_start)
+        if status == "final":
+            self._final_anchor, self._reported_final = c, reported
         return ChangePoint(
             status=status,  # type: ignore[arg-type]
-            sample_index=c,
-            time_s=float(self._time[k]),
-            segment_start_index=start,
-            segment_start_s=float(self._time[start % self._window]),
+            sample_index=reported,
+            time_s=float(self._time[reported % self._window]),
+            segment_start_index=reported_start,
+            segment_start_s=float(self._time[reported_start % self._window]),
             centre=int(self._bq[k]) if self.priors.speed is not None else 0,
             posterior=float(self._posterior[k]),
             emitted_at_s=float(self._time[(self._t - 1) % self._window]),

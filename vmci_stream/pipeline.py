@@ -63,6 +63,9 @@ class SegmenterParams(BaseModel):
     speed_peaks: tuple[float, ...] = Field(PAPER_PEAKS, min_length=1, description="where the Q speed bells peak")
     downsample: DownsampleMode = "filter"
     bridge_gap_s: float = Field(0.25, ge=0, description="occlusion gaps up to this long are interpolated")
+    boundary_refine_s: float = Field(
+        0.15, ge=0, description="report each boundary at the slowest sample within this distance of the MAP one"
+    )
     tentative: bool = False
     tentative_hold_s: float = Field(0.25, gt=0, description="a MAP boundary stable this long is announced as tentative")
 
@@ -299,6 +302,7 @@ class StreamSegmenter:
                 seed=p.seed,
                 tentative=p.tentative,
                 tentative_hold=max(1, int(round(p.tentative_hold_s * p.rate_hz))),
+                refine_samples=int(round(p.boundary_refine_s * p.rate_hz)),
                 position_frame=p.position_frame,
                 peaks=p.speed_peaks,
                 speed_profile=p.speed_profile,
