@@ -32,10 +32,12 @@ class Recorder:
     """Subscribes to ``vmci/<rig>/<channel>`` for every rig pattern and channel; writes arrivals in order."""
 
     def __init__(self, session: zenoh.Session, writer: RecordingWriter, rigs: list[str],
-                 flush_interval_s: float = 1.0, capacity: int = 1 << 16) -> None:
+                 flush_interval_s: float = 1.0, capacity: int = 1 << 16,
+                 channels: tuple[str, ...] = CHANNELS) -> None:
         self.session = session
         self.writer = writer
         self.rigs = rigs
+        self.channels = channels
         self.flush_interval_s = flush_interval_s
         self.capacity = capacity
         self.skipped: Counter[str] = Counter()
@@ -49,7 +51,7 @@ class Recorder:
         loop = asyncio.get_running_loop()
         self.inbox = inbox = Inbox(loop, self.capacity)
         subscribers = [self.session.declare_subscriber(f"{KEY_PREFIX}/{rig}/{channel}", inbox.callback)
-                       for rig in self.rigs for channel in CHANNELS]
+                       for rig in self.rigs for channel in self.channels]
         # Arrival stamps are perf_counter_ns (monotonic); MCAP log times are wall-clock ns.
         wall_offset = time.time_ns() - time.perf_counter_ns()
         last_flush = loop.time()
@@ -108,6 +110,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", type=Path, required=True, help="MCAP file to write")
     parser.add_argument("--rig", action="append", metavar="RIG",
                         help="rig name or key-expression chunk, repeatable (default: every rig, '*')")
+    parser.add_argument("--channel", action="append", choices=CHANNELS,
+                        help="channel to record, repeatable (default: all); e.g. segments and metrics only, "
+                             "without the high-rate frames")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: at Ctrl-C)")
     parser.add_argument("--ends", type=int, metavar="N",
                         help="stop once N streams have ended on the segments keys (their last events are in)")
@@ -121,7 +126,8 @@ def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     session = zenoh.open(config_from_args(args, listens=False))
     writer = RecordingWriter(args.output, chunk_bytes=args.chunk_bytes)
-    recorder = Recorder(session, writer, args.rig or ["*"], args.flush_interval)
+    recorder = Recorder(session, writer, args.rig or ["*"], args.flush_interval,
+                        channels=tuple(args.channel or CHANNELS))
     try:
         asyncio.run(_record_until_done(recorder, args.duration, args.ends))
     finally:

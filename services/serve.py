@@ -20,7 +20,7 @@ import zenoh
 from services.zenoh_config import Inbox, session_config
 from vmci_stream.errors import FileFormatError
 from vmci_stream.messages import encode_message, key_for, rig_of_key
-from vmci_stream.rig_stream import NOTHING, RigStream
+from vmci_stream.rig_stream import NOTHING, Outcome, RigStream
 from vmci_stream.service_config import ServiceConfig, load_config, parse_config
 
 log = logging.getLogger("vmci.serve")
@@ -149,14 +149,33 @@ class SegmenterService:
         if outcome.rejected is not None and outcome.first_of_kind:
             log.warning("rig %s: rejected payload (%s); further ones of this kind are only counted",
                         rig, outcome.rejected)
+        self._publish(rig, stream, segments, outcome, arrival)
+
+    def _publish(self, rig: str, stream: RigStream, segments: EventOutput, outcome: Outcome, arrival: int) -> None:
         now = time.monotonic()
+        if outcome.started is not None:
+            segments.put(encode_message(outcome.started), now)
+            log.info("rig %s: stream started (%s), epoch %d from frame %d", rig, outcome.started.reason,
+                     outcome.started.epoch, outcome.started.first_frame_number)
         for event in outcome.events:
             segments.put(encode_message(event), now)
         if outcome.events:
             stream.published(arrival, len(outcome.events))
         if outcome.end is not None:
             segments.put(encode_message(outcome.end), now)
-            log.info("rig %s: end of stream %s after %d frames", rig, outcome.end.demo or "", outcome.end.frames)
+            log.info("rig %s: end of stream %s after %d frames%s", rig, outcome.end.demo or "", outcome.end.frames,
+                     " (its frames stopped)" if outcome.end.timed_out else "")
+
+    def end_idle_streams(self) -> None:
+        """End the streams of rigs whose frames stopped ``idle_end_s`` ago (see ServiceConfig.idle_end_s)."""
+        if not self.config.idle_end_s:
+            return
+        now = time.perf_counter_ns()
+        idle_ns = int(self.config.idle_end_s * 1e9)
+        for rig, stream in self.streams.items():
+            outcome = stream.expire(now, idle_ns)
+            if outcome is not None:
+                self._publish(rig, stream, self._publishers[rig][0], outcome, now)
 
     async def _publish_metrics(self) -> None:
         interval = self.config.metrics_interval_s
@@ -165,6 +184,7 @@ class SegmenterService:
         while True:
             await asyncio.sleep(interval)
             now = loop.time()
+            self.end_idle_streams()
             self.publish_metrics(now - last)
             last = now
 

@@ -71,9 +71,11 @@ class RigEvaluation:
         self.undecodable = 0
         self._trajectory = Trajectory()
         self._ended: deque[Trajectory] = deque()
-        self._events: dict[int, list[SegmentEvent]] = {}
+        # By (run_id, epoch): a restarted segmenter counts its epochs and sequence numbers from 0 again.
+        self._events: dict[tuple[int, int], list[SegmentEvent]] = {}
+        self._run_id: int | None = None
         self._last_sequence: int | None = None
-        self._missing: dict[int, int] = {}
+        self._missing: dict[tuple[int, int], int] = {}
 
     def on_labels(self, payload: bytes) -> None:
         try:
@@ -107,18 +109,20 @@ class RigEvaluation:
             self.undecodable += 1
             return None
         if isinstance(message, SegmentEvent):
+            stream = (message.run_id, message.epoch)
+            if message.run_id != self._run_id:
+                self._run_id, self._last_sequence = message.run_id, None
             if self._last_sequence is not None and message.sequence > self._last_sequence + 1:
-                self._missing[message.epoch] = (self._missing.get(message.epoch, 0)
-                                                + message.sequence - self._last_sequence - 1)
+                self._missing[stream] = self._missing.get(stream, 0) + message.sequence - self._last_sequence - 1
             self._last_sequence = max(message.sequence, self._last_sequence or 0)
-            self._events.setdefault(message.epoch, []).append(message)
+            self._events.setdefault(stream, []).append(message)
             return None
         if isinstance(message, EndOfStream):
             return self._score(message)
         return None
 
     def _score(self, end: EndOfStream) -> DemoResult:
-        events = [e for e in self._events.pop(end.epoch, []) if e.status == "final"]
+        events = [e for e in self._events.pop((end.run_id, end.epoch), []) if e.status == "final"]
         trajectory = self._ended.popleft() if self._ended else Trajectory(demo=end.demo)
         demo = end.demo if end.demo is not None else trajectory.demo
         rate = events[0].sample_rate_hz if events else self.sample_rate_hz
@@ -140,7 +144,7 @@ class RigEvaluation:
         report = EvaluationReport(
             rig=self.rig, demo=demo, epoch=end.epoch, tolerance_samples=tolerance, sample_rate_hz=rate,
             truth=truth, detected=detected, score=score, events=len(events),
-            missing_sequences=self._missing.pop(end.epoch, 0),
+            missing_sequences=self._missing.pop((end.run_id, end.epoch), 0),
             processing_latency_ms=percentiles([e.processing_latency_ms for e in events]),
             detection_delay_s=percentiles([e.detection_delay_s for e in events]),
         )

@@ -295,6 +295,33 @@ class EndOfStream(_Message):
     demo: str | None = None
     frames: int = Field(ge=0, description="frames the sender published (replayer) or accepted (segmenter)")
     epoch: int = Field(default=0, ge=0, description="segmenter restart counter of the stream that ended")
+    run_id: int = Field(default=0, ge=0, description="segmenter run of the stream that ended (0 from a replayer)")
+    sequence: int = Field(default=0, ge=0, description="segmenter: the sequence number after the stream's last event, "
+                                                       "so a receiver can tell that it missed the last ones")
+    timed_out: bool = Field(default=False, description="segmenter: ended because the rig's frames stopped "
+                                                       "(no end of stream from the sender)")
+
+
+StartReason = Literal["service_started", "end_of_stream", "idle_timeout", "segmenter_failed"]
+
+
+class StreamStarted(_Message):
+    """Published by the segmenter on the segments key before a stream's first event: from
+    ``first_frame_number`` on, the rig is segmented with fresh state (sample indices count from that frame).
+
+    ``reason`` says why the state is fresh: the service (re)started (``run_id`` is new, sequence numbers
+    start again at 0), the previous stream ended, its frames stopped for longer than the idle limit, or
+    its segmenter failed. ``docs/reliability.md`` has the restart semantics.
+    """
+
+    kind: Literal["stream_started"] = "stream_started"
+    rig: str = Field(min_length=1)
+    run_id: int = Field(ge=0, description="segmenter run: wall-clock ns when this service process took the rig on")
+    epoch: int = Field(ge=0, description="segmenter restart counter within the run")
+    sequence: int = Field(ge=0, description="sequence number the stream's first event will carry")
+    reason: StartReason
+    first_frame_number: int = Field(ge=0, lt=2**32)
+    first_time_ns: int = Field(description="source timestamp of the stream's first frame")
 
 
 class SegmentEvent(_Message):
@@ -302,8 +329,10 @@ class SegmentEvent(_Message):
 
     kind: Literal["segment_event"] = "segment_event"
     rig: str = Field(min_length=1)
-    sequence: int = Field(ge=0, description="per rig, +1 for every event the service publishes")
+    sequence: int = Field(ge=0, description="per rig and run, +1 for every event the service publishes")
     epoch: int = Field(ge=0, description="segmenter restart counter: +1 after every end of stream")
+    run_id: int = Field(default=0, ge=0, description="segmenter run (see stream_started): a new value means the "
+                                                     "service restarted and sequence numbers began again at 0")
     status: Literal["final", "tentative", "retracted"]
     sample_index: int = Field(ge=0, description="segmentation-rate sample index of the change point")
     time_s: float = Field(description="stream time of the change point")
@@ -325,11 +354,11 @@ class SegmentEvent(_Message):
     @classmethod
     def from_change_point(
         cls, point: ChangePoint, *, rig: str, sequence: int, epoch: int, sample_rate_hz: float,
-        trigger_frame_number: int, processing_latency_ms: float,
+        trigger_frame_number: int, processing_latency_ms: float, run_id: int = 0,
     ) -> SegmentEvent:
         return cls(
-            rig=rig, sequence=sequence, epoch=epoch, status=point.status, sample_index=point.sample_index,
-            time_s=point.time_s, segment_start_index=point.segment_start_index,
+            rig=rig, sequence=sequence, epoch=epoch, run_id=run_id, status=point.status,
+            sample_index=point.sample_index, time_s=point.time_s, segment_start_index=point.segment_start_index,
             segment_start_s=point.segment_start_s, segment_end_index=point.sample_index,
             segment_end_s=point.time_s, centre=point.centre, posterior=min(max(point.posterior, 0.0), 1.0),
             forced=point.forced, emitted_at_s=point.emitted_at_s, detection_delay_s=point.detection_delay_s,
@@ -354,6 +383,7 @@ class Metrics(_Message):
     wall_time_ns: int
     interval_s: float = Field(ge=0, description="wall time the percentiles cover")
     epoch: int = Field(ge=0)
+    run_id: int = Field(default=0, ge=0, description="segmenter run (see stream_started)")
     frames_in: int = Field(ge=0, description="payloads received on the rig's frames key")
     frames_accepted: int = Field(ge=0)
     dropped: int = Field(ge=0, description="frames dropped from the full queue (oldest first)")
@@ -403,6 +433,7 @@ class EvaluationReport(_Message):
 JSON_MESSAGES: dict[str, type[BaseModel]] = {
     "labels": Labels,
     "end_of_stream": EndOfStream,
+    "stream_started": StreamStarted,
     "segment_event": SegmentEvent,
     "metrics": Metrics,
     "evaluation_report": EvaluationReport,
@@ -413,7 +444,9 @@ def encode_message(message: BaseModel) -> bytes:
     return message.model_dump_json().encode()
 
 
-def decode_message(data: bytes | str) -> Labels | EndOfStream | SegmentEvent | Metrics | EvaluationReport:
+def decode_message(
+    data: bytes | str,
+) -> Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport:
     """Any JSON message, chosen by its ``kind``; :class:`PayloadError` says why a payload is not one."""
     try:
         payload = json.loads(data)

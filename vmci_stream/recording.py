@@ -32,17 +32,17 @@ from vmci_stream.errors import FileFormatError, InputError
 from vmci_stream.labels import LabelSegment
 from vmci_stream.messages import (
     JSON_MESSAGES, EndOfStream, EvaluationReport, Labels, LabelSegmentModel, Metrics, MocapFrame, PayloadError, SegmentEvent,
-    encode_frame, encode_message, frame_from_json, frame_to_json, key_for,
+    StreamStarted, encode_frame, encode_message, frame_from_json, frame_to_json, key_for,
 )
 from vmci_stream.qtm_tsv import QtmRecording
 from vmci_stream.schemas import MODELS, schema_bytes
 
-RecordedMessage = MocapFrame | Labels | EndOfStream | SegmentEvent | Metrics | EvaluationReport
+RecordedMessage = MocapFrame | Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport
 
 SCHEMA_PREFIX = "vmci."
 DEFAULT_CHUNK_BYTES = 1 << 20
 _KIND_OF_MODEL: dict[type[BaseModel], str] = {model: kind for kind, model in MODELS.items()}
-_DEFAULT_CHANNEL = {"frame": "frames", "end_of_stream": "frames", "labels": "labels",
+_DEFAULT_CHANNEL = {"frame": "frames", "end_of_stream": "frames", "labels": "labels", "stream_started": "segments",
                     "segment_event": "segments", "metrics": "metrics", "evaluation_report": "report"}
 
 
@@ -154,10 +154,11 @@ def _decode(kind: str, data: bytes) -> RecordedMessage:
 
 def _records(path: Path) -> Iterator[object]:
     with path.open("rb") as stream:
-        # Chunks whole: a chunk cut off by a crash fails as a unit instead of yielding half its messages.
+        # Chunks whole: a chunk cut off by a crash fails as a unit instead of yielding half its messages;
+        # its CRC turns a damaged byte inside it into the end of the readable part, not a changed message.
         for record in StreamReader(stream, emit_chunks=True).records:
             if isinstance(record, Chunk):
-                yield from breakup_chunk(record)
+                yield from breakup_chunk(record, validate_crc=True)
             else:
                 yield record
 

@@ -19,7 +19,8 @@ import numpy as np
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
 from vmci_stream.messages import (
-    FRAME_MAGIC, EndOfStream, Metrics, PayloadError, Percentiles, SegmentEvent, decode_marker, decode_message,
+    FRAME_MAGIC, EndOfStream, Metrics, PayloadError, Percentiles, SegmentEvent, StartReason, StreamStarted,
+    decode_marker, decode_message,
 )
 from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
 
@@ -71,8 +72,10 @@ class Samples:
 
 @dataclass(frozen=True)
 class Outcome:
-    """What one payload produced: events to publish in order, then possibly the stream's end marker."""
+    """What one payload produced, to publish in this order: the announcement of a fresh stream, events,
+    the stream's end marker."""
 
+    started: StreamStarted | None = None
     events: tuple[SegmentEvent, ...] = ()
     end: EndOfStream | None = None
     rejected: PayloadError | None = None
@@ -84,10 +87,16 @@ NOTHING = Outcome()
 
 
 class RigStream:
-    """The state of one rig: its segmenter, its counters, its sequence numbers."""
+    """The state of one rig: its segmenter, its counters, its sequence numbers.
 
-    def __init__(self, rig: str, params: SegmenterParams, hand_marker: str, default_rate_hz: float | None) -> None:
+    ``run_id`` tells this service run apart from earlier ones (default: the wall clock now), so that a
+    receiver seeing sequence numbers start again at 0 knows the segmenter restarted rather than lost events.
+    """
+
+    def __init__(self, rig: str, params: SegmenterParams, hand_marker: str, default_rate_hz: float | None,
+                 run_id: int | None = None) -> None:
         self.rig = rig
+        self.run_id = time.time_ns() if run_id is None else run_id
         self.params = params
         self.hand_marker = hand_marker
         self.default_rate_hz = default_rate_hz
@@ -105,8 +114,11 @@ class RigStream:
         self.latency_ms = Samples(1e-6)
         """Per event: from the triggering frame's arrival to the event's publication."""
         self._segmenter: StreamSegmenter | None = None
+        self._start_reason: StartReason = "service_started"
+        self._announced = False
         self._epoch_frames = 0
         self._last_time_ns: int | None = None
+        self._last_arrival_ns = 0
         self._last_frame_number = 0
         self._sequence = 0
         self._metrics_sequence = 0
@@ -147,11 +159,18 @@ class RigStream:
         except InputError as error:
             raise PayloadError("rejected_by_engine", str(error)) from None
         self._last_time_ns = sample.time_ns
+        self._last_arrival_ns = arrival_ns
         self._last_frame_number = sample.frame_number
         self.frames_accepted += 1
         self._epoch_frames += 1
         if position[0] != position[0]:  # NaN: occluded (decode_marker admits all three NaN or none)
             self.occluded_frames += 1
+        if not self._announced:
+            self._announced = True
+            started = StreamStarted(rig=self.rig, run_id=self.run_id, epoch=self.epoch, sequence=self._sequence,
+                                    reason=self._start_reason, first_frame_number=sample.frame_number,
+                                    first_time_ns=sample.time_ns)
+            return Outcome(started=started, events=self._events(points, arrival_ns))
         return Outcome(events=self._events(points, arrival_ns)) if points else NOTHING
 
     def _segmenter_for(self, rate_hz: float | None) -> StreamSegmenter:
@@ -173,22 +192,38 @@ class RigStream:
             raise PayloadError("wrong_type", f"a {message.kind} message on the frames key")
         if message.rig != self.rig:
             raise PayloadError("rig_mismatch", f"end of stream of rig {message.rig!r} on the key of rig {self.rig!r}")
+        return self._end(message.demo, arrival_ns, timed_out=False)
+
+    def expire(self, now_ns: int, idle_ns: int) -> Outcome | None:
+        """End the stream when its last frame arrived more than ``idle_ns`` before ``now_ns``
+        (``perf_counter_ns``): the sender is gone without an end of stream, so its last change points are
+        flushed now, and whatever it sends next starts a new stream (its times may start again)."""
+        if not self._epoch_frames or now_ns - self._last_arrival_ns <= idle_ns:
+            return None
+        return self._end(None, now_ns, timed_out=True)
+
+    def _end(self, demo: str | None, arrival_ns: int, *, timed_out: bool) -> Outcome:
         points: list[ChangePoint] = []
         if self._segmenter is not None:
             points = self._segmenter.finish()
             self._gaps_before += self._segmenter_gaps()
         events = self._events(points, arrival_ns)
-        end = EndOfStream(rig=self.rig, demo=message.demo, frames=self._epoch_frames, epoch=self.epoch)
-        self._segmenter, self._last_time_ns, self._epoch_frames = None, None, 0
-        self.epoch += 1
+        end = EndOfStream(rig=self.rig, demo=demo, frames=self._epoch_frames, epoch=self.epoch, run_id=self.run_id,
+                          sequence=self._sequence, timed_out=timed_out)
+        self._new_epoch("idle_timeout" if timed_out else "end_of_stream")
         return Outcome(events=events, end=end)
+
+    def _new_epoch(self, reason: StartReason) -> None:
+        self._segmenter, self._last_time_ns, self._epoch_frames = None, None, 0
+        self._start_reason, self._announced = reason, False
+        self.epoch += 1
 
     def _events(self, points: list[ChangePoint], arrival_ns: int) -> tuple[SegmentEvent, ...]:
         events = []
         for point in points:
             events.append(SegmentEvent.from_change_point(
-                point, rig=self.rig, sequence=self._sequence, epoch=self.epoch, sample_rate_hz=self.params.rate_hz,
-                trigger_frame_number=self._last_frame_number,
+                point, rig=self.rig, sequence=self._sequence, epoch=self.epoch, run_id=self.run_id,
+                sample_rate_hz=self.params.rate_hz, trigger_frame_number=self._last_frame_number,
                 processing_latency_ms=(time.perf_counter_ns() - arrival_ns) / 1e6,
             ))
             self._sequence += 1
@@ -205,8 +240,7 @@ class RigStream:
     def abandon(self) -> None:
         """Drop the segmenter after it failed unexpectedly: the next frame starts a new stream."""
         self._gaps_before += self._segmenter_gaps()
-        self._segmenter, self._last_time_ns, self._epoch_frames = None, None, 0
-        self.epoch += 1
+        self._new_epoch("segmenter_failed")
 
     def _segmenter_gaps(self) -> int:
         segmenter = self._segmenter
@@ -218,7 +252,7 @@ class RigStream:
         message = Metrics(
             rig=self.rig, sequence=self._metrics_sequence, wall_time_ns=time.time_ns(), interval_s=interval_s,
             epoch=self.epoch, frames_in=self.frames_in, frames_accepted=self.frames_accepted, dropped=dropped,
-            occluded_frames=self.occluded_frames, gaps=self._gaps_before + self._segmenter_gaps(),
+            run_id=self.run_id, occluded_frames=self.occluded_frames, gaps=self._gaps_before + self._segmenter_gaps(),
             rejected=dict(self.rejected), queue_depth=queue_depth, queue_capacity=queue_capacity,
             events_published=self.events_published, processing_us=self.processing_us.take(),
             frame_latency_ms=self.frame_latency_ms.take(), latency_ms=self.latency_ms.take(),

@@ -11,6 +11,7 @@ Example (TOML)::
     source_rate_hz = 500           # used when frames do not carry their rate
     queue_capacity = 32768
     metrics_interval_s = 1.0
+    idle_end_s = 30.0              # a rig silent this long has its stream ended; 0 = never
 
     [zenoh]
     mode = "peer"
@@ -75,6 +76,11 @@ class ServiceConfig(BaseModel):
         description="frames buffered between Zenoh and the segmenter, all rigs together: 0.65 s of 50 rigs at 500 Hz, "
                     "enough to ride out every rig finishing its warm-up at once (~11 ms each)")
     metrics_interval_s: float = Field(1.0, gt=0)
+    idle_end_s: float = Field(
+        30.0, ge=0,
+        description="a rig whose frames stop this long (wall clock) without an end of stream has its stream ended "
+                    "by the service: its last change points are flushed and what comes next is a new stream; "
+                    "0 = never. Checked every metrics interval.")
     segmenter: SegmenterParams = Field(default_factory=SegmenterParams)
 
     @field_validator("rigs")
