@@ -1,0 +1,549 @@
+"""Overload and faults over real loopback Zenoh: a segmenter killed and restarted, publishers, subscribers and a
+router that go away and come back, a service driven past its capacity; sequence numbers show every loss."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import AsyncIterator, Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from services.record import Recorder
+from services.serve import SegmenterService
+from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_stream.event_sequence import MAX_GAPS_KEPT, EventSequence, Gap
+from vmci_stream.events import ChangePoint
+from vmci_stream.messages import (
+    EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_marker, decode_message, encode_message,
+)
+from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.recording import RecordingWriter, read_recording
+from vmci_stream.service_config import ServiceConfig, ZenohSettings
+from vmci_stream.soak import compare_events, soak_chunks, soak_simulation
+
+VMCI = [sys.executable, "-m", "vmci_stream.cli"]
+HAND = "Hand top"
+
+
+# ---------------------------------------------------------------- helpers
+@dataclass(frozen=True)
+class Stream:
+    """A simulated 60 Hz rig stream as VMF1 payloads, and what the segmenter decodes from each."""
+
+    payloads: list[bytes]
+    time_ns: list[int]
+    positions: list[list[float]]
+
+    def frame_number(self, index: int) -> int:
+        return decode_marker(self.payloads[index], HAND).frame_number
+
+
+def simulated(rig: str, seconds: float, seed: int, rate_hz: float = 60.0) -> Stream:
+    payloads, times, positions = [], [], []
+    for chunk in soak_chunks(soak_simulation(seconds / 3600, rate_hz), seed, rig):
+        payloads += chunk.payloads
+        times += chunk.time_ns
+        positions += chunk.positions_mm
+    return Stream(payloads, times, positions)
+
+
+def offline(stream: Stream, indices: Iterator[int] | range, params: SegmenterParams | None = None,
+            rate_hz: float = 60.0) -> list[ChangePoint]:
+    """The change points of one StreamSegmenter over these frames of ``stream``: what one stream's events must be."""
+    segmenter = StreamSegmenter(params or SegmenterParams(), source_rate_hz=rate_hz)
+    points = [point for i in indices for point in segmenter.push(stream.time_ns[i] / 1e9, stream.positions[i])]
+    return points + segmenter.finish()
+
+
+class Sink:
+    """Every message on the segments and metrics keys of ``rigs``, in arrival order."""
+
+    def __init__(self, session: zenoh.Session, rigs: str = "*") -> None:
+        self.messages: list[object] = []
+        self._loop = asyncio.get_running_loop()
+        self._subscribers = [session.declare_subscriber(f"vmci/{rigs}/{channel}", self._callback)
+                             for channel in ("segments", "metrics")]
+
+    def _callback(self, sample: zenoh.Sample) -> None:
+        message = decode_message(sample.payload.to_bytes())
+        self._loop.call_soon_threadsafe(self.messages.append, message)
+
+    def of(self, kind: type, rig: str | None = None) -> list:
+        return [m for m in self.messages if isinstance(m, kind) and (rig is None or m.rig == rig)]
+
+    def segments(self, rig: str) -> list[StreamStarted | SegmentEvent | EndOfStream]:
+        return [m for m in self.messages if isinstance(m, (StreamStarted, SegmentEvent, EndOfStream)) and m.rig == rig]
+
+    def last_metrics(self, rig: str) -> Metrics | None:
+        metrics = self.of(Metrics, rig)
+        return metrics[-1] if metrics else None
+
+    def close(self) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+
+
+async def until(condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
+    async with asyncio.timeout(timeout_s):
+        while not condition():
+            await asyncio.sleep(0.01)
+
+
+def sequence_of(messages: Sequence[object]) -> EventSequence:
+    sequence = EventSequence()
+    for message in messages:
+        if isinstance(message, (StreamStarted, SegmentEvent, EndOfStream)):
+            sequence.observe(message)
+    return sequence
+
+
+@pytest.fixture
+def sessions() -> Iterator[Callable[..., zenoh.Session]]:
+    opened: list[zenoh.Session] = []
+
+    def open_(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer") -> zenoh.Session:
+        session = zenoh.open(session_config(listen if listen is not None else [ANY_LOOPBACK_PORT], connect or [], mode,
+                                            connect_timeout_ms=10_000 if mode == "client" else None))
+        opened.append(session)
+        return session
+
+    yield open_
+    for session in opened:
+        session.close()
+
+
+@contextlib.asynccontextmanager
+async def running(service: SegmenterService | Recorder) -> AsyncIterator[None]:
+    task = asyncio.create_task(service.run())
+    await asyncio.wait_for(service.ready.wait(), 10)
+    try:
+        yield
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+async def matched(publisher: zenoh.Publisher, want: bool = True, timeout_s: float = 20.0) -> None:
+    await until(lambda: bool(publisher.matching_status.matching) == want, timeout_s)
+
+
+def frames_publisher(session: zenoh.Session, rig: str) -> zenoh.Publisher:
+    return session.declare_publisher(f"vmci/{rig}/frames", congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+async def publish(publisher: zenoh.Publisher, payloads: Sequence[bytes]) -> None:
+    for i, payload in enumerate(payloads):
+        publisher.put(payload)
+        if i % 256 == 255:
+            await asyncio.sleep(0)  # let this loop's own subscribers and services take their turn
+
+
+def wait_listening(endpoint: str, process: subprocess.Popen[bytes], timeout_s: float = 30.0) -> None:
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        assert process.poll() is None, f"exited with {process.returncode}"
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.5):
+                return
+        except OSError:
+            assert time.monotonic() < deadline, f"nothing listens on {endpoint}"
+            time.sleep(0.05)
+
+
+@pytest.fixture
+def processes() -> Iterator[Callable[[list[str]], subprocess.Popen[bytes]]]:
+    started: list[subprocess.Popen[bytes]] = []
+
+    def start(argv: list[str]) -> subprocess.Popen[bytes]:
+        process = subprocess.Popen([*VMCI, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        started.append(process)
+        return process
+
+    yield start
+    for process in started:
+        if process.poll() is None:
+            process.kill()
+        process.wait(timeout=10)
+
+
+def event_fields(events: Sequence[SegmentEvent]) -> list[tuple[object, ...]]:
+    return [(e.sample_index, e.segment_start_index, e.centre) for e in events]
+
+
+# ---------------------------------------------------------------- what sequence numbers tell a receiver
+def started(sequence: int, run_id: int = 1, reason: str = "service_started") -> StreamStarted:
+    return StreamStarted(rig="r", run_id=run_id, epoch=0, sequence=sequence, reason=reason, first_frame_number=0,
+                         first_time_ns=0)
+
+
+def event(sequence: int, run_id: int = 1) -> SegmentEvent:
+    return SegmentEvent(rig="r", sequence=sequence, epoch=0, run_id=run_id, status="final", sample_index=sequence + 1,
+                        time_s=0.0, segment_start_index=0, segment_start_s=0.0, segment_end_index=sequence + 1,
+                        segment_end_s=0.0, centre=2, posterior=1.0, forced=False, emitted_at_s=0.0,
+                        detection_delay_s=0.0, sample_rate_hz=20.0, trigger_frame_number=0, processing_latency_ms=0.0)
+
+
+def end(sequence: int, run_id: int = 1) -> EndOfStream:
+    return EndOfStream(rig="r", frames=1, run_id=run_id, sequence=sequence)
+
+
+@pytest.mark.parametrize(("messages", "missing", "repeated", "restarts"), [
+    ([started(0), event(0), event(1), event(2), end(3)], 0, 0, 0),
+    ([started(0), event(0), event(3), end(4)], 2, 0, 0),  # two lost in the middle
+    ([started(0), event(0), end(3)], 2, 0, 0),  # the stream's last two lost: only its end tells
+    ([event(0), event(1), event(1), event(0), event(2)], 0, 2, 0),  # repeated or late: not lost
+    ([event(57), event(58)], 0, 0, 0),  # joined mid-run: what came before is not a loss
+    ([event(0), event(1), started(0, run_id=2), event(0, run_id=2), end(1, run_id=2)], 0, 0, 1),  # a restart
+    ([event(0), event(1), event(2, run_id=2)], 2, 0, 1),  # a restart whose announcement and first events were lost
+    ([started(0), event(0), started(5, reason="end_of_stream"), event(5)], 4, 0, 0),
+])
+def test_sequence_numbers_tell_lost_repeated_and_restarted(
+    messages: list[StreamStarted | SegmentEvent | EndOfStream], missing: int, repeated: int, restarts: int
+) -> None:
+    sequence = EventSequence()
+    reported = sum(sequence.observe(message) for message in messages)
+    assert (sequence.missing, sequence.repeated, sequence.restarts) == (missing, repeated, restarts)
+    assert reported == missing == sum(gap.count for gap in sequence.gaps)
+
+
+def test_a_long_outage_keeps_the_counts_in_bounded_memory() -> None:
+    sequence = EventSequence()
+    for k in range(10 * MAX_GAPS_KEPT):
+        sequence.observe(event(2 * k))
+    assert sequence.missing == 10 * MAX_GAPS_KEPT - 1 and len(sequence.gaps) == MAX_GAPS_KEPT
+    assert sequence.gaps[0] == Gap("r", 1, 1, 1)
+
+
+# ---------------------------------------------------------------- overload
+FLOOD = """
+import json, sys, time, zenoh
+from services.zenoh_config import session_config
+from vmci_stream.messages import EndOfStream, encode_message
+from vmci_stream.soak import soak_chunks, soak_simulation
+endpoint, rigs, rate, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
+frames = int(rate * seconds / rigs)
+# 20 Hz frames: every one is an engine step, the most expensive kind of frame.
+streams = [[p for c in soak_chunks(soak_simulation(frames / 20 / 3600, 20.0), seed=k, rig=f"load{k}") for p in c.payloads]
+           for k in range(rigs)]
+session = zenoh.open(session_config([], [endpoint]))
+publishers = [session.declare_publisher(f"vmci/load{k}/frames", congestion_control=zenoh.CongestionControl.BLOCK)
+              for k in range(rigs)]
+while not all(p.matching_status.matching for p in publishers):
+    time.sleep(0.005)
+start = time.perf_counter()
+for i in range(frames):
+    for k, publisher in enumerate(publishers):
+        publisher.put(streams[k][i])
+    ahead = start + (i + 1) * rigs / rate - time.perf_counter()
+    if ahead > 0.002:
+        time.sleep(ahead)
+for k, publisher in enumerate(publishers):
+    publisher.put(encode_message(EndOfStream(rig=f"load{k}", frames=frames)))
+print(json.dumps({"frames_per_rig": frames, "wall_s": time.perf_counter() - start}))
+for publisher in publishers:
+    publisher.undeclare()
+session.close()
+"""
+
+
+async def test_overload_drops_the_oldest_counted_latency_stays_bounded_and_it_recovers(
+    sessions: Callable[..., zenoh.Session],
+) -> None:
+    endpoint = free_loopback_endpoint()
+    capacity, rigs, rate, seconds = 500, 6, 15000.0, 2.5  # about three times what the service can take
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(queue_capacity=capacity, metrics_interval_s=0.1))
+    client = sessions(connect=[endpoint])
+    sink = Sink(client)
+    async with running(service):
+        flood = await asyncio.create_subprocess_exec(sys.executable, "-c", FLOOD, endpoint, str(rigs), str(rate),
+                                                     str(seconds), stdout=asyncio.subprocess.PIPE)
+        out, _ = await asyncio.wait_for(flood.communicate(), 60)
+        assert flood.returncode == 0
+        frames = json.loads(out)["frames_per_rig"]
+        load = [f"load{k}" for k in range(rigs)]
+        # Every payload is accounted for: segmented or rejected, or dropped from the full queue.
+        await until(lambda: all((m := sink.last_metrics(rig)) is not None and m.frames_in + m.dropped == frames + 1
+                                for rig in load), 30)
+        overloaded = {rig: sink.last_metrics(rig) for rig in load}
+        mark = len(sink.messages)
+
+        # The load falls: one rig at a pace the service easily keeps (20 Hz frames, 100 per second).
+        calm = simulated("calm", 150, seed=9, rate_hz=20.0)
+        publisher = frames_publisher(client, "calm")
+        await matched(publisher)
+        for payload in calm.payloads[:300]:
+            publisher.put(payload)
+            await asyncio.sleep(0.01)
+        await until(lambda: (m := sink.last_metrics("calm")) is not None and m.frames_in == 300, 10)
+    during = [m for m in sink.of(Metrics)[:mark] if m.rig in load and m.frame_latency_ms.count]
+    dropped = sum(m.dropped for m in overloaded.values())
+    processed = sum(m.frames_in for m in overloaded.values())
+    assert dropped > processed, "the publisher did not outrun the service: no overload"
+    assert all(m.rejected == {} for m in overloaded.values())  # drop-oldest keeps each rig's frames in order
+    # While overloaded no frame waited longer than the bounded queue allows; in an unbounded one the
+    # last frame would have waited for everything that was dropped.
+    worst_ms = max(m.frame_latency_ms.max for m in during)
+    per_frame_ms = max(m.processing_us.p50 for m in during) / 1e3
+    assert worst_ms < 1000.0, f"a frame waited {worst_ms:.0f} ms in a {capacity}-frame queue"
+    assert worst_ms < dropped * per_frame_ms / 4
+    assert during[-1].wall_time_ns - during[0].wall_time_ns > 1.5e9  # overloaded for seconds, not a burst
+    after = [m for m in sink.messages[mark:] if isinstance(m, Metrics)]
+    assert all(m.dropped == overloaded[m.rig].dropped for m in after if m.rig in load)  # no drops once it falls
+    calm_metrics = [m for m in after if m.rig == "calm"]
+    assert calm_metrics[-1].dropped == 0 and calm_metrics[-1].frames_accepted == 300
+    steady = [m for m in calm_metrics if m.frame_latency_ms.count and m.frames_in > 50]
+    assert steady and max(m.frame_latency_ms.p99 for m in steady) < 50.0  # recovered: frames processed at once
+    assert all(m.queue_depth < 10 for m in steady)
+
+
+# ---------------------------------------------------------------- the segmenter killed and restarted
+async def test_a_segmenter_killed_mid_stream_restarts_with_fresh_state_and_says_so(
+    tmp_path: Path, sessions: Callable[..., zenoh.Session], processes: Callable[[list[str]], subprocess.Popen[bytes]],
+) -> None:
+    endpoint = free_loopback_endpoint()
+    config = tmp_path / "serve.json"
+    config.write_text(ServiceConfig(rigs=["crash"], metrics_interval_s=0.1,
+                                    zenoh=ZenohSettings(listen=[endpoint])).model_dump_json())
+    stream = simulated("crash", 150, seed=5)
+    killed_at, back_at = 3600, 4200  # frames: 60 s of stream, then 10 s while no segmenter runs
+    first = processes(["serve", "--config", str(config)])
+    wait_listening(endpoint, first)
+    client = sessions(connect=[endpoint])
+    sink = Sink(client, "crash")
+    publisher = frames_publisher(client, "crash")
+    await matched(publisher)
+    await publish(publisher, stream.payloads[:killed_at])
+    await until(lambda: (m := sink.last_metrics("crash")) is not None and m.frames_in == killed_at
+                and len(sink.of(SegmentEvent)) == m.events_published > 0)
+    first.send_signal(signal.SIGKILL)  # no chance to flush or say goodbye
+    first.wait(timeout=10)
+    await matched(publisher, False)
+    await publish(publisher, stream.payloads[killed_at:back_at])  # nobody takes these
+    second = processes(["serve", "--config", str(config)])
+    wait_listening(endpoint, second)
+    await matched(publisher)
+    await publish(publisher, stream.payloads[back_at:])
+    publisher.put(encode_message(EndOfStream(rig="crash", frames=len(stream.payloads))))
+    await until(lambda: bool(sink.of(EndOfStream)))
+    second.terminate()
+    assert second.wait(timeout=15) == 0
+
+    announcements = sink.of(StreamStarted)
+    assert [a.reason for a in announcements] == ["service_started", "service_started"]
+    before, after = announcements
+    assert before.run_id != after.run_id and after.sequence == 0 and after.epoch == 0
+    assert after.first_frame_number == stream.frame_number(back_at)
+    sequence = sequence_of(sink.messages)
+    assert (sequence.restarts, sequence.missing, sequence.repeated) == (1, 0, 0)
+    events = sink.of(SegmentEvent)
+    runs = [[e for e in events if e.run_id == a.run_id] for a in announcements]
+    assert [e.sequence for e in runs[1]] == list(range(len(runs[1])))
+    # Before the crash: what the frames until then gave offline; after it: a fresh segmenter from the
+    # first frame it got, exactly as if the stream had begun there.
+    reference = StreamSegmenter(SegmenterParams(), source_rate_hz=60.0)
+    until_crash = [p for i in range(killed_at) for p in reference.push(stream.time_ns[i] / 1e9, stream.positions[i])]
+    assert compare_events(runs[0], until_crash, 20.0).match
+    assert compare_events(runs[1], offline(stream, range(back_at, len(stream.payloads))), 20.0).match
+    (ended,) = sink.of(EndOfStream)
+    assert ended.run_id == after.run_id and ended.sequence == len(runs[1]) and not ended.timed_out
+
+
+# ---------------------------------------------------------------- publishers that go away
+async def test_a_publisher_gone_and_back_with_its_stream_going_on_is_one_stream_with_a_gap(
+    sessions: Callable[..., zenoh.Session],
+) -> None:
+    endpoint = free_loopback_endpoint()
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1, idle_end_s=30))
+    sink = Sink(sessions(connect=[endpoint]), "bridge")
+    stream = simulated("bridge", 120, seed=6)
+    lost_from, back_at = 3000, 3600  # a 10 s hole in the stream: longer than any bridged occlusion
+    sent = 0
+    async with running(service):
+        for part in (range(lost_from), range(back_at, len(stream.payloads))):
+            source = sessions(connect=[endpoint])  # a new session each time, as a restarted bridge would open
+            publisher = frames_publisher(source, "bridge")
+            await matched(publisher)
+            await publish(publisher, [stream.payloads[i] for i in part])
+            sent += len(part)
+            await until(lambda: (m := sink.last_metrics("bridge")) is not None and m.frames_in == sent)
+            publisher.undeclare()
+            source.close()
+            await asyncio.sleep(0.3)
+        source = sessions(connect=[endpoint])
+        publisher = frames_publisher(source, "bridge")
+        await matched(publisher)
+        publisher.put(encode_message(EndOfStream(rig="bridge", frames=0)))
+        await until(lambda: bool(sink.of(EndOfStream)))
+        await until(lambda: sink.last_metrics("bridge").epoch == 1)
+    metrics = sink.last_metrics("bridge")
+    assert metrics.rejected == {} and metrics.gaps >= 1 and metrics.frames_accepted == len(stream.payloads) - 600
+    assert len(sink.of(StreamStarted)) == 1  # the same stream went on: same state, same normalisation
+    sequence = sequence_of(sink.messages)
+    assert (sequence.missing, sequence.restarts) == (0, 0)
+    expected = offline(stream, [*range(lost_from), *range(back_at, len(stream.payloads))])
+    assert compare_events(sink.of(SegmentEvent), expected, 20.0).match
+
+
+@pytest.mark.parametrize("idle_end_s", [0.5, 0.0])
+async def test_a_replayer_restarted_from_the_beginning_is_a_new_stream_once_the_old_one_timed_out(
+    sessions: Callable[..., zenoh.Session], idle_end_s: float,
+) -> None:
+    endpoint = free_loopback_endpoint()
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1, idle_end_s=idle_end_s))
+    sink = Sink(sessions(connect=[endpoint]), "replay")
+    stream = simulated("replay", 60, seed=7)
+    cut = 2400  # the first replayer dies 40 s into the recording, without an end of stream
+    async with running(service):
+        source = sessions(connect=[endpoint])
+        publisher = frames_publisher(source, "replay")
+        await matched(publisher)
+        await publish(publisher, stream.payloads[:cut])
+        await until(lambda: (m := sink.last_metrics("replay")) is not None and m.frames_in == cut)
+        source.close()
+        await asyncio.sleep(1.0)
+        again = frames_publisher(sessions(connect=[endpoint]), "replay")
+        await matched(again)
+        await publish(again, stream.payloads)
+        again.put(encode_message(EndOfStream(rig="replay", demo="again", frames=len(stream.payloads))))
+        await until(lambda: any(e.demo == "again" for e in sink.of(EndOfStream)))
+        await until(lambda: sink.last_metrics("replay").frames_in == cut + len(stream.payloads) + 1)
+    metrics = sink.last_metrics("replay")
+    ends = sink.of(EndOfStream)
+    if idle_end_s:
+        # The dead replayer's stream was ended by the service: its last change points flushed, marked timed out.
+        assert [(e.timed_out, e.epoch, e.frames) for e in ends] == [(True, 0, cut), (False, 1, len(stream.payloads))]
+        assert [a.reason for a in sink.of(StreamStarted)] == ["service_started", "idle_timeout"]
+        assert metrics.rejected == {}
+        events = sink.of(SegmentEvent)
+        assert compare_events([e for e in events if e.epoch == 0], offline(stream, range(cut)), 20.0).match
+        assert compare_events([e for e in events if e.epoch == 1], offline(stream, range(len(stream.payloads))),
+                              20.0).match
+        assert sequence_of(sink.messages).missing == 0
+    else:
+        # Never timing out, the restarted replay's times lie before the ones already seen: refused until its
+        # end of stream (the documented reason for idle_end_s).
+        assert metrics.rejected == {"time_backwards": cut} and len(ends) == 1 and not ends[0].timed_out
+
+
+# ---------------------------------------------------------------- subscribers and routers that go away
+async def test_a_subscriber_gone_and_back_learns_exactly_how_many_events_it_missed(
+    sessions: Callable[..., zenoh.Session],
+) -> None:
+    endpoint = free_loopback_endpoint()
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1))
+    stream = simulated("watched", 180, seed=8)
+    thirds = [range(0, 3600), range(3600, 7200), range(7200, len(stream.payloads))]
+    monitor = Sink(sessions(connect=[endpoint]), "watched")  # stays, to know what the service published
+    received: list[object] = []
+    async with running(service):
+        publisher = frames_publisher(sessions(connect=[endpoint]), "watched")
+        await matched(publisher)
+        for k, part in enumerate(thirds):
+            subscriber_session = sessions(connect=[endpoint]) if k != 1 else None
+            robot = Sink(subscriber_session, "watched") if subscriber_session is not None else None
+            await asyncio.sleep(0.3)  # the subscription reaches the service
+            await publish(publisher, [stream.payloads[i] for i in part])
+            if k == 2:
+                publisher.put(encode_message(EndOfStream(rig="watched", frames=len(stream.payloads))))
+                await until(lambda: bool(monitor.of(EndOfStream)) and bool(robot.of(EndOfStream)))
+            await until(lambda: (m := monitor.last_metrics("watched")) is not None and m.frames_in >= part.stop)
+            await until(lambda: len(monitor.of(SegmentEvent)) == monitor.last_metrics("watched").events_published)
+            if robot is not None:
+                received += robot.segments("watched")
+                robot.close()
+                subscriber_session.close()
+    published = monitor.of(SegmentEvent)
+    got = [m for m in received if isinstance(m, SegmentEvent)]
+    sequence = sequence_of(received)
+    assert sequence.missing > 0 and sequence.missing == len(published) - len(got)
+    (gap,) = sequence.gaps
+    assert [e.sequence for e in published[gap.first_missing:gap.first_missing + gap.count]] == \
+        list(range(gap.first_missing, gap.first_missing + gap.count))
+    assert {e.sequence for e in got} | set(range(gap.first_missing, gap.first_missing + gap.count)) == \
+        {e.sequence for e in published}
+
+
+async def test_a_router_restarted_mid_stream_loses_nothing_published_after_it_is_back(
+    sessions: Callable[..., zenoh.Session], processes: Callable[[list[str]], subprocess.Popen[bytes]],
+) -> None:
+    endpoint = free_loopback_endpoint()
+    router = processes(["router", "--listen", endpoint])
+    wait_listening(endpoint, router)
+    service = SegmenterService(sessions([], [endpoint], "client"), ServiceConfig(metrics_interval_s=0.1))
+    sink = Sink(sessions([], [endpoint], "client"), "routed")
+    stream = simulated("routed", 120, seed=10)
+    half = len(stream.payloads) // 2
+    async with running(service):
+        publisher = frames_publisher(sessions([], [endpoint], "client"), "routed")
+        await matched(publisher)
+        await publish(publisher, stream.payloads[:half])
+        await until(lambda: (m := sink.last_metrics("routed")) is not None and m.frames_in == half
+                    and len(sink.of(SegmentEvent)) == m.events_published)
+        router.send_signal(signal.SIGKILL)
+        router.wait(timeout=10)
+        await matched(publisher, False)
+        router = processes(["router", "--listen", endpoint])
+        wait_listening(endpoint, router)
+        await matched(publisher)
+        metrics_seen = len(sink.of(Metrics))
+        await until(lambda: len(sink.of(Metrics)) > metrics_seen + 2)  # the service's side is back too
+        await publish(publisher, stream.payloads[half:])
+        publisher.put(encode_message(EndOfStream(rig="routed", frames=len(stream.payloads))))
+        await until(lambda: bool(sink.of(EndOfStream)))
+    assert len(sink.of(StreamStarted)) == 1 and sink.last_metrics("routed").rejected == {}
+    assert sequence_of(sink.messages).missing == 0
+    assert compare_events(sink.of(SegmentEvent), offline(stream, range(len(stream.payloads))), 20.0).match
+
+
+# ---------------------------------------------------------------- segmenter -> recorder under normal operation
+async def test_no_event_is_lost_between_segmenter_and_recorder(
+    tmp_path: Path, sessions: Callable[..., zenoh.Session],
+) -> None:
+    endpoint = free_loopback_endpoint()
+    params = SegmenterParams(tentative=True)  # tentative and retracted events too: the busiest event stream
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1, segmenter=params))
+    output = tmp_path / "events.mcap"
+    writer = RecordingWriter(output, chunk_bytes=8 * 1024)
+    recorder = Recorder(sessions(connect=[endpoint]), writer, ["*"], flush_interval_s=0.1,
+                        channels=("segments", "metrics"))
+    rigs = {f"rig{k}": simulated(f"rig{k}", 120, seed=20 + k) for k in range(4)}
+    client = sessions(connect=[endpoint])
+    async with running(service), running(recorder):
+        publishers = {rig: frames_publisher(client, rig) for rig in rigs}
+        probe = client.declare_publisher("vmci/rig0/segments")  # matches once the recorder's subscription is here
+        for publisher in [*publishers.values(), probe]:
+            await matched(publisher)
+        probe.undeclare()
+        for i in range(len(rigs["rig0"].payloads)):  # interleaved, flat out
+            for rig, publisher in publishers.items():
+                publisher.put(rigs[rig].payloads[i])
+            if i % 64 == 63:
+                await asyncio.sleep(0)
+        for rig, publisher in publishers.items():
+            publisher.put(encode_message(EndOfStream(rig=rig, frames=len(rigs[rig].payloads))))
+        await until(lambda: recorder.ends["segments"] == len(rigs), 60)
+        await asyncio.sleep(0.3)
+    writer.close()
+    recording = read_recording(output)
+    assert not recording.truncated and recording.skipped == 0
+    assert recorder.inbox is not None and sum(recorder.inbox.dropped.values()) == 0
+    assert service.inbox is not None and sum(service.inbox.dropped.values()) == 0
+    for rig, stream in rigs.items():
+        segments = [item.message for item in recording.messages
+                    if item.topic == f"vmci/{rig}/segments"]
+        events = [m for m in segments if isinstance(m, SegmentEvent)]
+        assert sequence_of(segments).missing == 0 and {e.status for e in events} >= {"final", "tentative"}
+        assert len(events) == service.streams[rig].events_published
+        assert compare_events(events, offline(stream, range(len(stream.payloads)), params), 20.0).match, rig
