@@ -141,7 +141,9 @@ class SegmenterService:
         try:
             outcome = stream.handle(payload, arrival)
         except Exception:  # a segmenter bug must not take the other rigs down with it
-            log.exception("rig %s: segmenter failed; restarting its stream", rig)
+            if "segmenter_failed" not in stream.rejected:
+                log.exception("rig %s: segmenter failed; restarting its stream (further failures are only counted)",
+                              rig)
             stream.abandon()
             return
         if outcome is NOTHING:

@@ -72,6 +72,8 @@ PAYLOAD_ERROR_KINDS: dict[str, str] = {
     "rig_mismatch": "the frame's rig differs from the rig in its key expression",
     "time_backwards": "frame time not after the previous frame's time of the same rig",
     "rejected_by_engine": "the segmenter refused the sample (its message says why)",
+    "segmenter_failed": "the segmenter raised an unexpected error on the payload (a defect, logged with its traceback "
+                        "once per rig): the rig's stream restarts with fresh state",
 }
 """Every ``PayloadError.kind`` and ``vmci serve`` rejection kind, with what it means."""
 

@@ -17,6 +17,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import BinaryIO
 
 import struct
 
@@ -152,11 +153,27 @@ def _decode(kind: str, data: bytes) -> RecordedMessage:
         raise PayloadError("malformed", str(error)) from None
 
 
+class _Capped:
+    """A file whose reads never ask for more than it has left: a damaged length field in a record must read
+    short (and fail to parse), not allocate gigabytes or overflow."""
+
+    def __init__(self, stream: BinaryIO, size: int) -> None:
+        self._stream = stream
+        self._left = size
+
+    def read(self, size: int = -1) -> bytes:
+        data = self._stream.read(self._left if size < 0 or size > self._left else size)
+        self._left -= len(data)
+        return data
+
+
 def _records(path: Path) -> Iterator[object]:
     with path.open("rb") as stream:
+        size = path.stat().st_size
         # Chunks whole: a chunk cut off by a crash fails as a unit instead of yielding half its messages;
         # its CRC turns a damaged byte inside it into the end of the readable part, not a changed message.
-        for record in StreamReader(stream, emit_chunks=True).records:
+        reader = StreamReader(_Capped(stream, size), emit_chunks=True, record_size_limit=size)  # type: ignore[arg-type]
+        for record in reader.records:
             if isinstance(record, Chunk):
                 yield from breakup_chunk(record, validate_crc=True)
             else:
@@ -194,7 +211,7 @@ def read_recording(path: str | Path, topics: Iterable[str] | None = None) -> Rec
                 complete = True
     except FileNotFoundError as error:
         raise FileFormatError(path, f"cannot read: {error}") from None
-    except (McapError, struct.error, ValueError, IndexError, KeyError, zstandard.ZstdError) as error:
+    except (McapError, struct.error, ValueError, IndexError, KeyError, OverflowError, zstandard.ZstdError) as error:
         # Damage past the last whole chunk (a crashed writer) ends the readable part.
         if not recording.messages and not schemas and not complete and _not_mcap(path):
             raise FileFormatError(path, "not an MCAP file") from None

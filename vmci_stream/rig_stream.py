@@ -238,7 +238,9 @@ class RigStream:
         self.events_published += events
 
     def abandon(self) -> None:
-        """Drop the segmenter after it failed unexpectedly: the next frame starts a new stream."""
+        """Drop the segmenter after it failed unexpectedly on the last payload (counted as ``segmenter_failed``):
+        the next frame starts a new stream."""
+        self.rejected["segmenter_failed"] += 1
         self._gaps_before += self._segmenter_gaps()
         self._new_epoch("segmenter_failed")
 

@@ -38,8 +38,11 @@ from vmci_stream.messages import DEFAULT_ENDPOINT, KEY_PREFIX
 from vmci_stream.pipeline import SegmenterParams
 
 _ENDPOINT = re.compile(r"^[a-z0-9]+/\S+$")
-# A rig is one key chunk: no '/', and the wildcards and verbatim marker only as key expressions allow.
-_RIG = re.compile(r"^(\*|[^/*$#?@]*(\$\*[^/*$#?@]*)*)$")
+# A rig is one key chunk: no '/', and the wildcards and verbatim marker only as key expressions allow
+# ('$*' never twice in a row: Zenoh refuses '$*$*').
+_RIG = re.compile(r"^(\*|[^/*$#?@]*(\$\*[^/*$#?@]+)*(\$\*)?)$")
+# The prefix is whole chunks: no wildcard, no empty chunk (no leading, trailing or doubled '/').
+_PREFIX = r"^[^/*$#?@]+(/[^/*$#?@]+)*$"
 
 
 class ZenohSettings(BaseModel):
@@ -64,7 +67,7 @@ class ServiceConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
-    key_prefix: str = Field(KEY_PREFIX, min_length=1, pattern=r"^[^*$#?@]+$")
+    key_prefix: str = Field(KEY_PREFIX, min_length=1, pattern=_PREFIX)
     rigs: list[str] = Field(
         default_factory=lambda: ["*"], min_length=1,
         description="rig names or key-expression chunks ('*', 'lab-$*'): one subscriber on <prefix>/<rig>/frames each",

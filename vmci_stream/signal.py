@@ -16,12 +16,16 @@ from scipy import signal as scipy_signal
 from vmci_stream.errors import InputError
 
 DownsampleMode = Literal["filter", "pick"]
+MAX_SOURCE_RATE_HZ = 100_000.0
+"""Ten times any motion-capture camera's frame rate; far above it the anti-aliasing filter's design degrades
+(its initial state is a singular system at 1e12 Hz), so such a rate is refused as corrupt input."""
 
 
 def decimation_factor(source_rate_hz: float, target_rate_hz: float) -> int:
     """Integer ratio of the two rates; other ratios are refused rather than resampled silently."""
-    if not (np.isfinite(source_rate_hz) and source_rate_hz > 0):
-        raise InputError(f"source rate must be a positive number of Hz, got {source_rate_hz}")
+    if not (np.isfinite(source_rate_hz) and 0 < source_rate_hz <= MAX_SOURCE_RATE_HZ):
+        raise InputError(f"source rate must be a positive number of Hz up to {MAX_SOURCE_RATE_HZ:g}, "
+                         f"got {source_rate_hz}")
     ratio = source_rate_hz / target_rate_hz
     factor = int(round(ratio))
     if factor < 1 or abs(ratio - factor) > 1e-6 * ratio:
