@@ -169,6 +169,23 @@ def test_any_payloads_into_a_rig_stream_are_counted_and_a_good_stream_after_them
     assert [(s.reason, s.epoch) for s in starts] == [("end_of_stream", epoch)]
 
 
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**62))
+def test_timestamps_far_from_zero_segment_alike(offset_ns: int) -> None:
+    """A source may stamp frames with wall-clock or uptime nanoseconds: only the differences matter."""
+    stream = RigStream(RIG, PARAMS, HAND_MARKER, None)
+    events: list[SegmentEvent] = []
+    for payload in [*GOOD, encode_message(EndOfStream(rig=RIG, frames=len(GOOD)))]:
+        if payload[:4] == FRAME_MAGIC:
+            sample = decode_marker(payload, HAND_MARKER)
+            payload = encode_frame_values(RIG, sample.frame_number, sample.time_ns + offset_ns, 20.0, (HAND_MARKER,),
+                                          list(sample.position_mm))
+        outcome = stream.handle(payload, time.perf_counter_ns())
+        assert outcome.rejected is None
+        events += outcome.events
+    assert fields(events) == GOOD_EVENTS
+
+
 class ServiceThread:
     """A SegmenterService on its own event loop thread, so that synchronous hypothesis tests can drive it."""
 
