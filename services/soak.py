@@ -109,10 +109,12 @@ class _Processes:
         self.started[name] = process
         return process
 
-    def check_alive(self) -> None:
-        for name, process in self.started.items():
-            if name == "segmenter" and process.poll() is not None:
-                raise SoakError(f"the segmenter exited with code {process.returncode}: {self.log_tail(name)}")
+    def check_alive(self, names: tuple[str, ...] = ("segmenter",)) -> None:
+        """SoakError when one of ``names`` has exited (the recorder exits by itself, once the stream has ended)."""
+        for name in names:
+            process = self.started[name]
+            if process.poll() is not None:
+                raise SoakError(f"the {name} exited with code {process.returncode}: {self.log_tail(name)}")
 
     def log_tail(self, name: str) -> str:
         lines = (self.workdir / f"{name}.log").read_text(errors="replace").strip().splitlines()
@@ -144,10 +146,10 @@ def _wait_listening(endpoint: str, processes: _Processes) -> None:
             time.sleep(0.05)
 
 
-def _wait_matched(publishers: list[zenoh.Publisher], processes: _Processes, what: str) -> None:
+def _wait_matched(publisher: zenoh.Publisher, processes: _Processes, what: str) -> None:
     deadline = time.monotonic() + START_S
-    while not all(publisher.matching_status.matching for publisher in publishers):
-        processes.check_alive()
+    while not publisher.matching_status.matching:
+        processes.check_alive(tuple(processes.started))
         if time.monotonic() > deadline:
             raise SoakError(f"no {what} subscribed within {START_S:g} s")
         time.sleep(0.01)
@@ -182,8 +184,8 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
         frames = session.declare_publisher(frames_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
         # Declared only to learn when the recorder's subscription has reached us; nothing is put on it.
         recorder_probe = session.declare_publisher(segments_key(rig))
-        _wait_matched([frames], processes, "segmenter")
-        _wait_matched([recorder_probe], processes, "recorder")
+        _wait_matched(frames, processes, "segmenter")
+        _wait_matched(recorder_probe, processes, "recorder")
         recorder_probe.undeclare()
 
         def drained(what: str) -> tuple[int, int]:
