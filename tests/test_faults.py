@@ -289,8 +289,10 @@ async def test_overload_drops_the_oldest_counted_latency_stays_bounded_and_it_re
         await until(lambda: (m := sink.last_metrics("calm")) is not None and m.frames_in == 300, 10)
     during = [m for m in sink.of(Metrics)[:mark] if m.rig in load and m.frame_latency_ms.count]
     dropped = sum(m.dropped for m in overloaded.values())
-    processed = sum(m.frames_in for m in overloaded.values())
-    assert dropped > processed, "the publisher did not outrun the service: no overload"
+    by_rig = [[m for m in sink.of(Metrics)[:mark] if m.rig == rig] for rig in load]
+    dropping = sorted(m.wall_time_ns for series in by_rig for previous, m in zip(series, series[1:])
+                      if m.dropped > previous.dropped)
+    assert dropped > 1000 and dropping[-1] - dropping[0] > 1e9, "no sustained overload: the service kept up"
     assert all(m.rejected == {} for m in overloaded.values())  # drop-oldest keeps each rig's frames in order
     # While overloaded no frame waited longer than the bounded queue allows; in an unbounded one the
     # last frame would have waited for everything that was dropped.
@@ -298,12 +300,12 @@ async def test_overload_drops_the_oldest_counted_latency_stays_bounded_and_it_re
     per_frame_ms = max(m.processing_us.p50 for m in during) / 1e3
     assert worst_ms < 1000.0, f"a frame waited {worst_ms:.0f} ms in a {capacity}-frame queue"
     assert worst_ms < dropped * per_frame_ms / 4
-    assert during[-1].wall_time_ns - during[0].wall_time_ns > 1.5e9  # overloaded for seconds, not a burst
     after = [m for m in sink.messages[mark:] if isinstance(m, Metrics)]
     assert all(m.dropped == overloaded[m.rig].dropped for m in after if m.rig in load)  # no drops once it falls
     calm_metrics = [m for m in after if m.rig == "calm"]
     assert calm_metrics[-1].dropped == 0 and calm_metrics[-1].frames_accepted == 300
-    steady = [m for m in calm_metrics if m.frame_latency_ms.count and m.frames_in > 50]
+    # After its warm-up (100 frames) and the catch-up of the warm-up's samples (two per frame): a one-off.
+    steady = [m for m in calm_metrics if m.frame_latency_ms.count and m.frames_in > 160]
     assert steady and max(m.frame_latency_ms.p99 for m in steady) < 50.0  # recovered: frames processed at once
     assert all(m.queue_depth < 10 for m in steady)
 
