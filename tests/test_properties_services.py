@@ -169,6 +169,29 @@ def test_any_payloads_into_a_rig_stream_are_counted_and_a_good_stream_after_them
     assert [(s.reason, s.epoch) for s in starts] == [("end_of_stream", epoch)]
 
 
+indices = st.lists(st.integers(0, len(GOOD) - 1), max_size=250)
+
+
+@FAST
+@given(st.one_of(indices, indices.map(sorted), indices.map(lambda i: sorted(i, reverse=True))))
+def test_duplicated_reordered_and_reversed_frames_keep_the_increasing_ones(order: list[int]) -> None:
+    """The documented correction: a frame not after the last accepted one is refused, the rest is one stream."""
+    stream = RigStream(RIG, PARAMS, HAND_MARKER, None)
+    accepted: list[bytes] = []
+    events: list[SegmentEvent] = []
+    for i in order:
+        outcome = stream.handle(GOOD[i], time.perf_counter_ns())
+        if outcome.rejected is None:
+            accepted.append(GOOD[i])
+        else:
+            assert outcome.rejected.kind == "time_backwards"
+        events += outcome.events
+    events += stream.handle(encode_message(EndOfStream(rig=RIG, frames=0)), time.perf_counter_ns()).events
+    times = [decode_marker(payload, HAND_MARKER).time_ns for payload in accepted]
+    assert times == sorted(set(times)) and stream.rejected.get("time_backwards", 0) == len(order) - len(accepted)
+    assert fields(events) == (offline_of(accepted) if accepted else [])
+
+
 @settings(max_examples=15, deadline=None)
 @given(st.integers(0, 2**62))
 def test_timestamps_far_from_zero_segment_alike(offset_ns: int) -> None:
