@@ -257,7 +257,8 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
     )
 
 
-def _progress(out: TextIO, published: int, rate_hz: float, hours: float, wall_s: float, metrics: Metrics | None) -> None:
+def _progress(out: TextIO, published: int, rate_hz: float, hours: float, wall_s: float,
+              metrics: Metrics | None) -> None:
     stream_h = published / rate_hz / 3600.0
     extra = "" if metrics is None else (f", {metrics.events_published} events, {metrics.dropped} dropped, "
                                         f"state {metrics.state_bytes / 1e3:.0f} kB")

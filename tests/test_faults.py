@@ -235,8 +235,8 @@ from vmci_stream.soak import soak_chunks, soak_simulation
 endpoint, rigs, rate, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
 frames = int(rate * seconds / rigs)
 # 20 Hz frames: every one is an engine step, the most expensive kind of frame.
-streams = [[p for c in soak_chunks(soak_simulation(frames / 20 / 3600, 20.0), seed=k, rig=f"load{k}") for p in c.payloads]
-           for k in range(rigs)]
+streams = [[p for c in soak_chunks(soak_simulation(frames / 20 / 3600, 20.0), seed=k, rig=f"load{k}")
+            for p in c.payloads] for k in range(rigs)]
 session = zenoh.open(session_config([], [endpoint]))
 publishers = [session.declare_publisher(f"vmci/load{k}/frames", congestion_control=zenoh.CongestionControl.BLOCK)
               for k in range(rigs)]

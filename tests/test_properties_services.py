@@ -13,7 +13,6 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from pathlib import Path
 
 import pytest
 import zenoh
@@ -381,7 +380,7 @@ def test_a_cut_mcap_file_gives_its_messages_up_to_the_cut(
     original, messages = recording_bytes.data, recording_bytes.messages
     cut = data.draw(st.one_of(st.integers(0, len(original)), st.integers(len(original) - 64, len(original))))
     try:
-        path, recording = read_bytes(tmp_path_factory, original[:cut])
+        _, recording = read_bytes(tmp_path_factory, original[:cut])
     except FileFormatError as error:
         assert cut < 8 and "not an MCAP file" in str(error)  # only a file without its magic is not MCAP
         return

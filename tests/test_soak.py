@@ -23,7 +23,8 @@ REQUIRED = {"stream_hours", "rate_hz", "frames", "events", "dropped", "rss_bytes
 def soak(tmp_path: Path, *arguments: str) -> tuple[subprocess.CompletedProcess[str], dict[str, object]]:
     report = tmp_path / "soak.json"
     result = subprocess.run([sys.executable, "-m", "vmci_stream.cli", "soak", *arguments, "--json", str(report),
-                             "--keep", str(tmp_path / "work")], capture_output=True, text=True, timeout=180)
+                             "--keep", str(tmp_path / "work")], capture_output=True, text=True, timeout=180,
+                            check=False)
     return result, json.loads(report.read_text()) if report.exists() else {}
 
 
@@ -78,7 +79,9 @@ def as_received(points: list[ChangePoint]) -> list[SegmentEvent]:
         processing_latency_ms=0.5).model_dump_json()) for i, point in enumerate(points)]
 
 
-def test_events_match_offline_when_every_field_of_every_change_point_is_equal(offline_points: list[ChangePoint]) -> None:
+def test_events_match_offline_when_every_field_of_every_change_point_is_equal(
+    offline_points: list[ChangePoint],
+) -> None:
     comparison = compare_events(as_received(offline_points), offline_points, 20.0)
     assert comparison.match and comparison.live == comparison.offline == len(offline_points)
 

@@ -97,13 +97,14 @@ class EventComparison:
         return self.first_difference is None
 
 
-def compare_events(live: Sequence[SegmentEvent], offline: Sequence[ChangePoint], sample_rate_hz: float) -> EventComparison:
+def compare_events(live: Sequence[SegmentEvent], offline: Sequence[ChangePoint],
+                   sample_rate_hz: float) -> EventComparison:
     """Do the published events carry exactly the offline change points, in order?"""
     for index in range(max(len(live), len(offline))):
         if index >= len(live) or index >= len(offline):
             side = "offline" if index >= len(live) else "live"
-            return EventComparison(len(live), len(offline), index,
-                                   f"event {index}: only the {side} path has it ({len(live)} live, {len(offline)} offline)")
+            return EventComparison(len(live), len(offline), index, f"event {index}: only the {side} path has it "
+                                                                   f"({len(live)} live, {len(offline)} offline)")
         want = SegmentEvent.from_change_point(offline[index], rig=live[index].rig, sequence=0, epoch=0,
                                               sample_rate_hz=sample_rate_hz, trigger_frame_number=0,
                                               processing_latency_ms=0.0).model_dump(include=_COMPARED)
@@ -140,7 +141,7 @@ class SoakReport(BaseModel):
     events_lost: int = Field(description="gaps in the recorded sequence numbers plus published but not recorded")
     dropped: int = Field(description="frames the segmenter's queue dropped")
     rejected: dict[str, int]
-    checkpoint_hours: float = Field(description="stream time of the first measurement (1 h unless the stream is shorter)")
+    checkpoint_hours: float = Field(description="stream time of the first measurement (1 h, or half a shorter stream)")
     rss_bytes_first_hour: int
     rss_bytes_end: int
     rss_growth: float = Field(description="rss_bytes_end / rss_bytes_first_hour - 1")
