@@ -96,22 +96,23 @@ class LiveEvaluator:
             return
         rig, channel = parts[-2], parts[-1]
         evaluation = self._rig(rig)
+        outcome = None
         if channel == "labels":
             evaluation.on_labels(payload)
         elif channel == "frames":
-            evaluation.on_frame(payload)
+            outcome = evaluation.on_frame(payload)
         elif channel == "segments":
             outcome = evaluation.on_segments(payload)
-            if outcome is not None:
-                # Drawing takes a few hundred ms: off the loop, so that arrivals keep being taken in.
-                report = await asyncio.to_thread(self._file, outcome)
-                self._report_publishers[rig].put(encode_message(report))
-                self.result.reports.append(report)
-                self.result.latencies_ms.extend(outcome.latencies_ms)
-                score = f"F1 {report.score.f1:.3f}" if report.score is not None else "no labels"
-                log.info("%s %s: %s (%d events)", rig, report.demo or f"stream {report.epoch}", score, report.events)
-                async with self.scored:
-                    self.scored.notify_all()
+        if outcome is not None:
+            # Drawing takes a few hundred ms: off the loop, so that arrivals keep being taken in.
+            report = await asyncio.to_thread(self._file, outcome)
+            self._report_publishers[rig].put(encode_message(report))
+            self.result.reports.append(report)
+            self.result.latencies_ms.extend(outcome.latencies_ms)
+            score = f"F1 {report.score.f1:.3f}" if report.score is not None else "no labels"
+            log.info("%s %s: %s (%d events)", rig, report.demo or f"stream {report.epoch}", score, report.events)
+            async with self.scored:
+                self.scored.notify_all()
 
     def _file(self, outcome: DemoResult) -> EvaluationReport:
         report = outcome.report

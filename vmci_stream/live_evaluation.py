@@ -71,6 +71,10 @@ class RigEvaluation:
         self.undecodable = 0
         self._trajectory = Trajectory()
         self._ended: deque[Trajectory] = deque()
+        # The segmenter's end of a stream can overtake the replayer's (another path through Zenoh):
+        # it then waits here for the trajectory, so that the report's figure has it.
+        self._waiting: deque[EndOfStream] = deque()
+        self._frames_seen = False
         # By (run_id, epoch): a restarted segmenter counts its epochs and sequence numbers from 0 again.
         self._events: dict[tuple[int, int], list[SegmentEvent]] = {}
         self._run_id: int | None = None
@@ -86,20 +90,25 @@ class RigEvaluation:
         if isinstance(message, Labels):
             self.labels[message.demo] = message
 
-    def on_frame(self, payload: bytes) -> None:
+    def on_frame(self, payload: bytes) -> DemoResult | None:
+        """A frame (its hand position kept) or the source's end of a stream (scored if the segmenter's came first)."""
+        self._frames_seen = True
         try:
             if payload[:4] == FRAME_MAGIC:
                 sample = decode_marker(payload, self.hand_marker)
                 self._trajectory.add(sample.time_ns / 1e9, sample.position_mm, sample.rate_hz)
-                return
+                return None
             message = decode_message(payload)
         except PayloadError:
             self.undecodable += 1
-            return
+            return None
         if isinstance(message, EndOfStream):
             self._trajectory.demo = message.demo
             self._ended.append(self._trajectory)
             self._trajectory = Trajectory()
+            if self._waiting:
+                return self._score(self._waiting.popleft())
+        return None
 
     def on_segments(self, payload: bytes) -> DemoResult | None:
         """An event (kept) or the segmenter's end of a stream (scored: the result)."""
@@ -118,6 +127,9 @@ class RigEvaluation:
             self._events.setdefault(stream, []).append(message)
             return None
         if isinstance(message, EndOfStream):
+            if self._frames_seen and not self._ended:
+                self._waiting.append(message)
+                return None
             return self._score(message)
         return None
 
