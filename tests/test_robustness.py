@@ -73,4 +73,6 @@ def test_segments_at_maximum_length():
     _assert_sane(events)
     finals = [cp for cp in events if cp.status == "final"]
     lengths = [cp.sample_index - cp.segment_start_index for cp in finals]
-    assert max(lengths) <= params.max_segment_samples
+    # Reported boundaries may each move by the refinement window; the inferred ones never exceed L_max.
+    refine = round(params.boundary_refine_s * params.rate_hz)
+    assert max(lengths) <= params.max_segment_samples + 2 * refine

@@ -405,6 +405,11 @@ class VmciSegmenter:
         best = int(np.argmax(eligible))  # first maximum: smallest start, then smallest centre
         k = (t + 1) % self._window
         top = eligible[best]
+        if not np.isfinite(top) and not np.isfinite(self._potential).any():
+            # No change point at t+1 is possible (-inf is the exact answer) and no alive hypothesis
+            # has any weight left: every later one would inherit -inf. Start afresh from here,
+            # from the oldest alive start, as at the stream's first sample.
+            best, top = 0, self._log_model_prior
         self._log_map[k] = top
         self._bp[k] = self._slot_start[self._part_slot[best]]
         self._bq[k] = self._part_q[best] + 1
@@ -445,7 +450,13 @@ class VmciSegmenter:
         N = self.particles
         potential = self._potential
         finite = np.isfinite(potential)
-        if N is None or not finite.any():  # no filter: the exact MAP recursion
+        if N is None:  # no filter: the exact MAP recursion
+            return
+        if not finite.any():  # nothing to weigh by (numerically degenerate): keep the newest hypotheses
+            if self._n_parts > N:
+                keep = np.zeros(self._n_parts, dtype=bool)
+                keep[-N:] = True
+                self._keep(keep)
             return
         alive = finite & (potential >= potential[finite].max() + self._log_alpha)
         if alive.sum() <= N:

@@ -54,8 +54,9 @@ class SegmenterParams(BaseModel):
     warmup_s: float = Field(5.0, gt=0, description="samples used to fix the causal normalisation")
     min_step_mm_s: float = Field(50.0, gt=0, description="floor of the per-axis hand speed scale (mm/s)")
     position_prior_delta: float = Field(10.0, gt=0, description="AR weights prior: D = delta^2 I")
-    position_frame: Literal["goal", "origin"] = Field(
-        "goal", description="AR(1) position model centred on the segment's newest sample, or on the world origin"
+    position_frame: Literal["origin", "goal"] = Field(
+        "origin", description="AR(1) position model in the normalised coordinates (origin: the first sample), "
+                              "or centred on the segment's newest sample"
     )
     speed_profile: SpeedProfile = Field(
         "minimum_jerk", description="bell of the speed model: the paper's RBF, or one vanishing at the segment ends"
