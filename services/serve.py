@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import logging
 import signal
 import time
@@ -105,6 +106,9 @@ class SegmenterService:
         subscribers = [self.session.declare_subscriber(key, inbox.callback)
                        for key in self.config.frames_key_expressions()]
         metrics_task = asyncio.create_task(self._publish_metrics())
+        # What exists now lives as long as the service: keep it out of the collector's full passes,
+        # which otherwise walk it every few thousand frames and stall one frame for milliseconds.
+        gc.freeze()
         self.ready.set()
         try:
             while True:

@@ -47,7 +47,7 @@ class ModelPriors:
 
 
 @lru_cache(maxsize=8)
-def _speed_tables(
+def speed_tables(
     max_length: int, peaks: tuple[float, ...], profile: SpeedProfile
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """RBF tables shared by every stream with the same maximum length (read-only).
@@ -192,7 +192,7 @@ class VmciSegmenter:
         lengths = np.arange(self.max_len + 1)
         self._position_gamma = log_multivariate_gamma((lengths + priors.position.nu) / 2, self.d)
         if priors.speed is not None:
-            self._reversed_phi, self._sum_phi, self._sum_phi_sq = _speed_tables(self.max_len, peaks, speed_profile)
+            self._reversed_phi, self._sum_phi, self._sum_phi_sq = speed_tables(self.max_len, peaks, speed_profile)
             self._speed_D_inv = priors.speed.D_inv
             self._speed_S = float(priors.speed.S[0, 0])
             self._speed_constant = priors.speed.constant()

@@ -26,7 +26,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from vmci_stream.engine import ModelPriors, VmciSegmenter
+from vmci_stream.engine import ModelPriors, VmciSegmenter, speed_tables
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
 from vmci_stream.evidence import PAPER_PEAKS, RegressionPrior, SpeedProfile
@@ -188,6 +188,9 @@ class StreamSegmenter:
         self.source_rate_hz = float(source_rate_hz)
         self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample)
         self._frame_period = 1.0 / self.source_rate_hz
+        if self.params.method == "vmci":
+            # Build the shared speed tables now (once per process), not in the frame that ends the warm-up.
+            speed_tables(self.params.max_segment_samples, tuple(self.params.speed_peaks), self.params.speed_profile)
         self._normaliser = CausalNormaliser(self.params)
         self._engine: VmciSegmenter | None = None
         self._engine_offset = 0  # stream sample index of the current engine's sample 0
