@@ -4,20 +4,20 @@ router that go away and come back, a service driven past its capacity; sequence 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import signal
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import AsyncIterator, Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import zenoh
 
+from service_helpers import running
 from services.record import Recorder
 from services.serve import SegmenterService
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
@@ -120,18 +120,6 @@ def sessions() -> Iterator[Callable[..., zenoh.Session]]:
     yield open_
     for session in opened:
         session.close()
-
-
-@contextlib.asynccontextmanager
-async def running(service: SegmenterService | Recorder) -> AsyncIterator[None]:
-    task = asyncio.create_task(service.run())
-    await asyncio.wait_for(service.ready.wait(), 10)
-    try:
-        yield
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
 
 
 async def matched(publisher: zenoh.Publisher, want: bool = True, timeout_s: float = 20.0) -> None:

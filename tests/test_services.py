@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
 
+from service_helpers import running
 from services.evaluator import run_live_evaluation
 from services.record import Recorder
 from services.replay import replay
@@ -54,18 +54,6 @@ def open_session() -> Iterator[Callable[..., zenoh.Session]]:
     yield open_
     for session in opened:
         session.close()
-
-
-@contextlib.asynccontextmanager
-async def running(service: SegmenterService | Recorder) -> AsyncIterator[None]:
-    task = asyncio.create_task(service.run())
-    await asyncio.wait_for(service.ready.wait(), 10)
-    try:
-        yield
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
 
 
 class Sink:
