@@ -8,7 +8,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 
 from vmci_stream.baselines import LocalMinimumDetector
 from vmci_stream.events import ChangePoint
@@ -196,7 +195,3 @@ def format_table(report: dict) -> str:
         lines.append(f"tentative: {t['announced_true_positives']} of {t['true_positives']} true positives announced, "
                      f"median {t['delay_s']['median']:.2f} s, p90 {t['delay_s']['p90']:.2f} s; {t['retracted']} retracted")
     return "\n".join(lines)
-
-
-def delays_array(report: dict) -> np.ndarray:
-    return np.array([d for demo in report["demos"] for d in demo["detection_delays_s"]])
