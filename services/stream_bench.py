@@ -163,8 +163,8 @@ async def run_stream_bench(
 
     Returns ``{"stream": {"rate_hz", "frames", "dropped", "latency_ms": {"p50", "p99", "max"},
     "max_rigs_without_drops", ...}}``; ``latency_ms`` is frame arrival to event publication
-    (``latency_after_warmup_ms``: the events decided after the warm-up, which flushes its samples
-    through the engine at once).
+    (``latency_after_warmup_ms``: the events decided from a second after the warm-up, whose backlog
+    is caught up a few samples per frame).
     """
     report = progress or (lambda line: None)
     single = await _trial(1, rate_hz, duration_s)

@@ -117,6 +117,27 @@ def test_occlusion_gaps_are_bridged_or_restart():
     assert all(np.isfinite([cp.time_s for cp in events]))
 
 
+def test_warm_up_backlog_is_caught_up_a_few_samples_per_frame_through_an_occlusion():
+    # An occlusion as the warm-up ends used to leave its backlog for the frame after the gap, which then ran
+    # most of the warm-up through the engine at once (17 ms at 500 Hz on the stream benchmark).
+    recording, _ = simulate_demonstration(SimulationParams(rate_hz=500, reaches=4), seed=2)
+    hand = recording.marker(HAND_MARKER).copy()
+    params = SegmenterParams(warmup_s=2.0)
+    warm_up_end = int(2.0 * 500)
+    hand[warm_up_end + 10 : warm_up_end + 110] = np.nan  # 0.2 s: bridged
+    segmenter = StreamSegmenter(params, source_rate_hz=500)
+    processed_before = 0
+    largest_step = 0
+    for time_s, position in zip(recording.time_s, hand):
+        segmenter.push(time_s, position)
+        processed = segmenter.samples - segmenter.pending_samples
+        largest_step = max(largest_step, processed - processed_before)
+        processed_before = processed
+    assert segmenter.gaps_bridged == 1 and segmenter.pending_samples == 0
+    # The bridged frames' own 4 samples plus the 2 of catch-up, never the 40-sample warm-up at once.
+    assert largest_step <= 6
+
+
 # ------------------------------------------------------------------ bad input
 @pytest.mark.parametrize("position, message", [
     (np.array([1.0, 2.0]), "3 coordinates"),

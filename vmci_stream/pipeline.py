@@ -11,8 +11,8 @@ first sample), the per-axis scale (RMS of the sample-to-sample steps, floored
 at ``min_step_mm_s / rate``) and the speed prior are fixed, the buffer is run
 through the engine, and from then on every sample goes straight through.
 Change points inside the warm-up are therefore emitted after it: the buffered
-samples go through the engine two per incoming frame (plus the frame's own), so
-no single frame pays for the whole warm-up.
+samples go through the engine two per incoming frame (plus the frame's own),
+occluded frames included, so no single frame pays for the whole warm-up.
 """
 
 from __future__ import annotations
@@ -124,15 +124,18 @@ class CausalNormaliser:
             return []
         positions = np.array([p for _, p in self._buffer])
         floor = self.params.min_step_mm_s / self.params.rate_hz
-        steps = np.diff(positions, axis=0) if len(positions) > 1 else np.zeros((1, positions.shape[1]))
+        raw_steps = np.diff(positions, axis=0) if len(positions) > 1 else np.zeros((1, positions.shape[1]))
         self.origin = positions[0].copy()
-        self.scale = np.maximum(np.sqrt(np.mean(steps**2, axis=0)), floor)
-        samples = [self._normalise(t, p) for t, p in self._buffer]
+        self.scale = np.maximum(np.sqrt(np.mean(raw_steps**2, axis=0)), floor)
+        normalised = (positions - self.origin) / self.scale
+        steps = np.diff(normalised, axis=0)
+        # sqrt(v @ v) is what np.linalg.norm computes per sample after the warm-up: the same bits either way.
+        speeds = np.array([0.0, *(math.sqrt(step @ step) for step in steps)])
+        samples = [(t, p, s) for (t, _), p, s in zip(self._buffer, normalised, speeds.tolist())]
+        self._previous = normalised[-1]
         self._buffer.clear()
-        normalised = np.array([p for _, p, _ in samples])
-        speeds = np.array([s for _, _, s in samples])
         d = normalised.shape[1]
-        step_var = np.var(np.diff(normalised, axis=0), axis=0, ddof=1) if len(samples) > 2 else np.ones(d)
+        step_var = np.var(steps, axis=0, ddof=1) if len(samples) > 2 else np.ones(d)
         speed_var = float(np.var(np.diff(speeds), ddof=1)) if len(samples) > 2 else 1.0
         # Floors keep the priors proper when the warm-up saw (almost) no movement.
         step_var = np.maximum(step_var, 1e-2)
@@ -212,6 +215,16 @@ class StreamSegmenter:
         return engine + backlog + self._normaliser.state_bytes + self._downsampler.state_bytes
 
     @property
+    def samples(self) -> int:
+        """Segmentation-rate samples produced so far (bridged ones included)."""
+        return self._samples
+
+    @property
+    def pending_samples(self) -> int:
+        """Segmentation-rate samples waiting for the engine: the warm-up's, caught up a few per frame."""
+        return len(self._backlog)
+
+    @property
     def alive_particles(self) -> int:
         return self._engine.alive_particles if self._engine is not None else 0
 
@@ -236,16 +249,21 @@ class StreamSegmenter:
         self._last_time = time_s
         self.frames_in += 1
         position = (x, y, z)
+        samples_before = self._samples
+        emitted: list[ChangePoint] = []
         if math.isnan(x) or math.isnan(y) or math.isnan(z):
             if self._gap_started is None:
                 self._gap_started = time_s
-            return []
-        emitted: list[ChangePoint] = []
-        if self._last_valid is not None and time_s - self._last_valid[0] > 1.5 * self._frame_period:
-            missing = int(round((time_s - self._last_valid[0]) / self._frame_period)) - 1
-            emitted += self._bridge(time_s, np.array(position), missing)
-        self._gap_started = None
-        emitted += self._frame(time_s, position)
+        else:
+            if self._last_valid is not None and time_s - self._last_valid[0] > 1.5 * self._frame_period:
+                missing = int(round((time_s - self._last_valid[0]) / self._frame_period)) - 1
+                emitted += self._bridge(time_s, np.array(position), missing)
+            self._gap_started = None
+            self._frame(time_s, position)
+        if self._backlog:
+            # This frame's own samples (bridged ones included) and a bounded share of the warm-up's backlog,
+            # occluded frames too: an occlusion as the warm-up ends must not pile the backlog onto one frame.
+            emitted += self._drain(time_s, self._samples - samples_before + CATCH_UP_SAMPLES_PER_FRAME)
         return emitted
 
     def finish(self) -> list[ChangePoint]:
@@ -261,12 +279,11 @@ class StreamSegmenter:
         if (time_s - last_time) <= self.params.bridge_gap_s + 0.5 * self._frame_period:
             self.gaps_bridged += 1
             self.frames_bridged += missing
-            emitted = []
             for i in range(1, missing + 1):
                 w = i / (missing + 1)
                 bridged = (1 - w) * np.asarray(last_position) + w * position
-                emitted += self._frame(last_time + w * (time_s - last_time), tuple(bridged.tolist()))
-            return emitted
+                self._frame(last_time + w * (time_s - last_time), tuple(bridged.tolist()))
+            return []
         # A long gap: the movement across it is unknown, so segmentation restarts after it.
         self.restarts += 1
         emitted = self._end_engine()
@@ -274,13 +291,13 @@ class StreamSegmenter:
         self._normaliser._previous = None
         return emitted
 
-    def _frame(self, time_s: float, position: tuple[float, float, float]) -> list[ChangePoint]:
+    def _frame(self, time_s: float, position: tuple[float, float, float]) -> None:
+        """Queue the segmentation-rate sample this frame completes, if any (``push`` drains the queue)."""
         self._last_valid = (time_s, position)
         sample = self._downsampler.push(position)
         if sample is not None:
             self._samples += 1
             self._backlog.extend(self._normaliser.push(time_s, sample))
-        return self._drain(time_s, CATCH_UP_SAMPLES_PER_FRAME) if self._backlog else []
 
     def _drain(self, now_s: float, limit: int | None) -> list[ChangePoint]:
         """Run backlogged samples through the engine; at most ``limit`` per frame, so that the
@@ -382,7 +399,7 @@ def segment(
         events = [cp for t, p in zip(time_s, hand_position_mm) for cp in seg.push(float(t), p)]
         events += seg.finish()
         finals = [cp.sample_index for cp in events if cp.status == "final"]
-        samples = seg._samples
+        samples = seg.samples
         times = time_s[:: seg._downsampler.factor][:samples]
         return Segmentation([0, *finals, samples - 1], events, samples, times)
     factor = Downsampler(source_rate_hz, params.rate_hz, "pick").factor
