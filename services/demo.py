@@ -38,7 +38,7 @@ async def run_demo(plans: list[ReplayPlan], *, speed: float, output_dir: Path | 
     endpoint = free_loopback_endpoint()
     config = (config or ServiceConfig()).model_copy(update={
         "zenoh": ServiceConfig().zenoh.model_copy(update={"listen": [endpoint], "connect": []})})
-    sessions = [zenoh.open(session_config([endpoint], [])),
+    sessions = [zenoh.open(session_config([endpoint], [], timestamping=True)),
                 zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint])),
                 zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))]
     segmenter_session, replay_session, evaluator_session = sessions
@@ -90,7 +90,7 @@ def _print_summary(result: LiveEvaluationResult, service: SegmenterService, repl
     assert isinstance(mean, dict)
     print(f"mean F1 over {summary['scored']} demonstration(s): {mean['f1']:.3f}")
     frames = sum(s.frames_accepted for s in service.streams.values())
-    dropped = sum(service.inbox.dropped.values()) if service.inbox is not None else 0
+    dropped = service.dropped
     rejected = sum(sum(s.rejected.values()) for s in service.streams.values())
     processing = percentiles([v for s in service.streams.values() for v in s.processing_us.run_values()])
     frame_latency = percentiles([v for s in service.streams.values() for v in s.frame_latency_ms.run_values()])
@@ -132,7 +132,7 @@ def main(args: argparse.Namespace) -> int:
     else:
         _print_summary(result, service, replays, args.output)
     expected = sum(1 for plan in plans for item in plan.items if not item.is_frame)
-    dropped = sum(service.inbox.dropped.values()) if service.inbox is not None else 0
+    dropped = service.dropped
     if len(result.reports) != expected:
         print(f"vmci demo: only {len(result.reports)} of {expected} demonstrations were scored")
         return 1

@@ -1,8 +1,9 @@
 """``vmci serve``: the segmenter service. Frames in on ``vmci/<rig>/frames``; segment events and metrics out.
 
-Zenoh delivers samples on its own threads; :class:`~services.zenoh_config.Inbox`
-hands them to the event loop (bounded, drop-oldest, counted) so those threads
-never wait on the segmenter. Each rig has its own :class:`~vmci_stream.rig_stream.RigStream`.
+Zenoh delivers samples on its own threads into a :class:`~services.zenoh_config.FrameQueue`
+(bounded, drop-oldest, never waiting on the segmenter), which the event loop
+polls. Each rig has its own :class:`~vmci_stream.rig_stream.RigStream`, which
+also counts the frames dropped (holes in its frame numbers).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import zenoh
 
-from services.zenoh_config import Inbox, session_config
+from services.zenoh_config import FrameQueue, session_config
 from vmci_stream.errors import FileFormatError
 from vmci_stream.messages import encode_message, key_for, rig_of_key
 from vmci_stream.rig_stream import NOTHING, Outcome, RigStream
@@ -26,9 +27,12 @@ from vmci_stream.service_config import ServiceConfig, load_config, parse_config
 
 log = logging.getLogger("vmci.serve")
 
-# Payloads taken from the inbox per turn of the event loop: big enough to amortise the wake-up,
-# small enough that the callbacks filling the inbox (and the metrics timer) get their turn.
+# Payloads taken from the queue per turn of the event loop: small enough that the metrics timer and the
+# held events get their turn under load.
 _BATCH = 256
+POLL_S = 0.001
+"""How long the loop sleeps when it found the queue empty: frames wait at most about this long (the event
+loop's timers have millisecond resolution); an idle service wakes 1000 times a second, about 2 % of a core."""
 
 
 MATCH_GRACE_S = 2.0
@@ -77,7 +81,9 @@ class SegmenterService:
         self._publishers: dict[str, tuple[EventOutput, zenoh.Publisher]] = {}
         self._routes: dict[str, tuple[str, RigStream, EventOutput, zenoh.Publisher]] = {}
         """Frames key -> its rig, stream and publishers: one lookup per frame."""
-        self.inbox: Inbox | None = None
+        self.queue: FrameQueue | None = None
+        self.queue_depth = 0
+        """Frames found queued at the latest turn of the loop."""
         self.ready = asyncio.Event()
         """Set once the subscribers are declared: frames published from then on are received."""
 
@@ -101,10 +107,7 @@ class SegmenterService:
 
     async def run(self) -> None:
         """Serve until cancelled."""
-        loop = asyncio.get_running_loop()
-        self.inbox = inbox = Inbox(loop, self.config.queue_capacity)
-        subscribers = [self.session.declare_subscriber(key, inbox.callback)
-                       for key in self.config.frames_key_expressions()]
+        self.queue = queue = FrameQueue(self.session, self.config.frames_key_expressions(), self.config.queue_capacity)
         metrics_task = asyncio.create_task(self._publish_metrics())
         # What exists now lives as long as the service: keep it out of the collector's full passes,
         # which otherwise walk it every few thousand frames and stall one frame for milliseconds.
@@ -112,20 +115,20 @@ class SegmenterService:
         self.ready.set()
         try:
             while True:
-                holding = any(output.holding for output, _ in self._publishers.values())
-                for key, payload, arrival in await inbox.take(_BATCH, timeout_s=0.05 if holding else None):
+                batch = queue.take(_BATCH)
+                self.queue_depth = len(batch)
+                for key, payload, arrival in batch:
                     self._handle(key, payload, arrival)
-                if holding:
+                if any(output.holding for output, _ in self._publishers.values()):
                     now = time.monotonic()
                     for output, _ in self._publishers.values():
                         output.flush(now)
-                await asyncio.sleep(0)
+                await asyncio.sleep(0 if batch else POLL_S)
         finally:
             metrics_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await metrics_task
-            for subscriber in subscribers:
-                subscriber.undeclare()
+            queue.undeclare()
             now = time.monotonic() + MATCH_GRACE_S
             for segments, metrics in self._publishers.values():
                 segments.flush(now)
@@ -194,17 +197,15 @@ class SegmenterService:
             self.publish_metrics(now - last)
             last = now
 
+    @property
+    def dropped(self) -> int:
+        """Frames dropped (or lost on the way), all rigs together."""
+        return sum(stream.dropped for stream in self.streams.values())
+
     def publish_metrics(self, interval_s: float) -> None:
-        assert self.inbox is not None
-        for key in list(self.inbox.dropped):
-            rig = rig_of_key(key, "frames", self.config.key_prefix)
-            if rig is not None:
-                self._stream(rig)
         for rig, stream in self.streams.items():
-            metrics = stream.metrics(
-                interval_s=interval_s, queue_depth=len(self.inbox), queue_capacity=self.inbox.capacity,
-                dropped=self.inbox.dropped[key_for(rig, "frames", self.config.key_prefix)],
-            )
+            metrics = stream.metrics(interval_s=interval_s, queue_depth=self.queue_depth,
+                                     queue_capacity=self.config.queue_capacity)
             self._publishers[rig][1].put(encode_message(metrics))
 
 
@@ -230,7 +231,7 @@ async def _serve_until_signalled(config: ServiceConfig) -> None:
     settings = config.zenoh
     # A client does not listen: it reaches everything through its router.
     listen = settings.listen if settings.mode == "peer" else []
-    session = zenoh.open(session_config(listen, settings.connect, settings.mode,
+    session = zenoh.open(session_config(listen, settings.connect, settings.mode, timestamping=True,
                                         connect_timeout_ms=10_000 if settings.mode == "client" else None))
     service = SegmenterService(session, config)
     task = asyncio.create_task(service.run())

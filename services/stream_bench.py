@@ -77,7 +77,7 @@ def publish(endpoint: str, rigs: int, rate_hz: float, duration_s: float) -> dict
 async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, object]:
     endpoint = free_loopback_endpoint()
     config = ServiceConfig(key_prefix=_PREFIX)  # the service's defaults: queue, metrics every second
-    session = zenoh.open(session_config([endpoint], []))
+    session = zenoh.open(session_config([endpoint], [], timestamping=True))
     service = SegmenterService(session, config)
     events: list[SegmentEvent] = []
     # As a consumer sees them (list.append is atomic: the callback may run on any Zenoh thread).
@@ -96,7 +96,7 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
         publisher_done = time.perf_counter()
         deadline = publisher_done + 10.0
         while (sum(s.frames_in for s in service.streams.values()) < sent["published"] + rigs
-               and sum(service.inbox.dropped.values()) == 0 and time.perf_counter() < deadline):
+               and service.dropped == 0 and time.perf_counter() < deadline):
             await asyncio.sleep(0.005)
         backlog_s = time.perf_counter() - publisher_done
         cpu, wall = time.process_time() - cpu_before, time.perf_counter() - wall_before
@@ -107,9 +107,8 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
         listener.undeclare()
         session.close()
     streams = list(service.streams.values())
-    assert service.inbox is not None
     accepted = sum(s.frames_accepted for s in streams)
-    dropped = sum(service.inbox.dropped.values())
+    dropped = service.dropped
     processing = merged_percentiles([s.processing_us.run_values() for s in streams])
     frame_latency = merged_percentiles([s.frame_latency_ms.run_values() for s in streams])
     # Every rig finishes its warm-up at the same moment here (all start together: the worst case);

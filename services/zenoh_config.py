@@ -40,19 +40,24 @@ def session_config(
     connect: list[str] | None = None,
     mode: str = "peer",
     connect_timeout_ms: int | None = None,
+    timestamping: bool = False,
 ) -> zenoh.Config:
     """A Zenoh config with explicit endpoints and multicast scouting off.
 
     The default ``zenoh.Config()`` listens on every interface and scouts the
     real network; everything in vmci-stream goes through this function instead.
     ``connect_timeout_ms`` lets a client wait for a router that starts later
-    (without it a client fails at once when none is up).
+    (without it a client fails at once when none is up). ``timestamping`` stamps
+    every sample on reception that has no timestamp yet (:class:`FrameQueue`
+    reads the arrival time from it); a router is opened without it, so that
+    frames keep no router's clock and the segmenter stamps them itself.
     """
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
     config.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
     config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("timestamping/enabled", json.dumps(timestamping))
     if connect_timeout_ms is not None:
         config.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
     return config
@@ -103,6 +108,55 @@ async def wait_matched(publishers: list[zenoh.Publisher], timeout_s: float) -> b
             return False
         await asyncio.sleep(0.005)
     return True
+
+
+class FrameQueue:
+    """Frames of many rigs from Zenoh to the event loop, with no Python code on Zenoh's threads.
+
+    Each subscription delivers into a Zenoh ring channel of ``capacity``
+    samples: Zenoh's threads push into it without taking the GIL and never
+    wait for the consumer; when it is full the oldest sample is dropped (the
+    consumer counts the drops from the holes in each rig's frame numbers).
+    A Python callback per sample, as :class:`Inbox` uses, costs a GIL hand-over
+    per frame and, under load, a convoy of them around every numpy call of the
+    segmenter: at 40 rigs of 500 Hz it took a third of the process.
+
+    The event loop polls: :meth:`take` returns what is queued without waiting.
+    Each sample's arrival time is its reception timestamp (the session must
+    be opened with ``timestamping``; one stamped upstream keeps the upstream
+    time), in ``perf_counter_ns``; without one, the moment it is taken.
+    """
+
+    def __init__(self, session: zenoh.Session, key_expressions: list[str], capacity: int) -> None:
+        self.capacity = capacity
+        self._subscribers = [session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+                             for key in key_expressions]
+        self.unstamped = 0
+        """Samples that came without a timestamp (their latency misses the time spent queued)."""
+
+    def take(self, limit: int) -> list[tuple[str, bytes, int]]:
+        """Up to ``limit`` queued samples (key, payload, arrival ``perf_counter_ns``), oldest first per
+        subscription; empty when none is queued."""
+        taken: list[tuple[str, bytes, int]] = []
+        clock_offset = time.perf_counter_ns() - time.time_ns()
+        for subscriber in self._subscribers:
+            while len(taken) < limit:
+                sample = subscriber.try_recv()
+                if sample is None:
+                    break
+                stamp = sample.timestamp
+                if stamp is None:
+                    self.unstamped += 1
+                    arrival = time.perf_counter_ns()
+                else:
+                    arrival = stamp.get_time_as_ntp64().as_nanos() + clock_offset  # since 1970, wall clock
+                taken.append((str(sample.key_expr), sample.payload.to_bytes(), arrival))
+        return taken
+
+    def undeclare(self) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+        self._subscribers = []
 
 
 class Inbox:

@@ -113,7 +113,7 @@ def sessions() -> Iterator[Callable[..., zenoh.Session]]:
 
     def open_(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer") -> zenoh.Session:
         session = zenoh.open(session_config(listen if listen is not None else [ANY_LOOPBACK_PORT], connect or [], mode,
-                                            connect_timeout_ms=10_000 if mode == "client" else None))
+                                            connect_timeout_ms=10_000 if mode == "client" else None, timestamping=True))
         opened.append(session)
         return session
 
@@ -529,7 +529,7 @@ async def test_no_event_is_lost_between_segmenter_and_recorder(
     recording = read_recording(output)
     assert not recording.truncated and recording.skipped == 0
     assert recorder.inbox is not None and sum(recorder.inbox.dropped.values()) == 0
-    assert service.inbox is not None and sum(service.inbox.dropped.values()) == 0
+    assert service.dropped == 0
     for rig, stream in rigs.items():
         segments = [item.message for item in recording.messages
                     if item.topic == f"vmci/{rig}/segments"]

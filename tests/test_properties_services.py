@@ -212,7 +212,7 @@ class ServiceThread:
     """A SegmenterService on its own event loop thread, so that synchronous hypothesis tests can drive it."""
 
     def __init__(self, endpoint: str) -> None:
-        self.session = zenoh.open(session_config([endpoint]))
+        self.session = zenoh.open(session_config([endpoint], timestamping=True))
         self.service = SegmenterService(self.session, ServiceConfig(metrics_interval_s=0.05, segmenter=PARAMS))
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)

@@ -54,7 +54,7 @@ async def _until(condition, timeout_s: float) -> None:
 async def test_emulator_bridge_segmenter_with_a_dropped_connection() -> None:
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=RATE_HZ, duration_s=9.0), seed=21)
     endpoint = free_loopback_endpoint()
-    service_side = zenoh.open(session_config(listen=[endpoint]))
+    service_side = zenoh.open(session_config(listen=[endpoint], timestamping=True))
     # Peers do not route for each other: each also listens, so that gossip meshes them.
     bridge_side = zenoh.open(session_config(listen=[ANY_LOOPBACK_PORT], connect=[endpoint]))
     observer_side = zenoh.open(session_config(listen=[ANY_LOOPBACK_PORT], connect=[endpoint]))
@@ -94,8 +94,9 @@ async def test_emulator_bridge_segmenter_with_a_dropped_connection() -> None:
     gaps = [s for s in observer.statuses if s.event == "gap"]
     assert len(gaps) == 1 and gaps[0].lost == lost  # ... that the bridge reports ...
     metrics = observer.of(Metrics)[-1]
-    assert metrics.gaps >= 1  # ... and the segmenter counts (it restarted cleanly after it)
-    assert metrics.frames_accepted == len(numbers) and metrics.dropped == 0 and not metrics.rejected
+    assert metrics.gaps >= 1  # ... and the segmenter counts (it restarted cleanly after it) ...
+    # ... as frames missing from the sequence: none of those that reached Zenoh was dropped.
+    assert metrics.frames_accepted == len(numbers) and metrics.dropped == lost and not metrics.rejected
 
     events = observer.of(SegmentEvent)
     assert [e.sequence for e in events] == list(range(len(events)))

@@ -28,6 +28,7 @@ from vmci_stream.messages import (
     EndOfStream, Metrics, MocapFrame, SegmentEvent, decode_message, encode_frame, encode_message,
 )
 from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.rig_stream import RigStream
 from vmci_stream.qtm_tsv import read_tsv
 from vmci_stream.plot import hand_speed
 from vmci_stream.recording import RecordingWriter, read_recording, replay_plan
@@ -47,7 +48,7 @@ def open_session() -> Iterator[Callable[..., zenoh.Session]]:
     opened: list[zenoh.Session] = []
 
     def open_(listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Session:
-        session = zenoh.open(session_config(listen or [ANY_LOOPBACK_PORT], connect or []))
+        session = zenoh.open(session_config(listen or [ANY_LOOPBACK_PORT], connect or [], timestamping=True))
         opened.append(session)
         return session
 
@@ -148,13 +149,27 @@ async def test_every_shared_demo_through_zenoh_gives_the_change_points_of_the_ts
             finals = [e.sample_index for e in events if e.epoch == end.epoch and e.status == "final"]
             assert finals == inner(evaluate_demo(tsv).change_points), end.demo
             assert end.frames == len(read_tsv(dataset_dir / f"{end.demo}.tsv").time_s)
-    assert service.inbox is not None and sum(service.inbox.dropped.values()) == 0
+    assert service.dropped == 0
 
 
 def frame_payload(rig: str, i: int, hand: tuple[float, float, float] | None = None, time_ns: int | None = None) -> bytes:
     position = hand if hand is not None else (400.0 + 100.0 * math.sin(i / 30), 250.0, -300.0 + i * 0.1)
     return encode_frame(MocapFrame(rig=rig, frame_number=i, time_ns=time_ns if time_ns is not None else i * 2_000_000,
                                    rate_hz=500.0, markers={"Hand top": position}))
+
+
+def test_holes_in_the_frame_numbers_are_counted_as_dropped_except_rejected_frames() -> None:
+    stream = RigStream("rig", SegmenterParams(), "Hand top", None)
+    for i in (0, 1, 2, 5):  # 3 and 4 never arrive
+        assert stream.handle(frame_payload("rig", i), time.perf_counter_ns()).rejected is None
+    assert stream.dropped == 2
+    assert stream.handle(frame_payload("rig", 6)[:-5], time.perf_counter_ns()).rejected is not None  # frame 6, cut
+    stream.handle(frame_payload("rig", 7), time.perf_counter_ns())
+    assert stream.dropped == 2 and stream.rejected == {"wrong_size": 1}  # 6 is rejected, not dropped
+    stream.handle(encode_message(EndOfStream(rig="rig", frames=5)), time.perf_counter_ns())
+    stream.handle(frame_payload("rig", 100), time.perf_counter_ns())  # a new stream may start anywhere
+    stream.handle(frame_payload("rig", 102), time.perf_counter_ns())
+    assert stream.dropped == 3 and stream.metrics(interval_s=1.0, queue_depth=0, queue_capacity=1).dropped == 3
 
 
 async def test_bad_payloads_are_counted_by_kind_logged_once_and_the_service_keeps_running(

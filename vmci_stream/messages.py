@@ -252,6 +252,48 @@ def decode_marker(data: bytes, marker: str) -> MarkerSample:
     return MarkerSample(names.rig, frame_number, time_ns, rate_hz, xyz)
 
 
+class MarkerDecoder:
+    """:func:`decode_marker` for a stream of frames that repeat one layout: parsed once, then one unpack.
+
+    A rig sends the same rig name and marker names in every frame, so once a
+    payload's layout is known, the next payload of the same size and name block
+    only needs its times, rate and the marker's three coordinates, read by one
+    precompiled struct. Any other payload takes the full parse (and its errors).
+
+    Examples
+    --------
+    >>> payload = encode_frame_values("rig1", 7, 1_000_000, 500.0, ("elbow", "hand"), [0.0] * 3 + [1.0, 2.0, 3.0])
+    >>> MarkerDecoder("hand").decode(payload).position_mm
+    (1.0, 2.0, 3.0)
+    """
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+        self._size = -1
+        self._block = b""
+        self._rig = ""
+        self._fields: struct.Struct | None = None
+
+    def decode(self, data: bytes) -> MarkerSample:
+        if len(data) != self._size or not data.startswith(self._block, _NAMES_AT) or not data.startswith(FRAME_MAGIC):
+            return self._learn(data)
+        time_ns, frame_number, rate_hz, x, y, z = self._fields.unpack_from(data)  # type: ignore[union-attr]
+        if not 0.0 <= rate_hz < math.inf:
+            raise PayloadError("malformed", f"rate_hz {rate_hz} is not a non-negative number")
+        total = x + y + z
+        if total - total != 0.0:  # not all finite: occluded (all NaN) passes, anything else is refused
+            _check_marker(x, y, z, self.marker)
+        return MarkerSample(self._rig, frame_number, time_ns, rate_hz or None, (x, y, z))
+
+    def _learn(self, data: bytes) -> MarkerSample:
+        sample = decode_marker(data, self.marker)
+        _, _, _, names, coordinates_at = _parse_layout(data)
+        at = coordinates_at + 24 * names.index[self.marker]
+        self._fields = struct.Struct(f"<4xqId{at - _FIXED_FIELDS.size}x3d")
+        self._size, self._block, self._rig = len(data), bytes(data[_NAMES_AT:coordinates_at]), names.rig
+        return sample
+
+
 def frame_to_json(frame: MocapFrame) -> bytes:
     """The JSON form of a frame (occluded coordinates as null), as MCAP recordings store it."""
     return frame.model_dump_json(exclude_none=True).encode()
@@ -388,11 +430,12 @@ class Metrics(_Message):
     run_id: int = Field(default=0, ge=0, description="segmenter run (see stream_started)")
     frames_in: int = Field(ge=0, description="payloads received on the rig's frames key")
     frames_accepted: int = Field(ge=0)
-    dropped: int = Field(ge=0, description="frames dropped from the full queue (oldest first)")
+    dropped: int = Field(ge=0, description="frames missing from the rig's frame-number sequence: dropped from the "
+                                           "service's full queue (oldest first), or lost before it")
     occluded_frames: int = Field(ge=0, description="accepted frames whose hand marker was occluded (NaN)")
     gaps: int = Field(ge=0, description="occlusion gaps: bridged, or long enough to restart the segmenter")
     rejected: dict[str, int] = Field(description="rejected payloads by kind (see schemas/README.md)")
-    queue_depth: int = Field(ge=0, description="service-wide frames waiting when the metrics were taken")
+    queue_depth: int = Field(ge=0, description="service-wide frames the segmenter found queued at its latest turn")
     queue_capacity: int = Field(ge=1)
     events_published: int = Field(ge=0)
     processing_us: Percentiles = Field(description="per-frame decode + segmenter time over the interval")

@@ -19,8 +19,8 @@ import numpy as np
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
 from vmci_stream.messages import (
-    FRAME_MAGIC, EndOfStream, Metrics, PayloadError, Percentiles, SegmentEvent, StartReason, StreamStarted,
-    decode_marker, decode_message,
+    FRAME_MAGIC, EndOfStream, MarkerDecoder, Metrics, PayloadError, Percentiles, SegmentEvent, StartReason,
+    StreamStarted, decode_message,
 )
 from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
 
@@ -105,6 +105,9 @@ class RigStream:
         self.frames_accepted = 0
         self.occluded_frames = 0
         self.events_published = 0
+        self.dropped = 0
+        """Frames missing from the rig's frame-number sequence: dropped by the service's full queue, or lost
+        before it (a source's own holes, such as QTM's, count too)."""
         self.rejected: Counter[str] = Counter()
         # perf_counter_ns differences, scaled when summarised.
         self.processing_us = Samples(1e-3)
@@ -113,6 +116,7 @@ class RigStream:
         """Per frame: from its arrival (Zenoh callback) to the end of its processing, queueing included."""
         self.latency_ms = Samples(1e-6)
         """Per event: from the triggering frame's arrival to the event's publication."""
+        self._decoder = MarkerDecoder(hand_marker)
         self._segmenter: StreamSegmenter | None = None
         self._start_reason: StartReason = "service_started"
         self._announced = False
@@ -120,6 +124,7 @@ class RigStream:
         self._last_time_ns: int | None = None
         self._last_arrival_ns = 0
         self._last_frame_number = 0
+        self._rejected_since_accepted = 0
         self._sequence = 0
         self._metrics_sequence = 0
         self._gaps_before = 0
@@ -137,6 +142,7 @@ class RigStream:
         except PayloadError as error:
             first = error.kind not in self.rejected
             self.rejected[error.kind] += 1
+            self._rejected_since_accepted += 1
             outcome = Outcome(rejected=error, first_of_kind=first)
         done = time.perf_counter_ns()
         self.processing_us.add(done - started)
@@ -146,7 +152,7 @@ class RigStream:
     def _frame(self, payload: bytes, arrival_ns: int) -> Outcome:
         if payload[:4] != FRAME_MAGIC:
             raise PayloadError("wrong_type", f"not a VMF1 frame nor JSON (starts with {bytes(payload[:8])!r})")
-        sample = decode_marker(payload, self.hand_marker)
+        sample = self._decoder.decode(payload)
         if sample.rig != self.rig:
             raise PayloadError("rig_mismatch", f"frame of rig {sample.rig!r} on the key of rig {self.rig!r}")
         if self._last_time_ns is not None and sample.time_ns <= self._last_time_ns:
@@ -160,10 +166,14 @@ class RigStream:
             raise PayloadError("rejected_by_engine", str(error)) from None
         self._last_time_ns = sample.time_ns
         self._last_arrival_ns = arrival_ns
+        if self._epoch_frames and sample.frame_number > self._last_frame_number:
+            # A payload rejected since the last accepted frame took one of the numbers in between.
+            self.dropped += max(0, sample.frame_number - self._last_frame_number - 1 - self._rejected_since_accepted)
+        self._rejected_since_accepted = 0
         self._last_frame_number = sample.frame_number
         self.frames_accepted += 1
         self._epoch_frames += 1
-        if position[0] != position[0]:  # NaN: occluded (decode_marker admits all three NaN or none)
+        if position[0] != position[0]:  # NaN: occluded (the decoder admits all three NaN or none)
             self.occluded_frames += 1
         if not self._announced:
             self._announced = True
@@ -248,12 +258,12 @@ class RigStream:
         segmenter = self._segmenter
         return 0 if segmenter is None else segmenter.gaps_bridged + segmenter.restarts
 
-    def metrics(self, *, interval_s: float, queue_depth: int, queue_capacity: int, dropped: int) -> Metrics:
+    def metrics(self, *, interval_s: float, queue_depth: int, queue_capacity: int) -> Metrics:
         """The rig's metrics now; starts the next percentile interval."""
         segmenter = self._segmenter
         message = Metrics(
             rig=self.rig, sequence=self._metrics_sequence, wall_time_ns=time.time_ns(), interval_s=interval_s,
-            epoch=self.epoch, frames_in=self.frames_in, frames_accepted=self.frames_accepted, dropped=dropped,
+            epoch=self.epoch, frames_in=self.frames_in, frames_accepted=self.frames_accepted, dropped=self.dropped,
             run_id=self.run_id, occluded_frames=self.occluded_frames, gaps=self._gaps_before + self._segmenter_gaps(),
             rejected=dict(self.rejected), queue_depth=queue_depth, queue_capacity=queue_capacity,
             events_published=self.events_published, processing_us=self.processing_us.take(),

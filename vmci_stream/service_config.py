@@ -76,8 +76,8 @@ class ServiceConfig(BaseModel):
     source_rate_hz: float | None = Field(None, gt=0, description="source rate for frames that do not carry it")
     queue_capacity: int = Field(
         32768, ge=1,
-        description="frames buffered between Zenoh and the segmenter, all rigs together: 0.65 s of 50 rigs at 500 Hz, "
-                    "enough to ride out every rig finishing its warm-up at once (~11 ms each)")
+        description="frames buffered between Zenoh and the segmenter per key expression of `rigs` (all rigs it "
+                    "matches together): 0.65 s of 50 rigs at 500 Hz; when full the oldest is dropped")
     metrics_interval_s: float = Field(1.0, gt=0)
     idle_end_s: float = Field(
         30.0, ge=0,
