@@ -31,8 +31,12 @@ log = logging.getLogger("vmci.serve")
 # held events get their turn under load.
 _BATCH = 256
 POLL_S = 0.001
-"""How long the loop sleeps when it found the queue empty: frames wait at most about this long (the event
-loop's timers have millisecond resolution); an idle service wakes 1000 times a second, about 2 % of a core."""
+"""How long the loop sleeps when it found the queue empty while frames are flowing: they wait at most about
+this long (the event loop's timers have millisecond resolution)."""
+QUIET_AFTER_S = 0.2
+QUIET_POLL_S = 0.02
+"""Once no frame has come for ``QUIET_AFTER_S`` the loop polls every ``QUIET_POLL_S``: an idle service then
+takes ~2 % of a core instead of ~6 %, and only the first frame after a pause waits up to 20 ms."""
 
 
 MATCH_GRACE_S = 2.0
@@ -114,6 +118,8 @@ class SegmenterService:
         gc.freeze()
         self.ready.set()
         try:
+            loop = asyncio.get_running_loop()
+            last_frames = loop.time()
             while True:
                 batch = queue.take(_BATCH)
                 self.queue_depth = len(batch)
@@ -123,7 +129,11 @@ class SegmenterService:
                     now = time.monotonic()
                     for output, _ in self._publishers.values():
                         output.flush(now)
-                await asyncio.sleep(0 if batch else POLL_S)
+                if batch:
+                    last_frames = loop.time()
+                    await asyncio.sleep(0)
+                else:
+                    await asyncio.sleep(POLL_S if loop.time() - last_frames < QUIET_AFTER_S else QUIET_POLL_S)
         finally:
             metrics_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -194,19 +204,18 @@ class SegmenterService:
             await asyncio.sleep(interval)
             now = loop.time()
             self.end_idle_streams()
-            self.publish_metrics(now - last)
+            for rig, stream in list(self.streams.items()):
+                metrics = stream.metrics(interval_s=now - last, queue_depth=self.queue_depth,
+                                         queue_capacity=self.config.queue_capacity)
+                self._publishers[rig][1].put(encode_message(metrics))
+                # One rig per turn: a rig's metrics take ~0.3 ms, and 50 at once held every frame back 15 ms.
+                await asyncio.sleep(0)
             last = now
 
     @property
     def dropped(self) -> int:
         """Frames dropped (or lost on the way), all rigs together."""
         return sum(stream.dropped for stream in self.streams.values())
-
-    def publish_metrics(self, interval_s: float) -> None:
-        for rig, stream in self.streams.items():
-            metrics = stream.metrics(interval_s=interval_s, queue_depth=self.queue_depth,
-                                     queue_capacity=self.config.queue_capacity)
-            self._publishers[rig][1].put(encode_message(metrics))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -5,7 +5,7 @@ it; the frames come from a separate publisher process (``--publish``), paced
 in real time, over loopback TCP. First one rig for ``duration_s``
 (drops, latencies, where the time goes), then the largest number of
 concurrent rigs the process sustains: zero drops, every frame processed, and
-and no queue building up after the warm-up (see ``SUSTAINED_STEADY_P99_MS``).
+no queue building up in the steady state (see ``SUSTAINED_STEADY_P99_MS``).
 ``vmci bench --stream`` calls :func:`run_stream_bench`.
 """
 
@@ -31,10 +31,15 @@ from vmci_stream.stream_load import LoadSource, difference, merged_percentiles, 
 
 SUSTAINED_BACKLOG_S = 1.0
 SUSTAINED_STEADY_P99_MS = 50.0
+STEADY_AFTER_S = 10.0
 """A rig count is sustained when no frame is dropped, the backlog left when the publisher stops is
-processed within ``SUSTAINED_BACKLOG_S``, and after the warm-up the frame arrival-to-processed p99
-stays under ``SUSTAINED_STEADY_P99_MS``: a queue that keeps growing (a segmenter falling behind on
-average) would drop frames in a longer run even when a short trial shows none."""
+processed within ``SUSTAINED_BACKLOG_S``, and in the steady state (frames from ``STEADY_AFTER_S``
+into the trial) the frame arrival-to-processed p99 stays under ``SUSTAINED_STEADY_P99_MS``: a queue
+that keeps growing (a segmenter falling behind on average) would drop frames in a longer run even
+when a short trial shows none. Every rig starts in the same frame (as after a restart of the
+service), so all finish their 5 s warm-up together and catch up its samples at once: a one-off
+backlog of up to a second of frames, which the 5 s after it give time to absorb."""
+RIG_TRIAL_S = 15.0
 _PREFIX = "bench"
 
 
@@ -111,9 +116,7 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
     dropped = service.dropped
     processing = merged_percentiles([s.processing_us.run_values() for s in streams])
     frame_latency = merged_percentiles([s.frame_latency_ms.run_values() for s in streams])
-    # Every rig finishes its warm-up at the same moment here (all start together: the worst case);
-    # the frames from a second after it show the steady state.
-    skip = int((config.segmenter.warmup_s + 1.0) * rate_hz)
+    skip = int(min(STEADY_AFTER_S, duration_s / 2) * rate_hz)
     steady_latency = merged_percentiles([s.frame_latency_ms.run_values()[skip:] for s in streams])
     steady_events = percentiles([e.processing_latency_ms for e in events
                                  if e.emitted_at_s > config.segmenter.warmup_s + 1.0])
@@ -130,7 +133,7 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
         "publisher_max_lag_ms": sent["max_lag_ms"],
         "latency_ms": _rounded(event_latency), "latency_after_warmup_ms": _rounded(steady_events),
         "frame_latency_ms": _rounded(frame_latency),
-        "frame_latency_after_warmup_ms": _rounded(steady_latency),
+        "frame_latency_steady_ms": _rounded(steady_latency),
         "processing_us": _rounded(processing),
         "cpu": {
             "segmenter_process_cpu_s": cpu, "wall_s": wall,
@@ -155,7 +158,7 @@ def _rounded(summary: object) -> dict[str, float | int | None]:
 
 # ---------------------------------------------------------------- the benchmark
 async def run_stream_bench(
-    *, rate_hz: float = 500.0, duration_s: float = 30.0, rig_trial_s: float = 10.0, max_rigs: int = 64,
+    *, rate_hz: float = 500.0, duration_s: float = 30.0, rig_trial_s: float = RIG_TRIAL_S, max_rigs: int = 64,
     search_rigs: bool = True, progress: Callable[[str], None] | None = None,
 ) -> dict[str, object]:
     """One rig for ``duration_s`` in real time, then the rig-count search (trials of ``rig_trial_s``).
@@ -177,8 +180,8 @@ async def run_stream_bench(
             sustained[count] = bool(trials[count]["sustained"])
             trial = trials[count]
             report(f"{count} rigs: {'sustained' if sustained[count] else 'not sustained'} ({trial['dropped']} dropped, "
-                   f"frame latency p99 {trial['frame_latency_ms']['p99']} ms, after warm-up "
-                   f"{trial['frame_latency_after_warmup_ms']['p99']} ms)")
+                   f"frame latency p99 {trial['frame_latency_ms']['p99']} ms, steady "
+                   f"{trial['frame_latency_steady_ms']['p99']} ms)")
             count = next_rig_count(sustained, max_rigs)
     best = max((n for n, t in trials.items() if t["sustained"]), default=0)
     no_drops = max((n for n, t in trials.items() if t["dropped"] == 0), default=0)
@@ -190,7 +193,7 @@ async def run_stream_bench(
         "latency_ms": single["latency_ms"],
         "latency_after_warmup_ms": single["latency_after_warmup_ms"],
         "frame_latency_ms": single["frame_latency_ms"],
-        "frame_latency_after_warmup_ms": single["frame_latency_after_warmup_ms"],
+        "frame_latency_steady_ms": single["frame_latency_steady_ms"],
         "processing_us": single["processing_us"],
         "events": single["events"],
         "where_the_time_goes": {
@@ -198,15 +201,16 @@ async def run_stream_bench(
             f"{busiest['rigs']}_rigs": busiest["cpu"],
             "note": "CPU of the segmenter process per frame: segmenter_us_per_frame is RigStream.handle (decode + "
                     "StreamSegmenter.push, the engine); zenoh_and_bridge_us_per_frame is the rest (Zenoh's threads "
-                    "and its Python callback, the inbox, the event loop). At one rig most of it is waking up for "
-                    "every frame; under load wake-ups are shared by batches. The publisher process shares the "
-                    "machine's 2 cores.",
+                    "receiving and queueing, taking samples from its ring channel, the event loop). At one rig "
+                    "much of it is the loop's 1 ms polling; under load a turn takes many frames. The publisher "
+                    "process shares the machine's 2 cores.",
         },
         "max_rigs_without_drops": best if search_rigs else None,
         "max_rigs_without_drops_in_a_trial": no_drops if search_rigs else None,
         "sustained_criterion": f"0 dropped (queue {ServiceConfig().queue_capacity} frames), every frame processed, "
                                f"backlog at the publisher's end processed within {SUSTAINED_BACKLOG_S:g} s, frame "
-                               f"arrival-to-processed p99 after the warm-up < {SUSTAINED_STEADY_P99_MS:g} ms",
+                               f"arrival-to-processed p99 from {STEADY_AFTER_S:g} s into the trial "
+                               f"< {SUSTAINED_STEADY_P99_MS:g} ms",
         "rig_trials": [trials[n] for n in sorted(trials)],
         "single_rig_trial": single,
     }}
@@ -224,7 +228,8 @@ def main() -> None:
     parser.add_argument("--rigs", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, default=500.0, help="source rate in Hz (default 500)")
     parser.add_argument("--duration", type=float, default=30.0, help="single-rig run in seconds (default 30)")
-    parser.add_argument("--rig-trial", type=float, default=10.0, help="seconds per rig-count trial (default 10)")
+    parser.add_argument("--rig-trial", type=float, default=RIG_TRIAL_S,
+                        help=f"seconds per rig-count trial (default {RIG_TRIAL_S:g})")
     parser.add_argument("--max-rigs", type=int, default=64)
     parser.add_argument("--no-search", action="store_true", help="single rig only")
     parser.add_argument("--json", type=Path, help="also write the result here")
