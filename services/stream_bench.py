@@ -30,6 +30,9 @@ from vmci_stream.service_config import ServiceConfig
 from vmci_stream.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
 
 SUSTAINED_BACKLOG_S = 1.0
+PUBLISHER_SLACK_S = 0.5
+"""A trial counts only if the publisher kept real time (its run at most this much longer than planned):
+beyond that the machine, not the segmenter, set the rate."""
 SUSTAINED_STEADY_P99_MS = 50.0
 STEADY_AFTER_S = 10.0
 """A rig count is sustained when no frame is dropped, the backlog left when the publisher stops is
@@ -122,7 +125,8 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
                                  if e.emitted_at_s > config.segmenter.warmup_s + 1.0])
     event_latency = merged_percentiles([s.latency_ms.run_values() for s in streams])
     rejected = sum(sum(s.rejected.values()) for s in streams)
-    sustained = (dropped == 0 and rejected == 0 and accepted == sent["published"]
+    publisher_kept_pace = sent["wall_s"] <= duration_s + PUBLISHER_SLACK_S
+    sustained = (dropped == 0 and rejected == 0 and accepted == sent["published"] and publisher_kept_pace
                  and backlog_s <= SUSTAINED_BACKLOG_S
                  and steady_latency.p99 is not None and steady_latency.p99 < SUSTAINED_STEADY_P99_MS)
     mean_processing = per_frame(sum(sum(s.processing_us.run_values()) for s in streams),
@@ -130,7 +134,8 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
     return {
         "rigs": rigs, "rate_hz": rate_hz, "duration_s": duration_s, "frames": accepted, "published": sent["published"],
         "dropped": dropped, "rejected": rejected, "sustained": sustained, "backlog_s": round(backlog_s, 3),
-        "publisher_max_lag_ms": sent["max_lag_ms"],
+        "publisher_max_lag_ms": sent["max_lag_ms"], "publisher_wall_s": round(sent["wall_s"], 3),
+        "publisher_kept_pace": publisher_kept_pace,
         "latency_ms": _rounded(event_latency), "latency_after_warmup_ms": _rounded(steady_events),
         "frame_latency_ms": _rounded(frame_latency),
         "frame_latency_steady_ms": _rounded(steady_latency),
@@ -158,7 +163,7 @@ def _rounded(summary: object) -> dict[str, float | int | None]:
 
 # ---------------------------------------------------------------- the benchmark
 async def run_stream_bench(
-    *, rate_hz: float = 500.0, duration_s: float = 30.0, rig_trial_s: float = RIG_TRIAL_S, max_rigs: int = 64,
+    *, rate_hz: float = 500.0, duration_s: float = 30.0, rig_trial_s: float = RIG_TRIAL_S, max_rigs: int = 128,
     search_rigs: bool = True, progress: Callable[[str], None] | None = None,
 ) -> dict[str, object]:
     """One rig for ``duration_s`` in real time, then the rig-count search (trials of ``rig_trial_s``).
@@ -208,6 +213,7 @@ async def run_stream_bench(
         "max_rigs_without_drops": best if search_rigs else None,
         "max_rigs_without_drops_in_a_trial": no_drops if search_rigs else None,
         "sustained_criterion": f"0 dropped (queue {ServiceConfig().queue_capacity} frames), every frame processed, "
+                               f"the publisher within {PUBLISHER_SLACK_S:g} s of real time, "
                                f"backlog at the publisher's end processed within {SUSTAINED_BACKLOG_S:g} s, frame "
                                f"arrival-to-processed p99 from {STEADY_AFTER_S:g} s into the trial "
                                f"< {SUSTAINED_STEADY_P99_MS:g} ms",
@@ -230,7 +236,7 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=30.0, help="single-rig run in seconds (default 30)")
     parser.add_argument("--rig-trial", type=float, default=RIG_TRIAL_S,
                         help=f"seconds per rig-count trial (default {RIG_TRIAL_S:g})")
-    parser.add_argument("--max-rigs", type=int, default=64)
+    parser.add_argument("--max-rigs", type=int, default=128, help="upper end of the rig search (default 128)")
     parser.add_argument("--no-search", action="store_true", help="single rig only")
     parser.add_argument("--json", type=Path, help="also write the result here")
     args = parser.parse_args()
