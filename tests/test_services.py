@@ -235,6 +235,9 @@ async def test_full_queue_drops_the_oldest_and_counts_it(
     last = sink.metrics("busy")[-1]
     assert (last.frames_in, last.dropped, last.queue_capacity) == (51, 250, 50)
     assert service.streams["busy"].rejected == {}  # only the newest 50 were kept, still in order
+    # Arrival is Zenoh's reception stamp, so the second the kept frames sat in the queue is in their latency.
+    assert service.queue is not None and service.queue.unstamped == 0
+    assert max(m.frame_latency_ms.max or 0.0 for m in sink.metrics("busy")) > 900.0
 
 
 async def test_only_configured_rigs_are_segmented_each_with_its_own_state(

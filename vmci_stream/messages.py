@@ -435,7 +435,8 @@ class Metrics(_Message):
     occluded_frames: int = Field(ge=0, description="accepted frames whose hand marker was occluded (NaN)")
     gaps: int = Field(ge=0, description="occlusion gaps: bridged, or long enough to restart the segmenter")
     rejected: dict[str, int] = Field(description="rejected payloads by kind (see schemas/README.md)")
-    queue_depth: int = Field(ge=0, description="service-wide frames the segmenter found queued at its latest turn")
+    queue_depth: int = Field(ge=0, description="service-wide frames the segmenter found queued at its latest turn "
+                                               "(at most 256, what one turn takes)")
     queue_capacity: int = Field(ge=1)
     events_published: int = Field(ge=0)
     processing_us: Percentiles = Field(description="per-frame decode + segmenter time over the interval")
