@@ -79,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _print_summary(result: LiveEvaluationResult, service: SegmenterService, replays: list[ReplaySummary],
-                   output: Path) -> None:
+                   output: Path, recording_holes: int) -> None:
     for report in result.reports:
         score = report.score
         line = (f"F1 {score.f1:.3f}  P {score.precision:.3f}  R {score.recall:.3f}  "
@@ -95,7 +95,8 @@ def _print_summary(result: LiveEvaluationResult, service: SegmenterService, repl
     processing = percentiles([v for s in service.streams.values() for v in s.processing_us.run_values()])
     frame_latency = percentiles([v for s in service.streams.values() for v in s.frame_latency_ms.run_values()])
     latency = percentiles(result.latencies_ms)
-    print(f"frames: {frames} segmented, {dropped} dropped, {rejected} rejected "
+    missing = f" ({recording_holes} of them missing from the recording)" if recording_holes else ""
+    print(f"frames: {frames} segmented, {dropped} dropped{missing}, {rejected} rejected "
           f"(replayed in {sum(r.wall_s for r in replays):.1f} s)")
     if latency.count:
         print(f"event latency, frame arrival to publication (ms): p50 {latency.p50:.3f}  p99 {latency.p99:.3f}  "
@@ -127,13 +128,14 @@ def main(args: argparse.Namespace) -> int:
     print(f"replaying {sum(p.frames for p in plans)} frames of {len(plans)} recording(s) over loopback Zenoh"
           f"{' as fast as possible' if math.isinf(speed) else f' at {speed:g}x the recorded pace'} ...", flush=True)
     result, service, replays = asyncio.run(run_demo(plans, speed=speed, output_dir=args.output))
+    holes = sum(plan.frame_number_holes for plan in plans)
     if args.json:
         print(json.dumps(result.summary(), indent=1))
     else:
-        _print_summary(result, service, replays, args.output)
+        _print_summary(result, service, replays, args.output, holes)
     expected = sum(1 for plan in plans for item in plan.items if not item.is_frame)
-    dropped = service.dropped
     if len(result.reports) != expected:
         print(f"vmci demo: only {len(result.reports)} of {expected} demonstrations were scored")
         return 1
-    return 0 if dropped == 0 else 1
+    # The segmenter counts the recordings' own holes in the frame numbers as dropped, too.
+    return 0 if service.dropped == holes else 1

@@ -9,7 +9,8 @@ import pytest
 
 from vmci_stream.cli import main as vmci
 from vmci_stream.default_recording import DEFAULT_RECORDING, DEMO, RIG, SIMULATION, default_demonstration
-from vmci_stream.recording import read_recording
+from vmci_stream.messages import MocapFrame
+from vmci_stream.recording import RecordingWriter, read_recording, replay_plan
 
 
 def test_embedded_recording_is_what_its_recipe_makes() -> None:
@@ -42,6 +43,21 @@ def test_demo_replays_segments_and_scores_the_embedded_recording(
     png = Path(report["plot"])
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert json.loads((tmp_path / f"{RIG}_{DEMO}.json").read_text())["truth"] == report["truth"]
+
+
+def test_demo_tells_frames_the_recording_lacks_from_frames_the_service_dropped(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    recording = read_recording(DEFAULT_RECORDING)
+    path = tmp_path / "with_a_hole.mcap"
+    with RecordingWriter(path) as writer:
+        for recorded in recording.messages[:6000]:
+            message = recorded.message
+            if not (isinstance(message, MocapFrame) and 3000 <= message.frame_number < 3040):  # as QTM loses frames
+                writer.write(message, recorded.log_time_ns, topic=recorded.topic)
+    assert replay_plan(read_recording(path)).frame_number_holes == 40
+    assert vmci(["demo", str(path), "--max", "--output", str(tmp_path / "out")]) == 0
+    assert "40 dropped (40 of them missing from the recording)" in capsys.readouterr().out
 
 
 def test_demo_names_a_missing_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -286,6 +286,9 @@ class ReplayPlan:
     items: list[ReplayItem]
     frames: int
     rigs: list[str]
+    frame_number_holes: int = 0
+    """Frames the recording itself lacks (holes in each stream's frame numbers, e.g. frames QTM lost): a
+    segmenter counts them as dropped too."""
 
 
 def replay_plan(recording: Recording, rig: str | None = None, frame_limit: int | None = None) -> ReplayPlan:
@@ -304,7 +307,8 @@ def replay_plan(recording: Recording, rig: str | None = None, frame_limit: int |
     items: list[ReplayItem] = []
     start_ns: int | None = None
     since_end: dict[str, int] = {}
-    frames = 0
+    last_number: dict[str, int] = {}
+    frames = holes = 0
     for recorded in recording.messages:
         message = recorded.message
         if not isinstance(message, (MocapFrame, EndOfStream)) or not recorded.topic.endswith("/frames"):
@@ -319,10 +323,15 @@ def replay_plan(recording: Recording, rig: str | None = None, frame_limit: int |
             items.append(ReplayItem(offset, name, encode_frame(frame), True))
             since_end[name] = since_end.get(name, 0) + 1
             frames += 1
+            previous = last_number.get(name)
+            if previous is not None and message.frame_number > previous + 1:
+                holes += message.frame_number - previous - 1
+            last_number[name] = message.frame_number
         else:
+            last_number.pop(name, None)
             end = EndOfStream(rig=name, demo=message.demo, frames=since_end.pop(name, 0))
             items.append(ReplayItem(offset, name, encode_message(end), False))
     for name, count in since_end.items():
         end = EndOfStream(rig=name, demo=demo_of.get(name), frames=count)
         items.append(ReplayItem(items[-1].offset_s, name, encode_message(end), False))
-    return ReplayPlan(labels, items, frames, list(dict.fromkeys(item.rig for item in items)))
+    return ReplayPlan(labels, items, frames, list(dict.fromkeys(item.rig for item in items)), holes)
