@@ -128,7 +128,6 @@ class FrameQueue:
     """
 
     def __init__(self, session: zenoh.Session, key_expressions: list[str], capacity: int) -> None:
-        self.capacity = capacity
         self._subscribers = [session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
                              for key in key_expressions]
         self.unstamped = 0
@@ -160,7 +159,8 @@ class FrameQueue:
 
 
 class Inbox:
-    """Zenoh callbacks into asyncio without blocking Zenoh's threads.
+    """Zenoh callbacks into asyncio without blocking Zenoh's threads, for the low-rate keys of the recorder
+    and the evaluator (the segmenter's frames go through :class:`FrameQueue`).
 
     The callback (on a Zenoh thread) stamps the arrival time and appends the
     sample to a bounded deque; when the deque is full the oldest sample is

@@ -240,16 +240,22 @@ def decode_frame(data: bytes) -> MocapFrame:
 _XYZ = struct.Struct("<3d")
 
 
-def decode_marker(data: bytes, marker: str) -> MarkerSample:
-    """Only ``marker`` of a ``VMF1`` payload: the segmenter's per-frame path, a few microseconds."""
-    time_ns, frame_number, rate_hz, names, at = _parse_layout(data)
+def _marker_layout(data: bytes, marker: str) -> tuple[MarkerSample, int, _Names, int]:
+    """The marker's sample, its byte offset, the name block and where the coordinates start."""
+    time_ns, frame_number, rate_hz, names, coordinates_at = _parse_layout(data)
     index = names.index.get(marker)
     if index is None:
         raise PayloadError("missing_marker", f"no marker {marker!r} in frame {frame_number}; "
                            f"markers are {list(names.names)}")
-    xyz = _XYZ.unpack_from(data, at + 24 * index)
+    offset = coordinates_at + 24 * index
+    xyz = _XYZ.unpack_from(data, offset)
     _check_marker(*xyz, marker)
-    return MarkerSample(names.rig, frame_number, time_ns, rate_hz, xyz)
+    return MarkerSample(names.rig, frame_number, time_ns, rate_hz, xyz), offset, names, coordinates_at
+
+
+def decode_marker(data: bytes, marker: str) -> MarkerSample:
+    """Only ``marker`` of a ``VMF1`` payload, a few microseconds (:class:`MarkerDecoder` for a stream)."""
+    return _marker_layout(data, marker)[0]
 
 
 class MarkerDecoder:
@@ -286,9 +292,7 @@ class MarkerDecoder:
         return MarkerSample(self._rig, frame_number, time_ns, rate_hz or None, (x, y, z))
 
     def _learn(self, data: bytes) -> MarkerSample:
-        sample = decode_marker(data, self.marker)
-        _, _, _, names, coordinates_at = _parse_layout(data)
-        at = coordinates_at + 24 * names.index[self.marker]
+        sample, at, names, coordinates_at = _marker_layout(data, self.marker)
         self._fields = struct.Struct(f"<4xqId{at - _FIXED_FIELDS.size}x3d")
         self._size, self._block, self._rig = len(data), bytes(data[_NAMES_AT:coordinates_at]), names.rig
         return sample

@@ -113,7 +113,7 @@ class RigStream:
         self.processing_us = Samples(1e-3)
         """Per frame: decoding and segmenting it."""
         self.frame_latency_ms = Samples(1e-6)
-        """Per frame: from its arrival (Zenoh callback) to the end of its processing, queueing included."""
+        """Per frame: from its arrival (Zenoh's reception stamp) to the end of its processing, queueing included."""
         self.latency_ms = Samples(1e-6)
         """Per event: from the triggering frame's arrival to the event's publication."""
         self._decoder = MarkerDecoder(hand_marker)
