@@ -35,8 +35,8 @@ POLL_S = 0.001
 this long (the event loop's timers have millisecond resolution)."""
 QUIET_AFTER_S = 0.2
 QUIET_POLL_S = 0.02
-"""Once no frame has come for ``QUIET_AFTER_S`` the loop polls every ``QUIET_POLL_S``: an idle service then
-takes ~2 % of a core instead of ~6 %, and only the first frame after a pause waits up to 20 ms."""
+"""Once no frame has come for ``QUIET_AFTER_S`` the loop polls every ``QUIET_POLL_S``, so that an idle service
+hardly wakes up (``vmci bench --stream`` reports its CPU); only the first frame after a pause waits up to 20 ms."""
 
 
 MATCH_GRACE_S = 2.0

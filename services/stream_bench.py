@@ -22,7 +22,7 @@ from pathlib import Path
 
 import zenoh
 
-from services.serve import SegmenterService
+from services.serve import QUIET_AFTER_S, SegmenterService
 from services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
 from vmci_stream.messages import EndOfStream, SegmentEvent, decode_message, encode_message
 from vmci_stream.rig_stream import percentiles
@@ -150,6 +150,24 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
     }
 
 
+async def _idle_cpu_fraction(seconds: float) -> float:
+    """CPU the service takes, as a fraction of one core, while no frame comes."""
+    session = zenoh.open(session_config([free_loopback_endpoint()], [], timestamping=True))
+    service = SegmenterService(session, ServiceConfig(key_prefix=_PREFIX))
+    task = asyncio.create_task(service.run())
+    try:
+        await service.ready.wait()
+        await asyncio.sleep(QUIET_AFTER_S)  # past the fast polling that follows the last frame
+        cpu_before = time.process_time()
+        await asyncio.sleep(seconds)
+        return (time.process_time() - cpu_before) / seconds
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        session.close()
+
+
 def _keep_event(sample: zenoh.Sample, events: list[SegmentEvent]) -> None:
     message = decode_message(sample.payload.to_bytes())
     if isinstance(message, SegmentEvent):
@@ -164,16 +182,18 @@ def _rounded(summary: object) -> dict[str, float | int | None]:
 # ---------------------------------------------------------------- the benchmark
 async def run_stream_bench(
     *, rate_hz: float = 500.0, duration_s: float = 30.0, rig_trial_s: float = RIG_TRIAL_S, max_rigs: int = 128,
-    search_rigs: bool = True, progress: Callable[[str], None] | None = None,
+    search_rigs: bool = True, idle_s: float = 3.0, progress: Callable[[str], None] | None = None,
 ) -> dict[str, object]:
     """One rig for ``duration_s`` in real time, then the rig-count search (trials of ``rig_trial_s``).
 
     Returns ``{"stream": {"rate_hz", "frames", "dropped", "latency_ms": {"p50", "p99", "max"},
     "max_rigs_without_drops", ...}}``; ``latency_ms`` is frame arrival to event publication
     (``latency_after_warmup_ms``: the events decided from a second after the warm-up, whose backlog
-    is caught up a few samples per frame).
+    is caught up a few samples per frame); ``idle_cpu_fraction`` is measured over ``idle_s`` without frames.
     """
     report = progress or (lambda line: None)
+    idle = await _idle_cpu_fraction(idle_s)
+    report(f"idle service: {idle:.1%} of a core")
     single = await _trial(1, rate_hz, duration_s)
     report(f"1 rig for {duration_s:g} s: {single['dropped']} dropped, event latency {single['latency_ms']}")
     trials: dict[int, dict[str, object]] = {}
@@ -201,6 +221,7 @@ async def run_stream_bench(
         "frame_latency_steady_ms": single["frame_latency_steady_ms"],
         "processing_us": single["processing_us"],
         "events": single["events"],
+        "idle_cpu_fraction": round(idle, 4),
         "where_the_time_goes": {
             "single_rig": single["cpu"],
             f"{busiest['rigs']}_rigs": busiest["cpu"],

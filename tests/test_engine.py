@@ -119,7 +119,7 @@ def test_occlusion_gaps_are_bridged_or_restart():
 
 def test_warm_up_backlog_is_caught_up_a_few_samples_per_frame_through_an_occlusion():
     # An occlusion as the warm-up ends used to leave its backlog for the frame after the gap, which then ran
-    # most of the warm-up through the engine at once (17 ms at 500 Hz on the stream benchmark).
+    # most of the warm-up through the engine at once (the slowest event of the stream benchmark).
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=500, reaches=4), seed=2)
     hand = recording.marker(HAND_MARKER).copy()
     params = SegmenterParams(warmup_s=2.0)

@@ -6,13 +6,13 @@ from vmci_stream.stream_load import next_rig_count
 
 
 async def test_short_single_rig_stream_bench_reports_the_contract_fields() -> None:
-    result = await run_stream_bench(duration_s=3.0, search_rigs=False)
+    result = await run_stream_bench(duration_s=3.0, search_rigs=False, idle_s=0.5)
     stream = result["stream"]
     assert isinstance(stream, dict)
     assert stream["rate_hz"] == 500.0 and stream["frames"] == 1500 and stream["dropped"] == 0
     assert set(stream["latency_ms"]) >= {"p50", "p99", "max"}
     assert stream["frame_latency_ms"]["count"] == 1501 and stream["frame_latency_ms"]["p50"] < 50
-    assert "max_rigs_without_drops" in stream
+    assert "max_rigs_without_drops" in stream and 0 < stream["idle_cpu_fraction"] < 1
 
 
 def test_rig_search_doubles_then_bisects_to_within_ten_percent() -> None:
