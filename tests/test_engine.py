@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from vmci_stream.baselines import LocalMinimumDetector
-from vmci_stream.engine import ModelPriors, VmciSegmenter
+from vmci_stream.model.engine import ModelPriors, VmciSegmenter
 from vmci_stream.errors import InputError
-from vmci_stream.evidence import RegressionPrior
-from vmci_stream.pipeline import SegmenterParams, StreamSegmenter, segment
+from vmci_stream.model.evidence import RegressionPrior
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter, segment
 from vmci_stream.qtm_tsv import read_tsv
 from vmci_stream.simulate import HAND_MARKER, SimulationParams, iter_demonstration_chunks, simulate_demonstration
 

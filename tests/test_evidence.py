@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from vmci_stream.evidence import RegressionPrior, log_evidence, rbf_design, speed_basis_table
+from vmci_stream.model.evidence import RegressionPrior, log_evidence, rbf_design, speed_basis_table
 
 
 @pytest.fixture(scope="module")

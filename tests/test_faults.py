@@ -26,7 +26,7 @@ from vmci_stream.events import ChangePoint
 from vmci_stream.messages import (
     EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_marker, decode_message, encode_message,
 )
-from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.recording import RecordingWriter, read_recording
 from vmci_stream.service_config import ServiceConfig, ZenohSettings
 from vmci_stream.soak import compare_events, soak_chunks, soak_simulation

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from vmci_stream.errors import FileFormatError, InputError
 from vmci_stream.labels import parse_labels
-from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.qtm_tsv import read_tsv
 
 # An overflow or invalid value inside numpy is a defect here, not a warning to live with.

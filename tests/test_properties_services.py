@@ -26,7 +26,7 @@ from vmci_stream.messages import (
     FRAME_MAGIC, PAYLOAD_ERROR_KINDS, EndOfStream, Labels, Metrics, MocapFrame, SegmentEvent, StreamStarted,
     decode_frame, decode_marker, decode_message, encode_frame_values, encode_message, frame_to_json,
 )
-from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.qtm.framing import HEADER, PacketDecoder, QtmProtocolError, encode_packet
 from vmci_stream.qtm.packets import parse_data_3d, parse_event, parse_text
 from vmci_stream.qtm.parameters import parse_parameters

@@ -14,7 +14,7 @@ from services.qualisys import BridgeSettings, BridgeStatus, QualisysBridge, deco
 from services.serve import SegmenterService
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.messages import FRAME_MAGIC, EndOfStream, Metrics, MocapFrame, SegmentEvent, decode_frame, decode_message
-from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.service_config import ServiceConfig
 from vmci_stream.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
 

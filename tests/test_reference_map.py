@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from vmci_stream.engine import VmciSegmenter
-from vmci_stream.pipeline import SegmenterParams, segment
+from vmci_stream.model.engine import VmciSegmenter
+from vmci_stream.stream.pipeline import SegmenterParams, segment
 from vmci_stream.qtm_tsv import read_tsv
 from vmci_stream.reference import reference_inputs
 

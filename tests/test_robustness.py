@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from vmci_stream.pipeline import SegmenterParams, StreamSegmenter, segment
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter, segment
 from vmci_stream.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
 
 

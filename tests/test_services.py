@@ -27,7 +27,7 @@ from vmci_stream.evaluation import evaluate_demo, evaluate_demos
 from vmci_stream.messages import (
     EndOfStream, Metrics, MocapFrame, SegmentEvent, decode_message, encode_frame, encode_message,
 )
-from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.rig_stream import RigStream
 from vmci_stream.qtm_tsv import read_tsv
 from vmci_stream.plot import hand_speed

@@ -13,7 +13,7 @@ import pytest
 
 from vmci_stream.events import ChangePoint
 from vmci_stream.messages import SegmentEvent
-from vmci_stream.pipeline import SegmenterParams
+from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.soak import OfflineReference, compare_events, soak_chunks, soak_simulation
 
 REQUIRED = {"stream_hours", "rate_hz", "frames", "events", "dropped", "rss_bytes_first_hour", "rss_bytes_end",

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.qtm_tsv import read_tsv
 from vmci_stream.simulate import SimulationParams, iter_demonstration_chunks
 

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vmci_stream.engine import ModelPriors
+from vmci_stream.model.engine import ModelPriors
 from vmci_stream.errors import InputError
-from vmci_stream.evidence import RegressionPrior
+from vmci_stream.model.evidence import RegressionPrior
 
 
 @dataclass(frozen=True)

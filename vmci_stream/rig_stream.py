@@ -22,7 +22,7 @@ from vmci_stream.messages import (
     FRAME_MAGIC, EndOfStream, MarkerDecoder, Metrics, PayloadError, Percentiles, SegmentEvent, StartReason,
     StreamStarted, decode_message,
 )
-from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 
 
 def percentiles(values: Sequence[float] | np.ndarray, scale: float = 1.0) -> Percentiles:

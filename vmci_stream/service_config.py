@@ -18,7 +18,7 @@ Example (TOML)::
     listen = ["tcp/127.0.0.1:7447"]
     connect = []
 
-    [segmenter]                    # vmci_stream.pipeline.SegmenterParams
+    [segmenter]                    # vmci_stream.stream.pipeline.SegmenterParams
     rate_hz = 20
     tentative = false
 """
@@ -35,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from vmci_stream.errors import FileFormatError
 from vmci_stream.messages import DEFAULT_ENDPOINT, KEY_PREFIX
-from vmci_stream.pipeline import SegmenterParams
+from vmci_stream.stream.pipeline import SegmenterParams
 
 _ENDPOINT = re.compile(r"^[a-z0-9]+/\S+$")
 # A rig is one key chunk: no '/', and the wildcards and verbatim marker only as key expressions allow

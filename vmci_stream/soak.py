@@ -3,7 +3,7 @@
 The stream is one long simulated demonstration (:mod:`vmci_stream.simulate`),
 generated chunk by chunk so that hours of it never sit in memory, encoded as
 the ``VMF1`` frames a rig would send. Every frame also goes through an
-in-process :class:`~vmci_stream.pipeline.StreamSegmenter`, exactly as the
+in-process :class:`~vmci_stream.stream.pipeline.StreamSegmenter`, exactly as the
 service decodes it (float64 coordinates, ``time_ns / 1e9`` seconds): the
 events that come back over Zenoh must equal that offline path's, field by
 field.
@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, computed_field
 
 from vmci_stream.events import ChangePoint
 from vmci_stream.messages import SegmentEvent, encode_frame_values
-from vmci_stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.simulate import HAND_MARKER, SimulationParams, iter_demonstration_chunks
 
 SOAK_RIG = "soak"

@@ -11,7 +11,7 @@ from pydantic import ValidationError
 
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation import DemoResult, EvaluationProtocol, evaluate_demos, format_table
-from vmci_stream.pipeline import SegmenterParams
+from vmci_stream.stream.pipeline import SegmenterParams
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

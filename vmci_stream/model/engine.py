@@ -20,7 +20,7 @@ import numpy as np
 
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
-from vmci_stream.evidence import (
+from vmci_stream.model.evidence import (
     LOG_PI,
     PAPER_PEAKS,
     RegressionPrior,
@@ -116,7 +116,7 @@ class VmciSegmenter:
     Examples
     --------
     >>> import numpy as np
-    >>> from vmci_stream.evidence import RegressionPrior
+    >>> from vmci_stream.model.evidence import RegressionPrior
     >>> priors = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.eye(3)),
     ...                      RegressionPrior(np.eye(2), 3.0, np.eye(1)))
     >>> seg = VmciSegmenter(priors, hazard=0.05, max_segment_samples=60)

@@ -26,10 +26,10 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from vmci_stream.engine import ModelPriors, VmciSegmenter, speed_tables
+from vmci_stream.model.engine import ModelPriors, VmciSegmenter, speed_tables
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
-from vmci_stream.evidence import PAPER_PEAKS, RegressionPrior, SpeedProfile
+from vmci_stream.model.evidence import PAPER_PEAKS, RegressionPrior, SpeedProfile
 from vmci_stream.signal import DownsampleMode, Downsampler
 
 
