@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from vmci_stream.baselines import LocalMinimumDetector
+from vmci_stream.model.baselines import LocalMinimumDetector
 from vmci_stream.model.engine import ModelPriors, VmciSegmenter
 from vmci_stream.errors import InputError
 from vmci_stream.model.evidence import RegressionPrior

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from vmci_stream.baselines import LocalMinimumDetector, local_minima
+from vmci_stream.model.baselines import LocalMinimumDetector, local_minima
 from vmci_stream.benchmark import run_engine_bench
 from vmci_stream.cli import main as vmci
 from vmci_stream.evaluation import EvaluationProtocol, evaluate_demos

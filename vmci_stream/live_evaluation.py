@@ -21,7 +21,7 @@ from vmci_stream.messages import (
 )
 from vmci_stream.rig_stream import percentiles
 from vmci_stream.scoring import Score, ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
-from vmci_stream.signal import decimation_factor
+from vmci_stream.stream.signal import decimation_factor
 
 PAPER_TOLERANCE_S = 0.3
 PLOT_RATE_HZ = 100.0

@@ -30,7 +30,7 @@ from vmci_stream.model.engine import ModelPriors, VmciSegmenter, speed_tables
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
 from vmci_stream.model.evidence import PAPER_PEAKS, RegressionPrior, SpeedProfile
-from vmci_stream.signal import DownsampleMode, Downsampler
+from vmci_stream.stream.signal import DownsampleMode, Downsampler
 
 
 CATCH_UP_SAMPLES_PER_FRAME = 2
@@ -385,7 +385,7 @@ def segment(
     >>> result.change_points[0], result.change_points[-1] == result.samples - 1
     (0, True)
     """
-    from vmci_stream.reference import reference_inputs
+    from vmci_stream.model.reference import reference_inputs
 
     params = params or SegmenterParams()
     time_s = np.asarray(time_s, dtype=np.float64)
