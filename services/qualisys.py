@@ -7,7 +7,7 @@ timestamp and frame number and the configured markers, on ``vmci/<rig>/frames``.
 When QTM goes away it reconnects with exponential backoff and carries on.
 
 When QTM's measurement ends (capture or RT-from-file stopped, measurement
-closed, QTM shutting down) it publishes :class:`~vmci_stream.messages.EndOfStream`
+closed, QTM shutting down) it publishes :class:`~vmci_stream.wire.messages.EndOfStream`
 on the frames key, as the replayer does; a dropped connection is not an end
 of stream.
 
@@ -48,12 +48,15 @@ from pydantic import BaseModel
 from qtm_rt import QRTCommandException, QRTConnection, QRTEvent, QRTPacket
 from qtm_rt.protocol import QTMProtocol
 
-from services.zenoh_config import add_zenoh_arguments, config_from_args, frames_key, wait_matched
+from services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
 from vmci_stream.errors import InputError
-from vmci_stream.messages import EndOfStream, MocapFrame, encode_frame, encode_message, key_for
 from vmci_stream.qtm.framing import PacketDecoder, QtmProtocolError, encode_packet
 from vmci_stream.qtm.packets import Frame3D, QtmEvent, parse_data_3d
 from vmci_stream.qtm.parameters import parse_parameters
+from vmci_stream.wire.frames import MocapFrame, encode_frame
+from vmci_stream.wire.keys import frames_key
+from vmci_stream.wire.keys import key_for
+from vmci_stream.wire.messages import EndOfStream, encode_message
 
 LOG = logging.getLogger("vmci.qualisys")
 

@@ -20,10 +20,11 @@ from pathlib import Path
 import zenoh
 
 from services.zenoh_config import Inbox, add_zenoh_arguments, config_from_args
-from vmci_stream.messages import (
-    CHANNELS, KEY_PREFIX, EndOfStream, PayloadError, decode_frame, decode_message,
-)
 from vmci_stream.recording import RecordedMessage, RecordingWriter
+from vmci_stream.wire.frames import decode_frame
+from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX
+from vmci_stream.wire.messages import EndOfStream, decode_message
+from vmci_stream.wire.rejections import PayloadError
 
 log = logging.getLogger("vmci.record")
 

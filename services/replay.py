@@ -11,10 +11,11 @@ from pathlib import Path
 
 import zenoh
 
-from services.zenoh_config import add_zenoh_arguments, config_from_args, frames_key, labels_key, wait_matched
+from services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
 from vmci_stream.errors import InputError
-from vmci_stream.messages import encode_message
 from vmci_stream.recording import ReplayPlan, read_recording, replay_plan
+from vmci_stream.wire.keys import frames_key, labels_key
+from vmci_stream.wire.messages import encode_message
 
 log = logging.getLogger("vmci.replay")
 

@@ -21,9 +21,10 @@ import zenoh
 
 from services.zenoh_config import FrameQueue, session_config
 from vmci_stream.errors import FileFormatError
-from vmci_stream.messages import encode_message, key_for, rig_of_key
 from vmci_stream.rig_stream import NOTHING, Outcome, RigStream
 from vmci_stream.service_config import ServiceConfig, load_config, parse_config
+from vmci_stream.wire.keys import key_for, rig_of_key
+from vmci_stream.wire.messages import encode_message
 
 log = logging.getLogger("vmci.serve")
 

@@ -29,20 +29,18 @@ from typing import TextIO
 
 import zenoh
 
-from services.zenoh_config import (
-    ANY_LOOPBACK_PORT, free_loopback_endpoint, frames_key, metrics_key, segments_key, session_config,
-)
+from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import InputError
 from vmci_stream.event_sequence import EventSequence
-from vmci_stream.messages import (
-    EndOfStream, Metrics, PayloadError, SegmentEvent, StreamStarted, decode_message, encode_message,
-)
 from vmci_stream.recording import read_recording
 from vmci_stream.service_config import ServiceConfig, ZenohSettings
 from vmci_stream.soak import (
     DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
     rss_bytes, soak_chunks, soak_simulation,
 )
+from vmci_stream.wire.keys import frames_key, metrics_key, segments_key
+from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message
+from vmci_stream.wire.rejections import PayloadError
 
 METRICS_INTERVAL_S = 0.1
 """The replayer's view of the segmenter's progress is at most this old."""

@@ -24,10 +24,10 @@ import zenoh
 
 from services.serve import QUIET_AFTER_S, SegmenterService
 from services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
-from vmci_stream.messages import EndOfStream, SegmentEvent, decode_message, encode_message
 from vmci_stream.rig_stream import percentiles
 from vmci_stream.service_config import ServiceConfig
 from vmci_stream.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
+from vmci_stream.wire.messages import EndOfStream, SegmentEvent, decode_message, encode_message
 
 SUSTAINED_BACKLOG_S = 1.0
 PUBLISHER_SLACK_S = 0.5

@@ -12,27 +12,7 @@ from collections import Counter, deque
 
 import zenoh
 
-from vmci_stream.messages import DEFAULT_ENDPOINT, key_for
-
-
-def frames_key(rig: str) -> str:
-    return key_for(rig, "frames")
-
-
-def segments_key(rig: str) -> str:
-    return key_for(rig, "segments")
-
-
-def metrics_key(rig: str) -> str:
-    return key_for(rig, "metrics")
-
-
-def labels_key(rig: str) -> str:
-    return key_for(rig, "labels")
-
-
-def report_key(rig: str) -> str:
-    return key_for(rig, "report")
+from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 
 
 def session_config(

@@ -9,8 +9,8 @@ import pytest
 
 from vmci_stream.cli import main as vmci
 from vmci_stream.default_recording import DEFAULT_RECORDING, DEMO, RIG, SIMULATION, default_demonstration
-from vmci_stream.messages import MocapFrame
 from vmci_stream.recording import RecordingWriter, read_recording, replay_plan
+from vmci_stream.wire.frames import MocapFrame
 
 
 def test_embedded_recording_is_what_its_recipe_makes() -> None:

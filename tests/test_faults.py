@@ -23,13 +23,12 @@ from services.serve import SegmenterService
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.event_sequence import MAX_GAPS_KEPT, EventSequence, Gap
 from vmci_stream.events import ChangePoint
-from vmci_stream.messages import (
-    EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_marker, decode_message, encode_message,
-)
-from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.recording import RecordingWriter, read_recording
 from vmci_stream.service_config import ServiceConfig, ZenohSettings
 from vmci_stream.soak import compare_events, soak_chunks, soak_simulation
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.wire.frames import decode_marker
+from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message
 
 VMCI = [sys.executable, "-m", "vmci_stream.cli"]
 HAND = "Hand top"
@@ -218,7 +217,7 @@ def test_a_long_outage_keeps_the_counts_in_bounded_memory() -> None:
 FLOOD = """
 import json, sys, time, zenoh
 from services.zenoh_config import session_config
-from vmci_stream.messages import EndOfStream, encode_message
+from vmci_stream.wire.messages import EndOfStream, encode_message
 from vmci_stream.soak import soak_chunks, soak_simulation
 endpoint, rigs, rate, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
 frames = int(rate * seconds / rigs)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from vmci_stream.live_evaluation import RigEvaluation
-from vmci_stream.messages import EndOfStream, Labels, LabelSegmentModel, MocapFrame, encode_frame, encode_message
+from vmci_stream.wire.frames import MocapFrame, encode_frame
+from vmci_stream.wire.messages import EndOfStream, LabelSegmentModel, Labels, encode_message
 
 
 def _inputs() -> tuple[bytes, list[bytes], bytes, bytes]:

@@ -9,11 +9,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vmci_stream.events import ChangePoint
-from vmci_stream.messages import (
-    PAYLOAD_ERROR_KINDS, EndOfStream, Labels, LabelSegmentModel, MocapFrame, PayloadError, SegmentEvent,
-    decode_frame, decode_marker, decode_message, encode_frame, encode_message, frame_from_json, frame_to_json,
+from vmci_stream.wire.frames import (
+    MocapFrame, decode_frame, decode_marker, encode_frame, frame_from_json, frame_to_json,
 )
-from vmci_stream.schemas import REPO_SCHEMAS, schema_files
+from vmci_stream.wire.messages import (
+    EndOfStream, LabelSegmentModel, Labels, SegmentEvent, decode_message, encode_message,
+)
+from vmci_stream.wire.rejections import PAYLOAD_ERROR_KINDS, PayloadError
+from vmci_stream.wire.schemas import REPO_SCHEMAS, schema_files
 
 coordinate = st.one_of(st.floats(-1e6, 1e6, allow_nan=False), st.just(math.nan))
 marker = st.one_of(st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6), st.floats(-1e6, 1e6)),
@@ -113,5 +116,5 @@ def test_schema_files_are_up_to_date() -> None:
              if not (REPO_SCHEMAS / name).is_file() or (REPO_SCHEMAS / name).read_text(encoding="utf-8") != text]
     extra = sorted(p.name for p in REPO_SCHEMAS.glob("*.schema.json") if p.name not in expected)
     assert not stale and not extra, (
-        f"schemas/ is stale ({stale}, unexpected {extra}): run `python -m vmci_stream.schemas`"
+        f"schemas/ is stale ({stale}, unexpected {extra}): run `python -m vmci_stream.wire.schemas`"
     )

@@ -22,11 +22,6 @@ from hypothesis import strategies as st
 from services.serve import SegmenterService
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import FileFormatError
-from vmci_stream.messages import (
-    FRAME_MAGIC, PAYLOAD_ERROR_KINDS, EndOfStream, Labels, Metrics, MocapFrame, SegmentEvent, StreamStarted,
-    decode_frame, decode_marker, decode_message, encode_frame_values, encode_message, frame_to_json,
-)
-from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.qtm.framing import HEADER, PacketDecoder, QtmProtocolError, encode_packet
 from vmci_stream.qtm.packets import parse_data_3d, parse_event, parse_text
 from vmci_stream.qtm.parameters import parse_parameters
@@ -34,6 +29,14 @@ from vmci_stream.recording import Recorded, RecordingWriter, read_recording, rep
 from vmci_stream.rig_stream import RigStream
 from vmci_stream.service_config import ServiceConfig, load_config, parse_config
 from vmci_stream.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.wire.frames import (
+    FRAME_MAGIC, MocapFrame, decode_frame, decode_marker, encode_frame_values, frame_to_json,
+)
+from vmci_stream.wire.messages import (
+    EndOfStream, Labels, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message,
+)
+from vmci_stream.wire.rejections import PAYLOAD_ERROR_KINDS
 
 pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
 

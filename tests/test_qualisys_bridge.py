@@ -35,8 +35,7 @@ from services.qualisys import (
     status_key,
 )
 from services.qualisys_bench import run_qualisys_bench
-from services.zenoh_config import frames_key, session_config
-from vmci_stream.messages import FRAME_MAGIC, EndOfStream, MocapFrame, decode_frame, decode_message
+from services.zenoh_config import session_config
 from vmci_stream.qtm.framing import HEADER
 from vmci_stream.qtm.packets import (
     COMPONENT_HEADER,
@@ -51,6 +50,9 @@ from vmci_stream.qtm.packets import (
 )
 from vmci_stream.qtm.parameters import Parameters, build_parameters_xml, parse_parameters
 from vmci_stream.qtm_tsv import QtmRecording, write_tsv
+from vmci_stream.wire.frames import FRAME_MAGIC, MocapFrame, decode_frame
+from vmci_stream.wire.keys import frames_key
+from vmci_stream.wire.messages import EndOfStream, decode_message
 
 REPO = Path(__file__).resolve().parents[1]
 LABELS = ("Hand top", "Thumb", "Box left")

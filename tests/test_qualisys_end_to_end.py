@@ -13,10 +13,11 @@ from services.qtm_emulator import QtmEmulator
 from services.qualisys import BridgeSettings, BridgeStatus, QualisysBridge, decode_status, status_key
 from services.serve import SegmenterService
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
-from vmci_stream.messages import FRAME_MAGIC, EndOfStream, Metrics, MocapFrame, SegmentEvent, decode_frame, decode_message
-from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.service_config import ServiceConfig
 from vmci_stream.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.wire.frames import FRAME_MAGIC, MocapFrame, decode_frame
+from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, decode_message
 
 RATE_HZ = 500.0
 PARAMS = SegmenterParams(warmup_s=1.0)

@@ -13,9 +13,10 @@ from mcap.reader import make_reader
 from vmci_stream.cli import main as vmci
 from vmci_stream.errors import FileFormatError
 from vmci_stream.labels import read_labels
-from vmci_stream.messages import EndOfStream, Labels, MocapFrame
 from vmci_stream.qtm_tsv import read_tsv
 from vmci_stream.recording import RecordingWriter, read_recording
+from vmci_stream.wire.frames import MocapFrame
+from vmci_stream.wire.messages import EndOfStream, Labels
 
 
 def test_import_keeps_every_value_and_label(dataset_dir: Path, tmp_path: Path) -> None:
@@ -88,7 +89,7 @@ def test_crashed_writer_loses_at_most_the_chunk_in_progress(tmp_path: Path) -> N
     script = f"""
 import os, math
 from vmci_stream.recording import RecordingWriter
-from vmci_stream.messages import MocapFrame
+from vmci_stream.wire.frames import MocapFrame
 writer = RecordingWriter({str(path)!r}, chunk_bytes=1 << 20)
 for i in range(300):
     writer.write(MocapFrame(rig="r", frame_number=i, time_ns=i, markers={{"Hand top": (1.0, 2.0, 3.0)}}), i)

@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 
 from vmci_stream.events import ChangePoint
-from vmci_stream.messages import SegmentEvent
-from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.soak import OfflineReference, compare_events, soak_chunks, soak_simulation
+from vmci_stream.stream.pipeline import SegmenterParams
+from vmci_stream.wire.messages import SegmentEvent
 
 REQUIRED = {"stream_hours", "rate_hz", "frames", "events", "dropped", "rss_bytes_first_hour", "rss_bytes_end",
             "state_bytes_first_hour", "state_bytes_end", "events_match_offline", "wall_s"}

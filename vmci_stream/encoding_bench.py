@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from vmci_stream.messages import (
+from vmci_stream.wire.frames import (
     MocapFrame, decode_frame, decode_marker, encode_frame, frame_from_json, frame_to_json,
 )
 

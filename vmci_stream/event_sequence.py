@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from vmci_stream.messages import EndOfStream, SegmentEvent, StreamStarted
+from vmci_stream.wire.messages import EndOfStream, SegmentEvent, StreamStarted
 
 SegmentsMessage = StreamStarted | SegmentEvent | EndOfStream
 

@@ -15,13 +15,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from vmci_stream.labels import LabelSegment
-from vmci_stream.messages import (
-    FRAME_MAGIC, DemoScore, EndOfStream, EvaluationReport, Labels, PayloadError, SegmentEvent, decode_marker,
-    decode_message,
-)
 from vmci_stream.rig_stream import percentiles
 from vmci_stream.scoring import Score, ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
 from vmci_stream.stream.signal import decimation_factor
+from vmci_stream.wire.frames import FRAME_MAGIC, decode_marker
+from vmci_stream.wire.messages import DemoScore, EndOfStream, EvaluationReport, Labels, SegmentEvent, decode_message
+from vmci_stream.wire.rejections import PayloadError
 
 PAPER_TOLERANCE_S = 0.3
 PLOT_RATE_HZ = 100.0

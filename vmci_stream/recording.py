@@ -31,12 +31,15 @@ from pydantic import BaseModel
 
 from vmci_stream.errors import FileFormatError, InputError
 from vmci_stream.labels import LabelSegment
-from vmci_stream.messages import (
-    JSON_MESSAGES, EndOfStream, EvaluationReport, Labels, LabelSegmentModel, Metrics, MocapFrame, PayloadError, SegmentEvent,
-    StreamStarted, encode_frame, encode_message, frame_from_json, frame_to_json, key_for,
-)
 from vmci_stream.qtm_tsv import QtmRecording
-from vmci_stream.schemas import MODELS, schema_bytes
+from vmci_stream.wire.frames import MocapFrame, encode_frame, frame_from_json, frame_to_json
+from vmci_stream.wire.keys import key_for
+from vmci_stream.wire.messages import (
+    JSON_MESSAGES, EndOfStream, EvaluationReport, LabelSegmentModel, Labels, Metrics, SegmentEvent, StreamStarted,
+    encode_message,
+)
+from vmci_stream.wire.rejections import PayloadError
+from vmci_stream.wire.schemas import MODELS, schema_bytes
 
 RecordedMessage = MocapFrame | Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport
 

@@ -18,11 +18,12 @@ import numpy as np
 
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
-from vmci_stream.messages import (
-    FRAME_MAGIC, EndOfStream, MarkerDecoder, Metrics, PayloadError, Percentiles, SegmentEvent, StartReason,
-    StreamStarted, decode_message,
-)
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder
+from vmci_stream.wire.messages import (
+    EndOfStream, Metrics, Percentiles, SegmentEvent, StartReason, StreamStarted, decode_message,
+)
+from vmci_stream.wire.rejections import PayloadError
 
 
 def percentiles(values: Sequence[float] | np.ndarray, scale: float = 1.0) -> Percentiles:

@@ -34,8 +34,9 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from vmci_stream.errors import FileFormatError
-from vmci_stream.messages import DEFAULT_ENDPOINT, KEY_PREFIX
 from vmci_stream.stream.pipeline import SegmenterParams
+from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
+from vmci_stream.wire.keys import KEY_PREFIX
 
 _ENDPOINT = re.compile(r"^[a-z0-9]+/\S+$")
 # A rig is one key chunk: no '/', and the wildcards and verbatim marker only as key expressions allow

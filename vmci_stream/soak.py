@@ -19,9 +19,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, computed_field
 
 from vmci_stream.events import ChangePoint
-from vmci_stream.messages import SegmentEvent, encode_frame_values
-from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.simulate import HAND_MARKER, SimulationParams, iter_demonstration_chunks
+from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.wire.frames import encode_frame_values
+from vmci_stream.wire.messages import SegmentEvent
 
 SOAK_RIG = "soak"
 DEFAULT_HOURS = 8.0

@@ -13,9 +13,10 @@ from itertools import chain
 from pathlib import Path
 
 from vmci_stream.default_recording import DEFAULT_RECORDING
-from vmci_stream.messages import Percentiles, encode_frame_values
 from vmci_stream.recording import read_recording
 from vmci_stream.rig_stream import percentiles
+from vmci_stream.wire.frames import encode_frame_values
+from vmci_stream.wire.messages import Percentiles
 
 # Starting frames of consecutive rigs are this many frames apart (a prime, so phases do not line up).
 _PHASE_STEP = 7919

@@ -1,6 +1,6 @@
 """JSON Schema files of the wire messages, generated from the pydantic models.
 
-``python -m vmci_stream.schemas [DIR]`` rewrites ``schemas/*.schema.json``;
+``python -m vmci_stream.wire.schemas [DIR]`` rewrites ``schemas/*.schema.json``;
 ``tests/test_messages.py`` fails when the files there are stale. MCAP
 recordings embed the same schemas in their channels (Foxglove reads them).
 """
@@ -13,10 +13,11 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
-from vmci_stream.messages import JSON_MESSAGES, MocapFrame
+from vmci_stream.wire.frames import MocapFrame
+from vmci_stream.wire.messages import JSON_MESSAGES
 
 SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
-REPO_SCHEMAS = Path(__file__).resolve().parents[1] / "schemas"
+REPO_SCHEMAS = Path(__file__).resolve().parents[2] / "schemas"
 
 MODELS: dict[str, type[BaseModel]] = {"frame": MocapFrame, **JSON_MESSAGES}
 """Schema name -> model; the frame's schema describes its JSON form (the one MCAP files store)."""

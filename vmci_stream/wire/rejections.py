@@ -1,0 +1,26 @@
+"""Why a payload on a vmci key is rejected: the kinds ``vmci serve`` counts in its metrics."""
+
+from __future__ import annotations
+
+PAYLOAD_ERROR_KINDS: dict[str, str] = {
+    "wrong_type": "not a vmci message: unknown magic, not JSON, or JSON of another kind",
+    "wrong_size": "binary frame whose length does not match its header",
+    "malformed": "decodable bytes with invalid content (bad UTF-8, field out of range, invalid JSON fields)",
+    "non_finite": "a coordinate is +-inf, or a marker is only partly NaN (occlusion is all three NaN)",
+    "missing_marker": "the frame lacks the hand marker the segmenter is configured for",
+    "rig_mismatch": "the frame's rig differs from the rig in its key expression",
+    "time_backwards": "frame time not after the previous frame's time of the same rig",
+    "rejected_by_engine": "the segmenter refused the sample (its message says why)",
+    "segmenter_failed": "the segmenter raised an unexpected error on the payload (a defect, logged with its traceback "
+                        "once per rig): the rig's stream restarts with fresh state",
+}
+"""Every ``PayloadError.kind`` and ``vmci serve`` rejection kind, with what it means."""
+
+
+class PayloadError(ValueError):
+    """A payload on a vmci key that cannot be decoded into its message; ``kind`` names the problem."""
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind
+
