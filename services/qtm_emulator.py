@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vmci_stream.errors import InputError
+from vmci_stream.io.qtm_tsv import QtmRecording, read_tsv
 from vmci_stream.qtm.framing import PacketDecoder, PacketType, QtmProtocolError
 from vmci_stream.qtm.packets import (
     Frame3D,
@@ -45,7 +46,6 @@ from vmci_stream.qtm.packets import (
     parse_text,
 )
 from vmci_stream.qtm.parameters import build_parameters_xml
-from vmci_stream.qtm_tsv import QtmRecording, read_tsv
 
 LOG = logging.getLogger("vmci.qtm_emulator")
 

@@ -23,7 +23,7 @@ import zenoh
 from services.qtm_emulator import QtmEmulator
 from services.qualisys import BridgeSettings, QualisysBridge
 from services.zenoh_config import free_loopback_endpoint, session_config
-from vmci_stream.qtm_tsv import QtmRecording
+from vmci_stream.io.qtm_tsv import QtmRecording
 from vmci_stream.wire.frames import FRAME_MAGIC, decode_frame
 from vmci_stream.wire.keys import frames_key
 

@@ -13,7 +13,7 @@ import zenoh
 
 from services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
 from vmci_stream.errors import InputError
-from vmci_stream.recording import ReplayPlan, read_recording, replay_plan
+from vmci_stream.io.recording import ReplayPlan, read_recording, replay_plan
 from vmci_stream.wire.keys import frames_key, labels_key
 from vmci_stream.wire.messages import encode_message
 

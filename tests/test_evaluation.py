@@ -7,12 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from vmci_stream.model.baselines import LocalMinimumDetector, local_minima
 from vmci_stream.benchmark import run_engine_bench
 from vmci_stream.cli import main as vmci
 from vmci_stream.evaluation import EvaluationProtocol, evaluate_demos
-from vmci_stream.labels import labels_path_for, read_labels
-from vmci_stream.qtm_tsv import read_tsv
+from vmci_stream.io.labels import labels_path_for, read_labels
+from vmci_stream.io.qtm_tsv import read_tsv
+from vmci_stream.model.baselines import LocalMinimumDetector, local_minima
 from vmci_stream.scoring import ground_truth_indices, inner, score_detections
 
 

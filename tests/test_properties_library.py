@@ -11,9 +11,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from vmci_stream.errors import FileFormatError, InputError
-from vmci_stream.labels import parse_labels
+from vmci_stream.io.labels import parse_labels
+from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
-from vmci_stream.qtm_tsv import read_tsv
 
 # An overflow or invalid value inside numpy is a defect here, not a warning to live with.
 pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")

@@ -22,10 +22,10 @@ from hypothesis import strategies as st
 from services.serve import SegmenterService
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import FileFormatError
+from vmci_stream.io.recording import Recorded, RecordingWriter, read_recording, replay_plan
 from vmci_stream.qtm.framing import HEADER, PacketDecoder, QtmProtocolError, encode_packet
 from vmci_stream.qtm.packets import parse_data_3d, parse_event, parse_text
 from vmci_stream.qtm.parameters import parse_parameters
-from vmci_stream.recording import Recorded, RecordingWriter, read_recording, replay_plan
 from vmci_stream.rig_stream import RigStream
 from vmci_stream.service_config import ServiceConfig, load_config, parse_config
 from vmci_stream.simulate import HAND_MARKER, SimulationParams, simulate_demonstration

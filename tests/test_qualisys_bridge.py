@@ -36,6 +36,7 @@ from services.qualisys import (
 )
 from services.qualisys_bench import run_qualisys_bench
 from services.zenoh_config import session_config
+from vmci_stream.io.qtm_tsv import QtmRecording, write_tsv
 from vmci_stream.qtm.framing import HEADER
 from vmci_stream.qtm.packets import (
     COMPONENT_HEADER,
@@ -49,7 +50,6 @@ from vmci_stream.qtm.packets import (
     build_xml,
 )
 from vmci_stream.qtm.parameters import Parameters, build_parameters_xml, parse_parameters
-from vmci_stream.qtm_tsv import QtmRecording, write_tsv
 from vmci_stream.wire.frames import FRAME_MAGIC, MocapFrame, decode_frame
 from vmci_stream.wire.keys import frames_key
 from vmci_stream.wire.messages import EndOfStream, decode_message

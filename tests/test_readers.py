@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from vmci_stream.errors import FileFormatError
-from vmci_stream.labels import read_labels
-from vmci_stream.qtm_tsv import read_tsv, write_tsv
+from vmci_stream.io.labels import read_labels
+from vmci_stream.io.qtm_tsv import read_tsv, write_tsv
 
 
 def test_reads_a_real_export(dataset_dir):

@@ -12,9 +12,9 @@ from mcap.reader import make_reader
 
 from vmci_stream.cli import main as vmci
 from vmci_stream.errors import FileFormatError
-from vmci_stream.labels import read_labels
-from vmci_stream.qtm_tsv import read_tsv
-from vmci_stream.recording import RecordingWriter, read_recording
+from vmci_stream.io.labels import read_labels
+from vmci_stream.io.qtm_tsv import read_tsv
+from vmci_stream.io.recording import RecordingWriter, read_recording
 from vmci_stream.wire.frames import MocapFrame
 from vmci_stream.wire.messages import EndOfStream, Labels
 
@@ -88,7 +88,7 @@ def test_crashed_writer_loses_at_most_the_chunk_in_progress(tmp_path: Path) -> N
     path = tmp_path / "crash.mcap"
     script = f"""
 import os, math
-from vmci_stream.recording import RecordingWriter
+from vmci_stream.io.recording import RecordingWriter
 from vmci_stream.wire.frames import MocapFrame
 writer = RecordingWriter({str(path)!r}, chunk_bytes=1 << 20)
 for i in range(300):

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
+from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.model.engine import VmciSegmenter
-from vmci_stream.stream.pipeline import SegmenterParams, segment
-from vmci_stream.qtm_tsv import read_tsv
 from vmci_stream.model.reference import reference_inputs
+from vmci_stream.stream.pipeline import SegmenterParams, segment
 
 
 @pytest.fixture(scope="module")

@@ -24,9 +24,9 @@ from services.serve import main as serve_main
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.cli import main as vmci
 from vmci_stream.evaluation import evaluate_demo, evaluate_demos
+from vmci_stream.io.qtm_tsv import read_tsv
+from vmci_stream.io.recording import RecordingWriter, read_recording, replay_plan
 from vmci_stream.plot import hand_speed
-from vmci_stream.qtm_tsv import read_tsv
-from vmci_stream.recording import RecordingWriter, read_recording, replay_plan
 from vmci_stream.rig_stream import RigStream
 from vmci_stream.scoring import inner
 from vmci_stream.service_config import ServiceConfig

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from vmci_stream.cli import main as cli_main
-from vmci_stream.labels import change_point_frames, labels_path_for, read_labels, write_labels
-from vmci_stream.qtm_tsv import read_tsv, write_tsv
+from vmci_stream.io.labels import change_point_frames, labels_path_for, read_labels, write_labels
+from vmci_stream.io.qtm_tsv import read_tsv, write_tsv
 from vmci_stream.simulate import (
     ELBOW_MARKER,
     HAND_MARKER,

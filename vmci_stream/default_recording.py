@@ -1,4 +1,4 @@
-"""The embedded default recording ``recordings/default.mcap``: what ``vmci demo`` replays.
+"""The recipe of the embedded default recording (``vmci_stream/io/recordings/default.mcap``): what ``vmci demo`` replays.
 
 A labelled demonstration from the project's simulator at the rig's full
 500 Hz, 75 s long, with occlusion gaps, coordinates rounded to 0.001 mm as
@@ -14,12 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from vmci_stream.labels import LabelSegment
-from vmci_stream.qtm_tsv import QtmRecording
-from vmci_stream.recording import write_demonstration
+from vmci_stream.io.labels import LabelSegment
+from vmci_stream.io.qtm_tsv import QtmRecording
+from vmci_stream.io.recording import DEFAULT_RECORDING, write_demonstration
 from vmci_stream.simulate import SimulationParams, simulate_demonstration
 
-DEFAULT_RECORDING = Path(__file__).resolve().parents[1] / "recordings" / "default.mcap"
 RIG = "rig1"
 DEMO = "simulated_500hz"
 SEED = 20240

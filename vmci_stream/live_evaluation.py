@@ -14,7 +14,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from vmci_stream.labels import LabelSegment
+from vmci_stream.io.labels import LabelSegment
 from vmci_stream.rig_stream import percentiles
 from vmci_stream.scoring import Score, ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
 from vmci_stream.stream.signal import decimation_factor

@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from vmci_stream.labels import LabelSegment, change_point_frames
+from vmci_stream.io.labels import LabelSegment, change_point_frames
 
 
 @dataclass(frozen=True, slots=True)

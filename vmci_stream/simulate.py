@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vmci_stream.labels import LabelSegment
-from vmci_stream.qtm_tsv import QtmRecording
+from vmci_stream.io.labels import LabelSegment
+from vmci_stream.io.qtm_tsv import QtmRecording
 
 HAND_MARKER = "Hand top"
 ELBOW_MARKER = "Elbow"

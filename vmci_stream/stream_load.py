@@ -12,8 +12,7 @@ from collections.abc import Sequence
 from itertools import chain
 from pathlib import Path
 
-from vmci_stream.default_recording import DEFAULT_RECORDING
-from vmci_stream.recording import read_recording
+from vmci_stream.io.recording import DEFAULT_RECORDING, read_recording
 from vmci_stream.rig_stream import percentiles
 from vmci_stream.wire.frames import encode_frame_values
 from vmci_stream.wire.messages import Percentiles

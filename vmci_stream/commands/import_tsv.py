@@ -6,9 +6,9 @@ import argparse
 from pathlib import Path
 
 from vmci_stream.errors import InputError
-from vmci_stream.labels import labels_path_for, read_labels
-from vmci_stream.qtm_tsv import read_tsv
-from vmci_stream.recording import write_demonstration
+from vmci_stream.io.labels import labels_path_for, read_labels
+from vmci_stream.io.qtm_tsv import read_tsv
+from vmci_stream.io.recording import write_demonstration
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -7,8 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-from vmci_stream.labels import change_point_frames, labels_path_for, write_labels
-from vmci_stream.qtm_tsv import write_tsv
+from vmci_stream.io.labels import change_point_frames, labels_path_for, write_labels
+from vmci_stream.io.qtm_tsv import write_tsv
 from vmci_stream.simulate import REACH_LABEL, SimulationParams, simulate_demonstration
 
 

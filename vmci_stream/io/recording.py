@@ -30,8 +30,8 @@ from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel
 
 from vmci_stream.errors import FileFormatError, InputError
-from vmci_stream.labels import LabelSegment
-from vmci_stream.qtm_tsv import QtmRecording
+from vmci_stream.io.labels import LabelSegment
+from vmci_stream.io.qtm_tsv import QtmRecording
 from vmci_stream.wire.frames import MocapFrame, encode_frame, frame_from_json, frame_to_json
 from vmci_stream.wire.keys import key_for
 from vmci_stream.wire.messages import (
@@ -43,6 +43,9 @@ from vmci_stream.wire.schemas import MODELS, schema_bytes
 
 RecordedMessage = MocapFrame | Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport
 
+DEFAULT_RECORDING = Path(__file__).resolve().parent / "recordings" / "default.mcap"
+"""The embedded recording ``vmci demo`` replays, installed as package data (its recipe:
+:mod:`vmci_stream.default_recording`)."""
 SCHEMA_PREFIX = "vmci."
 DEFAULT_CHUNK_BYTES = 1 << 20
 _KIND_OF_MODEL: dict[type[BaseModel], str] = {model: kind for kind, model in MODELS.items()}
