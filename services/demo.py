@@ -25,8 +25,8 @@ from services.serve import SegmenterService
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording import DEFAULT_RECORDING, ReplayPlan, read_recording, replay_plan
-from vmci_stream.rig_stream import percentiles
-from vmci_stream.service_config import ServiceConfig
+from vmci_stream.service.config import ServiceConfig
+from vmci_stream.service.percentiles import percentiles
 
 log = logging.getLogger("vmci.demo")
 

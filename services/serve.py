@@ -2,7 +2,7 @@
 
 Zenoh delivers samples on its own threads into a :class:`~services.zenoh_config.FrameQueue`
 (bounded, drop-oldest, never waiting on the segmenter), which the event loop
-polls. Each rig has its own :class:`~vmci_stream.rig_stream.RigStream`, which
+polls. Each rig has its own :class:`~vmci_stream.service.rig_stream.RigStream`, which
 also counts the frames dropped (holes in its frame numbers).
 """
 
@@ -21,8 +21,8 @@ import zenoh
 
 from services.zenoh_config import FrameQueue, session_config
 from vmci_stream.errors import FileFormatError
-from vmci_stream.rig_stream import NOTHING, Outcome, RigStream
-from vmci_stream.service_config import ServiceConfig, load_config, parse_config
+from vmci_stream.service.config import ServiceConfig, load_config, parse_config
+from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
 from vmci_stream.wire.keys import key_for, rig_of_key
 from vmci_stream.wire.messages import encode_message
 

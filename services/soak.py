@@ -33,7 +33,7 @@ from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, ses
 from vmci_stream.errors import InputError
 from vmci_stream.event_sequence import EventSequence
 from vmci_stream.io.recording import read_recording
-from vmci_stream.service_config import ServiceConfig, ZenohSettings
+from vmci_stream.service.config import ServiceConfig, ZenohSettings
 from vmci_stream.soak import (
     DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
     rss_bytes, soak_chunks, soak_simulation,

@@ -24,7 +24,7 @@ from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, ses
 from vmci_stream.event_sequence import MAX_GAPS_KEPT, EventSequence, Gap
 from vmci_stream.events import ChangePoint
 from vmci_stream.io.recording import RecordingWriter, read_recording
-from vmci_stream.service_config import ServiceConfig, ZenohSettings
+from vmci_stream.service.config import ServiceConfig, ZenohSettings
 from vmci_stream.soak import compare_events, soak_chunks, soak_simulation
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import decode_marker

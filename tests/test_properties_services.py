@@ -26,8 +26,8 @@ from vmci_stream.io.recording import Recorded, RecordingWriter, read_recording, 
 from vmci_stream.qtm.framing import HEADER, PacketDecoder, QtmProtocolError, encode_packet
 from vmci_stream.qtm.packets import parse_data_3d, parse_event, parse_text
 from vmci_stream.qtm.parameters import parse_parameters
-from vmci_stream.rig_stream import RigStream
-from vmci_stream.service_config import ServiceConfig, load_config, parse_config
+from vmci_stream.service.config import ServiceConfig, load_config, parse_config
+from vmci_stream.service.rig_stream import RigStream
 from vmci_stream.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import (

@@ -13,7 +13,7 @@ from services.qtm_emulator import QtmEmulator
 from services.qualisys import BridgeSettings, BridgeStatus, QualisysBridge, decode_status, status_key
 from services.serve import SegmenterService
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
-from vmci_stream.service_config import ServiceConfig
+from vmci_stream.service.config import ServiceConfig
 from vmci_stream.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MocapFrame, decode_frame

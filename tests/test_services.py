@@ -27,9 +27,9 @@ from vmci_stream.evaluation import evaluate_demo, evaluate_demos
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.io.recording import RecordingWriter, read_recording, replay_plan
 from vmci_stream.plot import hand_speed
-from vmci_stream.rig_stream import RigStream
 from vmci_stream.scoring import inner
-from vmci_stream.service_config import ServiceConfig
+from vmci_stream.service.config import ServiceConfig
+from vmci_stream.service.rig_stream import RigStream
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import MocapFrame, encode_frame
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, decode_message, encode_message

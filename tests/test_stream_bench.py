@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 from services.stream_bench import run_stream_bench
-from vmci_stream.rig_stream import Samples
+from vmci_stream.service.rig_stream import Samples
 from vmci_stream.stream_load import next_rig_count
 
 

@@ -15,8 +15,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from vmci_stream.io.labels import LabelSegment
-from vmci_stream.rig_stream import percentiles
 from vmci_stream.scoring import Score, ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
+from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.signal import decimation_factor
 from vmci_stream.wire.frames import FRAME_MAGIC, decode_marker
 from vmci_stream.wire.messages import DemoScore, EndOfStream, EvaluationReport, Labels, SegmentEvent, decode_message

@@ -13,7 +13,7 @@ from itertools import chain
 from pathlib import Path
 
 from vmci_stream.io.recording import DEFAULT_RECORDING, read_recording
-from vmci_stream.rig_stream import percentiles
+from vmci_stream.service.percentiles import percentiles
 from vmci_stream.wire.frames import encode_frame_values
 from vmci_stream.wire.messages import Percentiles
 

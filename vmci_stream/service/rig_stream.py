@@ -11,27 +11,17 @@ from __future__ import annotations
 import time
 from array import array
 from collections import Counter
-from collections.abc import Sequence
 from dataclasses import dataclass
-
-import numpy as np
 
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
+from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder
 from vmci_stream.wire.messages import (
     EndOfStream, Metrics, Percentiles, SegmentEvent, StartReason, StreamStarted, decode_message,
 )
 from vmci_stream.wire.rejections import PayloadError
-
-
-def percentiles(values: Sequence[float] | np.ndarray, scale: float = 1.0) -> Percentiles:
-    if len(values) == 0:
-        return Percentiles(count=0)
-    array = np.asarray(values, dtype=np.float64) * scale
-    p50, p99 = np.percentile(array, [50, 99])
-    return Percentiles(count=len(array), p50=float(p50), p99=float(p99), max=float(array.max()))
 
 
 class Samples:
