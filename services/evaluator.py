@@ -22,8 +22,8 @@ from pathlib import Path
 import zenoh
 
 from services.zenoh_config import Inbox, add_zenoh_arguments, config_from_args
-from vmci_stream.live_evaluation import PAPER_TOLERANCE_S, DemoResult, RigEvaluation, summarise
-from vmci_stream.plot import plot_segmentation
+from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, DemoResult, RigEvaluation, summarise
+from vmci_stream.evaluation.plot import plot_segmentation
 from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.wire.keys import KEY_PREFIX, key_for
 from vmci_stream.wire.messages import EvaluationReport, encode_message

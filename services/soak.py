@@ -31,7 +31,7 @@ import zenoh
 
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import InputError
-from vmci_stream.event_sequence import EventSequence
+from vmci_stream.evaluation.event_sequence import EventSequence
 from vmci_stream.io.recording import read_recording
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
 from vmci_stream.soak import (

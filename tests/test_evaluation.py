@@ -9,11 +9,11 @@ import pytest
 
 from vmci_stream.benchmark import run_engine_bench
 from vmci_stream.cli import main as vmci
-from vmci_stream.evaluation import EvaluationProtocol, evaluate_demos
+from vmci_stream.evaluation.demos import EvaluationProtocol, evaluate_demos
+from vmci_stream.evaluation.scoring import ground_truth_indices, inner, score_detections
 from vmci_stream.io.labels import labels_path_for, read_labels
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.model.baselines import LocalMinimumDetector, local_minima
-from vmci_stream.scoring import ground_truth_indices, inner, score_detections
 
 
 @pytest.fixture(scope="module")

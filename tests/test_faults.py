@@ -21,7 +21,7 @@ from service_helpers import running
 from services.record import Recorder
 from services.serve import SegmenterService
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
-from vmci_stream.event_sequence import MAX_GAPS_KEPT, EventSequence, Gap
+from vmci_stream.evaluation.event_sequence import MAX_GAPS_KEPT, EventSequence, Gap
 from vmci_stream.events import ChangePoint
 from vmci_stream.io.recording import RecordingWriter, read_recording
 from vmci_stream.service.config import ServiceConfig, ZenohSettings

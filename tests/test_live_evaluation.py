@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from vmci_stream.live_evaluation import RigEvaluation
+from vmci_stream.evaluation.live import RigEvaluation
 from vmci_stream.wire.frames import MocapFrame, encode_frame
 from vmci_stream.wire.messages import EndOfStream, LabelSegmentModel, Labels, encode_message
 

@@ -23,11 +23,11 @@ from services.serve import add_arguments as add_serve_arguments
 from services.serve import main as serve_main
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.cli import main as vmci
-from vmci_stream.evaluation import evaluate_demo, evaluate_demos
+from vmci_stream.evaluation.demos import evaluate_demo, evaluate_demos
+from vmci_stream.evaluation.plot import hand_speed
+from vmci_stream.evaluation.scoring import inner
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.io.recording import RecordingWriter, read_recording, replay_plan
-from vmci_stream.plot import hand_speed
-from vmci_stream.scoring import inner
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.service.rig_stream import RigStream
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter

@@ -12,8 +12,8 @@ from pathlib import Path
 
 from services.zenoh_config import free_loopback_endpoint
 from vmci_stream.cli import main as vmci
-from vmci_stream.evaluation import evaluate_demo
-from vmci_stream.scoring import inner
+from vmci_stream.evaluation.demos import evaluate_demo
+from vmci_stream.evaluation.scoring import inner
 
 
 def wait_listening(endpoint: str, timeout_s: float) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from vmci_stream.errors import InputError
-from vmci_stream.evaluation import DemoResult, EvaluationProtocol, evaluate_demos, format_table
+from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, evaluate_demos, format_table
 from vmci_stream.stream.pipeline import SegmenterParams
 
 

@@ -154,7 +154,7 @@ class Metrics(_Message):
 
 
 class DemoScore(_Message):
-    """The paper protocol's counts and ratios of one demonstration (``vmci_stream.scoring.Score``)."""
+    """The paper protocol's counts and ratios of one demonstration (its scoring's ``Score`` without the matches)."""
 
     tp: int = Field(ge=0, description="true positives")
     fp: int = Field(ge=0, description="false positives")

@@ -5,7 +5,7 @@ frames (for the figure's hand trajectory, ended by the replayer's
 end-of-stream marker) and segments (events, ended by the segmenter's
 end-of-stream marker once every change point of that stream is out). A
 demonstration is scored when its segments end arrives, with the paper
-protocol of :mod:`vmci_stream.scoring`.
+protocol of :mod:`vmci_stream.evaluation.scoring`.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from vmci_stream.evaluation.scoring import Score, ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
 from vmci_stream.io.labels import LabelSegment
-from vmci_stream.scoring import Score, ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
 from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.signal import decimation_factor
 from vmci_stream.wire.frames import FRAME_MAGIC, decode_marker
