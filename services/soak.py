@@ -244,7 +244,7 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
     wall_s = time.perf_counter() - started_at
     return SoakReport(
         stream_hours=hours, rate_hz=rate_hz, segmentation_rate_hz=config.segmenter.rate_hz,
-        source=f"vmci_stream.simulate, seed {seed}, occlusion probability {OCCLUSION_PROBABILITY:g} per movement",
+        source=f"vmci_stream.sim.simulate, seed {seed}, occlusion probability {OCCLUSION_PROBABILITY:g} per movement",
         frames=published, frames_segmented=final.frames_accepted, events=len(events),
         events_published=final.events_published, events_offline=len(offline),
         events_lost=max(sequence.missing, final.events_published - len(events)), dropped=final.dropped,

@@ -28,7 +28,7 @@ from vmci_stream.qtm.packets import parse_data_3d, parse_event, parse_text
 from vmci_stream.qtm.parameters import parse_parameters
 from vmci_stream.service.config import ServiceConfig, load_config, parse_config
 from vmci_stream.service.rig_stream import RigStream
-from vmci_stream.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
+from vmci_stream.sim.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import (
     FRAME_MAGIC, MocapFrame, decode_frame, decode_marker, encode_frame_values, frame_to_json,

@@ -14,7 +14,7 @@ from services.qualisys import BridgeSettings, BridgeStatus, QualisysBridge, deco
 from services.serve import SegmenterService
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.service.config import ServiceConfig
-from vmci_stream.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
+from vmci_stream.sim.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MocapFrame, decode_frame
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, decode_message

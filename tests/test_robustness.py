@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
+from vmci_stream.sim.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter, segment
-from vmci_stream.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
 
 
 def _run(times: np.ndarray, hand: np.ndarray, params: SegmenterParams, rate: float):

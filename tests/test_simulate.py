@@ -9,7 +9,7 @@ import pytest
 from vmci_stream.cli import main as cli_main
 from vmci_stream.io.labels import change_point_frames, labels_path_for, read_labels, write_labels
 from vmci_stream.io.qtm_tsv import read_tsv, write_tsv
-from vmci_stream.simulate import (
+from vmci_stream.sim.simulate import (
     ELBOW_MARKER,
     HAND_MARKER,
     IDLE_LABEL,

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from vmci_stream.io.qtm_tsv import read_tsv
-from vmci_stream.simulate import SimulationParams, iter_demonstration_chunks
+from vmci_stream.sim.simulate import SimulationParams, iter_demonstration_chunks
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 
 HAND_MARKER = "Hand top"

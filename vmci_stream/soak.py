@@ -1,6 +1,6 @@
 """The soak run's stream, its offline reference and its verdict, free of Zenoh (``vmci soak`` moves the bytes).
 
-The stream is one long simulated demonstration (:mod:`vmci_stream.simulate`),
+The stream is one long simulated demonstration (:mod:`vmci_stream.sim.simulate`),
 generated chunk by chunk so that hours of it never sit in memory, encoded as
 the ``VMF1`` frames a rig would send. Every frame also goes through an
 in-process :class:`~vmci_stream.stream.pipeline.StreamSegmenter`, exactly as the
@@ -19,7 +19,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, computed_field
 
 from vmci_stream.events import ChangePoint
-from vmci_stream.simulate import HAND_MARKER, SimulationParams, iter_demonstration_chunks
+from vmci_stream.sim.simulate import HAND_MARKER, SimulationParams, iter_demonstration_chunks
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import encode_frame_values
 from vmci_stream.wire.messages import SegmentEvent

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from vmci_stream.io.labels import change_point_frames, labels_path_for, write_labels
 from vmci_stream.io.qtm_tsv import write_tsv
-from vmci_stream.simulate import REACH_LABEL, SimulationParams, simulate_demonstration
+from vmci_stream.sim.simulate import REACH_LABEL, SimulationParams, simulate_demonstration
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

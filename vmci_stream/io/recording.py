@@ -45,7 +45,7 @@ RecordedMessage = MocapFrame | Labels | EndOfStream | StreamStarted | SegmentEve
 
 DEFAULT_RECORDING = Path(__file__).resolve().parent / "recordings" / "default.mcap"
 """The embedded recording ``vmci demo`` replays, installed as package data (its recipe:
-:mod:`vmci_stream.default_recording`)."""
+:mod:`vmci_stream.sim.default_recording`)."""
 SCHEMA_PREFIX = "vmci."
 DEFAULT_CHUNK_BYTES = 1 << 20
 _KIND_OF_MODEL: dict[type[BaseModel], str] = {model: kind for kind, model in MODELS.items()}

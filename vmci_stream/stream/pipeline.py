@@ -26,9 +26,9 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from vmci_stream.model.engine import ModelPriors, VmciSegmenter, speed_tables
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
+from vmci_stream.model.engine import ModelPriors, VmciSegmenter, speed_tables
 from vmci_stream.model.evidence import PAPER_PEAKS, RegressionPrior, SpeedProfile
 from vmci_stream.stream.signal import DownsampleMode, Downsampler
 
@@ -176,7 +176,7 @@ class StreamSegmenter:
 
     Examples
     --------
-    >>> from vmci_stream.simulate import SimulationParams, simulate_demonstration, HAND_MARKER
+    >>> from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration, HAND_MARKER
     >>> recording, labels = simulate_demonstration(SimulationParams(rate_hz=60, reaches=6), seed=0)
     >>> seg = StreamSegmenter(source_rate_hz=recording.rate_hz)
     >>> hand = recording.marker(HAND_MARKER)
@@ -379,7 +379,7 @@ def segment(
 
     Examples
     --------
-    >>> from vmci_stream.simulate import SimulationParams, simulate_demonstration, HAND_MARKER
+    >>> from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration, HAND_MARKER
     >>> recording, labels = simulate_demonstration(SimulationParams(rate_hz=60, reaches=6), seed=0)
     >>> result = segment(recording.time_s, recording.marker(HAND_MARKER), source_rate_hz=60.0)
     >>> result.change_points[0], result.change_points[-1] == result.samples - 1

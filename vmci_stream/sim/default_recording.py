@@ -3,7 +3,7 @@
 A labelled demonstration from the project's simulator at the rig's full
 500 Hz, 75 s long, with occlusion gaps, coordinates rounded to 0.001 mm as
 QTM exports them (which also lets zstd shrink the file to about a megabyte).
-``python -m vmci_stream.default_recording`` rewrites it; a test fails when
+``python -m vmci_stream.sim.default_recording`` rewrites it; a test fails when
 the file and this recipe disagree.
 """
 
@@ -17,7 +17,7 @@ import numpy as np
 from vmci_stream.io.labels import LabelSegment
 from vmci_stream.io.qtm_tsv import QtmRecording
 from vmci_stream.io.recording import DEFAULT_RECORDING, write_demonstration
-from vmci_stream.simulate import SimulationParams, simulate_demonstration
+from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 
 RIG = "rig1"
 DEMO = "simulated_500hz"
