@@ -1,7 +1,7 @@
 """``vmci soak --hours H``: hours of accelerated stream through the real service path, memory and events checked.
 
 Three processes on loopback Zenoh, multicast scouting off: this one is the
-replayer (the stream of :mod:`vmci_stream.soak`), ``vmci serve`` the
+replayer (the stream of :mod:`vmci_stream.bench.soak`), ``vmci serve`` the
 segmenter, ``vmci record`` the recorder of what the segmenter publishes
 (segments and metrics, into MCAP). Flow control: the replayer stays at most
 ``--lead`` frames ahead of what the segmenter's metrics say it has taken in,
@@ -30,14 +30,14 @@ from typing import TextIO
 import zenoh
 
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_stream.bench.soak import (
+    DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
+    rss_bytes, soak_chunks, soak_simulation,
+)
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.event_sequence import EventSequence
 from vmci_stream.io.recording import read_recording
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
-from vmci_stream.soak import (
-    DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
-    rss_bytes, soak_chunks, soak_simulation,
-)
 from vmci_stream.wire.keys import frames_key, metrics_key, segments_key
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message
 from vmci_stream.wire.rejections import PayloadError

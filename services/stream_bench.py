@@ -24,9 +24,9 @@ import zenoh
 
 from services.serve import QUIET_AFTER_S, SegmenterService
 from services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
+from vmci_stream.bench.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.service.percentiles import percentiles
-from vmci_stream.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
 from vmci_stream.wire.messages import EndOfStream, SegmentEvent, decode_message, encode_message
 
 SUSTAINED_BACKLOG_S = 1.0

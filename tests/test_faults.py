@@ -21,11 +21,11 @@ from service_helpers import running
 from services.record import Recorder
 from services.serve import SegmenterService
 from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_stream.bench.soak import compare_events, soak_chunks, soak_simulation
 from vmci_stream.evaluation.event_sequence import MAX_GAPS_KEPT, EventSequence, Gap
 from vmci_stream.events import ChangePoint
 from vmci_stream.io.recording import RecordingWriter, read_recording
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
-from vmci_stream.soak import compare_events, soak_chunks, soak_simulation
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import decode_marker
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message
@@ -218,7 +218,7 @@ FLOOD = """
 import json, sys, time, zenoh
 from services.zenoh_config import session_config
 from vmci_stream.wire.messages import EndOfStream, encode_message
-from vmci_stream.soak import soak_chunks, soak_simulation
+from vmci_stream.bench.soak import soak_chunks, soak_simulation
 endpoint, rigs, rate, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
 frames = int(rate * seconds / rigs)
 # 20 Hz frames: every one is an engine step, the most expensive kind of frame.

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from vmci_stream.bench.soak import OfflineReference, compare_events, soak_chunks, soak_simulation
 from vmci_stream.events import ChangePoint
-from vmci_stream.soak import OfflineReference, compare_events, soak_chunks, soak_simulation
 from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.wire.messages import SegmentEvent
 

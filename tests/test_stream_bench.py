@@ -1,8 +1,8 @@
 from __future__ import annotations
 
 from services.stream_bench import run_stream_bench
+from vmci_stream.bench.stream_load import next_rig_count
 from vmci_stream.service.rig_stream import Samples
-from vmci_stream.stream_load import next_rig_count
 
 
 async def test_short_single_rig_stream_bench_reports_the_contract_fields() -> None:

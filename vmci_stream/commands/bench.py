@@ -36,7 +36,7 @@ def main(args: argparse.Namespace) -> int:
 
         result = qualisys_main()
     else:
-        from vmci_stream.benchmark import run_engine_bench
+        from vmci_stream.bench.segmenter import run_engine_bench
 
         if not args.dataset.is_dir():
             print(f"vmci bench: no dataset folder {args.dataset} (use --dataset)", file=sys.stderr)

@@ -1,6 +1,6 @@
 """Measurement behind the frame wire encoding: JSON against the ``VMF1`` binary layout.
 
-``python -m vmci_stream.encoding_bench`` prints the figures quoted in
+``python -m vmci_stream.bench.encoding`` prints the figures quoted in
 ``schemas/README.md``: payload size and per-frame encode/decode time for a
 QTM-like frame (13 markers, like the pick-and-place recordings).
 """
