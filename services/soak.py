@@ -102,7 +102,7 @@ class _Processes:
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
         with (self.workdir / f"{name}.log").open("wb") as log:
-            process = subprocess.Popen([sys.executable, "-m", "vmci_stream.cli", *argv], stdout=log,
+            process = subprocess.Popen([sys.executable, "-m", "services.cli", *argv], stdout=log,
                                        stderr=subprocess.STDOUT)
         self.started[name] = process
         return process

@@ -30,7 +30,7 @@ from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import decode_marker
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message
 
-VMCI = [sys.executable, "-m", "vmci_stream.cli"]
+VMCI = [sys.executable, "-m", "services.cli"]
 HAND = "Hand top"
 
 

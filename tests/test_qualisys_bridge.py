@@ -393,7 +393,7 @@ def free_port() -> int:
 
 async def vmci(*arguments: str) -> asyncio.subprocess.Process:
     return await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "vmci_stream.cli", *arguments, cwd=REPO,
+        sys.executable, "-m", "services.cli", *arguments, cwd=REPO,
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, env=os.environ | {"PYTHONUNBUFFERED": "1"},
     )
 

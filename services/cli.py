@@ -11,10 +11,10 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "simulate": ("vmci_stream.commands.simulate", "write labelled synthetic demonstrations (QTM TSV + label JSON)"),
-    "evaluate": ("vmci_stream.commands.evaluate", "segment demonstrations and score them with the paper protocol"),
-    "bench": ("vmci_stream.commands.bench", "per-sample time and state memory of the online segmenter"),
-    "import": ("vmci_stream.commands.import_tsv", "convert a QTM TSV + label JSON into an MCAP recording"),
+    "simulate": ("services.commands.simulate", "write labelled synthetic demonstrations (QTM TSV + label JSON)"),
+    "evaluate": ("services.commands.evaluate", "segment demonstrations and score them with the paper protocol"),
+    "bench": ("services.commands.bench", "per-sample time and state memory of the online segmenter"),
+    "import": ("services.commands.import_tsv", "convert a QTM TSV + label JSON into an MCAP recording"),
     "replay": ("services.replay", "publish a recording's frames and labels over Zenoh"),
     "serve": ("services.serve", "segmenter service: frames in, segment events and metrics out"),
     "record": ("services.record", "write what flows on the Zenoh keys into MCAP"),

@@ -1,0 +1,1 @@
+"""The ``vmci`` sub-commands that are not Zenoh services: simulate, evaluate, bench, import."""

@@ -1,1 +1,0 @@
-"""Command-line entry points of the library side (no network)."""
