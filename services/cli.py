@@ -11,18 +11,18 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "simulate": ("services.commands.simulate", "write labelled synthetic demonstrations (QTM TSV + label JSON)"),
-    "evaluate": ("services.commands.evaluate", "segment demonstrations and score them with the paper protocol"),
-    "bench": ("services.commands.bench", "per-sample time and state memory of the online segmenter"),
-    "import": ("services.commands.import_tsv", "convert a QTM TSV + label JSON into an MCAP recording"),
-    "replay": ("services.replay", "publish a recording's frames and labels over Zenoh"),
-    "serve": ("services.serve", "segmenter service: frames in, segment events and metrics out"),
-    "record": ("services.record", "write what flows on the Zenoh keys into MCAP"),
-    "demo": ("services.demo", "replayer + segmenter + evaluator over loopback Zenoh"),
-    "router": ("services.router", "run a Zenoh router for multi-host set-ups"),
-    "qualisys": ("services.qualisys", "bridge a Qualisys QTM real-time stream onto Zenoh"),
-    "qtm-emulator": ("services.qtm_emulator", "serve a recording over the QTM RT protocol"),
-    "soak": ("services.soak", "hours of accelerated stream through the real service path"),
+    "simulate": ("vmci_services.commands.simulate", "write labelled synthetic demonstrations (QTM TSV + label JSON)"),
+    "evaluate": ("vmci_services.commands.evaluate", "segment demonstrations and score them with the paper protocol"),
+    "bench": ("vmci_services.commands.bench", "per-sample time and state memory of the online segmenter"),
+    "import": ("vmci_services.commands.import_tsv", "convert a QTM TSV + label JSON into an MCAP recording"),
+    "replay": ("vmci_services.replay", "publish a recording's frames and labels over Zenoh"),
+    "serve": ("vmci_services.serve", "segmenter service: frames in, segment events and metrics out"),
+    "record": ("vmci_services.record", "write what flows on the Zenoh keys into MCAP"),
+    "demo": ("vmci_services.demo", "replayer + segmenter + evaluator over loopback Zenoh"),
+    "router": ("vmci_services.router", "run a Zenoh router for multi-host set-ups"),
+    "qualisys": ("vmci_services.qualisys", "bridge a Qualisys QTM real-time stream onto Zenoh"),
+    "qtm-emulator": ("vmci_services.qtm_emulator", "serve a recording over the QTM RT protocol"),
+    "soak": ("vmci_services.soak", "hours of accelerated stream through the real service path"),
 }
 
 

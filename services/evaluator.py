@@ -3,7 +3,7 @@
 Subscribes to ``vmci/<rig>/labels``, ``frames`` and ``segments``; per scored
 demonstration publishes an ``evaluation_report`` on ``vmci/<rig>/report`` and
 writes ``<output>/<rig>_<demo>.json`` and ``.png`` (like the paper's Fig. 8);
-at the end ``<output>/summary.json``. Run it as ``python -m services.evaluator``
+at the end ``<output>/summary.json``. Run it as ``python -m vmci_services.evaluator``
 or through ``vmci evaluate --live``, or call :func:`run_live_evaluation`.
 """
 
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import zenoh
 
-from services.zenoh_config import Inbox, add_zenoh_arguments, config_from_args
+from vmci_services.zenoh_config import Inbox, add_zenoh_arguments, config_from_args
 from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, DemoResult, RigEvaluation, summarise
 from vmci_stream.evaluation.plot import plot_segmentation
 from vmci_stream.stream.pipeline import SegmenterParams
@@ -256,6 +256,6 @@ def main_live(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    cli = argparse.ArgumentParser(prog="python -m services.evaluator", description=__doc__.splitlines()[0])
+    cli = argparse.ArgumentParser(prog="python -m vmci_services.evaluator", description=__doc__.splitlines()[0])
     add_arguments(cli)
     raise SystemExit(main(cli.parse_args()))

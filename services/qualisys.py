@@ -48,7 +48,7 @@ from pydantic import BaseModel
 from qtm_rt import QRTCommandException, QRTConnection, QRTEvent, QRTPacket
 from qtm_rt.protocol import QTMProtocol
 
-from services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
+from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
 from vmci_stream.errors import InputError
 from vmci_stream.qtm.framing import PacketDecoder, QtmProtocolError, encode_packet
 from vmci_stream.qtm.packets import Frame3D, QtmEvent, parse_data_3d

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import zenoh
 
-from services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
+from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording import ReplayPlan, read_recording, replay_plan
 from vmci_stream.wire.keys import frames_key, labels_key

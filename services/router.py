@@ -15,7 +15,7 @@ import threading
 
 import zenoh
 
-from services.zenoh_config import session_config
+from vmci_services.zenoh_config import session_config
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 
 log = logging.getLogger("vmci.router")

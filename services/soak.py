@@ -29,7 +29,7 @@ from typing import TextIO
 
 import zenoh
 
-from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.bench.soak import (
     DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
     rss_bytes, soak_chunks, soak_simulation,
@@ -102,7 +102,7 @@ class _Processes:
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
         with (self.workdir / f"{name}.log").open("wb") as log:
-            process = subprocess.Popen([sys.executable, "-m", "services.cli", *argv], stdout=log,
+            process = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", *argv], stdout=log,
                                        stderr=subprocess.STDOUT)
         self.started[name] = process
         return process

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import zenoh
 
-from services.serve import QUIET_AFTER_S, SegmenterService
-from services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
+from vmci_services.serve import QUIET_AFTER_S, SegmenterService
+from vmci_services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
 from vmci_stream.bench.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.service.percentiles import percentiles
@@ -95,7 +95,7 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
         await service.ready.wait()
         cpu_before, wall_before = time.process_time(), time.perf_counter()
         publisher = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "services.stream_bench", "--publish", endpoint, "--rigs", str(rigs),
+            sys.executable, "-m", "vmci_services.stream_bench", "--publish", endpoint, "--rigs", str(rigs),
             "--rate", str(rate_hz), "--duration", str(duration_s), stdout=asyncio.subprocess.PIPE)
         out, _ = await asyncio.wait_for(publisher.communicate(), duration_s + 60)
         if publisher.returncode != 0:

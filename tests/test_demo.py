@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.cli import main as vmci
+from vmci_services.cli import main as vmci
 from vmci_stream.io.recording import RecordingWriter, read_recording, replay_plan
 from vmci_stream.sim.default_recording import DEFAULT_RECORDING, DEMO, RIG, SIMULATION, default_demonstration
 from vmci_stream.wire.frames import MocapFrame

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from services.cli import main as vmci
+from vmci_services.cli import main as vmci
 from vmci_stream.bench.segmenter import run_engine_bench
 from vmci_stream.evaluation.demos import EvaluationProtocol, evaluate_demos
 from vmci_stream.evaluation.scoring import ground_truth_indices, inner, score_detections

@@ -18,9 +18,9 @@ import pytest
 import zenoh
 
 from service_helpers import running
-from services.record import Recorder
-from services.serve import SegmenterService
-from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.record import Recorder
+from vmci_services.serve import SegmenterService
+from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.bench.soak import compare_events, soak_chunks, soak_simulation
 from vmci_stream.evaluation.event_sequence import MAX_GAPS_KEPT, EventSequence, Gap
 from vmci_stream.events import ChangePoint
@@ -30,7 +30,7 @@ from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import decode_marker
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message
 
-VMCI = [sys.executable, "-m", "services.cli"]
+VMCI = [sys.executable, "-m", "vmci_services.cli"]
 HAND = "Hand top"
 
 
@@ -216,7 +216,7 @@ def test_a_long_outage_keeps_the_counts_in_bounded_memory() -> None:
 # ---------------------------------------------------------------- overload
 FLOOD = """
 import json, sys, time, zenoh
-from services.zenoh_config import session_config
+from vmci_services.zenoh_config import session_config
 from vmci_stream.wire.messages import EndOfStream, encode_message
 from vmci_stream.bench.soak import soak_chunks, soak_simulation
 endpoint, rigs, rate, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])

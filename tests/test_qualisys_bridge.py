@@ -23,8 +23,8 @@ import qtm_rt
 import zenoh
 from qtm_rt import QRTCommandException, QRTEvent
 
-from services.qtm_emulator import QTM_VERSION, MeasurementState, QtmEmulator
-from services.qualisys import (
+from vmci_services.qtm_emulator import QTM_VERSION, MeasurementState, QtmEmulator
+from vmci_services.qualisys import (
     BridgeSettings,
     BridgeStatus,
     QtmUnavailable,
@@ -34,8 +34,8 @@ from services.qualisys import (
     open_connection,
     status_key,
 )
-from services.qualisys_bench import run_qualisys_bench
-from services.zenoh_config import session_config
+from vmci_services.qualisys_bench import run_qualisys_bench
+from vmci_services.zenoh_config import session_config
 from vmci_stream.io.qtm_tsv import QtmRecording, write_tsv
 from vmci_stream.qtm.framing import HEADER
 from vmci_stream.qtm.packets import (
@@ -393,7 +393,7 @@ def free_port() -> int:
 
 async def vmci(*arguments: str) -> asyncio.subprocess.Process:
     return await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "services.cli", *arguments, cwd=REPO,
+        sys.executable, "-m", "vmci_services.cli", *arguments, cwd=REPO,
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, env=os.environ | {"PYTHONUNBUFFERED": "1"},
     )
 

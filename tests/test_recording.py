@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from services.cli import main as vmci
+from vmci_services.cli import main as vmci
 from vmci_stream.errors import FileFormatError
 from vmci_stream.io.labels import read_labels
 from vmci_stream.io.qtm_tsv import read_tsv

@@ -15,14 +15,14 @@ import pytest
 import zenoh
 
 from service_helpers import running
-from services.cli import main as vmci
-from services.evaluator import run_live_evaluation
-from services.record import Recorder
-from services.replay import replay
-from services.serve import SegmenterService, config_with_overrides
-from services.serve import add_arguments as add_serve_arguments
-from services.serve import main as serve_main
-from services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.cli import main as vmci
+from vmci_services.evaluator import run_live_evaluation
+from vmci_services.record import Recorder
+from vmci_services.replay import replay
+from vmci_services.serve import SegmenterService, config_with_overrides
+from vmci_services.serve import add_arguments as add_serve_arguments
+from vmci_services.serve import main as serve_main
+from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.evaluation.demos import evaluate_demo, evaluate_demos
 from vmci_stream.evaluation.plot import hand_speed
 from vmci_stream.evaluation.scoring import inner

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.cli import main as cli_main
+from vmci_services.cli import main as cli_main
 from vmci_stream.io.labels import change_point_frames, labels_path_for, read_labels, write_labels
 from vmci_stream.io.qtm_tsv import read_tsv, write_tsv
 from vmci_stream.sim.simulate import (

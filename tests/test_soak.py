@@ -22,7 +22,7 @@ REQUIRED = {"stream_hours", "rate_hz", "frames", "events", "dropped", "rss_bytes
 
 def soak(tmp_path: Path, *arguments: str) -> tuple[subprocess.CompletedProcess[str], dict[str, object]]:
     report = tmp_path / "soak.json"
-    result = subprocess.run([sys.executable, "-m", "services.cli", "soak", *arguments, "--json", str(report),
+    result = subprocess.run([sys.executable, "-m", "vmci_services.cli", "soak", *arguments, "--json", str(report),
                              "--keep", str(tmp_path / "work")], capture_output=True, text=True, timeout=180,
                             check=False)
     return result, json.loads(report.read_text()) if report.exists() else {}

@@ -10,8 +10,8 @@ import sys
 import time
 from pathlib import Path
 
-from services.cli import main as vmci
-from services.zenoh_config import free_loopback_endpoint
+from vmci_services.cli import main as vmci
+from vmci_services.zenoh_config import free_loopback_endpoint
 from vmci_stream.evaluation.demos import evaluate_demo
 from vmci_stream.evaluation.scoring import inner
 
@@ -46,7 +46,7 @@ def test_router_segmenter_evaluator_and_replayer_as_separate_processes(dataset_d
     assert vmci(["import", str(tsv), "-o", str(recording)]) == 0
     router_endpoint = free_loopback_endpoint()
     client = ["--mode", "client", "--connect", router_endpoint]
-    vmci_command = [sys.executable, "-m", "services.cli"]
+    vmci_command = [sys.executable, "-m", "vmci_services.cli"]
     output = tmp_path / "reports"
     started: list[subprocess.Popen[str]] = []
 
@@ -59,7 +59,7 @@ def test_router_segmenter_evaluator_and_replayer_as_separate_processes(dataset_d
         router = start([*vmci_command, "router", "--listen", router_endpoint])
         wait_listening(router_endpoint, 30)
         serve = start([*vmci_command, "serve", *client])
-        evaluator = start([sys.executable, "-m", "services.evaluator", *client, "--demos", "1",
+        evaluator = start([sys.executable, "-m", "vmci_services.evaluator", *client, "--demos", "1",
                            "--output", str(output), "--timeout", "90"])
         replay = subprocess.run([*vmci_command, "replay", str(recording), "--max", *client,
                                  "--wait-for", "frames", "labels", "--wait", "60"],

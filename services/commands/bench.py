@@ -28,11 +28,11 @@ def main(args: argparse.Namespace) -> int:
         print("vmci bench: --hours must be positive", file=sys.stderr)
         return 2
     if args.stream:
-        from services.stream_bench import main_bench as stream_main
+        from vmci_services.stream_bench import main_bench as stream_main
 
         result = stream_main()
     elif args.qualisys:
-        from services.qualisys_bench import main_bench as qualisys_main
+        from vmci_services.qualisys_bench import main_bench as qualisys_main
 
         result = qualisys_main()
     else:

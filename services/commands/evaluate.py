@@ -63,7 +63,7 @@ def _progress(i: int, total: int, result: DemoResult) -> None:
 
 def main(args: argparse.Namespace) -> int:
     if args.live:
-        from services.evaluator import main_live
+        from vmci_services.evaluator import main_live
 
         return main_live(args)
     if not args.demos:
