@@ -21,7 +21,8 @@ from pathlib import Path
 
 import zenoh
 
-from vmci_services.zenoh_config import Inbox, add_zenoh_arguments, config_from_args
+from vmci_services.queues import Inbox
+from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, DemoResult, RigEvaluation, summarise
 from vmci_stream.evaluation.plot import plot_segmentation
 from vmci_stream.stream.pipeline import SegmenterParams

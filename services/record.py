@@ -19,7 +19,8 @@ from pathlib import Path
 
 import zenoh
 
-from vmci_services.zenoh_config import Inbox, add_zenoh_arguments, config_from_args
+from vmci_services.queues import Inbox
+from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.io.recording import RecordedMessage, RecordingWriter
 from vmci_stream.wire.frames import decode_frame
 from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX

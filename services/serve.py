@@ -1,6 +1,6 @@
 """``vmci serve``: the segmenter service. Frames in on ``vmci/<rig>/frames``; segment events and metrics out.
 
-Zenoh delivers samples on its own threads into a :class:`~vmci_services.zenoh_config.FrameQueue`
+Zenoh delivers samples on its own threads into a :class:`~vmci_services.queues.FrameQueue`
 (bounded, drop-oldest, never waiting on the segmenter), which the event loop
 polls. Each rig has its own :class:`~vmci_stream.service.rig_stream.RigStream`, which
 also counts the frames dropped (holes in its frame numbers).
@@ -19,7 +19,8 @@ from pathlib import Path
 
 import zenoh
 
-from vmci_services.zenoh_config import FrameQueue, session_config
+from vmci_services.queues import FrameQueue
+from vmci_services.zenoh_config import session_config
 from vmci_stream.errors import FileFormatError
 from vmci_stream.service.config import ServiceConfig, load_config, parse_config
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream

@@ -1,0 +1,120 @@
+"""From Zenoh's threads to the asyncio loop without blocking Zenoh: the segmenter's frame queue, and the
+inbox of the low-rate keys."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections import Counter, deque
+
+import zenoh
+
+
+class FrameQueue:
+    """Frames of many rigs from Zenoh to the event loop, with no Python code on Zenoh's threads.
+
+    Each subscription delivers into a Zenoh ring channel of ``capacity``
+    samples: Zenoh's threads push into it without taking the GIL and never
+    wait for the consumer; when it is full the oldest sample is dropped (the
+    consumer counts the drops from the holes in each rig's frame numbers).
+    A Python callback per sample, as :class:`Inbox` uses, costs a GIL hand-over
+    per frame and, under load, a convoy of them around every numpy call of the
+    segmenter: at 40 rigs of 500 Hz it took a third of the process.
+
+    The event loop polls: :meth:`take` returns what is queued without waiting.
+    Each sample's arrival time is its reception timestamp (the session must
+    be opened with ``timestamping``; one stamped upstream keeps the upstream
+    time), in ``perf_counter_ns``; without one, the moment it is taken.
+    """
+
+    def __init__(self, session: zenoh.Session, key_expressions: list[str], capacity: int) -> None:
+        self._subscribers = [session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+                             for key in key_expressions]
+        self.unstamped = 0
+        """Samples that came without a timestamp (their latency misses the time spent queued)."""
+
+    def take(self, limit: int) -> list[tuple[str, bytes, int]]:
+        """Up to ``limit`` queued samples (key, payload, arrival ``perf_counter_ns``), oldest first per
+        subscription; empty when none is queued."""
+        taken: list[tuple[str, bytes, int]] = []
+        clock_offset = time.perf_counter_ns() - time.time_ns()
+        for subscriber in self._subscribers:
+            while len(taken) < limit:
+                sample = subscriber.try_recv()
+                if sample is None:
+                    break
+                stamp = sample.timestamp
+                if stamp is None:
+                    self.unstamped += 1
+                    arrival = time.perf_counter_ns()
+                else:
+                    arrival = stamp.get_time_as_ntp64().as_nanos() + clock_offset  # since 1970, wall clock
+                taken.append((str(sample.key_expr), sample.payload.to_bytes(), arrival))
+        return taken
+
+    def undeclare(self) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+        self._subscribers = []
+
+
+class Inbox:
+    """Zenoh callbacks into asyncio without blocking Zenoh's threads, for the low-rate keys of the recorder
+    and the evaluator (the segmenter's frames go through :class:`FrameQueue`).
+
+    The callback (on a Zenoh thread) stamps the arrival time and appends the
+    sample to a bounded deque; when the deque is full the oldest sample is
+    dropped and counted by key: under overload the newest data wins, the
+    loss is visible in the metrics, and Zenoh's receive thread never waits
+    for the consumer. The event loop is woken (``call_soon_threadsafe``)
+    only when the consumer is idle: under load one wake-up serves a whole
+    batch, which is most of the bridge's cost per frame.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, capacity: int) -> None:
+        self.capacity = capacity
+        self.dropped: Counter[str] = Counter()
+        self._loop = loop
+        self._items: deque[tuple[str, bytes, int]] = deque()
+        self._lock = threading.Lock()
+        self._ready = asyncio.Event()
+        self._idle = False
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        item = (str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter_ns())
+        with self._lock:
+            if len(self._items) >= self.capacity:
+                self.dropped[self._items.popleft()[0]] += 1
+            self._items.append(item)
+            wake, self._idle = self._idle, False
+        if wake:
+            try:
+                self._loop.call_soon_threadsafe(self._ready.set)
+            except RuntimeError:  # the loop closed while Zenoh was still delivering: nobody is left to read it
+                pass
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    async def take(self, limit: int, timeout_s: float | None = None) -> list[tuple[str, bytes, int]]:
+        """Up to ``limit`` samples (key, payload, arrival perf_counter_ns), waiting for at least one
+        (or ``timeout_s``, then none)."""
+        while True:
+            with self._lock:
+                if self._items:
+                    count = min(limit, len(self._items))
+                    return [self._items.popleft() for _ in range(count)]
+                self._idle = True
+                self._ready.clear()
+            try:
+                await asyncio.wait_for(self._ready.wait(), timeout_s)
+            except TimeoutError:
+                return []
+
+    def drain(self) -> list[tuple[str, bytes, int]]:
+        """Everything still queued, without waiting (at shutdown)."""
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
+        return items
