@@ -1,0 +1,70 @@
+"""The layout the README's "Where things are" describes: the library stands without the programs above it."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+from conftest import REPO
+
+SERVICES = "vmci_services"
+"""The programs' import name (the folder ``services/``)."""
+
+IMPORT_ALL_WITHOUT_SERVICES = f"""
+import importlib, importlib.abc, pkgutil, sys
+
+class WithoutServices(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ({SERVICES!r}, "services"):
+            raise ModuleNotFoundError(f"{{name}} is blocked: the library must not need it", name=name)
+        return None
+
+sys.meta_path.insert(0, WithoutServices())
+import vmci_stream
+
+def failed(name):
+    raise SystemExit(f"cannot import {{name}}")
+
+names = [info.name for info in pkgutil.walk_packages(vmci_stream.__path__, "vmci_stream.", onerror=failed)]
+for name in names:
+    importlib.import_module(name)
+print(len(names))
+"""
+
+
+def test_every_library_module_imports_without_the_services() -> None:
+    result = subprocess.run([sys.executable, "-c", IMPORT_ALL_WITHOUT_SERVICES], cwd=REPO, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert int(result.stdout) > 30, "walk_packages found too few modules: is the tree walked at all?"
+
+
+def test_no_library_file_names_the_services() -> None:
+    """Not even a lazy import or a module name in a string: the library knows nothing above it."""
+    imports = re.compile(rb"^\s*(from|import)\s+(vmci_)?services\b", re.MULTILINE)
+    offenders = [str(path.relative_to(REPO)) for path in sorted((REPO / "vmci_stream").rglob("*"))
+                 if path.is_file() and "__pycache__" not in path.parts
+                 and (SERVICES.encode() in (text := path.read_bytes()) or imports.search(text))]
+    assert not offenders
+
+
+def test_the_services_install_under_their_own_name(tmp_path: Path) -> None:
+    """Outside the repository only ``vmci_services`` resolves, not a bare ``services`` another wheel could own."""
+    probe = "import importlib.util as u; print(u.find_spec('vmci_services') is not None, u.find_spec('services'))"
+    result = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert result.stdout.split() == ["True", "None"], result.stderr
+
+
+def test_the_wheel_lists_every_package() -> None:
+    """The explicit package list in pyproject.toml (needed for the services' import name) misses no folder."""
+    setuptools = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    import_name = {folder: name for name, folder in setuptools["package-dir"].items()}
+    on_disk = set()
+    for top in ("vmci_stream", "services"):
+        for init in (REPO / top).rglob("__init__.py"):
+            parts = init.parent.relative_to(REPO).parts
+            on_disk.add(".".join((import_name.get(parts[0], parts[0]), *parts[1:])))
+    assert sorted(setuptools["packages"]) == sorted(on_disk)
