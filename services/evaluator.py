@@ -25,6 +25,7 @@ from vmci_services.queues import Inbox
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, DemoResult, RigEvaluation, summarise
 from vmci_stream.evaluation.plot import plot_segmentation
+from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.wire.keys import KEY_PREFIX, key_for
 from vmci_stream.wire.messages import EvaluationReport, encode_message
@@ -48,7 +49,7 @@ class LiveEvaluator:
         *,
         rigs: list[str] | tuple[str, ...] = ("*",),
         output_dir: Path | None = None,
-        hand_marker: str = "Hand top",
+        hand_marker: str = HAND_MARKER,
         sample_rate_hz: float = SegmenterParams().rate_hz,
         tolerance_s: float = PAPER_TOLERANCE_S,
         key_prefix: str = KEY_PREFIX,
@@ -151,7 +152,7 @@ async def run_live_evaluation(
     stop: asyncio.Event | None = None,
     rigs: list[str] | tuple[str, ...] = ("*",),
     output_dir: Path | None = None,
-    hand_marker: str = "Hand top",
+    hand_marker: str = HAND_MARKER,
     sample_rate_hz: float = SegmenterParams().rate_hz,
     tolerance_s: float = PAPER_TOLERANCE_S,
 ) -> LiveEvaluationResult:
@@ -192,7 +193,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="directory of the reports (JSON, PNG, summary.json; default out/evaluation)")
     parser.add_argument("--demos", type=int, metavar="N", help="stop after N scored demonstrations")
     parser.add_argument("--timeout", type=float, metavar="S", help="stop after S seconds")
-    parser.add_argument("--hand-marker", default="Hand top")
+    parser.add_argument("--hand-marker", default=HAND_MARKER)
     parser.add_argument("--tolerance", type=float, default=PAPER_TOLERANCE_S, metavar="S",
                         help="true-positive margin in seconds (paper: 0.3)")
     add_zenoh_arguments(parser, listens=False)

@@ -50,12 +50,12 @@ from qtm_rt.protocol import QTMProtocol
 
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
 from vmci_stream.errors import InputError
+from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.qtm.framing import PacketDecoder, QtmProtocolError, encode_packet
 from vmci_stream.qtm.packets import Frame3D, QtmEvent, parse_data_3d
 from vmci_stream.qtm.parameters import parse_parameters
 from vmci_stream.wire.frames import MocapFrame, encode_frame
-from vmci_stream.wire.keys import frames_key
-from vmci_stream.wire.keys import key_for
+from vmci_stream.wire.keys import frames_key, key_for
 from vmci_stream.wire.messages import EndOfStream, encode_message
 
 LOG = logging.getLogger("vmci.qualisys")
@@ -460,7 +460,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig", default="qualisys",
                         help="rig name in the Zenoh keys vmci/<rig>/... (default: %(default)s)")
     parser.add_argument("--markers", default=None,
-                        help='comma-separated marker labels to publish, e.g. "Hand top,Thumb" (default: all)')
+                        help=f'comma-separated marker labels to publish, e.g. "{HAND_MARKER},Thumb" (default: all)')
     parser.add_argument("--frequency", type=int, default=None, metavar="N",
                         help="ask QTM for about N frames per second (default: every frame)")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S",

@@ -23,12 +23,12 @@ import zenoh
 from vmci_services.qtm_emulator import QtmEmulator
 from vmci_services.qualisys import BridgeSettings, QualisysBridge
 from vmci_services.zenoh_config import free_loopback_endpoint, session_config
-from vmci_stream.io.qtm_tsv import QtmRecording
+from vmci_stream.io.qtm_tsv import HAND_MARKER, QtmRecording
 from vmci_stream.wire.frames import FRAME_MAGIC, decode_frame
 from vmci_stream.wire.keys import frames_key
 
 RIG = "bench"
-MARKERS = ("Hand top", "Hand right", "Hand left", "Thumb", "Index", "Middle", "Back top", "Back right", "Back left",
+MARKERS = (HAND_MARKER, "Hand right", "Hand left", "Thumb", "Index", "Middle", "Back top", "Back right", "Back left",
            "Shoulder", "Elbow", "Box back", "Box left")
 """The pick-and-place rig's 13 labelled markers, so frames have the size of that rig's."""
 

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from vmci_stream.errors import InputError
-from vmci_stream.io.qtm_tsv import read_tsv
+from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
 from vmci_stream.model.baselines import LocalMinimumDetector
 from vmci_stream.model.engine import ModelPriors, VmciSegmenter
 from vmci_stream.model.evidence import RegressionPrior
-from vmci_stream.sim.simulate import HAND_MARKER, SimulationParams, iter_demonstration_chunks, simulate_demonstration
+from vmci_stream.sim.simulate import SimulationParams, iter_demonstration_chunks, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter, segment
 
 PRIORS = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.eye(3)), RegressionPrior(4 * np.eye(2), 3.0, np.eye(1)))

@@ -22,13 +22,14 @@ from hypothesis import strategies as st
 from vmci_services.serve import SegmenterService
 from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import FileFormatError
+from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.io.recording import Recorded, RecordingWriter, read_recording, replay_plan
 from vmci_stream.qtm.framing import HEADER, PacketDecoder, QtmProtocolError, encode_packet
 from vmci_stream.qtm.packets import parse_data_3d, parse_event, parse_text
 from vmci_stream.qtm.parameters import parse_parameters
 from vmci_stream.service.config import ServiceConfig, load_config, parse_config
 from vmci_stream.service.rig_stream import RigStream
-from vmci_stream.sim.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
+from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import (
     FRAME_MAGIC, MocapFrame, decode_frame, decode_marker, encode_frame_values, frame_to_json,

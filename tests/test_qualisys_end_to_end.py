@@ -13,8 +13,9 @@ from vmci_services.qtm_emulator import QtmEmulator
 from vmci_services.qualisys import BridgeSettings, BridgeStatus, QualisysBridge, decode_status, status_key
 from vmci_services.serve import SegmenterService
 from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.service.config import ServiceConfig
-from vmci_stream.sim.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
+from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MocapFrame, decode_frame
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, decode_message

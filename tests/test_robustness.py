@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from vmci_stream.sim.simulate import HAND_MARKER, SimulationParams, simulate_demonstration
+from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter, segment
 
 

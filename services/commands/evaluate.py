@@ -11,6 +11,7 @@ from pydantic import ValidationError
 
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, evaluate_demos, format_table
+from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.stream.pipeline import SegmenterParams
 
 
@@ -23,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="segmentation rate (default 20)")
     parser.add_argument("--margin", type=float, default=0.3, metavar="S", help="true-positive margin (default 0.3 s)")
     parser.add_argument("--window", type=float, default=0.2, metavar="S", help="locMin window (default 0.2 s)")
-    parser.add_argument("--hand-marker", default="Hand top", help="marker used as the hand (default 'Hand top')")
+    parser.add_argument("--hand-marker", default=HAND_MARKER, help=f"marker used as the hand (default '{HAND_MARKER}')")
     parser.add_argument("--particles", type=int, default=100, help="particles N; 0 keeps all (exact MAP)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",

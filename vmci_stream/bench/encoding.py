@@ -15,11 +15,12 @@ from collections.abc import Callable
 
 import numpy as np
 
+from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.wire.frames import (
     MocapFrame, decode_frame, decode_marker, encode_frame, frame_from_json, frame_to_json,
 )
 
-QTM_MARKERS = ["Hand top", "Shoulder", "Elbow", "Hand right", "Hand left", "Thumb", "Index", "Middle",
+QTM_MARKERS = [HAND_MARKER, "Shoulder", "Elbow", "Hand right", "Hand left", "Thumb", "Index", "Middle",
                "Back top", "Back right", "Back left", "Box back", "Box left"]
 
 
@@ -38,7 +39,7 @@ def _plain_json_encode(frame: MocapFrame) -> bytes:
 
 
 def _plain_json_hand(data: bytes) -> tuple[float, ...]:
-    return tuple(json.loads(data)["markers"]["Hand top"])
+    return tuple(json.loads(data)["markers"][HAND_MARKER])
 
 
 def _per_call_us(function: Callable[[], object], repeats: int) -> float:
@@ -60,13 +61,13 @@ def measure_frame_encodings(marker_count: int = len(QTM_MARKERS), repeats: int =
             "bytes": len(binary),
             "encode_us": _per_call_us(lambda: encode_frame(frame), repeats),
             "decode_frame_us": _per_call_us(lambda: decode_frame(binary), repeats),
-            "decode_hand_us": _per_call_us(lambda: decode_marker(binary, "Hand top"), repeats),
+            "decode_hand_us": _per_call_us(lambda: decode_marker(binary, HAND_MARKER), repeats),
         },
         "JSON, pydantic validated": {
             "bytes": len(pydantic_json),
             "encode_us": _per_call_us(lambda: frame_to_json(frame), repeats),
             "decode_frame_us": _per_call_us(lambda: frame_from_json(pydantic_json), repeats),
-            "decode_hand_us": _per_call_us(lambda: frame_from_json(pydantic_json).markers["Hand top"], repeats),
+            "decode_hand_us": _per_call_us(lambda: frame_from_json(pydantic_json).markers[HAND_MARKER], repeats),
         },
         "JSON, plain json module": {
             "bytes": len(plain_json),

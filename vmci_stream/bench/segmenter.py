@@ -9,11 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from vmci_stream.io.qtm_tsv import read_tsv
+from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
 from vmci_stream.sim.simulate import SimulationParams, iter_demonstration_chunks
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 
-HAND_MARKER = "Hand top"
 
 
 def time_stream(

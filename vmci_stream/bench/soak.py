@@ -19,7 +19,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, computed_field
 
 from vmci_stream.events import ChangePoint
-from vmci_stream.sim.simulate import HAND_MARKER, SimulationParams, iter_demonstration_chunks
+from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.sim.simulate import SimulationParams, iter_demonstration_chunks
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import encode_frame_values
 from vmci_stream.wire.messages import SegmentEvent

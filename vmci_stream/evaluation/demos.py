@@ -12,14 +12,13 @@ from typing import Literal
 from vmci_stream.evaluation.scoring import Score, delay_summary, ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
 from vmci_stream.events import ChangePoint
 from vmci_stream.io.labels import labels_path_for, read_labels
-from vmci_stream.io.qtm_tsv import read_tsv
+from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
 from vmci_stream.model.baselines import LocalMinimumDetector
 from vmci_stream.model.reference import paper_speed
 from vmci_stream.stream.pipeline import SegmenterParams, segment
 from vmci_stream.stream.signal import decimation_factor
 
 Method = Literal["vmci", "mci", "locmin"]
-HAND_MARKER = "Hand top"
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,8 @@ import numpy as np
 from vmci_stream.errors import FileFormatError
 
 HEADER_LINES = 10
+HAND_MARKER = "Hand top"
+"""The hand marker's label in the pick-and-place recordings: what the paper protocol segments."""
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from vmci_stream.errors import FileFormatError
+from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 from vmci_stream.wire.keys import KEY_PREFIX
@@ -73,7 +74,7 @@ class ServiceConfig(BaseModel):
         default_factory=lambda: ["*"], min_length=1,
         description="rig names or key-expression chunks ('*', 'lab-$*'): one subscriber on <prefix>/<rig>/frames each",
     )
-    hand_marker: str = Field("Hand top", min_length=1)
+    hand_marker: str = Field(HAND_MARKER, min_length=1)
     source_rate_hz: float | None = Field(None, gt=0, description="source rate for frames that do not carry it")
     queue_capacity: int = Field(
         32768, ge=1,

@@ -25,9 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from vmci_stream.io.labels import LabelSegment
-from vmci_stream.io.qtm_tsv import QtmRecording
+from vmci_stream.io.qtm_tsv import HAND_MARKER, QtmRecording
 
-HAND_MARKER = "Hand top"
 ELBOW_MARKER = "Elbow"
 SHOULDER_MARKER = "Shoulder"
 REACH_LABEL = "reach"
