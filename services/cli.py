@@ -1,7 +1,7 @@
 """The ``vmci`` command: one sub-command per module, imported only when used.
 
 Each command module exposes ``add_arguments(parser)`` and ``main(args) -> int``.
-Importing lazily keeps ``vmci evaluate`` free of Zenoh and start-up fast.
+Importing lazily keeps each command's start-up to the modules it uses.
 """
 
 from __future__ import annotations

@@ -196,7 +196,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hand-marker", default=HAND_MARKER)
     parser.add_argument("--tolerance", type=float, default=PAPER_TOLERANCE_S, metavar="S",
                         help="true-positive margin in seconds (paper: 0.3)")
-    add_zenoh_arguments(parser, listens=False)
+    add_zenoh_arguments(parser, "connects")
 
 
 async def _evaluate_until_done(args: argparse.Namespace, session: zenoh.Session) -> LiveEvaluationResult:
@@ -211,7 +211,7 @@ async def _evaluate_until_done(args: argparse.Namespace, session: zenoh.Session)
 
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
-    session = zenoh.open(config_from_args(args, listens=False))
+    session = zenoh.open(config_from_args(args))
     try:
         result = asyncio.run(_evaluate_until_done(args, session))
     finally:
@@ -231,11 +231,9 @@ def main_live(args: argparse.Namespace) -> int:
     ``vmci serve`` on this host.
     """
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
-    zenoh_args = argparse.Namespace(listen=getattr(args, "listen", None), connect=getattr(args, "connect", None),
-                                    mode=getattr(args, "mode", None) or "peer")
     output = getattr(args, "output", None) or Path("out/evaluation")
     demos = len(args.demos) if getattr(args, "demos", None) else None
-    session = zenoh.open(config_from_args(zenoh_args, listens=False))
+    session = zenoh.open(config_from_args(args))
 
     async def evaluate() -> LiveEvaluationResult:
         stop = asyncio.Event()

@@ -467,7 +467,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds between stats messages on vmci/<rig>/status (default: %(default)s)")
     parser.add_argument("--wait-for-subscriber", type=float, default=0.0, metavar="S",
                         help="wait up to S seconds for a frames subscriber before streaming (default: %(default)s)")
-    add_zenoh_arguments(parser, listens=False)
+    add_zenoh_arguments(parser, "connects")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -480,7 +480,7 @@ def main(args: argparse.Namespace) -> int:
         host=args.host, port=args.port, rig=args.rig, markers=markers, frequency_hz=args.frequency,
         status_interval_s=args.status_interval, wait_for_subscriber_s=args.wait_for_subscriber,
     )
-    return asyncio.run(_bridge(settings, config_from_args(args, listens=False)))
+    return asyncio.run(_bridge(settings, config_from_args(args)))
 
 
 async def _bridge(settings: BridgeSettings, config: zenoh.Config) -> int:

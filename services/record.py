@@ -121,12 +121,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flush-interval", type=float, default=1.0, metavar="S",
                         help="longest time a message waits in memory before it is on disk (default 1 s)")
     parser.add_argument("--chunk-bytes", type=int, default=256 * 1024, help="MCAP chunk size (default 256 KiB)")
-    add_zenoh_arguments(parser, listens=False)
+    add_zenoh_arguments(parser, "connects")
 
 
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
-    session = zenoh.open(config_from_args(args, listens=False))
+    session = zenoh.open(config_from_args(args))
     writer = RecordingWriter(args.output, chunk_bytes=args.chunk_bytes)
     recorder = Recorder(session, writer, args.rig or ["*"], args.flush_interval,
                         channels=tuple(args.channel or CHANNELS))

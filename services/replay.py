@@ -87,7 +87,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-for", nargs="+", choices=["frames", "labels"], default=["frames"],
                         help="keys that must have a subscriber before publishing starts (default: frames; "
                              "add labels when an evaluator must get them)")
-    add_zenoh_arguments(parser, listens=False)
+    add_zenoh_arguments(parser, "connects")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -104,7 +104,7 @@ def main(args: argparse.Namespace) -> int:
     except InputError as error:
         print(f"vmci replay: {error}")
         return 1
-    session = zenoh.open(config_from_args(args, listens=False))
+    session = zenoh.open(config_from_args(args))
     try:
         summary = asyncio.run(replay(session, plan, speed=math.inf if args.max else args.speed,
                                      wait_for=tuple(args.wait_for), wait_s=args.wait))

@@ -15,30 +15,27 @@ import threading
 
 import zenoh
 
-from vmci_services.zenoh_config import session_config
+from vmci_services.zenoh_config import add_zenoh_arguments, session_config
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 
 log = logging.getLogger("vmci.router")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
-                        help=f"endpoint to listen on, repeatable (default {DEFAULT_ENDPOINT}; "
-                             "tcp/0.0.0.0:7447 or a LAN address for other hosts)")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", default=[],
-                        help="another router to connect to, repeatable")
+    add_zenoh_arguments(parser, "router")
 
 
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     listen = args.listen or [DEFAULT_ENDPOINT]
+    connect = args.connect or []
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
-    session = zenoh.open(session_config(listen, args.connect, mode="router"))
+    session = zenoh.open(session_config(listen, connect, mode="router"))
     try:
         log.info("routing; listening on %s%s", ", ".join(listen),
-                 f", connected to {', '.join(args.connect)}" if args.connect else "")
+                 f", connected to {', '.join(connect)}" if connect else "")
         print(f"router {session.zid()} listening on {', '.join(listen)}", flush=True)
         stop.wait()
     finally:

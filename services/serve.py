@@ -20,7 +20,7 @@ from pathlib import Path
 import zenoh
 
 from vmci_services.queues import FrameQueue
-from vmci_services.zenoh_config import session_config
+from vmci_services.zenoh_config import add_zenoh_arguments, session_config
 from vmci_stream.errors import FileFormatError
 from vmci_stream.service.config import ServiceConfig, load_config, parse_config
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
@@ -224,9 +224,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="service configuration (.toml or .json); default: defaults")
     parser.add_argument("--rig", action="append", metavar="RIG",
                         help="rig name or key-expression chunk, repeatable (overrides the config's rigs)")
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="overrides the config's zenoh.listen")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="overrides the config's zenoh.connect")
-    parser.add_argument("--mode", choices=["peer", "client"], help="overrides the config's zenoh.mode")
+    add_zenoh_arguments(parser, "overrides_config")
 
 
 def config_with_overrides(args: argparse.Namespace) -> ServiceConfig:

@@ -6,6 +6,7 @@ import argparse
 import asyncio
 import json
 import socket
+from typing import Literal
 
 import zenoh
 
@@ -53,25 +54,43 @@ other peers where it is and they connect to each other directly, so that e.g. a 
 an evaluator although both only know the segmenter's endpoint. Peers do not route for each other."""
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser, *, listens: bool) -> None:
-    """``--listen``/``--connect``/``--mode``: the service that ``listens`` takes the default endpoint."""
+ZenohRole = Literal["connects", "overrides_config", "router"]
+"""How a program meets the others: it ``connects`` to the segmenter's endpoint (replayer, recorder, evaluator,
+bridge), its Zenoh options override its configuration file (``vmci serve``), or it is the ``router``."""
+
+_DEFAULTS_HELP: dict[ZenohRole, tuple[str, str]] = {
+    "connects": (f"default: {ANY_LOOPBACK_PORT} in peer mode", f"default: {DEFAULT_ENDPOINT}"),
+    "overrides_config": ("overrides the config's zenoh.listen", "overrides the config's zenoh.connect"),
+    "router": (f"default: {DEFAULT_ENDPOINT}; tcp/0.0.0.0:7447 or a LAN address for other hosts",
+               "another router, default: none"),
+}
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, role: ZenohRole) -> None:
+    """``--listen``, ``--connect`` and (but for the router, always in router mode) ``--mode``, for every program.
+
+    Defaults are None where the program fills them in: :func:`config_from_args` for one that
+    ``connects``, the configuration file for ``vmci serve``.
+    """
+    listen_help, connect_help = _DEFAULTS_HELP[role]
     group = parser.add_argument_group("Zenoh")
     group.add_argument("--listen", action="append", metavar="ENDPOINT",
-                       help="endpoint to listen on, repeatable "
-                            f"(default: {DEFAULT_ENDPOINT if listens else ANY_LOOPBACK_PORT + ' in peer mode'})")
+                       help=f"endpoint to listen on, repeatable ({listen_help})")
     group.add_argument("--connect", action="append", metavar="ENDPOINT",
-                       help=f"endpoint to connect to, repeatable (default: {'none' if listens else DEFAULT_ENDPOINT})")
-    group.add_argument("--mode", choices=["peer", "client"], default="peer", help="Zenoh mode (default: peer)")
+                       help=f"endpoint to connect to, repeatable ({connect_help})")
+    if role == "overrides_config":
+        group.add_argument("--mode", choices=["peer", "client"], help="overrides the config's zenoh.mode")
+    elif role == "connects":
+        group.add_argument("--mode", choices=["peer", "client"], default="peer", help="Zenoh mode (default: peer)")
 
 
-def config_from_args(args: argparse.Namespace, *, listens: bool) -> zenoh.Config:
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """The session of a program that ``connects``, from its Zenoh options."""
     if args.listen is not None:
         listen = args.listen
-    elif listens:
-        listen = [DEFAULT_ENDPOINT]
     else:
         listen = [ANY_LOOPBACK_PORT] if args.mode == "peer" else []
-    connect = args.connect if args.connect is not None else ([] if listens else [DEFAULT_ENDPOINT])
+    connect = args.connect if args.connect is not None else [DEFAULT_ENDPOINT]
     # A client waits for its router instead of failing at once when it is not up yet.
     return session_config(listen, connect, args.mode, connect_timeout_ms=10_000 if args.mode == "client" else None)
 

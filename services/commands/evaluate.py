@@ -9,6 +9,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from vmci_services.zenoh_config import add_zenoh_arguments
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, evaluate_demos, format_table
 from vmci_stream.io.qtm_tsv import HAND_MARKER
@@ -38,10 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     live = parser.add_argument_group("live (--live: score the segment events of a running `vmci serve` over Zenoh)")
     live.add_argument("--live", action="store_true", help="score events arriving over Zenoh instead of segmenting")
     live.add_argument("--output", type=Path, help="folder of the per-demo JSON + PNG reports (default out/evaluation)")
-    live.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on, repeatable")
-    live.add_argument("--connect", action="append", metavar="ENDPOINT",
-                      help="Zenoh endpoint to connect to, repeatable (default: the local vmci serve)")
-    live.add_argument("--mode", choices=["peer", "client"], default="peer", help="Zenoh mode (default: peer)")
+    add_zenoh_arguments(parser, "connects")
 
 
 def parse_params(assignments: list[str]) -> dict[str, object]:
