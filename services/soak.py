@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import tempfile
@@ -29,7 +28,7 @@ from typing import TextIO
 
 import zenoh
 
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
 from vmci_stream.bench.soak import (
     DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
     rss_bytes, soak_chunks, soak_simulation,
@@ -130,20 +129,6 @@ class _Processes:
                 process.wait()
 
 
-def _wait_listening(endpoint: str, processes: _Processes) -> None:
-    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
-    deadline = time.monotonic() + START_S
-    while True:
-        processes.check_alive()
-        try:
-            with socket.create_connection((host, int(port)), timeout=0.5):
-                return
-        except OSError:
-            if time.monotonic() > deadline:
-                raise SoakError(f"the segmenter did not listen on {endpoint} within {START_S:g} s") from None
-            time.sleep(0.05)
-
-
 def _wait_matched(publisher: zenoh.Publisher, processes: _Processes, what: str) -> None:
     deadline = time.monotonic() + START_S
     while not publisher.matching_status.matching:
@@ -172,7 +157,10 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
     session: zenoh.Session | None = None
     try:
         segmenter = processes.start("segmenter", ["serve", "--config", str(config_path)])
-        _wait_listening(endpoint, processes)
+        try:
+            wait_listening(endpoint, START_S, check=processes.check_alive)
+        except TimeoutError:
+            raise SoakError(f"the segmenter did not listen on {endpoint} within {START_S:g} s") from None
         recorder = processes.start("recorder", ["record", "-o", str(recording_path), "--rig", rig,
                                                 "--channel", "segments", "--channel", "metrics", "--ends", "1",
                                                 "--connect", endpoint])

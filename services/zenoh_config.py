@@ -6,6 +6,8 @@ import argparse
 import asyncio
 import json
 import socket
+import time
+from collections.abc import Callable
 from typing import Literal
 
 import zenoh
@@ -46,6 +48,23 @@ def free_loopback_endpoint() -> str:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
         probe.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+
+
+def wait_listening(endpoint: str, timeout_s: float, *, check: Callable[[], None] = lambda: None) -> None:
+    """Block until something accepts TCP connections on ``endpoint`` (``tcp/HOST:PORT``): a service started
+    as a process is up. ``check`` runs before every try, to fail at once when that process has exited;
+    TimeoutError after ``timeout_s``."""
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        check()
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.5):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"nothing listens on {endpoint} after {timeout_s:g} s") from None
+            time.sleep(0.05)
 
 
 ANY_LOOPBACK_PORT = "tcp/127.0.0.1:0"

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import AsyncIterator
+import subprocess
+from collections.abc import AsyncIterator, Callable
 from typing import Protocol
 
 
@@ -25,3 +26,17 @@ async def running(service: Service) -> AsyncIterator[None]:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+async def until(condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
+    """Poll ``condition`` while the event loop runs (services, subscribers); TimeoutError after ``timeout_s``."""
+    async with asyncio.timeout(timeout_s):
+        while not condition():
+            await asyncio.sleep(0.01)
+
+
+def still_running(process: subprocess.Popen[bytes]) -> Callable[[], None]:
+    """A ``wait_listening`` check: fails at once when ``process`` has exited."""
+    def check() -> None:
+        assert process.poll() is None, f"exited with {process.returncode}"
+    return check

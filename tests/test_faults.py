@@ -6,10 +6,8 @@ from __future__ import annotations
 import asyncio
 import json
 import signal
-import socket
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,10 +15,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from service_helpers import running
+from service_helpers import running, still_running, until
 from vmci_services.record import Recorder
 from vmci_services.serve import SegmenterService
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
 from vmci_stream.bench.soak import compare_events, soak_chunks, soak_simulation
 from vmci_stream.evaluation.event_sequence import MAX_GAPS_KEPT, EventSequence, Gap
 from vmci_stream.events import ChangePoint
@@ -92,12 +90,6 @@ class Sink:
             subscriber.undeclare()
 
 
-async def until(condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
-    async with asyncio.timeout(timeout_s):
-        while not condition():
-            await asyncio.sleep(0.01)
-
-
 def sequence_of(messages: Sequence[object]) -> EventSequence:
     sequence = EventSequence()
     for message in messages:
@@ -134,19 +126,6 @@ async def publish(publisher: zenoh.Publisher, payloads: Sequence[bytes]) -> None
         publisher.put(payload)
         if i % 256 == 255:
             await asyncio.sleep(0)  # let this loop's own subscribers and services take their turn
-
-
-def wait_listening(endpoint: str, process: subprocess.Popen[bytes], timeout_s: float = 30.0) -> None:
-    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
-    deadline = time.monotonic() + timeout_s
-    while True:
-        assert process.poll() is None, f"exited with {process.returncode}"
-        try:
-            with socket.create_connection((host, int(port)), timeout=0.5):
-                return
-        except OSError:
-            assert time.monotonic() < deadline, f"nothing listens on {endpoint}"
-            time.sleep(0.05)
 
 
 @pytest.fixture
@@ -311,7 +290,7 @@ async def test_a_segmenter_killed_mid_stream_restarts_with_fresh_state_and_says_
     stream = simulated("crash", 150, seed=5)
     killed_at, back_at = 3600, 4200  # frames: 60 s of stream, then 10 s while no segmenter runs
     first = processes(["serve", "--config", str(config)])
-    wait_listening(endpoint, first)
+    wait_listening(endpoint, 30.0, check=still_running(first))
     client = sessions(connect=[endpoint])
     sink = Sink(client, "crash")
     publisher = frames_publisher(client, "crash")
@@ -324,7 +303,7 @@ async def test_a_segmenter_killed_mid_stream_restarts_with_fresh_state_and_says_
     await matched(publisher, False)
     await publish(publisher, stream.payloads[killed_at:back_at])  # nobody takes these
     second = processes(["serve", "--config", str(config)])
-    wait_listening(endpoint, second)
+    wait_listening(endpoint, 30.0, check=still_running(second))
     await matched(publisher)
     await publish(publisher, stream.payloads[back_at:])
     publisher.put(encode_message(EndOfStream(rig="crash", frames=len(stream.payloads))))
@@ -472,7 +451,7 @@ async def test_a_router_restarted_mid_stream_loses_nothing_published_after_it_is
 ) -> None:
     endpoint = free_loopback_endpoint()
     router = processes(["router", "--listen", endpoint])
-    wait_listening(endpoint, router)
+    wait_listening(endpoint, 30.0, check=still_running(router))
     service = SegmenterService(sessions([], [endpoint], "client"), ServiceConfig(metrics_interval_s=0.1))
     sink = Sink(sessions([], [endpoint], "client"), "routed")
     stream = simulated("routed", 120, seed=10)
@@ -487,7 +466,7 @@ async def test_a_router_restarted_mid_stream_loses_nothing_published_after_it_is
         router.wait(timeout=10)
         await matched(publisher, False)
         router = processes(["router", "--listen", endpoint])
-        wait_listening(endpoint, router)
+        wait_listening(endpoint, 30.0, check=still_running(router))
         await matched(publisher)
         metrics_seen = len(sink.of(Metrics))
         await until(lambda: len(sink.of(Metrics)) > metrics_seen + 2)  # the service's side is back too

@@ -13,7 +13,7 @@ import os
 import signal
 import socket
 import sys
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import AsyncIterator, Iterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -23,6 +23,7 @@ import qtm_rt
 import zenoh
 from qtm_rt import QRTCommandException, QRTEvent
 
+from service_helpers import until
 from vmci_services.qtm_emulator import QTM_VERSION, MeasurementState, QtmEmulator
 from vmci_services.qualisys import (
     BridgeSettings,
@@ -69,12 +70,6 @@ def make_recording(frames: int, rate_hz: float, first_frame: int = 1) -> QtmReco
         frame_numbers=first_frame + np.arange(frames), time_s=index / rate_hz,
         markers=dict(zip(LABELS, (hand, thumb, box))), rate_hz=rate_hz,
     )
-
-
-async def wait_until(condition: Callable[[], bool], timeout_s: float = 10.0) -> None:
-    async with asyncio.timeout(timeout_s):
-        while not condition():
-            await asyncio.sleep(0.01)
 
 
 @pytest.fixture
@@ -181,7 +176,7 @@ async def test_qtm_rt_client_speaks_with_the_emulator() -> None:
             assert await connection.stream_frames(components=["3d"], on_packet=every.append) == b"Ok"
             await other.stream_frames(frames="frequency:50", components=["3d"], on_packet=some.append)
             await asyncio.wait_for(emulator.wait_finished(), 5)
-            await wait_until(lambda: QRTEvent.EventRTfromFileStopped in events)
+            await until(lambda: QRTEvent.EventRTfromFileStopped in events, 10)
             await connection.stream_frames_stop()
         finally:
             connection.disconnect()
@@ -207,7 +202,7 @@ async def test_bridge_publishes_qtm_frames_on_zenoh(sessions: tuple[zenoh.Sessio
         bridge = QualisysBridge(settings(port, markers=("Hand top", "Thumb")), bridge_side)
         async with running(bridge):
             await asyncio.wait_for(emulator.wait_finished(), 10)
-            await wait_until(received.ended)
+            await until(received.ended, 10)
     assert [frame.frame_number for frame in received.frames] == list(range(1000, 1400))
     for frame in received.frames:
         assert set(frame.markers) == {"Hand top", "Thumb"}
@@ -231,7 +226,7 @@ async def test_bridge_at_a_requested_frequency_counts_no_gaps(sessions: tuple[ze
         bridge = QualisysBridge(settings(port, frequency_hz=40), bridge_side)
         async with running(bridge):
             await asyncio.wait_for(emulator.wait_finished(), 10)
-            await wait_until(received.ended)
+            await until(received.ended, 10)
     numbers = [frame.frame_number for frame in received.frames]
     assert len(numbers) == 40 and set(np.diff(numbers)) <= {7, 8}
     assert {frame.rate_hz for frame in received.frames} == {40.0}
@@ -251,7 +246,7 @@ async def test_unknown_marker_names_are_a_clear_error(sessions: tuple[zenoh.Sess
         f"QTM at 127.0.0.1:{port} has no marker(s) ['Wrist']; its 3D labels are ['Hand top', 'Thumb', 'Box left']"
     )
     assert emulator.state is MeasurementState.WAITING
-    await wait_until(lambda: bool(received.events("error")))
+    await until(lambda: bool(received.events("error")), 10)
     assert received.events("error")[0].detail == str(caught.value)
 
 
@@ -265,12 +260,12 @@ async def test_bridge_survives_an_emulator_restart_and_counts_the_gap(
     async with serving(emulator) as port:
         bridge = QualisysBridge(settings(port), bridge_side)
         async with running(bridge):
-            await wait_until(lambda: len(received.frames) >= 200)
+            await until(lambda: len(received.frames) >= 200, 10)
             await emulator.stop()
             await asyncio.sleep(0.3)
             await emulator.start(port=port)
             await asyncio.wait_for(emulator.wait_finished(), 10)
-            await wait_until(received.ended)
+            await until(received.ended, 10)
     numbers = [frame.frame_number for frame in received.frames]
     jumps = [(before, after) for before, after in itertools.pairwise(numbers) if after != before + 1]
     assert len(jumps) == 1
@@ -357,7 +352,7 @@ async def test_malformed_packets_are_a_clear_error_not_a_hang(
     try:
         bridge = QualisysBridge(settings(server.sockets[0].getsockname()[1]), bridge_side)
         async with running(bridge):
-            await wait_until(lambda: bridge.counters.protocol_errors >= 2)
+            await until(lambda: bridge.counters.protocol_errors >= 2, 10)
     finally:
         server.close()
     assert any(message in s.detail for s in received.events("error"))

@@ -9,6 +9,7 @@ import itertools
 
 import zenoh
 
+from service_helpers import until
 from vmci_services.qtm_emulator import QtmEmulator
 from vmci_services.qualisys import BridgeSettings, BridgeStatus, QualisysBridge, decode_status, status_key
 from vmci_services.serve import SegmenterService
@@ -47,12 +48,6 @@ class Observer:
         return [m for m in self.messages if isinstance(m, kind)]
 
 
-async def _until(condition, timeout_s: float) -> None:
-    async with asyncio.timeout(timeout_s):
-        while not condition():
-            await asyncio.sleep(0.02)
-
-
 async def test_emulator_bridge_segmenter_with_a_dropped_connection() -> None:
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=RATE_HZ, duration_s=9.0), seed=21)
     endpoint = free_loopback_endpoint()
@@ -71,12 +66,12 @@ async def test_emulator_bridge_segmenter_with_a_dropped_connection() -> None:
         await asyncio.wait_for(service.ready.wait(), 10)
         observer = Observer(observer_side)
         bridge_task = asyncio.create_task(bridge.run())
-        await _until(lambda: len(observer.frames) >= 2000, 20)
+        await until(lambda: len(observer.frames) >= 2000, 20)
         await emulator.stop()  # QTM goes away mid-stream ...
         await asyncio.sleep(0.4)
         await emulator.start(port=port)  # ... and comes back; the bridge reconnects
         await asyncio.wait_for(emulator.wait_finished(), 20)
-        await _until(lambda: bool(observer.of(EndOfStream)), 20)
+        await until(lambda: bool(observer.of(EndOfStream)), 20)
         await asyncio.sleep(0.5)  # the last metrics interval
         bridge.stop()
         await asyncio.wait_for(bridge_task, 10)

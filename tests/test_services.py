@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from service_helpers import running
+from service_helpers import running, until
 from vmci_services.cli import main as vmci
 from vmci_services.evaluator import run_live_evaluation
 from vmci_services.record import Recorder
@@ -62,24 +62,12 @@ class Sink:
     def __init__(self, session: zenoh.Session) -> None:
         self.messages: list[object] = []
         self._loop = asyncio.get_running_loop()
-        self._changed = asyncio.Event()
         self._subscribers = [session.declare_subscriber(key, self._callback)
                              for key in ("vmci/*/segments", "vmci/*/metrics")]
 
     def _callback(self, sample: zenoh.Sample) -> None:
         message = decode_message(sample.payload.to_bytes())
-        self._loop.call_soon_threadsafe(self._add, message)
-
-    def _add(self, message: object) -> None:
-        self.messages.append(message)
-        self._changed.set()
-
-    async def wait_for(self, condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
-        async def wait() -> None:
-            while not condition():
-                self._changed.clear()
-                await self._changed.wait()
-        await asyncio.wait_for(wait(), timeout_s)
+        self._loop.call_soon_threadsafe(self.messages.append, message)
 
     def ends(self, rig: str | None = None) -> list[EndOfStream]:
         return [m for m in self.messages if isinstance(m, EndOfStream) and (rig is None or m.rig == rig)]
@@ -128,7 +116,7 @@ async def test_every_shared_demo_through_zenoh_gives_the_change_points_of_the_ts
                              wait_for=("frames", "labels"))
 
         await asyncio.wait_for(asyncio.gather(replay_all("left", DEMOS[0::2]), replay_all("right", DEMOS[1::2])), 120)
-        await sink.wait_for(lambda: len(sink.ends()) == len(DEMOS), 120)
+        await until(lambda: len(sink.ends()) == len(DEMOS), 120)
         live = await evaluation
     # The live evaluator scores them as `vmci evaluate` does.
     offline = evaluate_demos([dataset_dir / f"{demo}.tsv" for demo in DEMOS])
@@ -190,8 +178,7 @@ async def test_bad_payloads_are_counted_by_kind_logged_once_and_the_service_keep
     }
     async with running(service):
         publisher = client.declare_publisher("vmci/bad/frames", congestion_control=zenoh.CongestionControl.BLOCK)
-        while not publisher.matching_status.matching:
-            await asyncio.sleep(0.005)
+        await until(lambda: publisher.matching_status.matching)
         publisher.put(good)
         for payload in bad.values():
             publisher.put(payload)
@@ -200,8 +187,8 @@ async def test_bad_payloads_are_counted_by_kind_logged_once_and_the_service_keep
         for i in range(1, 200):  # still segmenting after all that
             publisher.put(frame_payload("bad", i))
         publisher.put(encode_message(EndOfStream(rig="bad", demo="after", frames=200)))
-        await sink.wait_for(lambda: bool(sink.ends("bad")))
-        await sink.wait_for(lambda: any(m.frames_accepted == 200 for m in sink.metrics("bad")))
+        await until(lambda: bool(sink.ends("bad")))
+        await until(lambda: any(m.frames_accepted == 200 for m in sink.metrics("bad")))
         publisher.undeclare()
     expected = {kind: 2 for kind in bad} | {"non_finite": 3}
     metrics = sink.metrics("bad")[-1]
@@ -220,16 +207,15 @@ async def test_full_queue_drops_the_oldest_and_counts_it(
     sink = Sink(client)
     async with running(service):
         publisher = client.declare_publisher("vmci/busy/frames", congestion_control=zenoh.CongestionControl.BLOCK)
-        while not publisher.matching_status.matching:
-            await asyncio.sleep(0.005)
+        await until(lambda: publisher.matching_status.matching)
         publisher.put(frame_payload("busy", 0))
-        await sink.wait_for(lambda: bool(sink.metrics("busy")))
+        await until(lambda: bool(sink.metrics("busy")))
         # Occupy the event loop as a slow segmenter would, while Zenoh keeps delivering.
         for i in range(1, 301):
             publisher.put(frame_payload("busy", i))
         time.sleep(1.0)
-        await sink.wait_for(lambda: bool(sink.metrics("busy")) and sink.metrics("busy")[-1].dropped == 250)
-        await sink.wait_for(lambda: sink.metrics("busy")[-1].frames_in == 51)
+        await until(lambda: bool(sink.metrics("busy")) and sink.metrics("busy")[-1].dropped == 250)
+        await until(lambda: sink.metrics("busy")[-1].frames_in == 51)
         publisher.undeclare()
     last = sink.metrics("busy")[-1]
     assert (last.frames_in, last.dropped, last.queue_capacity) == (51, 250, 50)
@@ -252,7 +238,7 @@ async def test_only_configured_rigs_are_segmented_each_with_its_own_state(
         await replay(client, plan, speed=math.inf)
         with pytest.raises(Exception, match="no subscriber"):
             await replay(client, other, speed=math.inf, wait_s=0.3)
-        await sink.wait_for(lambda: bool(sink.ends("lab-a")))
+        await until(lambda: bool(sink.ends("lab-a")))
     assert set(service.streams) == {"lab-a"}
 
 
@@ -269,8 +255,8 @@ async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
     async with running(service), running(recorder):
         await asyncio.sleep(0.3)  # let the recorder's subscriptions reach the replayer's session
         await replay(client, replay_plan(source), speed=20.0, wait_for=("frames", "labels"))
-        await sink.wait_for(lambda: len(sink.ends()) == 1)
-        await sink.wait_for(lambda: any(m.events_published == len(sink.events("rig1")) for m in sink.metrics("rig1")))
+        await until(lambda: len(sink.ends()) == 1)
+        await until(lambda: any(m.events_published == len(sink.events("rig1")) for m in sink.metrics("rig1")))
         await asyncio.sleep(0.3)
     writer.close()
     recorded = read_recording(output)
@@ -286,7 +272,7 @@ async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
     sink.messages.clear()
     async with running(service):
         await replay(client, replay_plan(recorded), speed=math.inf)
-        await sink.wait_for(lambda: len(sink.ends()) == 1)
+        await until(lambda: len(sink.ends()) == 1)
     again = [(e.sample_index, e.segment_start_index) for e in sink.events("rig1")]
     first = [(e.message.sample_index, e.message.segment_start_index) for e in recorded.of_type(SegmentEvent)]
     assert again == first

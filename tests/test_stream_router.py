@@ -4,29 +4,14 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from vmci_services.cli import main as vmci
-from vmci_services.zenoh_config import free_loopback_endpoint
+from vmci_services.zenoh_config import free_loopback_endpoint, wait_listening
 from vmci_stream.evaluation.demos import evaluate_demo
 from vmci_stream.evaluation.scoring import inner
-
-
-def wait_listening(endpoint: str, timeout_s: float) -> None:
-    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            with socket.create_connection((host, int(port)), timeout=0.5):
-                return
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)
 
 
 def stop(process: subprocess.Popen[str]) -> int:
