@@ -107,8 +107,11 @@ class Inbox:
                     return [self._items.popleft() for _ in range(count)]
                 self._idle = True
                 self._ready.clear()
+            # Not asyncio.wait_for: on Python 3.11 it swallows a cancellation that arrives as the wake-up
+            # does, and a recorder or evaluator cancelled at that moment would run on for ever.
             try:
-                await asyncio.wait_for(self._ready.wait(), timeout_s)
+                async with asyncio.timeout(timeout_s):
+                    await self._ready.wait()
             except TimeoutError:
                 return []
 
