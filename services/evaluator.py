@@ -23,7 +23,7 @@ import zenoh
 
 from vmci_services.queues import Inbox
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
-from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, DemoResult, RigEvaluation, summarise
+from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, LiveDemoResult, RigEvaluation, summarise
 from vmci_stream.evaluation.plot import plot_segmentation
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.stream.pipeline import SegmenterParams
@@ -117,7 +117,7 @@ class LiveEvaluator:
             async with self.scored:
                 self.scored.notify_all()
 
-    def _file(self, outcome: DemoResult) -> EvaluationReport:
+    def _file(self, outcome: LiveDemoResult) -> EvaluationReport:
         report = outcome.report
         if self.output_dir is None:
             return report

@@ -37,6 +37,8 @@ class EvaluationProtocol:
 
 @dataclass
 class DemoResult:
+    """One demonstration segmented from its file and scored; ``as_dict`` is its entry in the report."""
+
     name: str
     samples: int
     change_points: list[int]

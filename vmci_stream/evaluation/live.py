@@ -14,7 +14,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from vmci_stream.evaluation.scoring import Score, ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
+from vmci_stream.evaluation.scoring import ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
 from vmci_stream.io.labels import LabelSegment
 from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.signal import decimation_factor
@@ -48,7 +48,9 @@ class Trajectory:
 
 
 @dataclass(frozen=True)
-class DemoResult:
+class LiveDemoResult:
+    """One demonstration scored from the events that arrived for it (files: :class:`~vmci_stream.evaluation.demos.DemoResult`)."""
+
     report: EvaluationReport
     trajectory: Trajectory
     true_boundaries_s: list[float]
@@ -89,7 +91,7 @@ class RigEvaluation:
         if isinstance(message, Labels):
             self.labels[message.demo] = message
 
-    def on_frame(self, payload: bytes) -> DemoResult | None:
+    def on_frame(self, payload: bytes) -> LiveDemoResult | None:
         """A frame (its hand position kept) or the source's end of a stream (scored if the segmenter's came first)."""
         self._frames_seen = True
         try:
@@ -109,7 +111,7 @@ class RigEvaluation:
                 return self._score(self._waiting.popleft())
         return None
 
-    def on_segments(self, payload: bytes) -> DemoResult | None:
+    def on_segments(self, payload: bytes) -> LiveDemoResult | None:
         """An event (kept) or the segmenter's end of a stream (scored: the result)."""
         try:
             message = decode_message(payload)
@@ -132,7 +134,7 @@ class RigEvaluation:
             return self._score(message)
         return None
 
-    def _score(self, end: EndOfStream) -> DemoResult:
+    def _score(self, end: EndOfStream) -> LiveDemoResult:
         events = [e for e in self._events.pop((end.run_id, end.epoch), []) if e.status == "final"]
         trajectory = self._ended.popleft() if self._ended else Trajectory(demo=end.demo)
         demo = end.demo if end.demo is not None else trajectory.demo
@@ -147,8 +149,7 @@ class RigEvaluation:
             segments = [LabelSegment(s.start_frame, s.end_frame, s.label) for s in labels.segments]
             truth = inner(ground_truth_indices(segments, labels.first_frame, decimation_factor(labels.rate_hz, rate)))
             result = score_detections(detected, truth, tolerance)
-            score = DemoScore(tp=result.tp, fp=result.fp, fn=result.fn, precision=result.precision,
-                              recall=result.recall, f1=result.f1)
+            score = DemoScore.model_validate(result, from_attributes=True)
             start = trajectory.time_s[0] if trajectory.time_s else 0.0
             true_times = sorted({start + (frame - labels.first_frame) / labels.rate_hz
                                  for s in labels.segments for frame in (s.start_frame, s.end_frame)})
@@ -159,14 +160,13 @@ class RigEvaluation:
             processing_latency_ms=percentiles([e.processing_latency_ms for e in events]),
             detection_delay_s=percentiles([e.detection_delay_s for e in events]),
         )
-        return DemoResult(report, trajectory, true_times, [e.time_s for e in events],
+        return LiveDemoResult(report, trajectory, true_times, [e.time_s for e in events],
                           [e.processing_latency_ms for e in events])
 
 
 def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]) -> dict[str, object]:
     """Mean (per demonstration, the paper's figure) and pooled scores, and the latency over all events."""
-    scores = [Score(r.score.tp, r.score.fp, r.score.fn, r.score.precision, r.score.recall, r.score.f1, ())
-              for r in reports if r.score is not None]
+    scores = [r.score for r in reports if r.score is not None]
     return {
         "demonstrations": len(reports),
         "scored": len(scores),

@@ -10,11 +10,15 @@ are matched greedily, nearest first, each point at most once.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vmci_stream.io.labels import LabelSegment, change_point_frames
+
+if TYPE_CHECKING:
+    from vmci_stream.wire.messages import DemoScore
 
 
 @dataclass(frozen=True, slots=True)
@@ -26,11 +30,6 @@ class Score:
     recall: float
     f1: float
     matches: tuple[tuple[int, int], ...]
-
-    def as_dict(self) -> dict:
-        result = asdict(self)
-        result["matches"] = [list(m) for m in self.matches]
-        return result
 
 
 def ground_truth_indices(segments: Sequence[LabelSegment], first_frame: int, decimation: int) -> list[int]:
@@ -82,14 +81,16 @@ def score_detections(detected: Sequence[int], truth: Sequence[int], tolerance: i
     return Score(tp, fp, fn, precision, recall, f1, tuple(matches))
 
 
-def mean_scores(scores: Sequence[Score]) -> dict[str, float]:
-    """Arithmetic mean of the per-demonstration counts and ratios (F1 averaged, not recomputed)."""
+def mean_scores(scores: Sequence[Score | DemoScore]) -> dict[str, float]:
+    """Arithmetic mean of the per-demonstration counts and ratios (F1 averaged, not recomputed); of scores
+    computed here or received in evaluation reports alike."""
     if not scores:
         return {key: 0.0 for key in ("tp", "fp", "fn", "precision", "recall", "f1")}
     return {key: float(np.mean([getattr(s, key) for s in scores])) for key in ("tp", "fp", "fn", "precision", "recall", "f1")}
 
 
-def pooled_scores(scores: Sequence[Score]) -> dict[str, float]:
+def pooled_scores(scores: Sequence[Score | DemoScore]) -> dict[str, float]:
+    """Counts summed over the demonstrations, ratios computed from the sums."""
     tp, fp, fn = (sum(getattr(s, key) for s in scores) for key in ("tp", "fp", "fn"))
     precision = tp / (tp + fp) if tp + fp else 0.0
     recall = tp / (tp + fn) if tp + fn else 0.0
