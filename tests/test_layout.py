@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import ast
 import re
 import subprocess
 import sys
 import tomllib
+from collections.abc import Iterable
 from pathlib import Path
 
 from conftest import REPO
@@ -68,3 +70,29 @@ def test_the_wheel_lists_every_package() -> None:
             parts = init.parent.relative_to(REPO).parts
             on_disk.add(".".join((import_name.get(parts[0], parts[0]), *parts[1:])))
     assert sorted(setuptools["packages"]) == sorted(on_disk)
+
+
+def _readme_may_import() -> dict[str, set[str]]:
+    """Folder -> the folders its row in the README's "Where things are" table lets it import."""
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    rows = re.findall(r"^\| `vmci_stream/(\w+)/` \|.*\| (.*) \|$", readme, re.MULTILINE)
+    return {folder: set(re.findall(r"`(\w+)`", allowed)) for folder, allowed in rows}
+
+
+def _project_imports(paths: Iterable[Path]) -> set[str]:
+    """The vmci_stream modules that the files ``paths`` import."""
+    return {node.module for path in paths for node in ast.walk(ast.parse(path.read_text(encoding="utf-8")))
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("vmci_stream.")}
+
+
+def test_each_folder_imports_only_what_the_readme_allows() -> None:
+    allowed = _readme_may_import()
+    folders = sorted(p.name for p in (REPO / "vmci_stream").iterdir() if (p / "__init__.py").is_file())
+    assert sorted(allowed) == folders, "the README's table and the folders under vmci_stream/ differ"
+    beyond = {}
+    for folder in folders:
+        used = {module.split(".")[1] for module in _project_imports((REPO / "vmci_stream" / folder).rglob("*.py"))}
+        if extra := used - allowed[folder] - {folder}:
+            beyond[folder] = sorted(extra)
+    assert not beyond, f"imports the README's table does not allow: {beyond}"
+    assert not _project_imports([REPO / "vmci_stream" / "errors.py", REPO / "vmci_stream" / "events.py"])
