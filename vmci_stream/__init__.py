@@ -30,7 +30,10 @@ _HOMES: dict[str, str] = {
 }
 """Public name -> the module that defines it."""
 
-__all__ = [*_HOMES, "__version__"]
+__all__ = [
+    "HAND_MARKER", "ChangePoint", "FileFormatError", "InputError", "SegmenterParams", "StreamSegmenter", "VmciSegmenter",
+    "__version__", "read_tsv", "segment",
+]
 
 if TYPE_CHECKING:
     from vmci_stream.errors import FileFormatError, InputError
