@@ -1,0 +1,130 @@
+"""When an inferred change point becomes final: the decision rule of online vMCI (design §3).
+
+Two rules share the same bookkeeping:
+
+- *agreement* (``lag=None``, the reference's read-out): a change point is final when every
+  alive hypothesis' chain passes through it (their lowest common ancestor). One hypothesis
+  of negligible weight holds every decision back, for seconds.
+- *bounded lag*: the MAP's oldest undecided change point ``c`` becomes final as soon as
+  hypotheses holding at least ``1 - epsilon`` of the weight have a change point within
+  ``reach`` samples of it (hypotheses that disagree only on where exactly the boundary lies
+  agree that it is there). Once it is ``lag`` samples old it is decided either way: final
+  if that weight is at least one half, rejected otherwise. Rejection is a decision too:
+  the stretch older than ``lag`` is settled, and no change point is ever announced in it later.
+  Every final change point is therefore emitted at most ``lag`` samples after its inferred
+  position, by construction.
+
+Either way the filter then conditions on the decision: hypotheses that contradict it are
+dropped, so a final event is never contradicted later. When no change point was final for
+``max_segment_samples`` samples the MAP chain's oldest undecided one is forced.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vmci_stream.model.backpointers import BackPointerWindow
+from vmci_stream.model.hypotheses import HypothesisSet
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """Change points that became final together."""
+
+    change_points: list[int]
+    forced: bool = False
+    reach: int = 0
+    """Change points up to this many samples after the newest one belong to the same boundary."""
+
+
+class DecisionRule:
+    """Decides, after each step, which change points are final, and conditions the hypotheses on it.
+
+    Parameters
+    ----------
+    max_segment_samples
+        ``L_max``: the longest stretch without a final change point before one is forced.
+    lag
+        ``None``: the agreement rule. Otherwise the bounded-lag rule's deadline, in samples.
+    epsilon
+        The bounded-lag rule decides early once ``1 - epsilon`` of the weight agrees.
+    reach
+        Change points within this many samples of each other are the same boundary.
+    """
+
+    def __init__(self, *, max_segment_samples: int, lag: int | None, epsilon: float, reach: int) -> None:
+        self.max_len = max_segment_samples
+        self.lag = lag
+        self.epsilon = epsilon
+        self.reach = reach
+        self.floor = 0  # every change point at or before this sample is decided
+        self.last_boundary = 0  # the newest final change point, as inferred
+
+    def decide(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> list[Decision]:
+        """Decisions after sample ``t - 1`` (``t`` samples seen)."""
+        decisions: list[Decision] = []
+        members = set(hypotheses.slot_start[: hypotheses.n_slots].tolist())
+        members.add(t)
+        common = backpointers.common_ancestor(members, self.floor)
+        if common > self.floor:
+            chain = backpointers.chain(common, stop=self.floor) + [common]
+            decisions.append(Decision(chain))
+            self.floor = self.last_boundary = common
+        if self.lag is not None:
+            decisions += self._commit(t, hypotheses, backpointers)
+            self._settle_older_than_lag(t, hypotheses, backpointers)
+        if t - self.last_boundary >= self.max_len:
+            decisions += self._force(t, hypotheses, backpointers)
+        return decisions
+
+    def remaining(self, t: int, backpointers: BackPointerWindow) -> Decision:
+        """End of stream: the MAP traceback from the last sample decides every change point still open."""
+        chain = backpointers.chain(t, stop=self.floor)
+        self.floor = t
+        return Decision(chain)
+
+    def _commit(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> list[Decision]:
+        decisions: list[Decision] = []
+        newest = t - 1
+        while True:
+            chain = backpointers.chain(t, stop=self.floor)
+            if not chain:
+                return decisions
+            c = chain[0]
+            weight = hypotheses.viterbi
+            finite = np.isfinite(weight)
+            if not finite.any():
+                return decisions
+            weight = np.where(finite, np.exp(weight - weight[finite].max()), 0.0)
+            landed = backpointers.landing(hypotheses.slot_start[: hypotheses.n_slots], c + self.reach)
+            near = (landed >= max(c - self.reach, self.floor + 1))[hypotheses.part_slot[: hypotheses.n_parts]]
+            share = weight[near].sum() / weight.sum()
+            due = newest - c >= self.lag
+            if not (share >= 1.0 - self.epsilon or (due and share >= 0.5)):
+                return decisions
+            hypotheses.keep(near)
+            decisions.append(Decision([c], reach=self.reach))
+            self.last_boundary = c
+            self.floor = min(c + self.reach, newest)
+
+    def _settle_older_than_lag(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> None:
+        """Whatever is older than the lag and not final is no change point: drop hypotheses that say otherwise."""
+        horizon = t - 1 - self.lag
+        if horizon <= self.floor:
+            return
+        landed = backpointers.landing(hypotheses.slot_start[: hypotheses.n_slots], horizon)
+        hypotheses.keep((landed <= self.floor)[hypotheses.part_slot[: hypotheses.n_parts]])
+        self.floor = horizon
+
+    def _force(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> list[Decision]:
+        """Nothing was final within L_max: make the MAP chain's oldest undecided change point final."""
+        chain = backpointers.chain(t, stop=self.floor)
+        if not chain:  # the MAP segment itself starts at the last decision: nothing to force
+            return []
+        forced = chain[0]
+        landed = backpointers.landing(hypotheses.slot_start[: hypotheses.n_slots], forced)
+        hypotheses.keep((landed == forced)[hypotheses.part_slot[: hypotheses.n_parts]])
+        self.floor = self.last_boundary = forced
+        return [Decision([forced], forced=True)]

@@ -1,0 +1,340 @@
+"""The hypothesis set of online vMCI: every alive (segment start, speed model) pair, as arrays.
+
+A hypothesis says "the newest segment started at sample ``j`` and its speed follows model
+``q``". Hypotheses with the same start share one *slot* of sufficient statistics (the
+7 x 7 position moment matrix and the speed sums), so a step costs one batched Cholesky over
+the distinct starts and one dot product per hypothesis for the speed bells (design §2).
+Capacity is fixed when the set is made; nothing here grows with the stream.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from vmci_stream.model.evidence import LOG_PI, RegressionPrior, SpeedProfile, log_multivariate_gamma, speed_basis_table
+
+NEG_INF = -np.inf
+
+
+@dataclass(frozen=True)
+class ModelPriors:
+    """Priors of the two segment models; ``speed=None`` is MCI (position model only)."""
+
+    position: RegressionPrior
+    speed: RegressionPrior | None
+
+    def __post_init__(self) -> None:
+        if self.position.D.shape[0] != self.position.d:
+            raise ValueError("the AR(1) position model needs D of the same size as S (d x d)")
+        if self.speed is not None and (self.speed.D.shape != (2, 2) or self.speed.d != 1):
+            raise ValueError("the speed model needs D of shape (2, 2) and S of shape (1, 1)")
+
+
+@lru_cache(maxsize=8)
+def speed_tables(
+    max_length: int, peaks: tuple[float, ...], profile: SpeedProfile
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bell tables shared by every stream with the same maximum length (read-only).
+
+    ``reversed_phi[q, n, m]`` weights the m-th newest sample of an n-sample segment,
+    so a segment ending now gets ``sum phi * v`` as one dot product with the newest-first speeds.
+    """
+    phi = speed_basis_table(max_length, peaks, profile)
+    n = np.arange(max_length + 1)
+    m = np.arange(max_length)
+    source = np.clip(n[:, None] - 1 - m[None, :], 0, max_length - 1)
+    reversed_phi = np.take_along_axis(phi, np.broadcast_to(source, phi.shape), axis=2)
+    reversed_phi = np.where(m[None, None, :] < n[None, :, None], reversed_phi, 0.0)
+    sum_phi = phi.sum(axis=2)
+    sum_phi_sq = (phi**2).sum(axis=2)
+    for table in (reversed_phi, sum_phi, sum_phi_sq):
+        table.setflags(write=False)
+    return reversed_phi, sum_phi, sum_phi_sq
+
+
+class HypothesisSet:
+    """Alive hypotheses, their shared statistics and their scores of the newest step.
+
+    Parameters
+    ----------
+    priors
+        Segment-model priors in the units of the samples.
+    max_segment_samples
+        ``L_max``: a hypothesis whose segment reaches this length is dropped; also the length of
+        the speed ring buffer.
+    particles
+        ``N``: most hypotheses kept by :meth:`resample`; ``None`` keeps all (the exact MAP).
+    peaks, speed_profile
+        The speed bells (see :func:`~vmci_stream.model.evidence.speed_basis_table`).
+    rest_model
+        Also consider, for every start, a rest segment: speed constant near zero, no bell.
+    position_frame
+        ``"origin"``: AR(1) in the coordinates given; ``"goal"``: centred on the newest sample.
+
+    After :meth:`score`, ``viterbi[i]`` is hypothesis i's Viterbi score ``log P_t(j, q)`` and
+    ``potential[i]`` the same with the speed evidence taken without the no-bell rejection
+    (a segment still growing is often not bell-shaped yet); :meth:`keep` keeps both aligned.
+    """
+
+    def __init__(
+        self,
+        priors: ModelPriors,
+        *,
+        max_segment_samples: int,
+        particles: int | None,
+        peaks: tuple[float, ...],
+        speed_profile: SpeedProfile,
+        rest_model: bool,
+        position_frame: str,
+    ) -> None:
+        self.priors = priors
+        self.d = d = priors.position.d
+        self.max_len = max_segment_samples
+        self.bells = len(peaks) if priors.speed is not None else 0
+        self.rest_model = rest_model and priors.speed is not None
+        self.models = max(1, self.bells + int(self.rest_model))
+        self.log_model_prior = -float(np.log(self.models))
+        self.position_frame = position_frame
+        lengths = np.arange(self.max_len + 1)
+        self._position_constant = priors.position.constant()
+        self._position_gamma = log_multivariate_gamma((lengths + priors.position.nu) / 2, d)
+        self._prior_block = np.zeros((2 * d, 2 * d))
+        self._prior_block[:d, :d] = priors.position.D_inv
+        self._prior_block[d:, d:] = priors.position.S
+        if priors.speed is not None:
+            self._reversed_phi, self._sum_phi, self._sum_phi_sq = speed_tables(self.max_len, peaks, speed_profile)
+            self._speed_D_inv = priors.speed.D_inv
+            self._speed_S = float(priors.speed.S[0, 0])
+            self._speed_constant = priors.speed.constant()
+            self._speed_gamma = log_multivariate_gamma((lengths + priors.speed.nu) / 2, 1)
+            # The rest model is the speed regression on the constant alone, with the bell model's prior on it.
+            rest_D = float(priors.speed.D[1, 1])
+            self._rest_D_inv = 1.0 / rest_D
+            self._rest_constant = float(-0.5 * np.log(rest_D) + priors.speed.nu / 2 * np.log(self._speed_S)
+                                        - log_multivariate_gamma(priors.speed.nu / 2, 1))
+        slots = self.max_len if particles is None else min(particles + 1, self.max_len)
+        capacity = slots * self.models if particles is None else particles + self.models
+        self.slot_start = np.zeros(slots, dtype=np.int64)
+        self.slot_prior = np.zeros(slots)
+        # Position statistics as one moment matrix sum z z' of z = [h, y, 1] (regressor, target, 1):
+        # H'H, H'Y, Y'Y are its blocks, and the sums in the last row re-centre them on the goal.
+        self.slot_moments = np.zeros((slots, 2 * d + 1, 2 * d + 1))
+        self.slot_speed_sum = np.zeros(slots)
+        self.slot_speed_sq = np.zeros(slots)
+        self.n_slots = 0
+        self.part_slot = np.zeros(capacity, dtype=np.int64)
+        self.part_model = np.zeros(capacity, dtype=np.int64)
+        self.n_parts = 0
+        self.viterbi = np.zeros(0)
+        self.potential = np.zeros(0)
+        self.speed_ring = np.zeros(self.max_len)
+        self._moment = np.ones(2 * d + 1)
+        self._newest_position = np.zeros(d)
+
+    @property
+    def state_bytes(self) -> int:
+        arrays = (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum, self.slot_speed_sq,
+                  self.part_slot, self.part_model, self.viterbi, self.potential, self.speed_ring, self._moment,
+                  self._newest_position, self._prior_block, self._position_gamma)
+        return int(sum(a.nbytes for a in arrays))
+
+    def starts(self) -> np.ndarray:
+        """Segment start of every alive hypothesis (a view)."""
+        return self.slot_start[self.part_slot[: self.n_parts]]
+
+    def models_of(self) -> np.ndarray:
+        return self.part_model[: self.n_parts]
+
+    # ------------------------------------------------------------ the step
+    def open_segment(self, t: int, log_prior: float) -> None:
+        """One hypothesis per model for a segment starting at sample t, with prior ``log P_t^MAP + log(1/Q)``."""
+        s = self.n_slots
+        self.slot_start[s] = t
+        self.slot_prior[s] = log_prior + self.log_model_prior
+        self.slot_moments[s] = 0.0
+        self.slot_speed_sum[s] = 0.0
+        self.slot_speed_sq[s] = 0.0
+        self.n_slots = s + 1
+        p = self.n_parts
+        self.part_slot[p : p + self.models] = s
+        self.part_model[p : p + self.models] = np.arange(self.models)
+        self.n_parts = p + self.models
+
+    def absorb(self, t: int, regressor: np.ndarray, position: np.ndarray, speed: float) -> None:
+        """Add sample t to the statistics of every alive segment."""
+        s = self.n_slots
+        z = self._moment
+        z[: self.d] = regressor
+        z[self.d : 2 * self.d] = position
+        self._newest_position[:] = position
+        self.slot_moments[:s] += np.outer(z, z)
+        self.slot_speed_sum[:s] += speed
+        self.slot_speed_sq[:s] += speed * speed
+        self.speed_ring[t % self.max_len] = speed
+
+    def score(self, t: int, log_hazard: float, log_stay: float) -> np.ndarray:
+        """Viterbi score and potential of every hypothesis for its segment ending at t; returns the lengths."""
+        slot = self.part_slot[: self.n_parts]
+        n_slot = (t - self.slot_start[: self.n_slots] + 1).astype(np.float64)
+        slot_fit = self.slot_prior[: self.n_slots] + self._position_evidence(n_slot)
+        length = t - self.slot_start[slot] + 1
+        scores = slot_fit[slot] + log_hazard + (length - 1) * log_stay
+        if self.priors.speed is None:
+            self.viterbi = self.potential = scores
+        else:
+            speed, unrejected = self._speed_evidence(t, length)
+            self.viterbi = scores + speed
+            self.potential = scores + unrejected
+        return length
+
+    def _position_evidence(self, n: np.ndarray) -> np.ndarray:
+        prior = self.priors.position
+        d = self.d
+        moments = self.slot_moments[: self.n_slots]
+        if self.position_frame == "goal":
+            # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample
+            K = np.zeros((2 * d, 2 * d + 1))
+            K[:, : 2 * d] = np.eye(2 * d)
+            K[:d, -1] = K[d:, -1] = -self._newest_position
+            centred = K @ moments @ K.T
+        else:
+            centred = moments[:, : 2 * d, : 2 * d]
+        log_det_A, log_det_post = _mniw_log_dets(centred + self._prior_block, d)
+        return (
+            -n * d / 2 * LOG_PI
+            - d / 2 * log_det_A
+            - (n + prior.nu) / 2 * log_det_post
+            + self._position_gamma[n.astype(np.int64)]
+            + self._position_constant
+        )
+
+    def _speed_evidence(self, t: int, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Speed-model log evidence per hypothesis: -inf where the bump weight is negative (no bell),
+        and the same without that rejection."""
+        slot = self.part_slot[: self.n_parts]
+        model = self.part_model[: self.n_parts]
+        bell_model = np.minimum(model, self.bells - 1)
+        longest = int(n.max())
+        newest_first = self.speed_ring[(t - np.arange(longest)) % self.max_len]
+        hy_phi = self._reversed_phi[bell_model, n, :longest] @ newest_first
+        hy_one = self.slot_speed_sum[slot]
+        yy = self.slot_speed_sq[slot]
+        a11 = self._sum_phi_sq[bell_model, n] + self._speed_D_inv[0, 0]
+        a12 = self._sum_phi[bell_model, n] + self._speed_D_inv[0, 1]
+        a22 = n + self._speed_D_inv[1, 1]
+        det = a11 * a22 - a12 * a12
+        w1 = (a22 * hy_phi - a12 * hy_one) / det
+        w2 = (a11 * hy_one - a12 * hy_phi) / det
+        post = self._speed_S + yy - (hy_phi * w1 + hy_one * w2)
+        log_p = self._speed_log_evidence(n, det, post, self._speed_constant)
+        if self.rest_model:
+            rest = model == self.bells
+            a = n + self._rest_D_inv
+            rest_log_p = self._speed_log_evidence(n, a, self._speed_S + yy - hy_one * hy_one / a, self._rest_constant)
+            log_p = np.where(rest, rest_log_p, log_p)
+            return np.where((w1 >= 0) | rest, log_p, NEG_INF), log_p
+        return np.where(w1 >= 0, log_p, NEG_INF), log_p
+
+    def _speed_log_evidence(self, n: np.ndarray, det: np.ndarray, post: np.ndarray, constant: float) -> np.ndarray:
+        nu = self.priors.speed.nu
+        with np.errstate(invalid="ignore", divide="ignore"):
+            log_p = (-n / 2 * LOG_PI - 0.5 * np.log(det) - (n + nu) / 2 * np.log(post)
+                     + self._speed_gamma[n] + constant)
+        return np.where(post > 0, log_p, NEG_INF)
+
+    # ------------------------------------------------------------ pruning
+    def keep(self, keep: np.ndarray) -> None:
+        """Keep the hypotheses where ``keep`` is true (order preserved); drop slots no hypothesis uses."""
+        P = self.n_parts
+        slot = self.part_slot[:P][keep]
+        model = self.part_model[:P][keep]
+        self.viterbi = self.viterbi[keep]
+        self.potential = self.potential[keep]
+        used, remap = np.unique(slot, return_inverse=True)
+        s = used.size
+        for array in (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum, self.slot_speed_sq):
+            array[:s] = array[used]
+        self.n_slots = s
+        self.n_parts = slot.size
+        self.part_slot[: slot.size] = remap
+        self.part_model[: slot.size] = model
+
+    def drop_full_segments(self, length: np.ndarray) -> None:
+        full = length >= self.max_len
+        if full.any():
+            self.keep(~full)
+
+    def resample(self, particles: int | None, log_alpha: float, rng: np.random.Generator) -> None:
+        """Stratified rejection control: drop hypotheses below relative weight alpha, and keep at
+        most N, the heaviest outright and the rest by stratified resampling.
+
+        Weights are the *potentials*, so that a segment on the final MAP path that is not a
+        bell yet is not dropped for it (the reference's filter does, and loses the MAP there).
+        Kept hypotheses keep their exact Viterbi scores (no reweighting).
+        """
+        N = particles
+        potential = self.potential
+        if N is None:  # no filter: the exact MAP recursion
+            return
+        finite = np.isfinite(potential)
+        if not finite.any():  # nothing to weigh by (numerically degenerate): keep the newest hypotheses
+            if self.n_parts > N:
+                keep = np.zeros(self.n_parts, dtype=bool)
+                keep[-N:] = True
+                self.keep(keep)
+            return
+        alive = finite & (potential >= potential[finite].max() + log_alpha)
+        if alive.sum() <= N:
+            if not alive.all():
+                self.keep(alive)
+            return
+        weights = np.where(alive, np.exp(potential - potential[finite].max()), 0.0)
+        weights /= weights.sum()
+        threshold = _stratified_threshold(weights, N)
+        keep = weights >= threshold
+        rest = np.flatnonzero(~keep & alive)
+        budget = N - int(keep.sum())
+        if budget < 0:
+            keep[:] = False
+            keep[np.argsort(-potential, kind="stable")[:N]] = True
+        elif budget > 0 and rest.size:
+            # One uniform offset for the whole grid: each hypothesis below the threshold
+            # survives iff its cumulative weight crosses a grid point (at most one, as w < c).
+            grid = np.floor(np.cumsum(weights[rest]) / threshold + rng.random())
+            chosen = rest[np.diff(grid, prepend=0.0) >= 1]
+            if chosen.size > budget:
+                chosen = np.sort(chosen[np.argsort(-potential[chosen], kind="stable")[:budget]])
+            keep[chosen] = True
+        self.keep(keep)
+
+
+def _mniw_log_dets(joint: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """``log|A|`` and ``log|S + Y'PY|`` from the joint matrix ``[[A, H'Y], [Y'H, S + Y'Y]]`` of a batch.
+
+    ``S + Y'PY`` is the Schur complement of ``A = H'H + D^-1`` in the joint matrix, so one
+    Cholesky factor gives both determinants. Where rounding made a block indefinite
+    (near-stationary segments cancel ~11 digits) the segment gets no support (+inf).
+    """
+    try:
+        diagonal = np.log(np.diagonal(np.linalg.cholesky(joint), axis1=-2, axis2=-1))
+        return 2 * diagonal[:, :d].sum(axis=1), 2 * diagonal[:, d:].sum(axis=1)
+    except np.linalg.LinAlgError:
+        sign_A, log_det_A = np.linalg.slogdet(joint[:, :d, :d])
+        sign_J, log_det_J = np.linalg.slogdet(joint)
+        valid = (sign_A > 0) & (sign_J > 0)
+        with np.errstate(invalid="ignore"):
+            return np.where(valid, log_det_A, 0.0), np.where(valid, log_det_J - log_det_A, np.inf)
+
+
+def _stratified_threshold(weights: np.ndarray, budget: int) -> float:
+    """Fearnhead & Clifford's threshold c with ``sum(min(1, w / c)) = budget``."""
+    w = np.sort(weights)[::-1]
+    tail = np.cumsum(w[::-1])[::-1]  # tail[k] = sum(w[k:])
+    k = np.arange(min(budget, w.size))
+    c = tail[k] / (budget - k)
+    valid = w[k] < c
+    first = int(np.argmax(valid)) if valid.any() else k.size - 1
+    return float(c[first])
