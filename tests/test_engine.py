@@ -38,7 +38,7 @@ def test_online_equals_offline(dataset_dir, demo, method):
 def test_final_change_points_equal_the_full_traceback():
     """Without a particle limit, what is emitted online is exactly the offline MAP traceback."""
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=10), seed=5)
-    params = SegmenterParams(particles=None, max_segment_s=30.0, warmup_s=2.0)
+    params = SegmenterParams(particles=None, max_segment_s=30.0)
     events = _push_all(StreamSegmenter(params, source_rate_hz=20), recording.time_s, recording.marker(HAND_MARKER))
     finals = [cp for cp in events if cp.status == "final"]
     assert finals and not any(cp.forced for cp in finals)
@@ -64,14 +64,14 @@ def test_state_is_bounded_over_a_long_stream():
 
 def test_engine_respects_the_particle_budget():
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=6), seed=2)
-    segmenter = StreamSegmenter(SegmenterParams(particles=12, warmup_s=1.0), source_rate_hz=20)
+    segmenter = StreamSegmenter(SegmenterParams(particles=12), source_rate_hz=20)
     for t, p in zip(recording.time_s, recording.marker(HAND_MARKER)):
         segmenter.push(float(t), p)
         assert segmenter.alive_particles <= 12 + 3  # N after resampling, plus the Q new ones of a step
 
 
 def test_long_idle_forces_change_points_and_stays_finite():
-    segmenter = StreamSegmenter(SegmenterParams(max_segment_s=3.0, warmup_s=1.0), source_rate_hz=20)
+    segmenter = StreamSegmenter(SegmenterParams(max_segment_s=3.0), source_rate_hz=20)
     rng = np.random.default_rng(0)
     events = []
     for k in range(20 * 60):  # a minute of a hand at rest
@@ -83,7 +83,7 @@ def test_long_idle_forces_change_points_and_stays_finite():
 
 def test_tentative_change_points_are_confirmed_or_retracted():
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=8), seed=4)
-    params = SegmenterParams(tentative=True, warmup_s=2.0)
+    params = SegmenterParams(tentative=True, decision_lag_s=None, priors="warmup", warmup_s=2.0)
     segmenter = StreamSegmenter(params, source_rate_hz=20)
     events = _push_all(segmenter, recording.time_s, recording.marker(HAND_MARKER))
     finals = [cp for cp in events if cp.status == "final"]
@@ -108,7 +108,7 @@ def test_occlusion_gaps_are_bridged_or_restart():
     assert len(hand) > middle + 200
     hand[300:306] = np.nan  # 0.1 s: bridged
     hand[middle : middle + 100] = np.nan  # 1.7 s: segmentation restarts after it
-    segmenter = StreamSegmenter(SegmenterParams(warmup_s=2.0), source_rate_hz=60)
+    segmenter = StreamSegmenter(SegmenterParams(), source_rate_hz=60)
     events = _push_all(segmenter, recording.time_s, hand)
     assert segmenter.gaps_bridged == 1 and segmenter.frames_bridged == 6
     assert segmenter.restarts == 1
@@ -122,7 +122,7 @@ def test_warm_up_backlog_is_caught_up_a_few_samples_per_frame_through_an_occlusi
     # most of the warm-up through the engine at once (the slowest event of the stream benchmark).
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=500, reaches=4), seed=2)
     hand = recording.marker(HAND_MARKER).copy()
-    params = SegmenterParams(warmup_s=2.0)
+    params = SegmenterParams(priors="warmup", warmup_s=2.0)
     warm_up_end = int(2.0 * 500)
     hand[warm_up_end + 10 : warm_up_end + 110] = np.nan  # 0.2 s: bridged
     segmenter = StreamSegmenter(params, source_rate_hz=500)

@@ -483,7 +483,8 @@ async def test_no_event_is_lost_between_segmenter_and_recorder(
     tmp_path: Path, sessions: Callable[..., zenoh.Session],
 ) -> None:
     endpoint = free_loopback_endpoint()
-    params = SegmenterParams(tentative=True)  # tentative and retracted events too: the busiest event stream
+    # Tentative and retracted events too (they come with the agreement rule): the busiest event stream.
+    params = SegmenterParams(tentative=True, decision_lag_s=None)
     service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1, segmenter=params))
     output = tmp_path / "events.mcap"
     writer = RecordingWriter(output, chunk_bytes=8 * 1024)

@@ -37,7 +37,7 @@ def _check_events(events) -> None:
 @FAST
 @given(st.lists(frame, max_size=120))
 def test_arbitrary_frames_give_input_errors_or_sane_events(frames):
-    segmenter = StreamSegmenter(SegmenterParams(warmup_s=0.5, max_segment_s=2.0), source_rate_hz=20)
+    segmenter = StreamSegmenter(SegmenterParams(max_segment_s=2.0), source_rate_hz=20)
     events = []
     for time_s, position in frames:
         try:
@@ -61,7 +61,7 @@ def test_irregular_timing_and_scales(steps, scale, seed):
     rng = np.random.default_rng(seed)
     times = np.cumsum(steps)
     hand = np.cumsum(rng.normal(0, 1, (len(steps), 3)), axis=0) * scale
-    segmenter = StreamSegmenter(SegmenterParams(warmup_s=0.5, max_segment_s=2.0), source_rate_hz=20)
+    segmenter = StreamSegmenter(SegmenterParams(max_segment_s=2.0), source_rate_hz=20)
     events = [cp for t, p in zip(times, hand) for cp in segmenter.push(float(t), p)] + segmenter.finish()
     _check_events(events)
 

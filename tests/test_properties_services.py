@@ -43,7 +43,7 @@ pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                        HealthCheck.function_scoped_fixture])
-PARAMS = SegmenterParams(warmup_s=0.5, max_segment_s=2.0)
+PARAMS = SegmenterParams(max_segment_s=2.0)
 RIG = "prop"
 
 # ---------------------------------------------------------------- payloads for a rig's frames key

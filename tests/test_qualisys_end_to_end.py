@@ -22,7 +22,7 @@ from vmci_stream.wire.frames import FRAME_MAGIC, MocapFrame, decode_frame
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, decode_message
 
 RATE_HZ = 500.0
-PARAMS = SegmenterParams(warmup_s=1.0)
+PARAMS = SegmenterParams()
 
 
 class Observer:

@@ -30,15 +30,15 @@ def _assert_sane(events) -> None:
 def test_coordinate_scales_give_finite_results(scale):
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=8), seed=11)
     hand = recording.marker(HAND_MARKER) * scale
-    events, _ = _run(recording.time_s, hand, SegmenterParams(warmup_s=2.0), 20)
+    events, _ = _run(recording.time_s, hand, SegmenterParams(), 20)
     _assert_sane(events)
 
 
 def test_millimetres_and_micrometres_segment_alike():
-    """The normalisation is scale-free above the speed floor: mm and um data give the same boundaries."""
+    """The warm-up normalisation is scale-free above the speed floor: mm and um data give the same boundaries."""
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=8), seed=12)
     hand = recording.marker(HAND_MARKER)
-    params = SegmenterParams(warmup_s=2.0, min_step_mm_s=1e-9)
+    params = SegmenterParams(priors="warmup", warmup_s=2.0, min_step_mm_s=1e-9)
     mm = segment(recording.time_s, hand, params, source_rate_hz=20).change_points
     um = segment(recording.time_s, hand * 1000, params, source_rate_hz=20).change_points
     assert mm == um and len(mm) > 4
@@ -68,7 +68,7 @@ def test_long_idle_then_movement():
 
 def test_segments_at_maximum_length():
     """Reaches slower than L_max are cut at L_max and flagged, never lost or NaN."""
-    params = SegmenterParams(max_segment_s=1.0, warmup_s=1.0)
+    params = SegmenterParams(max_segment_s=1.0)
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=4, reach_duration_s=(2.5, 3.0)), seed=14)
     events, _ = _run(recording.time_s, recording.marker(HAND_MARKER), params, 20)
     _assert_sane(events)

@@ -5,14 +5,20 @@ decimation, hand speed), the causal normalisation and the :class:`~vmci_stream.e
 Services and ``vmci evaluate`` both use it, so a recording replayed over Zenoh
 and the same TSV evaluated offline give the same change points.
 
-Causal normalisation (no statistic of the future): the first ``warmup_s``
-seconds of segmentation-rate samples are buffered; from them the origin (the
-first sample), the per-axis scale (RMS of the sample-to-sample steps, floored
-at ``min_step_mm_s / rate``) and the speed prior are fixed, the buffer is run
-through the engine, and from then on every sample goes straight through.
-Change points inside the warm-up are therefore emitted after it: the buffered
-samples go through the engine two per incoming frame (plus the frame's own),
-occluded frames included, so no single frame pays for the whole warm-up.
+Causal normalisation (no statistic of the future), two ways:
+
+- ``priors="physical"`` (the default): from the first sample on. Positions are taken
+  relative to the first sample in units of ``hand_speed_unit_mm_s / rate`` (the distance a
+  hand at that speed covers in one sample), and the priors are physical figures of human
+  manipulation movements (the per-axis RMS hand speed, a reach's peak speed, how much the
+  speed changes from one sample to the next). Nothing waits for data.
+- ``priors="warmup"``: the first ``warmup_s`` seconds of segmentation-rate samples are
+  buffered; from them the origin (the first sample), the per-axis scale (RMS of the
+  sample-to-sample steps, floored at ``min_step_mm_s / rate``) and the speed prior are
+  fixed, the buffer is run through the engine, and from then on every sample goes straight
+  through. Change points inside the warm-up are emitted after it: the buffered samples go
+  through the engine two per incoming frame (plus the frame's own), occluded frames
+  included, so no single frame pays for the whole warm-up.
 """
 
 from __future__ import annotations
@@ -51,13 +57,35 @@ class SegmenterParams(BaseModel):
     mean_segment_s: float = Field(2.0, gt=0, description="mean of the geometric segment-length prior")
     max_segment_s: float = Field(10.0, gt=0, description="L_max: longest segment, also the settling horizon")
     min_segment_s: float = Field(0.3, ge=0, description="shortest segment the MAP may choose (a reach lasts longer)")
-    warmup_s: float = Field(5.0, gt=0, description="samples used to fix the causal normalisation")
-    min_step_mm_s: float = Field(50.0, gt=0, description="floor of the per-axis hand speed scale (mm/s)")
+    priors: Literal["physical", "warmup"] = Field(
+        "physical", description="normalisation and priors: physical units from the first sample, or fixed from a "
+                                "buffered warm-up"
+    )
+    hand_speed_unit_mm_s: float = Field(300.0, gt=0, description="physical priors: the unit of normalised hand speed")
+    step_rms_mm_s: float = Field(
+        420.0, gt=0, description="physical priors: per-axis RMS hand speed of a demonstration, the AR noise prior S"
+    )
+    peak_speed_mm_s: float = Field(1200.0, gt=0, description="physical priors: typical peak speed of a reach")
+    speed_noise_mm_s: float = Field(
+        60.0, gt=0, description="physical priors: RMS change of the hand speed from one sample to the next (per sample)"
+    )
+    warmup_s: float = Field(5.0, gt=0, description="warm-up priors: samples used to fix the causal normalisation")
+    min_step_mm_s: float = Field(50.0, gt=0, description="warm-up priors: floor of the per-axis hand speed scale (mm/s)")
     position_prior_delta: float = Field(10.0, gt=0, description="AR weights prior: D = delta^2 I")
     position_frame: Literal["origin", "goal"] = Field(
-        "origin", description="AR(1) position model in the normalised coordinates (origin: the first sample), "
-                              "or centred on the segment's newest sample"
+        "goal", description="AR(1) position model centred on the segment's newest sample (where a goal-directed "
+                            "movement converges), or in the normalised coordinates (origin: the first sample)"
     )
+    decision_lag_s: float | None = Field(
+        0.3, gt=0, description="every change point is decided this long after it (None: when all hypotheses agree)"
+    )
+    decision_epsilon: float = Field(
+        0.1, ge=0, lt=0.5, description="decide earlier once 1 - epsilon of the posterior weight agrees"
+    )
+    decision_reach_s: float = Field(
+        0.15, ge=0, description="change points this near each other are one boundary when weighing agreement"
+    )
+    rest_model: bool = Field(False, description="also model rest segments (constant speed, no bell)")
     speed_profile: SpeedProfile = Field(
         "minimum_jerk", description="bell of the speed model: the paper's RBF, or one vanishing at the segment ends"
     )
@@ -78,7 +106,20 @@ class SegmenterParams(BaseModel):
             raise ValueError(f"speed_peaks must lie strictly inside (0, 1), got {self.speed_peaks}")
         if self.min_segment_samples >= self.max_segment_samples:
             raise ValueError("min_segment_s must be shorter than max_segment_s")
+        lag = self.decision_lag_samples
+        if lag is not None and not self.min_segment_samples <= lag < self.max_segment_samples:
+            raise ValueError(f"decision_lag_s = {self.decision_lag_s} must be at least min_segment_s (a change point "
+                             "enters the MAP only once the segment after it is that long) and below max_segment_s")
+        hold = max(1, int(round(self.tentative_hold_s * self.rate_hz)))
+        if self.tentative and lag is not None and self.min_segment_samples + hold > lag:
+            raise ValueError(f"tentative events need a change point to be announced before it is decided: "
+                             f"min_segment_s + tentative_hold_s must be below decision_lag_s = {self.decision_lag_s} "
+                             "(or decision_lag_s = None)")
         return self
+
+    @property
+    def decision_lag_samples(self) -> int | None:
+        return None if self.decision_lag_s is None else int(round(self.decision_lag_s * self.rate_hz))
 
     @property
     def max_segment_samples(self) -> int:
@@ -93,8 +134,21 @@ class SegmenterParams(BaseModel):
         return min(0.5, 1.0 / (self.mean_segment_s * self.rate_hz))
 
 
+def physical_priors(params: SegmenterParams, d: int = 3) -> ModelPriors:
+    """Priors from physical figures of hand movement, in units of ``hand_speed_unit_mm_s`` per sample."""
+    unit = params.hand_speed_unit_mm_s
+    delta = params.position_prior_delta
+    position = RegressionPrior(D=delta**2 * np.eye(d), nu=d + 2.0, S=(params.step_rms_mm_s / unit) ** 2 * np.eye(d))
+    speed = None
+    if params.method == "vmci":
+        speed = RegressionPrior(D=(params.peak_speed_mm_s / unit) ** 2 * np.eye(2), nu=3.0,
+                                S=np.array([[(params.speed_noise_mm_s / unit) ** 2]]))
+    return ModelPriors(position, speed)
+
+
 class CausalNormaliser:
-    """Warm-up estimate of origin, scale and speed prior, then a fixed affine map (see module docstring)."""
+    """Origin, scale and priors from the first sample (physical) or a warm-up, then a fixed affine map
+    (see module docstring)."""
 
     def __init__(self, params: SegmenterParams) -> None:
         self.params = params
@@ -102,15 +156,18 @@ class CausalNormaliser:
         self._buffer: list[tuple[float, np.ndarray]] = []
         self.origin: np.ndarray | None = None
         self.scale: np.ndarray | None = None
-        self.priors: ModelPriors | None = None
+        self.priors: ModelPriors | None = physical_priors(params) if params.priors == "physical" else None
         self._previous: np.ndarray | None = None
 
     @property
     def ready(self) -> bool:
-        return self.priors is not None
+        return self.origin is not None
 
     def push(self, time_s: float, hand_position_mm: np.ndarray) -> list[tuple[float, np.ndarray, float]]:
         """Return the (time, normalised position, speed) samples that can go to the engine now."""
+        if not self.ready and self.params.priors == "physical":
+            self.origin = np.array(hand_position_mm, dtype=np.float64)
+            self.scale = np.full(self.origin.shape, self.params.hand_speed_unit_mm_s / self.params.rate_hz)
         if self.ready:
             return [self._normalise(time_s, hand_position_mm)]
         self._buffer.append((time_s, hand_position_mm))
@@ -325,6 +382,10 @@ class StreamSegmenter:
                 tentative_hold=max(1, int(round(p.tentative_hold_s * p.rate_hz))),
                 refine_samples=int(round(p.boundary_refine_s * p.rate_hz)),
                 position_frame=p.position_frame,
+                decision_lag=p.decision_lag_samples,
+                decision_epsilon=p.decision_epsilon,
+                decision_reach=int(round(p.decision_reach_s * p.rate_hz)),
+                rest_model=p.rest_model,
                 peaks=p.speed_peaks,
                 speed_profile=p.speed_profile,
             )
