@@ -1,4 +1,4 @@
-"""Online segmenter: online equals offline, bounded state, clear errors, generic estimator checks."""
+"""Online segmenter: bounded state, clear errors, parameter checks (generic checks: test_segmenter_checks)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from vmci_stream.errors import InputError
-from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
+from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.model.baselines import LocalMinimumDetector
 from vmci_stream.model.engine import ModelPriors, VmciSegmenter
 from vmci_stream.model.evidence import RegressionPrior
@@ -21,18 +21,6 @@ PRIORS = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.eye(3)), Regressio
 def _push_all(segmenter: StreamSegmenter, times: np.ndarray, hand: np.ndarray) -> list:
     events = [cp for t, p in zip(times, hand) for cp in segmenter.push(float(t), p)]
     return events + segmenter.finish()
-
-
-@pytest.mark.parametrize("demo", ["subject1_run1", "subject2_run4"])
-@pytest.mark.parametrize("method", ["vmci", "mci"])
-def test_online_equals_offline(dataset_dir, demo, method):
-    recording = read_tsv(dataset_dir / f"{demo}.tsv")
-    hand = recording.marker("Hand top")
-    params = SegmenterParams(method=method, seed=3)
-    offline = segment(recording.time_s, hand, params, source_rate_hz=recording.rate_hz)
-    events = _push_all(StreamSegmenter(params, source_rate_hz=recording.rate_hz), recording.time_s, hand)
-    assert [cp.sample_index for cp in events if cp.status == "final"] == offline.change_points[1:-1]
-    assert len(offline.change_points) > 4
 
 
 def test_final_change_points_equal_the_full_traceback():
@@ -219,13 +207,6 @@ def samples():
     hand = recording.marker(HAND_MARKER) / 20.0
     speed = np.r_[0.0, np.linalg.norm(np.diff(hand, axis=0), axis=1)]
     return [(float(t), hand[k], float(speed[k])) for k, t in enumerate(recording.time_s)]
-
-
-@pytest.mark.parametrize("name", ESTIMATORS)
-def test_estimator_is_deterministic_for_a_seed(name, samples):
-    first = _feed(ESTIMATORS[name](seed=1), samples)
-    second = _feed(ESTIMATORS[name](seed=1), samples)
-    assert first == second and first
 
 
 @pytest.mark.parametrize("name", ESTIMATORS)

@@ -45,6 +45,10 @@ class LocalMinimumDetector:
         self._t = 0
         self._last_hit = -2
 
+    @property
+    def state_bytes(self) -> int:
+        return self._recent.nbytes + 16
+
     def _decide(self, k: int) -> list[int]:
         centre = self._recent[self.half_window]
         hit = bool(centre <= self._recent.min())

@@ -136,9 +136,12 @@ class HypothesisSet:
 
     @property
     def state_bytes(self) -> int:
-        arrays = (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum, self.slot_speed_sq,
+        arrays = [self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum, self.slot_speed_sq,
                   self.part_slot, self.part_model, self.viterbi, self.potential, self.speed_ring, self._moment,
-                  self._newest_position, self._prior_block, self._position_gamma)
+                  self._newest_position, self._prior_block, self._position_gamma,
+                  self.priors.position.D, self.priors.position.S]
+        if self.priors.speed is not None:
+            arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S]
         return int(sum(a.nbytes for a in arrays))
 
     def starts(self) -> np.ndarray:

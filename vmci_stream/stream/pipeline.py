@@ -213,7 +213,8 @@ class CausalNormaliser:
 
     @property
     def state_bytes(self) -> int:
-        return sum(p.nbytes + 8 for _, p in self._buffer) + 64
+        fixed = [a for a in (self.origin, self.scale, self._previous) if a is not None]
+        return sum(p.nbytes + 24 for _, p in self._buffer) + sum(a.nbytes for a in fixed) + 64
 
 
 class StreamSegmenter:
@@ -268,8 +269,9 @@ class StreamSegmenter:
     @property
     def state_bytes(self) -> int:
         engine = self._engine.state_bytes if self._engine is not None else 0
-        backlog = sum(p.nbytes + 16 for _, p, _ in self._backlog)
-        return engine + backlog + self._normaliser.state_bytes + self._downsampler.state_bytes
+        backlog = sum(p.nbytes + 32 for _, p, _ in self._backlog)
+        bookkeeping = 128  # the last valid frame, the speed peaks
+        return engine + backlog + self._normaliser.state_bytes + self._downsampler.state_bytes + bookkeeping
 
     @property
     def samples(self) -> int:
