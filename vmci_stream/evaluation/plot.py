@@ -1,7 +1,9 @@
 """A demonstration's segmentation as a PNG, like the paper's Fig. 8.
 
 Top: hand speed over time; bottom: hand position (x, y, z) over time; both
-with the true boundaries (dashed) and the detected ones (solid).
+with the true boundaries (dashed) and the detected ones (solid). When the
+decision times are given, each detected boundary is joined along the time
+axis to a tick where the segmenter decided it, so the decision delay shows.
 """
 
 from __future__ import annotations
@@ -42,8 +44,10 @@ def plot_segmentation(
     true_boundaries_s: Sequence[float],
     detected_boundaries_s: Sequence[float],
     title: str,
+    decided_at_s: Sequence[float] | None = None,
 ) -> Path:
-    """Write the figure to ``path`` (PNG) and return the path."""
+    """Write the figure to ``path`` (PNG) and return the path; ``decided_at_s[i]`` is when
+    ``detected_boundaries_s[i]`` was decided (stream time)."""
     path = Path(path)
     time_s = np.asarray(time_s, dtype=np.float64)
     position_mm = np.asarray(position_mm, dtype=np.float64).reshape(-1, 3)
@@ -63,6 +67,13 @@ def plot_segmentation(
             for i, t in enumerate(detected_boundaries_s):
                 axes.axvline(t, color="tab:red", linewidth=1.0,
                              label="detected" if axes is speed_axes and i == 0 else None)
+        if decided_at_s is not None and len(decided_at_s):
+            low, high = speed_axes.get_ylim()
+            level = low + 0.04 * (high - low)
+            for i, (boundary, decided) in enumerate(zip(detected_boundaries_s, decided_at_s)):
+                speed_axes.plot([boundary, decided], [level, level], color="tab:red", linewidth=2.0, alpha=0.5)
+                speed_axes.plot([decided], [level], marker="|", markersize=12, color="tab:red",
+                                label="decided" if i == 0 else None)
         if len(true_boundaries_s) or len(detected_boundaries_s):
             speed_axes.legend(loc="upper right", fontsize="small")
         speed_axes.set_title(title)

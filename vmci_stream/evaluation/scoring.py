@@ -9,6 +9,7 @@ are matched greedily, nearest first, each point at most once.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -104,3 +105,34 @@ def delay_summary(delays_s: Sequence[float]) -> dict[str, float | None]:
         return {"median": None, "p90": None, "max": None}
     values = np.asarray(delays_s, dtype=np.float64)
     return {"median": float(np.median(values)), "p90": float(np.percentile(values, 90)), "max": float(values.max())}
+
+
+DECISION_DEADLINES_S = (0.25, 0.5, 1.0, 2.0, math.inf)
+"""Deadlines of ``f1_at_delay``: a robot controller acts within a fraction of a second, or never."""
+
+
+def deadline_key(deadline_s: float) -> str:
+    """``"0.5"``, ``"1"``, ``"inf"``: the keys of ``f1_at_delay`` in reports."""
+    return "inf" if math.isinf(deadline_s) else f"{deadline_s:g}"
+
+
+def f1_at_delay(
+    decisions: Sequence[tuple[int, float]],
+    truth: Sequence[int],
+    tolerance: int,
+    deadlines_s: Sequence[float] = DECISION_DEADLINES_S,
+) -> dict[str, float]:
+    """F1 when only the change points decided within each deadline count (both lists already inner).
+
+    ``decisions`` are ``(sample_index, delay_s)`` pairs: the final change point and how much
+    stream time passed between it and the decision. Later ones are dropped before scoring.
+
+    Examples
+    --------
+    >>> f1_at_delay([(10, 0.2), (30, 1.5)], [12, 31], tolerance=6, deadlines_s=(0.5, math.inf))
+    {'0.5': 0.6666666666666666, 'inf': 1.0}
+    """
+    return {
+        deadline_key(deadline): score_detections([k for k, delay in decisions if delay <= deadline], truth, tolerance).f1
+        for deadline in deadlines_s
+    }
