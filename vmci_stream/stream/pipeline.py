@@ -1,7 +1,7 @@
 """From source frames to change points: the whole online path of one stream.
 
 :class:`StreamSegmenter` chains the signal path (gap bridging, anti-aliasing and
-decimation, hand speed), the causal normalisation and the :class:`~vmci_stream.engine.VmciSegmenter`.
+decimation, hand speed), the causal normalisation and the :class:`~vmci_stream.model.engine.VmciSegmenter`.
 Services and ``vmci evaluate`` both use it, so a recording replayed over Zenoh
 and the same TSV evaluated offline give the same change points.
 
