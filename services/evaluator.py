@@ -126,7 +126,8 @@ class LiveEvaluator:
         trajectory = outcome.trajectory
         if trajectory.time_s:
             plot_segmentation(png, trajectory.time_s, trajectory.position_mm, outcome.true_boundaries_s,
-                              outcome.detected_boundaries_s, f"{report.rig} {report.demo or ''}".strip())
+                              outcome.detected_boundaries_s, f"{report.rig} {report.demo or ''}".strip(),
+                              decided_at_s=outcome.decided_at_s)
             report = report.model_copy(update={"plot": str(png)})
         self.output_dir.mkdir(parents=True, exist_ok=True)
         (self.output_dir / f"{stem}.json").write_text(report.model_dump_json(indent=1), encoding="utf-8")

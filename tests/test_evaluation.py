@@ -74,6 +74,30 @@ def test_online_vmci_meets_the_accuracy_floor(dataset_dir):
     assert report["detection_delay_s"]["median"] > 0
 
 
+@pytest.mark.parametrize("method", ["vmci", "mci", "locmin"])
+def test_f1_at_delay_keeps_only_what_was_decided_in_time(dataset_dir, method):
+    demos = [dataset_dir / f"{name}.tsv" for name in ("subject1_run1", "subject2_run4", "subject1_run5")]
+    report = evaluate_demos(demos, method, online=True)
+    at_delay = report["f1_at_delay"]
+    assert list(at_delay) == ["0.25", "0.5", "1", "2", "inf"]
+    assert at_delay["inf"] == pytest.approx(report["mean"]["f1"])
+    for demo in report["demos"]:
+        decided = list(zip(inner(demo["change_points"]), demo["decision_delays_s"]))
+        truth = inner(demo["ground_truth"])
+        for key, deadline in (("0.25", 0.25), ("0.5", 0.5), ("1", 1.0), ("2", 2.0)):
+            kept = [k for k, delay in decided if delay <= deadline]
+            assert demo["f1_at_delay"][key] == score_detections(kept, truth, 6).f1
+    if method == "locmin":  # locMin decides every minimum half its window (0.1 s) after it
+        assert set(at_delay.values()) == {at_delay["inf"]}
+
+
+def test_offline_mode_decides_nothing_before_the_recording_ends(dataset_dir):
+    report = evaluate_demos([dataset_dir / "subject2_run4.tsv"], "vmci", online=False)
+    (demo,) = report["demos"]
+    assert report["f1_at_delay"]["0.25"] == 0.0 and report["f1_at_delay"]["inf"] == demo["f1"] > 0
+    assert min(demo["decision_delays_s"]) >= 0
+
+
 def test_evaluate_command_writes_the_report(tmp_path, dataset_dir, capsys):
     out = tmp_path / "report.json"
     demos = [str(dataset_dir / "subject2_run1.tsv"), str(dataset_dir / "subject2_run2.tsv")]
@@ -83,8 +107,10 @@ def test_evaluate_command_writes_the_report(tmp_path, dataset_dir, capsys):
     assert {"name", "tp", "fp", "fn", "precision", "recall", "f1", "change_points"} <= report["demos"][0].keys()
     assert {"tp", "fp", "fn", "precision", "recall", "f1"} <= report["mean"].keys()
     assert {"median", "p90", "max"} == report["detection_delay_s"].keys()
+    assert {"0.25", "0.5", "1", "2", "inf"} == report["f1_at_delay"].keys()
     captured = capsys.readouterr()
     assert "subject2_run1" in captured.out and "[2/2]" in captured.err
+    assert "F1 of the change points decided within 0.25 s" in captured.out
 
 
 def test_evaluate_command_reports_bad_input(tmp_path, capsys):

@@ -123,6 +123,7 @@ async def test_every_shared_demo_through_zenoh_gives_the_change_points_of_the_ts
     assert sorted(r.demo or "" for r in live.reports) == sorted(DEMOS)
     summary = live.summary()
     assert summary["mean"] == pytest.approx(offline["mean"]) and summary["pooled"] == offline["pooled"]
+    assert summary["f1_at_delay"] == pytest.approx(offline["f1_at_delay"])
     for rig, demos in (("left", DEMOS[0::2]), ("right", DEMOS[1::2])):
         ends = sink.ends(rig)
         assert [end.demo for end in ends] == demos and [end.epoch for end in ends] == list(range(len(demos)))

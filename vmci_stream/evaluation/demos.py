@@ -8,8 +8,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 
-from vmci_stream.evaluation.scoring import Score, delay_summary, ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
+from vmci_stream.evaluation.scoring import (
+    DECISION_DEADLINES_S, Score, deadline_key, delay_summary, f1_at_delay, ground_truth_indices, inner, mean_scores,
+    pooled_scores, score_detections,
+)
 from vmci_stream.events import ChangePoint
 from vmci_stream.io.labels import labels_path_for, read_labels
 from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
@@ -49,6 +53,9 @@ class DemoResult:
     exact_map_change_points: list[int] | None = None
     tentative_delays_s: list[float] = field(default_factory=list)
     retracted: int = 0
+    decision_delays_s: list[float] = field(default_factory=list)
+    """Per inner change point: stream time from it to its decision."""
+    f1_at_delay: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         s = self.score
@@ -56,7 +63,8 @@ class DemoResult:
             "name": self.name, "samples": self.samples,
             "tp": s.tp, "fp": s.fp, "fn": s.fn, "precision": s.precision, "recall": s.recall, "f1": s.f1,
             "change_points": self.change_points, "ground_truth": self.truth,
-            "matches": [list(m) for m in s.matches], "detection_delays_s": self.delays_s, "seconds": self.seconds,
+            "matches": [list(m) for m in s.matches], "detection_delays_s": self.delays_s,
+            "decision_delays_s": self.decision_delays_s, "f1_at_delay": self.f1_at_delay, "seconds": self.seconds,
             **({} if not self.tentative_delays_s else {
                 "tentative_delays_s": self.tentative_delays_s, "retracted": self.retracted}),
             **({} if self.exact_map_change_points is None else {
@@ -110,6 +118,9 @@ def evaluate_demo(
         detected = inner(change_points)
         if online:
             delays = {cp.sample_index: cp.detection_delay_s for cp in result.events if cp.status == "final"}
+        else:  # whole-recording preprocessing: nothing is decided before the recording has ended
+            delays = {k: float(result.time_s[-1] - result.time_s[k]) for k in detected}
+        if online:
             announced = [cp for cp in result.events if cp.status == "tentative"]
             retracted = sum(cp.status == "retracted" for cp in result.events)
         if compare_exact and params.particles is not None:
@@ -117,7 +128,9 @@ def evaluate_demo(
             exact_change_points = segment(recording.time_s, hand, exact, source_rate_hz=recording.rate_hz,
                                           reference=not online).change_points
     score = score_detections(detected, inner(truth), protocol.tolerance)
-    matched_delays = [delays[d] for d, _ in score.matches if d in delays]
+    matched_delays = [delays[d] for d, _ in score.matches if d in delays] if online else []
+    decision_delays = [delays[k] for k in detected]
+    at_delay = f1_at_delay(list(zip(detected, decision_delays)), inner(truth), protocol.tolerance)
     # How early a true positive was first announced: the first tentative within the shortest segment of it.
     reach = params.min_segment_samples
     tentative_delays = []
@@ -126,7 +139,8 @@ def evaluate_demo(
         if near:
             tentative_delays.append(min(cp.emitted_at_s for cp in near) - result.time_s[d])
     return DemoResult(tsv_path.stem, samples, change_points, truth, score, matched_delays,
-                      time.perf_counter() - started, exact_change_points, tentative_delays, retracted)
+                      time.perf_counter() - started, exact_change_points, tentative_delays, retracted,
+                      decision_delays, at_delay)
 
 
 def evaluate_demos(
@@ -162,6 +176,9 @@ def evaluate_demos(
         "mean": mean_scores(scores),
         "pooled": pooled_scores(scores),
         "detection_delay_s": delay_summary(delays) if online else {"median": None, "p90": None, "max": None},
+        "decision_delay_s": delay_summary([d for r in results for d in r.decision_delays_s]),
+        "f1_at_delay": {deadline_key(deadline): float(np.mean([r.f1_at_delay[deadline_key(deadline)] for r in results]))
+                        for deadline in DECISION_DEADLINES_S} if results else {},
         **({"tentative": {
             "announced_true_positives": sum(len(r.tentative_delays_s) for r in results),
             "true_positives": sum(r.score.tp for r in results),
@@ -191,6 +208,10 @@ def format_table(report: dict) -> str:
                      f" of {len(report['demos'])} demos")
     if delay["median"] is not None:
         lines.append(f"detection delay s: median {delay['median']:.2f}, p90 {delay['p90']:.2f}, max {delay['max']:.2f}")
+    if report["f1_at_delay"]:
+        lines.append("F1 of the change points decided within " + ", ".join(
+            f"{key} s: {value:.3f}" if key != "inf" else f"any delay: {value:.3f}"
+            for key, value in report["f1_at_delay"].items()))
     if "tentative" in report and report["tentative"]["delay_s"]["median"] is not None:
         t = report["tentative"]
         lines.append(f"tentative: {t['announced_true_positives']} of {t['true_positives']} true positives announced, "

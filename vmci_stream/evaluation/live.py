@@ -10,16 +10,22 @@ protocol of :mod:`vmci_stream.evaluation.scoring`.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from vmci_stream.evaluation.scoring import ground_truth_indices, inner, mean_scores, pooled_scores, score_detections
+from vmci_stream.evaluation.scoring import (
+    DECISION_DEADLINES_S, deadline_key, f1_at_delay, ground_truth_indices, inner, mean_scores, pooled_scores,
+    score_detections,
+)
 from vmci_stream.io.labels import LabelSegment
 from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.signal import decimation_factor
 from vmci_stream.wire.frames import FRAME_MAGIC, decode_marker
-from vmci_stream.wire.messages import DemoScore, EndOfStream, EvaluationReport, Labels, SegmentEvent, decode_message
+from vmci_stream.wire.messages import (
+    DeadlineScore, DemoScore, EndOfStream, EvaluationReport, Labels, SegmentEvent, decode_message,
+)
 from vmci_stream.wire.rejections import PayloadError
 
 PAPER_TOLERANCE_S = 0.3
@@ -57,6 +63,8 @@ class LiveDemoResult:
     detected_boundaries_s: list[float]
     latencies_ms: list[float]
     """Processing latency of each final event (frame arrival to publication, as the segmenter measured it)."""
+    decided_at_s: list[float]
+    """Stream time at which each detected boundary was decided."""
 
 
 class RigEvaluation:
@@ -144,12 +152,16 @@ class RigEvaluation:
         labels = self.labels.pop(demo, None)
         truth: list[int] = []
         score = None
+        deadline_scores: list[DeadlineScore] = []
         true_times: list[float] = []
         if labels is not None:
             segments = [LabelSegment(s.start_frame, s.end_frame, s.label) for s in labels.segments]
             truth = inner(ground_truth_indices(segments, labels.first_frame, decimation_factor(labels.rate_hz, rate)))
             result = score_detections(detected, truth, tolerance)
             score = DemoScore.model_validate(result, from_attributes=True)
+            at_delay = f1_at_delay([(e.sample_index, e.detection_delay_s) for e in events], truth, tolerance,
+                                   [d for d in DECISION_DEADLINES_S if math.isfinite(d)])
+            deadline_scores = [DeadlineScore(deadline_s=float(key), f1=f1) for key, f1 in at_delay.items()]
             start = trajectory.time_s[0] if trajectory.time_s else 0.0
             true_times = sorted({start + (frame - labels.first_frame) / labels.rate_hz
                                  for s in labels.segments for frame in (s.start_frame, s.end_frame)})
@@ -158,19 +170,25 @@ class RigEvaluation:
             truth=truth, detected=detected, score=score, events=len(events),
             missing_sequences=self._missing.pop((end.run_id, end.epoch), 0),
             processing_latency_ms=percentiles([e.processing_latency_ms for e in events]),
-            detection_delay_s=percentiles([e.detection_delay_s for e in events]),
+            detection_delay_s=percentiles([e.detection_delay_s for e in events]), f1_at_delay=deadline_scores,
         )
         return LiveDemoResult(report, trajectory, true_times, [e.time_s for e in events],
-                          [e.processing_latency_ms for e in events])
+                              [e.processing_latency_ms for e in events], [e.emitted_at_s for e in events])
 
 
 def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]) -> dict[str, object]:
-    """Mean (per demonstration, the paper's figure) and pooled scores, and the latency over all events."""
-    scores = [r.score for r in reports if r.score is not None]
+    """Mean (per demonstration, the paper's figure) and pooled scores, F1 at each decision deadline
+    (as ``vmci evaluate`` reports it), and the latency over all events."""
+    scored = [r for r in reports if r.score is not None]
+    scores = [r.score for r in scored]
+    at_delay = {deadline_key(d.deadline_s): sum(x.f1 for r in scored for x in r.f1_at_delay
+                                                 if x.deadline_s == d.deadline_s) / len(scored)
+                for d in (scored[0].f1_at_delay if scored else [])}
     return {
         "demonstrations": len(reports),
         "scored": len(scores),
         "mean": mean_scores(scores),
+        "f1_at_delay": {**at_delay, "inf": mean_scores(scores)["f1"]} if scored else {},
         "pooled": pooled_scores(scores),
         "events": sum(r.events for r in reports),
         "missing_sequences": sum(r.missing_sequences for r in reports),

@@ -164,6 +164,13 @@ class DemoScore(_Message):
     f1: float
 
 
+class DeadlineScore(_Message):
+    """F1 of a demonstration when only the final events decided within a deadline count."""
+
+    deadline_s: float = Field(gt=0, description="stream seconds from a change point to its decision")
+    f1: float
+
+
 class EvaluationReport(_Message):
     """Scores of one demonstration with the paper protocol, published and written by the evaluator."""
 
@@ -180,6 +187,9 @@ class EvaluationReport(_Message):
     missing_sequences: int = Field(ge=0, description="gaps in the event sequence numbers (lost events)")
     processing_latency_ms: Percentiles
     detection_delay_s: Percentiles
+    f1_at_delay: list[DeadlineScore] = Field(
+        default_factory=list, description="F1 at each decision deadline ([] unlabelled); at any delay it is score.f1"
+    )
     plot: str | None = Field(default=None, description="path of the PNG the evaluator wrote")
 
 
