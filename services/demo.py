@@ -88,6 +88,11 @@ def _print_summary(result: LiveEvaluationResult, service: SegmenterService, repl
     mean = summary["mean"]
     assert isinstance(mean, dict)
     print(f"mean F1 over {summary['scored']} demonstration(s): {mean['f1']:.3f}")
+    at_delay = summary["f1_at_delay"]
+    assert isinstance(at_delay, dict)
+    if at_delay:
+        print("F1 of the change points decided within " + ", ".join(
+            f"{key} s: {value:.3f}" for key, value in at_delay.items() if key != "inf"))
     frames = sum(s.frames_accepted for s in service.streams.values())
     dropped = service.dropped
     rejected = sum(sum(s.rejected.values()) for s in service.streams.values())

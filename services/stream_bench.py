@@ -40,8 +40,9 @@ processed within ``SUSTAINED_BACKLOG_S``, and in the steady state (frames from `
 into the trial) the frame arrival-to-processed p99 stays under ``SUSTAINED_STEADY_P99_MS``: a queue
 that keeps growing (a segmenter falling behind on average) would drop frames in a longer run even
 when a short trial shows none. Every rig starts in the same frame (as after a restart of the
-service), so all finish their 5 s warm-up together and catch up its samples at once: a one-off
-backlog of up to a second of frames, which the 5 s after it give time to absorb."""
+service). With the warm-up priors (``priors="warmup"``) all finish their 5 s warm-up together and
+catch up its samples at once: a one-off backlog of up to a second of frames, which the 5 s after it
+give time to absorb; the default physical priors have no warm-up."""
 RIG_TRIAL_S = 15.0
 _PREFIX = "bench"
 
@@ -121,8 +122,8 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
     frame_latency = merged_percentiles([s.frame_latency_ms.run_values() for s in streams])
     skip = int(min(STEADY_AFTER_S, duration_s / 2) * rate_hz)
     steady_latency = merged_percentiles([s.frame_latency_ms.run_values()[skip:] for s in streams])
-    steady_events = percentiles([e.processing_latency_ms for e in events
-                                 if e.emitted_at_s > config.segmenter.warmup_s + 1.0])
+    warm_up_s = config.segmenter.warmup_s if config.segmenter.priors == "warmup" else 0.0
+    steady_events = percentiles([e.processing_latency_ms for e in events if e.emitted_at_s > warm_up_s + 1.0])
     event_latency = merged_percentiles([s.latency_ms.run_values() for s in streams])
     rejected = sum(sum(s.rejected.values()) for s in streams)
     publisher_kept_pace = sent["wall_s"] <= duration_s + PUBLISHER_SLACK_S
@@ -188,8 +189,8 @@ async def run_stream_bench(
 
     Returns ``{"stream": {"rate_hz", "frames", "dropped", "latency_ms": {"p50", "p99", "max"},
     "max_rigs_without_drops", ...}}``; ``latency_ms`` is frame arrival to event publication
-    (``latency_after_warmup_ms``: the events decided from a second after the warm-up, whose backlog
-    is caught up a few samples per frame); ``idle_cpu_fraction`` is measured over ``idle_s`` without frames.
+    (``latency_after_warmup_ms``: the events decided from a second after the warm-up, if any, whose
+    backlog is caught up a few samples per frame); ``idle_cpu_fraction`` is measured over ``idle_s`` without frames.
     """
     report = progress or (lambda line: None)
     idle = await _idle_cpu_fraction(idle_s)

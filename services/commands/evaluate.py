@@ -29,8 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--particles", type=int, default=100, help="particles N; 0 keeps all (exact MAP)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                        help="set a segmenter parameter (JSON value or plain string), e.g. warmup_s=1e6 "
-                             "(whole-recording normalisation), speed_profile=rbf, position_frame=origin; repeatable")
+                        help="set a segmenter parameter (JSON value or plain string), e.g. decision_lag_s=null "
+                             "(the agreement rule), priors=warmup, speed_profile=rbf, position_frame=origin; repeatable")
     parser.add_argument("--tentative", action="store_true",
                         help="also announce tentative change points and report how early they come")
     parser.add_argument("--compare-exact", action="store_true",
