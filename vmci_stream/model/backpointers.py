@@ -64,12 +64,10 @@ class BackPointerWindow:
     def landing(self, starts: np.ndarray, above: int) -> np.ndarray:
         """For each segment start, the newest change point at or below ``above`` on its chain
         (the start itself when it is not above)."""
-        landed = np.empty(starts.size, dtype=np.int64)
-        for i, start in enumerate(starts.tolist()):
-            c = start
-            while c > above:
-                c = self.start_of(c)
-            landed[i] = c
+        landed = np.array(starts, dtype=np.int64)
+        # All chains step back together; each pass moves every chain still above by one change point.
+        while (pending := landed > above).any():
+            landed[pending] = self.segment_start[landed[pending] % self.window]
         return landed
 
     def common_ancestor(self, members: set[int], floor: int) -> int:
