@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from vmci_stream.model.evidence import RegressionPrior, log_evidence, rbf_design, speed_basis_table
+from vmci_stream.model.evidence import RegressionPrior, rbf_design, reference_log_evidence, speed_basis_table
+from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors
 
 
 @pytest.fixture(scope="module")
@@ -37,13 +38,13 @@ def test_evidences_match_the_reference(cases, demo):
     for case in data["cases"]:
         j, t, q = case["j"], case["t"], case["q"]
         H, Y = _design(position, j, t)
-        log_p, beta = log_evidence(position_prior, H.T @ H, H.T @ Y, Y.T @ Y, np.array(t - j))
+        log_p, beta = reference_log_evidence(position_prior, H.T @ H, H.T @ Y, Y.T @ Y, np.array(t - j))
         # The README's tolerance: 1e-6 absolute for the ill-conditioned position model.
         assert abs(float(log_p) - case["exact_log_evidence_position"]) < 1e-6
         assert np.allclose(beta, case["beta_position"], atol=1e-9, rtol=1e-9)
         Hv = rbf_design(x[j:t], q)
         Yv = speed[j:t, None]
-        log_v, alpha = log_evidence(speed_prior, Hv.T @ Hv, Hv.T @ Yv, Yv.T @ Yv, np.array(t - j))
+        log_v, alpha = reference_log_evidence(speed_prior, Hv.T @ Hv, Hv.T @ Yv, Yv.T @ Yv, np.array(t - j))
         expected = case["log_evidence_velocity_unrejected"]
         # 1e-10 plus the 12-significant-digit rounding of the stored value.
         assert abs(float(log_v) - expected) <= 1e-10 + 1e-11 * abs(expected)
@@ -61,7 +62,7 @@ def test_evidence_is_vectorised_over_segments(cases):
     HY = np.stack([H.T @ Y for H, Y in stats])
     YY = np.stack([Y.T @ Y for _, Y in stats])
     n = np.array([t - j for j, t in segments])
-    batched, _ = log_evidence(position_prior, HH, HY, YY, n)
+    batched, _ = reference_log_evidence(position_prior, HH, HY, YY, n)
     expected = [c["exact_log_evidence_position"] for c in data["cases"][::3]]
     assert np.allclose(batched, expected, atol=1e-6, rtol=0)
 
@@ -94,3 +95,33 @@ def test_minimum_jerk_bells_vanish_at_the_ends_and_peak_where_asked():
         assert np.argmax(bell) == round(peak * 40) and bell.max() == pytest.approx(1.0)
     with pytest.raises(ValueError, match="peaks"):
         speed_basis_table(5, peaks=(0.0,), profile="minimum_jerk")
+
+
+@pytest.mark.parametrize("position_frame", ["origin", "goal"])
+def test_engine_fast_path_equals_the_reference_formula(position_frame):
+    """HypothesisSet's evidence (one Cholesky of the moment matrix, running sums, bell tables)
+    equals the equation evaluated on each segment's design matrices."""
+    rng = np.random.default_rng(0)
+    T = 30
+    positions = np.cumsum(rng.normal(0, 1, (T, 3)), axis=0)
+    speeds = np.abs(rng.normal(1, 0.5, T))
+    priors = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.diag([1.0, 2.0, 0.5])),
+                         RegressionPrior(4 * np.eye(2), 3.0, 0.3 * np.eye(1)))
+    peaks = (0.25, 0.5, 0.75)
+    hypotheses = HypothesisSet(priors, max_segment_samples=40, particles=None, peaks=peaks,
+                               speed_profile="minimum_jerk", rest_model=False, position_frame=position_frame)
+    for t in range(T):
+        hypotheses.open_segment(t, 0.0)
+        hypotheses.absorb(t, positions[max(t - 1, 0)], positions[t], float(speeds[t]))
+        hypotheses.score(t, log_hazard=0.0, log_stay=0.0)
+    table = speed_basis_table(40, peaks, "minimum_jerk")
+    regressors = np.vstack([positions[:1], positions[:-1]])
+    goal = positions[-1] if position_frame == "goal" else np.zeros(3)
+    for start, model, potential in zip(hypotheses.starts(), hypotheses.models_of(), hypotheses.potential):
+        n = T - int(start)
+        H, Y = regressors[start:] - goal, positions[start:] - goal
+        position, _ = reference_log_evidence(priors.position, H.T @ H, H.T @ Y, Y.T @ Y, np.array(n))
+        Hv = np.column_stack([table[model, n, :n], np.ones(n)])
+        Yv = speeds[start:, None]
+        speed, _ = reference_log_evidence(priors.speed, Hv.T @ Hv, Hv.T @ Yv, Yv.T @ Yv, np.array(n))
+        assert potential == pytest.approx(hypotheses.log_model_prior + float(position) + float(speed), abs=1e-7)

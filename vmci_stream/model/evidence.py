@@ -68,14 +68,19 @@ class RegressionPrior:
         )
 
 
-def log_evidence(
+def reference_log_evidence(
     prior: RegressionPrior,
     HH: np.ndarray,
     HY: np.ndarray,
     YY: np.ndarray,
     n: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Log marginal likelihood and posterior mean weights of many segments at once.
+    """Log marginal likelihood and posterior mean weights of many segments at once: the slow reference.
+
+    Straight from the equation (a solve and two ``slogdet`` per segment). The engine does not
+    call it: :class:`~vmci_stream.model.hypotheses.HypothesisSet` gets the same numbers from one
+    Cholesky factor of each start's joint moment matrix and running sums, and the tests check
+    that fast path against this function (and this function against the published implementation).
 
     Parameters
     ----------
@@ -96,7 +101,7 @@ def log_evidence(
     >>> import numpy as np
     >>> prior = RegressionPrior(D=np.eye(1), nu=3.0, S=np.eye(1))
     >>> H = np.ones((4, 1)); Y = np.array([[1.0], [1.2], [0.9], [1.1]])
-    >>> log_p, w = log_evidence(prior, H.T @ H, H.T @ Y, Y.T @ Y, np.array(4))
+    >>> log_p, w = reference_log_evidence(prior, H.T @ H, H.T @ Y, Y.T @ Y, np.array(4))
     >>> round(float(w[0, 0]), 3)
     0.84
     """
