@@ -71,7 +71,7 @@ class ChangePointReadout:
 
     def finals(self, change_points: list[int], *, now: int, forced: bool, reach: int = 0) -> list[ChangePoint]:
         """Events for change points that became final, oldest first; ``reach``: the decision treated every
-        change point within that many samples after the newest one as the same boundary."""
+        change point within that many samples of the newest one as the same boundary."""
         emitted: list[ChangePoint] = []
         for c in change_points:
             self.last_final = c
@@ -144,7 +144,7 @@ class ChangePointReadout:
             reported_start = self._refined(start, self._reported_final, now)
         reported = self._refined(c, reported_start, now)
         if status == "final":
-            self._anchor, self._reported_final = (c, c + reach), reported
+            self._anchor, self._reported_final = (c - reach, c + reach), reported
         model = int(bp.model[c % bp.window])
         return ChangePoint(
             status=status,  # type: ignore[arg-type]
