@@ -13,6 +13,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("vmci_services.commands.simulate", "write labelled synthetic demonstrations (QTM TSV + label JSON)"),
     "evaluate": ("vmci_services.commands.evaluate", "segment demonstrations and score them with the paper protocol"),
+    "gallery": ("vmci_services.commands.gallery", "a gallery of labelled building blocks, for naming segments"),
     "bench": ("vmci_services.commands.bench", "per-sample time and state memory of the online segmenter"),
     "import": ("vmci_services.commands.import_tsv", "convert a QTM TSV + label JSON into an MCAP recording"),
     "replay": ("vmci_services.replay", "publish a recording's frames and labels over Zenoh"),

@@ -13,6 +13,7 @@ from vmci_services.zenoh_config import add_zenoh_arguments
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, evaluate_demos, format_table
 from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.labelling.gallery import read_gallery
 from vmci_stream.stream.pipeline import SegmenterParams
 
 
@@ -35,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also announce tentative change points and report how early they come")
     parser.add_argument("--compare-exact", action="store_true",
                         help="also run with the filter off and report whether the filter kept the exact MAP")
+    parser.add_argument("--gallery", type=Path, metavar="GALLERY.json",
+                        help="also name each building block (1-NN against this gallery, from `vmci gallery`) and "
+                             "score the names: the report's 'labels'")
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the full report as JSON ('-' for stdout)")
     live = parser.add_argument_group("live (--live: score the segment events of a running `vmci serve` over Zenoh)")
     live.add_argument("--live", action="store_true", help="score events arriving over Zenoh instead of segmenting")
@@ -73,9 +77,10 @@ def main(args: argparse.Namespace) -> int:
                                  tentative=args.tentative,
                                  **parse_params(args.param))
         protocol = EvaluationProtocol(args.hand_marker, args.rate, args.margin, args.window)
+        gallery = read_gallery(args.gallery) if args.gallery is not None else None
         report = evaluate_demos(args.demos, args.method, online=not args.offline, params=params,
                                 protocol=protocol, progress=_progress,
-                                compare_exact=args.compare_exact)
+                                compare_exact=args.compare_exact, gallery=gallery)
     except (InputError, KeyError, ValidationError, OSError) as error:
         print(f"vmci evaluate: {error}", file=sys.stderr)
         return 2

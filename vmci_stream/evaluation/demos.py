@@ -10,6 +10,8 @@ from typing import Literal
 
 import numpy as np
 
+from vmci_stream.errors import InputError
+from vmci_stream.evaluation.label_scores import label_report, overlapped_class
 from vmci_stream.evaluation.scoring import (
     DECISION_DEADLINES_S, Score, deadline_key, delay_summary, f1_at_delay, ground_truth_indices, inner, mean_scores,
     pooled_scores, score_detections,
@@ -17,8 +19,12 @@ from vmci_stream.evaluation.scoring import (
 from vmci_stream.events import ChangePoint
 from vmci_stream.io.labels import labels_path_for, read_labels
 from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
+from vmci_stream.labelling.classifier import NearestNeighbour, StreamLabeller
+from vmci_stream.labelling.examples import read_labelled_demo
+from vmci_stream.labelling.gallery import UNKNOWN, Gallery
 from vmci_stream.model.baselines import LocalMinimumDetector
 from vmci_stream.model.reference import paper_speed
+from vmci_stream.stream.history import SampleHistory
 from vmci_stream.stream.pipeline import SegmenterParams, segment
 from vmci_stream.stream.signal import decimation_factor
 
@@ -56,6 +62,8 @@ class DemoResult:
     decision_delays_s: list[float] = field(default_factory=list)
     """Per inner change point: stream time from it to its decision."""
     f1_at_delay: dict[str, float] = field(default_factory=dict)
+    labels: dict | None = None
+    """With a gallery: the named true segments and detected segments (see :func:`name_segments`)."""
 
     def as_dict(self) -> dict:
         s = self.score
@@ -71,6 +79,7 @@ class DemoResult:
                 "exact_map_change_points": self.exact_map_change_points,
                 "same_as_exact_map": self.exact_map_change_points == self.change_points,
             }),
+            **({} if self.labels is None else {"labels": self.labels}),
         }
 
 
@@ -82,12 +91,17 @@ def evaluate_demo(
     params: SegmenterParams | None = None,
     protocol: EvaluationProtocol = EvaluationProtocol(),
     compare_exact: bool = False,
+    gallery: Gallery | None = None,
 ) -> DemoResult:
     """Segment one demonstration (labels from ``<stem>_manually_segmented.json`` beside it) and score it.
 
     ``compare_exact`` also runs the same preprocessing with the particle filter off, to
-    tell whether the filter kept the exact MAP segmentation.
+    tell whether the filter kept the exact MAP segmentation. With a ``gallery``, the
+    building blocks are named as well (online vMCI or MCI only: it names what the stream emits).
     """
+    if gallery is not None and (method == "locmin" or not online):
+        raise InputError("naming building blocks (a gallery) needs the online segmenter: --method vmci or mci, "
+                         "without --offline")
     started = time.perf_counter()
     tsv_path = Path(tsv_path)
     recording = read_tsv(tsv_path)
@@ -112,7 +126,11 @@ def evaluate_demo(
         delays = {k: half / protocol.rate_hz for k in detected}
     else:
         params = params.model_copy(update={"method": method})
-        result = segment(recording.time_s, hand, params, source_rate_hz=recording.rate_hz, reference=not online)
+        # Naming needs the segments' hand positions: the whole stream's are kept (the labeller itself
+        # looks back no further than vmci serve's history holds).
+        keep = len(recording.time_s) // factor + 1 if gallery is not None else 0
+        result = segment(recording.time_s, hand, params, source_rate_hz=recording.rate_hz, reference=not online,
+                         keep_samples=keep)
         samples = result.samples
         change_points = result.change_points
         detected = inner(change_points)
@@ -138,9 +156,40 @@ def evaluate_demo(
         near = [cp for cp in announced if abs(cp.sample_index - d) <= reach]
         if near:
             tentative_delays.append(min(cp.emitted_at_s for cp in near) - result.time_s[d])
+    named = None
+    if gallery is not None:
+        named = name_segments(tsv_path, result.events, result.history, gallery, params, protocol)
     return DemoResult(tsv_path.stem, samples, change_points, truth, score, matched_delays,
                       time.perf_counter() - started, exact_change_points, tentative_delays, retracted,
-                      decision_delays, at_delay)
+                      decision_delays, at_delay, named)
+
+
+def name_segments(tsv_path: Path, events: list[ChangePoint], history: SampleHistory, gallery: Gallery,
+                  params: SegmenterParams, protocol: EvaluationProtocol) -> dict:
+    """The labelled segments classified, and each final segment named as ``vmci serve`` names it.
+
+    ``true_segments``: ``[true class, predicted]`` per labelled building block;
+    ``detected_segments``: per final event the segment it closed, its name and the class of the
+    labelled span it overlaps most (``truth``, None when not scored).
+    """
+    classifier = NearestNeighbour(gallery)
+    demo = read_labelled_demo(tsv_path, protocol.hand_marker, protocol.rate_hz)
+    true_segments = [[span.label, classifier.classify(demo.positions(span)).label] for span in demo.building_blocks()]
+    labeller = StreamLabeller(classifier, history, params.max_segment_samples)
+    detected = []
+    start = 0
+    for point in events:
+        label = labeller.label(point)
+        if point.status != "final":
+            continue
+        entry = {"start_index": start, "end_index": point.sample_index,
+                 "truth": overlapped_class(start, point.sample_index, demo.spans)}
+        if label is not None:
+            entry.update(label=label.label, label_distance=label.label_distance, runner_up=label.runner_up,
+                         runner_up_distance=label.runner_up_distance)
+        detected.append(entry)
+        start = point.sample_index
+    return {"true_segments": true_segments, "detected_segments": detected}
 
 
 def evaluate_demos(
@@ -152,13 +201,14 @@ def evaluate_demos(
     protocol: EvaluationProtocol = EvaluationProtocol(),
     progress: Callable[[int, int, DemoResult], None] | None = None,
     compare_exact: bool = False,
+    gallery: Gallery | None = None,
 ) -> dict:
     """Evaluate several demonstrations; returns the report of ``vmci evaluate --json``."""
     started = time.perf_counter()
     results = []
     for i, path in enumerate(tsv_paths, start=1):
         result = evaluate_demo(path, method, online=online, params=params, protocol=protocol,
-                               compare_exact=compare_exact)
+                               compare_exact=compare_exact, gallery=gallery)
         results.append(result)
         if progress is not None:
             progress(i, len(tsv_paths), result)
@@ -187,6 +237,14 @@ def evaluate_demos(
         }} if online and params.tentative and method != "locmin" else {}),
         **({"demos_equal_to_exact_map": sum(r.exact_map_change_points == r.change_points for r in results)}
            if compare_exact and method != "locmin" and params.particles is not None else {}),
+        **({"labels": {
+            "gallery": {"classes": gallery.classes, "examples": len(gallery.examples), "distance": gallery.distance,
+                        "points": gallery.points, "threshold_mm": gallery.threshold_mm},
+            **label_report([tuple(pair) for r in results for pair in r.labels["true_segments"]],
+                           [(d["truth"], d.get("label", UNKNOWN)) for r in results for d in r.labels["detected_segments"]
+                            if d["truth"] is not None],
+                           gallery.classes),
+        }} if gallery is not None else {}),
         "seconds": time.perf_counter() - started,
     }
 
@@ -212,8 +270,18 @@ def format_table(report: dict) -> str:
         lines.append("F1 of the change points decided within " + ", ".join(
             f"{key} s: {value:.3f}" if key != "inf" else f"any delay: {value:.3f}"
             for key, value in report["f1_at_delay"].items()))
+    if "labels" in report:
+        named = report["labels"]
+        lines.append(f"building blocks named ({named['gallery']['examples']} examples, {named['gallery']['distance']}): "
+                     f"accuracy on the labelled segments {_ratio(named['accuracy_true_segments'])}, "
+                     f"on the detected segments {_ratio(named['accuracy_detected_segments'])}, "
+                     f"macro F1 {named['macro_f1']:.3f}")
     if "tentative" in report and report["tentative"]["delay_s"]["median"] is not None:
         t = report["tentative"]
         lines.append(f"tentative: {t['announced_true_positives']} of {t['true_positives']} true positives announced, "
                      f"median {t['delay_s']['median']:.2f} s, p90 {t['delay_s']['p90']:.2f} s; {t['retracted']} retracted")
     return "\n".join(lines)
+
+
+def _ratio(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"

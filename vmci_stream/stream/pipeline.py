@@ -36,6 +36,7 @@ from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
 from vmci_stream.model.engine import ModelPriors, VmciSegmenter, speed_tables
 from vmci_stream.model.evidence import PAPER_PEAKS, RegressionPrior, SpeedProfile
+from vmci_stream.stream.history import SampleHistory
 from vmci_stream.stream.signal import DownsampleMode, Downsampler
 
 
@@ -226,6 +227,9 @@ class StreamSegmenter:
         Model and signal-path parameters.
     source_rate_hz
         Frame rate of the source; an integer multiple of ``params.rate_hz``.
+    keep_samples
+        With a positive value, the newest that many segmentation-rate hand positions (filtered, in mm)
+        are kept in :attr:`history`, for naming the building blocks that the change points close.
 
     Occluded frames (NaN) are bridged by linear interpolation when the gap is at most
     ``bridge_gap_s``; a longer gap ends the current segment (its change points are
@@ -244,8 +248,9 @@ class StreamSegmenter:
     True
     """
 
-    def __init__(self, params: SegmenterParams | None = None, *, source_rate_hz: float) -> None:
+    def __init__(self, params: SegmenterParams | None = None, *, source_rate_hz: float, keep_samples: int = 0) -> None:
         self.params = params or SegmenterParams()
+        self.history: SampleHistory | None = SampleHistory(keep_samples) if keep_samples > 0 else None
         self.source_rate_hz = float(source_rate_hz)
         self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample)
         self._frame_period = 1.0 / self.source_rate_hz
@@ -271,7 +276,8 @@ class StreamSegmenter:
         engine = self._engine.state_bytes if self._engine is not None else 0
         backlog = sum(p.nbytes + 32 for _, p, _ in self._backlog)
         bookkeeping = 128  # the last valid frame, the speed peaks
-        return engine + backlog + self._normaliser.state_bytes + self._downsampler.state_bytes + bookkeeping
+        history = self.history.state_bytes if self.history is not None else 0
+        return engine + backlog + history + self._normaliser.state_bytes + self._downsampler.state_bytes + bookkeeping
 
     @property
     def samples(self) -> int:
@@ -356,6 +362,8 @@ class StreamSegmenter:
         sample = self._downsampler.push(position)
         if sample is not None:
             self._samples += 1
+            if self.history is not None:
+                self.history.append(sample)
             self._backlog.extend(self._normaliser.push(time_s, sample))
 
     def _drain(self, now_s: float, limit: int | None) -> list[ChangePoint]:
@@ -421,6 +429,8 @@ class Segmentation:
     events: list[ChangePoint]
     samples: int
     time_s: np.ndarray
+    history: SampleHistory | None = None
+    """The stream's kept hand positions (``keep_samples``), else None."""
 
 
 def segment(
@@ -430,6 +440,7 @@ def segment(
     *,
     source_rate_hz: float,
     reference: bool = False,
+    keep_samples: int = 0,
 ) -> Segmentation:
     """Segment a whole recording of source frames.
 
@@ -439,6 +450,7 @@ def segment(
     priors, ``p = 1/T``, no length limit, length-1 merge, the last sample unused;
     ``params.particles``, ``alpha``, ``seed`` and ``method`` still apply
     (``particles=None`` gives the exact MAP of ``reference_unfiltered_map.json``).
+    ``keep_samples`` (online only) keeps that many hand positions in the result's ``history``.
 
     Examples
     --------
@@ -458,13 +470,13 @@ def segment(
     if time_s.size < 2:
         raise InputError(f"a recording needs at least 2 frames, got {time_s.size}")
     if not reference:
-        seg = StreamSegmenter(params, source_rate_hz=source_rate_hz)
+        seg = StreamSegmenter(params, source_rate_hz=source_rate_hz, keep_samples=keep_samples)
         events = [cp for t, p in zip(time_s, hand_position_mm) for cp in seg.push(float(t), p)]
         events += seg.finish()
         finals = [cp.sample_index for cp in events if cp.status == "final"]
         samples = seg.samples
         times = time_s[:: seg._downsampler.factor][:samples]
-        return Segmentation([0, *finals, samples - 1], events, samples, times)
+        return Segmentation([0, *finals, samples - 1], events, samples, times, seg.history)
     factor = Downsampler(source_rate_hz, params.rate_hz, "pick").factor
     times, hand = time_s[::factor], hand_position_mm[::factor]
     inputs = reference_inputs(times, hand, with_speed=params.method == "vmci")
