@@ -22,6 +22,8 @@ import zenoh
 from vmci_services.queues import FrameQueue
 from vmci_services.zenoh_config import add_zenoh_arguments, session_config
 from vmci_stream.errors import FileFormatError
+from vmci_stream.labelling.classifier import NearestNeighbour
+from vmci_stream.labelling.gallery import Gallery, check_rate, read_gallery
 from vmci_stream.service.config import ServiceConfig, load_config, parse_config
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
 from vmci_stream.wire.keys import key_for, rig_of_key
@@ -80,9 +82,11 @@ class EventOutput:
 class SegmenterService:
     """Segments every rig matching the configuration's key expressions, each with its own state."""
 
-    def __init__(self, session: zenoh.Session, config: ServiceConfig) -> None:
+    def __init__(self, session: zenoh.Session, config: ServiceConfig, gallery: Gallery | None = None) -> None:
         self.session = session
         self.config = config
+        self.classifier = NearestNeighbour(gallery) if gallery is not None else None
+        """Names the building blocks (one for all rigs: it holds only the gallery)."""
         self.streams: dict[str, RigStream] = {}
         self._publishers: dict[str, tuple[EventOutput, zenoh.Publisher]] = {}
         self._routes: dict[str, tuple[str, RigStream, EventOutput, zenoh.Publisher]] = {}
@@ -96,7 +100,8 @@ class SegmenterService:
     def _stream(self, rig: str) -> tuple[RigStream, EventOutput, zenoh.Publisher]:
         stream = self.streams.get(rig)
         if stream is None:
-            stream = RigStream(rig, self.config.segmenter, self.config.hand_marker, self.config.source_rate_hz)
+            stream = RigStream(rig, self.config.segmenter, self.config.hand_marker, self.config.source_rate_hz,
+                               classifier=self.classifier)
             self.streams[rig] = stream
             log.info("rig %s: first payload, segmenting", rig)
         if rig not in self._publishers:
@@ -224,6 +229,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="service configuration (.toml or .json); default: defaults")
     parser.add_argument("--rig", action="append", metavar="RIG",
                         help="rig name or key-expression chunk, repeatable (overrides the config's rigs)")
+    parser.add_argument("--gallery", metavar="GALLERY.json",
+                        help="name each building block against this gallery (`vmci gallery`; overrides the config's)")
     add_zenoh_arguments(parser, "overrides_config")
 
 
@@ -233,16 +240,25 @@ def config_with_overrides(args: argparse.Namespace) -> ServiceConfig:
         name: value for name, value in (("listen", args.listen), ("connect", args.connect), ("mode", args.mode))
         if value is not None})
     return parse_config({**config.model_dump(), "zenoh": zenoh_settings.model_dump(),
-                         **({"rigs": args.rig} if args.rig else {})}, args.config or "command line")
+                         **({"rigs": args.rig} if args.rig else {}),
+                         **({"gallery": args.gallery} if getattr(args, "gallery", None) else {})},
+                        args.config or "command line")
 
 
-async def _serve_until_signalled(config: ServiceConfig) -> None:
+def load_service_gallery(config: ServiceConfig) -> Gallery | None:
+    """The configuration's gallery, checked against the segmentation rate; FileFormatError names the file."""
+    if config.gallery is None:
+        return None
+    return check_rate(read_gallery(config.gallery), config.segmenter.rate_hz, config.gallery)
+
+
+async def _serve_until_signalled(config: ServiceConfig, gallery: Gallery | None = None) -> None:
     settings = config.zenoh
     # A client does not listen: it reaches everything through its router.
     listen = settings.listen if settings.mode == "peer" else []
     session = zenoh.open(session_config(listen, settings.connect, settings.mode, timestamping=True,
                                         connect_timeout_ms=10_000 if settings.mode == "client" else None))
-    service = SegmenterService(session, config)
+    service = SegmenterService(session, config, gallery)
     task = asyncio.create_task(service.run())
     loop = asyncio.get_running_loop()
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -262,8 +278,9 @@ def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     try:
         config = config_with_overrides(args)
+        gallery = load_service_gallery(config)
     except FileFormatError as error:
         print(f"vmci serve: {error}")
         return 2
-    asyncio.run(_serve_until_signalled(config))
+    asyncio.run(_serve_until_signalled(config, gallery))
     return 0

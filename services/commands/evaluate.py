@@ -13,7 +13,7 @@ from vmci_services.zenoh_config import add_zenoh_arguments
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, evaluate_demos, format_table
 from vmci_stream.io.qtm_tsv import HAND_MARKER
-from vmci_stream.labelling.gallery import read_gallery
+from vmci_stream.labelling.gallery import check_rate, read_gallery
 from vmci_stream.stream.pipeline import SegmenterParams
 
 
@@ -77,7 +77,7 @@ def main(args: argparse.Namespace) -> int:
                                  tentative=args.tentative,
                                  **parse_params(args.param))
         protocol = EvaluationProtocol(args.hand_marker, args.rate, args.margin, args.window)
-        gallery = read_gallery(args.gallery) if args.gallery is not None else None
+        gallery = check_rate(read_gallery(args.gallery), args.rate, args.gallery) if args.gallery is not None else None
         report = evaluate_demos(args.demos, args.method, online=not args.offline, params=params,
                                 protocol=protocol, progress=_progress,
                                 compare_exact=args.compare_exact, gallery=gallery)

@@ -103,6 +103,15 @@ def make_gallery(examples: Sequence[GalleryExample], distance: Distance, points:
     return Gallery(tuple(examples), distance, points, rate_hz, threshold)
 
 
+def check_rate(gallery: Gallery, rate_hz: float, source: object = "<gallery>") -> Gallery:
+    """The gallery, if its examples were taken at ``rate_hz`` (the segmentation rate): features of
+    trajectories sampled otherwise would be compared with a different filter and timing."""
+    if not math.isclose(gallery.rate_hz, rate_hz, rel_tol=1e-9):
+        raise FileFormatError(source, f"the gallery's examples are at {gallery.rate_hz:g} Hz, the segmenter runs at "
+                                      f"{rate_hz:g} Hz: build it with `vmci gallery --rate {rate_hz:g}`")
+    return gallery
+
+
 def write_gallery(path: str | Path, gallery: Gallery) -> None:
     Path(path).write_text(json.dumps(gallery.as_dict(), indent=1) + "\n", encoding="utf-8")
 

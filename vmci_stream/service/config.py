@@ -12,6 +12,7 @@ Example (TOML)::
     queue_capacity = 32768
     metrics_interval_s = 1.0
     idle_end_s = 30.0              # a rig silent this long has its stream ended; 0 = never
+    gallery = "gallery.json"       # optional: name each building block (`vmci gallery`)
 
     [zenoh]
     mode = "peer"
@@ -87,6 +88,9 @@ class ServiceConfig(BaseModel):
                     "by the service: its last change points are flushed and what comes next is a new stream; "
                     "0 = never. Checked every metrics interval.")
     segmenter: SegmenterParams = Field(default_factory=SegmenterParams)
+    gallery: str | None = Field(
+        None, min_length=1, description="gallery file (`vmci gallery`): each segment event names the building "
+                                        "block it closes; relative paths from the working directory")
 
     @field_validator("rigs")
     @classmethod

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
+from vmci_stream.labelling.classifier import NearestNeighbour, StreamLabeller, history_samples
 from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder
@@ -82,11 +83,14 @@ class RigStream:
 
     ``run_id`` tells this service run apart from earlier ones (default: the wall clock now), so that a
     receiver seeing sequence numbers start again at 0 knows the segmenter restarted rather than lost events.
+    With a ``classifier`` (a gallery's), each event names the building block it closes.
     """
 
     def __init__(self, rig: str, params: SegmenterParams, hand_marker: str, default_rate_hz: float | None,
-                 run_id: int | None = None) -> None:
+                 run_id: int | None = None, classifier: NearestNeighbour | None = None) -> None:
         self.rig = rig
+        self.classifier = classifier
+        self._labeller: StreamLabeller | None = None
         self.run_id = time.time_ns() if run_id is None else run_id
         self.params = params
         self.hand_marker = hand_marker
@@ -178,10 +182,14 @@ class RigStream:
         if rate_hz is None:
             raise PayloadError("malformed", "the frame carries no rate_hz and the configuration no source_rate_hz")
         if self._segmenter is None:
+            keep = history_samples(self.params.max_segment_samples) if self.classifier is not None else 0
             try:
-                self._segmenter = StreamSegmenter(self.params, source_rate_hz=rate_hz)
+                self._segmenter = StreamSegmenter(self.params, source_rate_hz=rate_hz, keep_samples=keep)
             except InputError as error:
                 raise PayloadError("rejected_by_engine", str(error)) from None
+            if self.classifier is not None and self._segmenter.history is not None:
+                self._labeller = StreamLabeller(self.classifier, self._segmenter.history,
+                                                self.params.max_segment_samples)
         elif rate_hz != self._segmenter.source_rate_hz:
             raise PayloadError("malformed", f"source rate changed from {self._segmenter.source_rate_hz:g} to "
                                             f"{rate_hz:g} Hz mid-stream: send an end of stream first")
@@ -215,17 +223,20 @@ class RigStream:
         return Outcome(events=events, end=end)
 
     def _new_epoch(self, reason: StartReason) -> None:
-        self._segmenter, self._last_time_ns, self._epoch_frames = None, None, 0
+        self._segmenter, self._labeller, self._last_time_ns, self._epoch_frames = None, None, None, 0
         self._start_reason, self._announced = reason, False
         self.epoch += 1
 
     def _events(self, points: list[ChangePoint], arrival_ns: int) -> tuple[SegmentEvent, ...]:
         events = []
         for point in points:
+            name = self._labeller.label(point) if self._labeller is not None else None
             events.append(SegmentEvent.from_change_point(
                 point, rig=self.rig, sequence=self._sequence, epoch=self.epoch, run_id=self.run_id,
                 sample_rate_hz=self.params.rate_hz, trigger_frame_number=self._last_frame_number,
                 processing_latency_ms=(time.perf_counter_ns() - arrival_ns) / 1e6,
+                name=None if name is None else (name.label, name.label_distance, name.runner_up,
+                                                name.runner_up_distance),
             ))
             self._sequence += 1
         return tuple(events)

@@ -8,9 +8,9 @@ documents the messages; ``schemas/*.schema.json`` is generated from these models
 from __future__ import annotations
 
 import json
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, WithJsonSchema, model_serializer
 
 from vmci_stream.events import ChangePoint
 from vmci_stream.wire.rejections import PayloadError
@@ -75,8 +75,23 @@ class StreamStarted(_Message):
     first_time_ns: int = Field(description="source timestamp of the stream's first frame")
 
 
+def _no_default(schema: dict[str, Any]) -> None:
+    """An optional field's schema without ``"default": null``: absent fields are omitted, never null."""
+    schema.pop("default", None)
+
+
+NAME_FIELDS = ("label", "label_distance", "runner_up", "runner_up_distance")
+"""The segment event's naming fields: present together with a gallery (``vmci serve --gallery``), else omitted."""
+_Name = Annotated[str | None, WithJsonSchema({"type": "string", "minLength": 1})]
+_NameDistance = Annotated[float | None, WithJsonSchema({"type": "number", "minimum": 0})]
+
+
 class SegmentEvent(_Message):
-    """One change point as the segmenter publishes it (design §5)."""
+    """One change point as the segmenter publishes it (design §5).
+
+    With a gallery the closed building block is named (final events; tentative ones provisionally):
+    ``label``, ``label_distance``, ``runner_up``, ``runner_up_distance``; without one these are omitted.
+    """
 
     kind: Literal["segment_event"] = "segment_event"
     rig: str = Field(min_length=1)
@@ -101,12 +116,31 @@ class SegmentEvent(_Message):
     processing_latency_ms: float = Field(
         ge=0, description="wall clock from the triggering frame's arrival to just before publication"
     )
+    label: _Name = Field(None, json_schema_extra=_no_default, description=(
+        "name of the closed building block: the nearest gallery class, or 'unknown' when farther from every "
+        "example than the gallery's threshold; omitted without a gallery"))
+    label_distance: _NameDistance = Field(None, json_schema_extra=_no_default, description=(
+        "distance (mm) from the segment to the nearest example of the nearest class"))
+    runner_up: _Name = Field(None, json_schema_extra=_no_default, description=(
+        "the next class (for 'unknown': the nearest class)"))
+    runner_up_distance: _NameDistance = Field(None, json_schema_extra=_no_default, description=(
+        "distance (mm) to the runner-up class's nearest example"))
+
+    @model_serializer(mode="wrap")
+    def _omit_absent_name(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data = handler(self)
+        if self.label is None:
+            for name in NAME_FIELDS:
+                data.pop(name, None)
+        return data
 
     @classmethod
     def from_change_point(
         cls, point: ChangePoint, *, rig: str, sequence: int, epoch: int, sample_rate_hz: float,
         trigger_frame_number: int, processing_latency_ms: float, run_id: int = 0,
+        name: tuple[str, float, str, float] | None = None,
     ) -> SegmentEvent:
+        """``name``: the closed segment's ``(label, label_distance, runner_up, runner_up_distance)``."""
         return cls(
             rig=rig, sequence=sequence, epoch=epoch, run_id=run_id, status=point.status,
             sample_index=point.sample_index, time_s=point.time_s, segment_start_index=point.segment_start_index,
@@ -115,6 +149,7 @@ class SegmentEvent(_Message):
             forced=point.forced, emitted_at_s=point.emitted_at_s, detection_delay_s=point.detection_delay_s,
             sample_rate_hz=sample_rate_hz, trigger_frame_number=trigger_frame_number,
             processing_latency_ms=max(processing_latency_ms, 0.0),
+            **({} if name is None else dict(zip(NAME_FIELDS, name))),
         )
 
 
