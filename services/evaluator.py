@@ -2,8 +2,9 @@
 
 Subscribes to ``vmci/<rig>/labels``, ``frames`` and ``segments``; per scored
 demonstration publishes an ``evaluation_report`` on ``vmci/<rig>/report`` and
-writes ``<output>/<rig>_<demo>.json`` and ``.png`` (like the paper's Fig. 8);
-at the end ``<output>/summary.json``. Run it as ``python -m vmci_services.evaluator``
+writes ``<output>/<rig>_<demo>.json`` and ``.png`` (like the paper's Fig. 8, with each
+segment's name when the events carry names, and then ``_confusion.png`` beside it);
+at the end ``<output>/summary.json`` (and ``confusion.png`` over all demonstrations). Run it as ``python -m vmci_services.evaluator``
 or through ``vmci evaluate --live``, or call :func:`run_live_evaluation`.
 """
 
@@ -24,7 +25,7 @@ import zenoh
 from vmci_services.queues import Inbox
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, LiveDemoResult, RigEvaluation, summarise
-from vmci_stream.evaluation.plot import plot_segmentation
+from vmci_stream.evaluation.plot import plot_confusion, plot_segmentation
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.wire.keys import KEY_PREFIX, key_for
@@ -127,8 +128,12 @@ class LiveEvaluator:
         if trajectory.time_s:
             plot_segmentation(png, trajectory.time_s, trajectory.position_mm, outcome.true_boundaries_s,
                               outcome.detected_boundaries_s, f"{report.rig} {report.demo or ''}".strip(),
-                              decided_at_s=outcome.decided_at_s)
+                              decided_at_s=outcome.decided_at_s, named_segments_s=outcome.named_segments_s)
             report = report.model_copy(update={"plot": str(png)})
+        if report.labels is not None and report.labels.segments_scored:
+            confusion_png = plot_confusion(self.output_dir / f"{stem}_confusion.png", report.labels.confusion,
+                                           f"{report.rig} {report.demo or ''}: names of the detected segments")
+            report = report.model_copy(update={"confusion_plot": str(confusion_png)})
         self.output_dir.mkdir(parents=True, exist_ok=True)
         (self.output_dir / f"{stem}.json").write_text(report.model_dump_json(indent=1), encoding="utf-8")
         return report
@@ -137,8 +142,12 @@ class LiveEvaluator:
         if self.output_dir is None:
             return None
         self.output_dir.mkdir(parents=True, exist_ok=True)
+        summary = self.result.summary()
+        if "labels" in summary and summary["labels"]["detected_segments_scored"]:
+            plot_confusion(self.output_dir / "confusion.png", summary["labels"]["confusion"],
+                           f"names of the detected segments, {summary['demonstrations']} demonstrations")
         path = self.output_dir / "summary.json"
-        path.write_text(json.dumps({"summary": self.result.summary(),
+        path.write_text(json.dumps({"summary": summary,
                                     "reports": [r.model_dump() for r in self.result.reports]}, indent=1),
                         encoding="utf-8")
         return path

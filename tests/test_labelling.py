@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import subprocess
@@ -16,6 +17,7 @@ import zenoh
 from conftest import REPO
 from service_helpers import running, until
 from vmci_services.cli import main as vmci
+from vmci_services.evaluator import run_live_evaluation
 from vmci_services.replay import replay
 from vmci_services.serve import SegmenterService
 from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
@@ -236,8 +238,9 @@ async def test_serve_with_a_gallery_names_segments_as_evaluate_does(
 ) -> None:
     endpoint = free_loopback_endpoint()
     sessions.append(zenoh.open(session_config([endpoint], [], timestamping=True)))
-    sessions.append(zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint], timestamping=True)))
-    server, client = sessions
+    for _ in range(2):
+        sessions.append(zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint], timestamping=True)))
+    server, client, evaluator_session = sessions
     gallery = read_gallery(subject1_gallery)
     service = SegmenterService(server, ServiceConfig(gallery=str(subject1_gallery)), gallery)
     received: list[SegmentEvent] = []
@@ -249,16 +252,31 @@ async def test_serve_with_a_gallery_names_segments_as_evaluate_does(
 
     subscriber = client.declare_subscriber("vmci/lab/segments", on_segment)
     demos = SUBJECT2[:3]
+    evaluator_ready = asyncio.Event()
+    output = tmp_path / "evaluation"
+    evaluation = asyncio.create_task(run_live_evaluation(evaluator_session, demos=len(demos), ready=evaluator_ready,
+                                                         timeout_s=120, output_dir=output))
     async with running(service):
+        await asyncio.wait_for(evaluator_ready.wait(), 10)
         for demo in demos:
             mcap = tmp_path / f"{demo}.mcap"
             assert vmci(["import", str(dataset_dir / f"{demo}.tsv"), "-o", str(mcap)]) == 0
-            await replay(client, replay_plan(read_recording(mcap), rig="lab"), speed=math.inf)
+            await replay(client, replay_plan(read_recording(mcap), rig="lab"), speed=math.inf,
+                         wait_for=("frames", "labels"))
         try:
             await until(lambda: sum(getattr(m, "kind", "") == "end_of_stream" for m in ends) == len(demos), 60)
         except TimeoutError:
             pytest.fail(f"waited 60 s for the service's end of {len(demos)} streams on vmci/lab/segments")
+        live = await evaluation
     subscriber.undeclare()
+    # The live evaluator scores the names the events carried as `vmci evaluate --gallery` scores its own.
+    offline = evaluate_demos([dataset_dir / f"{demo}.tsv" for demo in demos], gallery=gallery)["labels"]
+    summary = live.summary()["labels"]
+    assert summary["accuracy_detected_segments"] == pytest.approx(offline["accuracy_detected_segments"])
+    assert summary["macro_f1"] == pytest.approx(offline["macro_f1"])
+    assert summary["detected_segments_scored"] == offline["detected_segments_scored"]
+    assert all(Path(r.confusion_plot).stat().st_size > 1000 for r in live.reports)
+    assert (output / "confusion.png").stat().st_size > 1000
     for epoch, demo in enumerate(demos):
         expected = evaluate_demo(dataset_dir / f"{demo}.tsv", gallery=gallery).labels["detected_segments"]
         got = [e for e in received if e.epoch == epoch and e.status == "final"]

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vmci_stream.bench.labelling import time_labelling
 from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
 from vmci_stream.sim.simulate import SimulationParams, iter_demonstration_chunks
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
@@ -94,7 +95,8 @@ def run_engine_bench(
     hours: float = 1.0,
     progress: Callable[[str, float], None] | None = None,
 ) -> dict:
-    """The three runs of ``vmci bench``: shared demos at 20 Hz, the same at 60 Hz, a simulated hour at 20 Hz."""
+    """The three runs of ``vmci bench``: shared demos at 20 Hz, the same at 60 Hz, a simulated hour at 20 Hz;
+    and what naming the segments adds to each event (``labelling``)."""
     paths = sorted(dataset.glob("*.tsv"))
     runs = []
     if paths:
@@ -106,6 +108,8 @@ def run_engine_bench(
                             SegmenterParams(rate_hz=20.0), 20.0, progress=progress))
     reference_ms = reference_per_sample_ms(dataset.parent.parent / "reference" / "reference_runs.json")
     result: dict = {"runs": runs}
+    if paths:
+        result["labelling"] = time_labelling(dataset)
     if reference_ms is not None:
         result["reference_ms_per_sample_20hz"] = reference_ms
         result["speedup_vs_reference_p50"] = 1000.0 * reference_ms / runs[0]["per_sample_us"]["p50"]

@@ -36,14 +36,34 @@ def overlapped_class(start_index: int, end_index: int, spans: Sequence[LabelledS
     return best.label if best is not None and best.is_building_block else None
 
 
-def confusion(pairs: Sequence[tuple[str, str]], classes: Sequence[str]) -> dict[str, dict[str, int]]:
-    """``{true class: {predicted class or unknown: count}}``, every class of ``classes`` and of the pairs."""
+def confusion(pairs: Sequence[tuple[str, str]], classes: Sequence[str] = ()) -> dict[str, dict[str, int]]:
+    """``{true class: {predicted class: count}}``; rows every class of ``classes`` and every true class,
+    columns those, every predicted class and ``unknown``.
+
+    Examples
+    --------
+    >>> confusion([("reach", "reach"), ("reach", "lift")])
+    {'reach': {'lift': 1, 'reach': 1, 'unknown': 0}}
+    """
     truths = sorted({*classes, *(t for t, _ in pairs)})
-    predicted = [*truths, UNKNOWN]
+    predicted = [*sorted({*truths, *(p for _, p in pairs)} - {UNKNOWN}), UNKNOWN]
     table = {t: dict.fromkeys(predicted, 0) for t in truths}
     for truth, guess in pairs:
-        table[truth][guess if guess in table[truth] else UNKNOWN] += 1
+        table[truth][guess] += 1
     return table
+
+
+def macro_f1_of(table: dict[str, dict[str, int]]) -> float:
+    """Mean F1 over the classes that occur as truth in a confusion table (``unknown`` is a wrong name)."""
+    scores = []
+    for name, row in table.items():
+        if not sum(row.values()):
+            continue
+        tp = row.get(name, 0)
+        fn = sum(row.values()) - tp
+        fp = sum(other.get(name, 0) for truth, other in table.items() if truth != name)
+        scores.append(2 * tp / (2 * tp + fp + fn) if tp else 0.0)
+    return sum(scores) / len(scores) if scores else 0.0
 
 
 def macro_f1(pairs: Sequence[tuple[str, str]]) -> float:
@@ -54,16 +74,25 @@ def macro_f1(pairs: Sequence[tuple[str, str]]) -> float:
     >>> macro_f1([("reach", "reach"), ("reach", "lift"), ("lift", "lift")])
     0.6666666666666666
     """
-    classes = sorted({t for t, _ in pairs})
-    if not classes:
-        return 0.0
-    scores = []
-    for name in classes:
-        tp = sum(t == name and p == name for t, p in pairs)
-        fp = sum(t != name and p == name for t, p in pairs)
-        fn = sum(t == name and p != name for t, p in pairs)
-        scores.append(2 * tp / (2 * tp + fp + fn) if tp else 0.0)
-    return sum(scores) / len(scores)
+    return macro_f1_of(confusion(pairs))
+
+
+def accuracy_of(table: dict[str, dict[str, int]]) -> float | None:
+    """Share of the table's segments named right (None when it is empty)."""
+    total = sum(sum(row.values()) for row in table.values())
+    return sum(row.get(name, 0) for name, row in table.items()) / total if total else None
+
+
+def pooled_confusion(tables: Sequence[dict[str, dict[str, int]]]) -> dict[str, dict[str, int]]:
+    """The confusion tables of several demonstrations added up."""
+    rows = sorted({t for table in tables for t in table})
+    columns = [*sorted({c for table in tables for row in table.values() for c in row} - {UNKNOWN}), UNKNOWN]
+    pooled = {t: dict.fromkeys(columns, 0) for t in rows}
+    for table in tables:
+        for truth, row in table.items():
+            for guess, count in row.items():
+                pooled[truth][guess] += count
+    return pooled
 
 
 def accuracy(pairs: Sequence[tuple[str, str]]) -> float | None:

@@ -15,16 +15,21 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from vmci_stream.evaluation.label_scores import (
+    accuracy_of, confusion, macro_f1_of, overlapped_class, pooled_confusion,
+)
 from vmci_stream.evaluation.scoring import (
     DECISION_DEADLINES_S, deadline_key, f1_at_delay, ground_truth_indices, inner, mean_scores, pooled_scores,
     score_detections,
 )
 from vmci_stream.io.labels import LabelSegment
+from vmci_stream.labelling.examples import labelled_spans
+from vmci_stream.labelling.gallery import UNKNOWN
 from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.signal import decimation_factor
 from vmci_stream.wire.frames import FRAME_MAGIC, decode_marker
 from vmci_stream.wire.messages import (
-    DeadlineScore, DemoScore, EndOfStream, EvaluationReport, Labels, SegmentEvent, decode_message,
+    DeadlineScore, DemoScore, EndOfStream, EvaluationReport, Labels, NameScores, SegmentEvent, decode_message,
 )
 from vmci_stream.wire.rejections import PayloadError
 
@@ -65,6 +70,8 @@ class LiveDemoResult:
     """Processing latency of each final event (frame arrival to publication, as the segmenter measured it)."""
     decided_at_s: list[float]
     """Stream time at which each detected boundary was decided."""
+    named_segments_s: list[tuple[float, float, str]] = field(default_factory=list)
+    """Each final segment (start, end in stream seconds) and the name its event gave it."""
 
 
 class RigEvaluation:
@@ -165,15 +172,40 @@ class RigEvaluation:
             start = trajectory.time_s[0] if trajectory.time_s else 0.0
             true_times = sorted({start + (frame - labels.first_frame) / labels.rate_hz
                                  for s in labels.segments for frame in (s.start_frame, s.end_frame)})
+        names = named_segments(events)
+        name_scores = None
+        if labels is not None and names:
+            spans = labelled_spans(segments, labels.first_frame, decimation_factor(labels.rate_hz, rate))
+            overlapped = [(overlapped_class(start, end, spans), label) for start, end, label in names]
+            pairs = [(labelled, label) for labelled, label in overlapped if labelled is not None]
+            table = confusion(pairs)
+            name_scores = NameScores(segments_scored=len(pairs), accuracy_detected_segments=accuracy_of(table) or 0.0,
+                                     macro_f1=macro_f1_of(table), confusion=table)
         report = EvaluationReport(
             rig=self.rig, demo=demo, epoch=end.epoch, tolerance_samples=tolerance, sample_rate_hz=rate,
             truth=truth, detected=detected, score=score, events=len(events),
             missing_sequences=self._missing.pop((end.run_id, end.epoch), 0),
             processing_latency_ms=percentiles([e.processing_latency_ms for e in events]),
             detection_delay_s=percentiles([e.detection_delay_s for e in events]), f1_at_delay=deadline_scores,
+            labels=name_scores,
         )
+        by_index = {e.sample_index: e.time_s for e in events}
         return LiveDemoResult(report, trajectory, true_times, [e.time_s for e in events],
-                              [e.processing_latency_ms for e in events], [e.emitted_at_s for e in events])
+                              [e.processing_latency_ms for e in events], [e.emitted_at_s for e in events],
+                              [(by_index.get(start, events[0].segment_start_s), by_index[end], label)
+                               for start, end, label in names])
+
+
+def named_segments(finals: Sequence[SegmentEvent]) -> list[tuple[int, int, str]]:
+    """Each final segment (from the previous final change point, or the stream's start) and its name,
+    ``unknown`` where its event carried none; [] when no event carried a name (no gallery)."""
+    if not any(e.label is not None for e in finals):
+        return []
+    named, start = [], 0
+    for event in sorted(finals, key=lambda e: e.sample_index):
+        named.append((start, event.sample_index, event.label or UNKNOWN))
+        start = event.sample_index
+    return named
 
 
 def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]) -> dict[str, object]:
@@ -184,7 +216,12 @@ def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]
     at_delay = {deadline_key(d.deadline_s): sum(x.f1 for r in scored for x in r.f1_at_delay
                                                  if x.deadline_s == d.deadline_s) / len(scored)
                 for d in (scored[0].f1_at_delay if scored else [])}
+    named = [r.labels for r in reports if r.labels is not None]
+    table = pooled_confusion([n.confusion for n in named])
     return {
+        **({"labels": {"accuracy_detected_segments": accuracy_of(table), "macro_f1": macro_f1_of(table),
+                       "confusion": table, "detected_segments_scored": sum(n.segments_scored for n in named)}}
+           if named else {}),
         "demonstrations": len(reports),
         "scored": len(scores),
         "mean": mean_scores(scores),

@@ -1,9 +1,10 @@
-"""A demonstration's segmentation as a PNG, like the paper's Fig. 8.
+"""A demonstration's segmentation as a PNG, like the paper's Fig. 8, and the names' confusion matrix.
 
 Top: hand speed over time; bottom: hand position (x, y, z) over time; both
 with the true boundaries (dashed) and the detected ones (solid). When the
 decision times are given, each detected boundary is joined along the time
 axis to a tick where the segmenter decided it, so the decision delay shows.
+When the segments were named, each name is written on its segment.
 """
 
 from __future__ import annotations
@@ -45,9 +46,11 @@ def plot_segmentation(
     detected_boundaries_s: Sequence[float],
     title: str,
     decided_at_s: Sequence[float] | None = None,
+    named_segments_s: Sequence[tuple[float, float, str]] = (),
 ) -> Path:
     """Write the figure to ``path`` (PNG) and return the path; ``decided_at_s[i]`` is when
-    ``detected_boundaries_s[i]`` was decided (stream time)."""
+    ``detected_boundaries_s[i]`` was decided (stream time); ``named_segments_s`` are
+    ``(start, end, name)`` of the named segments."""
     path = Path(path)
     time_s = np.asarray(time_s, dtype=np.float64)
     position_mm = np.asarray(position_mm, dtype=np.float64).reshape(-1, 3)
@@ -74,9 +77,42 @@ def plot_segmentation(
                 speed_axes.plot([boundary, decided], [level, level], color="tab:red", linewidth=2.0, alpha=0.5)
                 speed_axes.plot([decided], [level], marker="|", markersize=12, color="tab:red",
                                 label="decided" if i == 0 else None)
+        for start, end, name in named_segments_s:
+            # Vertical, at the segment's middle just under the top: names are longer than most segments are wide.
+            position_axes.text((start + end) / 2, 0.97, name.replace("_", " "), transform=position_axes.get_xaxis_transform(),
+                               rotation=90, ha="center", va="top", fontsize="x-small", color="tab:red")
         if len(true_boundaries_s) or len(detected_boundaries_s):
             speed_axes.legend(loc="upper right", fontsize="small")
         speed_axes.set_title(title)
+        figure.tight_layout()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        figure.savefig(path, format="png")
+    finally:
+        plt.close(figure)
+    return path
+
+
+def plot_confusion(path: str | Path, table: dict[str, dict[str, int]], title: str) -> Path:
+    """The confusion matrix (rows: true class, columns: predicted) as a PNG, counts written in the cells."""
+    path = Path(path)
+    rows = list(table)
+    columns = list(next(iter(table.values()))) if table else []
+    counts = np.array([[table[r].get(c, 0) for c in columns] for r in rows], dtype=float).reshape(len(rows), -1)
+    figure, axes = plt.subplots(figsize=(1.2 + 0.9 * max(len(columns), 1), 1.5 + 0.6 * max(len(rows), 1)), dpi=100)
+    try:
+        share = counts / np.maximum(counts.sum(axis=1, keepdims=True), 1)
+        axes.imshow(share, cmap="Blues", vmin=0, vmax=1, aspect="auto")
+        for i in range(len(rows)):
+            for j in range(len(columns)):
+                if counts[i, j]:
+                    axes.text(j, i, f"{int(counts[i, j])}", ha="center", va="center",
+                              color="white" if share[i, j] > 0.5 else "black")
+        axes.set_xticks(range(len(columns)), [c.replace("_", " ") for c in columns], rotation=45, ha="right",
+                        fontsize="small")
+        axes.set_yticks(range(len(rows)), [r.replace("_", " ") for r in rows], fontsize="small")
+        axes.set_xlabel("named")
+        axes.set_ylabel("labelled")
+        axes.set_title(title)
         figure.tight_layout()
         path.parent.mkdir(parents=True, exist_ok=True)
         figure.savefig(path, format="png")

@@ -11,6 +11,7 @@ import json
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, WithJsonSchema, model_serializer
+from pydantic.json_schema import SkipJsonSchema
 
 from vmci_stream.events import ChangePoint
 from vmci_stream.wire.rejections import PayloadError
@@ -206,6 +207,16 @@ class DeadlineScore(_Message):
     f1: float
 
 
+class NameScores(_Message):
+    """How the building blocks of a demonstration were named: each final segment against the class of the
+    labelled span it overlaps most (segments overlapping none, or mostly ``idle``, are not scored)."""
+
+    segments_scored: int = Field(ge=0)
+    accuracy_detected_segments: float = Field(ge=0, le=1, description="share named right (0 when none scored)")
+    macro_f1: float = Field(ge=0, le=1, description="mean F1 over the true classes")
+    confusion: dict[str, dict[str, int]] = Field(description="true class -> predicted class (or unknown) -> count")
+
+
 class EvaluationReport(_Message):
     """Scores of one demonstration with the paper protocol, published and written by the evaluator."""
 
@@ -226,6 +237,19 @@ class EvaluationReport(_Message):
         default_factory=list, description="F1 at each decision deadline ([] unlabelled); at any delay it is score.f1"
     )
     plot: str | None = Field(default=None, description="path of the PNG the evaluator wrote")
+    labels: NameScores | SkipJsonSchema[None] = Field(
+        None, json_schema_extra=_no_default,
+        description="the names the events carried, scored; omitted when they carried none or no labels came")
+    confusion_plot: str | SkipJsonSchema[None] = Field(
+        None, json_schema_extra=_no_default, description="path of the confusion-matrix PNG the evaluator wrote")
+
+    @model_serializer(mode="wrap")
+    def _omit_absent_names(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data = handler(self)
+        for name in ("labels", "confusion_plot"):
+            if getattr(self, name) is None:
+                data.pop(name, None)
+        return data
 
 
 JSON_MESSAGES: dict[str, type[BaseModel]] = {
