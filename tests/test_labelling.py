@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import json
 import math
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,7 +21,8 @@ from service_helpers import running, until
 from vmci_services.cli import main as vmci
 from vmci_services.evaluator import run_live_evaluation
 from vmci_services.replay import replay
-from vmci_services.serve import SegmenterService
+from vmci_services.serve import SegmenterService, add_arguments as add_serve_arguments, config_with_overrides
+from vmci_services.serve import main as serve_main
 from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import FileFormatError
 from vmci_stream.evaluation.demos import evaluate_demo, evaluate_demos
@@ -34,6 +37,8 @@ from vmci_stream.labelling.gallery import (
     UNKNOWN, Gallery, GalleryExample, make_gallery, parse_gallery, read_gallery, write_gallery,
 )
 from vmci_stream.service.config import ServiceConfig
+from vmci_stream.service.rig_stream import RigStream
+from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.stream.history import SampleHistory
 from vmci_stream.wire.messages import SegmentEvent, decode_message, encode_message
 
@@ -284,3 +289,19 @@ async def test_serve_with_a_gallery_names_segments_as_evaluate_does(
         assert [(e.label, e.label_distance, e.runner_up, e.runner_up_distance) for e in got] == [
             (d["label"], d["label_distance"], d["runner_up"], d["runner_up_distance"]) for d in expected], demo
         assert all(e.label is not None for e in got), demo
+
+
+def test_tentative_events_carry_a_provisional_name_and_retracted_ones_none(subject1_gallery: Path,
+                                                                          dataset_dir: Path, tmp_path: Path) -> None:
+    mcap = tmp_path / "demo.mcap"
+    assert vmci(["import", str(dataset_dir / "subject2_run4.tsv"), "-o", str(mcap)]) == 0
+    params = SegmenterParams(tentative=True, decision_lag_s=None)
+    stream = RigStream("lab", params, "Hand top", None, classifier=NearestNeighbour(read_gallery(subject1_gallery)))
+    events: list[SegmentEvent] = []
+    for item in replay_plan(read_recording(mcap), rig="lab").items:
+        outcome = stream.handle(item.payload, time.perf_counter_ns())
+        events += outcome.events
+    by_status = {status: [e for e in events if e.status == status] for status in ("final", "tentative", "retracted")}
+    assert by_status["tentative"] and by_status["final"]
+    assert all(e.label is not None and e.runner_up is not None for e in by_status["tentative"] + by_status["final"])
+    assert all(e.label is None for e in by_status["retracted"])

@@ -45,6 +45,9 @@ SEGMENTERS = {
                lambda demo: [(float(v),) for v in demo[2]]),
     "stream": (lambda: StreamSegmenter(SegmenterParams(), source_rate_hz=20.0), lambda s, x: s.push(*x),
                lambda demo: [(float(t), demo[1][k]) for k, t in enumerate(demo[0])]),
+    "stream, keeping hand positions for naming": (
+        lambda: StreamSegmenter(SegmenterParams(), source_rate_hz=20.0, keep_samples=50), lambda s, x: s.push(*x),
+        lambda demo: [(float(t), demo[1][k]) for k, t in enumerate(demo[0])]),
     "stream, warm-up, tentative": (
         lambda: StreamSegmenter(SegmenterParams(priors="warmup", warmup_s=2.0, decision_lag_s=None, tentative=True),
                                 source_rate_hz=20.0),
