@@ -27,18 +27,29 @@ _HOMES: dict[str, str] = {
     "FileFormatError": "vmci_stream.errors",
     "read_tsv": "vmci_stream.io.qtm_tsv",
     "HAND_MARKER": "vmci_stream.io.qtm_tsv",
+    "Gallery": "vmci_stream.labelling.gallery",
+    "read_gallery": "vmci_stream.labelling.gallery",
+    "gallery_from_demos": "vmci_stream.labelling.examples",
+    "NearestNeighbour": "vmci_stream.labelling.classifier",
+    "SegmentLabel": "vmci_stream.labelling.classifier",
+    "StreamLabeller": "vmci_stream.labelling.classifier",
+    "history_samples": "vmci_stream.labelling.classifier",
 }
 """Public name -> the module that defines it."""
 
 __all__ = [
-    "HAND_MARKER", "ChangePoint", "FileFormatError", "InputError", "SegmenterParams", "StreamSegmenter", "VmciSegmenter",
-    "__version__", "read_tsv", "segment",
+    "HAND_MARKER", "ChangePoint", "FileFormatError", "Gallery", "InputError", "NearestNeighbour", "SegmentLabel",
+    "SegmenterParams", "StreamLabeller", "StreamSegmenter", "VmciSegmenter", "__version__", "gallery_from_demos",
+    "history_samples", "read_gallery", "read_tsv", "segment",
 ]
 
 if TYPE_CHECKING:
     from vmci_stream.errors import FileFormatError, InputError
     from vmci_stream.events import ChangePoint
     from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
+    from vmci_stream.labelling.classifier import NearestNeighbour, SegmentLabel, StreamLabeller, history_samples
+    from vmci_stream.labelling.examples import gallery_from_demos
+    from vmci_stream.labelling.gallery import Gallery, read_gallery
     from vmci_stream.model.engine import VmciSegmenter
     from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter, segment
 
