@@ -9,7 +9,7 @@ import math
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -158,8 +158,10 @@ def valid_payload() -> dict:
     (lambda p: p["examples"][0].update(start_index=9, end_index=3), "start_index"),
     (lambda p: p.update(examples=[p["examples"][0], {**p["examples"][0], "start_index": 1}]), "at least 2 classes"),
     (lambda p: p.update(examples="all"), "examples"),
+    (lambda p: p.update(examples=p["examples"] * 400), "examples"),
+    (lambda p: p.update(points=65), "points"),
 ])
-def test_hostile_gallery_files_are_refused_naming_the_problem(change, problem: str) -> None:
+def test_hostile_gallery_files_are_refused_naming_the_problem(change: Callable[[dict], None], problem: str) -> None:
     payload = valid_payload()
     change(payload)
     with pytest.raises(FileFormatError, match=problem):

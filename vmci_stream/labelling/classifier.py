@@ -54,6 +54,11 @@ class NearestNeighbour:
     def __init__(self, gallery: Gallery) -> None:
         self.gallery = gallery
         self.classes = gallery.classes
+        if len(self.classes) < 2:
+            raise ValueError(f"1-NN with a runner-up needs examples of at least 2 classes, got {self.classes}")
+        shapes = {example.features.shape for example in gallery.examples}
+        if shapes != {(gallery.points, 3)}:
+            raise ValueError(f"every example's features must be {gallery.points} x 3, got shapes {sorted(shapes)}")
         index = {name: i for i, name in enumerate(self.classes)}
         order = sorted(range(len(gallery.examples)), key=lambda i: index[gallery.examples[i].label])
         self._features = np.array([gallery.examples[i].features for i in order])
@@ -90,6 +95,8 @@ class StreamLabeller:
     """
 
     def __init__(self, classifier: NearestNeighbour, history: SampleHistory, max_segment_samples: int) -> None:
+        if max_segment_samples < 2:
+            raise ValueError(f"a named segment needs at least 2 samples, got max_segment_samples={max_segment_samples}")
         self.classifier = classifier
         self.history = history
         self.max_segment_samples = max_segment_samples

@@ -24,8 +24,10 @@ UNKNOWN = "unknown"
 """The label of a segment farther from every example than the gallery's threshold."""
 MAX_GALLERY_BYTES = 16 << 20
 """A gallery holds a few examples per class; 16 MiB is thousands of them, more is not a gallery."""
-MAX_EXAMPLES = 10_000
-MAX_POINTS = 256
+MAX_EXAMPLES = 1000
+MAX_POINTS = 64
+"""With these bounds naming one segment stays within milliseconds whatever a gallery file holds (the cost
+grows with examples x points, and with points squared for DTW): a hostile gallery cannot stall the stream."""
 MAX_COORDINATE_MM = 1e6
 """A kilometre from the segment's start: no hand movement, so corrupt."""
 CLASS_NAME = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
