@@ -4,7 +4,8 @@ Subscribes to ``vmci/<rig>/labels``, ``frames`` and ``segments``; per scored
 demonstration publishes an ``evaluation_report`` on ``vmci/<rig>/report`` and
 writes ``<output>/<rig>_<demo>.json`` and ``.png`` (like the paper's Fig. 8, with each
 segment's name when the events carry names, and then ``_confusion.png`` beside it);
-at the end ``<output>/summary.json`` (and ``confusion.png`` over all demonstrations). Run it as ``python -m vmci_services.evaluator``
+at the end ``<output>/summary.json`` (and ``confusion.png`` over all demonstrations).
+Run it as ``python -m vmci_services.evaluator``
 or through ``vmci evaluate --live``, or call :func:`run_live_evaluation`.
 """
 

@@ -17,13 +17,13 @@ import pytest
 import zenoh
 
 from conftest import REPO
-from service_helpers import running, until
+from service_helpers import running, still_running, until
 from vmci_services.cli import main as vmci
 from vmci_services.evaluator import run_live_evaluation
 from vmci_services.replay import replay
 from vmci_services.serve import SegmenterService, add_arguments as add_serve_arguments, config_with_overrides
 from vmci_services.serve import main as serve_main
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
 from vmci_stream.errors import FileFormatError
 from vmci_stream.evaluation.demos import evaluate_demo, evaluate_demos
 from vmci_stream.evaluation.label_scores import confusion, label_report
@@ -307,3 +307,38 @@ def test_tentative_events_carry_a_provisional_name_and_retracted_ones_none(subje
     assert by_status["tentative"] and by_status["final"]
     assert all(e.label is not None and e.runner_up is not None for e in by_status["tentative"] + by_status["final"])
     assert all(e.label is None for e in by_status["retracted"])
+
+
+async def test_the_vmci_serve_program_with_gallery_names_a_replayed_demo_as_evaluate_does(
+    subject1_gallery: Path, dataset_dir: Path, tmp_path: Path, sessions: list[zenoh.Session]
+) -> None:
+    """The program itself, as a process: `vmci serve --gallery` over loopback Zenoh."""
+    endpoint = free_loopback_endpoint()
+    process = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "serve", "--gallery", str(subject1_gallery),
+                                "--listen", endpoint, "--rig", "lab"], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    try:
+        wait_listening(endpoint, 30.0, check=still_running(process))
+        sessions.append(zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint], timestamping=True)))
+        client = sessions[0]
+        received: list[object] = []
+        def on_segment(sample: zenoh.Sample) -> None:
+            received.append(decode_message(sample.payload.to_bytes()))
+
+        subscriber = client.declare_subscriber("vmci/lab/segments", on_segment)
+        mcap = tmp_path / "demo.mcap"
+        assert vmci(["import", str(dataset_dir / "subject2_run5.tsv"), "-o", str(mcap)]) == 0
+        await replay(client, replay_plan(read_recording(mcap), rig="lab"), speed=math.inf, wait_s=20.0)
+        try:
+            await until(lambda: any(getattr(m, "kind", "") == "end_of_stream" for m in received), 60)
+        except TimeoutError:
+            pytest.fail("waited 60 s for vmci serve's end of stream on vmci/lab/segments")
+        subscriber.undeclare()
+    finally:
+        process.terminate()
+        process.wait(timeout=15)
+    expected = evaluate_demo(dataset_dir / "subject2_run5.tsv", gallery=read_gallery(subject1_gallery))
+    got = [m for m in received if isinstance(m, SegmentEvent) and m.status == "final"]
+    assert [(e.sample_index, e.label, e.label_distance, e.runner_up, e.runner_up_distance) for e in got] == [
+        (d["end_index"], d["label"], d["label_distance"], d["runner_up"], d["runner_up_distance"])
+        for d in expected.labels["detected_segments"]]

@@ -241,8 +241,8 @@ def evaluate_demos(
             "gallery": {"classes": gallery.classes, "examples": len(gallery.examples), "distance": gallery.distance,
                         "points": gallery.points, "threshold_mm": gallery.threshold_mm},
             **label_report([tuple(pair) for r in results for pair in r.labels["true_segments"]],
-                           [(d["truth"], d.get("label", UNKNOWN)) for r in results for d in r.labels["detected_segments"]
-                            if d["truth"] is not None],
+                           [(d["truth"], d.get("label", UNKNOWN))
+                            for r in results for d in r.labels["detected_segments"] if d["truth"] is not None],
                            gallery.classes),
         }} if gallery is not None else {}),
         "seconds": time.perf_counter() - started,
@@ -272,7 +272,8 @@ def format_table(report: dict) -> str:
             for key, value in report["f1_at_delay"].items()))
     if "labels" in report:
         named = report["labels"]
-        lines.append(f"building blocks named ({named['gallery']['examples']} examples, {named['gallery']['distance']}): "
+        gallery = named["gallery"]
+        lines.append(f"building blocks named ({gallery['examples']} examples, {gallery['distance']}): "
                      f"accuracy on the labelled segments {_ratio(named['accuracy_true_segments'])}, "
                      f"on the detected segments {_ratio(named['accuracy_detected_segments'])}, "
                      f"macro F1 {named['macro_f1']:.3f}")

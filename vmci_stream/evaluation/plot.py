@@ -79,8 +79,8 @@ def plot_segmentation(
                                 label="decided" if i == 0 else None)
         for start, end, name in named_segments_s:
             # Vertical, at the segment's middle just under the top: names are longer than most segments are wide.
-            position_axes.text((start + end) / 2, 0.97, name.replace("_", " "), transform=position_axes.get_xaxis_transform(),
-                               rotation=90, ha="center", va="top", fontsize="x-small", color="tab:red")
+            position_axes.text((start + end) / 2, 0.97, name.replace("_", " "),
+                               transform=position_axes.get_xaxis_transform(), rotation=90, ha="center", va="top", fontsize="x-small", color="tab:red")
         if len(true_boundaries_s) or len(detected_boundaries_s):
             speed_axes.legend(loc="upper right", fontsize="small")
         speed_axes.set_title(title)
