@@ -18,6 +18,7 @@ import json
 import logging
 import re
 import signal
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,9 +26,12 @@ import zenoh
 
 from vmci_services.queues import Inbox
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
+from vmci_stream.errors import FileFormatError
 from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, LiveDemoResult, RigEvaluation, summarise
 from vmci_stream.evaluation.plot import plot_confusion, plot_segmentation
 from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.labelling.classifier import NearestNeighbour
+from vmci_stream.labelling.gallery import Gallery, check_rate, read_gallery
 from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.wire.keys import KEY_PREFIX, key_for
 from vmci_stream.wire.messages import EvaluationReport, encode_message
@@ -55,6 +59,7 @@ class LiveEvaluator:
         sample_rate_hz: float = SegmenterParams().rate_hz,
         tolerance_s: float = PAPER_TOLERANCE_S,
         key_prefix: str = KEY_PREFIX,
+        gallery: Gallery | None = None,
     ) -> None:
         self.session = session
         self.rigs = list(rigs)
@@ -63,6 +68,7 @@ class LiveEvaluator:
         self.sample_rate_hz = sample_rate_hz
         self.tolerance_s = tolerance_s
         self.key_prefix = key_prefix
+        self.classifier = NearestNeighbour(gallery) if gallery is not None else None
         self.result = LiveEvaluationResult()
         self.ready = asyncio.Event()
         self.scored = asyncio.Condition()
@@ -73,7 +79,7 @@ class LiveEvaluator:
         evaluation = self._rigs.get(rig)
         if evaluation is None:
             evaluation = RigEvaluation(rig, hand_marker=self.hand_marker, sample_rate_hz=self.sample_rate_hz,
-                                       tolerance_s=self.tolerance_s)
+                                       tolerance_s=self.tolerance_s, classifier=self.classifier)
             self._rigs[rig] = evaluation
             self._report_publishers[rig] = self.session.declare_publisher(key_for(rig, "report", self.key_prefix))
         return evaluation
@@ -166,14 +172,16 @@ async def run_live_evaluation(
     hand_marker: str = HAND_MARKER,
     sample_rate_hz: float = SegmenterParams().rate_hz,
     tolerance_s: float = PAPER_TOLERANCE_S,
+    gallery: Gallery | None = None,
 ) -> LiveEvaluationResult:
     """Evaluate until ``demos`` demonstrations are scored, ``timeout_s`` passes or ``stop`` is set.
 
     ``ready`` is set once the subscribers are declared: start publishing after that.
-    With ``output_dir``, writes each report's JSON and PNG and ``summary.json``.
+    With ``output_dir``, writes each report's JSON and PNG and ``summary.json``. With a ``gallery`` the
+    labelled segments are named too, so the names' scores include ``accuracy_true_segments``.
     """
     evaluator = LiveEvaluator(session, rigs=rigs, output_dir=output_dir, hand_marker=hand_marker,
-                              sample_rate_hz=sample_rate_hz, tolerance_s=tolerance_s)
+                              sample_rate_hz=sample_rate_hz, tolerance_s=tolerance_s, gallery=gallery)
     task = asyncio.create_task(evaluator.run())
     try:
         await evaluator.ready.wait()
@@ -207,24 +215,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hand-marker", default=HAND_MARKER)
     parser.add_argument("--tolerance", type=float, default=PAPER_TOLERANCE_S, metavar="S",
                         help="true-positive margin in seconds (paper: 0.3)")
+    parser.add_argument("--gallery", type=Path, metavar="GALLERY.json",
+                        help="also name the labelled segments with this gallery (accuracy_true_segments)")
     add_zenoh_arguments(parser, "connects")
 
 
-async def _evaluate_until_done(args: argparse.Namespace, session: zenoh.Session) -> LiveEvaluationResult:
+def _gallery(args: argparse.Namespace, rate_hz: float) -> Gallery | None:
+    """The ``--gallery`` file, checked (FileFormatError names the file and the problem)."""
+    path = getattr(args, "gallery", None)
+    return None if path is None else check_rate(read_gallery(path), rate_hz, path)
+
+
+async def _evaluate_until_done(args: argparse.Namespace, session: zenoh.Session,
+                               gallery: Gallery | None) -> LiveEvaluationResult:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for signum in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(signum, stop.set)
     return await run_live_evaluation(
         session, demos=args.demos, timeout_s=args.timeout, stop=stop, rigs=args.rig or ["*"],
-        output_dir=args.output, hand_marker=args.hand_marker, tolerance_s=args.tolerance)
+        output_dir=args.output, hand_marker=args.hand_marker, tolerance_s=args.tolerance, gallery=gallery)
 
 
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    try:
+        gallery = _gallery(args, SegmenterParams().rate_hz)
+    except FileFormatError as error:
+        print(f"vmci evaluator: {error}", file=sys.stderr)
+        return 2
     session = zenoh.open(config_from_args(args))
     try:
-        result = asyncio.run(_evaluate_until_done(args, session))
+        result = asyncio.run(_evaluate_until_done(args, session, gallery))
     finally:
         session.close()
     summary = result.summary()
@@ -235,13 +257,18 @@ def main(args: argparse.Namespace) -> int:
 def main_live(args: argparse.Namespace) -> int:
     """``vmci evaluate --live``: the evaluator with ``vmci evaluate``'s options.
 
-    Uses ``args.rate`` (segmentation rate), ``args.margin``, ``args.hand_marker``,
+    Uses ``args.rate`` (segmentation rate), ``args.margin``, ``args.hand_marker``, ``args.gallery``,
     ``args.json`` (the summary and reports, also written to ``out/evaluation``)
     and, when ``args.demos`` names demonstrations, stops after that many are
     scored (else at Ctrl-C); Zenoh options default to connecting to
     ``vmci serve`` on this host.
     """
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    try:
+        gallery = _gallery(args, args.rate)
+    except FileFormatError as error:
+        print(f"vmci evaluate: {error}", file=sys.stderr)
+        return 2
     output = getattr(args, "output", None) or Path("out/evaluation")
     demos = len(args.demos) if getattr(args, "demos", None) else None
     session = zenoh.open(config_from_args(args))
@@ -253,7 +280,7 @@ def main_live(args: argparse.Namespace) -> int:
             loop.add_signal_handler(signum, stop.set)
         return await run_live_evaluation(session, demos=demos, stop=stop, output_dir=output,
                                          hand_marker=args.hand_marker, sample_rate_hz=args.rate,
-                                         tolerance_s=args.margin)
+                                         tolerance_s=args.margin, gallery=gallery)
 
     try:
         result = asyncio.run(evaluate())

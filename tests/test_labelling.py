@@ -262,7 +262,7 @@ async def test_serve_with_a_gallery_names_segments_as_evaluate_does(
     evaluator_ready = asyncio.Event()
     output = tmp_path / "evaluation"
     evaluation = asyncio.create_task(run_live_evaluation(evaluator_session, demos=len(demos), ready=evaluator_ready,
-                                                         timeout_s=120, output_dir=output))
+                                                         timeout_s=120, output_dir=output, gallery=gallery))
     async with running(service):
         await asyncio.wait_for(evaluator_ready.wait(), 10)
         for demo in demos:
@@ -280,6 +280,8 @@ async def test_serve_with_a_gallery_names_segments_as_evaluate_does(
     offline = evaluate_demos([dataset_dir / f"{demo}.tsv" for demo in demos], gallery=gallery)["labels"]
     summary = live.summary()["labels"]
     assert summary["accuracy_detected_segments"] == pytest.approx(offline["accuracy_detected_segments"])
+    assert summary["accuracy_true_segments"] == pytest.approx(offline["accuracy_true_segments"])
+    assert summary["true_segments"] == offline["true_segments"] == 6 * len(demos)
     assert summary["macro_f1"] == pytest.approx(offline["macro_f1"])
     assert summary["detected_segments_scored"] == offline["detected_segments_scored"]
     assert all(Path(r.confusion_plot).stat().st_size > 1000 for r in live.reports)

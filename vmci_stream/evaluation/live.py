@@ -15,6 +15,8 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from vmci_stream.evaluation.label_scores import (
     accuracy_of, confusion, macro_f1_of, overlapped_class, pooled_confusion,
 )
@@ -23,10 +25,11 @@ from vmci_stream.evaluation.scoring import (
     score_detections,
 )
 from vmci_stream.io.labels import LabelSegment
-from vmci_stream.labelling.examples import labelled_spans
+from vmci_stream.labelling.classifier import NearestNeighbour
+from vmci_stream.labelling.examples import LabelledDemo, LabelledSpan, labelled_spans
 from vmci_stream.labelling.gallery import UNKNOWN
 from vmci_stream.service.percentiles import percentiles
-from vmci_stream.stream.signal import decimation_factor
+from vmci_stream.stream.signal import Downsampler, decimation_factor
 from vmci_stream.wire.frames import FRAME_MAGIC, decode_marker
 from vmci_stream.wire.messages import (
     DeadlineScore, DemoScore, EndOfStream, EvaluationReport, Labels, NameScores, SegmentEvent, decode_message,
@@ -49,6 +52,12 @@ class Trajectory:
     time_s: list[float] = field(default_factory=list)
     position_mm: list[tuple[float, float, float]] = field(default_factory=list)
     frames: int = 0
+    segmentation_rate_hz: float | None = None
+    """With a rate: also keep every frame's hand through the stream's anti-aliasing filter at that rate
+    (``samples_mm``), to name the labelled segments as ``vmci evaluate --gallery`` does."""
+    samples_mm: list[list[float]] = field(default_factory=list)
+    _downsampler: Downsampler | None = None
+    _last_seen: tuple[float, float, float] | None = None
 
     def add(self, time_s: float, position_mm: tuple[float, float, float], rate_hz: float | None) -> None:
         step = max(1, int((rate_hz or PLOT_RATE_HZ) // PLOT_RATE_HZ))
@@ -56,6 +65,14 @@ class Trajectory:
             self.time_s.append(time_s)
             self.position_mm.append(position_mm)
         self.frames += 1
+        if self.segmentation_rate_hz is not None and rate_hz:
+            if self._downsampler is None:
+                self._downsampler = Downsampler(rate_hz, self.segmentation_rate_hz)
+            if position_mm[0] == position_mm[0]:
+                self._last_seen = position_mm
+            # An occluded frame holds the last position seen: live, the frames after the gap are not there yet.
+            if self._last_seen is not None and (sample := self._downsampler.push(self._last_seen)) is not None:
+                self.samples_mm.append(sample.tolist())
 
 
 @dataclass(frozen=True)
@@ -78,14 +95,16 @@ class RigEvaluation:
     """Collects one rig's labels, hand trajectory and events; scores each stream at its end."""
 
     def __init__(self, rig: str, *, hand_marker: str, sample_rate_hz: float,
-                 tolerance_s: float = PAPER_TOLERANCE_S) -> None:
+                 tolerance_s: float = PAPER_TOLERANCE_S, classifier: NearestNeighbour | None = None) -> None:
         self.rig = rig
+        self.classifier = classifier
+        """With a gallery's classifier, the labelled segments are named too (``accuracy_true_segments``)."""
         self.hand_marker = hand_marker
         self.sample_rate_hz = sample_rate_hz
         self.tolerance_s = tolerance_s
         self.labels: dict[str | None, Labels] = {}
         self.undecodable = 0
-        self._trajectory = Trajectory()
+        self._trajectory = self._new_trajectory()
         self._ended: deque[Trajectory] = deque()
         # The segmenter's end of a stream can overtake the replayer's (another path through Zenoh):
         # it then waits here for the trajectory, so that the report's figure has it.
@@ -96,6 +115,9 @@ class RigEvaluation:
         self._run_id: int | None = None
         self._last_sequence: int | None = None
         self._missing: dict[tuple[int, int], int] = {}
+
+    def _new_trajectory(self) -> Trajectory:
+        return Trajectory(segmentation_rate_hz=self.sample_rate_hz if self.classifier is not None else None)
 
     def on_labels(self, payload: bytes) -> None:
         try:
@@ -121,7 +143,7 @@ class RigEvaluation:
         if isinstance(message, EndOfStream):
             self._trajectory.demo = message.demo
             self._ended.append(self._trajectory)
-            self._trajectory = Trajectory()
+            self._trajectory = self._new_trajectory()
             if self._waiting:
                 return self._score(self._waiting.popleft())
         return None
@@ -179,8 +201,10 @@ class RigEvaluation:
             overlapped = [(overlapped_class(start, end, spans), label) for start, end, label in names]
             pairs = [(labelled, label) for labelled, label in overlapped if labelled is not None]
             table = confusion(pairs)
+            true_pairs = self._name_true_segments(trajectory, spans)
             name_scores = NameScores(segments_scored=len(pairs), accuracy_detected_segments=accuracy_of(table) or 0.0,
-                                     macro_f1=macro_f1_of(table), confusion=table)
+                                     macro_f1=macro_f1_of(table), confusion=table, true_segments=len(true_pairs),
+                                     true_segments_named_right=sum(t == p for t, p in true_pairs))
         report = EvaluationReport(
             rig=self.rig, demo=demo, epoch=end.epoch, tolerance_samples=tolerance, sample_rate_hz=rate,
             truth=truth, detected=detected, score=score, events=len(events),
@@ -196,6 +220,14 @@ class RigEvaluation:
                                for start, end, label in names])
 
 
+    def _name_true_segments(self, trajectory: Trajectory, spans: list[LabelledSpan]) -> list[tuple[str, str]]:
+        """The labelled building blocks named from the trajectory's filtered samples ([] without a gallery)."""
+        if self.classifier is None:
+            return []
+        demo = LabelledDemo(trajectory.demo or "", np.array(trajectory.samples_mm).reshape(-1, 3), spans)
+        return [(span.label, self.classifier.classify(demo.positions(span)).label) for span in demo.building_blocks()]
+
+
 def named_segments(finals: Sequence[SegmentEvent]) -> list[tuple[int, int, str]]:
     """Each final segment (from the previous final change point, or the stream's start) and its name,
     ``unknown`` where its event carried none; [] when no event carried a name (no gallery)."""
@@ -208,6 +240,18 @@ def named_segments(finals: Sequence[SegmentEvent]) -> list[tuple[int, int, str]]
     return named
 
 
+def pooled_names(named: Sequence[NameScores]) -> dict[str, object]:
+    """The names of several demonstrations scored together, as ``vmci evaluate --gallery`` reports them."""
+    table = pooled_confusion([n.confusion for n in named])
+    true_segments = sum(n.true_segments for n in named)
+    right = sum(n.true_segments_named_right for n in named)
+    return {
+        "accuracy_true_segments": right / true_segments if true_segments else None,
+        "accuracy_detected_segments": accuracy_of(table), "macro_f1": macro_f1_of(table), "confusion": table,
+        "true_segments": true_segments, "detected_segments_scored": sum(n.segments_scored for n in named),
+    }
+
+
 def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]) -> dict[str, object]:
     """Mean (per demonstration, the paper's figure) and pooled scores, F1 at each decision deadline
     (as ``vmci evaluate`` reports it), and the latency over all events."""
@@ -217,11 +261,8 @@ def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]
                                                  if x.deadline_s == d.deadline_s) / len(scored)
                 for d in (scored[0].f1_at_delay if scored else [])}
     named = [r.labels for r in reports if r.labels is not None]
-    table = pooled_confusion([n.confusion for n in named])
     return {
-        **({"labels": {"accuracy_detected_segments": accuracy_of(table), "macro_f1": macro_f1_of(table),
-                       "confusion": table, "detected_segments_scored": sum(n.segments_scored for n in named)}}
-           if named else {}),
+        **({"labels": pooled_names(named)} if named else {}),
         "demonstrations": len(reports),
         "scored": len(scores),
         "mean": mean_scores(scores),

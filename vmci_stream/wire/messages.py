@@ -215,6 +215,9 @@ class NameScores(_Message):
     accuracy_detected_segments: float = Field(ge=0, le=1, description="share named right (0 when none scored)")
     macro_f1: float = Field(ge=0, le=1, description="mean F1 over the true classes")
     confusion: dict[str, dict[str, int]] = Field(description="true class -> predicted class (or unknown) -> count")
+    true_segments: int = Field(0, ge=0, description="labelled building blocks named by the evaluator's own gallery "
+                                                    "(0 without one)")
+    true_segments_named_right: int = Field(0, ge=0)
 
 
 class EvaluationReport(_Message):
