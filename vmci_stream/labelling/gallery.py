@@ -99,7 +99,11 @@ def leave_one_out_threshold(features: np.ndarray, labels: Sequence[str], distanc
 
 
 def make_gallery(examples: Sequence[GalleryExample], distance: Distance, points: int, rate_hz: float) -> Gallery:
-    """A gallery of ``examples`` with its threshold from :func:`leave_one_out_threshold`."""
+    """A gallery of ``examples`` with its threshold from :func:`leave_one_out_threshold`; within the bounds
+    :func:`read_gallery` holds files to, so that what is written can be read."""
+    if not 2 <= points <= MAX_POINTS or len(examples) > MAX_EXAMPLES:
+        raise ValueError(f"a gallery holds at most {MAX_EXAMPLES} examples of 2 to {MAX_POINTS} points, "
+                         f"got {len(examples)} of {points}")
     features = np.array([e.features for e in examples])
     threshold = leave_one_out_threshold(features, [e.label for e in examples], distance)
     return Gallery(tuple(examples), distance, points, rate_hz, threshold)
