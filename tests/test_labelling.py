@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import REPO
 from service_helpers import running, still_running, until
 from vmci_services.cli import main as vmci
 from vmci_services.evaluator import run_live_evaluation
@@ -222,14 +221,6 @@ def test_label_scores_count_unknown_as_a_wrong_name() -> None:
     report = label_report([("reach", "reach"), ("lift", UNKNOWN)], [("reach", "lift")], ["reach", "lift"])
     assert report["accuracy_true_segments"] == 0.5 and report["accuracy_detected_segments"] == 0.0
     assert confusion([("lift", UNKNOWN)], ["lift"]) == {"lift": {"lift": 0, UNKNOWN: 1}}
-
-
-def test_naming_imports_neither_scipy_nor_matplotlib() -> None:
-    """The classifier runs in `vmci serve`: it must stay light."""
-    probe = ("import sys; import vmci_stream.labelling.classifier, vmci_stream.labelling.gallery; "
-             "print(sorted(m for m in ('scipy', 'matplotlib') if m in sys.modules))")
-    result = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=60)
-    assert result.stdout.strip() == "[]", result.stderr
 
 
 @pytest.fixture

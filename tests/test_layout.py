@@ -96,3 +96,13 @@ def test_each_folder_imports_only_what_the_readme_allows() -> None:
             beyond[folder] = sorted(extra)
     assert not beyond, f"imports the README's table does not allow: {beyond}"
     assert not _project_imports([REPO / "vmci_stream" / "errors.py", REPO / "vmci_stream" / "events.py"])
+
+
+def test_naming_on_the_serving_path_imports_neither_scipy_nor_matplotlib() -> None:
+    """What `vmci serve` uses of labelling/ (the gallery, the classifier) stays light, and the service
+    draws nothing: only building galleries from files (labelling/examples.py) may use the signal path's scipy."""
+    probe = ("import sys; import vmci_stream.labelling.classifier, vmci_stream.labelling.gallery; "
+             "print(sorted(m for m in ('scipy', 'matplotlib') if m in sys.modules)); "
+             "import vmci_services.serve; print('matplotlib' in sys.modules)")
+    result = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.stdout.split("\n")[:2] == ["[]", "False"], result.stderr
