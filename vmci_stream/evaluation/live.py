@@ -15,16 +15,24 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
+from vmci_stream.evaluation.label_scores import (
+    accuracy_of, confusion, macro_f1_of, overlapped_class, pooled_confusion,
+)
 from vmci_stream.evaluation.scoring import (
     DECISION_DEADLINES_S, deadline_key, f1_at_delay, ground_truth_indices, inner, mean_scores, pooled_scores,
     score_detections,
 )
 from vmci_stream.io.labels import LabelSegment
+from vmci_stream.labelling.classifier import NearestNeighbour
+from vmci_stream.labelling.examples import LabelledDemo, LabelledSpan, labelled_spans
+from vmci_stream.labelling.gallery import UNKNOWN
 from vmci_stream.service.percentiles import percentiles
-from vmci_stream.stream.signal import decimation_factor
+from vmci_stream.stream.signal import Downsampler, decimation_factor
 from vmci_stream.wire.frames import FRAME_MAGIC, decode_marker
 from vmci_stream.wire.messages import (
-    DeadlineScore, DemoScore, EndOfStream, EvaluationReport, Labels, SegmentEvent, decode_message,
+    DeadlineScore, DemoScore, EndOfStream, EvaluationReport, Labels, NameScores, SegmentEvent, decode_message,
 )
 from vmci_stream.wire.rejections import PayloadError
 
@@ -44,6 +52,12 @@ class Trajectory:
     time_s: list[float] = field(default_factory=list)
     position_mm: list[tuple[float, float, float]] = field(default_factory=list)
     frames: int = 0
+    segmentation_rate_hz: float | None = None
+    """With a rate: also keep every frame's hand through the stream's anti-aliasing filter at that rate
+    (``samples_mm``), to name the labelled segments as ``vmci evaluate --gallery`` does."""
+    samples_mm: list[list[float]] = field(default_factory=list)
+    _downsampler: Downsampler | None = None
+    _last_seen: tuple[float, float, float] | None = None
 
     def add(self, time_s: float, position_mm: tuple[float, float, float], rate_hz: float | None) -> None:
         step = max(1, int((rate_hz or PLOT_RATE_HZ) // PLOT_RATE_HZ))
@@ -51,6 +65,14 @@ class Trajectory:
             self.time_s.append(time_s)
             self.position_mm.append(position_mm)
         self.frames += 1
+        if self.segmentation_rate_hz is not None and rate_hz:
+            if self._downsampler is None:
+                self._downsampler = Downsampler(rate_hz, self.segmentation_rate_hz)
+            if position_mm[0] == position_mm[0]:
+                self._last_seen = position_mm
+            # An occluded frame holds the last position seen: live, the frames after the gap are not there yet.
+            if self._last_seen is not None and (sample := self._downsampler.push(self._last_seen)) is not None:
+                self.samples_mm.append(sample.tolist())
 
 
 @dataclass(frozen=True)
@@ -65,20 +87,24 @@ class LiveDemoResult:
     """Processing latency of each final event (frame arrival to publication, as the segmenter measured it)."""
     decided_at_s: list[float]
     """Stream time at which each detected boundary was decided."""
+    named_segments_s: list[tuple[float, float, str]] = field(default_factory=list)
+    """Each final segment (start, end in stream seconds) and the name its event gave it."""
 
 
 class RigEvaluation:
     """Collects one rig's labels, hand trajectory and events; scores each stream at its end."""
 
     def __init__(self, rig: str, *, hand_marker: str, sample_rate_hz: float,
-                 tolerance_s: float = PAPER_TOLERANCE_S) -> None:
+                 tolerance_s: float = PAPER_TOLERANCE_S, classifier: NearestNeighbour | None = None) -> None:
         self.rig = rig
+        self.classifier = classifier
+        """With a gallery's classifier, the labelled segments are named too (``accuracy_true_segments``)."""
         self.hand_marker = hand_marker
         self.sample_rate_hz = sample_rate_hz
         self.tolerance_s = tolerance_s
         self.labels: dict[str | None, Labels] = {}
         self.undecodable = 0
-        self._trajectory = Trajectory()
+        self._trajectory = self._new_trajectory()
         self._ended: deque[Trajectory] = deque()
         # The segmenter's end of a stream can overtake the replayer's (another path through Zenoh):
         # it then waits here for the trajectory, so that the report's figure has it.
@@ -89,6 +115,9 @@ class RigEvaluation:
         self._run_id: int | None = None
         self._last_sequence: int | None = None
         self._missing: dict[tuple[int, int], int] = {}
+
+    def _new_trajectory(self) -> Trajectory:
+        return Trajectory(segmentation_rate_hz=self.sample_rate_hz if self.classifier is not None else None)
 
     def on_labels(self, payload: bytes) -> None:
         try:
@@ -114,7 +143,7 @@ class RigEvaluation:
         if isinstance(message, EndOfStream):
             self._trajectory.demo = message.demo
             self._ended.append(self._trajectory)
-            self._trajectory = Trajectory()
+            self._trajectory = self._new_trajectory()
             if self._waiting:
                 return self._score(self._waiting.popleft())
         return None
@@ -165,15 +194,62 @@ class RigEvaluation:
             start = trajectory.time_s[0] if trajectory.time_s else 0.0
             true_times = sorted({start + (frame - labels.first_frame) / labels.rate_hz
                                  for s in labels.segments for frame in (s.start_frame, s.end_frame)})
+        names = named_segments(events)
+        name_scores = None
+        if labels is not None and names:
+            spans = labelled_spans(segments, labels.first_frame, decimation_factor(labels.rate_hz, rate))
+            overlapped = [(overlapped_class(start, end, spans), label) for start, end, label in names]
+            pairs = [(labelled, label) for labelled, label in overlapped if labelled is not None]
+            table = confusion(pairs)
+            true_pairs = self._name_true_segments(trajectory, spans)
+            name_scores = NameScores(segments_scored=len(pairs), accuracy_detected_segments=accuracy_of(table) or 0.0,
+                                     macro_f1=macro_f1_of(table), confusion=table, true_segments=len(true_pairs),
+                                     true_segments_named_right=sum(t == p for t, p in true_pairs))
         report = EvaluationReport(
             rig=self.rig, demo=demo, epoch=end.epoch, tolerance_samples=tolerance, sample_rate_hz=rate,
             truth=truth, detected=detected, score=score, events=len(events),
             missing_sequences=self._missing.pop((end.run_id, end.epoch), 0),
             processing_latency_ms=percentiles([e.processing_latency_ms for e in events]),
             detection_delay_s=percentiles([e.detection_delay_s for e in events]), f1_at_delay=deadline_scores,
+            labels=name_scores,
         )
+        by_index = {e.sample_index: e.time_s for e in events}
         return LiveDemoResult(report, trajectory, true_times, [e.time_s for e in events],
-                              [e.processing_latency_ms for e in events], [e.emitted_at_s for e in events])
+                              [e.processing_latency_ms for e in events], [e.emitted_at_s for e in events],
+                              [(by_index.get(start, events[0].segment_start_s), by_index[end], label)
+                               for start, end, label in names])
+
+
+    def _name_true_segments(self, trajectory: Trajectory, spans: list[LabelledSpan]) -> list[tuple[str, str]]:
+        """The labelled building blocks named from the trajectory's filtered samples ([] without a gallery)."""
+        if self.classifier is None:
+            return []
+        demo = LabelledDemo(trajectory.demo or "", np.array(trajectory.samples_mm).reshape(-1, 3), spans)
+        return [(span.label, self.classifier.classify(demo.positions(span)).label) for span in demo.building_blocks()]
+
+
+def named_segments(finals: Sequence[SegmentEvent]) -> list[tuple[int, int, str]]:
+    """Each final segment (from the previous final change point, or the stream's start) and its name,
+    ``unknown`` where its event carried none; [] when no event carried a name (no gallery)."""
+    if not any(e.label is not None for e in finals):
+        return []
+    named, start = [], 0
+    for event in sorted(finals, key=lambda e: e.sample_index):
+        named.append((start, event.sample_index, event.label or UNKNOWN))
+        start = event.sample_index
+    return named
+
+
+def pooled_names(named: Sequence[NameScores]) -> dict[str, object]:
+    """The names of several demonstrations scored together, as ``vmci evaluate --gallery`` reports them."""
+    table = pooled_confusion([n.confusion for n in named])
+    true_segments = sum(n.true_segments for n in named)
+    right = sum(n.true_segments_named_right for n in named)
+    return {
+        "accuracy_true_segments": right / true_segments if true_segments else None,
+        "accuracy_detected_segments": accuracy_of(table), "macro_f1": macro_f1_of(table), "confusion": table,
+        "true_segments": true_segments, "detected_segments_scored": sum(n.segments_scored for n in named),
+    }
 
 
 def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]) -> dict[str, object]:
@@ -184,7 +260,9 @@ def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]
     at_delay = {deadline_key(d.deadline_s): sum(x.f1 for r in scored for x in r.f1_at_delay
                                                  if x.deadline_s == d.deadline_s) / len(scored)
                 for d in (scored[0].f1_at_delay if scored else [])}
+    named = [r.labels for r in reports if r.labels is not None]
     return {
+        **({"labels": pooled_names(named)} if named else {}),
         "demonstrations": len(reports),
         "scored": len(scores),
         "mean": mean_scores(scores),
