@@ -13,20 +13,24 @@ likelihood depends on the segment only through the sufficient statistics
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from scipy.special import gammaln
 
 LOG_PI = float(np.log(np.pi))
+
+# math.lgamma rather than scipy.special.gammaln: importing scipy.special costs the serving path
+# about half a second and tens of MB, and the evidence needs lgamma only on tables built once.
+_lgamma = np.frompyfunc(math.lgamma, 1, 1)
 
 
 def log_multivariate_gamma(a: np.ndarray, d: int) -> np.ndarray:
     """``log Gamma_d(a) = d(d-1)/4 log(pi) + sum_i lgamma(a + (1 - i)/2)``."""
     a = np.asarray(a, dtype=np.float64)
-    return d * (d - 1) / 4 * LOG_PI + sum(gammaln(a + (1 - i) / 2) for i in range(1, d + 1))
+    return d * (d - 1) / 4 * LOG_PI + sum(np.asarray(_lgamma(a + (1 - i) / 2), dtype=np.float64) for i in range(1, d + 1))
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Literal
 
+import math
+
 import numpy as np
-from scipy import signal as scipy_signal
 
 from vmci_stream.errors import InputError
 
@@ -33,6 +34,37 @@ def decimation_factor(source_rate_hz: float, target_rate_hz: float) -> int:
             f"source rate {source_rate_hz:g} Hz is not an integer multiple of the segmentation rate {target_rate_hz:g} Hz"
         )
     return factor
+
+
+def butterworth_low_pass(cutoff_hz: float, rate_hz: float) -> tuple[float, float, float, float, float]:
+    """Second-order Butterworth low-pass ``(b0, b1, b2, a1, a2)`` (``a0 = 1``), by the pre-warped bilinear transform.
+
+    The closed form of ``scipy.signal.butter(2, cutoff_hz, fs=rate_hz)``, without importing scipy on the
+    serving path (its import costs about a second and tens of MB on a small computer).
+
+    Examples
+    --------
+    >>> b0, b1, b2, a1, a2 = butterworth_low_pass(8.0, 60.0)
+    >>> round((b0 + b1 + b2) / (1 + a1 + a2), 12)  # unit gain at DC
+    1.0
+    """
+    if not (0 < cutoff_hz < rate_hz / 2):
+        raise InputError(f"low-pass cut-off {cutoff_hz:g} Hz must lie between 0 and half the rate {rate_hz:g} Hz")
+    k = math.tan(math.pi * cutoff_hz / rate_hz)
+    k2 = k * k
+    norm = 1.0 / (1.0 + math.sqrt(2.0) * k + k2)
+    b0 = k2 * norm
+    return b0, 2.0 * b0, b0, 2.0 * (k2 - 1.0) * norm, (1.0 - math.sqrt(2.0) * k + k2) * norm
+
+
+def step_steady_state(b0: float, b1: float, b2: float, a1: float, a2: float) -> tuple[float, float]:
+    """State ``(z1, z2)`` of the transposed direct form II biquad after a unit step has settled.
+
+    The closed form of ``scipy.signal.sosfilt_zi`` for one section: with ``y = H(1)`` the DC gain,
+    ``y = b0 + z1`` and ``z2 = b2 - a2 y``.
+    """
+    dc_gain = (b0 + b1 + b2) / (1.0 + a1 + a2)
+    return dc_gain - b0, b2 - a2 * dc_gain
 
 
 class Downsampler:
@@ -61,9 +93,8 @@ class Downsampler:
         self.mode = mode
         self._filtered = mode == "filter" and self.factor > 1
         if self._filtered:
-            sos = scipy_signal.butter(2, 0.4 * target_rate_hz, fs=source_rate_hz, output="sos")
-            self._b0, self._b1, self._b2, _, self._a1, self._a2 = (float(c) for c in sos[0])
-            self._zi = tuple(float(c) for c in scipy_signal.sosfilt_zi(sos)[0])
+            self._b0, self._b1, self._b2, self._a1, self._a2 = butterworth_low_pass(0.4 * target_rate_hz, source_rate_hz)
+            self._zi = step_steady_state(self._b0, self._b1, self._b2, self._a1, self._a2)
         self._z1: list[float] | None = None
         self._z2: list[float] | None = None
         self._phase = 0

@@ -1,0 +1,68 @@
+"""The serving path's footprint: closed forms instead of scipy, nothing heavy loaded, waking on data."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import signal, special
+
+from vmci_services.zenoh_config import free_loopback_endpoint, session_config, wait_listening
+from vmci_stream.model.evidence import log_multivariate_gamma
+from vmci_stream.stream.signal import butterworth_low_pass, step_steady_state
+
+RATES_HZ = [40.0, 60.0, 100.0, 120.0, 200.0, 250.0, 300.0, 500.0, 1000.0, 2000.0, 10_000.0, 100_000.0]
+
+
+@pytest.mark.parametrize("rate_hz", RATES_HZ)
+def test_closed_form_butterworth_and_its_steady_state_equal_scipy(rate_hz: float) -> None:
+    sos = signal.butter(2, 8.0, fs=rate_hz, output="sos")
+    b0, b1, b2, a1, a2 = butterworth_low_pass(8.0, rate_hz)
+    ours = np.array([b0, b1, b2, a1, a2, *step_steady_state(b0, b1, b2, a1, a2)])
+    theirs = np.array([*sos[0, :3], *sos[0, 4:], *signal.sosfilt_zi(sos)[0]])
+    # scipy goes through poles and zeros; the two roundings agree to a few ulps up to 1 kHz, and to 1e-9
+    # relative at 100 kHz, where the cut-off is 1e-4 of the rate and b0 is 6e-8.
+    tolerance = 1e-13 if rate_hz <= 1000.0 else 1e-9
+    np.testing.assert_allclose(ours, theirs, rtol=tolerance, atol=0.0)
+
+
+def test_butterworth_refuses_a_cut_off_at_or_above_nyquist() -> None:
+    from vmci_stream.errors import InputError
+
+    with pytest.raises(InputError, match="half the rate"):
+        butterworth_low_pass(8.0, 16.0)
+
+
+@pytest.mark.parametrize("d", [1, 3])
+def test_log_multivariate_gamma_from_math_lgamma_equals_scipy(d: int) -> None:
+    a = np.linspace(1.5, 5000.0, 20001)
+    theirs = d * (d - 1) / 4 * np.log(np.pi) + sum(special.gammaln(a + (1 - i) / 2) for i in range(1, d + 1))
+    np.testing.assert_allclose(log_multivariate_gamma(a, d), theirs, rtol=1e-11, atol=1e-13)
+    scalar = d * (d - 1) / 4 * np.log(np.pi) + sum(special.gammaln(2.5 + (1 - i) / 2) for i in range(1, d + 1))
+    assert float(log_multivariate_gamma(2.5, d)) == pytest.approx(float(scalar), rel=1e-12)  # scalars work too
+
+
+def test_serve_process_loads_neither_scipy_nor_matplotlib_while_it_segments() -> None:
+    """``-X importtime`` reports every import the process makes, lazy ones while frames flow included."""
+    endpoint = free_loopback_endpoint()
+    serve = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "vmci_services.cli", "serve",
+                              "--listen", endpoint], stderr=subprocess.PIPE, text=True)
+    try:
+        wait_listening(endpoint, 20.0, check=lambda: serve.poll() is None or pytest.fail("vmci serve exited"))
+        published = subprocess.run(
+            [sys.executable, "-m", "vmci_services.stream_bench", "--publish", endpoint, "--rigs", "2", "--rate", "500",
+             "--duration", "3", "--prefix", "vmci"], capture_output=True, text=True, timeout=60)
+        assert published.returncode == 0, f"publisher failed: {published.stderr[-500:]}"
+        time.sleep(1.5)  # the metrics timer's first turns, after the last frame
+    finally:
+        serve.terminate()
+        _, log = serve.communicate(timeout=20)
+    imported = {line.split("|")[-1].strip() for line in log.splitlines() if line.startswith("import time:")}
+    assert "vmci_stream.stream.pipeline" in imported and "numpy.linalg" in imported, "the segmenter never ran"
+    heavy = sorted(m for m in imported if m.split(".")[0] in ("scipy", "matplotlib"))
+    assert heavy == [], f"vmci serve imported {heavy[:5]}"
+    assert "end of stream" in log, "the frames did not reach the service"
