@@ -11,8 +11,20 @@ from collections import Counter, deque
 import zenoh
 
 
+POLL_S = 0.001
+"""How long the loop sleeps, in polling mode, when it found the queue empty: frames wait at most about this
+long (the event loop's timers have millisecond resolution)."""
+IDLE_WAKE_S = 0.02
+"""Longest sleep in doorbell mode without a frame: a bound on the wait should a ring come before its frame
+is in the ring channel, and what an idle service wakes for."""
+BUSY_FRAMES_PER_S = 4000.0
+"""Above this many frames per second (eight 500 Hz rigs) the doorbell's Python callback per frame would cost
+more than polling: the queue polls. It rings again below half of it."""
+_RATE_WINDOW_S = 0.5
+
+
 class FrameQueue:
-    """Frames of many rigs from Zenoh to the event loop, with no Python code on Zenoh's threads.
+    """Frames of many rigs from Zenoh to the event loop, with no Python code on Zenoh's threads under load.
 
     Each subscription delivers into a Zenoh ring channel of ``capacity``
     samples: Zenoh's threads push into it without taking the GIL and never
@@ -22,17 +34,41 @@ class FrameQueue:
     per frame and, under load, a convoy of them around every numpy call of the
     segmenter: at 40 rigs of 500 Hz it took a third of the process.
 
-    The event loop polls: :meth:`take` returns what is queued without waiting.
+    How the loop waits for frames depends on the load (:meth:`next_batch`).
+    At a few rigs a *doorbell* (a second subscription with a callback that
+    does nothing unless the loop sleeps) wakes the loop when a frame comes,
+    so one 500 Hz rig costs one wake-up per frame instead of a poll every
+    millisecond. Above ``BUSY_FRAMES_PER_S`` the doorbell is undeclared and
+    the loop polls every ``POLL_S``: then a turn takes many frames, and no
+    Python code runs on Zenoh's threads.
+
     Each sample's arrival time is its reception timestamp (the session must
     be opened with ``timestamping``; one stamped upstream keeps the upstream
     time), in ``perf_counter_ns``; without one, the moment it is taken.
     """
 
-    def __init__(self, session: zenoh.Session, key_expressions: list[str], capacity: int) -> None:
+    def __init__(self, session: zenoh.Session, key_expressions: list[str], capacity: int, *,
+                 busy_frames_per_s: float = BUSY_FRAMES_PER_S, idle_wake_s: float = IDLE_WAKE_S) -> None:
+        self._session = session
+        self._key_expressions = key_expressions
         self._subscribers = [session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
                              for key in key_expressions]
         self.unstamped = 0
         """Samples that came without a timestamp (their latency misses the time spent queued)."""
+        self.busy_frames_per_s = busy_frames_per_s
+        self.idle_wake_s = idle_wake_s
+        self._loop = asyncio.get_running_loop()
+        self._bell = asyncio.Event()
+        self._sleeping = False
+        self._doorbells: list[zenoh.Subscriber] = []
+        self._window_start = time.monotonic()
+        self._window_frames = 0
+        self._ring_doorbell()
+
+    @property
+    def polling(self) -> bool:
+        """True while the load is high enough that the loop polls instead of waiting for the doorbell."""
+        return not self._doorbells
 
     def take(self, limit: int) -> list[tuple[str, bytes, int]]:
         """Up to ``limit`` queued samples (key, payload, arrival ``perf_counter_ns``), oldest first per
@@ -51,9 +87,64 @@ class FrameQueue:
                 else:
                     arrival = stamp.get_time_as_ntp64().as_nanos() + clock_offset  # since 1970, wall clock
                 taken.append((str(sample.key_expr), sample.payload.to_bytes(), arrival))
+        self._window_frames += len(taken)
         return taken
 
+    async def next_batch(self, limit: int) -> list[tuple[str, bytes, int]]:
+        """Up to ``limit`` samples, as :meth:`take`; when none is queued, wait for one first (doorbell at low
+        load, a ``POLL_S`` poll at high load), at most ``idle_wake_s``, then return what is there (maybe none)."""
+        taken = self.take(limit)
+        self._track_load()
+        if taken:
+            return taken
+        if self.polling:
+            await asyncio.sleep(POLL_S)
+            return self.take(limit)
+        self._bell.clear()
+        self._sleeping = True
+        taken = self.take(limit)  # a frame that came before the doorbell could see the loop asleep
+        if not taken:
+            try:
+                async with asyncio.timeout(self.idle_wake_s):
+                    await self._bell.wait()
+            except TimeoutError:
+                pass
+            taken = self.take(limit)
+        self._sleeping = False
+        return taken
+
+    def _on_doorbell(self, _sample: zenoh.Sample) -> None:
+        # On a Zenoh thread. Reading and clearing the flag are each atomic under the GIL; a second ring racing
+        # this one at worst sets the event twice.
+        if self._sleeping:
+            self._sleeping = False
+            try:
+                self._loop.call_soon_threadsafe(self._bell.set)
+            except RuntimeError:  # the loop closed while Zenoh was still delivering
+                pass
+
+    def _track_load(self) -> None:
+        now = time.monotonic()
+        elapsed = now - self._window_start
+        if elapsed < _RATE_WINDOW_S:
+            return
+        rate = self._window_frames / elapsed
+        self._window_start, self._window_frames = now, 0
+        if self._doorbells and rate > self.busy_frames_per_s:
+            self._silence_doorbell()
+        elif not self._doorbells and rate < self.busy_frames_per_s / 2:
+            self._ring_doorbell()
+
+    def _ring_doorbell(self) -> None:
+        self._doorbells = [self._session.declare_subscriber(key, self._on_doorbell) for key in self._key_expressions]
+
+    def _silence_doorbell(self) -> None:
+        for doorbell in self._doorbells:
+            doorbell.undeclare()
+        self._doorbells = []
+
     def undeclare(self) -> None:
+        self._silence_doorbell()
         for subscriber in self._subscribers:
             subscriber.undeclare()
         self._subscribers = []

@@ -2,7 +2,7 @@
 
 Zenoh delivers samples on its own threads into a :class:`~vmci_services.queues.FrameQueue`
 (bounded, drop-oldest, never waiting on the segmenter), which the event loop
-polls. Each rig has its own :class:`~vmci_stream.service.rig_stream.RigStream`, which
+takes them from, woken by a doorbell at low load and polling at high load. Each rig has its own :class:`~vmci_stream.service.rig_stream.RigStream`, which
 also counts the frames dropped (holes in its frame numbers).
 """
 
@@ -32,13 +32,6 @@ log = logging.getLogger("vmci.serve")
 # Payloads taken from the queue per turn of the event loop: small enough that the metrics timer and the
 # held events get their turn under load.
 _BATCH = 256
-POLL_S = 0.001
-"""How long the loop sleeps when it found the queue empty while frames are flowing: they wait at most about
-this long (the event loop's timers have millisecond resolution)."""
-QUIET_AFTER_S = 0.2
-QUIET_POLL_S = 0.02
-"""Once no frame has come for ``QUIET_AFTER_S`` the loop polls every ``QUIET_POLL_S``, so that an idle service
-hardly wakes up (``vmci bench --stream`` reports its CPU); only the first frame after a pause waits up to 20 ms."""
 
 
 MATCH_GRACE_S = 2.0
@@ -120,10 +113,8 @@ class SegmenterService:
         gc.freeze()
         self.ready.set()
         try:
-            loop = asyncio.get_running_loop()
-            last_frames = loop.time()
             while True:
-                batch = queue.take(_BATCH)
+                batch = await queue.next_batch(_BATCH)
                 self.queue_depth = len(batch)
                 for key, payload, arrival in batch:
                     self._handle(key, payload, arrival)
@@ -132,10 +123,7 @@ class SegmenterService:
                     for output, _ in self._publishers.values():
                         output.flush(now)
                 if batch:
-                    last_frames = loop.time()
-                    await asyncio.sleep(0)
-                else:
-                    await asyncio.sleep(POLL_S if loop.time() - last_frames < QUIET_AFTER_S else QUIET_POLL_S)
+                    await asyncio.sleep(0)  # the metrics timer and held events get their turn under load
         finally:
             metrics_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):

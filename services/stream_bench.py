@@ -22,7 +22,7 @@ from pathlib import Path
 
 import zenoh
 
-from vmci_services.serve import QUIET_AFTER_S, SegmenterService
+from vmci_services.serve import SegmenterService
 from vmci_services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
 from vmci_stream.bench.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
 from vmci_stream.service.config import ServiceConfig
@@ -48,12 +48,13 @@ _PREFIX = "bench"
 
 
 # ---------------------------------------------------------------- publisher process
-def publish(endpoint: str, rigs: int, rate_hz: float, duration_s: float) -> dict[str, float]:
-    """Publish ``rigs`` rigs at ``rate_hz`` for ``duration_s`` in real time, frames spread over each period."""
+def publish(endpoint: str, rigs: int, rate_hz: float, duration_s: float, prefix: str = _PREFIX) -> dict[str, float]:
+    """Publish ``rigs`` rigs at ``rate_hz`` for ``duration_s`` in real time on ``<prefix>/<rig>/frames``, frames
+    spread over each period."""
     source = LoadSource(rate_hz)
     session = zenoh.open(session_config([], [endpoint]))
     names = [f"r{k:03d}" for k in range(rigs)]
-    publishers = [session.declare_publisher(f"{_PREFIX}/{name}/frames",
+    publishers = [session.declare_publisher(f"{prefix}/{name}/frames",
                                             congestion_control=zenoh.CongestionControl.BLOCK) for name in names]
     try:
         if not asyncio.run(wait_matched(publishers, 15.0)):
@@ -158,7 +159,7 @@ async def _idle_cpu_fraction(seconds: float) -> float:
     task = asyncio.create_task(service.run())
     try:
         await service.ready.wait()
-        await asyncio.sleep(QUIET_AFTER_S)  # past the fast polling that follows the last frame
+        await asyncio.sleep(0.2)  # past the start-up
         cpu_before = time.process_time()
         await asyncio.sleep(seconds)
         return (time.process_time() - cpu_before) / seconds
@@ -254,6 +255,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--publish", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--rigs", type=int, default=1, help=argparse.SUPPRESS)
+    parser.add_argument("--prefix", default=_PREFIX, help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, default=500.0, help="source rate in Hz (default 500)")
     parser.add_argument("--duration", type=float, default=30.0, help="single-rig run in seconds (default 30)")
     parser.add_argument("--rig-trial", type=float, default=RIG_TRIAL_S,
@@ -263,7 +265,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write the result here")
     args = parser.parse_args()
     if args.publish:
-        print(json.dumps(publish(args.publish, args.rigs, args.rate, args.duration)), flush=True)
+        print(json.dumps(publish(args.publish, args.rigs, args.rate, args.duration, args.prefix)), flush=True)
         return
     result = asyncio.run(run_stream_bench(rate_hz=args.rate, duration_s=args.duration, rig_trial_s=args.rig_trial,
                                           max_rigs=args.max_rigs, search_rigs=not args.no_search,

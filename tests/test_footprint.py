@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import asyncio
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from scipy import signal, special
 
+from vmci_services.queues import FrameQueue
 from vmci_services.zenoh_config import free_loopback_endpoint, session_config, wait_listening
 from vmci_stream.model.evidence import log_multivariate_gamma
 from vmci_stream.stream.signal import butterworth_low_pass, step_steady_state
@@ -66,3 +70,42 @@ def test_serve_process_loads_neither_scipy_nor_matplotlib_while_it_segments() ->
     heavy = sorted(m for m in imported if m.split(".")[0] in ("scipy", "matplotlib"))
     assert heavy == [], f"vmci serve imported {heavy[:5]}"
     assert "end of stream" in log, "the frames did not reach the service"
+
+
+@pytest.fixture
+def session() -> Iterator[zenoh.Session]:
+    opened = zenoh.open(session_config([free_loopback_endpoint()], [], timestamping=True))
+    yield opened
+    opened.close()
+
+
+async def test_frame_queue_wakes_on_the_doorbell_at_rest_and_polls_under_load(session: zenoh.Session) -> None:
+    queue = FrameQueue(session, ["t/*/frames"], 1000, busy_frames_per_s=400.0, idle_wake_s=5.0)
+    publisher = session.declare_publisher("t/a/frames")
+    try:
+        assert not queue.polling
+        # At rest: one frame wakes the sleeping loop at once, not after idle_wake_s.
+        waiting = asyncio.create_task(queue.next_batch(10))
+        await asyncio.sleep(0.3)
+        put_at = time.perf_counter()
+        publisher.put(b"one")
+        batch = await asyncio.wait_for(waiting, 4.0)
+        assert [payload for _, payload, _ in batch] == [b"one"]
+        assert time.perf_counter() - put_at < 2.0
+        # Under load (here above 400 frames/s): the doorbell goes, the loop polls; nothing is lost.
+        taken = 0
+        for i in range(1500):
+            publisher.put(b"x")
+            if i % 10 == 0:
+                taken += len(await queue.next_batch(1000))
+                await asyncio.sleep(0.005)
+        assert queue.polling
+        # Quiet again: the doorbell comes back within the rate window.
+        started = time.perf_counter()
+        while queue.polling and time.perf_counter() - started < 3.0:
+            taken += len(await queue.next_batch(1000))
+        assert not queue.polling
+        assert taken == 1500
+    finally:
+        publisher.undeclare()
+        queue.undeclare()
