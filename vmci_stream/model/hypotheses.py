@@ -101,6 +101,10 @@ class HypothesisSet:
         lengths = np.arange(self.max_len + 1)
         self._position_constant = priors.position.constant()
         self._position_gamma = log_multivariate_gamma((lengths + priors.position.nu) / 2, d)
+        # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample: only the last column
+        # changes from step to step.
+        self._centring = np.zeros((2 * d, 2 * d + 1))
+        self._centring[:, : 2 * d] = np.eye(2 * d)
         self._prior_block = np.zeros((2 * d, 2 * d))
         self._prior_block[:d, :d] = priors.position.D_inv
         self._prior_block[d:, d:] = priors.position.S
@@ -138,7 +142,7 @@ class HypothesisSet:
     def state_bytes(self) -> int:
         arrays = [self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum, self.slot_speed_sq,
                   self.part_slot, self.part_model, self.viterbi, self.potential, self.speed_ring, self._moment,
-                  self._newest_position, self._prior_block, self._position_gamma,
+                  self._newest_position, self._centring, self._prior_block, self._position_gamma,
                   self.priors.position.D, self.priors.position.S]
         if self.priors.speed is not None:
             arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S]
@@ -181,9 +185,9 @@ class HypothesisSet:
     def score(self, t: int, log_hazard: float, log_stay: float) -> np.ndarray:
         """Viterbi score and potential of every hypothesis for its segment ending at t; returns the lengths."""
         slot = self.part_slot[: self.n_parts]
-        n_slot = (t - self.slot_start[: self.n_slots] + 1).astype(np.float64)
-        slot_fit = self.slot_prior[: self.n_slots] + self._position_evidence(n_slot)
-        length = t - self.slot_start[slot] + 1
+        slot_length = t - self.slot_start[: self.n_slots] + 1
+        slot_fit = self.slot_prior[: self.n_slots] + self._position_evidence(slot_length)
+        length = slot_length[slot]
         scores = slot_fit[slot] + log_hazard + (length - 1) * log_stay
         if self.priors.speed is None:
             self.viterbi = self.potential = scores
@@ -193,14 +197,13 @@ class HypothesisSet:
             self.potential = scores + unrejected
         return length
 
-    def _position_evidence(self, n: np.ndarray) -> np.ndarray:
+    def _position_evidence(self, lengths: np.ndarray) -> np.ndarray:
         prior = self.priors.position
         d = self.d
+        n = lengths.astype(np.float64)
         moments = self.slot_moments[: self.n_slots]
         if self.position_frame == "goal":
-            # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample
-            K = np.zeros((2 * d, 2 * d + 1))
-            K[:, : 2 * d] = np.eye(2 * d)
+            K = self._centring
             K[:d, -1] = K[d:, -1] = -self._newest_position
             centred = K @ moments @ K.T
         else:
@@ -210,7 +213,7 @@ class HypothesisSet:
             -n * d / 2 * LOG_PI
             - d / 2 * log_det_A
             - (n + prior.nu) / 2 * log_det_post
-            + self._position_gamma[n.astype(np.int64)]
+            + self._position_gamma[lengths]
             + self._position_constant
         )
 
@@ -256,7 +259,13 @@ class HypothesisSet:
         model = self.part_model[:P][keep]
         self.viterbi = self.viterbi[keep]
         self.potential = self.potential[keep]
-        used, remap = np.unique(slot, return_inverse=True)
+        # part_slot never decreases (a new slot is the highest and its hypotheses go last; keeping preserves the
+        # order), so the slots still used are where a run of equal slots starts: np.unique without its sort.
+        first_of_run = np.empty(slot.size, dtype=bool)
+        first_of_run[:1] = True
+        np.not_equal(slot[1:], slot[:-1], out=first_of_run[1:])
+        used = slot[first_of_run]
+        remap = np.cumsum(first_of_run) - 1
         s = used.size
         for array in (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum, self.slot_speed_sq):
             array[:s] = array[used]
