@@ -114,6 +114,14 @@ class HypothesisSet:
             self._speed_S = float(priors.speed.S[0, 0])
             self._speed_constant = priors.speed.constant()
             self._speed_gamma = log_multivariate_gamma((lengths + priors.speed.nu) / 2, 1)
+            # Everything of the bell model's evidence that depends only on (bell, length), tabulated once: the
+            # same arithmetic in the same order as per step, so the scores are bit for bit the same.
+            self._bell_a11 = self._sum_phi_sq + self._speed_D_inv[0, 0]
+            self._bell_a12 = self._sum_phi + self._speed_D_inv[0, 1]
+            self._bell_a22 = np.broadcast_to(lengths + self._speed_D_inv[1, 1], self._bell_a11.shape).copy()
+            self._bell_det = self._bell_a11 * self._bell_a22 - self._bell_a12 * self._bell_a12
+            with np.errstate(invalid="ignore", divide="ignore"):
+                self._bell_log_det_term = -lengths / 2 * LOG_PI - 0.5 * np.log(self._bell_det)
             # The rest model is the speed regression on the constant alone, with the bell model's prior on it.
             rest_D = float(priors.speed.D[1, 1])
             self._rest_D_inv = 1.0 / rest_D
@@ -145,7 +153,8 @@ class HypothesisSet:
                   self._newest_position, self._centring, self._prior_block, self._position_gamma,
                   self.priors.position.D, self.priors.position.S]
         if self.priors.speed is not None:
-            arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S]
+            arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S, self._bell_a11,
+                       self._bell_a12, self._bell_a22, self._bell_det, self._bell_log_det_term]
         return int(sum(a.nbytes for a in arrays))
 
     def starts(self) -> np.ndarray:
@@ -228,14 +237,17 @@ class HypothesisSet:
         hy_phi = self._reversed_phi[bell_model, n, :longest] @ newest_first
         hy_one = self.slot_speed_sum[slot]
         yy = self.slot_speed_sq[slot]
-        a11 = self._sum_phi_sq[bell_model, n] + self._speed_D_inv[0, 0]
-        a12 = self._sum_phi[bell_model, n] + self._speed_D_inv[0, 1]
-        a22 = n + self._speed_D_inv[1, 1]
-        det = a11 * a22 - a12 * a12
+        a11 = self._bell_a11[bell_model, n]
+        a12 = self._bell_a12[bell_model, n]
+        a22 = self._bell_a22[bell_model, n]
+        det = self._bell_det[bell_model, n]
         w1 = (a22 * hy_phi - a12 * hy_one) / det
         w2 = (a11 * hy_one - a12 * hy_phi) / det
         post = self._speed_S + yy - (hy_phi * w1 + hy_one * w2)
-        log_p = self._speed_log_evidence(n, det, post, self._speed_constant)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            log_p = (self._bell_log_det_term[bell_model, n] - (n + self.priors.speed.nu) / 2 * np.log(post)
+                     + self._speed_gamma[n] + self._speed_constant)
+        log_p = np.where(post > 0, log_p, NEG_INF)
         if self.rest_model:
             rest = model == self.bells
             a = n + self._rest_D_inv
