@@ -1,5 +1,6 @@
 """``vmci bench``: per-sample time and state memory of the online segmenter; ``--stream``/``--qualisys``
-measure the Zenoh service path and the Qualisys bridge."""
+measure the Zenoh service path and the Qualisys bridge; ``--footprint`` what ``vmci serve`` costs a small
+computer (memory, start-up, CPU), beside the code of another checkout with ``--baseline``."""
 
 from __future__ import annotations
 
@@ -17,6 +18,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hours", type=float, default=1.0, help="length of the simulated stream (default 1 h)")
     parser.add_argument("--stream", action="store_true", help="500 Hz through Zenoh: latency, drops, rigs per process")
     parser.add_argument("--qualisys", action="store_true", help="60 s at 500 Hz through the QTM emulator and bridge")
+    parser.add_argument("--footprint", action="store_true",
+                        help="vmci serve's start-up, RSS and CPU idle and with 1 and 8 rigs, and the engine step")
+    parser.add_argument("--baseline", metavar="PYTHON",
+                        help="with --footprint: also measure the vmci_services of this interpreter (e.g. an older "
+                             "checkout's .venv/bin/python), interleaved in the same run")
+    parser.add_argument("--seconds", type=float, default=60.0,
+                        help="with --footprint: seconds of each 1-rig and 8-rig run (default 60)")
+    parser.add_argument("--wrap", default="", metavar="COMMAND",
+                        help="with --footprint: run vmci serve under this command, which must exec it, e.g. "
+                             "'taskset -c 1' or 'systemd-run --scope -p MemoryMax=80M -p CPUQuota=10%%'")
 
 
 def _progress(name: str, stream_s: float) -> None:
@@ -27,7 +38,18 @@ def main(args: argparse.Namespace) -> int:
     if args.hours <= 0:
         print("vmci bench: --hours must be positive", file=sys.stderr)
         return 2
-    if args.stream:
+    if args.footprint:
+        from vmci_services.footprint_bench import run_footprint_bench
+
+        if args.seconds <= 0:
+            print("vmci bench: --seconds must be positive", file=sys.stderr)
+            return 2
+        if args.baseline is not None and not Path(args.baseline).is_file():
+            print(f"vmci bench: no interpreter {args.baseline} (--baseline)", file=sys.stderr)
+            return 2
+        result = run_footprint_bench(dataset=args.dataset, baseline=args.baseline, seconds=args.seconds, wrap=args.wrap,
+                                     progress=lambda line: print(f"  footprint: {line}", file=sys.stderr, flush=True))
+    elif args.stream:
         from vmci_services.stream_bench import main_bench as stream_main
 
         result = stream_main()
