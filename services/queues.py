@@ -17,9 +17,10 @@ long (the event loop's timers have millisecond resolution)."""
 IDLE_WAKE_S = 0.02
 """Longest sleep in doorbell mode without a frame: a bound on the wait should a ring come before its frame
 is in the ring channel, and what an idle service wakes for."""
-BUSY_FRAMES_PER_S = 4000.0
-"""Above this many frames per second (eight 500 Hz rigs) the doorbell's Python callback per frame would cost
-more than polling: the queue polls. It rings again below half of it."""
+BUSY_FRAMES_PER_S = 1500.0
+"""Above this many frames per second (three 500 Hz rigs) the doorbell's Python callback per frame costs more
+than polling (``vmci bench --footprint``: at eight 500 Hz rigs it took more CPU than the 1 ms poll), so the
+queue polls. It rings again below half of it."""
 _RATE_WINDOW_S = 0.5
 
 

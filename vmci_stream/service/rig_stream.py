@@ -35,7 +35,7 @@ class Samples:
     percentiles of a long run stay representative in bounded memory.
     """
 
-    def __init__(self, scale: float = 1.0, limit: int = 1 << 17) -> None:
+    def __init__(self, scale: float = 1.0, limit: int = 1 << 14) -> None:
         self.scale = scale
         self.interval = array("q")
         self._run = array("q")
