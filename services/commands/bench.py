@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "pick_and_place"
@@ -21,8 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--footprint", action="store_true",
                         help="vmci serve's start-up, RSS and CPU idle and with 1 and 8 rigs, and the engine step")
     parser.add_argument("--baseline", metavar="PYTHON",
-                        help="with --footprint: also measure the vmci_services of this interpreter (e.g. an older "
-                             "checkout's .venv/bin/python), interleaved in the same run")
+                        help="with --footprint or --stream: also measure the vmci_services of this interpreter (e.g. "
+                             "an older checkout's .venv/bin/python) in the same run")
     parser.add_argument("--seconds", type=float, default=60.0,
                         help="with --footprint: seconds of each 1-rig and 8-rig run (default 60)")
     parser.add_argument("--wrap", default="", metavar="COMMAND",
@@ -34,9 +36,22 @@ def _progress(name: str, stream_s: float) -> None:
     print(f"  {name}: {stream_s / 60:.1f} min of stream", file=sys.stderr, flush=True)
 
 
+def _baseline_stream_bench(python: str) -> dict:
+    """``vmci bench --stream`` of another interpreter's code, right after this code's, for same-run ratios."""
+    print(f"  stream bench: now the baseline, {python}", file=sys.stderr, flush=True)
+    with tempfile.TemporaryDirectory() as folder:
+        result = Path(folder) / "stream.json"
+        subprocess.run([python, "-m", "vmci_services.cli", "bench", "--stream", "--json", str(result)], check=True,
+                       stdout=subprocess.DEVNULL, cwd=folder)
+        return json.loads(result.read_text())
+
+
 def main(args: argparse.Namespace) -> int:
     if args.hours <= 0:
         print("vmci bench: --hours must be positive", file=sys.stderr)
+        return 2
+    if args.baseline is not None and not Path(args.baseline).is_file():
+        print(f"vmci bench: no interpreter {args.baseline} (--baseline)", file=sys.stderr)
         return 2
     if args.footprint:
         from vmci_services.footprint_bench import run_footprint_bench
@@ -44,15 +59,14 @@ def main(args: argparse.Namespace) -> int:
         if args.seconds <= 0:
             print("vmci bench: --seconds must be positive", file=sys.stderr)
             return 2
-        if args.baseline is not None and not Path(args.baseline).is_file():
-            print(f"vmci bench: no interpreter {args.baseline} (--baseline)", file=sys.stderr)
-            return 2
         result = run_footprint_bench(dataset=args.dataset, baseline=args.baseline, seconds=args.seconds, wrap=args.wrap,
                                      progress=lambda line: print(f"  footprint: {line}", file=sys.stderr, flush=True))
     elif args.stream:
         from vmci_services.stream_bench import main_bench as stream_main
 
         result = stream_main()
+        if args.baseline is not None:
+            result = {"this": result, "baseline": _baseline_stream_bench(args.baseline)}
     elif args.qualisys:
         from vmci_services.qualisys_bench import main_bench as qualisys_main
 
