@@ -266,6 +266,8 @@ class HypothesisSet:
     # ------------------------------------------------------------ pruning
     def keep(self, keep: np.ndarray) -> None:
         """Keep the hypotheses where ``keep`` is true (order preserved); drop slots no hypothesis uses."""
+        if keep.all():  # every slot is always in use by some hypothesis, so keeping all changes nothing
+            return
         P = self.n_parts
         slot = self.part_slot[:P][keep]
         model = self.part_model[:P][keep]
@@ -277,13 +279,15 @@ class HypothesisSet:
         first_of_run[:1] = True
         np.not_equal(slot[1:], slot[:-1], out=first_of_run[1:])
         used = slot[first_of_run]
-        remap = np.cumsum(first_of_run) - 1
         s = used.size
-        for array in (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum, self.slot_speed_sq):
-            array[:s] = array[used]
+        if s < self.n_slots:  # some slot lost its last hypothesis: close the gaps
+            for array in (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum,
+                          self.slot_speed_sq):
+                array[:s] = array[used]
+            slot = np.cumsum(first_of_run) - 1
         self.n_slots = s
         self.n_parts = slot.size
-        self.part_slot[: slot.size] = remap
+        self.part_slot[: slot.size] = slot
         self.part_model[: slot.size] = model
 
     def drop_full_segments(self, length: np.ndarray) -> None:
