@@ -101,6 +101,10 @@ class HypothesisSet:
         lengths = np.arange(self.max_len + 1)
         self._position_constant = priors.position.constant()
         self._position_gamma = log_multivariate_gamma((lengths + priors.position.nu) / 2, d)
+        # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample: only the last column
+        # changes from step to step.
+        self._centring = np.zeros((2 * d, 2 * d + 1))
+        self._centring[:, : 2 * d] = np.eye(2 * d)
         self._prior_block = np.zeros((2 * d, 2 * d))
         self._prior_block[:d, :d] = priors.position.D_inv
         self._prior_block[d:, d:] = priors.position.S
@@ -110,6 +114,14 @@ class HypothesisSet:
             self._speed_S = float(priors.speed.S[0, 0])
             self._speed_constant = priors.speed.constant()
             self._speed_gamma = log_multivariate_gamma((lengths + priors.speed.nu) / 2, 1)
+            # Everything of the bell model's evidence that depends only on (bell, length), tabulated once: the
+            # same arithmetic in the same order as per step, so the scores are bit for bit the same.
+            self._bell_a11 = self._sum_phi_sq + self._speed_D_inv[0, 0]
+            self._bell_a12 = self._sum_phi + self._speed_D_inv[0, 1]
+            self._bell_a22 = np.broadcast_to(lengths + self._speed_D_inv[1, 1], self._bell_a11.shape).copy()
+            self._bell_det = self._bell_a11 * self._bell_a22 - self._bell_a12 * self._bell_a12
+            with np.errstate(invalid="ignore", divide="ignore"):
+                self._bell_log_det_term = -lengths / 2 * LOG_PI - 0.5 * np.log(self._bell_det)
             # The rest model is the speed regression on the constant alone, with the bell model's prior on it.
             rest_D = float(priors.speed.D[1, 1])
             self._rest_D_inv = 1.0 / rest_D
@@ -138,10 +150,11 @@ class HypothesisSet:
     def state_bytes(self) -> int:
         arrays = [self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum, self.slot_speed_sq,
                   self.part_slot, self.part_model, self.viterbi, self.potential, self.speed_ring, self._moment,
-                  self._newest_position, self._prior_block, self._position_gamma,
+                  self._newest_position, self._centring, self._prior_block, self._position_gamma,
                   self.priors.position.D, self.priors.position.S]
         if self.priors.speed is not None:
-            arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S]
+            arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S, self._bell_a11,
+                       self._bell_a12, self._bell_a22, self._bell_det, self._bell_log_det_term]
         return int(sum(a.nbytes for a in arrays))
 
     def starts(self) -> np.ndarray:
@@ -181,9 +194,9 @@ class HypothesisSet:
     def score(self, t: int, log_hazard: float, log_stay: float) -> np.ndarray:
         """Viterbi score and potential of every hypothesis for its segment ending at t; returns the lengths."""
         slot = self.part_slot[: self.n_parts]
-        n_slot = (t - self.slot_start[: self.n_slots] + 1).astype(np.float64)
-        slot_fit = self.slot_prior[: self.n_slots] + self._position_evidence(n_slot)
-        length = t - self.slot_start[slot] + 1
+        slot_length = t - self.slot_start[: self.n_slots] + 1
+        slot_fit = self.slot_prior[: self.n_slots] + self._position_evidence(slot_length)
+        length = slot_length[slot]
         scores = slot_fit[slot] + log_hazard + (length - 1) * log_stay
         if self.priors.speed is None:
             self.viterbi = self.potential = scores
@@ -193,14 +206,13 @@ class HypothesisSet:
             self.potential = scores + unrejected
         return length
 
-    def _position_evidence(self, n: np.ndarray) -> np.ndarray:
+    def _position_evidence(self, lengths: np.ndarray) -> np.ndarray:
         prior = self.priors.position
         d = self.d
+        n = lengths.astype(np.float64)
         moments = self.slot_moments[: self.n_slots]
         if self.position_frame == "goal":
-            # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample
-            K = np.zeros((2 * d, 2 * d + 1))
-            K[:, : 2 * d] = np.eye(2 * d)
+            K = self._centring
             K[:d, -1] = K[d:, -1] = -self._newest_position
             centred = K @ moments @ K.T
         else:
@@ -210,7 +222,7 @@ class HypothesisSet:
             -n * d / 2 * LOG_PI
             - d / 2 * log_det_A
             - (n + prior.nu) / 2 * log_det_post
-            + self._position_gamma[n.astype(np.int64)]
+            + self._position_gamma[lengths]
             + self._position_constant
         )
 
@@ -225,14 +237,17 @@ class HypothesisSet:
         hy_phi = self._reversed_phi[bell_model, n, :longest] @ newest_first
         hy_one = self.slot_speed_sum[slot]
         yy = self.slot_speed_sq[slot]
-        a11 = self._sum_phi_sq[bell_model, n] + self._speed_D_inv[0, 0]
-        a12 = self._sum_phi[bell_model, n] + self._speed_D_inv[0, 1]
-        a22 = n + self._speed_D_inv[1, 1]
-        det = a11 * a22 - a12 * a12
+        a11 = self._bell_a11[bell_model, n]
+        a12 = self._bell_a12[bell_model, n]
+        a22 = self._bell_a22[bell_model, n]
+        det = self._bell_det[bell_model, n]
         w1 = (a22 * hy_phi - a12 * hy_one) / det
         w2 = (a11 * hy_one - a12 * hy_phi) / det
         post = self._speed_S + yy - (hy_phi * w1 + hy_one * w2)
-        log_p = self._speed_log_evidence(n, det, post, self._speed_constant)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            log_p = (self._bell_log_det_term[bell_model, n] - (n + self.priors.speed.nu) / 2 * np.log(post)
+                     + self._speed_gamma[n] + self._speed_constant)
+        log_p = np.where(post > 0, log_p, NEG_INF)
         if self.rest_model:
             rest = model == self.bells
             a = n + self._rest_D_inv
@@ -251,18 +266,28 @@ class HypothesisSet:
     # ------------------------------------------------------------ pruning
     def keep(self, keep: np.ndarray) -> None:
         """Keep the hypotheses where ``keep`` is true (order preserved); drop slots no hypothesis uses."""
+        if keep.all():  # every slot is always in use by some hypothesis, so keeping all changes nothing
+            return
         P = self.n_parts
         slot = self.part_slot[:P][keep]
         model = self.part_model[:P][keep]
         self.viterbi = self.viterbi[keep]
         self.potential = self.potential[keep]
-        used, remap = np.unique(slot, return_inverse=True)
+        # part_slot never decreases (a new slot is the highest and its hypotheses go last; keeping preserves the
+        # order), so the slots still used are where a run of equal slots starts: np.unique without its sort.
+        first_of_run = np.empty(slot.size, dtype=bool)
+        first_of_run[:1] = True
+        np.not_equal(slot[1:], slot[:-1], out=first_of_run[1:])
+        used = slot[first_of_run]
         s = used.size
-        for array in (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum, self.slot_speed_sq):
-            array[:s] = array[used]
+        if s < self.n_slots:  # some slot lost its last hypothesis: close the gaps
+            for array in (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum,
+                          self.slot_speed_sq):
+                array[:s] = array[used]
+            slot = np.cumsum(first_of_run) - 1
         self.n_slots = s
         self.n_parts = slot.size
-        self.part_slot[: slot.size] = remap
+        self.part_slot[: slot.size] = slot
         self.part_model[: slot.size] = model
 
     def drop_full_segments(self, length: np.ndarray) -> None:
