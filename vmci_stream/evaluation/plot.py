@@ -84,12 +84,10 @@ def plot_segmentation(
         if len(true_boundaries_s) or len(detected_boundaries_s):
             speed_axes.legend(loc="upper right", fontsize="small")
         speed_axes.set_title(title)
-        figure.tight_layout()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        figure.savefig(path, format="png")
-    finally:
+    except BaseException:
         plt.close(figure)
-    return path
+        raise
+    return _save(figure, path)
 
 
 def plot_confusion(path: str | Path, table: dict[str, dict[str, int]], title: str) -> Path:
@@ -113,6 +111,15 @@ def plot_confusion(path: str | Path, table: dict[str, dict[str, int]], title: st
         axes.set_xlabel("named")
         axes.set_ylabel("labelled")
         axes.set_title(title)
+    except BaseException:
+        plt.close(figure)
+        raise
+    return _save(figure, path)
+
+
+def _save(figure: plt.Figure, path: Path) -> Path:
+    """Lay out, write as PNG (creating the folder) and close the figure, whatever happens."""
+    try:
         figure.tight_layout()
         path.parent.mkdir(parents=True, exist_ok=True)
         figure.savefig(path, format="png")
