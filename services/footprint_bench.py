@@ -29,7 +29,9 @@ _PREFIX = "vmci"
 READY_LINE = "segmenting"
 """``vmci serve`` logs this once its subscribers are declared: the moment it is ready for frames."""
 _CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
-ENGINE_ROUNDS = 3
+ENGINE_ROUNDS = 5
+"""Rounds of the engine-step run per interpreter, interleaved. Other work on the machine only ever slows a
+round down, so the fastest round (``p50_us_best``) is the steadiest figure; the median is reported beside it."""
 _SETTLE_S = 2.0
 """CPU is counted from this long after the publisher starts (past its start-up and the service's first rig)."""
 
@@ -198,7 +200,9 @@ def run_footprint_bench(
     for name in pythons:
         figures[name]["engine_step"] = {
             "p50_us": statistics.median(s["p50_us"] for s in steps[name]),
+            "p50_us_best": min(s["p50_us"] for s in steps[name]),
             "p99_us": statistics.median(s["p99_us"] for s in steps[name]),
+            "p99_us_best": min(s["p99_us"] for s in steps[name]),
             "change_points": sorted({s["change_points"] for s in steps[name]}),
         }
     # Each phase for every interpreter before the next phase: a slow spell of the machine hits both alike.
@@ -235,6 +239,8 @@ def _ratios(this: dict[str, object], baseline: dict[str, object]) -> dict[str, f
         "one_rig_rss_mb": (this["one_rig"]["rss_mb"], baseline["one_rig"]["rss_mb"]),  # type: ignore[index]
         "eight_rigs_rss_mb": (this["eight_rigs"]["rss_mb"], baseline["eight_rigs"]["rss_mb"]),  # type: ignore[index]
         "engine_step_p50_us": (this["engine_step"]["p50_us"], baseline["engine_step"]["p50_us"]),  # type: ignore[index]
+        "engine_step_p50_us_best": (this["engine_step"]["p50_us_best"],  # type: ignore[index]
+                                    baseline["engine_step"]["p50_us_best"]),  # type: ignore[index]
         "engine_step_p99_us": (this["engine_step"]["p99_us"], baseline["engine_step"]["p99_us"]),  # type: ignore[index]
     }
     return {name: ratio(float(a), float(b)) for name, (a, b) in pairs.items()}  # type: ignore[arg-type]
