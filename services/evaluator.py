@@ -27,7 +27,7 @@ from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, LiveDemoResult, RigEv
 from vmci_stream.evaluation.plot import plot_segmentation
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.stream.pipeline import SegmenterParams
-from vmci_stream.wire.keys import KEY_PREFIX, key_for
+from vmci_stream.wire.keys import KEY_PREFIX, is_literal_rig, key_for
 from vmci_stream.wire.messages import EvaluationReport, encode_message
 
 log = logging.getLogger("vmci.evaluator")
@@ -98,6 +98,8 @@ class LiveEvaluator:
         if len(parts) < 3:
             return
         rig, channel = parts[-2], parts[-1]
+        if not is_literal_rig(rig):  # a put on a wildcard key: no rig, and no report key derived from it
+            return
         evaluation = self._rig(rig)
         outcome = None
         if channel == "labels":

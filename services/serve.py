@@ -15,6 +15,7 @@ import gc
 import logging
 import signal
 import time
+from collections import Counter
 from pathlib import Path
 
 import zenoh
@@ -24,7 +25,7 @@ from vmci_services.zenoh_config import add_zenoh_arguments, session_config
 from vmci_stream.errors import FileFormatError
 from vmci_stream.service.config import ServiceConfig, load_config, parse_config
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
-from vmci_stream.wire.keys import key_for, rig_of_key
+from vmci_stream.wire.keys import is_literal_rig, key_for, rig_of_key
 from vmci_stream.wire.messages import encode_message
 
 log = logging.getLogger("vmci.serve")
@@ -77,13 +78,48 @@ class EventOutput:
             self._pending.clear()
 
 
+class Admission:
+    """Which new rigs the service takes on: at most ``max_rigs`` live, at most ``per_s`` a second (a burst of
+    as many). Taking a rig on costs milliseconds (two publishers), so a flood of fresh names is refused at
+    this rate instead of starving the rigs already running."""
+
+    def __init__(self, max_rigs: int, per_s: float) -> None:
+        self.max_rigs = max_rigs
+        self.per_s = per_s
+        self._tokens = max(1.0, per_s)
+        self._at = time.monotonic()
+
+    def refusal(self, live_rigs: int) -> str | None:
+        """None when one more rig may be taken on now (and counts it), else the refusal's kind."""
+        if live_rigs >= self.max_rigs:
+            return "too_many_rigs"
+        now = time.monotonic()
+        self._tokens = min(max(1.0, self.per_s), self._tokens + (now - self._at) * self.per_s)
+        self._at = now
+        if self._tokens < 1.0:
+            return "admission_limited"
+        self._tokens -= 1.0
+        return None
+
+
 class SegmenterService:
-    """Segments every rig matching the configuration's key expressions, each with its own state."""
+    """Segments every rig matching the configuration's key expressions, each with its own state.
+
+    A rig is taken on with its first payload, if its key's rig chunk is literal (a put on
+    ``vmci/*/frames`` is refused, or its events would reach every rig's subscribers) and
+    :class:`Admission` allows; it is forgotten, publishers and all, ``evict_after_s`` after its stream
+    ended and it fell silent. Refusals are counted in ``refused`` and logged once per kind.
+    """
 
     def __init__(self, session: zenoh.Session, config: ServiceConfig) -> None:
         self.session = session
         self.config = config
         self.streams: dict[str, RigStream] = {}
+        self.refused: Counter[str] = Counter()
+        """Payloads refused before reaching a rig, by kind (``SERVICE_REFUSAL_KINDS``)."""
+        self.evicted = 0
+        """Rigs forgotten after their stream ended and they fell silent."""
+        self._admission = Admission(config.max_rigs, config.new_rigs_per_s)
         self._publishers: dict[str, tuple[EventOutput, zenoh.Publisher]] = {}
         self._routes: dict[str, tuple[str, RigStream, EventOutput, zenoh.Publisher]] = {}
         """Frames key -> its rig, stream and publishers: one lookup per frame."""
@@ -93,10 +129,17 @@ class SegmenterService:
         self.ready = asyncio.Event()
         """Set once the subscribers are declared: frames published from then on are received."""
 
+    def _refuse(self, kind: str, key: str) -> None:
+        if kind not in self.refused:
+            log.warning("refused a payload on %s (%s); further ones of this kind are only counted", key, kind)
+        self.refused[kind] += 1
+
     def _stream(self, rig: str) -> tuple[RigStream, EventOutput, zenoh.Publisher]:
         stream = self.streams.get(rig)
         if stream is None:
-            stream = RigStream(rig, self.config.segmenter, self.config.hand_marker, self.config.source_rate_hz)
+            config = self.config
+            stream = RigStream(rig, config.segmenter, config.hand_marker, config.source_rate_hz,
+                               max_time_jump_s=config.max_time_jump_s, clock_change_frames=config.clock_change_frames)
             self.streams[rig] = stream
             log.info("rig %s: first payload, segmenting", rig)
         if rig not in self._publishers:
@@ -155,6 +198,14 @@ class SegmenterService:
             rig = rig_of_key(key, "frames", self.config.key_prefix)
             if rig is None:
                 return
+            if not is_literal_rig(rig):
+                self._refuse("not_literal_rig", key)
+                return
+            if rig not in self.streams:
+                refusal = self._admission.refusal(len(self.streams))
+                if refusal is not None:
+                    self._refuse(refusal, key)
+                    return
             route = self._routes[key] = (rig, *self._stream(rig))
         rig, stream, segments, _ = route
         try:
@@ -173,6 +224,8 @@ class SegmenterService:
         self._publish(rig, stream, segments, outcome, arrival)
 
     def _publish(self, rig: str, stream: RigStream, segments: EventOutput, outcome: Outcome, arrival: int) -> None:
+        if outcome.previous is not None:
+            self._publish(rig, stream, segments, outcome.previous, arrival)
         now = time.monotonic()
         if outcome.started is not None:
             segments.put(encode_message(outcome.started), now)
@@ -186,6 +239,22 @@ class SegmenterService:
             segments.put(encode_message(outcome.end), now)
             log.info("rig %s: end of stream %s after %d frames%s", rig, outcome.end.demo or "", outcome.end.frames,
                      " (its frames stopped)" if outcome.end.timed_out else "")
+
+    def evict_silent_rigs(self) -> None:
+        """Forget the rigs whose stream has ended and that sent nothing for ``evict_after_s``: state,
+        publishers, route and metrics (a rig that comes back later starts a new run)."""
+        horizon = time.perf_counter_ns() - int(self.config.evict_after_s * 1e9)
+        silent = [rig for rig, stream in self.streams.items() if not stream.open and stream.last_payload_ns < horizon]
+        for rig in silent:
+            del self.streams[rig]
+            self._routes.pop(key_for(rig, "frames", self.config.key_prefix), None)
+            segments, metrics = self._publishers.pop(rig)
+            segments.flush(time.monotonic() + MATCH_GRACE_S)
+            segments.publisher.undeclare()
+            metrics.undeclare()
+        if silent:
+            self.evicted += len(silent)
+            log.info("forgot %d silent rig(s) whose streams had ended; %d live", len(silent), len(self.streams))
 
     def end_idle_streams(self) -> None:
         """End the streams of rigs whose frames stopped ``idle_end_s`` ago (see ServiceConfig.idle_end_s)."""
@@ -206,9 +275,13 @@ class SegmenterService:
             await asyncio.sleep(interval)
             now = loop.time()
             self.end_idle_streams()
+            self.evict_silent_rigs()
             for rig, stream in list(self.streams.items()):
+                if rig not in self.streams:  # evicted while this loop yielded
+                    continue
                 metrics = stream.metrics(interval_s=now - last, queue_depth=self.queue_depth,
-                                         queue_capacity=self.config.queue_capacity)
+                                         queue_capacity=self.config.queue_capacity,
+                                         service_refused=dict(self.refused), live_rigs=len(self.streams))
                 self._publishers[rig][1].put(encode_message(metrics))
                 # One rig per turn: a rig's metrics take ~0.3 ms, and 50 at once held every frame back 15 ms.
                 await asyncio.sleep(0)

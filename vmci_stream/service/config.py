@@ -12,6 +12,9 @@ Example (TOML)::
     queue_capacity = 32768
     metrics_interval_s = 1.0
     idle_end_s = 30.0              # a rig silent this long has its stream ended; 0 = never
+    max_rigs = 256                 # live rigs at most; beyond, new rigs are refused
+    new_rigs_per_s = 50            # rigs taken on per second at most
+    evict_after_s = 10.0           # an ended rig silent this long is forgotten
 
     [zenoh]
     mode = "peer"
@@ -38,6 +41,8 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 from vmci_stream.wire.keys import KEY_PREFIX
+from vmci_stream.wire.messages import MAX_MESSAGE_BYTES, check_json_bounds
+from vmci_stream.wire.rejections import PayloadError
 
 _ENDPOINT = re.compile(r"^[a-z0-9]+/\S+$")
 # A rig is one key chunk: no '/', and the wildcards and verbatim marker only as key expressions allow
@@ -75,17 +80,40 @@ class ServiceConfig(BaseModel):
         description="rig names or key-expression chunks ('*', 'lab-$*'): one subscriber on <prefix>/<rig>/frames each",
     )
     hand_marker: str = Field(HAND_MARKER, min_length=1)
-    source_rate_hz: float | None = Field(None, gt=0, description="source rate for frames that do not carry it")
+    source_rate_hz: float | None = Field(None, gt=0, le=100_000,
+                                         description="source rate for frames that do not carry it")
     queue_capacity: int = Field(
-        32768, ge=1,
+        32768, ge=1, le=1 << 20,
         description="frames buffered between Zenoh and the segmenter per key expression of `rigs` (all rigs it "
                     "matches together): 0.65 s of 50 rigs at 500 Hz; when full the oldest is dropped")
-    metrics_interval_s: float = Field(1.0, gt=0)
+    metrics_interval_s: float = Field(1.0, ge=0.01, le=3600)
     idle_end_s: float = Field(
-        30.0, ge=0,
+        30.0, ge=0, le=86_400,
         description="a rig whose frames stop this long (wall clock) without an end of stream has its stream ended "
                     "by the service: its last change points are flushed and what comes next is a new stream; "
                     "0 = never. Checked every metrics interval.")
+    max_rigs: int = Field(
+        256, ge=1, le=10_000,
+        description="live rigs at most: a new rig beyond them is refused (counted as too_many_rigs) until one "
+                    "is evicted; each costs ~13 kB, two publishers and a metrics message per interval")
+    new_rigs_per_s: float = Field(
+        50.0, gt=0, le=10_000,
+        description="rigs taken on per second at most (a burst of as many): taking one on declares two "
+                    "publishers, ~3 ms, and a flood of names must not starve the running rigs; frames of a rig "
+                    "not yet taken on are refused (admission_limited)")
+    evict_after_s: float = Field(
+        10.0, ge=0, le=86_400,
+        description="a rig whose stream has ended (end of stream or idle_end_s) and that sent nothing since "
+                    "for this long is forgotten: its state, publishers and metrics go; if it comes back it "
+                    "starts a new run")
+    max_time_jump_s: float = Field(
+        1.0, gt=0, le=86_400,
+        description="a frame whose time runs further ahead of the previous frame's than the wall time between "
+                    "their arrivals plus this is refused (time_jump)")
+    clock_change_frames: int = Field(
+        10, ge=2, le=100_000,
+        description="this many frames in a row refused by the stream's clock that agree with each other restart "
+                    "the stream on their clock (stream_started reason clock_changed)")
     segmenter: SegmenterParams = Field(default_factory=SegmenterParams)
 
     @field_validator("rigs")
@@ -124,9 +152,13 @@ def load_config(path: str | Path) -> ServiceConfig:
     """Read a ``.toml`` or ``.json`` service configuration; errors name the file and the field."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as file:
+            raw = check_json_bounds(file.read(MAX_MESSAGE_BYTES + 1))
+        text = raw.decode("utf-8")
     except (OSError, UnicodeDecodeError) as error:
         raise FileFormatError(path, f"cannot read: {error}") from None
+    except PayloadError as error:  # too large, or nested deeper than any configuration (TOML tables too)
+        raise FileFormatError(path, str(error).removeprefix("malformed: ").replace("JSON", "text")) from None
     try:
         payload = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
     except json.JSONDecodeError as error:

@@ -11,13 +11,13 @@ from __future__ import annotations
 import time
 from array import array
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
 from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
-from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder
+from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder, MarkerSample
 from vmci_stream.wire.messages import (
     EndOfStream, Metrics, Percentiles, SegmentEvent, StartReason, StreamStarted, decode_message,
 )
@@ -71,6 +71,8 @@ class Outcome:
     end: EndOfStream | None = None
     rejected: PayloadError | None = None
     first_of_kind: bool = False
+    previous: Outcome | None = None
+    """Published before this one: the end of the stream that this payload's stream replaces."""
 
 
 NOTHING = Outcome()
@@ -82,10 +84,17 @@ class RigStream:
 
     ``run_id`` tells this service run apart from earlier ones (default: the wall clock now), so that a
     receiver seeing sequence numbers start again at 0 knows the segmenter restarted rather than lost events.
+
+    The stream's clock is the latest accepted frame's time. A frame is refused when its time is not after
+    it (``time_backwards``) or runs ahead of it by more than the wall time since that frame's arrival plus
+    ``max_time_jump_s`` (``time_jump``): one forged frame far in the future would otherwise make every
+    later real frame look old. When ``clock_change_frames`` refused frames in a row agree with each other
+    (each after the previous, none jumping), the source's clock did change: the stream ends and a new one
+    starts from the latest of them (reason ``clock_changed``).
     """
 
     def __init__(self, rig: str, params: SegmenterParams, hand_marker: str, default_rate_hz: float | None,
-                 run_id: int | None = None) -> None:
+                 run_id: int | None = None, *, max_time_jump_s: float = 1.0, clock_change_frames: int = 10) -> None:
         self.rig = rig
         self.run_id = time.time_ns() if run_id is None else run_id
         self.params = params
@@ -107,6 +116,8 @@ class RigStream:
         """Per frame: from its arrival (Zenoh's reception stamp) to the end of its processing, queueing included."""
         self.latency_ms = Samples(1e-6)
         """Per event: from the triggering frame's arrival to the event's publication."""
+        self.last_payload_ns = time.perf_counter_ns()
+        """Arrival of the latest payload of any kind (``perf_counter_ns``)."""
         self._decoder = MarkerDecoder(hand_marker)
         self._segmenter: StreamSegmenter | None = None
         self._start_reason: StartReason = "service_started"
@@ -116,6 +127,13 @@ class RigStream:
         self._last_arrival_ns = 0
         self._last_frame_number = 0
         self._rejected_since_accepted = 0
+        self._max_jump_ns = round(max_time_jump_s * 1e9)
+        self._clock_change_frames = clock_change_frames
+        self._disagreeing = 0
+        """Frames in a row refused by the clock that agree with each other."""
+        self._disagreeing_time_ns = 0
+        self._disagreeing_arrival_ns = 0
+        self._disagreeing_frame = 0
         self._sequence = 0
         self._metrics_sequence = 0
         self._gaps_before = 0
@@ -125,6 +143,7 @@ class RigStream:
         """One payload of the rig's frames key, ``arrival_ns`` its ``perf_counter_ns`` arrival stamp."""
         started = time.perf_counter_ns()
         self.frames_in += 1
+        self.last_payload_ns = arrival_ns
         try:
             if payload[:1] == b"{":
                 outcome = self._end_of_stream(payload, arrival_ns)
@@ -146,9 +165,18 @@ class RigStream:
         sample = self._decoder.decode(payload)
         if sample.rig != self.rig:
             raise PayloadError("rig_mismatch", f"frame of rig {sample.rig!r} on the key of rig {self.rig!r}")
-        if self._last_time_ns is not None and sample.time_ns <= self._last_time_ns:
-            raise PayloadError("time_backwards", f"frame {sample.frame_number} at {sample.time_ns} ns, "
-                                                 f"not after the previous frame's {self._last_time_ns} ns")
+        last_time_ns = self._last_time_ns
+        if last_time_ns is not None:
+            if sample.time_ns <= last_time_ns:
+                return self._against_clock(payload, arrival_ns, sample, PayloadError(
+                    "time_backwards", f"frame {sample.frame_number} at {sample.time_ns} ns, not after the "
+                                      f"previous frame's {last_time_ns} ns"))
+            if self._jumps(sample, arrival_ns, last_time_ns, self._last_arrival_ns, self._last_frame_number):
+                return self._against_clock(payload, arrival_ns, sample, PayloadError(
+                    "time_jump", f"frame {sample.frame_number} at {sample.time_ns} ns, "
+                                 f"{(sample.time_ns - last_time_ns) / 1e9:.3g} s after the previous frame, which "
+                                 f"arrived {(arrival_ns - self._last_arrival_ns) / 1e9:.3g} s before it and is "
+                                 f"{sample.frame_number - self._last_frame_number} frame(s) earlier"))
         segmenter = self._segmenter_for(sample.rate_hz or self.default_rate_hz)
         position = sample.position_mm
         try:
@@ -157,9 +185,14 @@ class RigStream:
             raise PayloadError("rejected_by_engine", str(error)) from None
         self._last_time_ns = sample.time_ns
         self._last_arrival_ns = arrival_ns
-        if self._epoch_frames and sample.frame_number > self._last_frame_number:
+        self._disagreeing = 0
+        if self._epoch_frames and sample.frame_number > self._last_frame_number and last_time_ns is not None:
             # A payload rejected since the last accepted frame took one of the numbers in between.
-            self.dropped += max(0, sample.frame_number - self._last_frame_number - 1 - self._rejected_since_accepted)
+            missing = sample.frame_number - self._last_frame_number - 1 - self._rejected_since_accepted
+            # More missing frames than the time between the two could hold is a new numbering, not drops:
+            # one frame numbered 2**32 - 1 would otherwise count four billion of them.
+            if missing <= 1.5 * (sample.time_ns - last_time_ns) * segmenter.source_rate_hz / 1e9 + 2:
+                self.dropped += max(0, missing)
         self._rejected_since_accepted = 0
         self._last_frame_number = sample.frame_number
         self.frames_accepted += 1
@@ -173,6 +206,31 @@ class RigStream:
                                     first_time_ns=sample.time_ns)
             return Outcome(started=started, events=self._events(points, arrival_ns))
         return Outcome(events=self._events(points, arrival_ns)) if points else NOTHING
+
+    def _jumps(self, sample: MarkerSample, arrival_ns: int, since_time_ns: int, since_arrival_ns: int,
+               since_frame_number: int) -> bool:
+        """Whether a frame's time runs ahead of an earlier frame's by more than ``max_time_jump_s`` beyond what
+        either the wall time between their arrivals or the frames between their numbers account for: a
+        live source stays within the first, a recording replayed faster than real time within the second."""
+        rate_hz = self._segmenter.source_rate_hz if self._segmenter is not None else (
+            sample.rate_hz or self.default_rate_hz)
+        numbered_ns = (sample.frame_number - since_frame_number) * 1e9 / rate_hz if rate_hz else 0.0
+        explained_ns = max(arrival_ns - since_arrival_ns, numbered_ns, 0)
+        return sample.time_ns - since_time_ns - explained_ns > self._max_jump_ns
+
+    def _against_clock(self, payload: bytes, arrival_ns: int, sample: MarkerSample,
+                       refusal: PayloadError) -> Outcome:
+        """A frame the stream's clock refuses: refused, unless it completes a run of ``clock_change_frames``
+        that agree with each other, which restarts the stream on the new clock with this frame."""
+        agrees = self._disagreeing and sample.time_ns > self._disagreeing_time_ns and not self._jumps(
+            sample, arrival_ns, self._disagreeing_time_ns, self._disagreeing_arrival_ns, self._disagreeing_frame)
+        self._disagreeing = self._disagreeing + 1 if agrees else 1
+        self._disagreeing_time_ns, self._disagreeing_arrival_ns = sample.time_ns, arrival_ns
+        self._disagreeing_frame = sample.frame_number
+        if self._disagreeing < self._clock_change_frames:
+            raise refusal
+        ended = self._end(None, arrival_ns, reason="clock_changed")
+        return replace(self._frame(payload, arrival_ns), previous=ended)
 
     def _segmenter_for(self, rate_hz: float | None) -> StreamSegmenter:
         if rate_hz is None:
@@ -193,7 +251,7 @@ class RigStream:
             raise PayloadError("wrong_type", f"a {message.kind} message on the frames key")
         if message.rig != self.rig:
             raise PayloadError("rig_mismatch", f"end of stream of rig {message.rig!r} on the key of rig {self.rig!r}")
-        return self._end(message.demo, arrival_ns, timed_out=False)
+        return self._end(message.demo, arrival_ns, reason="end_of_stream")
 
     def expire(self, now_ns: int, idle_ns: int) -> Outcome | None:
         """End the stream when its last frame arrived more than ``idle_ns`` before ``now_ns``
@@ -201,21 +259,22 @@ class RigStream:
         flushed now, and whatever it sends next starts a new stream (its times may start again)."""
         if not self._epoch_frames or now_ns - self._last_arrival_ns <= idle_ns:
             return None
-        return self._end(None, now_ns, timed_out=True)
+        return self._end(None, now_ns, reason="idle_timeout")
 
-    def _end(self, demo: str | None, arrival_ns: int, *, timed_out: bool) -> Outcome:
+    def _end(self, demo: str | None, arrival_ns: int, *, reason: StartReason) -> Outcome:
+        """End the stream (its last change points, then its end marker); the next frame starts one for ``reason``."""
         points: list[ChangePoint] = []
         if self._segmenter is not None:
             points = self._segmenter.finish()
             self._gaps_before += self._segmenter_gaps()
         events = self._events(points, arrival_ns)
         end = EndOfStream(rig=self.rig, demo=demo, frames=self._epoch_frames, epoch=self.epoch, run_id=self.run_id,
-                          sequence=self._sequence, timed_out=timed_out)
-        self._new_epoch("idle_timeout" if timed_out else "end_of_stream")
+                          sequence=self._sequence, timed_out=reason == "idle_timeout")
+        self._new_epoch(reason)
         return Outcome(events=events, end=end)
 
     def _new_epoch(self, reason: StartReason) -> None:
-        self._segmenter, self._last_time_ns, self._epoch_frames = None, None, 0
+        self._segmenter, self._last_time_ns, self._epoch_frames, self._disagreeing = None, None, 0, 0
         self._start_reason, self._announced = reason, False
         self.epoch += 1
 
@@ -249,8 +308,15 @@ class RigStream:
         segmenter = self._segmenter
         return 0 if segmenter is None else segmenter.gaps_bridged + segmenter.restarts
 
-    def metrics(self, *, interval_s: float, queue_depth: int, queue_capacity: int) -> Metrics:
-        """The rig's metrics now; starts the next percentile interval."""
+    @property
+    def open(self) -> bool:
+        """Whether a stream is in progress (a frame accepted since the last end)."""
+        return self._epoch_frames > 0
+
+    def metrics(self, *, interval_s: float, queue_depth: int, queue_capacity: int,
+                service_refused: dict[str, int] | None = None, live_rigs: int = 1) -> Metrics:
+        """The rig's metrics now; starts the next percentile interval. ``service_refused`` and ``live_rigs``
+        are the service's, repeated in every rig's metrics."""
         segmenter = self._segmenter
         message = Metrics(
             rig=self.rig, sequence=self._metrics_sequence, wall_time_ns=time.time_ns(), interval_s=interval_s,
@@ -261,6 +327,7 @@ class RigStream:
             frame_latency_ms=self.frame_latency_ms.take(), latency_ms=self.latency_ms.take(),
             alive_particles=0 if segmenter is None else segmenter.alive_particles,
             state_bytes=0 if segmenter is None else segmenter.state_bytes,
+            service_refused=service_refused or {}, live_rigs=live_rigs,
         )
         self._metrics_sequence += 1
         return message

@@ -7,19 +7,33 @@ CHANNELS = ("frames", "labels", "segments", "metrics", "report")
 """Per-rig key layout: ``vmci/<rig>/<channel>`` (Zenoh keys and MCAP topics alike)."""
 
 
+NOT_LITERAL = frozenset("*$?#@/")
+"""Characters a rig name never holds: Zenoh's wildcards (``*``, ``**``, ``$*``), the reserved ``?``, ``#``
+and ``@``, and the chunk separator. A sample's key may hold them (Zenoh accepts a put on ``vmci/*/frames``),
+and a rig named ``*`` would publish on ``vmci/*/segments``, which every rig's subscriber receives."""
+
+
+def is_literal_rig(rig: str) -> bool:
+    """Whether ``rig`` is one literal key chunk, safe to publish under (no wildcard, no reserved character)."""
+    return bool(rig) and NOT_LITERAL.isdisjoint(rig)
+
+
 def key_for(rig: str, channel: str, prefix: str = KEY_PREFIX) -> str:
     return f"{prefix}/{rig}/{channel}"
 
 
 def rig_of_key(key: str, channel: str, prefix: str = KEY_PREFIX) -> str | None:
-    """The rig in ``<prefix>/<rig>/<channel>``, or None for a key of another layout."""
+    """The rig in ``<prefix>/<rig>/<channel>``, or None for a key of another layout.
+
+    The rig may still be a wildcard chunk (a sample's key can be one): check :func:`is_literal_rig`
+    before creating anything for it.
+    """
     head, tail = f"{prefix}/", f"/{channel}"
     if key.startswith(head) and key.endswith(tail):
         rig = key[len(head) : len(key) - len(tail)]
         if rig and "/" not in rig:
             return rig
     return None
-
 
 
 def frames_key(rig: str) -> str:

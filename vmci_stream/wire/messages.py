@@ -53,7 +53,7 @@ class EndOfStream(_Message):
                                                        "(no end of stream from the sender)")
 
 
-StartReason = Literal["service_started", "end_of_stream", "idle_timeout", "segmenter_failed"]
+StartReason = Literal["service_started", "end_of_stream", "idle_timeout", "segmenter_failed", "clock_changed"]
 
 
 class StreamStarted(_Message):
@@ -61,8 +61,9 @@ class StreamStarted(_Message):
     ``first_frame_number`` on, the rig is segmented with fresh state (sample indices count from that frame).
 
     ``reason`` says why the state is fresh: the service (re)started (``run_id`` is new, sequence numbers
-    start again at 0), the previous stream ended, its frames stopped for longer than the idle limit, or
-    its segmenter failed. ``docs/reliability.md`` has the restart semantics.
+    start again at 0), the previous stream ended, its frames stopped for longer than the idle limit, its
+    segmenter failed, or a run of consistent frames disagreed with the stream's clock (the source's clock
+    was reset or jumped, ``clock_changed``). ``docs/reliability.md`` has the restart semantics.
     """
 
     kind: Literal["stream_started"] = "stream_started"
@@ -151,6 +152,10 @@ class Metrics(_Message):
     latency_ms: Percentiles = Field(description="triggering frame's arrival to event publication over the interval")
     alive_particles: int = Field(ge=0, description="hypotheses the rig's segmenter keeps now")
     state_bytes: int = Field(ge=0, description="segmenter state memory of the rig")
+    service_refused: dict[str, int] = Field(
+        default_factory=dict, description="service-wide payloads refused before reaching any rig, by kind "
+                                          "(non-literal rig keys, rigs beyond the live-rig cap; schemas/README.md)")
+    live_rigs: int = Field(default=0, ge=0, description="rigs the service holds state for now")
 
 
 class DemoScore(_Message):
@@ -207,13 +212,60 @@ def encode_message(message: BaseModel) -> bytes:
     return message.model_dump_json().encode()
 
 
+MAX_MESSAGE_BYTES = 1 << 20
+"""The largest JSON message decoded: a labels message of a thousand segments is about 60 kB."""
+MAX_JSON_DEPTH = 16
+"""The deepest nesting of objects and arrays decoded: the messages nest at most four levels."""
+_OPENERS = {ord("{"), ord("[")}
+_CLOSERS = {ord("}"), ord("]")}
+
+
+def nested_deeper_than(data: bytes, max_depth: int) -> bool:
+    """Whether the objects and arrays of JSON ``data`` nest more than ``max_depth`` deep (brackets inside
+    strings ignored), found without parsing: the parser recurses once per level, and a hostile payload
+    nests 100 000 deep. Stops at the first level too deep."""
+    depth = 0
+    in_string = escaped = False
+    for byte in data:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif byte == 0x5C:  # backslash
+                escaped = True
+            elif byte == 0x22:
+                in_string = False
+        elif byte == 0x22:
+            in_string = True
+        elif byte in _OPENERS:
+            depth += 1
+            if depth > max_depth:
+                return True
+        elif byte in _CLOSERS:
+            depth -= 1
+    return False
+
+
+def check_json_bounds(data: bytes | str, max_bytes: int = MAX_MESSAGE_BYTES, max_depth: int = MAX_JSON_DEPTH) -> bytes:
+    """``data`` as bytes once it is at most ``max_bytes`` long and nests at most ``max_depth`` deep;
+    :class:`PayloadError` (``malformed``) otherwise, before any parser sees it."""
+    raw = data.encode() if isinstance(data, str) else bytes(data)
+    if len(raw) > max_bytes:
+        raise PayloadError("malformed", f"{len(raw)} bytes of JSON, more than the {max_bytes} a message may have")
+    # Counting brackets first keeps the byte scan off the common, shallow message.
+    if raw.count(b"{") + raw.count(b"[") > max_depth and nested_deeper_than(raw, max_depth):
+        raise PayloadError("malformed", f"JSON nested more than {max_depth} levels deep")
+    return raw
+
+
 def decode_message(
     data: bytes | str,
 ) -> Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport:
-    """Any JSON message, chosen by its ``kind``; :class:`PayloadError` says why a payload is not one."""
+    """Any JSON message, chosen by its ``kind``; :class:`PayloadError` says why a payload is not one
+    (``malformed`` for one too large or nested too deep, refused before parsing)."""
+    raw = check_json_bounds(data)
     try:
-        payload = json.loads(data)
-    except (ValueError, UnicodeDecodeError) as error:
+        payload = json.loads(raw)
+    except (ValueError, UnicodeDecodeError, RecursionError) as error:
         raise PayloadError("wrong_type", f"not JSON: {error}") from None
     kind = payload.get("kind") if isinstance(payload, dict) else None
     model = JSON_MESSAGES.get(kind) if isinstance(kind, str) else None

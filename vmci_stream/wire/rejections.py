@@ -10,11 +10,22 @@ PAYLOAD_ERROR_KINDS: dict[str, str] = {
     "missing_marker": "the frame lacks the hand marker the segmenter is configured for",
     "rig_mismatch": "the frame's rig differs from the rig in its key expression",
     "time_backwards": "frame time not after the previous frame's time of the same rig",
+    "time_jump": "frame time further ahead of the previous frame's than the wall time between their arrivals "
+                 "plus max_time_jump_s (a forged far-future frame must not make the real ones look old)",
     "rejected_by_engine": "the segmenter refused the sample (its message says why)",
     "segmenter_failed": "the segmenter raised an unexpected error on the payload (a defect, logged with its traceback "
                         "once per rig): the rig's stream restarts with fresh state",
 }
 """Every ``PayloadError.kind`` and ``vmci serve`` rejection kind, with what it means."""
+
+SERVICE_REFUSAL_KINDS: dict[str, str] = {
+    "not_literal_rig": "the key's rig chunk is a wildcard or holds a reserved character (* $ ? # @): no rig is "
+                       "created for it and nothing is published under it",
+    "too_many_rigs": "a new rig beyond the configuration's max_rigs live rigs",
+    "admission_limited": "a new rig beyond the configuration's new_rigs_per_s: rigs are taken on at a bounded rate "
+                         "so that a flood of names cannot starve the running ones; its later frames are taken",
+}
+"""What ``vmci serve`` refuses before any rig's state is touched (``metrics.service_refused``)."""
 
 
 class PayloadError(ValueError):
