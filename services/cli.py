@@ -10,6 +10,8 @@ import argparse
 import importlib
 import sys
 
+from vmci_services.session_errors import SessionStartError
+
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("vmci_services.commands.simulate", "write labelled synthetic demonstrations (QTM TSV + label JSON)"),
     "evaluate": ("vmci_services.commands.evaluate", "segment demonstrations and score them with the paper protocol"),
@@ -44,7 +46,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"vmci {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
-    return int(module.main(args) or 0)
+    try:
+        return int(module.main(args) or 0)
+    except SessionStartError as error:
+        print(f"vmci {name}: {error}", file=sys.stderr)
+        return error.exit_code
 
 
 if __name__ == "__main__":

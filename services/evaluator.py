@@ -22,7 +22,7 @@ from pathlib import Path
 import zenoh
 
 from vmci_services.queues import Inbox
-from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
+from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session
 from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, LiveDemoResult, RigEvaluation, summarise
 from vmci_stream.evaluation.plot import plot_segmentation
 from vmci_stream.io.qtm_tsv import HAND_MARKER
@@ -214,7 +214,7 @@ async def _evaluate_until_done(args: argparse.Namespace, session: zenoh.Session)
 
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
-    session = zenoh.open(config_from_args(args))
+    session = open_session(config_from_args(args))
     try:
         result = asyncio.run(_evaluate_until_done(args, session))
     finally:
@@ -236,7 +236,7 @@ def main_live(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     output = getattr(args, "output", None) or Path("out/evaluation")
     demos = len(args.demos) if getattr(args, "demos", None) else None
-    session = zenoh.open(config_from_args(args))
+    session = open_session(config_from_args(args))
 
     async def evaluate() -> LiveEvaluationResult:
         stop = asyncio.Event()

@@ -48,7 +48,7 @@ from pydantic import BaseModel
 from qtm_rt import QRTCommandException, QRTConnection, QRTEvent, QRTPacket
 from qtm_rt.protocol import QTMProtocol
 
-from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
+from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session, wait_matched
 from vmci_stream.errors import InputError
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.qtm.framing import PacketDecoder, QtmProtocolError, encode_packet
@@ -484,7 +484,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 async def _bridge(settings: BridgeSettings, config: zenoh.Config) -> int:
-    session = zenoh.open(config)
+    session = open_session(config)
     try:
         bridge = QualisysBridge(settings, session)
         loop = asyncio.get_running_loop()

@@ -20,7 +20,7 @@ from pathlib import Path
 import zenoh
 
 from vmci_services.queues import Inbox
-from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
+from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session
 from vmci_stream.io.recording import RecordedMessage, RecordingWriter
 from vmci_stream.wire.frames import decode_frame
 from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX
@@ -126,7 +126,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
-    session = zenoh.open(config_from_args(args))
+    session = open_session(config_from_args(args))
     writer = RecordingWriter(args.output, chunk_bytes=args.chunk_bytes)
     recorder = Recorder(session, writer, args.rig or ["*"], args.flush_interval,
                         channels=tuple(args.channel or CHANNELS))

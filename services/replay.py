@@ -6,12 +6,13 @@ import argparse
 import asyncio
 import logging
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
-from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
+from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session, wait_matched
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording import ReplayPlan, read_recording, replay_plan
 from vmci_stream.wire.keys import frames_key, labels_key
@@ -93,7 +94,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     if not args.max and not args.speed > 0:
-        print("vmci replay: --speed must be positive")
+        print("vmci replay: --speed must be positive", file=sys.stderr)
         return 2
     try:
         recording = read_recording(args.recording)
@@ -102,14 +103,19 @@ def main(args: argparse.Namespace) -> int:
                         args.recording, recording.problem, len(recording.messages))
         plan = replay_plan(recording, rig=args.rig, frame_limit=args.frames)
     except InputError as error:
-        print(f"vmci replay: {error}")
+        print(f"vmci replay: {error}", file=sys.stderr)
         return 1
-    session = zenoh.open(config_from_args(args))
+    if not plan.frames:
+        # A damaged file may yield nothing readable: replaying it would look like success and publish nothing.
+        damage = f" ({recording.problem})" if recording.truncated else ""
+        print(f"vmci replay: {args.recording} holds no frame to replay{damage}", file=sys.stderr)
+        return 2
+    session = open_session(config_from_args(args))
     try:
         summary = asyncio.run(replay(session, plan, speed=math.inf if args.max else args.speed,
                                      wait_for=tuple(args.wait_for), wait_s=args.wait))
     except InputError as error:
-        print(f"vmci replay: {error}")
+        print(f"vmci replay: {error}", file=sys.stderr)
         return 1
     finally:
         session.close()

@@ -13,9 +13,9 @@ import logging
 import signal
 import threading
 
-import zenoh
-
-from vmci_services.zenoh_config import add_zenoh_arguments, session_config
+from vmci_services.zenoh_config import (
+    add_zenoh_arguments, given_options, open_session, session_config, zenoh_config_path,
+)
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 
 log = logging.getLogger("vmci.router")
@@ -32,7 +32,9 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
-    session = zenoh.open(session_config(listen, connect, mode="router"))
+    session = open_session(session_config(listen, connect, mode="router",
+                                          zenoh_config=zenoh_config_path(args.zenoh_config),
+                                          explicit=given_options(args) | {"mode"}))
     try:
         log.info("routing; listening on %s%s", ", ".join(listen),
                  f", connected to {', '.join(connect)}" if connect else "")

@@ -14,6 +14,7 @@ import contextlib
 import gc
 import logging
 import signal
+import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -21,7 +22,9 @@ from pathlib import Path
 import zenoh
 
 from vmci_services.queues import FrameQueue
-from vmci_services.zenoh_config import add_zenoh_arguments, session_config
+from vmci_services.zenoh_config import (
+    add_zenoh_arguments, given_options, open_session, session_config, zenoh_config_path,
+)
 from vmci_stream.errors import FileFormatError
 from vmci_stream.service.config import ServiceConfig, load_config, parse_config
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
@@ -300,21 +303,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser, "overrides_config")
 
 
-def config_with_overrides(args: argparse.Namespace) -> ServiceConfig:
+def config_with_overrides(args: argparse.Namespace) -> tuple[ServiceConfig, set[str]]:
+    """The configuration with the command line's options applied, and which of the Zenoh ``mode``, ``listen``
+    and ``connect`` were given (in the file's ``[zenoh]`` or on the command line: they win over a Zenoh
+    configuration file)."""
     config = load_config(args.config) if args.config else ServiceConfig()
+    explicit = config.zenoh.model_fields_set | given_options(args)
     zenoh_settings = config.zenoh.model_copy(update={
-        name: value for name, value in (("listen", args.listen), ("connect", args.connect), ("mode", args.mode))
+        name: value for name, value in (("listen", args.listen), ("connect", args.connect), ("mode", args.mode),
+                                        ("config_file", args.zenoh_config and str(args.zenoh_config)))
         if value is not None})
     return parse_config({**config.model_dump(), "zenoh": zenoh_settings.model_dump(),
-                         **({"rigs": args.rig} if args.rig else {})}, args.config or "command line")
+                         **({"rigs": args.rig} if args.rig else {})}, args.config or "command line"), explicit
 
 
-async def _serve_until_signalled(config: ServiceConfig) -> None:
+async def _serve_until_signalled(config: ServiceConfig, explicit: set[str]) -> None:
     settings = config.zenoh
     # A client does not listen: it reaches everything through its router.
     listen = settings.listen if settings.mode == "peer" else []
-    session = zenoh.open(session_config(listen, settings.connect, settings.mode, timestamping=True,
-                                        connect_timeout_ms=10_000 if settings.mode == "client" else None))
+    session = open_session(session_config(listen, settings.connect, settings.mode, timestamping=True,
+                                          connect_timeout_ms=10_000 if settings.mode == "client" else None,
+                                          zenoh_config=zenoh_config_path(settings.config_file), explicit=explicit))
     service = SegmenterService(session, config)
     task = asyncio.create_task(service.run())
     loop = asyncio.get_running_loop()
@@ -334,9 +343,9 @@ async def _serve_until_signalled(config: ServiceConfig) -> None:
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     try:
-        config = config_with_overrides(args)
+        config, explicit = config_with_overrides(args)
     except FileFormatError as error:
-        print(f"vmci serve: {error}")
+        print(f"vmci serve: {error}", file=sys.stderr)
         return 2
-    asyncio.run(_serve_until_signalled(config))
+    asyncio.run(_serve_until_signalled(config, explicit))
     return 0

@@ -5,14 +5,44 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
+import re
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
+from pathlib import Path
 from typing import Literal
 
 import zenoh
 
+from vmci_services.session_errors import SessionOpenError, ZenohConfigError
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
+
+
+ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
+"""The environment variable Zenoh's own tools read a configuration file's path from; every vmci program
+reads it too when ``--zenoh-config`` is not given."""
+
+MAX_MESSAGE_BYTES = 16 << 20
+"""The largest message a session takes in unless its configuration file says otherwise (Zenoh's own default
+is 1 GiB: one 100 MB payload would be reassembled and copied before anything can refuse it). Frames are
+about 100 bytes and every other message at most 1 MiB (``vmci_stream.wire.messages.MAX_MESSAGE_BYTES``)."""
+
+_NOT_SET = zenoh.Config()
+"""What Zenoh puts where a configuration leaves a setting out: a file's value equal to it counts as unset."""
+
+
+def _zenoh_message(error: Exception) -> str:
+    # Zenoh appends the Rust source location of every cause (" at /root/.cargo/.../lib.rs:62."): not for users.
+    return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(error)).strip()
+
+
+def zenoh_config_path(given: str | Path | None) -> Path | None:
+    """``--zenoh-config`` if given, else the file ``$ZENOH_CONFIG`` names, else None."""
+    if given:
+        return Path(given)
+    from_env = os.environ.get(ZENOH_CONFIG_ENV)
+    return Path(from_env) if from_env else None
 
 
 def session_config(
@@ -21,8 +51,11 @@ def session_config(
     mode: str = "peer",
     connect_timeout_ms: int | None = None,
     timestamping: bool = False,
+    *,
+    zenoh_config: str | Path | None = None,
+    explicit: Collection[str] = ("mode", "listen", "connect"),
 ) -> zenoh.Config:
-    """A Zenoh config with explicit endpoints and multicast scouting off.
+    """A Zenoh config with explicit endpoints and multicast scouting off, over the user's file if any.
 
     The default ``zenoh.Config()`` listens on every interface and scouts the
     real network; everything in vmci-stream goes through this function instead.
@@ -31,16 +64,43 @@ def session_config(
     every sample on reception that has no timestamp yet (:class:`~vmci_services.queues.FrameQueue`
     reads the arrival time from it); a router is opened without it, so that
     frames keep no router's clock and the segmenter stamps them itself.
+
+    ``zenoh_config`` is a full Zenoh configuration file (JSON5, as ``zenohd`` reads): TLS, user/password
+    authentication, access control, anything Zenoh offers. Our safe defaults fill what it leaves unset:
+    no multicast scouting (always: vmci never scouts), ``MAX_MESSAGE_BYTES``, the connect timeout, and
+    ``mode``, ``listen`` and ``connect`` unless they are ``explicit`` (given on the command line, which
+    wins over the file). ``timestamping`` is always ours: the segmenter's latencies depend on it.
     """
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
-    config.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
+    if zenoh_config is None:
+        config = zenoh.Config()
+    else:
+        try:
+            config = zenoh.Config.from_file(str(zenoh_config))
+        except (zenoh.ZError, OSError, ValueError) as error:
+            raise ZenohConfigError(f"{zenoh_config}: {_zenoh_message(error)}") from None
+
+    def unset(key: str) -> bool:
+        return config.get_json(key) == _NOT_SET.get_json(key)
+
+    for key, name, value in (("mode", "mode", mode), ("listen/endpoints", "listen", list(listen or [])),
+                             ("connect/endpoints", "connect", list(connect or []))):
+        if name in explicit or unset(key):
+            config.insert_json5(key, json.dumps(value))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("timestamping/enabled", json.dumps(timestamping))
-    if connect_timeout_ms is not None:
+    if unset("transport/link/rx/max_message_size"):
+        config.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE_BYTES))
+    if connect_timeout_ms is not None and unset("connect/timeout_ms"):
         config.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
     return config
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open``, with :class:`SessionOpenError` saying why in one line instead of a Rust traceback."""
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as error:
+        raise SessionOpenError(f"cannot open the Zenoh session: {_zenoh_message(error)}") from None
 
 
 def free_loopback_endpoint() -> str:
@@ -100,18 +160,29 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, role: ZenohRole) -> Non
     if role == "overrides_config":
         group.add_argument("--mode", choices=["peer", "client"], help="overrides the config's zenoh.mode")
     elif role == "connects":
-        group.add_argument("--mode", choices=["peer", "client"], default="peer", help="Zenoh mode (default: peer)")
+        group.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (default: peer)")
+    group.add_argument("--zenoh-config", metavar="FILE", type=Path,
+                       help=f"a full Zenoh configuration file (JSON5: TLS, user/password, access control; default: "
+                            f"${ZENOH_CONFIG_ENV} if set); the options above win over it, our safe defaults fill "
+                            f"what it leaves unset (docs/multi-host.md)")
+
+
+def given_options(args: argparse.Namespace) -> set[str]:
+    """Which of ``mode``, ``listen`` and ``connect`` the command line gave (they win over a Zenoh config file)."""
+    return {name for name in ("mode", "listen", "connect") if getattr(args, name, None) is not None}
 
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     """The session of a program that ``connects``, from its Zenoh options."""
+    mode = args.mode or "peer"
     if args.listen is not None:
         listen = args.listen
     else:
-        listen = [ANY_LOOPBACK_PORT] if args.mode == "peer" else []
+        listen = [ANY_LOOPBACK_PORT] if mode == "peer" else []
     connect = args.connect if args.connect is not None else [DEFAULT_ENDPOINT]
     # A client waits for its router instead of failing at once when it is not up yet.
-    return session_config(listen, connect, args.mode, connect_timeout_ms=10_000 if args.mode == "client" else None)
+    return session_config(listen, connect, mode, connect_timeout_ms=10_000 if mode == "client" else None,
+                          zenoh_config=zenoh_config_path(args.zenoh_config), explicit=given_options(args))
 
 
 async def wait_matched(publishers: list[zenoh.Publisher], timeout_s: float) -> bool:

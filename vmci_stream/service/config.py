@@ -20,6 +20,7 @@ Example (TOML)::
     mode = "peer"
     listen = ["tcp/127.0.0.1:7447"]
     connect = []
+    config_file = "zenoh.json5"    # TLS, user/password, access control: see docs/multi-host.md
 
     [segmenter]                    # vmci_stream.stream.pipeline.SegmenterParams
     rate_hz = 20
@@ -58,6 +59,10 @@ class ZenohSettings(BaseModel):
     mode: Literal["peer", "client"] = "peer"
     listen: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
     connect: list[str] = Field(default_factory=list)
+    config_file: str | None = Field(
+        None, min_length=1,
+        description="a full Zenoh configuration file (JSON5): TLS, user/password, access control; mode, listen "
+                    "and connect set here win over it (docs/multi-host.md). Default: $ZENOH_CONFIG if set")
 
     @field_validator("listen", "connect")
     @classmethod
