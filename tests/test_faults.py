@@ -368,7 +368,7 @@ async def test_a_publisher_gone_and_back_with_its_stream_going_on_is_one_stream_
 
 
 @pytest.mark.parametrize("idle_end_s", [0.5, 0.0])
-async def test_a_replayer_restarted_from_the_beginning_is_a_new_stream_once_the_old_one_timed_out(
+async def test_a_replayer_restarted_from_the_beginning_is_a_new_stream_once_timed_out_or_its_clock_agreed(
     sessions: Callable[..., zenoh.Session], idle_end_s: float,
 ) -> None:
     endpoint = free_loopback_endpoint()
@@ -403,9 +403,18 @@ async def test_a_replayer_restarted_from_the_beginning_is_a_new_stream_once_the_
                               20.0).match
         assert sequence_of(sink.messages).missing == 0
     else:
-        # Never timing out, the restarted replay's times lie before the ones already seen: refused until its
-        # end of stream (the documented reason for idle_end_s).
-        assert metrics.rejected == {"time_backwards": cut} and len(ends) == 1 and not ends[0].timed_out
+        # Never timing out, the restarted replay's times lie before the ones already seen: refused until
+        # clock_change_frames of them agree with each other, then the service restarts the stream on their clock.
+        changed = ServiceConfig().clock_change_frames
+        assert metrics.rejected == {"time_backwards": changed - 1}
+        assert [(e.timed_out, e.epoch, e.frames) for e in ends] == [
+            (False, 0, cut), (False, 1, len(stream.payloads) - changed + 1)]
+        assert [a.reason for a in sink.of(StreamStarted)] == ["service_started", "clock_changed"]
+        events = sink.of(SegmentEvent)
+        assert compare_events([e for e in events if e.epoch == 0], offline(stream, range(cut)), 20.0).match
+        assert compare_events([e for e in events if e.epoch == 1],
+                              offline(stream, range(changed - 1, len(stream.payloads))), 20.0).match
+        assert sequence_of(sink.messages).missing == 0
 
 
 # ---------------------------------------------------------------- subscribers and routers that go away

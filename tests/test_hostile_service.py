@@ -1,0 +1,156 @@
+"""The running segmenter against an attacker on the same network (issue 15), over loopback Zenoh: wildcard rig
+names, floods of fresh rig names, and the programs' exit codes for sessions that cannot open."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from service_helpers import running, until
+from vmci_services.serve import SegmenterService
+from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.io.recording import DEFAULT_RECORDING
+from vmci_stream.service.config import ServiceConfig
+from vmci_stream.wire.frames import encode_frame_values
+from vmci_stream.wire.messages import EndOfStream, Metrics, StreamStarted, decode_message, encode_message
+
+VMCI = [sys.executable, "-m", "vmci_services.cli"]
+
+
+def frame(rig: str, number: int) -> bytes:
+    return encode_frame_values(rig, number, number * 2_000_000, 500.0, (HAND_MARKER,), [float(number), 0.0, 0.0])
+
+
+@pytest.fixture
+def sessions() -> Iterator[Callable[..., zenoh.Session]]:
+    opened: list[zenoh.Session] = []
+
+    def open_(listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Session:
+        session = zenoh.open(session_config(listen if listen is not None else [ANY_LOOPBACK_PORT], connect or [],
+                                            timestamping=True))
+        opened.append(session)
+        return session
+
+    yield open_
+    for session in opened:
+        session.close()
+
+
+class Received:
+    """Every message on one key expression, decoded, in arrival order."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.messages: list[object] = []
+        loop = asyncio.get_running_loop()
+        self._subscriber = session.declare_subscriber(key, lambda sample: loop.call_soon_threadsafe(
+            self.messages.append, decode_message(sample.payload.to_bytes())))
+
+
+async def test_wildcard_rig_names_are_refused_and_nothing_reaches_another_rigs_keys(
+    sessions: Callable[..., zenoh.Session],
+) -> None:
+    endpoint = free_loopback_endpoint()
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1))
+    controller = sessions(connect=[endpoint])
+    segments = Received(controller, "vmci/good/segments")
+    metrics = Received(controller, "vmci/good/metrics")
+    async with running(service):
+        source = sessions(connect=[endpoint])
+        good = source.declare_publisher("vmci/good/frames", congestion_control=zenoh.CongestionControl.BLOCK)
+        await until(lambda: bool(good.matching_status.matching), 10)
+        good.put(frame("good", 1))
+        await until(lambda: any(isinstance(m, StreamStarted) for m in segments.messages), 10)
+        # Zenoh takes a put on a wildcard key; its samples carry the wildcard key to the service.
+        for rig in ("*", "**", "a$*", "$*b"):
+            for number in range(1, 4):
+                source.put(f"vmci/{rig}/frames", frame(rig, number))
+            source.put(f"vmci/{rig}/frames", encode_message(EndOfStream(rig=rig, frames=3)))
+        for number in range(2, 50):
+            good.put(frame("good", number))
+        good.put(encode_message(EndOfStream(rig="good", frames=49)))
+        await until(lambda: any(isinstance(m, EndOfStream) for m in segments.messages), 10)
+        await until(lambda: any(isinstance(m, Metrics) and m.frames_in == 50 for m in metrics.messages), 10)
+    assert {m.rig for m in segments.messages + metrics.messages} == {"good"}
+    assert [type(m).__name__ for m in segments.messages].count("StreamStarted") == 1
+    assert set(service.streams) == {"good"}
+    assert service.refused == {"not_literal_rig": 16}  # every wildcard payload reached the service and was refused
+    assert metrics.messages[-1].service_refused == dict(service.refused)
+
+
+async def test_live_rigs_are_capped_taken_on_at_a_bounded_rate_and_forgotten_once_ended_and_silent(
+    sessions: Callable[..., zenoh.Session],
+) -> None:
+    endpoint = free_loopback_endpoint()
+    config = ServiceConfig(metrics_interval_s=0.1, max_rigs=8, new_rigs_per_s=4, idle_end_s=0.3, evict_after_s=0.3)
+    service = SegmenterService(sessions([endpoint]), config)
+    controller = sessions(connect=[endpoint])
+    metrics = Received(controller, "vmci/*/metrics")
+    async with running(service):
+        source = sessions(connect=[endpoint])
+        probe = source.declare_publisher("vmci/probe/frames")
+        await until(lambda: bool(probe.matching_status.matching), 10)
+        for i in range(40):  # a flood of fresh names, one frame each
+            source.put(f"vmci/flood{i}/frames", frame(f"flood{i}", 1))
+        await until(lambda: sum(service.refused.values()) + len(service.streams) == 40, 10)
+        assert len(service.streams) == 4 and service.refused == {"admission_limited": 36}  # the burst: 4 a second
+        for i in range(40, 80):  # over the next seconds: taken on at 4 a second up to the cap
+            source.put(f"vmci/flood{i}/frames", frame(f"flood{i}", 1))
+            await asyncio.sleep(0.05)
+        assert len(service.streams) <= 8 and service.refused["too_many_rigs"] + service.refused["admission_limited"] > 60
+        # Ended by the idle limit and silent since: forgotten, publishers and all; their metrics stop.
+        await until(lambda: not service.streams, 10)
+        assert not service._publishers and not service._routes and service.evicted >= 8
+        seen = len(metrics.messages)
+        await asyncio.sleep(0.5)
+        assert len(metrics.messages) == seen, "metrics kept going out for forgotten rigs"
+        await asyncio.sleep(1.0)  # the admission budget refills
+        source.put("vmci/late/frames", frame("late", 1))
+        await until(lambda: "late" in service.streams, 10)
+
+
+def _port_in_use() -> tuple[socket.socket, str]:
+    holder = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    holder.bind(("127.0.0.1", 0))
+    holder.listen()
+    return holder, f"tcp/127.0.0.1:{holder.getsockname()[1]}"
+
+
+@pytest.mark.parametrize("endpoint,says", [
+    ("tcp/no-such-host.invalid:7447", "cannot open the Zenoh session"),
+    ("port-in-use", "cannot open the Zenoh session"),
+    ("tls/127.0.0.1:0", "Missing TLS"),
+])
+def test_serve_says_why_its_session_cannot_open(endpoint: str, says: str) -> None:
+    holder = None
+    if endpoint == "port-in-use":
+        holder, endpoint = _port_in_use()
+    try:
+        done = subprocess.run([*VMCI, "serve", "--listen", endpoint], capture_output=True, text=True, timeout=60)
+    finally:
+        if holder is not None:
+            holder.close()
+    assert done.returncode == 1 and says in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+def test_serve_refuses_a_queue_it_could_not_allocate(tmp_path: Path) -> None:
+    config = tmp_path / "serve.toml"
+    config.write_text("queue_capacity = 100000000000\n")
+    done = subprocess.run([*VMCI, "serve", "--config", str(config)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "queue_capacity" in done.stderr, done.stderr
+
+
+def test_replay_of_a_recording_that_yields_nothing_is_an_error(tmp_path: Path) -> None:
+    damaged = bytearray(DEFAULT_RECORDING.read_bytes())
+    damaged[2000] ^= 0x10
+    path = tmp_path / "flipped.mcap"
+    path.write_bytes(damaged)
+    done = subprocess.run([*VMCI, "replay", str(path), "--wait", "1"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "no frame to replay" in done.stderr, done.stderr
