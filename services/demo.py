@@ -15,6 +15,7 @@ import contextlib
 import json
 import logging
 import math
+import sys
 from pathlib import Path
 
 import zenoh
@@ -32,8 +33,12 @@ log = logging.getLogger("vmci.demo")
 
 
 async def run_demo(plans: list[ReplayPlan], *, speed: float, output_dir: Path | None,
-                   config: ServiceConfig | None = None) -> tuple[LiveEvaluationResult, SegmenterService, list[ReplaySummary]]:
-    """Segment and score ``plans`` over loopback Zenoh; returns the evaluation, the service and the replays."""
+                   config: ServiceConfig | None = None, timeout_s: float | None = None,
+                   ) -> tuple[LiveEvaluationResult, SegmenterService, list[ReplaySummary]]:
+    """Segment and score ``plans`` over loopback Zenoh; returns the evaluation, the service and the replays.
+
+    The evaluation stops after ``timeout_s`` (default: a minute more than twice the recordings' duration);
+    the result's ``awaiting`` then names what it still waited for."""
     endpoint = free_loopback_endpoint()
     config = (config or ServiceConfig()).model_copy(update={
         "zenoh": ServiceConfig().zenoh.model_copy(update={"listen": [endpoint], "connect": []})})
@@ -49,7 +54,7 @@ async def run_demo(plans: list[ReplayPlan], *, speed: float, output_dir: Path | 
     evaluation = asyncio.create_task(run_live_evaluation(
         evaluator_session, demos=demos, ready=evaluator_ready, output_dir=output_dir,
         hand_marker=config.hand_marker, sample_rate_hz=config.segmenter.rate_hz,
-        timeout_s=60.0 + 2 * (duration / speed if math.isfinite(speed) else duration)))
+        timeout_s=timeout_s or 60.0 + 2 * (duration / speed if math.isfinite(speed) else duration)))
     replays = []
     try:
         await asyncio.wait_for(asyncio.gather(service.ready.wait(), evaluator_ready.wait()), 30)
@@ -75,6 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", type=Path, default=Path("out/demo"),
                         help="where the reports go (JSON, PNG, summary.json; default out/demo)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--timeout", type=float, metavar="S",
+                        help="give up after S seconds, naming what was still awaited (default: a minute more than "
+                             "twice the recordings' duration)")
 
 
 def _print_summary(result: LiveEvaluationResult, service: SegmenterService, replays: list[ReplaySummary],
@@ -131,7 +139,8 @@ def main(args: argparse.Namespace) -> int:
         return 1
     print(f"replaying {sum(p.frames for p in plans)} frames of {len(plans)} recording(s) over loopback Zenoh"
           f"{' as fast as possible' if math.isinf(speed) else f' at {speed:g}x the recorded pace'} ...", flush=True)
-    result, service, replays = asyncio.run(run_demo(plans, speed=speed, output_dir=args.output))
+    result, service, replays = asyncio.run(run_demo(plans, speed=speed, output_dir=args.output,
+                                                    timeout_s=args.timeout))
     holes = sum(plan.frame_number_holes for plan in plans)
     if args.json:
         print(json.dumps(result.summary(), indent=1))
@@ -139,7 +148,8 @@ def main(args: argparse.Namespace) -> int:
         _print_summary(result, service, replays, args.output, holes)
     expected = sum(1 for plan in plans for item in plan.items if not item.is_frame)
     if len(result.reports) != expected:
-        print(f"vmci demo: only {len(result.reports)} of {expected} demonstrations were scored")
+        print(f"vmci demo: only {len(result.reports)} of {expected} demonstrations were scored; still waiting for "
+              + ("; ".join(result.awaiting) or "the first frame or label of any rig"), file=sys.stderr)
         return 1
     # The segmenter counts the recordings' own holes in the frame numbers as dropped, too.
     return 0 if service.dropped == holes else 1

@@ -37,6 +37,8 @@ log = logging.getLogger("vmci.evaluator")
 class LiveEvaluationResult:
     reports: list[EvaluationReport] = field(default_factory=list)
     latencies_ms: list[float] = field(default_factory=list)
+    awaiting: list[str] = field(default_factory=list)
+    """What the evaluation still waited for when it stopped (which rig, which key's end of stream)."""
 
     def summary(self) -> dict[str, object]:
         return summarise(self.reports, self.latencies_ms)
@@ -85,8 +87,14 @@ class LiveEvaluator:
         self.ready.set()
         try:
             while True:
-                for key, payload, _ in await inbox.take(1024):
+                for key, payload, _ in await inbox.take(1024, timeout_s=0.5):
                     await self._handle(key, payload)
+                for evaluation in list(self._rigs.values()):
+                    outcome = evaluation.overdue()
+                    if outcome is not None:
+                        log.warning("rig %s: the source's end of stream did not come; scored without it",
+                                    evaluation.rig)
+                        await self._report(evaluation.rig, outcome)
         finally:
             for subscriber in subscribers:
                 subscriber.undeclare()
@@ -109,15 +117,22 @@ class LiveEvaluator:
         elif channel == "segments":
             outcome = evaluation.on_segments(payload)
         if outcome is not None:
-            # Drawing takes a few hundred ms: off the loop, so that arrivals keep being taken in.
-            report = await asyncio.to_thread(self._file, outcome)
-            self._report_publishers[rig].put(encode_message(report))
-            self.result.reports.append(report)
-            self.result.latencies_ms.extend(outcome.latencies_ms)
-            score = f"F1 {report.score.f1:.3f}" if report.score is not None else "no labels"
-            log.info("%s %s: %s (%d events)", rig, report.demo or f"stream {report.epoch}", score, report.events)
-            async with self.scored:
-                self.scored.notify_all()
+            await self._report(rig, outcome)
+
+    def awaiting(self) -> list[str]:
+        """What each rig's evaluation still waits for, in words."""
+        return [text for evaluation in self._rigs.values() if (text := evaluation.awaiting()) is not None]
+
+    async def _report(self, rig: str, outcome: LiveDemoResult) -> None:
+        # Drawing takes a few hundred ms: off the loop, so that arrivals keep being taken in.
+        report = await asyncio.to_thread(self._file, outcome)
+        self._report_publishers[rig].put(encode_message(report))
+        self.result.reports.append(report)
+        self.result.latencies_ms.extend(outcome.latencies_ms)
+        score = f"F1 {report.score.f1:.3f}" if report.score is not None else "no labels"
+        log.info("%s %s: %s (%d events)", rig, report.demo or f"stream {report.epoch}", score, report.events)
+        async with self.scored:
+            self.scored.notify_all()
 
     def _file(self, outcome: LiveDemoResult) -> EvaluationReport:
         report = outcome.report
@@ -186,6 +201,7 @@ async def run_live_evaluation(
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+        evaluator.result.awaiting = evaluator.awaiting()
         evaluator.write_summary()
     return evaluator.result
 

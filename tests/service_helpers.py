@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import subprocess
 from collections.abc import AsyncIterator, Callable
 from typing import Protocol
@@ -19,7 +20,14 @@ class Service(Protocol):
 async def running(service: Service) -> AsyncIterator[None]:
     """Run ``service`` as a task while the block runs; cancel it after."""
     task = asyncio.create_task(service.run())
-    await asyncio.wait_for(service.ready.wait(), 10)
+    ready = asyncio.create_task(service.ready.wait())
+    await asyncio.wait([ready, task], timeout=10, return_when=asyncio.FIRST_COMPLETED)
+    if not ready.done():
+        ready.cancel()
+        if task.done():
+            task.result()  # the service failed before it was ready: its own error says why
+        task.cancel()
+        raise TimeoutError(f"{type(service).__name__} declared no subscribers within 10 s (its ready event)")
     try:
         yield
     finally:
@@ -28,11 +36,26 @@ async def running(service: Service) -> AsyncIterator[None]:
             await task
 
 
-async def until(condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
-    """Poll ``condition`` while the event loop runs (services, subscribers); TimeoutError after ``timeout_s``."""
-    async with asyncio.timeout(timeout_s):
-        while not condition():
-            await asyncio.sleep(0.01)
+def _described(condition: Callable[[], object]) -> str:
+    try:
+        return " ".join(inspect.getsource(condition).split())
+    except (OSError, TypeError):
+        return repr(condition)
+
+
+async def until(condition: Callable[[], bool], timeout_s: float = 30.0, what: str | None = None) -> None:
+    """Poll ``condition`` while the event loop runs (services, subscribers).
+
+    After ``timeout_s`` it fails with a TimeoutError that names what it waited for: ``what`` (which key,
+    which subscriber, which end of stream), or else the condition's source line. A test that waits must
+    say on what, never hang mute until a global time limit.
+    """
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while not condition():
+        if loop.time() > deadline:
+            raise TimeoutError(f"waited {timeout_s:g} s for {what or _described(condition)}")
+        await asyncio.sleep(0.01)
 
 
 def still_running(process: subprocess.Popen[bytes]) -> Callable[[], None]:

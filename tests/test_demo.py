@@ -33,8 +33,10 @@ def test_embedded_recording_is_what_its_recipe_makes() -> None:
 def test_demo_replays_segments_and_scores_the_embedded_recording(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert vmci(["demo", "--max", "--output", str(tmp_path)]) == 0
-    out = capsys.readouterr().out
+    # Bounded: a lost end of stream fails in a minute, naming the rig and key it waited on (issue 15).
+    code = vmci(["demo", "--max", "--timeout", "60", "--output", str(tmp_path)])
+    out, err = capsys.readouterr()
+    assert code == 0, err
     assert f"{RIG} {DEMO}: F1 " in out and "37500 segmented, 0 dropped, 0 rejected" in out
     assert "event latency, frame arrival to publication (ms): p50" in out
     summary = json.loads((tmp_path / "summary.json").read_text())

@@ -44,3 +44,20 @@ def test_without_frames_the_segmenter_end_is_scored_at_once() -> None:
     evaluation.on_labels(labels)
     result = evaluation.on_segments(segmenter_end)
     assert result is not None and not result.trajectory.time_s
+
+
+def test_a_lost_source_end_delays_the_score_by_the_grace_only_and_is_named_meanwhile() -> None:
+    """The race behind the demo test's rare hang (issue 15): the source's end of stream travels its own link
+    (replayer to evaluator), which Zenoh closes when a blocked put waits 5 s; the segmenter's end then
+    waited for it for ever."""
+    labels, frames, _, segmenter_end = _inputs()
+    evaluation = RigEvaluation("r", hand_marker="Hand top", sample_rate_hz=20.0)
+    evaluation.on_labels(labels)
+    for frame in frames:
+        evaluation.on_frame(frame)
+    assert evaluation.on_segments(segmenter_end) is None
+    assert evaluation.overdue(grace_s=60.0) is None
+    assert "rig r: the source's end of stream on its frames key" in (evaluation.awaiting() or "")
+    result = evaluation.overdue(grace_s=0.0)
+    assert result is not None and result.report.demo == "d" and result.trajectory.frames == 50
+    assert evaluation.awaiting() is None and evaluation.overdue(grace_s=0.0) is None

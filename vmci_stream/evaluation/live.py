@@ -11,6 +11,7 @@ protocol of :mod:`vmci_stream.evaluation.scoring`.
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -30,6 +31,10 @@ from vmci_stream.wire.rejections import PayloadError
 
 PAPER_TOLERANCE_S = 0.3
 PLOT_RATE_HZ = 100.0
+SOURCE_END_GRACE_S = 5.0
+"""How long a segmenter's end of stream waits for the source's (which only completes the figure) before the
+stream is scored without it: the source's end can be lost on its own path, and the demonstration must not
+wait for it for ever."""
 
 
 @dataclass
@@ -81,8 +86,8 @@ class RigEvaluation:
         self._trajectory = Trajectory()
         self._ended: deque[Trajectory] = deque()
         # The segmenter's end of a stream can overtake the replayer's (another path through Zenoh):
-        # it then waits here for the trajectory, so that the report's figure has it.
-        self._waiting: deque[EndOfStream] = deque()
+        # it then waits here (with its monotonic arrival) for the trajectory, so that the report's figure has it.
+        self._waiting: deque[tuple[EndOfStream, float]] = deque()
         self._frames_seen = False
         # By (run_id, epoch): a restarted segmenter counts its epochs and sequence numbers from 0 again.
         self._events: dict[tuple[int, int], list[SegmentEvent]] = {}
@@ -116,7 +121,7 @@ class RigEvaluation:
             self._ended.append(self._trajectory)
             self._trajectory = Trajectory()
             if self._waiting:
-                return self._score(self._waiting.popleft())
+                return self._score(self._waiting.popleft()[0])
         return None
 
     def on_segments(self, payload: bytes) -> LiveDemoResult | None:
@@ -137,9 +142,30 @@ class RigEvaluation:
             return None
         if isinstance(message, EndOfStream):
             if self._frames_seen and not self._ended:
-                self._waiting.append(message)
+                self._waiting.append((message, time.monotonic()))
                 return None
             return self._score(message)
+        return None
+
+    def overdue(self, grace_s: float = SOURCE_END_GRACE_S) -> LiveDemoResult | None:
+        """The oldest stream whose segmenter's end has waited ``grace_s`` for the source's, scored with the
+        trajectory seen so far; None if there is none."""
+        if not self._waiting or time.monotonic() - self._waiting[0][1] < grace_s:
+            return None
+        self._ended.append(self._trajectory)
+        self._trajectory = Trajectory()
+        return self._score(self._waiting.popleft()[0])
+
+    def awaiting(self) -> str | None:
+        """What this rig's evaluation still waits for, in words (for a timeout's message); None if nothing."""
+        if self._waiting:
+            end = self._waiting[0][0]
+            return (f"rig {self.rig}: the source's end of stream on its frames key (the segmenter's end of epoch "
+                    f"{end.epoch} came, {self._trajectory.frames} frames seen)")
+        if self._events or self._trajectory.frames:
+            events = sum(len(events) for events in self._events.values())
+            return (f"rig {self.rig}: the segmenter's end of stream on its segments key ({events} events and "
+                    f"{self._trajectory.frames} frames of the open stream seen, {len(self._ended)} source end(s))")
         return None
 
     def _score(self, end: EndOfStream) -> LiveDemoResult:
