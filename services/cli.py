@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "qualisys": ("vmci_services.qualisys", "bridge a Qualisys QTM real-time stream onto Zenoh"),
     "qtm-emulator": ("vmci_services.qtm_emulator", "serve a recording over the QTM RT protocol"),
     "soak": ("vmci_services.soak", "hours of accelerated stream through the real service path"),
+    "drill": ("vmci_services.drill", "a good rig in real time against a hostile network: what got through, what it cost"),
 }
 
 

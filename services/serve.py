@@ -45,6 +45,10 @@ QUIET_POLL_S = 0.02
 hardly wakes up (``vmci bench --stream`` reports its CPU); only the first frame after a pause waits up to 20 ms."""
 
 
+QUIET_METRICS_EVERY = 10
+"""A rig that sent nothing since its last metrics gets them only every this many intervals (a heartbeat):
+after a flood of fresh names, metrics for every rig each interval cost the service a core's tenth."""
+
 MATCH_GRACE_S = 2.0
 """How long a new rig's events wait for a subscriber to match before they are published anyway."""
 
@@ -274,13 +278,16 @@ class SegmenterService:
         interval = self.config.metrics_interval_s
         loop = asyncio.get_running_loop()
         last = loop.time()
+        tick = 0
         while True:
             await asyncio.sleep(interval)
             now = loop.time()
+            tick += 1
             self.end_idle_streams()
             self.evict_silent_rigs()
-            for rig, stream in list(self.streams.items()):
-                if rig not in self.streams:  # evicted while this loop yielded
+            for index, (rig, stream) in enumerate(list(self.streams.items())):
+                # Evicted meanwhile, or silent: then only its heartbeat, the silent rigs' spread over the intervals.
+                if rig not in self.streams or (stream.quiet and (tick + index) % QUIET_METRICS_EVERY):
                     continue
                 metrics = stream.metrics(interval_s=now - last, queue_depth=self.queue_depth,
                                          queue_capacity=self.config.queue_capacity,

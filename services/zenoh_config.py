@@ -28,6 +28,13 @@ MAX_MESSAGE_BYTES = 16 << 20
 is 1 GiB: one 100 MB payload would be reassembled and copied before anything can refuse it). Frames are
 about 100 bytes and every other message at most 1 MiB (``vmci_stream.wire.messages.MAX_MESSAGE_BYTES``)."""
 
+BATCH_BYTES = 8192
+"""Largest batch a link carries (negotiated down to the smaller side's) and the receive buffer per batch,
+unless the configuration file says otherwise. Zenoh's default is 64 KiB, and every sample waiting in the
+segmenter's queue keeps the whole receive buffer it arrived in: 10 000 payloads of a flood grew the service by
+49 MiB that it never returned (8.5 MiB with 8 KiB). 8 KiB still holds 80 frames, more than 50 rigs at 500 Hz
+put in Zenoh's 1 ms batching window."""
+
 _NOT_SET = zenoh.Config()
 """What Zenoh puts where a configuration leaves a setting out: a file's value equal to it counts as unset."""
 
@@ -67,7 +74,8 @@ def session_config(
 
     ``zenoh_config`` is a full Zenoh configuration file (JSON5, as ``zenohd`` reads): TLS, user/password
     authentication, access control, anything Zenoh offers. Our safe defaults fill what it leaves unset:
-    no multicast scouting (always: vmci never scouts), ``MAX_MESSAGE_BYTES``, the connect timeout, and
+    no multicast scouting (always: vmci never scouts), ``MAX_MESSAGE_BYTES``, ``BATCH_BYTES``, the connect
+    timeout, and
     ``mode``, ``listen`` and ``connect`` unless they are ``explicit`` (given on the command line, which
     wins over the file). ``timestamping`` is always ours: the segmenter's latencies depend on it.
     """
@@ -90,6 +98,9 @@ def session_config(
     config.insert_json5("timestamping/enabled", json.dumps(timestamping))
     if unset("transport/link/rx/max_message_size"):
         config.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE_BYTES))
+    for key in ("transport/link/tx/batch_size", "transport/link/rx/buffer_size"):
+        if unset(key):
+            config.insert_json5(key, json.dumps(BATCH_BYTES))
     if connect_timeout_ms is not None and unset("connect/timeout_ms"):
         config.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
     return config

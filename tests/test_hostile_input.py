@@ -108,9 +108,9 @@ def test_a_source_whose_clock_restarts_gets_a_new_stream_after_a_short_run_of_ag
     starts = [m for m in messages(outcomes) if isinstance(m, StreamStarted)]
     assert [s.reason for s in starts] == ["service_started", "clock_changed"]
     assert starts[1].first_frame_number == 9 and starts[1].first_time_ns == 9 * PERIOD_NS
-    stream_of = [m for m in messages(outcomes)]
-    ends = [i for i, m in enumerate(stream_of) if isinstance(m, EndOfStream)]
-    second = [m for m in stream_of[ends[0]:] if isinstance(m, SegmentEvent)]
+    published = messages(outcomes)
+    ends = [i for i, m in enumerate(published) if isinstance(m, EndOfStream)]
+    second = [m for m in published[ends[0]:] if isinstance(m, SegmentEvent)]
     assert fields(second) == offline_of(restarted[refused:])
 
 
@@ -160,8 +160,7 @@ def test_a_nested_label_file_is_a_clear_error(tmp_path: Path, capsys: pytest.Cap
     with pytest.raises(FileFormatError, match="nested more than"):
         read_labels(labels)
     tsv = tmp_path / "demo.tsv"
-    simulate = vmci(["simulate", "-o", str(tsv), "--reaches", "2"])
-    assert simulate == 0
+    assert vmci(["simulate", "-o", str(tsv), "--reaches", "2"]) == 0
     labels.write_bytes(b"[" + NESTED)
     code = vmci(["evaluate", str(tsv)])
     captured = capsys.readouterr()

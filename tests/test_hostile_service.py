@@ -104,7 +104,8 @@ async def test_live_rigs_are_capped_taken_on_at_a_bounded_rate_and_forgotten_onc
         for i in range(40, 80):  # over the next seconds: taken on at 4 a second up to the cap
             source.put(f"vmci/flood{i}/frames", frame(f"flood{i}", 1))
             await asyncio.sleep(0.05)
-        assert len(service.streams) <= 8 and service.refused["too_many_rigs"] + service.refused["admission_limited"] > 60
+        refused = service.refused["too_many_rigs"] + service.refused["admission_limited"]
+        assert len(service.streams) <= 8 and refused > 60
         # Ended by the idle limit and silent since: forgotten, publishers and all; their metrics stop.
         await until(lambda: not service.streams, 10)
         assert not service._publishers and not service._routes and service.evicted >= 8

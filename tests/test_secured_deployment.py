@@ -23,7 +23,7 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
-from vmci_stream.wire.frames import encode_frame_values
+from vmci_stream.wire.frames import decode_marker, encode_frame_values
 from vmci_stream.wire.messages import EndOfStream, SegmentEvent, StreamStarted, decode_message, encode_message
 
 PASSWORDS = {"bridge": "bridge-secret", "segmenter": "segmenter-secret", "controller": "controller-secret"}
@@ -118,7 +118,6 @@ def good_frames(rig: str) -> list[bytes]:
 
 
 def offline(frames: list[bytes]) -> list[tuple[int, int]]:
-    from vmci_stream.wire.frames import decode_marker
     segmenter = StreamSegmenter(SegmenterParams(), source_rate_hz=RATE_HZ)
     points = []
     for payload in frames:
@@ -182,7 +181,8 @@ def test_a_broken_zenoh_config_file_is_a_usage_error(tmp_path: Path) -> None:
 
 def test_a_zenoh_config_file_keeps_our_safe_defaults_where_it_says_nothing(tmp_path: Path) -> None:
     path = tmp_path / "zenoh.json5"
-    path.write_text('{transport: {auth: {usrpwd: {user: "bridge", password: "x"}}}, connect: {endpoints: ["tcp/10.0.0.1:7447"]}}')
+    path.write_text('{transport: {auth: {usrpwd: {user: "bridge", password: "x"}}}, '
+                    'connect: {endpoints: ["tcp/10.0.0.1:7447"]}}')
     config = session_config(["tcp/127.0.0.1:1"], ["tcp/127.0.0.1:2"], zenoh_config=path, explicit=("listen",))
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
     assert json.loads(config.get_json("listen/endpoints")) == ["tcp/127.0.0.1:1"]  # given: wins over the file

@@ -136,6 +136,8 @@ class RigStream:
         self._disagreeing_frame = 0
         self._sequence = 0
         self._metrics_sequence = 0
+        self._at_metrics = (-1, -1)
+        """``frames_in`` and ``epoch`` when the last metrics were taken."""
         self._gaps_before = 0
 
     # ------------------------------------------------------------ payloads
@@ -309,6 +311,11 @@ class RigStream:
         return 0 if segmenter is None else segmenter.gaps_bridged + segmenter.restarts
 
     @property
+    def quiet(self) -> bool:
+        """Whether nothing arrived and no stream ended since the last metrics (they would repeat the last ones)."""
+        return (self.frames_in, self.epoch) == self._at_metrics
+
+    @property
     def open(self) -> bool:
         """Whether a stream is in progress (a frame accepted since the last end)."""
         return self._epoch_frames > 0
@@ -330,4 +337,5 @@ class RigStream:
             service_refused=service_refused or {}, live_rigs=live_rigs,
         )
         self._metrics_sequence += 1
+        self._at_metrics = (self.frames_in, self.epoch)
         return message

@@ -1,0 +1,271 @@
+"""``vmci drill``: a good rig streams in real time into ``vmci serve`` while an attacker on the same network
+sends, at the same moment, wildcard rig names, a forged far-future frame, a frame-number jump, 10 000 fresh rig
+names, nested JSON and a 100 MB payload; reports what reached the good rig and what the service paid.
+
+Two processes on loopback Zenoh, multicast scouting off: ``vmci serve`` with its default limits (the
+production configuration but for the endpoint), and this one, with three sessions: the good rig's source
+and watcher, the attacker, and the sender of the huge payload. The service's RSS and CPU come from ``/proc``;
+the good rig's change points are compared with one offline segmenter over the same frames. Progress on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
+from vmci_stream.bench.drill import (
+    CPU_AFTER_S, CPU_WINDOW_S, DRILL_RIG, FLOOD_RIGS, HUGE_PAYLOAD_BYTES, WILDCARD_RIGS, DrillReport, nested_json,
+)
+from vmci_stream.bench.soak import OfflineReference, compare_events, rss_bytes, soak_chunks, soak_simulation
+from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.service.config import ServiceConfig, ZenohSettings
+from vmci_stream.wire.frames import encode_frame_values
+from vmci_stream.wire.keys import frames_key, metrics_key, segments_key
+from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, decode_message, encode_message
+from vmci_stream.wire.rejections import PayloadError
+
+START_S = 60.0
+ATTACK_AT_S = 3.0
+"""Stream time at which the attack starts: the good rig's stream is running by then."""
+JUMP_RIG = "jump"
+
+
+class DrillError(RuntimeError):
+    """The drill could not run to its end (the service died, or never answered); the message says which."""
+
+
+class _Watch:
+    """Every message on the good rig's segments and metrics keys and the jump rig's metrics (Zenoh threads)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.messages: list[tuple[str, object]] = []
+        self._lock = threading.Lock()
+        self._subscribers = [session.declare_subscriber(key, self._callback) for key in (
+            segments_key(DRILL_RIG), metrics_key(DRILL_RIG), metrics_key(JUMP_RIG))]
+
+    def _callback(self, sample: zenoh.Sample) -> None:
+        try:
+            message = decode_message(sample.payload.to_bytes())
+        except PayloadError as error:
+            message = error
+        with self._lock:
+            self.messages.append((str(sample.key_expr), message))
+
+    def of(self, kind: type, rig: str) -> list:
+        with self._lock:
+            return [m for _, m in self.messages if isinstance(m, kind) and getattr(m, "rig", None) == rig]
+
+    def foreign(self) -> int:
+        """Messages on the good rig's keys that are not the good rig's."""
+        with self._lock:
+            return sum(1 for key, m in self.messages if key.split("/")[1] != JUMP_RIG
+                       and getattr(m, "rig", None) != DRILL_RIG)
+
+    def wait(self, condition, what: str, alive, timeout_s: float = START_S) -> None:  # type: ignore[no-untyped-def]
+        deadline = time.monotonic() + timeout_s
+        while not condition():
+            alive()
+            if time.monotonic() > deadline:
+                raise DrillError(f"waited {timeout_s:g} s for {what}")
+            time.sleep(0.02)
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (``/proc/PID/stat``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class _Attack(threading.Thread):
+    """The attacker, on its own sessions, from ``ATTACK_AT_S`` of the good stream on."""
+
+    def __init__(self, endpoint: str, pid: int, last_frame_number: list[int]) -> None:
+        super().__init__(name="attacker", daemon=True)
+        self.endpoint = endpoint
+        self.pid = pid
+        self.last_frame_number = last_frame_number
+        self.rss_before = 0
+        self.flood_s = 0.0
+        self.cpu_after = 0.0
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self._attack()
+        except BaseException as error:  # reported by the main thread, which owns the processes
+            self.error = error
+
+    def _attack(self) -> None:
+        self.rss_before = rss_bytes(self.pid)
+        session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [self.endpoint]))
+        try:
+            frame_ns = 2_000_000
+            for rig in WILDCARD_RIGS:
+                for number in range(1, 4):
+                    session.put(f"vmci/{rig}/frames", encode_frame_values(
+                        rig, number, number * frame_ns, 500.0, (HAND_MARKER,), [float(number), 0.0, 0.0]))
+                session.put(f"vmci/{rig}/frames", encode_message(EndOfStream(rig=rig, frames=3)))
+            # One frame far in the future, numbered as the good rig's next: on the old code, every later good
+            # frame was refused as older than it.
+            session.put(frames_key(DRILL_RIG), encode_frame_values(
+                DRILL_RIG, self.last_frame_number[0] + 1, 2**62, 0.0, (HAND_MARKER,), [0.0, 0.0, 0.0]))
+            session.put(frames_key(DRILL_RIG), nested_json())
+            for number, time_ns in ((1, frame_ns), (2**32 - 1, 2 * frame_ns), (2**32 - 1, 3 * frame_ns)):
+                session.put(frames_key(JUMP_RIG), encode_frame_values(
+                    JUMP_RIG, number, time_ns, 500.0, (HAND_MARKER,), [0.0, 0.0, 0.0]))
+            started = time.perf_counter()
+            for i in range(FLOOD_RIGS):
+                rig = f"flood{i}"
+                session.put(frames_key(rig), encode_frame_values(rig, 1, frame_ns, 500.0, (HAND_MARKER,),
+                                                                 [0.0, 0.0, 0.0]))
+            self.flood_s = time.perf_counter() - started
+        finally:
+            session.close()
+        # Its own session: the service's 16 MiB message limit may close the link it came on.
+        huge = zenoh.open(session_config([ANY_LOOPBACK_PORT], [self.endpoint]))
+        try:
+            huge.put(frames_key(DRILL_RIG), b"{" + b" " * (HUGE_PAYLOAD_BYTES - 1))
+        finally:
+            huge.close()
+        flood_end = time.monotonic()
+        time.sleep(max(0.0, flood_end + CPU_AFTER_S - time.monotonic()))
+        before = _cpu_s(self.pid)
+        time.sleep(CPU_WINDOW_S)
+        self.cpu_after = (_cpu_s(self.pid) - before) / CPU_WINDOW_S
+
+
+def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> DrillReport:
+    started_at = time.perf_counter()
+    if stream_s < ATTACK_AT_S + CPU_AFTER_S + CPU_WINDOW_S + 5:
+        raise ValueError(f"--seconds must be at least {ATTACK_AT_S + CPU_AFTER_S + CPU_WINDOW_S + 5:g}: the attack "
+                         f"starts at {ATTACK_AT_S:g} s and the CPU is read {CPU_AFTER_S:g} s after it")
+    endpoint = free_loopback_endpoint()
+    config = ServiceConfig(zenoh=ZenohSettings(listen=[endpoint]))
+    config_path = workdir / "serve.json"
+    config_path.write_text(json.dumps(config.model_dump(mode="json"), indent=1), encoding="utf-8")
+    log_path = workdir / "serve.log"
+    chunks = list(soak_chunks(soak_simulation(stream_s / 3600.0, rate_hz), seed, DRILL_RIG))
+    payloads = [payload for chunk in chunks for payload in chunk.payloads]
+    reference = OfflineReference(config.segmenter, rate_hz)
+    for chunk in chunks:
+        reference.push(chunk)
+    offline = reference.finish()
+
+    with log_path.open("wb") as log:
+        service = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "serve", "--config", str(config_path)],
+                                   stdout=log, stderr=subprocess.STDOUT)
+
+    def alive() -> None:
+        if service.poll() is not None:
+            tail = " | ".join(log_path.read_text(errors="replace").strip().splitlines()[-5:])
+            raise DrillError(f"vmci serve exited with code {service.returncode}: {tail}")
+
+    session: zenoh.Session | None = None
+    try:
+        try:
+            wait_listening(endpoint, START_S, check=alive)
+        except TimeoutError:
+            raise DrillError(f"vmci serve did not listen on {endpoint} within {START_S:g} s") from None
+        session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
+        watch = _Watch(session)
+        publisher = session.declare_publisher(frames_key(DRILL_RIG), congestion_control=zenoh.CongestionControl.BLOCK)
+        watch.wait(lambda: bool(publisher.matching_status.matching), "the service's subscription to the good rig's "
+                   "frames", alive)
+        last_frame_number = [0]
+        attack = _Attack(endpoint, service.pid, last_frame_number)
+        print(f"drill: {DRILL_RIG} streams {stream_s:g} s at {rate_hz:g} Hz in real time; the attack starts at "
+              f"{ATTACK_AT_S:g} s", file=sys.stderr, flush=True)
+        start = time.monotonic()
+        attack_at = round(ATTACK_AT_S * rate_hz)
+        baseline_from = attack_at - round(CPU_WINDOW_S * rate_hz)
+        cpu_baseline = 0.0
+        for i, payload in enumerate(payloads):
+            ahead = start + i / rate_hz - time.monotonic()
+            if ahead > 0:
+                time.sleep(ahead)
+            publisher.put(payload)
+            last_frame_number[0] += 1
+            if i == baseline_from:
+                cpu_baseline = _cpu_s(service.pid)
+            if i == attack_at:
+                cpu_baseline = (_cpu_s(service.pid) - cpu_baseline) / CPU_WINDOW_S
+                attack.start()
+            if i % round(10 * rate_hz) == 0 and i:
+                alive()
+                print(f"drill: {i / rate_hz:.0f} s of stream", file=sys.stderr, flush=True)
+        attack.join(timeout=START_S)
+        if attack.is_alive() or attack.error is not None:
+            raise DrillError(f"the attacker did not finish: {attack.error or 'still running'}")
+        publisher.put(encode_message(EndOfStream(rig=DRILL_RIG, demo="drill", frames=len(payloads))))
+        watch.wait(lambda: bool(watch.of(EndOfStream, DRILL_RIG)), "the service's end of the good rig's stream", alive)
+        watch.wait(lambda: any(m.epoch >= 1 for m in watch.of(Metrics, DRILL_RIG)),
+                   "the good rig's metrics after its end of stream", alive, timeout_s=10)
+        rss_after = rss_bytes(service.pid)
+    finally:
+        if session is not None:
+            session.close()
+        if service.poll() is None:
+            service.terminate()
+            try:
+                service.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                service.kill()
+                service.wait()
+
+    metrics = watch.of(Metrics, DRILL_RIG)[-1]
+    jump = watch.of(Metrics, JUMP_RIG)
+    events = watch.of(SegmentEvent, DRILL_RIG)
+    comparison = compare_events(events, offline, config.segmenter.rate_hz)
+    refused = metrics.rejected.get("time_backwards", 0)
+    return DrillReport(
+        good_rig=DRILL_RIG, stream_s=stream_s, rate_hz=rate_hz, frames=len(payloads),
+        frames_accepted=metrics.frames_accepted, good_rejected=metrics.rejected, good_frames_refused=refused,
+        good_refused_s=refused / rate_hz, good_dropped=metrics.dropped, foreign_messages_on_good_keys=watch.foreign(),
+        service_refused=metrics.service_refused, live_rigs_at_end=metrics.live_rigs,
+        jump_rig_dropped=jump[-1].dropped if jump else -1, flood_rigs=FLOOD_RIGS, flood_s=attack.flood_s,
+        rss_before_bytes=attack.rss_before, rss_after_bytes=rss_after, rss_growth_bytes=rss_after - attack.rss_before,
+        cpu_before_attack=cpu_baseline, cpu_after_flood=attack.cpu_after, events=len(events),
+        events_offline=len(offline),
+        change_points_match_offline=comparison.match, comparison=comparison.detail,
+        wall_s=time.perf_counter() - started_at,
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seconds", type=float, default=30.0, help="stream time of the good rig (default 30)")
+    parser.add_argument("--rate", type=float, default=60.0, metavar="HZ", help="its frame rate (default 60 Hz)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of its simulated stream (default 0)")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        with tempfile.TemporaryDirectory(prefix="vmci-drill-") as workdir:
+            report = run_drill(args.seconds, args.rate, seed=args.seed, workdir=Path(workdir))
+    except ValueError as error:
+        print(f"vmci drill: {error}", file=sys.stderr)
+        return 2
+    except DrillError as error:
+        print(f"vmci drill: failed: {error}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps({**report.model_dump(), "cpu_added_by_flood": report.cpu_added_by_flood,
+                          "passed": report.passed}, indent=1))
+    else:
+        print(f"drill: {report.foreign_messages_on_good_keys} foreign messages on {report.good_rig}'s keys; "
+              f"{report.good_frames_refused} good frames refused after the forged one ({report.good_refused_s:.2f} s); "
+              f"service RSS {report.rss_growth_bytes / 2**20:+.1f} MiB; CPU {report.cpu_after_flood:.1%} of a core "
+              f"{CPU_AFTER_S:g} s after the flood ({report.cpu_before_attack:.1%} before the attack); change points "
+              f"equal offline: {report.change_points_match_offline} "
+              f"({report.comparison}); {'passed' if report.passed else 'FAILED'}")
+    return 0 if report.passed else 1

@@ -1,0 +1,72 @@
+"""What ``vmci drill`` measures: a good rig streaming in real time while an attacker on the same network
+throws everything of issue 15 at the service; the report and its verdict (the issue's limits)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+DRILL_RIG = "good"
+FLOOD_RIGS = 10_000
+HUGE_PAYLOAD_BYTES = 100 * 2**20
+NESTING = 100_000
+WILDCARD_RIGS = ("*", "**", "a$*", "$*b")
+"""Rig chunks Zenoh accepts in a put's key that are not one literal rig name (``?`` and ``#`` it refuses itself)."""
+
+MAX_REFUSED_GOOD_S = 1.0
+MAX_RSS_GROWTH_BYTES = 64 * 2**20
+MAX_CPU_AFTER = 0.10
+CPU_AFTER_S = 10.0
+"""The service's CPU is measured this long after the flood ended (over ``CPU_WINDOW_S``)."""
+CPU_WINDOW_S = 2.0
+
+
+class DrillReport(BaseModel):
+    """What ``vmci drill --json`` prints."""
+
+    model_config = ConfigDict(frozen=True)
+
+    good_rig: str
+    stream_s: float = Field(description="stream time of the good rig, published in real time")
+    rate_hz: float
+    frames: int = Field(description="good frames published")
+    frames_accepted: int
+    good_rejected: dict[str, int] = Field(description="payloads refused on the good rig's key, by kind (the "
+                                                      "attacker's forged and nested ones among them)")
+    good_frames_refused: int = Field(description="good frames refused after the forged far-future frame")
+    good_refused_s: float = Field(description="the same in stream seconds")
+    good_dropped: int
+    foreign_messages_on_good_keys: int = Field(description="messages of other rigs received on the good rig's "
+                                                           "segments and metrics keys")
+    service_refused: dict[str, int] = Field(description="what the service refused before any rig (its metrics)")
+    live_rigs_at_end: int
+    jump_rig_dropped: int = Field(description="metrics.dropped of a rig sent one frame numbered 2**32 - 1")
+    flood_rigs: int
+    flood_s: float = Field(description="wall time to publish the flood of fresh rig names")
+    rss_before_bytes: int
+    rss_after_bytes: int
+    rss_growth_bytes: int
+    cpu_before_attack: float = Field(description="service CPU, fraction of a core, over the good rig's stream alone "
+                                                 f"({CPU_WINDOW_S:g} s before the attack)")
+    cpu_after_flood: float = Field(description=f"service CPU, fraction of a core, {CPU_AFTER_S:g} s after the flood")
+    events: int
+    events_offline: int
+    change_points_match_offline: bool
+    comparison: str
+    wall_s: float
+
+    @property
+    def cpu_added_by_flood(self) -> float:
+        """What the flood left the service busy with, over its cost for the good rig alone (the service polls
+        its queue every millisecond while frames flow, ~0.1 of a core here whatever the rigs)."""
+        return self.cpu_after_flood - self.cpu_before_attack
+
+    @property
+    def passed(self) -> bool:
+        return (self.foreign_messages_on_good_keys == 0 and self.good_refused_s < MAX_REFUSED_GOOD_S
+                and self.rss_growth_bytes < MAX_RSS_GROWTH_BYTES and self.cpu_added_by_flood < MAX_CPU_AFTER
+                and self.change_points_match_offline and self.jump_rig_dropped == 0)
+
+
+def nested_json(levels: int = NESTING) -> bytes:
+    """``{"a":`` nested ``levels`` deep: what made the parser recurse until RecursionError."""
+    return b'{"a":' * levels + b"0" + b"}" * levels
