@@ -127,6 +127,9 @@ class SegmenterService:
         self.evicted = 0
         """Rigs forgotten after their stream ended and they fell silent."""
         self._admission = Admission(config.max_rigs, config.new_rigs_per_s)
+        self._holding: set[EventOutput] = set()
+        """The segments outputs holding events for a subscriber: flushed every turn (a scan of every rig's
+        output, every millisecond, cost the service a percent of a core per hundred rigs)."""
         self._publishers: dict[str, tuple[EventOutput, zenoh.Publisher]] = {}
         self._routes: dict[str, tuple[str, RigStream, EventOutput, zenoh.Publisher]] = {}
         """Frames key -> its rig, stream and publishers: one lookup per frame."""
@@ -177,10 +180,12 @@ class SegmenterService:
                 self.queue_depth = len(batch)
                 for key, payload, arrival in batch:
                     self._handle(key, payload, arrival)
-                if any(output.holding for output, _ in self._publishers.values()):
+                if self._holding:
                     now = time.monotonic()
-                    for output, _ in self._publishers.values():
+                    for output in list(self._holding):
                         output.flush(now)
+                        if not output.holding:
+                            self._holding.discard(output)
                 if batch:
                     last_frames = loop.time()
                     await asyncio.sleep(0)
@@ -246,6 +251,8 @@ class SegmenterService:
             segments.put(encode_message(outcome.end), now)
             log.info("rig %s: end of stream %s after %d frames%s", rig, outcome.end.demo or "", outcome.end.frames,
                      " (its frames stopped)" if outcome.end.timed_out else "")
+        if segments.holding:
+            self._holding.add(segments)
 
     def evict_silent_rigs(self) -> None:
         """Forget the rigs whose stream has ended and that sent nothing for ``evict_after_s``: state,
@@ -257,6 +264,7 @@ class SegmenterService:
             self._routes.pop(key_for(rig, "frames", self.config.key_prefix), None)
             segments, metrics = self._publishers.pop(rig)
             segments.flush(time.monotonic() + MATCH_GRACE_S)
+            self._holding.discard(segments)
             segments.publisher.undeclare()
             metrics.undeclare()
         if silent:
