@@ -176,6 +176,13 @@ def test_every_size_in_the_service_config_is_bounded(field: str, value: float) -
         parse_config({field: value})
 
 
+@pytest.mark.parametrize("field,value", [("particles", 10**7), ("max_segment_s", 1000.0)])
+def test_the_segmenters_sizes_in_the_service_config_are_bounded(field: str, value: float) -> None:
+    """Unbounded, 10**7 particles with a 1000 s horizon took over a minute for 200 samples."""
+    with pytest.raises(FileFormatError, match=f"segmenter.{field}"):
+        parse_config({"segmenter": {field: value}})
+
+
 def test_a_nested_config_file_is_a_clear_error(tmp_path: Path) -> None:
     path = tmp_path / "serve.json"
     path.write_bytes(NESTED)

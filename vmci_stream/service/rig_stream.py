@@ -86,11 +86,13 @@ class RigStream:
     receiver seeing sequence numbers start again at 0 knows the segmenter restarted rather than lost events.
 
     The stream's clock is the latest accepted frame's time. A frame is refused when its time is not after
-    it (``time_backwards``) or runs ahead of it by more than the wall time since that frame's arrival plus
-    ``max_time_jump_s`` (``time_jump``): one forged frame far in the future would otherwise make every
-    later real frame look old. When ``clock_change_frames`` refused frames in a row agree with each other
-    (each after the previous, none jumping), the source's clock did change: the stream ends and a new one
-    starts from the latest of them (reason ``clock_changed``).
+    it (``time_backwards``) or runs ahead of it by more than ``max_time_jump_s`` beyond what the wall time
+    since that frame's arrival, or the frames between their numbers, account for (``time_jump``): one forged
+    frame far in the future would otherwise make every later real frame look old. When
+    ``clock_change_frames`` refused frames in a row agree with each other (each after the previous, none
+    jumping), the source's clock did change: the stream ends and a new one starts from the latest of them
+    (reason ``clock_changed``). So a forged frame whose number agrees with its time costs the rig at most
+    ``clock_change_frames - 1`` refused frames and a new stream; only authentication stops it.
     """
 
     def __init__(self, rig: str, params: SegmenterParams, hand_marker: str, default_rate_hz: float | None,

@@ -51,11 +51,12 @@ class SegmenterParams(BaseModel):
 
     method: Literal["vmci", "mci"] = "vmci"
     rate_hz: float = Field(20.0, gt=0, le=500, description="segmentation rate")
-    particles: int | None = Field(100, ge=1, description="hypotheses kept per step (None: exact MAP)")
+    # Upper bounds: the state and the time per sample grow with both, and a configuration file is input.
+    particles: int | None = Field(100, ge=1, le=10_000, description="hypotheses kept per step (None: exact MAP)")
     alpha: float = Field(1e-20, gt=0, lt=1, description="relative weight kept without resampling")
     seed: int = 0
     mean_segment_s: float = Field(2.0, gt=0, description="mean of the geometric segment-length prior")
-    max_segment_s: float = Field(10.0, gt=0, description="L_max: longest segment, also the settling horizon")
+    max_segment_s: float = Field(10.0, gt=0, le=60, description="L_max: longest segment, also the settling horizon")
     min_segment_s: float = Field(0.3, ge=0, description="shortest segment the MAP may choose (a reach lasts longer)")
     priors: Literal["physical", "warmup"] = Field(
         "physical", description="normalisation and priors: physical units from the first sample, or fixed from a "
