@@ -191,3 +191,14 @@ def test_a_nested_config_file_is_a_clear_error(tmp_path: Path) -> None:
     path.write_text(json.dumps({"queue_capacity": 100_000_000_000}))
     with pytest.raises(FileFormatError, match="queue_capacity"):
         load_config(path)
+
+
+def test_a_lagging_service_does_not_end_a_live_stream_whose_frames_wait_in_its_queue() -> None:
+    """Under a flood the service takes in frames that arrived seconds ago: the idle limit counts from when
+    the last one was taken in too, or the live stream would end (timed out) with its frames still queued."""
+    stream = RigStream(RIG, PARAMS, HAND_MARKER, None)
+    arrived = time.perf_counter_ns() - 5 * 10**9  # every frame waited 5 s in the queue
+    for i, payload in enumerate(GOOD[:100]):
+        stream.handle(payload, arrived + i * 1000)
+    assert stream.expire(time.perf_counter_ns(), idle_ns=10**9) is None
+    assert stream.expire(time.perf_counter_ns() + 2 * 10**9, idle_ns=10**9) is not None

@@ -127,6 +127,7 @@ class RigStream:
         self._epoch_frames = 0
         self._last_time_ns: int | None = None
         self._last_arrival_ns = 0
+        self._last_taken_ns = 0
         self._last_frame_number = 0
         self._rejected_since_accepted = 0
         self._max_jump_ns = round(max_time_jump_s * 1e9)
@@ -189,6 +190,7 @@ class RigStream:
             raise PayloadError("rejected_by_engine", str(error)) from None
         self._last_time_ns = sample.time_ns
         self._last_arrival_ns = arrival_ns
+        self._last_taken_ns = time.perf_counter_ns()
         self._disagreeing = 0
         if self._epoch_frames and sample.frame_number > self._last_frame_number and last_time_ns is not None:
             # A payload rejected since the last accepted frame took one of the numbers in between.
@@ -258,10 +260,13 @@ class RigStream:
         return self._end(message.demo, arrival_ns, reason="end_of_stream")
 
     def expire(self, now_ns: int, idle_ns: int) -> Outcome | None:
-        """End the stream when its last frame arrived more than ``idle_ns`` before ``now_ns``
-        (``perf_counter_ns``): the sender is gone without an end of stream, so its last change points are
-        flushed now, and whatever it sends next starts a new stream (its times may start again)."""
-        if not self._epoch_frames or now_ns - self._last_arrival_ns <= idle_ns:
+        """End the stream when its last frame arrived, and was taken in, more than ``idle_ns`` before
+        ``now_ns`` (``perf_counter_ns``): the sender is gone without an end of stream, so its last change
+        points are flushed now, and whatever it sends next starts a new stream (its times may start again).
+
+        Both times count: a service that lags (a flood, a loaded machine) takes in frames that arrived
+        long ago, and a live stream must not end while its frames wait in the queue."""
+        if not self._epoch_frames or now_ns - max(self._last_arrival_ns, self._last_taken_ns) <= idle_ns:
             return None
         return self._end(None, now_ns, reason="idle_timeout")
 
