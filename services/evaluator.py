@@ -75,7 +75,6 @@ class LiveEvaluator:
             evaluation = RigEvaluation(rig, hand_marker=self.hand_marker, sample_rate_hz=self.sample_rate_hz,
                                        tolerance_s=self.tolerance_s)
             self._rigs[rig] = evaluation
-            self._report_publishers[rig] = self.session.declare_publisher(key_for(rig, "report", self.key_prefix))
         return evaluation
 
     async def run(self) -> None:
@@ -126,7 +125,13 @@ class LiveEvaluator:
     async def _report(self, rig: str, outcome: LiveDemoResult) -> None:
         # Drawing takes a few hundred ms: off the loop, so that arrivals keep being taken in.
         report = await asyncio.to_thread(self._file, outcome)
-        self._report_publishers[rig].put(encode_message(report))
+        publisher = self._report_publishers.get(rig)
+        if publisher is None:
+            # Declared with the rig's first report, not its first payload: a flood of fresh rig names on the
+            # frames keys would otherwise cost a publisher (milliseconds) each.
+            publisher = self._report_publishers[rig] = self.session.declare_publisher(
+                key_for(rig, "report", self.key_prefix))
+        publisher.put(encode_message(report))
         self.result.reports.append(report)
         self.result.latencies_ms.extend(outcome.latencies_ms)
         score = f"F1 {report.score.f1:.3f}" if report.score is not None else "no labels"
