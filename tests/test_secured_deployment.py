@@ -188,4 +188,7 @@ def test_a_zenoh_config_file_keeps_our_safe_defaults_where_it_says_nothing(tmp_p
     assert json.loads(config.get_json("listen/endpoints")) == ["tcp/127.0.0.1:1"]  # given: wins over the file
     assert json.loads(config.get_json("connect/endpoints")) == ["tcp/10.0.0.1:7447"]  # the file's
     assert json.loads(config.get_json("transport/link/rx/max_message_size")) == 16 << 20
+    # Each sample queued in the segmenter keeps its receive buffer: 8 KiB, not Zenoh's 64 KiB (issue 15).
+    assert json.loads(config.get_json("transport/link/rx/buffer_size")) == 8192
+    assert json.loads(config.get_json("transport/link/tx/batch_size")) == 8192
     assert json.loads(config.get_json("transport/auth/usrpwd/user")) == "bridge"
