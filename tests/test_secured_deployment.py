@@ -9,6 +9,7 @@ import asyncio
 import json
 import shutil
 import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -18,8 +19,9 @@ import zenoh
 from service_helpers import running, until
 from vmci_services.serve import SegmenterService
 from vmci_services.session_errors import SessionOpenError, ZenohConfigError
-from vmci_services.zenoh_config import free_loopback_endpoint, open_session, session_config
+from vmci_services.zenoh_config import free_loopback_endpoint, open_session, session_config, zenoh_config_path
 from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.io.recording import DEFAULT_RECORDING
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
@@ -192,3 +194,20 @@ def test_a_zenoh_config_file_keeps_our_safe_defaults_where_it_says_nothing(tmp_p
     assert json.loads(config.get_json("transport/link/rx/buffer_size")) == 8192
     assert json.loads(config.get_json("transport/link/tx/batch_size")) == 8192
     assert json.loads(config.get_json("transport/auth/usrpwd/user")) == "bridge"
+
+
+def test_every_program_reads_the_zenoh_config_file_from_the_flag_or_zenoh_config(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{mode: "peer", listen: {endpoints: [')
+    monkeypatch.setenv("ZENOH_CONFIG", str(path))
+    assert zenoh_config_path(None) == path
+    assert zenoh_config_path(tmp_path / "given.json5") == tmp_path / "given.json5"
+    # The environment reaches a program started from here: a broken file is a usage error naming it.
+    # serve and router build their sessions apart; replay stands for every program that connects.
+    for argv in (["serve"], ["router"], ["replay", str(DEFAULT_RECORDING), "--wait", "1"]):
+        done = subprocess.run([sys.executable, "-m", "vmci_services.cli", *argv], capture_output=True, text=True,
+                              timeout=60)
+        assert done.returncode == 2 and "zenoh.json5" in done.stderr and "Traceback" not in done.stderr, (
+            argv, done.stderr)
