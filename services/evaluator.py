@@ -25,7 +25,7 @@ from pathlib import Path
 import zenoh
 
 from vmci_services.queues import Inbox
-from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
+from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session
 from vmci_stream.errors import FileFormatError
 from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, LiveDemoResult, RigEvaluation, summarise
 from vmci_stream.evaluation.plot import plot_confusion, plot_segmentation
@@ -33,7 +33,7 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.labelling.classifier import NearestNeighbour
 from vmci_stream.labelling.gallery import Gallery, check_rate, read_gallery
 from vmci_stream.stream.pipeline import SegmenterParams
-from vmci_stream.wire.keys import KEY_PREFIX, key_for
+from vmci_stream.wire.keys import KEY_PREFIX, is_literal_rig, key_for
 from vmci_stream.wire.messages import EvaluationReport, encode_message
 
 log = logging.getLogger("vmci.evaluator")
@@ -43,6 +43,8 @@ log = logging.getLogger("vmci.evaluator")
 class LiveEvaluationResult:
     reports: list[EvaluationReport] = field(default_factory=list)
     latencies_ms: list[float] = field(default_factory=list)
+    awaiting: list[str] = field(default_factory=list)
+    """What the evaluation still waited for when it stopped (which rig, which key's end of stream)."""
 
     def summary(self) -> dict[str, object]:
         return summarise(self.reports, self.latencies_ms)
@@ -81,7 +83,6 @@ class LiveEvaluator:
             evaluation = RigEvaluation(rig, hand_marker=self.hand_marker, sample_rate_hz=self.sample_rate_hz,
                                        tolerance_s=self.tolerance_s, classifier=self.classifier)
             self._rigs[rig] = evaluation
-            self._report_publishers[rig] = self.session.declare_publisher(key_for(rig, "report", self.key_prefix))
         return evaluation
 
     async def run(self) -> None:
@@ -93,8 +94,14 @@ class LiveEvaluator:
         self.ready.set()
         try:
             while True:
-                for key, payload, _ in await inbox.take(1024):
+                for key, payload, _ in await inbox.take(1024, timeout_s=0.5):
                     await self._handle(key, payload)
+                for evaluation in list(self._rigs.values()):
+                    outcome = evaluation.overdue()
+                    if outcome is not None:
+                        log.warning("rig %s: the source's end of stream did not come; scored without it",
+                                    evaluation.rig)
+                        await self._report(evaluation.rig, outcome)
         finally:
             for subscriber in subscribers:
                 subscriber.undeclare()
@@ -106,6 +113,8 @@ class LiveEvaluator:
         if len(parts) < 3:
             return
         rig, channel = parts[-2], parts[-1]
+        if not is_literal_rig(rig):  # a put on a wildcard key: no rig, and no report key derived from it
+            return
         evaluation = self._rig(rig)
         outcome = None
         if channel == "labels":
@@ -115,15 +124,28 @@ class LiveEvaluator:
         elif channel == "segments":
             outcome = evaluation.on_segments(payload)
         if outcome is not None:
-            # Drawing takes a few hundred ms: off the loop, so that arrivals keep being taken in.
-            report = await asyncio.to_thread(self._file, outcome)
-            self._report_publishers[rig].put(encode_message(report))
-            self.result.reports.append(report)
-            self.result.latencies_ms.extend(outcome.latencies_ms)
-            score = f"F1 {report.score.f1:.3f}" if report.score is not None else "no labels"
-            log.info("%s %s: %s (%d events)", rig, report.demo or f"stream {report.epoch}", score, report.events)
-            async with self.scored:
-                self.scored.notify_all()
+            await self._report(rig, outcome)
+
+    def awaiting(self) -> list[str]:
+        """What each rig's evaluation still waits for, in words."""
+        return [text for evaluation in self._rigs.values() if (text := evaluation.awaiting()) is not None]
+
+    async def _report(self, rig: str, outcome: LiveDemoResult) -> None:
+        # Drawing takes a few hundred ms: off the loop, so that arrivals keep being taken in.
+        report = await asyncio.to_thread(self._file, outcome)
+        publisher = self._report_publishers.get(rig)
+        if publisher is None:
+            # Declared with the rig's first report, not its first payload: a flood of fresh rig names on the
+            # frames keys would otherwise cost a publisher (milliseconds) each.
+            publisher = self._report_publishers[rig] = self.session.declare_publisher(
+                key_for(rig, "report", self.key_prefix))
+        publisher.put(encode_message(report))
+        self.result.reports.append(report)
+        self.result.latencies_ms.extend(outcome.latencies_ms)
+        score = f"F1 {report.score.f1:.3f}" if report.score is not None else "no labels"
+        log.info("%s %s: %s (%d events)", rig, report.demo or f"stream {report.epoch}", score, report.events)
+        async with self.scored:
+            self.scored.notify_all()
 
     def _file(self, outcome: LiveDemoResult) -> EvaluationReport:
         report = outcome.report
@@ -202,6 +224,7 @@ async def run_live_evaluation(
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+        evaluator.result.awaiting = evaluator.awaiting()
         evaluator.write_summary()
     return evaluator.result
 
@@ -244,7 +267,7 @@ def main(args: argparse.Namespace) -> int:
     except FileFormatError as error:
         print(f"vmci evaluator: {error}", file=sys.stderr)
         return 2
-    session = zenoh.open(config_from_args(args))
+    session = open_session(config_from_args(args))
     try:
         result = asyncio.run(_evaluate_until_done(args, session, gallery))
     finally:
@@ -271,7 +294,7 @@ def main_live(args: argparse.Namespace) -> int:
         return 2
     output = getattr(args, "output", None) or Path("out/evaluation")
     demos = len(args.demos) if getattr(args, "demos", None) else None
-    session = zenoh.open(config_from_args(args))
+    session = open_session(config_from_args(args))
 
     async def evaluate() -> LiveEvaluationResult:
         stop = asyncio.Event()

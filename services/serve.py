@@ -14,19 +14,23 @@ import contextlib
 import gc
 import logging
 import signal
+import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import zenoh
 
 from vmci_services.queues import FrameQueue
-from vmci_services.zenoh_config import add_zenoh_arguments, session_config
+from vmci_services.zenoh_config import (
+    add_zenoh_arguments, given_options, open_session, session_config, zenoh_config_path,
+)
 from vmci_stream.errors import FileFormatError
 from vmci_stream.labelling.classifier import NearestNeighbour
 from vmci_stream.labelling.gallery import Gallery, check_rate, read_gallery
 from vmci_stream.service.config import ServiceConfig, load_config, parse_config
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
-from vmci_stream.wire.keys import key_for, rig_of_key
+from vmci_stream.wire.keys import is_literal_rig, key_for, rig_of_key
 from vmci_stream.wire.messages import encode_message
 
 log = logging.getLogger("vmci.serve")
@@ -35,6 +39,10 @@ log = logging.getLogger("vmci.serve")
 # held events get their turn under load.
 _BATCH = 256
 
+
+QUIET_METRICS_EVERY = 10
+"""A rig that sent nothing since its last metrics gets them only every this many intervals (a heartbeat):
+after a flood of fresh names, metrics for every rig each interval cost the service a core's tenth."""
 
 MATCH_GRACE_S = 2.0
 """How long a new rig's events wait for a subscriber to match before they are published anyway."""
@@ -72,8 +80,38 @@ class EventOutput:
             self._pending.clear()
 
 
+class Admission:
+    """Which new rigs the service takes on: at most ``max_rigs`` live, at most ``per_s`` a second (a burst of
+    as many). Taking a rig on costs milliseconds (two publishers), so a flood of fresh names is refused at
+    this rate instead of starving the rigs already running."""
+
+    def __init__(self, max_rigs: int, per_s: float) -> None:
+        self.max_rigs = max_rigs
+        self.per_s = per_s
+        self._tokens = max(1.0, per_s)
+        self._at = time.monotonic()
+
+    def refusal(self, live_rigs: int) -> str | None:
+        """None when one more rig may be taken on now (and counts it), else the refusal's kind."""
+        if live_rigs >= self.max_rigs:
+            return "too_many_rigs"
+        now = time.monotonic()
+        self._tokens = min(max(1.0, self.per_s), self._tokens + (now - self._at) * self.per_s)
+        self._at = now
+        if self._tokens < 1.0:
+            return "admission_limited"
+        self._tokens -= 1.0
+        return None
+
+
 class SegmenterService:
-    """Segments every rig matching the configuration's key expressions, each with its own state."""
+    """Segments every rig matching the configuration's key expressions, each with its own state.
+
+    A rig is taken on with its first payload, if its key's rig chunk is literal (a put on
+    ``vmci/*/frames`` is refused, or its events would reach every rig's subscribers) and
+    :class:`Admission` allows; it is forgotten, publishers and all, ``evict_after_s`` after its stream
+    ended and it fell silent. Refusals are counted in ``refused`` and logged once per kind.
+    """
 
     def __init__(self, session: zenoh.Session, config: ServiceConfig, gallery: Gallery | None = None) -> None:
         self.session = session
@@ -81,6 +119,14 @@ class SegmenterService:
         self.classifier = NearestNeighbour(gallery) if gallery is not None else None
         """Names the building blocks (one for all rigs: it holds only the gallery)."""
         self.streams: dict[str, RigStream] = {}
+        self.refused: Counter[str] = Counter()
+        """Payloads refused before reaching a rig, by kind (``SERVICE_REFUSAL_KINDS``)."""
+        self.evicted = 0
+        """Rigs forgotten after their stream ended and they fell silent."""
+        self._admission = Admission(config.max_rigs, config.new_rigs_per_s)
+        self._holding: set[EventOutput] = set()
+        """The segments outputs holding events for a subscriber: flushed every turn (a scan of every rig's
+        output, every millisecond, cost the service a percent of a core per hundred rigs)."""
         self._publishers: dict[str, tuple[EventOutput, zenoh.Publisher]] = {}
         self._routes: dict[str, tuple[str, RigStream, EventOutput, zenoh.Publisher]] = {}
         """Frames key -> its rig, stream and publishers: one lookup per frame."""
@@ -90,10 +136,17 @@ class SegmenterService:
         self.ready = asyncio.Event()
         """Set once the subscribers are declared: frames published from then on are received."""
 
+    def _refuse(self, kind: str, key: str) -> None:
+        if kind not in self.refused:
+            log.warning("refused a payload on %s (%s); further ones of this kind are only counted", key, kind)
+        self.refused[kind] += 1
+
     def _stream(self, rig: str) -> tuple[RigStream, EventOutput, zenoh.Publisher]:
         stream = self.streams.get(rig)
         if stream is None:
-            stream = RigStream(rig, self.config.segmenter, self.config.hand_marker, self.config.source_rate_hz,
+            config = self.config
+            stream = RigStream(rig, config.segmenter, config.hand_marker, config.source_rate_hz,
+                               max_time_jump_s=config.max_time_jump_s, clock_change_frames=config.clock_change_frames,
                                classifier=self.classifier)
             self.streams[rig] = stream
             log.info("rig %s: first payload, segmenting", rig)
@@ -123,10 +176,12 @@ class SegmenterService:
                 self.queue_depth = len(batch)
                 for key, payload, arrival in batch:
                     self._handle(key, payload, arrival)
-                if any(output.holding for output, _ in self._publishers.values()):
+                if self._holding:
                     now = time.monotonic()
-                    for output, _ in self._publishers.values():
+                    for output in list(self._holding):
                         output.flush(now)
+                        if not output.holding:
+                            self._holding.discard(output)
                 if batch:
                     await asyncio.sleep(0)  # the metrics timer and held events get their turn under load
         finally:
@@ -148,6 +203,14 @@ class SegmenterService:
             rig = rig_of_key(key, "frames", self.config.key_prefix)
             if rig is None:
                 return
+            if not is_literal_rig(rig):
+                self._refuse("not_literal_rig", key)
+                return
+            if rig not in self.streams:
+                refusal = self._admission.refusal(len(self.streams))
+                if refusal is not None:
+                    self._refuse(refusal, key)
+                    return
             route = self._routes[key] = (rig, *self._stream(rig))
         rig, stream, segments, _ = route
         try:
@@ -166,6 +229,8 @@ class SegmenterService:
         self._publish(rig, stream, segments, outcome, arrival)
 
     def _publish(self, rig: str, stream: RigStream, segments: EventOutput, outcome: Outcome, arrival: int) -> None:
+        if outcome.previous is not None:
+            self._publish(rig, stream, segments, outcome.previous, arrival)
         now = time.monotonic()
         if outcome.started is not None:
             segments.put(encode_message(outcome.started), now)
@@ -179,6 +244,25 @@ class SegmenterService:
             segments.put(encode_message(outcome.end), now)
             log.info("rig %s: end of stream %s after %d frames%s", rig, outcome.end.demo or "", outcome.end.frames,
                      " (its frames stopped)" if outcome.end.timed_out else "")
+        if segments.holding:
+            self._holding.add(segments)
+
+    def evict_silent_rigs(self) -> None:
+        """Forget the rigs whose stream has ended and that sent nothing for ``evict_after_s``: state,
+        publishers, route and metrics (a rig that comes back later starts a new run)."""
+        horizon = time.perf_counter_ns() - int(self.config.evict_after_s * 1e9)
+        silent = [rig for rig, stream in self.streams.items() if not stream.open and stream.last_payload_ns < horizon]
+        for rig in silent:
+            del self.streams[rig]
+            self._routes.pop(key_for(rig, "frames", self.config.key_prefix), None)
+            segments, metrics = self._publishers.pop(rig)
+            segments.flush(time.monotonic() + MATCH_GRACE_S)
+            self._holding.discard(segments)
+            segments.publisher.undeclare()
+            metrics.undeclare()
+        if silent:
+            self.evicted += len(silent)
+            log.info("forgot %d silent rig(s) whose streams had ended; %d live", len(silent), len(self.streams))
 
     def end_idle_streams(self) -> None:
         """End the streams of rigs whose frames stopped ``idle_end_s`` ago (see ServiceConfig.idle_end_s)."""
@@ -195,13 +279,20 @@ class SegmenterService:
         interval = self.config.metrics_interval_s
         loop = asyncio.get_running_loop()
         last = loop.time()
+        tick = 0
         while True:
             await asyncio.sleep(interval)
             now = loop.time()
+            tick += 1
             self.end_idle_streams()
-            for rig, stream in list(self.streams.items()):
+            self.evict_silent_rigs()
+            for index, (rig, stream) in enumerate(list(self.streams.items())):
+                # Evicted meanwhile, or silent: then only its heartbeat, the silent rigs' spread over the intervals.
+                if rig not in self.streams or (stream.quiet and (tick + index) % QUIET_METRICS_EVERY):
+                    continue
                 metrics = stream.metrics(interval_s=now - last, queue_depth=self.queue_depth,
-                                         queue_capacity=self.config.queue_capacity)
+                                         queue_capacity=self.config.queue_capacity,
+                                         service_refused=dict(self.refused), live_rigs=len(self.streams))
                 self._publishers[rig][1].put(encode_message(metrics))
                 # One rig per turn: a rig's metrics take ~0.3 ms, and 50 at once held every frame back 15 ms.
                 await asyncio.sleep(0)
@@ -222,15 +313,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser, "overrides_config")
 
 
-def config_with_overrides(args: argparse.Namespace) -> ServiceConfig:
+def config_with_overrides(args: argparse.Namespace) -> tuple[ServiceConfig, set[str]]:
+    """The configuration with the command line's options applied, and which of the Zenoh ``mode``, ``listen``
+    and ``connect`` were given (in the file's ``[zenoh]`` or on the command line: they win over a Zenoh
+    configuration file)."""
     config = load_config(args.config) if args.config else ServiceConfig()
+    explicit = config.zenoh.model_fields_set | given_options(args)
     zenoh_settings = config.zenoh.model_copy(update={
-        name: value for name, value in (("listen", args.listen), ("connect", args.connect), ("mode", args.mode))
+        name: value for name, value in (("listen", args.listen), ("connect", args.connect), ("mode", args.mode),
+                                        ("config_file", args.zenoh_config and str(args.zenoh_config)))
         if value is not None})
     return parse_config({**config.model_dump(), "zenoh": zenoh_settings.model_dump(),
                          **({"rigs": args.rig} if args.rig else {}),
                          **({"gallery": args.gallery} if getattr(args, "gallery", None) else {})},
-                        args.config or "command line")
+                        args.config or "command line"), explicit
 
 
 def load_service_gallery(config: ServiceConfig) -> Gallery | None:
@@ -240,12 +336,13 @@ def load_service_gallery(config: ServiceConfig) -> Gallery | None:
     return check_rate(read_gallery(config.gallery), config.segmenter.rate_hz, config.gallery)
 
 
-async def _serve_until_signalled(config: ServiceConfig, gallery: Gallery | None = None) -> None:
+async def _serve_until_signalled(config: ServiceConfig, explicit: set[str], gallery: Gallery | None = None) -> None:
     settings = config.zenoh
     # A client does not listen: it reaches everything through its router.
     listen = settings.listen if settings.mode == "peer" else []
-    session = zenoh.open(session_config(listen, settings.connect, settings.mode, timestamping=True,
-                                        connect_timeout_ms=10_000 if settings.mode == "client" else None))
+    session = open_session(session_config(listen, settings.connect, settings.mode, timestamping=True,
+                                          connect_timeout_ms=10_000 if settings.mode == "client" else None,
+                                          zenoh_config=zenoh_config_path(settings.config_file), explicit=explicit))
     service = SegmenterService(session, config, gallery)
     task = asyncio.create_task(service.run())
     loop = asyncio.get_running_loop()
@@ -265,10 +362,10 @@ async def _serve_until_signalled(config: ServiceConfig, gallery: Gallery | None 
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     try:
-        config = config_with_overrides(args)
+        config, explicit = config_with_overrides(args)
         gallery = load_service_gallery(config)
     except FileFormatError as error:
-        print(f"vmci serve: {error}")
+        print(f"vmci serve: {error}", file=sys.stderr)
         return 2
-    asyncio.run(_serve_until_signalled(config, gallery))
+    asyncio.run(_serve_until_signalled(config, explicit, gallery))
     return 0
