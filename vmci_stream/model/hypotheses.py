@@ -55,6 +55,31 @@ def speed_tables(
     return reversed_phi, sum_phi, sum_phi_sq
 
 
+@lru_cache(maxsize=8)
+def bell_evidence_tables(
+    max_length: int, peaks: tuple[float, ...], profile: SpeedProfile, speed_D_inv: tuple[float, float, float]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Everything of the bell model's evidence that depends only on (bell, segment length), shared read-only.
+
+    ``a11, a12, a22`` (the posterior precision ``H'H + D^-1`` of bump weight and constant), its determinant,
+    and ``-n/2 log(pi) - log|A|/2``, each ``(Q, max_length + 1)``; ``speed_D_inv`` is ``D^-1``'s entries
+    ``(0, 0), (0, 1), (1, 1)``. The same arithmetic in the same order as a step would do it, so the scores
+    are bit for bit those of computing them per hypothesis.
+    """
+    _, sum_phi, sum_phi_sq = speed_tables(max_length, peaks, profile)
+    lengths = np.arange(max_length + 1)
+    a11 = sum_phi_sq + speed_D_inv[0]
+    a12 = sum_phi + speed_D_inv[1]
+    a22 = np.broadcast_to(lengths + speed_D_inv[2], a11.shape).copy()
+    det = a11 * a22 - a12 * a12
+    with np.errstate(invalid="ignore", divide="ignore"):
+        log_det_term = -lengths / 2 * LOG_PI - 0.5 * np.log(det)
+    tables = (a11, a12, a22, det, log_det_term)
+    for table in tables:
+        table.setflags(write=False)
+    return tables
+
+
 class HypothesisSet:
     """Alive hypotheses, their shared statistics and their scores of the newest step.
 
@@ -114,14 +139,10 @@ class HypothesisSet:
             self._speed_S = float(priors.speed.S[0, 0])
             self._speed_constant = priors.speed.constant()
             self._speed_gamma = log_multivariate_gamma((lengths + priors.speed.nu) / 2, 1)
-            # Everything of the bell model's evidence that depends only on (bell, length), tabulated once: the
-            # same arithmetic in the same order as per step, so the scores are bit for bit the same.
-            self._bell_a11 = self._sum_phi_sq + self._speed_D_inv[0, 0]
-            self._bell_a12 = self._sum_phi + self._speed_D_inv[0, 1]
-            self._bell_a22 = np.broadcast_to(lengths + self._speed_D_inv[1, 1], self._bell_a11.shape).copy()
-            self._bell_det = self._bell_a11 * self._bell_a22 - self._bell_a12 * self._bell_a12
-            with np.errstate(invalid="ignore", divide="ignore"):
-                self._bell_log_det_term = -lengths / 2 * LOG_PI - 0.5 * np.log(self._bell_det)
+            (self._bell_a11, self._bell_a12, self._bell_a22, self._bell_det,
+             self._bell_log_det_term) = bell_evidence_tables(
+                self.max_len, peaks, speed_profile,
+                (float(self._speed_D_inv[0, 0]), float(self._speed_D_inv[0, 1]), float(self._speed_D_inv[1, 1])))
             # The rest model is the speed regression on the constant alone, with the bell model's prior on it.
             rest_D = float(priors.speed.D[1, 1])
             self._rest_D_inv = 1.0 / rest_D
@@ -153,8 +174,7 @@ class HypothesisSet:
                   self._newest_position, self._centring, self._prior_block, self._position_gamma,
                   self.priors.position.D, self.priors.position.S]
         if self.priors.speed is not None:
-            arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S, self._bell_a11,
-                       self._bell_a12, self._bell_a22, self._bell_det, self._bell_log_det_term]
+            arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S]
         return int(sum(a.nbytes for a in arrays))
 
     def starts(self) -> np.ndarray:
