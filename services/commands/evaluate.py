@@ -11,7 +11,10 @@ from pydantic import ValidationError
 
 from vmci_services.zenoh_config import add_zenoh_arguments
 from vmci_stream.errors import InputError
+from vmci_stream.evaluation.batch import BatchSettings
 from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, evaluate_demos, format_table
+from vmci_stream.evaluation.plot import plot_log_probability
+from vmci_stream.evaluation.table import format_paper_table, run_table
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.stream.pipeline import SegmenterParams
 
@@ -19,7 +22,8 @@ from vmci_stream.stream.pipeline import SegmenterParams
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("demos", nargs="*", type=Path, metavar="DEMO.tsv",
                         help="QTM TSV exports; labels are read from <stem>_manually_segmented.json beside each")
-    parser.add_argument("--method", choices=["vmci", "mci", "locmin"], default="vmci")
+    parser.add_argument("--method", choices=["vmci", "mci", "locmin", "bparhmm", "probs"], default="vmci",
+                        help="bparhmm and probs are the paper's batch baselines (offline, slow: minutes)")
     parser.add_argument("--offline", action="store_true",
                         help="whole-recording preprocessing and priors of the published implementation (not causal)")
     parser.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="segmentation rate (default 20)")
@@ -36,6 +40,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--compare-exact", action="store_true",
                         help="also run with the filter off and report whether the filter kept the exact MAP")
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the full report as JSON ('-' for stdout)")
+    batch = parser.add_argument_group("batch baselines (--method bparhmm|probs, --table)")
+    batch.add_argument("--bparhmm-iterations", type=int, default=5000, metavar="N",
+                       help="Gibbs sweeps per BP-AR-HMM chain (default 5000, the paper's)")
+    batch.add_argument("--chains", type=int, default=5, metavar="N", help="BP-AR-HMM chains (default 5)")
+    batch.add_argument("--probs-iterations", type=int, default=50, metavar="N",
+                       help="ProbS EM iterations at most (default 50, the paper's)")
+    batch.add_argument("--traces", type=Path, metavar="PNG",
+                       help="with --method bparhmm: write the chains' log-probability traces as a figure")
+    batch.add_argument("--table", action="store_true",
+                       help="run every method and print the paper's Table 3 beside ours (--json: all reports)")
     live = parser.add_argument_group("live (--live: score the segment events of a running `vmci serve` over Zenoh)")
     live.add_argument("--live", action="store_true", help="score events arriving over Zenoh instead of segmenting")
     live.add_argument("--output", type=Path, help="folder of the per-demo JSON + PNG reports (default out/evaluation)")
@@ -60,6 +74,33 @@ def _progress(i: int, total: int, result: DemoResult) -> None:
     print(f"[{i}/{total}] {result.name}: F1 {result.score.f1:.3f} ({result.seconds:.2f} s)", file=sys.stderr, flush=True)
 
 
+def _log(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _plot_traces(args: argparse.Namespace, report: dict) -> None:
+    plot_log_probability(args.traces, report["bparhmm"]["log_probability"],
+                         f"BP-AR-HMM: {args.chains} chains, {args.bparhmm_iterations} sweeps, "
+                         f"{len(args.demos)} demonstrations (seed {args.seed})")
+    print(f"wrote {args.traces}", file=sys.stderr)
+
+
+def _table(args: argparse.Namespace, params: SegmenterParams, protocol: EvaluationProtocol,
+           batch: BatchSettings) -> int:
+    table = run_table(args.demos, params=params, protocol=protocol, batch=batch, progress=_progress, log=_log)
+    if args.traces is not None:
+        _plot_traces(args, next(report for report in table["reports"] if report["method"] == "bparhmm"))
+    if args.json is not None and str(args.json) == "-":
+        json.dump(table, sys.stdout, indent=1)
+        print()
+        return 0
+    print(format_paper_table(table))
+    if args.json is not None:
+        args.json.write_text(json.dumps(table, indent=1))
+        print(f"wrote {args.json}", file=sys.stderr)
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
     if args.live:
         from vmci_services.evaluator import main_live
@@ -68,15 +109,24 @@ def main(args: argparse.Namespace) -> int:
     if not args.demos:
         print("vmci evaluate: give at least one DEMO.tsv", file=sys.stderr)
         return 2
+    if args.traces is not None and args.method != "bparhmm" and not args.table:
+        print("vmci evaluate: --traces needs --method bparhmm or --table", file=sys.stderr)
+        return 2
     try:
         params = SegmenterParams(particles=args.particles or None, seed=args.seed, rate_hz=args.rate,
                                  tentative=args.tentative,
                                  **parse_params(args.param))
         protocol = EvaluationProtocol(args.hand_marker, args.rate, args.margin, args.window)
+        batch = BatchSettings(seed=args.seed, bparhmm_iterations=args.bparhmm_iterations, chains=args.chains,
+                              probs_iterations=args.probs_iterations)
+        if args.table:
+            return _table(args, params, protocol, batch)
         report = evaluate_demos(args.demos, args.method, online=not args.offline, params=params,
                                 protocol=protocol, progress=_progress,
-                                compare_exact=args.compare_exact)
-    except (InputError, KeyError, ValidationError, OSError) as error:
+                                compare_exact=args.compare_exact, batch=batch, log=_log)
+        if args.traces is not None:
+            _plot_traces(args, report)
+    except (InputError, KeyError, ValidationError, OSError, ValueError) as error:
         print(f"vmci evaluate: {error}", file=sys.stderr)
         return 2
     if args.json is not None and str(args.json) == "-":

@@ -6,7 +6,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -22,7 +22,10 @@ from vmci_stream.model.reference import paper_speed
 from vmci_stream.stream.pipeline import SegmenterParams, segment
 from vmci_stream.stream.signal import decimation_factor
 
-Method = Literal["vmci", "mci", "locmin"]
+if TYPE_CHECKING:
+    from vmci_stream.evaluation.batch import BatchSettings
+
+Method = Literal["vmci", "mci", "locmin", "bparhmm", "probs"]
 
 
 @dataclass(frozen=True)
@@ -152,8 +155,20 @@ def evaluate_demos(
     protocol: EvaluationProtocol = EvaluationProtocol(),
     progress: Callable[[int, int, DemoResult], None] | None = None,
     compare_exact: bool = False,
+    batch: BatchSettings | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> dict:
-    """Evaluate several demonstrations; returns the report of ``vmci evaluate --json``."""
+    """Evaluate several demonstrations; returns the report of ``vmci evaluate --json``.
+
+    ``bparhmm`` and ``probs`` are batch methods (``evaluation.batch``), run with ``batch``'s settings;
+    ``log`` receives their progress lines.
+    """
+    if method in ("bparhmm", "probs"):
+        # Imported here: evaluation.batch builds on this module's DemoResult and EvaluationProtocol.
+        from vmci_stream.evaluation.batch import BatchSettings, evaluate_batch_demos
+
+        return evaluate_batch_demos(tsv_paths, method, settings=batch or BatchSettings(), protocol=protocol,
+                                    progress=progress, log=log)
     started = time.perf_counter()
     results = []
     for i, path in enumerate(tsv_paths, start=1):

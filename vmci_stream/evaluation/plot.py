@@ -83,3 +83,28 @@ def plot_segmentation(
     finally:
         plt.close(figure)
     return path
+
+
+def plot_log_probability(path: str | Path, traces: dict, title: str) -> Path:
+    """The chains' joint log-probability per sweep (``report["bparhmm"]["log_probability"]``), one line each:
+    whether the chains converged is easier seen than read."""
+    path = Path(path)
+    figure, axes = plt.subplots(figsize=(8, 4.5), dpi=100)
+    try:
+        chains = np.asarray(traces["chains"], dtype=np.float64)
+        for chain, values in enumerate(chains):
+            axes.plot(traces["iteration"], values, linewidth=0.8, label=f"chain {chain}")
+        # The first sweeps start far below: show the range the chains settle in.
+        settled = chains[:, chains.shape[1] // 10:]
+        low, high = float(settled.min()), float(chains.max())
+        axes.set_ylim(low - 0.1 * (high - low + 1), high + 0.05 * (high - low + 1))
+        axes.set_xlabel("Gibbs sweep")
+        axes.set_ylabel("joint log-probability")
+        axes.set_title(title)
+        axes.legend(loc="lower right", fontsize="small")
+        figure.tight_layout()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        figure.savefig(path, format="png")
+    finally:
+        plt.close(figure)
+    return path

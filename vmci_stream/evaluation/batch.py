@@ -1,0 +1,175 @@
+"""The paper's batch baselines on labelled demonstrations: BP-AR-HMM and ProbS (``vmci evaluate --method``).
+
+Both see what MCI sees in the published protocol: the hand marker decimated to 20 Hz (every k-th frame) and
+normalised over the whole recording (mean zero, unit variance of the first differences;
+``model.reference.reference_inputs``). Neither can run online: every change point is decided when the
+recording has ended, so the decision delay is the time to its end.
+
+- BP-AR-HMM segments all demonstrations given at once (the beta process shares behaviours across them).
+- ProbS runs once per subject (the name's part before the first ``_``: ``subject1_run3`` -> ``subject1``),
+  from locMin candidates with a 0.1 s window.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol
+from vmci_stream.evaluation.scoring import (
+    DECISION_DEADLINES_S, deadline_key, delay_summary, f1_at_delay, ground_truth_indices, inner, mean_scores,
+    pooled_scores, score_detections,
+)
+from vmci_stream.io.labels import labels_path_for, read_labels
+from vmci_stream.io.qtm_tsv import read_tsv
+from vmci_stream.model.baselines import local_minima
+from vmci_stream.model.bparhmm import BetaProcessARHMM
+from vmci_stream.model.probs import ProbabilisticSegmentation
+from vmci_stream.model.reference import paper_speed, reference_inputs
+from vmci_stream.stream.signal import decimation_factor
+
+BATCH_METHODS = ("bparhmm", "probs")
+
+PROBS_LOCMIN_WINDOW_S = 0.1
+"""The paper's initial over-segmentation for ProbS."""
+
+
+@dataclass(frozen=True)
+class BatchSettings:
+    """What the batch methods are run with; the defaults are the paper's."""
+
+    seed: int = 0
+    bparhmm_iterations: int = 5000
+    chains: int = 5
+    probs_iterations: int = 50
+    progress_every: int = 100
+
+
+@dataclass
+class _Demo:
+    name: str
+    time_s: np.ndarray
+    position: np.ndarray
+    speed: np.ndarray
+    truth: list[int]
+
+
+def _read_demo(tsv_path: Path, protocol: EvaluationProtocol) -> _Demo:
+    recording = read_tsv(tsv_path)
+    labels = read_labels(labels_path_for(tsv_path))
+    factor = decimation_factor(recording.rate_hz, protocol.rate_hz)
+    time_s = recording.time_s[::factor]
+    hand = recording.marker(protocol.hand_marker)[::factor]
+    inputs = reference_inputs(time_s, hand, with_speed=False)
+    truth = ground_truth_indices(labels, int(recording.frame_numbers[0]), factor)
+    return _Demo(tsv_path.stem, time_s, inputs.position, paper_speed(time_s, hand), truth)
+
+
+def subject_of(name: str) -> str:
+    """``subject1_run3`` -> ``subject1``: the demonstrations ProbS learns one library from."""
+    return name.split("_", 1)[0]
+
+
+def _result(demo: _Demo, change_points: list[int], protocol: EvaluationProtocol, seconds: float) -> DemoResult:
+    detected = inner(change_points)
+    score = score_detections(detected, inner(demo.truth), protocol.tolerance)
+    delays = [float(demo.time_s[-1] - demo.time_s[k]) for k in detected]
+    at_delay = f1_at_delay(list(zip(detected, delays)), inner(demo.truth), protocol.tolerance)
+    return DemoResult(demo.name, len(demo.time_s), change_points, demo.truth, score, [], seconds,
+                      decision_delays_s=delays, f1_at_delay=at_delay)
+
+
+def _thinned(trace: np.ndarray, points: int = 1000) -> dict:
+    """At most ``points`` iterations of every chain's trace, evenly spaced, the first and last included."""
+    steps = np.unique(np.linspace(0, trace.shape[1] - 1, min(points, trace.shape[1])).round().astype(int))
+    return {"iteration": steps.tolist(), "chains": trace[:, steps].tolist()}
+
+
+def evaluate_batch_demos(
+    tsv_paths: Sequence[str | Path],
+    method: str,
+    *,
+    settings: BatchSettings = BatchSettings(),
+    protocol: EvaluationProtocol = EvaluationProtocol(),
+    progress: Callable[[int, int, DemoResult], None] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict:
+    """Segment the demonstrations with a batch method and score them; the report of ``vmci evaluate --json``.
+
+    ``log`` receives the methods' own progress lines (sweeps, EM iterations).
+    """
+    if method not in BATCH_METHODS:
+        raise ValueError(f"not a batch method: {method!r} (one of {', '.join(BATCH_METHODS)})")
+    started = time.perf_counter()
+    demos = [_read_demo(Path(path), protocol) for path in tsv_paths]
+    say = log or (lambda line: None)
+    change_points: dict[str, list[int]] = {}
+    seconds: dict[str, float] = {}
+    extra: dict = {}
+    if method == "bparhmm":
+        model = BetaProcessARHMM(iterations=settings.bparhmm_iterations, chains=settings.chains, seed=settings.seed,
+                                 progress_every=settings.progress_every)
+
+        def sweeps(done: int, total: int, log_probability: np.ndarray) -> None:
+            say(f"bparhmm sweep {done}/{total} ({time.perf_counter() - started:.0f} s): joint log p per chain "
+                + " ".join(f"{value:.1f}" for value in log_probability))
+
+        fit = model.fit([d.position for d in demos], sweeps)
+        for demo, points in zip(demos, fit.change_points):
+            change_points[demo.name] = points
+            seconds[demo.name] = time.perf_counter() - started  # one fit segments every demonstration
+        extra = {"best_chain": fit.best_chain, "behaviours_used": int(fit.features.any(0).sum()),
+                 "log_probability": _thinned(fit.log_probability)}
+        params = {"iterations": model.iterations, "chains": model.chains, "max_behaviours": model.max_behaviours,
+                  "alpha": model.alpha, "gamma": model.gamma, "kappa": model.kappa,
+                  "prior_precision": model.prior_precision, "noise_scale": model.noise_scale, "seed": model.seed}
+    else:
+        model = ProbabilisticSegmentation(max_iterations=settings.probs_iterations, seed=settings.seed)
+        half = int(round(PROBS_LOCMIN_WINDOW_S * protocol.rate_hz / 2))
+        extra = {"subjects": {}}
+        for subject in sorted({subject_of(d.name) for d in demos}):
+            group = [d for d in demos if subject_of(d.name) == subject]
+            group_started = time.perf_counter()
+
+            def iterations(done: int, total: int, log_likelihood: float, subject: str = subject) -> None:
+                if done % 10 == 0 or done == 1:
+                    say(f"probs {subject} EM iteration {done}/{total}: log-likelihood {log_likelihood:.1f}")
+
+            candidates = [local_minima(d.speed, half) for d in group]
+            fit = model.fit([d.position for d in group], candidates, iterations)
+            for demo, points in zip(group, fit.change_points):
+                change_points[demo.name] = points
+                seconds[demo.name] = time.perf_counter() - group_started
+            extra["subjects"][subject] = {"demos": [d.name for d in group], "iterations": fit.iterations,
+                                          "log_likelihood": fit.log_likelihood,
+                                          "candidates": int(sum(len(c) for c in candidates))}
+        params = {"primitives": model.primitives, "n_basis": model.n_basis, "max_iterations": model.max_iterations,
+                  "tolerance": model.tolerance, "max_span": model.max_span, "seed": model.seed}
+    results = []
+    for i, demo in enumerate(demos, start=1):
+        results.append(_result(demo, change_points[demo.name], protocol, seconds[demo.name]))
+        if progress is not None:
+            progress(i, len(demos), results[-1])
+    scores = [r.score for r in results]
+    return {
+        "method": method,
+        "online": False,
+        "protocol": {"hand_marker": protocol.hand_marker, "rate_hz": protocol.rate_hz, "margin_s": protocol.margin_s,
+                     "tolerance_samples": protocol.tolerance,
+                     **({"locmin_window_s": PROBS_LOCMIN_WINDOW_S} if method == "probs" else {})},
+        "params": params,
+        "settings": asdict(settings),
+        "demos": [r.as_dict() for r in results],
+        "mean": mean_scores(scores),
+        "pooled": pooled_scores(scores),
+        "detection_delay_s": {"median": None, "p90": None, "max": None},
+        "decision_delay_s": delay_summary([d for r in results for d in r.decision_delays_s]),
+        "f1_at_delay": {deadline_key(deadline): float(np.mean([r.f1_at_delay[deadline_key(deadline)] for r in results]))
+                        for deadline in DECISION_DEADLINES_S} if results else {},
+        method: extra,
+        "seconds": time.perf_counter() - started,
+    }

@@ -1,0 +1,74 @@
+"""The paper's Table 3 (pick-and-place) beside ours: every method the project has, on the same demonstrations.
+
+The paper's values are its mean F1 per method (Senger et al. 2014 / Gutzeit et al., Table 3, as quoted in
+the project's issue 13). Its TP and FP columns are not quoted there, so they are printed as ``-``
+instead of being guessed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from vmci_stream.evaluation.batch import BatchSettings
+from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, Method, evaluate_demos
+from vmci_stream.stream.pipeline import SegmenterParams
+
+
+@dataclass(frozen=True)
+class TableRow:
+    """One method as ``vmci evaluate`` runs it, and what the paper reports for it."""
+
+    label: str
+    method: Method
+    online: bool
+    command: str
+    paper_f1: float | None
+
+
+TABLE_3: tuple[TableRow, ...] = (
+    TableRow("vMCI, online and causal", "vmci", True, "vmci evaluate DEMOS", 0.67),
+    TableRow("vMCI, published (offline)", "vmci", False, "vmci evaluate --offline DEMOS", 0.67),
+    TableRow("MCI, online", "mci", True, "vmci evaluate --method mci DEMOS", 0.60),
+    TableRow("MCI, published (offline)", "mci", False, "vmci evaluate --offline --method mci DEMOS", 0.60),
+    TableRow("locMin 0.2 s", "locmin", True, "vmci evaluate --method locmin DEMOS", 0.79),
+    TableRow("BP-AR-HMM", "bparhmm", False, "vmci evaluate --method bparhmm DEMOS", 0.52),
+    TableRow("ProbS", "probs", False, "vmci evaluate --method probs DEMOS", 0.32),
+)
+
+
+def run_table(
+    tsv_paths: Sequence[str | Path],
+    *,
+    params: SegmenterParams | None = None,
+    protocol: EvaluationProtocol = EvaluationProtocol(),
+    batch: BatchSettings = BatchSettings(),
+    progress: Callable[[int, int, DemoResult], None] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict:
+    """Every row of ``TABLE_3`` on the demonstrations; ``{"rows": [...], "reports": [...]}``."""
+    rows, reports = [], []
+    for row in TABLE_3:
+        if log is not None:
+            log(f"table: {row.label}")
+        report = evaluate_demos(tsv_paths, row.method, online=row.online, params=params, protocol=protocol,
+                                progress=progress, batch=batch, log=log)
+        mean = report["mean"]
+        rows.append({"method": row.label, "command": row.command, "paper_f1": row.paper_f1,
+                     "f1": mean["f1"], "tp": mean["tp"], "fp": mean["fp"], "fn": mean["fn"],
+                     "precision": mean["precision"], "recall": mean["recall"], "seconds": report["seconds"]})
+        reports.append(report)
+    return {"demos": [str(path) for path in tsv_paths], "rows": rows, "reports": reports}
+
+
+def format_paper_table(table: dict) -> str:
+    """The rows side by side: mean F1, TP, FP per method, the paper's value beside ours."""
+    lines = [f"{'method':<28} {'paper F1':>8} {'F1':>6} {'TP':>5} {'FP':>5} {'FN':>5} {'P':>6} {'R':>6} {'s':>7}"]
+    for row in table["rows"]:
+        paper = "-" if row["paper_f1"] is None else f"{row['paper_f1']:.2f}"
+        lines.append(f"{row['method']:<28} {paper:>8} {row['f1']:>6.3f} {row['tp']:>5.2f} {row['fp']:>5.2f} "
+                     f"{row['fn']:>5.2f} {row['precision']:>6.3f} {row['recall']:>6.3f} {row['seconds']:>7.1f}")
+    lines.append(f"mean per demonstration over {len(table['demos'])} demonstrations; the paper's TP and FP: -"
+                 " (not quoted)")
+    return "\n".join(lines)
