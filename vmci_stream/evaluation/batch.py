@@ -135,9 +135,10 @@ def evaluate_batch_demos(
             group = [d for d in demos if subject_of(d.name) == subject]
             group_started = time.perf_counter()
 
-            def iterations(done: int, total: int, log_likelihood: float, subject: str = subject) -> None:
+            def iterations(restart: int, done: int, total: int, log_likelihood: float, subject: str = subject) -> None:
                 if done % 10 == 0 or done == 1:
-                    say(f"probs {subject} EM iteration {done}/{total}: log-likelihood {log_likelihood:.1f}")
+                    say(f"probs {subject} restart {restart + 1}/{model.restarts}, EM iteration {done}/{total}: "
+                        f"log-likelihood {log_likelihood:.1f}")
 
             candidates = [local_minima(d.speed, half) for d in group]
             fit = model.fit([d.position for d in group], candidates, iterations)
@@ -146,9 +147,10 @@ def evaluate_batch_demos(
                 seconds[demo.name] = time.perf_counter() - group_started
             extra["subjects"][subject] = {"demos": [d.name for d in group], "iterations": fit.iterations,
                                           "log_likelihood": fit.log_likelihood,
+                                          "restart_log_likelihoods": fit.restart_log_likelihoods,
                                           "candidates": int(sum(len(c) for c in candidates))}
         params = {"primitives": model.primitives, "n_basis": model.n_basis, "max_iterations": model.max_iterations,
-                  "tolerance": model.tolerance, "max_span": model.max_span, "seed": model.seed}
+                  "tolerance": model.tolerance, "max_span": model.max_span, "restarts": model.restarts, "seed": model.seed}
     results = []
     for i, demo in enumerate(demos, start=1):
         results.append(_result(demo, change_points[demo.name], protocol, seconds[demo.name]))

@@ -25,7 +25,8 @@ Formulas used.
 Simplifications: the coordinates share one weight covariance ``Sigma_k`` (independent coordinates); the
 library size ``K`` is fixed instead of chosen by the model; a segment spans at most ``max_span``
 candidate intervals; no time warping beyond the linear phase; the EM starts from the over-segmentation with
-a random primitive per piece (seeded), so the result is a function of the data and the seed.
+a random primitive per piece (seeded), ``restarts`` times, keeping the most likely run; so the result is a
+function of the data and the seed.
 """
 
 from __future__ import annotations
@@ -38,8 +39,8 @@ from scipy.special import logsumexp
 
 from vmci_stream.errors import InputError
 
-ProgressCallback = Callable[[int, int, float], None]
-"""``progress(iteration, max_iterations, log_likelihood)`` after each EM iteration."""
+ProgressCallback = Callable[[int, int, int, float], None]
+"""``progress(restart, iteration, max_iterations, log_likelihood)`` after each EM iteration."""
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,8 @@ class ProbSResult:
     iterations: int
     weights: np.ndarray
     """``pi_k``."""
+    restart_log_likelihoods: list[float]
+    """The final log-likelihood of every restart; the best one is read out."""
 
 
 @dataclass
@@ -83,6 +86,9 @@ class ProbabilisticSegmentation:
         Stop when the log-likelihood grows by less than this many nats in an iteration.
     max_span
         Candidate intervals one segment may span.
+    restarts
+        EM runs from different random starts; the one with the highest log-likelihood is kept (EM finds
+        local optima: one primitive may take strokes of two kinds).
     seed
         Seed of the initial primitive assignment.
 
@@ -114,10 +120,11 @@ class ProbabilisticSegmentation:
         max_iterations: int = 50,
         tolerance: float = 1e-3,
         max_span: int = 8,
+        restarts: int = 3,
         seed: int = 0,
     ) -> None:
         for name, value in (("primitives", primitives), ("n_basis", n_basis), ("max_iterations", max_iterations),
-                            ("max_span", max_span)):
+                            ("max_span", max_span), ("restarts", restarts)):
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if not (np.isfinite(tolerance) and tolerance >= 0):
@@ -129,6 +136,7 @@ class ProbabilisticSegmentation:
         self.max_iterations = max_iterations
         self.tolerance = float(tolerance)
         self.max_span = max_span
+        self.restarts = restarts
         self.seed = seed
 
     # --- the model's pieces ------------------------------------------------------------------------------
@@ -270,7 +278,23 @@ class ProbabilisticSegmentation:
         spans = self._spans(arrays, points_per_series)
         groups = self._by_series(spans, len(arrays))
         lengths = [len(points) for points in points_per_series]
-        K, B, d = self.primitives, self.n_basis, arrays[0].shape[1]
+        runs = [self._run_em(spans, groups, lengths, arrays[0].shape[1], rng, restart, progress)
+                for restart in range(self.restarts)]
+        params, history, iteration = max(runs, key=lambda run: run[1][-1])
+        score = self._span_log_likelihood(spans, params)
+        change_points, primitives = [], []
+        for rows, M, points in zip(groups, lengths, points_per_series):
+            path = self._most_probable(spans, score, rows, M)
+            change_points.append([0, *(points[b] for b, _ in path)])
+            primitives.append([k for _, k in path])
+        return ProbSResult(change_points, primitives, history, iteration, params["pi"],
+                           [run[1][-1] for run in runs])
+
+    def _run_em(self, spans: _Spans, groups: list[np.ndarray], lengths: list[int], d: int,
+                rng: np.random.Generator, restart: int, progress: ProgressCallback | None
+                ) -> tuple[dict, list[float], int]:
+        """One EM run from a random start; its parameters, log-likelihood per iteration, iterations."""
+        K, B = self.primitives, self.n_basis
         # Start: the over-segmentation itself, each piece a random primitive, fitted from broad priors.
         responsibility = np.zeros((len(spans.n), K))
         pieces = np.flatnonzero(spans.end - spans.start == 1)
@@ -284,14 +308,8 @@ class ProbabilisticSegmentation:
             responsibility, log_likelihood = self._expectation(spans, score, groups, lengths)
             history.append(float(log_likelihood))
             if progress is not None:
-                progress(iteration, self.max_iterations, float(log_likelihood))
+                progress(restart, iteration, self.max_iterations, float(log_likelihood))
             params = self._maximise(spans, responsibility, params)
             if len(history) > 1 and history[-1] - history[-2] < self.tolerance:
                 break
-        score = self._span_log_likelihood(spans, params)
-        change_points, primitives = [], []
-        for rows, M, points in zip(groups, lengths, points_per_series):
-            path = self._most_probable(spans, score, rows, M)
-            change_points.append([0, *(points[b] for b, _ in path)])
-            primitives.append([k for _, k in path])
-        return ProbSResult(change_points, primitives, history, iteration, params["pi"])
+        return params, history, iteration
