@@ -195,6 +195,20 @@ def test_evaluate_table_prints_every_method_beside_the_paper(simulated, tmp_path
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_evaluate_table_reuses_earlier_reports_of_the_same_demos(simulated, tmp_path) -> None:
+    probs, table = tmp_path / "probs.json", tmp_path / "table.json"
+    assert vmci(["evaluate", "--method", "probs", "--probs-iterations", "2", "--json", str(probs), str(simulated[0])]) == 0
+    other = tmp_path / "other.json"  # the same method on other demos: not reused
+    assert vmci(["evaluate", "--method", "bparhmm", "--bparhmm-iterations", "2", "--chains", "1", "--json", str(other),
+                 str(simulated[1])]) == 0
+    assert vmci(["evaluate", "--table", "--bparhmm-iterations", "3", "--chains", "1", "--reuse", str(probs),
+                 "--reuse", str(other), "--json", str(table), str(simulated[0])]) == 0
+    rows = {row["method"]: row for row in json.loads(table.read_text())["rows"]}
+    assert rows["ProbS"]["reused"] and rows["ProbS"]["f1"] == json.loads(probs.read_text())["mean"]["f1"]
+    assert not rows["BP-AR-HMM"]["reused"] and not rows["locMin 0.2 s"]["reused"]
+    assert vmci(["evaluate", "--reuse", str(probs), str(simulated[0])]) == 2
+
+
 def test_evaluate_refuses_traces_without_bparhmm(simulated, capsys) -> None:
     assert vmci(["evaluate", "--traces", "x.png", str(simulated[0])]) == 2
     assert "--traces" in capsys.readouterr().err

@@ -50,6 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="with --method bparhmm: write the chains' log-probability traces as a figure")
     batch.add_argument("--table", action="store_true",
                        help="run every method and print the paper's Table 3 beside ours (--json: all reports)")
+    batch.add_argument("--reuse", type=Path, action="append", default=[], metavar="REPORT.json",
+                       help="with --table: take a method's row from this earlier --json report (or table) of the "
+                            "same demos instead of running it again; repeatable")
     live = parser.add_argument_group("live (--live: score the segment events of a running `vmci serve` over Zenoh)")
     live.add_argument("--live", action="store_true", help="score events arriving over Zenoh instead of segmenting")
     live.add_argument("--output", type=Path, help="folder of the per-demo JSON + PNG reports (default out/evaluation)")
@@ -87,7 +90,12 @@ def _plot_traces(args: argparse.Namespace, report: dict) -> None:
 
 def _table(args: argparse.Namespace, params: SegmenterParams, protocol: EvaluationProtocol,
            batch: BatchSettings) -> int:
-    table = run_table(args.demos, params=params, protocol=protocol, batch=batch, progress=_progress, log=_log)
+    reuse = []
+    for path in args.reuse:
+        loaded = json.loads(path.read_text())
+        reuse += loaded["reports"] if "reports" in loaded else [loaded]
+    table = run_table(args.demos, params=params, protocol=protocol, batch=batch, progress=_progress, log=_log,
+                      reuse=reuse)
     if args.traces is not None:
         _plot_traces(args, next(report for report in table["reports"] if report["method"] == "bparhmm"))
     if args.json is not None and str(args.json) == "-":
@@ -111,6 +119,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     if args.traces is not None and args.method != "bparhmm" and not args.table:
         print("vmci evaluate: --traces needs --method bparhmm or --table", file=sys.stderr)
+        return 2
+    if args.reuse and not args.table:
+        print("vmci evaluate: --reuse needs --table", file=sys.stderr)
         return 2
     try:
         params = SegmenterParams(particles=args.particles or None, seed=args.seed, rate_hz=args.rate,

@@ -46,18 +46,28 @@ def run_table(
     batch: BatchSettings = BatchSettings(),
     progress: Callable[[int, int, DemoResult], None] | None = None,
     log: Callable[[str], None] | None = None,
+    reuse: Sequence[dict] = (),
 ) -> dict:
-    """Every row of ``TABLE_3`` on the demonstrations; ``{"rows": [...], "reports": [...]}``."""
+    """Every row of ``TABLE_3`` on the demonstrations; ``{"rows": [...], "reports": [...]}``.
+
+    A report in ``reuse`` (of ``vmci evaluate --json``) stands for its row when its method, its online
+    flag and its demonstrations are the row's, so a 20-minute batch run need not be repeated.
+    """
+    names = [Path(path).stem for path in tsv_paths]
     rows, reports = [], []
     for row in TABLE_3:
+        earlier = [r for r in reuse if r["method"] == row.method and r["online"] == row.online
+                   and [demo["name"] for demo in r["demos"]] == names]
         if log is not None:
-            log(f"table: {row.label}")
-        report = evaluate_demos(tsv_paths, row.method, online=row.online, params=params, protocol=protocol,
-                                progress=progress, batch=batch, log=log)
+            log(f"table: {row.label}" + (" (from an earlier report)" if earlier else ""))
+        report = earlier[0] if earlier else evaluate_demos(
+            tsv_paths, row.method, online=row.online, params=params, protocol=protocol, progress=progress,
+            batch=batch, log=log)
         mean = report["mean"]
         rows.append({"method": row.label, "command": row.command, "paper_f1": row.paper_f1,
                      "f1": mean["f1"], "tp": mean["tp"], "fp": mean["fp"], "fn": mean["fn"],
-                     "precision": mean["precision"], "recall": mean["recall"], "seconds": report["seconds"]})
+                     "precision": mean["precision"], "recall": mean["recall"], "seconds": report["seconds"],
+                     "reused": bool(earlier)})
         reports.append(report)
     return {"demos": [str(path) for path in tsv_paths], "rows": rows, "reports": reports}
 
