@@ -201,10 +201,14 @@ def test_evaluate_table_reuses_earlier_reports_of_the_same_demos(simulated, tmp_
     other = tmp_path / "other.json"  # the same method on other demos: not reused
     assert vmci(["evaluate", "--method", "bparhmm", "--bparhmm-iterations", "2", "--chains", "1", "--json", str(other),
                  str(simulated[1])]) == 0
+    later = tmp_path / "later.json"  # of two reports for one row, the later one given wins
+    assert vmci(["evaluate", "--method", "probs", "--probs-iterations", "1", "--json", str(later), str(simulated[0])]) == 0
     assert vmci(["evaluate", "--table", "--bparhmm-iterations", "3", "--chains", "1", "--reuse", str(probs),
-                 "--reuse", str(other), "--json", str(table), str(simulated[0])]) == 0
-    rows = {row["method"]: row for row in json.loads(table.read_text())["rows"]}
-    assert rows["ProbS"]["reused"] and rows["ProbS"]["f1"] == json.loads(probs.read_text())["mean"]["f1"]
+                 "--reuse", str(other), "--reuse", str(later), "--json", str(table), str(simulated[0])]) == 0
+    tables = json.loads(table.read_text())
+    rows = {row["method"]: row for row in tables["rows"]}
+    assert rows["ProbS"]["reused"] and rows["ProbS"]["f1"] == json.loads(later.read_text())["mean"]["f1"]
+    assert [r for r in tables["reports"] if r["method"] == "probs"][0]["settings"]["probs_iterations"] == 1
     assert not rows["BP-AR-HMM"]["reused"] and not rows["locMin 0.2 s"]["reused"]
     assert vmci(["evaluate", "--reuse", str(probs), str(simulated[0])]) == 2
 

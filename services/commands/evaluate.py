@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="run every method and print the paper's Table 3 beside ours (--json: all reports)")
     batch.add_argument("--reuse", type=Path, action="append", default=[], metavar="REPORT.json",
                        help="with --table: take a method's row from this earlier --json report (or table) of the "
-                            "same demos instead of running it again; repeatable")
+                            "same demos instead of running it again; repeatable, a later one wins")
     live = parser.add_argument_group("live (--live: score the segment events of a running `vmci serve` over Zenoh)")
     live.add_argument("--live", action="store_true", help="score events arriving over Zenoh instead of segmenting")
     live.add_argument("--output", type=Path, help="folder of the per-demo JSON + PNG reports (default out/evaluation)")

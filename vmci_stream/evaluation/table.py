@@ -51,7 +51,8 @@ def run_table(
     """Every row of ``TABLE_3`` on the demonstrations; ``{"rows": [...], "reports": [...]}``.
 
     A report in ``reuse`` (of ``vmci evaluate --json``) stands for its row when its method, its online
-    flag and its demonstrations are the row's, so a 20-minute batch run need not be repeated.
+    flag and its demonstrations are the row's, so a 20-minute batch run need not be repeated; of several,
+    the last one given.
     """
     names = [Path(path).stem for path in tsv_paths]
     rows, reports = [], []
@@ -60,7 +61,7 @@ def run_table(
                    and [demo["name"] for demo in r["demos"]] == names]
         if log is not None:
             log(f"table: {row.label}" + (" (from an earlier report)" if earlier else ""))
-        report = earlier[0] if earlier else evaluate_demos(
+        report = earlier[-1] if earlier else evaluate_demos(
             tsv_paths, row.method, online=row.online, params=params, protocol=protocol, progress=progress,
             batch=batch, log=log)
         mean = report["mean"]
