@@ -298,6 +298,7 @@ class _Sampler:
         return flat.reshape(C, N, K, K)
 
     def sample_eta(self) -> None:
+        """Transition weights: the active part of each row from its Dirichlet posterior times a prior scale."""
         C, N, K = self.C, self.N, self.K
         prior = self.m.gamma + self.m.kappa * np.eye(K)
         counts = self.transition_counts()

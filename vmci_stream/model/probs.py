@@ -162,7 +162,8 @@ class ProbabilisticSegmentation:
         return _Spans(*(np.array(rows[key]) for key in ("series", "start", "end", "n", "G", "h", "q")))
 
     @staticmethod
-    def _weight_posterior(spans: _Spans, mu: np.ndarray, Sigma: np.ndarray, noise: float):
+    def _weight_posterior(spans: _Spans, mu: np.ndarray, Sigma: np.ndarray,
+                          noise: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per span and primitive: ``A^-1`` (S x K x B x B), ``E[w]`` (S x K x B x d), and ``log|A|``."""
         Lambda = np.linalg.inv(Sigma)  # K x B x B
         A = Lambda[None] + spans.G[:, None] / noise
