@@ -157,7 +157,7 @@ class _Sampler:
                 raise InputError(f"series {i}: need T >= 3 samples of the same dimension, got shape {y.shape}")
             if not np.all(np.isfinite(y)):
                 raise InputError(f"series {i}: non-finite values")
-        self.m = model
+        self.model = model
         self.rng = np.random.default_rng(model.seed)
         self.d = d
         self.K = model.max_behaviours
@@ -300,7 +300,7 @@ class _Sampler:
     def sample_eta(self) -> None:
         """Transition weights: the active part of each row from its Dirichlet posterior times a prior scale."""
         C, N, K = self.C, self.N, self.K
-        prior = self.m.gamma + self.m.kappa * np.eye(K)
+        prior = self.model.gamma + self.model.kappa * np.eye(K)
         counts = self.transition_counts()
         posterior = self.rng.gamma(prior + counts)
         active = self.f[:, :, None, :]
@@ -329,7 +329,7 @@ class _Sampler:
             log_ratio += np.log(np.maximum(active_others, 1)) - np.log(active_others + 1)
             # The other series that have behaviour k: the beta-Bernoulli predictive (m + alpha/K) : (N - m).
             shared = self.f[:, :, k].sum(1, keepdims=True) - self.f[:, :, k]
-            log_odds = log_ratio + np.log(shared + self.m.alpha / K) - np.log(N - shared)
+            log_odds = log_ratio + np.log(shared + self.model.alpha / K) - np.log(N - shared)
             on = self.rng.random(log_odds.shape) < 1 / (1 + np.exp(-np.clip(log_odds, -700, 700)))
             self.f[:, :, k] = used[:, :, k] | (on & (active_others > 0)) | (active_others == 0)
 
@@ -356,7 +356,7 @@ class _Sampler:
         log_mn = (-d * d / 2 * np.log(2 * np.pi) - d / 2 * log_det_sigma + d / 2 * np.linalg.slogdet(self.V)[1]
                   - 0.5 * quadratic)
         total += np.where(used, log_iw + log_mn, 0.0).sum(-1)
-        a = self.m.alpha / K
+        a = self.model.alpha / K
         shared = self.f.sum(1)
         total += (np.log(a) + gammaln(shared + a) + gammaln(N - shared + 1) - gammaln(N + 1 + a)).sum(-1)
         return total
@@ -364,7 +364,7 @@ class _Sampler:
     # --- the run ---------------------------------------------------------------------------------------------
 
     def run(self, progress: ProgressCallback | None) -> BPARHMMResult:
-        iterations = self.m.iterations
+        iterations = self.model.iterations
         self.initialise()
         trace = np.empty((self.C, iterations + 1))
         for sweep in range(iterations):
@@ -374,7 +374,7 @@ class _Sampler:
             self.sample_theta()
             self.sample_eta()
             self.sample_features()
-            if progress is not None and ((sweep + 1) % self.m.progress_every == 0 or sweep + 1 == iterations):
+            if progress is not None and ((sweep + 1) % self.model.progress_every == 0 or sweep + 1 == iterations):
                 progress(sweep + 1, iterations, trace[:, sweep])
         trace[:, -1] = self.log_probability(self.emission_log_likelihood())
         best = int(np.argmax(trace[:, -1]))
