@@ -1,7 +1,7 @@
 """``vmci record -o OUT.mcap``: write what flows on the vmci keys of some rigs into an MCAP recording.
 
 Frames, labels, end-of-stream markers, segment events, metrics and reports
-are stored on their keys' topics as JSON with schemas (Foxglove shows them).
+are stored on their keys' topics as JSON with schemas in the form Foxglove reads.
 The file is written chunk by chunk and flushed at least every
 ``--flush-interval`` seconds, so a crash loses at most that much.
 """

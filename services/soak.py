@@ -236,7 +236,7 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
         frames=published, frames_segmented=final.frames_accepted, events=len(events),
         events_published=final.events_published, events_offline=len(offline),
         events_lost=max(sequence.missing, final.events_published - len(events)), dropped=final.dropped,
-        rejected=final.rejected, checkpoint_hours=checkpoint_frames / rate_hz / 3600.0,
+        rejected=final.rejected.counts(), checkpoint_hours=checkpoint_frames / rate_hz / 3600.0,
         rss_bytes_first_hour=first[0], rss_bytes_end=end[0], rss_growth=end[0] / first[0] - 1.0,
         state_bytes_first_hour=first[1], state_bytes_end=end[1], events_match_offline=comparison.match,
         comparison=comparison.detail, wall_s=wall_s, stream_speedup=hours * 3600.0 / wall_s,

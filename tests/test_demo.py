@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from foxglove_reading import assert_foxglove_reads
 from vmci_services.cli import main as vmci
 from vmci_stream.io.recording import RecordingWriter, read_recording, replay_plan
 from vmci_stream.sim.default_recording import DEFAULT_RECORDING, DEMO, RIG, SIMULATION, default_demonstration
@@ -28,6 +29,7 @@ def test_embedded_recording_is_what_its_recipe_makes() -> None:
     assert [(s.start_frame, s.end_frame, s.label) for s in recorded_labels.segments] == [
         (s.start_frame, s.end_frame, s.label) for s in labels]
     assert any(math.isnan(f.markers["Hand top"][0]) for f in frames), "the demo should show occlusion gaps"
+    assert_foxglove_reads(DEFAULT_RECORDING, {f"vmci/{RIG}/frames", f"vmci/{RIG}/labels"})
 
 
 def test_demo_replays_segments_and_scores_the_embedded_recording(

@@ -16,7 +16,8 @@ from vmci_stream.wire.messages import (
     EndOfStream, LabelSegmentModel, Labels, SegmentEvent, decode_message, encode_message,
 )
 from vmci_stream.wire.rejections import PAYLOAD_ERROR_KINDS, PayloadError
-from vmci_stream.wire.schemas import REPO_SCHEMAS, schema_files
+from vmci_stream.wire.foxglove_rules import schema_problems, value_problems
+from vmci_stream.wire.schemas import SCHEMA_DIR, MODELS, SchemaFormError, schema_files, schema_of
 
 coordinate = st.one_of(st.floats(-1e6, 1e6, allow_nan=False), st.just(math.nan))
 marker = st.one_of(st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6), st.floats(-1e6, 1e6)),
@@ -113,8 +114,76 @@ def test_json_messages_round_trip_and_reject_strangers() -> None:
 def test_schema_files_are_up_to_date() -> None:
     expected = schema_files()
     stale = [name for name, text in expected.items()
-             if not (REPO_SCHEMAS / name).is_file() or (REPO_SCHEMAS / name).read_text(encoding="utf-8") != text]
-    extra = sorted(p.name for p in REPO_SCHEMAS.glob("*.schema.json") if p.name not in expected)
+             if not (SCHEMA_DIR / name).is_file() or (SCHEMA_DIR / name).read_text(encoding="utf-8") != text]
+    extra = sorted(p.name for p in SCHEMA_DIR.glob("*.schema.json") if p.name not in expected)
     assert not stale and not extra, (
         f"schemas/ is stale ({stale}, unexpected {extra}): run `python -m vmci_stream.wire.schemas`"
     )
+
+
+def test_every_schema_file_parses_in_foxglove() -> None:
+    files = sorted(SCHEMA_DIR.glob("*.schema.json"))
+    assert len(files) == len(MODELS) == 7
+    for path in files:
+        assert schema_problems(json.loads(path.read_text(encoding="utf-8"))) == [], path.name
+
+
+@pytest.mark.parametrize(
+    ("field", "problem"),
+    [
+        ({"type": ["number", "null"]}, "exactly one type string"),
+        ({"anyOf": [{"type": "number"}, {"type": "null"}]}, "anyOf refused"),
+        ({"$ref": "#/$defs/Score"}, "$ref refused"),
+        ({"type": "array", "prefixItems": [{"type": "number"}] * 3}, "prefixItems refused"),
+        ({"type": "object", "additionalProperties": {"type": "integer"}}, "needs \"properties\""),
+        ({"type": "null"}, "exactly one type string"),
+        ({"type": "array"}, "needs \"items\""),
+        ({"type": "array", "items": {"type": "array", "items": {"type": "number"}}}, "array items need one type"),
+        ({"oneOf": [{"const": "a", "title": "A"}]}, "numeric constants"),
+        ({"type": "string", "contentEncoding": "hex"}, "contentEncoding"),
+    ],
+)
+def test_the_rules_refuse_what_foxglove_refuses(field: dict[str, object], problem: str) -> None:
+    assert any(problem in p for p in schema_problems({"type": "object", "properties": {"f": field}}))
+    accepted = {"type": "object", "properties": {
+        "a": {"type": "number"}, "b": {"type": "array", "items": {"type": "object", "properties": {}}},
+        "c": {"oneOf": [{"const": 1, "title": "ONE"}, {"const": 2, "title": "TWO"}]},
+        "d": {"type": "string", "contentEncoding": "base64"}}}
+    assert schema_problems(accepted) == []
+
+
+def test_messages_leave_absent_values_out_instead_of_null() -> None:
+    end = EndOfStream(rig="lab", frames=3)
+    frame = qtm_frame(rate_hz=None, markers={"Hand top": (math.nan,) * 3, "Elbow": (1.0, 2.0, 3.0)})
+    for kind, payload in (("end_of_stream", encode_message(end)), ("frame", frame_to_json(frame))):
+        assert b"null" not in payload
+        assert value_problems(schema_of(MODELS[kind]), json.loads(payload)) == []
+    assert json.loads(frame_to_json(frame))["markers"] == [{"name": "Hand top"}, {"name": "Elbow", "x": 1.0,
+                                                                                   "y": 2.0, "z": 3.0}]
+    assert value_problems({"type": "object", "properties": {"x": {"type": "number"}}}, {"x": None, "y": 1}) == [
+        "$.y: not in the schema", "$.x: null (an absent value must be left out)"]
+
+
+def test_a_model_foxglove_cannot_read_is_refused_at_generation() -> None:
+    from pydantic import BaseModel
+
+    class WithAMap(BaseModel):
+        counts: dict[str, int]
+
+    class WithATuple(BaseModel):
+        xyz: tuple[float, float, float]
+
+    for model in (WithAMap, WithATuple):
+        with pytest.raises(SchemaFormError):
+            schema_of(model)
+
+
+def test_frames_recorded_with_the_older_marker_map_still_read() -> None:
+    old = b'{"rig": "lab", "frame_number": 3, "time_ns": 5, "markers": {"Hand top": [1, 2, 3], "Elbow": [null, null, null]}}'
+    frame = frame_from_json(old)
+    assert frame.markers["Hand top"] == (1.0, 2.0, 3.0) and all(math.isnan(c) for c in frame.markers["Elbow"])
+    for bad in (b'{"rig": "lab", "frame_number": 3, "time_ns": 5, "markers": [{"name": "h", "x": 1}]}',
+                b'{"rig": "lab", "frame_number": 3, "time_ns": 5, "markers": [{"name": "h"}, {"name": "h"}]}',
+                b'{"rig": "lab", "frame_number": 3, "time_ns": 5, "markers": [{"name": "h", "x": NaN, "y": 1, "z": 1}]}'):
+        with pytest.raises(PayloadError):
+            frame_from_json(bad)

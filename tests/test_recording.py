@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from foxglove_reading import assert_foxglove_reads
 from vmci_services.cli import main as vmci
 from vmci_stream.errors import FileFormatError
 from vmci_stream.io.labels import read_labels
@@ -41,7 +42,7 @@ def test_import_keeps_every_value_and_label(dataset_dir: Path, tmp_path: Path) -
     assert recording.messages[-1].message == EndOfStream(rig="lab", demo="subject2_run1", frames=len(frames))
 
 
-def test_channels_are_json_with_json_schemas_foxglove_can_show(dataset_dir: Path, tmp_path: Path) -> None:
+def test_imported_channels_parse_in_foxglove(dataset_dir: Path, tmp_path: Path) -> None:
     output = tmp_path / "demo.mcap"
     assert vmci(["import", str(dataset_dir / "subject2_run3.tsv"), "-o", str(output), "--markers", "Hand top"]) == 0
     with output.open("rb") as stream:
@@ -54,6 +55,7 @@ def test_channels_are_json_with_json_schemas_foxglove_can_show(dataset_dir: Path
         assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
         assert json.loads(schema.data)["$schema"].startswith("https://json-schema.org/")
     assert set(read_recording(output).frames()[0].markers) == {"Hand top"}
+    assert_foxglove_reads(output, {"vmci/rig1/frames", "vmci/rig1/labels"})
 
 
 def frame(i: int) -> MocapFrame:

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from foxglove_reading import assert_foxglove_reads
 from service_helpers import running, until
 from vmci_services.cli import main as vmci
 from vmci_services.evaluator import run_live_evaluation
@@ -262,6 +263,7 @@ async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
     writer.close()
     recorded = read_recording(output)
     assert not recorded.truncated and recorded.skipped == 0
+    assert_foxglove_reads(output, {"vmci/rig1/frames", "vmci/rig1/labels", "vmci/rig1/segments", "vmci/rig1/metrics"})
     topics = {item.topic for item in recorded.messages}
     assert {"vmci/rig1/frames", "vmci/rig1/labels", "vmci/rig1/segments", "vmci/rig1/metrics"} <= topics
     assert recorded.frames() == source.frames() and recorded.labels() == source.labels()

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from foxglove_reading import assert_foxglove_reads
 from vmci_stream.bench.soak import OfflineReference, compare_events, soak_chunks, soak_simulation
 from vmci_stream.events import ChangePoint
 from vmci_stream.stream.pipeline import SegmenterParams
@@ -45,6 +46,7 @@ def test_a_few_stream_minutes_through_replayer_zenoh_segmenter_recorder(tmp_path
     assert "soak: 0.05 of 0.05 stream hours at 60 Hz" in result.stderr  # progress on stderr
     # The recorder's MCAP is the evidence: it is kept with --keep.
     assert (tmp_path / "work" / "soak.mcap").stat().st_size > 0
+    assert_foxglove_reads(tmp_path / "work" / "soak.mcap", {"vmci/soak/segments"})
 
 
 def test_the_source_rate_is_configurable(tmp_path: Path) -> None:

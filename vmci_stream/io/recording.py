@@ -2,7 +2,7 @@
 
 Topics are the Zenoh keys the messages flow on (``vmci/<rig>/frames`` ...);
 every channel is JSON with a ``jsonschema`` schema generated from the message
-model, so Foxglove shows every channel as it is. A key carrying two kinds
+model in the form Foxglove's parser reads. A key carrying two kinds
 (frames and their end-of-stream marker) gets one channel per kind.
 
 The writer compresses chunk by chunk (zstd) and writes each finished chunk
@@ -48,7 +48,8 @@ DEFAULT_RECORDING = Path(__file__).resolve().parent / "recordings" / "default.mc
 :mod:`vmci_stream.sim.default_recording`)."""
 SCHEMA_PREFIX = "vmci."
 DEFAULT_CHUNK_BYTES = 1 << 20
-_KIND_OF_MODEL: dict[type[BaseModel], str] = {model: kind for kind, model in MODELS.items()}
+_KIND_OF_MODEL: dict[type[BaseModel], str] = {**{model: kind for kind, model in JSON_MESSAGES.items()},
+                                              MocapFrame: "frame"}
 _DEFAULT_CHANNEL = {"frame": "frames", "end_of_stream": "frames", "labels": "labels", "stream_started": "segments",
                     "segment_event": "segments", "metrics": "metrics", "evaluation_report": "report"}
 
@@ -122,7 +123,7 @@ class RecordingWriter:
         """Append ``message`` at ``log_time_ns`` (>= 0) on ``topic`` (default: its usual key)."""
         kind = _KIND_OF_MODEL[type(message)]
         topic = topic or key_for(message.rig, _DEFAULT_CHANNEL[kind])
-        data = frame_to_json(message) if isinstance(message, MocapFrame) else message.model_dump_json().encode()
+        data = frame_to_json(message) if isinstance(message, MocapFrame) else encode_message(message)
         self._writer.add_message(self._channel(topic, kind), log_time=log_time_ns, data=data,
                                  publish_time=log_time_ns, sequence=self._sequence)
         self._sequence += 1

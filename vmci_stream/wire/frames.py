@@ -31,7 +31,7 @@ import struct
 from itertools import chain
 from typing import Annotated, NamedTuple
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 from vmci_stream.wire.rejections import PayloadError
 
@@ -42,14 +42,11 @@ _NAMES_CACHE_LIMIT = 4096
 
 
 def _nan_for_null(value: object) -> object:
-    # JSON has no NaN: the JSON form writes occluded coordinates as null.
+    # JSON has no NaN: recordings written before the list form stored occluded coordinates as null.
     if isinstance(value, dict):
         return {name: [math.nan if c is None else c for c in xyz] if isinstance(xyz, (list, tuple)) else xyz
                 for name, xyz in value.items()}
     return value
-
-
-Coordinate = Annotated[float, WithJsonSchema({"type": ["number", "null"], "description": "mm; null where occluded"})]
 
 
 class MocapFrame(BaseModel):
@@ -60,9 +57,33 @@ class MocapFrame(BaseModel):
     rig: str = Field(min_length=1, max_length=255)
     frame_number: int = Field(ge=0, lt=2**32)
     time_ns: int = Field(ge=-(2**63), lt=2**63, description="source timestamp of the frame, integer nanoseconds")
-    markers: Annotated[dict[str, tuple[Coordinate, Coordinate, Coordinate]], BeforeValidator(_nan_for_null)] = Field(
+    markers: Annotated[dict[str, tuple[float, float, float]], BeforeValidator(_nan_for_null)] = Field(
         max_length=255, description="marker name -> (x, y, z) in mm"
     )
+    rate_hz: float | None = Field(default=None, gt=0, description="source frame rate, when the source knows it")
+
+
+class MarkerPosition(BaseModel):
+    """One marker in a frame's JSON form; an occluded marker has only its name."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str = Field(min_length=1, max_length=255)
+    x: float | None = Field(default=None, allow_inf_nan=False, description="mm; left out where occluded")
+    y: float | None = Field(default=None, allow_inf_nan=False, description="mm; left out where occluded")
+    z: float | None = Field(default=None, allow_inf_nan=False, description="mm; left out where occluded")
+
+
+class FrameRecord(BaseModel):
+    """A motion-capture frame in the JSON form MCAP recordings store: markers as a list of ``{name, x, y, z}``
+    (Foxglove's schema parser reads no maps), absent values left out rather than null."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", title="MocapFrame")
+
+    rig: str = Field(min_length=1, max_length=255)
+    frame_number: int = Field(ge=0, lt=2**32)
+    time_ns: int = Field(ge=-(2**63), lt=2**63, description="source timestamp of the frame, integer nanoseconds")
+    markers: list[MarkerPosition] = Field(max_length=255, description="marker positions in mm, in frame order")
     rate_hz: float | None = Field(default=None, gt=0, description="source frame rate, when the source knows it")
 
 
@@ -254,12 +275,32 @@ class MarkerDecoder:
 
 
 def frame_to_json(frame: MocapFrame) -> bytes:
-    """The JSON form of a frame (occluded coordinates as null), as MCAP recordings store it."""
-    return frame.model_dump_json(exclude_none=True).encode()
+    """The JSON form of a frame (:class:`FrameRecord`: occluded markers without coordinates), as MCAP stores it."""
+    # The frame is valid already: constructing without validation keeps a recorder's cost per frame low.
+    markers = [MarkerPosition.model_construct(name=name) if math.isnan(x)
+               else MarkerPosition.model_construct(name=name, x=x, y=y, z=z)
+               for name, (x, y, z) in frame.markers.items()]
+    record = FrameRecord.model_construct(rig=frame.rig, frame_number=frame.frame_number, time_ns=frame.time_ns,
+                                         markers=markers, rate_hz=frame.rate_hz)
+    return record.model_dump_json(exclude_none=True).encode()
 
 
 def frame_from_json(data: bytes | str) -> MocapFrame:
+    """The frame in a JSON form: :class:`FrameRecord`, or the marker map of recordings written before it."""
     try:
-        return MocapFrame.model_validate_json(data)
+        record = FrameRecord.model_validate_json(data)
     except ValueError as error:
-        raise PayloadError("malformed", str(error)) from None
+        try:
+            return MocapFrame.model_validate_json(data)
+        except ValueError:
+            raise PayloadError("malformed", str(error)) from None
+    markers: dict[str, tuple[float, float, float]] = {}
+    for marker in record.markers:
+        if marker.name in markers:
+            raise PayloadError("malformed", f"duplicate marker name {marker.name!r}")
+        xyz = (marker.x, marker.y, marker.z)
+        if None in xyz and xyz != (None, None, None):
+            raise PayloadError("non_finite", f"marker {marker.name!r} has only some of x, y, z: {xyz}")
+        markers[marker.name] = (math.nan,) * 3 if marker.x is None else xyz  # type: ignore[assignment]
+    return MocapFrame.model_construct(rig=record.rig, frame_number=record.frame_number, time_ns=record.time_ns,
+                                      markers=markers, rate_hz=record.rate_hz)

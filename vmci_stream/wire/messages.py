@@ -8,12 +8,13 @@ documents the messages; ``schemas/*.schema.json`` is generated from these models
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from vmci_stream.events import ChangePoint
-from vmci_stream.wire.rejections import PayloadError
+from vmci_stream.wire.rejections import PAYLOAD_ERROR_KINDS, PayloadError
 
 
 class _Message(BaseModel):
@@ -125,6 +126,29 @@ class Percentiles(_Message):
     max: float | None = None
 
 
+class _RejectionCounts(_Message):
+    def counts(self) -> dict[str, int]:
+        """The kinds that occurred, with their counts."""
+        return {kind: count for kind, count in self if count}
+
+    def __eq__(self, other: object) -> bool:
+        # Equal to the {kind: count} dict of the kinds that occurred, as the counters it is built from.
+        if isinstance(other, Mapping):
+            return self.counts() == dict(other)
+        return super().__eq__(other)
+
+    def __hash__(self) -> int:
+        return hash(tuple(self.counts().items()))
+
+
+RejectionCounts = create_model(
+    "RejectionCounts", __base__=_RejectionCounts, __doc__="Rejected payloads by kind (see schemas/README.md).",
+    **{kind: (int, Field(default=0, ge=0, description=meaning)) for kind, meaning in PAYLOAD_ERROR_KINDS.items()},
+)
+"""One counter field per rejection kind, generated from ``PAYLOAD_ERROR_KINDS`` (a map of kinds would be a JSON
+object without ``properties``, which Foxglove cannot read); validates from a ``{kind: count}`` dict too."""
+
+
 class Metrics(_Message):
     """Periodic health of one rig's stream in the segmenter; counters are totals since the service started."""
 
@@ -141,7 +165,7 @@ class Metrics(_Message):
                                            "service's full queue (oldest first), or lost before it")
     occluded_frames: int = Field(ge=0, description="accepted frames whose hand marker was occluded (NaN)")
     gaps: int = Field(ge=0, description="occlusion gaps: bridged, or long enough to restart the segmenter")
-    rejected: dict[str, int] = Field(description="rejected payloads by kind (see schemas/README.md)")
+    rejected: RejectionCounts = Field(description="rejected payloads by kind (see schemas/README.md)")  # type: ignore[valid-type]
     queue_depth: int = Field(ge=0, description="service-wide frames the segmenter found queued at its latest turn "
                                                "(at most 256, what one turn takes)")
     queue_capacity: int = Field(ge=1)
@@ -176,13 +200,14 @@ class EvaluationReport(_Message):
 
     kind: Literal["evaluation_report"] = "evaluation_report"
     rig: str
-    demo: str | None
+    demo: str | None = None
     epoch: int
     tolerance_samples: int
     sample_rate_hz: float
     truth: list[int] = Field(description="scored true change points (segmentation-rate samples); [] unlabelled")
     detected: list[int] = Field(description="scored detected change points (final events)")
-    score: DemoScore | None = Field(description="None when no labels were published for the demonstration")
+    score: DemoScore | None = Field(default=None, description="left out when no labels were published for the "
+                                                                "demonstration")
     events: int = Field(ge=0, description="final events received")
     missing_sequences: int = Field(ge=0, description="gaps in the event sequence numbers (lost events)")
     processing_latency_ms: Percentiles
@@ -204,7 +229,8 @@ JSON_MESSAGES: dict[str, type[BaseModel]] = {
 
 
 def encode_message(message: BaseModel) -> bytes:
-    return message.model_dump_json().encode()
+    """The JSON payload of ``message``; absent (None) fields are left out, never null (Foxglove reads no null)."""
+    return message.model_dump_json(exclude_none=True).encode()
 
 
 def decode_message(

@@ -1,30 +1,77 @@
-"""JSON Schema files of the wire messages, generated from the pydantic models.
+"""JSON Schema files of the wire messages, generated from the pydantic models in the form Foxglove reads.
 
-``python -m vmci_stream.wire.schemas [DIR]`` rewrites ``schemas/*.schema.json``;
-``tests/test_messages.py`` fails when the files there are stale. MCAP
-recordings embed the same schemas in their channels (Foxglove reads them).
+Pydantic's schemas use ``$ref``, ``anyOf`` with ``null`` for optional
+fields, and maps; Foxglove's parser refuses all three
+(:mod:`vmci_stream.wire.foxglove_rules`). :func:`schema_of` therefore inlines
+the references and turns ``X | None`` into ``X`` (the messages leave absent
+values out instead of writing null), and fails on anything else it cannot
+express. ``python -m vmci_stream.wire.schemas [DIR]`` rewrites the schema files
+(``schemas/`` in a checkout, installed as package data with the library);
+``tests/test_messages.py`` fails when they are stale. MCAP recordings embed
+the same schemas in their channels.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Mapping
 from pathlib import Path
 
 from pydantic import BaseModel
 
-from vmci_stream.wire.frames import MocapFrame
+from vmci_stream.wire.foxglove_rules import schema_problems
+from vmci_stream.wire.frames import FrameRecord
 from vmci_stream.wire.messages import JSON_MESSAGES
 
 SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
-REPO_SCHEMAS = Path(__file__).resolve().parents[2] / "schemas"
+SCHEMA_DIR = Path(__file__).resolve().parent / "json_schemas"
+"""Where the schema files are: package data of the library (``schemas/`` in a checkout links here)."""
 
-MODELS: dict[str, type[BaseModel]] = {"frame": MocapFrame, **JSON_MESSAGES}
+MODELS: dict[str, type[BaseModel]] = {"frame": FrameRecord, **JSON_MESSAGES}
 """Schema name -> model; the frame's schema describes its JSON form (the one MCAP files store)."""
 
 
+class SchemaFormError(ValueError):
+    """A model whose JSON Schema cannot be put in the form Foxglove reads (a map, a union, a tuple ...)."""
+
+
+def _foxglove_form(node: Mapping[str, object], definitions: Mapping[str, Mapping[str, object]],
+                   where: str) -> dict[str, object]:
+    node = dict(node)
+    reference = node.pop("$ref", None)
+    if isinstance(reference, str):
+        node = {**definitions[reference.rsplit("/", 1)[-1]], **node}
+    alternatives = node.pop("anyOf", None)
+    if isinstance(alternatives, list):
+        present = [a for a in alternatives if a != {"type": "null"}]
+        if len(present) != 1 or len(alternatives) != 2:
+            raise SchemaFormError(f"{where}: a union other than X | None ({alternatives})")
+        if node.get("default", None) is not None:
+            raise SchemaFormError(f"{where}: an optional field must default to None")
+        node.pop("default", None)
+        node = {**_foxglove_form(present[0], definitions, where), **node}
+    if "additionalProperties" in node and "properties" not in node:
+        raise SchemaFormError(f"{where}: a map (use a list of objects or a model with a field per key)")
+    if "prefixItems" in node:
+        raise SchemaFormError(f"{where}: a tuple (use an object with named fields)")
+    if isinstance(node.get("properties"), Mapping):
+        node["properties"] = {name: _foxglove_form(field, definitions, f"{where}.{name}")
+                              for name, field in node["properties"].items()}  # type: ignore[union-attr]
+    if isinstance(node.get("items"), Mapping):
+        node["items"] = _foxglove_form(node["items"], definitions, f"{where}[]")  # type: ignore[arg-type]
+    return node
+
+
 def schema_of(model: type[BaseModel]) -> dict[str, object]:
-    return {"$schema": SCHEMA_DIALECT, **model.model_json_schema()}
+    """The JSON Schema of ``model`` as Foxglove reads it; :class:`SchemaFormError` when it cannot be."""
+    generated = model.model_json_schema()
+    definitions = generated.pop("$defs", {})
+    schema = {"$schema": SCHEMA_DIALECT, **_foxglove_form(generated, definitions, model.__name__)}
+    problems = schema_problems(schema)
+    if problems:
+        raise SchemaFormError(f"{model.__name__}: {'; '.join(problems)}")
+    return schema
 
 
 def schema_bytes(model: type[BaseModel]) -> bytes:
@@ -51,7 +98,7 @@ def write_schemas(directory: Path) -> list[Path]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("directory", nargs="?", type=Path, default=REPO_SCHEMAS)
+    parser.add_argument("directory", nargs="?", type=Path, default=SCHEMA_DIR)
     for path in write_schemas(parser.parse_args().directory):
         print(path)
 
