@@ -1,7 +1,11 @@
 """The ``vmci`` command: one sub-command per module, imported only when used.
 
-Each command module exposes ``add_arguments(parser)`` and ``main(args) -> int``.
-Importing lazily keeps each command's start-up to the modules it uses.
+Each command module exposes ``add_arguments(parser)`` and ``main(args) -> int``
+(and may set ``LOG_LEVEL``, its default ``--log-level``). Importing lazily
+keeps each command's start-up to the modules it uses. Every command follows
+the same conventions: errors go to stderr as ``vmci COMMAND: what went
+wrong``; exit 2 for bad usage or bad input, 1 for a failure while running;
+``--log-level`` and one log format for all of them.
 """
 
 from __future__ import annotations
@@ -9,7 +13,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.metadata
+import logging
 import sys
+
+from vmci_stream.errors import InputError
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("vmci_services.commands.simulate", "write labelled synthetic demonstrations (QTM TSV + label JSON)"),
@@ -26,9 +33,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "soak": ("vmci_services.soak", "hours of accelerated stream through the real service path"),
 }
 
+DESCRIPTION = (
+    "Online, unsupervised segmentation of human manipulation movements (vMCI) beside a motion-capture rig: "
+    "each goal-directed hand movement is cut out as it happens and published as a segment event over "
+    "Eclipse Zenoh."
+)
+EPILOG = "Start with 'vmci demo'. 'vmci COMMAND --help' lists a command's options."
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+"""The one log format of every service (on stderr)."""
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vmci", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="vmci", description=DESCRIPTION, epilog=EPILOG)
     parser.add_argument("--version", action="version", version=f"vmci {importlib.metadata.version('vmci-stream')}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_text) in COMMANDS.items():
@@ -38,15 +55,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] not in COMMANDS:
-        build_parser().parse_args(argv or ["--help"])
+    if not argv:
+        build_parser().print_help(sys.stderr)
+        return 2
+    if argv[0] not in COMMANDS:
+        build_parser().parse_args(argv)  # --help and --version exit 0; anything else is a usage error, exit 2
         return 2
     name = argv[0]
     module = importlib.import_module(COMMANDS[name][0])
     parser = argparse.ArgumentParser(prog=f"vmci {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default=getattr(module, "LOG_LEVEL", "info"),
+                        help="least severe log messages shown on stderr (default: %(default)s)")
     args = parser.parse_args(argv[1:])
-    return int(module.main(args) or 0)
+    logging.basicConfig(level=args.log_level.upper(), format=LOG_FORMAT, stream=sys.stderr)
+    try:
+        return int(module.main(args) or 0)
+    except InputError as error:  # bad input that a command did not catch itself still gets the conventions
+        print(f"vmci {name}: {error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ import contextlib
 import json
 import logging
 import math
+import sys
 from pathlib import Path
 
 import zenoh
@@ -29,6 +30,8 @@ from vmci_stream.service.config import ServiceConfig
 from vmci_stream.service.percentiles import percentiles
 
 log = logging.getLogger("vmci.demo")
+LOG_LEVEL = "warning"
+"""The demo prints its own summary: the services' info lines would bury it."""
 
 
 async def run_demo(plans: list[ReplayPlan], *, speed: float, output_dir: Path | None,
@@ -112,23 +115,23 @@ def _print_summary(result: LiveEvaluationResult, service: SegmenterService, repl
 
 
 def main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     speed = math.inf if args.max else args.speed
     if not speed > 0:
-        print("vmci demo: --speed must be positive")
+        print("vmci demo: --speed must be positive", file=sys.stderr)
         return 2
     try:
         recordings = [read_recording(path) for path in args.recordings or [DEFAULT_RECORDING]]
         for recording in recordings:
             if recording.truncated:
-                print(f"vmci demo: {recording.path} is truncated ({recording.problem}); replaying what is readable")
+                print(f"vmci demo: {recording.path} is truncated ({recording.problem}); replaying what is readable",
+                      file=sys.stderr)
         plans = [replay_plan(recording) for recording in recordings]
     except InputError as error:
-        print(f"vmci demo: {error}")
-        return 1
+        print(f"vmci demo: {error}", file=sys.stderr)
+        return 2
     if not any(plan.frames for plan in plans):
-        print("vmci demo: no frames to replay")
-        return 1
+        print("vmci demo: no frames to replay", file=sys.stderr)
+        return 2
     print(f"replaying {sum(p.frames for p in plans)} frames of {len(plans)} recording(s) over loopback Zenoh"
           f"{' as fast as possible' if math.isinf(speed) else f' at {speed:g}x the recorded pace'} ...", flush=True)
     result, service, replays = asyncio.run(run_demo(plans, speed=speed, output_dir=args.output))
@@ -139,7 +142,7 @@ def main(args: argparse.Namespace) -> int:
         _print_summary(result, service, replays, args.output, holes)
     expected = sum(1 for plan in plans for item in plan.items if not item.is_frame)
     if len(result.reports) != expected:
-        print(f"vmci demo: only {len(result.reports)} of {expected} demonstrations were scored")
+        print(f"vmci demo: only {len(result.reports)} of {expected} demonstrations were scored", file=sys.stderr)
         return 1
     # The segmenter counts the recordings' own holes in the frame numbers as dropped, too.
     return 0 if service.dropped == holes else 1

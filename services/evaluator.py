@@ -211,7 +211,6 @@ async def _evaluate_until_done(args: argparse.Namespace, session: zenoh.Session)
 
 
 def main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     session = zenoh.open(config_from_args(args))
     try:
         result = asyncio.run(_evaluate_until_done(args, session))
@@ -231,7 +230,6 @@ def main_live(args: argparse.Namespace) -> int:
     scored (else at Ctrl-C); Zenoh options default to connecting to
     ``vmci serve`` on this host.
     """
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     output = getattr(args, "output", None) or Path("out/evaluation")
     demos = len(args.demos) if getattr(args, "demos", None) else None
     session = zenoh.open(config_from_args(args))

@@ -361,7 +361,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         emulator = QtmEmulator(read_tsv(args.recording), rate_hz=args.rate)
     except InputError as error:

@@ -471,7 +471,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.frequency is not None and args.frequency <= 0:
         LOG.error("--frequency must be positive, got %d", args.frequency)
         return 2

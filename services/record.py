@@ -125,7 +125,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     session = zenoh.open(config_from_args(args))
     writer = RecordingWriter(args.output, chunk_bytes=args.chunk_bytes)
     recorder = Recorder(session, writer, args.rig or ["*"], args.flush_interval,

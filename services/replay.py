@@ -6,6 +6,7 @@ import argparse
 import asyncio
 import logging
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +22,10 @@ log = logging.getLogger("vmci.replay")
 
 # Frames published before yielding to the event loop when running flat out.
 _BURST = 64
+
+
+class NoSubscriberError(RuntimeError):
+    """Nobody subscribed to the keys a replay must reach within the wait: a run-time failure, not bad input."""
 
 
 @dataclass(frozen=True)
@@ -54,7 +59,7 @@ async def replay(
         required = ([*frames_pubs.values()] if "frames" in wait_for else []) + (
             [*labels_pubs.values()] if "labels" in wait_for else [])
         if not await wait_matched(required, wait_s):
-            raise InputError(f"no subscriber on {'/'.join(wait_for)} of rig(s) {plan.rigs} within {wait_s:g} s")
+            raise NoSubscriberError(f"no subscriber on {'/'.join(wait_for)} of rig(s) {plan.rigs} within {wait_s:g} s")
         for labels in plan.labels:
             labels_pubs[labels.rig].put(encode_message(labels))
         loop = asyncio.get_running_loop()
@@ -91,9 +96,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     if not args.max and not args.speed > 0:
-        print("vmci replay: --speed must be positive")
+        print("vmci replay: --speed must be positive", file=sys.stderr)
         return 2
     try:
         recording = read_recording(args.recording)
@@ -102,14 +106,14 @@ def main(args: argparse.Namespace) -> int:
                         args.recording, recording.problem, len(recording.messages))
         plan = replay_plan(recording, rig=args.rig, frame_limit=args.frames)
     except InputError as error:
-        print(f"vmci replay: {error}")
-        return 1
+        print(f"vmci replay: {error}", file=sys.stderr)
+        return 2
     session = zenoh.open(config_from_args(args))
     try:
         summary = asyncio.run(replay(session, plan, speed=math.inf if args.max else args.speed,
                                      wait_for=tuple(args.wait_for), wait_s=args.wait))
-    except InputError as error:
-        print(f"vmci replay: {error}")
+    except NoSubscriberError as error:
+        print(f"vmci replay: {error}", file=sys.stderr)
         return 1
     finally:
         session.close()

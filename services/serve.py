@@ -14,6 +14,7 @@ import contextlib
 import gc
 import logging
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -263,7 +264,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         config = config_with_overrides(args)
     except FileFormatError as error:
-        print(f"vmci serve: {error}")
+        print(f"vmci serve: {error}", file=sys.stderr)
         return 2
     asyncio.run(_serve_until_signalled(config))
     return 0

@@ -270,7 +270,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     if not args.hours > 0 or not args.checkpoint_hours > 0:
-        print("vmci soak: --hours and --checkpoint-hours must be positive")
+        print("vmci soak: --hours and --checkpoint-hours must be positive", file=sys.stderr)
         return 2
     try:
         if args.keep is not None:
@@ -280,10 +280,10 @@ def main(args: argparse.Namespace) -> int:
             with tempfile.TemporaryDirectory(prefix="vmci-soak-") as workdir:
                 report = _run(args, Path(workdir))
     except (InputError, ValueError) as error:
-        print(f"vmci soak: {error}")
+        print(f"vmci soak: {error}", file=sys.stderr)
         return 2
     except SoakError as error:
-        print(f"vmci soak: failed: {error}")
+        print(f"vmci soak: failed: {error}", file=sys.stderr)
         return 1
     print(f"soak: {report.stream_hours:g} h of stream at {report.rate_hz:g} Hz (segmented at "
           f"{report.segmentation_rate_hz:g} Hz) in {report.wall_s:.0f} s wall ({report.stream_speedup:.0f}x)")

@@ -63,5 +63,5 @@ def test_demo_tells_frames_the_recording_lacks_from_frames_the_service_dropped(
 
 
 def test_demo_names_a_missing_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert vmci(["demo", str(tmp_path / "nope.mcap")]) == 1
-    assert "nope.mcap" in capsys.readouterr().out
+    assert vmci(["demo", str(tmp_path / "nope.mcap")]) == 2
+    assert "nope.mcap" in capsys.readouterr().err

@@ -187,3 +187,15 @@ def test_frames_recorded_with_the_older_marker_map_still_read() -> None:
                 b'{"rig": "lab", "frame_number": 3, "time_ns": 5, "markers": [{"name": "h", "x": NaN, "y": 1, "z": 1}]}'):
         with pytest.raises(PayloadError):
             frame_from_json(bad)
+
+
+def test_rejection_counts_are_one_field_per_kind_and_read_like_the_dict_they_come_from() -> None:
+    from vmci_stream.wire.messages import RejectionCounts
+
+    assert list(RejectionCounts.model_fields) == list(PAYLOAD_ERROR_KINDS)
+    counts = RejectionCounts.model_validate({"malformed": 2})
+    assert counts == {"malformed": 2} and counts != {} and counts.counts() == {"malformed": 2} and counts
+    assert not RejectionCounts() and RejectionCounts() == {}
+    assert RejectionCounts.model_validate_json(counts.model_dump_json()) == counts
+    with pytest.raises(ValueError):
+        RejectionCounts.model_validate({"invented_kind": 1})

@@ -118,8 +118,8 @@ def test_not_an_mcap_file_is_named(tmp_path: Path) -> None:
 def test_import_reports_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     tsv = tmp_path / "broken.tsv"
     tsv.write_text("not a tsv\n")
-    assert vmci(["import", str(tsv), "-o", str(tmp_path / "x.mcap")]) == 1
-    assert "broken.tsv" in capsys.readouterr().out
+    assert vmci(["import", str(tsv), "-o", str(tmp_path / "x.mcap")]) == 2
+    assert "broken.tsv" in capsys.readouterr().err
 
 
 def test_labels_survive_and_other_messages_keep_their_topics(tmp_path: Path) -> None:

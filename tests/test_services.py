@@ -285,10 +285,10 @@ def test_serve_config_errors_name_the_field(tmp_path: Path, capsys: pytest.Captu
     config = tmp_path / "serve.toml"
     config.write_text('hand_marker = "Hand top"\n[segmenter]\nrate_hz = -5\n')
     assert serve_main(_serve_args(["--config", str(config)])) == 2
-    assert "serve.toml: segmenter.rate_hz: Input should be greater than 0 (got -5)" in capsys.readouterr().out
+    assert "serve.toml: segmenter.rate_hz: Input should be greater than 0 (got -5)" in capsys.readouterr().err
     config.write_text('rigz = ["a"]\n')
     assert serve_main(_serve_args(["--config", str(config)])) == 2
-    assert "rigz: unknown field" in capsys.readouterr().out
+    assert "rigz: unknown field" in capsys.readouterr().err
     config.write_text('rigs = ["a"]\n[zenoh]\nlisten = ["tcp/127.0.0.1:7999"]\n')
     merged = config_with_overrides(_serve_args(["--config", str(config), "--rig", "b", "--listen", "tcp/127.0.0.1:1"]))
     assert merged.rigs == ["b"] and merged.zenoh.listen == ["tcp/127.0.0.1:1"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from vmci_stream.errors import InputError
@@ -36,8 +37,8 @@ def main(args: argparse.Namespace) -> int:
         frames = write_demonstration(output, recording, labels, rig=args.rig, demo=args.demo or args.tsv.stem,
                                      markers=args.markers)
     except (InputError, KeyError) as error:
-        print(f"vmci import: {error}")
-        return 1
+        print(f"vmci import: {error}", file=sys.stderr)
+        return 2
     print(f"{output}: {frames} frames at {recording.rate_hz:g} Hz, "
           f"{'no labels' if labels is None else f'{len(labels)} labelled segments'}")
     return 0

@@ -127,6 +127,9 @@ class Percentiles(_Message):
 
 
 class _RejectionCounts(_Message):
+    """Counters by rejection kind that compare, and test true, like the ``{kind: count}`` dict of the kinds that
+    occurred (what the service counts in), so a receiver can treat them as one."""
+
     def counts(self) -> dict[str, int]:
         """The kinds that occurred, with their counts."""
         return {kind: count for kind, count in self if count}
@@ -139,6 +142,9 @@ class _RejectionCounts(_Message):
 
     def __hash__(self) -> int:
         return hash(tuple(self.counts().items()))
+
+    def __bool__(self) -> bool:
+        return any(count for _, count in self)
 
 
 RejectionCounts = create_model(
