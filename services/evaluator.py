@@ -21,6 +21,7 @@ from pathlib import Path
 
 import zenoh
 
+from vmci_services import encodings
 from vmci_services.queues import Inbox
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, LiveDemoResult, RigEvaluation, summarise
@@ -73,7 +74,8 @@ class LiveEvaluator:
             evaluation = RigEvaluation(rig, hand_marker=self.hand_marker, sample_rate_hz=self.sample_rate_hz,
                                        tolerance_s=self.tolerance_s)
             self._rigs[rig] = evaluation
-            self._report_publishers[rig] = self.session.declare_publisher(key_for(rig, "report", self.key_prefix))
+            self._report_publishers[rig] = self.session.declare_publisher(key_for(rig, "report", self.key_prefix),
+                                                                            encoding=encodings.JSON)
         return evaluation
 
     async def run(self) -> None:

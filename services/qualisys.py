@@ -48,6 +48,7 @@ from pydantic import BaseModel
 from qtm_rt import QRTCommandException, QRTConnection, QRTEvent, QRTPacket
 from qtm_rt.protocol import QTMProtocol
 
+from vmci_services import encodings
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
 from vmci_stream.errors import InputError
 from vmci_stream.io.qtm_tsv import HAND_MARKER
@@ -254,7 +255,7 @@ class QualisysBridge:
         self._frames = session.declare_publisher(
             frames_key(settings.rig), congestion_control=zenoh.CongestionControl.BLOCK
         )
-        self._status = session.declare_publisher(status_key(settings.rig))
+        self._status = session.declare_publisher(status_key(settings.rig), encoding=encodings.JSON)
         self._queue: asyncio.Queue[_ReceivedFrame | _StatusNote | _QtmEventNote | None] = asyncio.Queue()
         self._stopping = asyncio.Event()
         self._subscription: _Subscription | None = None
@@ -405,7 +406,7 @@ class QualisysBridge:
             time_ns=frame.timestamp_us * 1000,
             markers={name: tuple(xyz) for name, xyz in zip(subscription.names, positions, strict=True)},
             rate_hz=subscription.rate_hz,
-        )))
+        )), encoding=encodings.FRAME)
         self.counters.frames += 1
         self._stream_frames += 1
 
@@ -431,7 +432,8 @@ class QualisysBridge:
             self._start_stream(event.name)
         elif event in STREAM_END_EVENTS and self._streaming:
             self._streaming = False
-            self._frames.put(encode_message(EndOfStream(rig=self.settings.rig, frames=self._stream_frames)))
+            self._frames.put(encode_message(EndOfStream(rig=self.settings.rig, frames=self._stream_frames)),
+                             encoding=encodings.JSON)
             self._publish_status("end_of_stream", event.name)
             self._last_frame_number = None
 

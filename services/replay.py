@@ -12,6 +12,7 @@ from pathlib import Path
 
 import zenoh
 
+from vmci_services import encodings
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, wait_matched
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording import ReplayPlan, read_recording, replay_plan
@@ -53,7 +54,8 @@ async def replay(
     """
     frames_pubs = {rig: session.declare_publisher(frames_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
                    for rig in plan.rigs}
-    labels_pubs = {rig: session.declare_publisher(labels_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
+    labels_pubs = {rig: session.declare_publisher(labels_key(rig), congestion_control=zenoh.CongestionControl.BLOCK,
+                                                  encoding=encodings.JSON)
                    for rig in {label.rig for label in plan.labels} | set(plan.rigs)}
     try:
         required = ([*frames_pubs.values()] if "frames" in wait_for else []) + (
@@ -73,7 +75,7 @@ async def replay(
             elif count % _BURST == 0:
                 await asyncio.sleep(0)
             late = max(0.0, loop.time() - due)
-            frames_pubs[item.rig].put(item.payload)
+            frames_pubs[item.rig].put(item.payload, encoding=encodings.FRAME if item.is_frame else encodings.JSON)
         return ReplaySummary(plan.frames, plan.rigs, loop.time() - start, late if math.isfinite(speed) else 0.0)
     finally:
         for publisher in [*frames_pubs.values(), *labels_pubs.values()]:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import zenoh
 
+from vmci_services import encodings
 from vmci_services.queues import FrameQueue
 from vmci_services.zenoh_config import add_zenoh_arguments, session_config
 from vmci_stream.errors import FileFormatError
@@ -105,9 +106,10 @@ class SegmenterService:
             # Events must not be lost to congestion: the publisher waits instead (events are rare).
             self._publishers[rig] = (
                 EventOutput(self.session.declare_publisher(key_for(rig, "segments", prefix),
-                                                           congestion_control=zenoh.CongestionControl.BLOCK),
+                                                           congestion_control=zenoh.CongestionControl.BLOCK,
+                                                           encoding=encodings.JSON),
                             time.monotonic()),
-                self.session.declare_publisher(key_for(rig, "metrics", prefix)),
+                self.session.declare_publisher(key_for(rig, "metrics", prefix), encoding=encodings.JSON),
             )
         segments, metrics = self._publishers[rig]
         return stream, segments, metrics

@@ -28,6 +28,7 @@ from typing import TextIO
 
 import zenoh
 
+from vmci_services import encodings
 from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
 from vmci_stream.bench.soak import (
     DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
@@ -191,7 +192,7 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
                 if published - watch.frames_in >= lead:
                     watch.wait(lambda m: published - m.frames_in <= resume, f"frame {published - resume}",
                                processes.check_alive)
-                frames.put(payload)
+                frames.put(payload, encoding=encodings.FRAME)
                 published += 1
                 if published == checkpoint_frames:
                     first = drained(f"frame {published} (the checkpoint)")
@@ -201,7 +202,7 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
                 _progress(progress, published, rate_hz, hours, now - stream_start, watch.latest)
         end = drained(f"frame {published} (the end)")
         assert first is not None  # the checkpoint lies at or before half the stream
-        frames.put(encode_message(EndOfStream(rig=rig, demo="soak", frames=published)))
+        frames.put(encode_message(EndOfStream(rig=rig, demo="soak", frames=published)), encoding=encodings.JSON)
         offline = reference.finish()
         final = watch.wait(lambda m: m.epoch >= 1, "the end of the stream", processes.check_alive)
         try:

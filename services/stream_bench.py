@@ -22,6 +22,7 @@ from pathlib import Path
 
 import zenoh
 
+from vmci_services import encodings
 from vmci_services.serve import QUIET_AFTER_S, SegmenterService
 from vmci_services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
 from vmci_stream.bench.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
@@ -71,10 +72,10 @@ def publish(endpoint: str, rigs: int, rate_hz: float, duration_s: float) -> dict
                     time.sleep(ahead)
                 else:
                     max_lag = max(max_lag, -ahead)
-                publisher.put(source.payload(names[k], k, i))
+                publisher.put(source.payload(names[k], k, i), encoding=encodings.FRAME)
         wall = time.perf_counter() - start
         for name, publisher in zip(names, publishers):
-            publisher.put(encode_message(EndOfStream(rig=name, frames=frames)))
+            publisher.put(encode_message(EndOfStream(rig=name, frames=frames)), encoding=encodings.JSON)
         return {"published": frames * rigs, "wall_s": wall, "max_lag_ms": max_lag * 1e3}
     finally:
         for publisher in publishers:

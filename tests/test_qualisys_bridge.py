@@ -51,9 +51,9 @@ from vmci_stream.qtm.packets import (
     build_xml,
 )
 from vmci_stream.qtm.parameters import Parameters, build_parameters_xml, parse_parameters
-from vmci_stream.wire.frames import FRAME_MAGIC, MocapFrame, decode_frame
+from vmci_stream.wire.frames import FRAME_ENCODING, MocapFrame, decode_frame
 from vmci_stream.wire.keys import frames_key
-from vmci_stream.wire.messages import EndOfStream, decode_message
+from vmci_stream.wire.messages import JSON_ENCODING, EndOfStream, decode_message
 
 REPO = Path(__file__).resolve().parents[1]
 LABELS = ("Hand top", "Thumb", "Box left")
@@ -92,15 +92,18 @@ class Received:
         self.statuses: list[BridgeStatus] = []
         # Status first: once the frames subscriber matches, the status one already has.
         self._subscribers = [
-            session.declare_subscriber(
-                status_key(rig), lambda sample: self.statuses.append(decode_status(sample.payload.to_bytes()))
-            ),
+            session.declare_subscriber(status_key(rig), self._on_status),
             session.declare_subscriber(frames_key(rig), self._on_frames),
         ]
 
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        if str(sample.encoding) == JSON_ENCODING:  # anything else is not counted, and the tests miss it
+            self.statuses.append(decode_status(sample.payload.to_bytes()))
+
     def _on_frames(self, sample: zenoh.Sample) -> None:
+        # Told apart by their Zenoh encoding, as a receiver may: the bridge names it on every put.
         payload = sample.payload.to_bytes()
-        if payload.startswith(FRAME_MAGIC):
+        if str(sample.encoding) == FRAME_ENCODING:
             self.frames.append(decode_frame(payload))
         else:
             end = decode_message(payload)

@@ -304,3 +304,37 @@ def test_hand_speed_is_finite_where_the_marker_is_seen() -> None:
     t = np.arange(100) / 500.0
     position = np.column_stack([t * 1000.0, np.zeros(100), np.zeros(100)])
     np.testing.assert_allclose(hand_speed(t, position), 1000.0)
+
+
+async def test_every_publication_names_its_encoding(
+    imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session]
+) -> None:
+    """Frames go out as ``application/vnd.vmci.vmf1``, every JSON message as ``application/json``: a receiver
+    can tell them apart without looking at the bytes."""
+    service = SegmenterService(open_session([endpoint]), ServiceConfig(metrics_interval_s=0.2))
+    client = open_session(connect=[endpoint])
+    sink = Sink(client)
+    loop = asyncio.get_running_loop()
+    seen: list[tuple[str, str, bytes]] = []
+    watcher = client.declare_subscriber("vmci/**", lambda sample: loop.call_soon_threadsafe(
+        seen.append, (str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes()[:4])))
+    ready = asyncio.Event()
+    evaluation = asyncio.create_task(run_live_evaluation(open_session(connect=[endpoint]), demos=1, ready=ready,
+                                                         timeout_s=60))
+    async with running(service):
+        await asyncio.wait_for(ready.wait(), 10)
+        await replay(client, replay_plan(read_recording(imported["subject2_run1"])), speed=math.inf,
+                     wait_for=("frames", "labels"))
+        await until(lambda: len(sink.ends()) == 1 and bool(sink.metrics("rig1")))
+        await evaluation
+        await until(lambda: any(key.endswith("/report") for key, _, _ in seen))
+    watcher.undeclare()
+    by_channel: dict[tuple[str, str], int] = {}
+    for key, encoding, head in seen:
+        assert encoding == ("application/vnd.vmci.vmf1" if head == b"VMF1" else "application/json"), (key, head)
+        assert head == b"VMF1" or head.startswith(b"{")
+        channel = (key.rsplit("/", 1)[-1], encoding)
+        by_channel[channel] = by_channel.get(channel, 0) + 1
+    assert {("frames", "application/vnd.vmci.vmf1"), ("frames", "application/json"), ("labels", "application/json"),
+            ("segments", "application/json"), ("metrics", "application/json"),
+            ("report", "application/json")} <= set(by_channel)

@@ -36,6 +36,8 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 from vmci_stream.wire.rejections import PayloadError
 
 FRAME_MAGIC = b"VMF1"
+FRAME_ENCODING = "application/vnd.vmci.vmf1"
+"""The media type a ``VMF1`` frame is published with (its Zenoh encoding), so receivers need not sniff the magic."""
 _FRAME_HEADER = struct.Struct("<4sqIdBB")
 _FIXED_FIELDS = struct.Struct("<4sqId")
 _NAMES_CACHE_LIMIT = 4096

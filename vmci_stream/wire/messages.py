@@ -17,6 +17,10 @@ from vmci_stream.events import ChangePoint
 from vmci_stream.wire.rejections import PAYLOAD_ERROR_KINDS, PayloadError
 
 
+JSON_ENCODING = "application/json"
+"""The media type every JSON message is published with (Zenoh's predefined ``APPLICATION_JSON`` encoding)."""
+
+
 class _Message(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
