@@ -107,6 +107,8 @@ def main(args: argparse.Namespace) -> int:
             log.warning("%s is truncated (%s): replaying the %d messages before the damage",
                         args.recording, recording.problem, len(recording.messages))
         plan = replay_plan(recording, rig=args.rig, frame_limit=args.frames)
+        if not plan.frames:
+            raise InputError(f"{args.recording}: no frames to replay")
     except InputError as error:
         print(f"vmci replay: {error}", file=sys.stderr)
         return 2

@@ -386,7 +386,9 @@ def test_a_cut_mcap_file_gives_its_messages_up_to_the_cut(
     try:
         _, recording = read_bytes(tmp_path_factory, original[:cut])
     except FileFormatError as error:
-        assert cut < 8 and "not an MCAP file" in str(error)  # only a file without its magic is not MCAP
+        # Only a file without its magic is not MCAP; one cut before its first whole chunk yields nothing.
+        assert (cut < 8 and "not an MCAP file" in str(error)) or (
+            cut < len(original) and "no message is readable" in str(error))
         return
     got = [key(item) for item in recording.messages]
     assert got == messages[:len(got)]  # a prefix: nothing changed, nothing out of order

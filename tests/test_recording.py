@@ -133,3 +133,39 @@ def test_labels_survive_and_other_messages_keep_their_topics(tmp_path: Path) -> 
     assert [(m.topic, type(m.message).__name__) for m in recording.messages] == [
         ("vmci/r/labels", "Labels"), ("vmci/r/frames", "MocapFrame"), ("vmci/r/segments", "EndOfStream")]
     assert read_recording(path, topics=["vmci/r/labels"]).labels() == [labels]
+
+
+def test_one_flipped_bit_ends_the_readable_part_and_a_recording_that_yields_nothing_is_an_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from vmci_stream.io.recording import DEFAULT_RECORDING
+
+    data = DEFAULT_RECORDING.read_bytes()
+    early = bytearray(data)
+    early[2000] ^= 1  # inside the first chunk: every CRC-checked chunk after it is unreachable front to back
+    (tmp_path / "early.mcap").write_bytes(early)
+    with pytest.raises(FileFormatError, match="early.mcap: no message is readable.*CRCValidationError"):
+        read_recording(tmp_path / "early.mcap")
+    assert vmci(["replay", str(tmp_path / "early.mcap"), "--wait", "0.1"]) == 2
+    assert "no message is readable" in capsys.readouterr().err
+
+    path = tmp_path / "chunks.mcap"
+    with RecordingWriter(path, chunk_bytes=4096) as writer:
+        for i in range(2000):
+            writer.write(frame(i), i * 2_000_000)
+    late = bytearray(path.read_bytes())
+    late[len(late) // 2] ^= 1
+    (tmp_path / "late.mcap").write_bytes(late)
+    recovered = read_recording(tmp_path / "late.mcap")
+    frames = [f.frame_number for f in recovered.frames()]
+    assert recovered.truncated and "CRCValidationError" in (recovered.problem or "")
+    assert len(frames) > 800 and frames == list(range(len(frames)))  # a prefix (all of it when the bit hit an
+    # index, which the data-section CRC still reports), nothing changed
+
+
+def test_replaying_a_recording_without_frames_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "labels_only.mcap"
+    with RecordingWriter(path) as writer:
+        writer.write(Labels(rig="r", demo="d", rate_hz=60.0, first_frame=0, segments=[]), 0)
+    assert vmci(["replay", str(path), "--wait", "0.1"]) == 2
+    assert "labels_only.mcap: no frames to replay" in capsys.readouterr().err

@@ -24,8 +24,8 @@ import struct
 import numpy as np
 import zstandard
 from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.reader import NonSeekingReader
+from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel
 
@@ -98,7 +98,9 @@ class RecordingWriter:
         self._file = self.path.open("wb")
         # The writer never closes a chunk by itself: this class does, and flushes the file with it,
         # so a finished chunk reaches the OS at once and only the chunk in progress is at risk.
-        self._writer = Writer(self._file, chunk_size=1 << 62, compression=CompressionType.ZSTD)
+        # The data-section CRC too: damage outside the chunks (their indexes) is then reported, not passed over.
+        self._writer = Writer(self._file, chunk_size=1 << 62, compression=CompressionType.ZSTD,
+                              enable_data_crcs=True)
         self._chunk_bytes = chunk_bytes
         self._pending_bytes = 0
         self._writer.start(profile=profile, library="vmci-stream")
@@ -174,58 +176,53 @@ class _Capped:
         return data
 
 
-def _records(path: Path) -> Iterator[object]:
-    with path.open("rb") as stream:
-        size = path.stat().st_size
-        # Chunks whole: a chunk cut off by a crash fails as a unit instead of yielding half its messages;
-        # its CRC turns a damaged byte inside it into the end of the readable part, not a changed message.
-        reader = StreamReader(_Capped(stream, size), emit_chunks=True, record_size_limit=size)  # type: ignore[arg-type]
-        for record in reader.records:
-            if isinstance(record, Chunk):
-                yield from breakup_chunk(record, validate_crc=True)
-            else:
-                yield record
+def _kind_of(schema: Schema | None, channel: Channel) -> str | None:
+    """The vmci message kind a channel carries, or None for a channel of another program."""
+    if schema is None or not schema.name.startswith(SCHEMA_PREFIX) or channel.message_encoding != "json":
+        return None
+    kind = schema.name.removeprefix(SCHEMA_PREFIX)
+    return kind if kind in MODELS else None
 
 
 def read_recording(path: str | Path, topics: Iterable[str] | None = None) -> Recording:
-    """Every vmci message of an MCAP file, recovering a truncated one up to the damage."""
+    """Every vmci message of an MCAP file, recovering a truncated or damaged one up to the damage.
+
+    The file is read front to back by ``mcap``'s ``NonSeekingReader`` with every CRC checked, so a damaged
+    byte ends the readable part (a chunk fails as a unit) instead of changing a message. A file that is not
+    MCAP, or whose damage comes before its first message, is a :class:`FileFormatError`: a recording that
+    yields nothing is not a recording.
+    """
     path = Path(path)
-    wanted = None if topics is None else set(topics)
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, str | None]] = {}
     recording = Recording(path, [])
-    complete = False
-    records = _records(path)
     try:
-        for record in records:
-            if isinstance(record, Schema):
-                schemas[record.id] = record.name.removeprefix(SCHEMA_PREFIX) if record.name.startswith(SCHEMA_PREFIX) else ""
-            elif isinstance(record, Channel):
-                kind = schemas.get(record.schema_id)
-                channels[record.id] = (record.topic, kind if kind in MODELS and record.message_encoding == "json" else None)
-            elif isinstance(record, Message):
-                topic, kind = channels.get(record.channel_id, ("", None))
-                if wanted is not None and topic not in wanted:
-                    continue
+        stream = path.open("rb")
+        size = path.stat().st_size
+    except OSError as error:
+        raise FileFormatError(path, f"cannot read: {error}") from None
+    with stream:
+        # The size caps every length field: a damaged one reads short and fails, never allocates gigabytes.
+        reader = NonSeekingReader(_Capped(stream, size), validate_crcs=True,  # type: ignore[arg-type]
+                                  record_size_limit=size)
+        kinds: dict[int, str | None] = {}
+        try:
+            for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
+                if channel.id not in kinds:
+                    kinds[channel.id] = _kind_of(schema, channel)
+                kind = kinds[channel.id]
                 if kind is None:
                     recording.skipped += 1
                     continue
                 try:
-                    recording.messages.append(Recorded(topic, record.log_time, _decode(kind, record.data)))
+                    recording.messages.append(Recorded(channel.topic, message.log_time, _decode(kind, message.data)))
                 except PayloadError:
                     recording.skipped += 1
-            elif isinstance(record, (DataEnd, Footer)):
-                complete = True
-    except FileNotFoundError as error:
-        raise FileFormatError(path, f"cannot read: {error}") from None
-    except (McapError, struct.error, ValueError, IndexError, KeyError, OverflowError, zstandard.ZstdError) as error:
-        # Damage past the last whole chunk (a crashed writer) ends the readable part.
-        if not recording.messages and not schemas and not complete and _not_mcap(path):
-            raise FileFormatError(path, "not an MCAP file") from None
-        recording.problem = f"{type(error).__name__}: {error}"
-        recording.truncated = True
-    if not complete and not recording.truncated:
-        recording.truncated, recording.problem = True, "file ends before the MCAP data-end record"
+        except (McapError, struct.error, ValueError, IndexError, KeyError, OverflowError, zstandard.ZstdError) as error:
+            if not recording.messages and _not_mcap(path):
+                raise FileFormatError(path, "not an MCAP file") from None
+            recording.truncated, recording.problem = True, f"{type(error).__name__}: {error}"
+    if recording.truncated and not recording.messages and not recording.skipped:
+        raise FileFormatError(path, f"no message is readable, the file is damaged before its first one "
+                                    f"({recording.problem}); `mcap recover` may save what is left")
     return recording
 
 
