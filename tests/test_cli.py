@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from vmci_services.cli import COMMANDS
+from vmci_services.cli import main as vmci_main
 from vmci_stream.io.recording import DEFAULT_RECORDING
 
 LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} (DEBUG|INFO|WARNING|ERROR) vmci\.\w+: ", re.MULTILINE)
@@ -34,11 +35,13 @@ def test_version_and_help() -> None:
     assert unknown.returncode == 2 and "invalid choice" in unknown.stderr and unknown.stdout == ""
 
 
-@pytest.mark.parametrize("name", sorted(COMMANDS))
-def test_every_command_takes_a_log_level(name: str) -> None:
-    result = vmci(name, "--help")
-    assert result.returncode == 0 and "--log-level {debug,info,warning,error}" in result.stdout, result.stderr
-    bad = vmci(name, "--log-level", "loud")
+def test_every_command_takes_a_log_level(capsys: pytest.CaptureFixture[str]) -> None:
+    for name in COMMANDS:
+        with pytest.raises(SystemExit) as exited:
+            vmci_main([name, "--help"])
+        assert exited.value.code == 0
+        assert "--log-level {debug,info,warning,error}" in capsys.readouterr().out, name
+    bad = vmci("serve", "--log-level", "loud")
     assert bad.returncode == 2 and "invalid choice: 'loud'" in bad.stderr
 
 

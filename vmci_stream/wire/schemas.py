@@ -39,6 +39,12 @@ class SchemaFormError(ValueError):
 def _foxglove_form(node: Mapping[str, object], definitions: Mapping[str, Mapping[str, object]],
                    where: str) -> dict[str, object]:
     node = dict(node)
+    wrapped = node.pop("allOf", None)
+    if isinstance(wrapped, list):
+        # Older pydantic wraps a described reference as allOf of one: the same as the reference itself.
+        if len(wrapped) != 1:
+            raise SchemaFormError(f"{where}: allOf of several schemas")
+        node = {**wrapped[0], **node}
     reference = node.pop("$ref", None)
     if isinstance(reference, str):
         node = {**definitions[reference.rsplit("/", 1)[-1]], **node}
@@ -51,6 +57,14 @@ def _foxglove_form(node: Mapping[str, object], definitions: Mapping[str, Mapping
             raise SchemaFormError(f"{where}: an optional field must default to None")
         node.pop("default", None)
         node = {**_foxglove_form(present[0], definitions, where), **node}
+    for bound in ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum"):
+        # Pydantic versions differ in writing a float field's bound 0 as 0 or 0.0: one spelling, stable files.
+        if isinstance(node.get(bound), float) and node[bound].is_integer():
+            node[bound] = int(node[bound])
+    values = [node["const"]] if "const" in node else node.get("enum")
+    if "type" not in node and isinstance(values, list) and values:
+        # Older pydantic writes a Literal's const or enum without its type, which Foxglove needs.
+        node["type"] = _json_type(values, where)
     if "additionalProperties" in node and "properties" not in node:
         raise SchemaFormError(f"{where}: a map (use a list of objects or a model with a field per key)")
     if "prefixItems" in node:
@@ -61,6 +75,14 @@ def _foxglove_form(node: Mapping[str, object], definitions: Mapping[str, Mapping
     if isinstance(node.get("items"), Mapping):
         node["items"] = _foxglove_form(node["items"], definitions, f"{where}[]")  # type: ignore[arg-type]
     return node
+
+
+def _json_type(values: list[object], where: str) -> str:
+    kinds = {"string" if isinstance(v, str) else "boolean" if isinstance(v, bool) else "integer"
+             if isinstance(v, int) else "number" if isinstance(v, float) else "other" for v in values}
+    if len(kinds) != 1 or "other" in kinds:
+        raise SchemaFormError(f"{where}: constants of mixed or unknown types {values}")
+    return kinds.pop()
 
 
 def schema_of(model: type[BaseModel]) -> dict[str, object]:
