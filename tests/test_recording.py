@@ -169,3 +169,31 @@ def test_replaying_a_recording_without_frames_is_an_error(tmp_path: Path, capsys
         writer.write(Labels(rig="r", demo="d", rate_hz=60.0, first_frame=0, segments=[]), 0)
     assert vmci(["replay", str(path), "--wait", "0.1"]) == 2
     assert "labels_only.mcap: no frames to replay" in capsys.readouterr().err
+
+
+def test_import_stamps_the_recording_with_the_measurement_wall_clock(
+    dataset_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The TSV's TIME_STAMP (2015-11-12, 11:44:43 for subject2_run1) plus each frame's Time is the MCAP log time:
+    Foxglove's timeline shows the day it was recorded, not 1970. The frames keep their own times."""
+    from datetime import datetime, timezone
+
+    tsv = dataset_dir / "subject2_run1.tsv"
+    source = read_tsv(tsv)
+    assert source.measurement_start == datetime(2015, 11, 12, 11, 44, 43)
+    start_ns = int(datetime(2015, 11, 12, 11, 44, 43, tzinfo=timezone.utc).timestamp()) * 10**9
+    for zone, offset_h in (("UTC", 0), ("Europe/Berlin", 1)):  # Berlin is UTC+1 in November
+        output = tmp_path / f"{offset_h}.mcap"
+        assert vmci(["import", str(tsv), "-o", str(output), "--time-zone", zone]) == 0
+        recording = read_recording(output)
+        first = start_ns - offset_h * 3600 * 10**9 + round(source.time_s[0] * 1e9)
+        assert recording.messages[0].log_time_ns == first  # the labels, at the first frame
+        frames = [item for item in recording.messages if isinstance(item.message, MocapFrame)]
+        assert [item.log_time_ns - item.message.time_ns for item in frames] == [first - frames[0].message.time_ns] * len(frames)
+        assert [item.message.time_ns for item in frames] == [round(t * 1e9) for t in source.time_s]
+    assert vmci(["import", str(tsv), "-o", str(tmp_path / "x.mcap"), "--time-zone", "Mars/Olympus"]) == 2
+    assert "unknown time zone 'Mars/Olympus'" in capsys.readouterr().err
+    broken = tmp_path / "broken_stamp.tsv"
+    broken.write_text(tsv.read_text().replace("2015-11-12, 11:44:43", "yesterday"))
+    with pytest.raises(FileFormatError, match="broken_stamp.tsv, line 8: TIME_STAMP should be"):
+        read_tsv(broken)

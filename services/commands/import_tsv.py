@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from vmci_stream.errors import InputError
 from vmci_stream.io.labels import labels_path_for, read_labels
@@ -21,10 +22,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig", default="rig1", help="rig name of the frames (Zenoh key vmci/<rig>/frames)")
     parser.add_argument("--demo", help="demonstration name (default: the TSV's stem)")
     parser.add_argument("--markers", nargs="+", metavar="NAME", help="markers to keep (default: all)")
+    parser.add_argument("--time-zone", default="UTC", metavar="ZONE",
+                        help="time zone of the PC that ran QTM, e.g. Europe/Berlin: the TSV's TIME_STAMP is its "
+                             "local time, and it sets the recording's wall-clock times (default: UTC)")
 
 
 def main(args: argparse.Namespace) -> int:
     output = args.output or args.tsv.with_suffix(".mcap")
+    try:
+        time_zone = ZoneInfo(args.time_zone)
+    except (ZoneInfoNotFoundError, ValueError):
+        print(f"vmci import: unknown time zone {args.time_zone!r} (an IANA name such as Europe/Berlin)",
+              file=sys.stderr)
+        return 2
     try:
         recording = read_tsv(args.tsv)
         labels = None
@@ -35,7 +45,7 @@ def main(args: argparse.Namespace) -> int:
         for name in args.markers or []:
             recording.marker(name)
         frames = write_demonstration(output, recording, labels, rig=args.rig, demo=args.demo or args.tsv.stem,
-                                     markers=args.markers)
+                                     markers=args.markers, time_zone=time_zone)
     except (InputError, KeyError) as error:
         print(f"vmci import: {error}", file=sys.stderr)
         return 2

@@ -8,6 +8,7 @@ Layout: 10 ``KEY<TAB>value...`` header lines (``NO_OF_FRAMES``, ``FREQUENCY``,
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,9 @@ class QtmRecording:
     markers: dict[str, np.ndarray]
     rate_hz: float
     header: dict[str, list[str]] = field(default_factory=dict)
+    measurement_start: datetime | None = None
+    """When the measurement started (``TIME_STAMP``), as QTM wrote it: the capture PC's local time, no zone;
+    ``time_s`` counts from it. None when the export has no ``TIME_STAMP``."""
 
     def marker(self, name: str) -> np.ndarray:
         """The (n, 3) trajectory of the marker ``name``."""
@@ -61,6 +65,7 @@ def read_tsv(path: str | Path) -> QtmRecording:
         raise FileFormatError(path, f"FREQUENCY is not a number: {header['FREQUENCY']!r}") from None
     if not rate_hz > 0:
         raise FileFormatError(path, f"FREQUENCY must be positive, got {rate_hz}")
+    measurement_start = _measurement_start(path, header, lines)
     names = [name for name in header["MARKER_NAMES"] if name]
     columns = lines[HEADER_LINES].rstrip("\r\n").split("\t")
     expected = ["Frame", "Time"] + [f"{name} {axis}" for name in names for axis in "XYZ"]
@@ -97,7 +102,25 @@ def read_tsv(path: str | Path) -> QtmRecording:
     if backwards.size:
         raise FileFormatError(path, "Time does not increase", HEADER_LINES + 3 + int(backwards[0]))
     markers = {name: values[:, 2 + 3 * i : 5 + 3 * i].copy() for i, name in enumerate(names)}
-    return QtmRecording(frames.astype(np.int64), times.copy(), markers, rate_hz, header)
+    return QtmRecording(frames.astype(np.int64), times.copy(), markers, rate_hz, header, measurement_start)
+
+
+_TIME_STAMP_FORMATS = ("%Y-%m-%d, %H:%M:%S", "%Y-%m-%d, %H:%M:%S.%f")
+
+
+def _measurement_start(path: Path, header: dict[str, list[str]], lines: list[str]) -> datetime | None:
+    """``TIME_STAMP<TAB>2015-11-12, 11:44:43<TAB>5888.89``: the date and time (the number after it is the QTM
+    PC's uptime, which says nothing about the wall clock)."""
+    if "TIME_STAMP" not in header:
+        return None
+    text = header["TIME_STAMP"][0].strip() if header["TIME_STAMP"] else ""
+    for layout in _TIME_STAMP_FORMATS:
+        try:
+            return datetime.strptime(text, layout)
+        except ValueError:
+            continue
+    number = next(i for i, line in enumerate(lines, start=1) if line.startswith("TIME_STAMP"))
+    raise FileFormatError(path, f"TIME_STAMP should be 'YYYY-MM-DD, hh:mm:ss', got {text!r}", number)
 
 
 def write_tsv(path: str | Path, recording: QtmRecording, description: str = "--") -> None:

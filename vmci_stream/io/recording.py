@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from datetime import datetime, timezone, tzinfo
 from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO
@@ -231,6 +232,12 @@ def _not_mcap(path: Path) -> bool:
         return stream.read(8) != b"\x89MCAP0\r\n"
 
 
+def _epoch_ns(moment: datetime) -> int:
+    """Nanoseconds since the epoch, exactly (a float timestamp would round at the microsecond)."""
+    since = moment - datetime(1970, 1, 1, tzinfo=timezone.utc)
+    return (since.days * 86_400 + since.seconds) * 1_000_000_000 + since.microseconds * 1000
+
+
 def demonstration_frames(recording: QtmRecording, rig: str, markers: Iterable[str] | None = None) -> Iterator[MocapFrame]:
     """The frames of a QTM recording as wire messages (times in integer ns, NaN kept for occlusions)."""
     names = list(recording.markers) if markers is None else list(markers)
@@ -252,14 +259,21 @@ def write_demonstration(
     demo: str,
     markers: Iterable[str] | None = None,
     chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    time_zone: tzinfo = timezone.utc,
 ) -> int:
     """Write one demonstration as an MCAP recording: its labels, its frames, an end-of-stream marker.
 
-    Returns the number of frames written.
+    The messages' log times are wall-clock: the measurement's start (``TIME_STAMP``, read in ``time_zone``,
+    the zone of the PC that ran QTM) plus each frame's time, so Foxglove's timeline shows when it was
+    recorded; without a ``TIME_STAMP`` they count from the epoch. The frames' own ``time_ns`` stay the
+    recording's times. Returns the number of frames written.
     """
-    if recording.time_s[0] < 0:
-        raise InputError(f"{demo}: MCAP log times cannot be negative, the first frame is at {recording.time_s[0]} s")
-    first_ns = int(round(recording.time_s[0] * 1e9))
+    start = recording.measurement_start
+    start_ns = 0 if start is None else _epoch_ns(start.replace(tzinfo=time_zone))
+    first_ns = start_ns + int(round(recording.time_s[0] * 1e9))
+    if first_ns < 0:
+        raise InputError(f"{demo}: MCAP log times cannot be negative, the first frame is at {first_ns / 1e9} s "
+                         f"after the epoch")
     count, last_ns = 0, first_ns
     with RecordingWriter(path, chunk_bytes=chunk_bytes) as writer:
         if labels is not None:
@@ -268,8 +282,8 @@ def write_demonstration(
                                 segments=[LabelSegmentModel(start_frame=s.start_frame, end_frame=s.end_frame,
                                                             label=s.label) for s in labels]), first_ns)
         for frame in demonstration_frames(recording, rig, markers):
-            writer.write(frame, frame.time_ns)
-            count, last_ns = count + 1, frame.time_ns
+            writer.write(frame, start_ns + frame.time_ns)
+            count, last_ns = count + 1, start_ns + frame.time_ns
         writer.write(EndOfStream(rig=rig, demo=demo, frames=count), last_ns)
     return count
 
