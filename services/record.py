@@ -21,6 +21,8 @@ import zenoh
 
 from vmci_services.queues import Inbox
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
+from vmci_stream.io import foxglove_channels
+from vmci_stream.io.foxglove_channels import FoxgloveChannels
 from vmci_stream.io.recording import RecordedMessage, RecordingWriter
 from vmci_stream.wire.frames import decode_frame
 from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX
@@ -35,9 +37,11 @@ class Recorder:
 
     def __init__(self, session: zenoh.Session, writer: RecordingWriter, rigs: list[str],
                  flush_interval_s: float = 1.0, capacity: int = 1 << 16,
-                 channels: tuple[str, ...] = CHANNELS) -> None:
+                 channels: tuple[str, ...] = CHANNELS, view: FoxgloveChannels | None = None) -> None:
         self.session = session
         self.writer = writer
+        self.view = view
+        """Foxglove's well-known channels, written beside the JSON ones (the foxglove extra)."""
         self.rigs = rigs
         self.channels = channels
         self.flush_interval_s = flush_interval_s
@@ -63,7 +67,7 @@ class Recorder:
                 for key, payload, arrival in await inbox.take(1024, timeout_s=self.flush_interval_s):
                     message = self._decode(key, payload)
                     if message is not None:
-                        self.writer.write(message, arrival + wall_offset, topic=key)
+                        self._write(message, arrival + wall_offset, key)
                         if isinstance(message, EndOfStream):
                             self.ends[key.rsplit("/", 1)[-1]] += 1
                 if loop.time() - last_flush >= self.flush_interval_s:
@@ -75,7 +79,12 @@ class Recorder:
             for key, payload, arrival in inbox.drain():
                 message = self._decode(key, payload)
                 if message is not None:
-                    self.writer.write(message, arrival + wall_offset, topic=key)
+                    self._write(message, arrival + wall_offset, key)
+
+    def _write(self, message: RecordedMessage, log_time_ns: int, key: str) -> None:
+        self.writer.write(message, log_time_ns, topic=key)
+        if self.view is not None:
+            self.view.add(message, log_time_ns)
 
     def _decode(self, key: str, payload: bytes) -> RecordedMessage | None:
         try:
@@ -120,6 +129,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop once N streams have ended on the segments keys (their last events are in)")
     parser.add_argument("--flush-interval", type=float, default=1.0, metavar="S",
                         help="longest time a message waits in memory before it is on disk (default 1 s)")
+    parser.add_argument("--json-only", action="store_true",
+                        help="only the JSON channels, not Foxglove's 3D markers, hand speed and log (those are "
+                             "written when the foxglove extra is installed)")
     parser.add_argument("--chunk-bytes", type=int, default=256 * 1024, help="MCAP chunk size (default 256 KiB)")
     add_zenoh_arguments(parser, "connects")
 
@@ -127,8 +139,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     session = zenoh.open(config_from_args(args))
     writer = RecordingWriter(args.output, chunk_bytes=args.chunk_bytes)
+    view = None if args.json_only or not foxglove_channels.available() else FoxgloveChannels(writer)
     recorder = Recorder(session, writer, args.rig or ["*"], args.flush_interval,
-                        channels=tuple(args.channel or CHANNELS))
+                        channels=tuple(args.channel or CHANNELS), view=view)
     try:
         asyncio.run(_record_until_done(recorder, args.duration, args.ends))
     finally:

@@ -1,5 +1,7 @@
-"""Whether Foxglove reads a recording: every channel's schema passes its JSON-schema parser's rules, every message
-is what its schema says (no null, no stray field). Used by every test that writes a recording."""
+"""Whether Foxglove reads a recording: every JSON channel's schema passes its JSON-schema parser's rules and every
+message is what its schema says (no null, no stray field); every protobuf channel has one of Foxglove's well-known
+schemas, exactly as foxglove-sdk ships it, and every message decodes with it (the protobuf package, as a reader
+would). Used by every test that writes a recording."""
 
 from __future__ import annotations
 
@@ -7,9 +9,31 @@ import json
 from collections import Counter
 from pathlib import Path
 
+import foxglove.messages
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf.message import DecodeError, Message
 from mcap.reader import make_reader
+from mcap.records import Schema
 
 from vmci_stream.wire.foxglove_rules import schema_problems, value_problems
+
+
+def protobuf_class(schema: Schema) -> type[Message]:
+    """The message class of a protobuf channel's schema (a FileDescriptorSet), built as a reader builds it."""
+    files = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+    pool = descriptor_pool.DescriptorPool()
+    for file in files.file:
+        pool.Add(file)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+
+
+def _protobuf_problems(schema: Schema) -> list[str]:
+    well_known = getattr(foxglove.messages, schema.name.removeprefix("foxglove."), None)
+    if not schema.name.startswith("foxglove.") or well_known is None:
+        return [f"{schema.name} is not one of Foxglove's well-known schemas"]
+    if bytes(well_known.get_schema().data) != bytes(schema.data):
+        return [f"{schema.name} differs from the schema foxglove-sdk ships"]
+    return []
 
 
 def foxglove_problems(path: Path, *, first_problems: int = 10) -> tuple[list[str], Counter[str]]:
@@ -20,6 +44,15 @@ def foxglove_problems(path: Path, *, first_problems: int = 10) -> tuple[list[str
     with path.open("rb") as stream:
         for schema, channel, message in make_reader(stream).iter_messages():
             messages[channel.topic] += 1
+            if channel.message_encoding == "protobuf" and schema is not None and schema.encoding == "protobuf":
+                if channel.id not in parsed:
+                    problems += [f"{channel.topic}: {p}" for p in _protobuf_problems(schema)]
+                    parsed[channel.id] = {"protobuf": protobuf_class(schema)}
+                try:
+                    parsed[channel.id]["protobuf"].FromString(message.data)  # type: ignore[attr-defined]
+                except DecodeError as error:
+                    problems.append(f"{channel.topic} message {messages[channel.topic]}: {error}")
+                continue
             if channel.id not in parsed:
                 if schema is None or schema.encoding != "jsonschema" or channel.message_encoding != "json":
                     problems.append(f"{channel.topic}: not a JSON channel with a jsonschema schema")

@@ -96,3 +96,13 @@ def test_each_folder_imports_only_what_the_readme_allows() -> None:
             beyond[folder] = sorted(extra)
     assert not beyond, f"imports the README's table does not allow: {beyond}"
     assert not _project_imports([REPO / "vmci_stream" / "errors.py", REPO / "vmci_stream" / "events.py"])
+
+
+def test_the_serving_path_never_loads_the_foxglove_extra() -> None:
+    """foxglove-sdk (19 MB of compiled code) is an optional extra: ``vmci serve`` and ``vmci replay`` never load it,
+    even where it is installed (as in the test extra)."""
+    probe = ("import sys, importlib.util, vmci_services.serve, vmci_services.replay; "
+             "print(importlib.util.find_spec('foxglove') is not None, "
+             "sorted(m for m in ('foxglove', 'google.protobuf') if m in sys.modules))")
+    result = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.stdout.split(maxsplit=1) == ["True", "[]\n"], result.stdout + result.stderr

@@ -44,7 +44,8 @@ def test_import_keeps_every_value_and_label(dataset_dir: Path, tmp_path: Path) -
 
 def test_imported_channels_parse_in_foxglove(dataset_dir: Path, tmp_path: Path) -> None:
     output = tmp_path / "demo.mcap"
-    assert vmci(["import", str(dataset_dir / "subject2_run3.tsv"), "-o", str(output), "--markers", "Hand top"]) == 0
+    assert vmci(["import", str(dataset_dir / "subject2_run3.tsv"), "-o", str(output), "--markers", "Hand top",
+                 "--json-only"]) == 0
     with output.open("rb") as stream:
         summary = make_reader(stream).get_summary()
     assert summary is not None
@@ -197,3 +198,52 @@ def test_import_stamps_the_recording_with_the_measurement_wall_clock(
     broken.write_text(tsv.read_text().replace("2015-11-12, 11:44:43", "yesterday"))
     with pytest.raises(FileFormatError, match="broken_stamp.tsv, line 8: TIME_STAMP should be"):
         read_tsv(broken)
+
+
+def test_with_the_foxglove_extra_a_recording_shows_markers_speed_and_events(
+    dataset_dir: Path, tmp_path: Path
+) -> None:
+    from foxglove_reading import protobuf_class
+    from vmci_stream.io.foxglove_channels import FoxgloveChannels
+    from vmci_stream.wire.messages import SegmentEvent
+
+    output = tmp_path / "shown.mcap"
+    assert vmci(["import", str(dataset_dir / "subject2_run1.tsv"), "-o", str(output)]) == 0
+    assert_foxglove_reads(output, {"vmci/rig1/markers", "vmci/rig1/transforms", "vmci/rig1/hand_speed"})
+    recording = read_recording(output)
+    assert recording.skipped == 0 and recording.views > 0  # the views do not disturb a reader of vmci messages
+    frames = recording.frames()
+    with output.open("rb") as stream:
+        shown = [(schema, message) for schema, channel, message in make_reader(stream).iter_messages(
+            topics=["vmci/rig1/markers", "vmci/rig1/hand_speed"], log_time_order=False)]
+    scenes = [(schema, m) for schema, m in shown if schema.name == "foxglove.SceneUpdate"]
+    assert len(frames) // 2 <= len(scenes) <= len(frames)  # 60 Hz frames, scenes at most 50 Hz
+    schema, first = scenes[0]
+    (entity,) = protobuf_class(schema).FromString(first.data).entities
+    hand = frames[0].markers["Hand top"]
+    positions = [(s.pose.position.x, s.pose.position.y, s.pose.position.z) for s in entity.spheres]
+    assert len(positions) == len(frames[0].markers) and entity.frame_id == "qualisys"
+    assert min(math.dist(p, [c / 1e3 for c in hand]) for p in positions) < 1e-9  # the hand, in metres
+    speeds = [json.loads(m.data)["speed_mm_s"] for schema, m in shown if schema.name == "vmci.view.hand_speed"]
+    assert len(speeds) == len(frames) - 1 and 100 < max(speeds) < 5000  # a reach, in mm/s
+
+    # Recorded events go to Foxglove's log panel.
+    path = tmp_path / "events.mcap"
+    events = [SegmentEvent(rig="r", sequence=i, epoch=0, status="final", sample_index=10 * i, time_s=i / 2,
+                           segment_start_index=0, segment_start_s=0.0, segment_end_index=10 * i,
+                           segment_end_s=i / 2, centre=2, posterior=0.9, forced=i == 2, emitted_at_s=i / 2 + 0.3,
+                           detection_delay_s=0.3, sample_rate_hz=20.0, trigger_frame_number=i,
+                           processing_latency_ms=1.0) for i in range(1, 4)]
+    with RecordingWriter(path) as writer:
+        view = FoxgloveChannels(writer)
+        for i, event in enumerate(events):
+            writer.write(event, i)
+            view.add(event, i)
+    assert_foxglove_reads(path, {"vmci/r/log"})
+    with path.open("rb") as stream:
+        logs = [protobuf_class(schema).FromString(m.data) for schema, _, m in make_reader(stream).iter_messages(
+            topics=["vmci/r/log"])]
+    assert [log.message.split(" (")[0] for log in logs] == ["final change point at 0.50 s",
+                                                             "final change point at 1.00 s",
+                                                             "final change point at 1.50 s"]
+    assert [log.level for log in logs] == [2, 3, 2]  # INFO, WARNING for the forced one

@@ -27,6 +27,7 @@ from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint
 from vmci_stream.evaluation.demos import evaluate_demo, evaluate_demos
 from vmci_stream.evaluation.plot import hand_speed
 from vmci_stream.evaluation.scoring import inner
+from vmci_stream.io.foxglove_channels import FoxgloveChannels
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.io.recording import RecordingWriter, read_recording, replay_plan
 from vmci_stream.service.config import ServiceConfig
@@ -252,7 +253,8 @@ async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
     sink = Sink(client)
     output = tmp_path / "live.mcap"
     writer = RecordingWriter(output, chunk_bytes=16 * 1024)
-    recorder = Recorder(open_session(connect=[endpoint]), writer, ["*"], flush_interval_s=0.2)
+    recorder = Recorder(open_session(connect=[endpoint]), writer, ["*"], flush_interval_s=0.2,
+                        view=FoxgloveChannels(writer))
     source = read_recording(imported["subject2_run1"])
     async with running(service), running(recorder):
         await asyncio.sleep(0.3)  # let the recorder's subscriptions reach the replayer's session
@@ -263,7 +265,8 @@ async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
     writer.close()
     recorded = read_recording(output)
     assert not recorded.truncated and recorded.skipped == 0
-    assert_foxglove_reads(output, {"vmci/rig1/frames", "vmci/rig1/labels", "vmci/rig1/segments", "vmci/rig1/metrics"})
+    assert_foxglove_reads(output, {"vmci/rig1/frames", "vmci/rig1/labels", "vmci/rig1/segments", "vmci/rig1/metrics",
+                                   "vmci/rig1/markers", "vmci/rig1/hand_speed", "vmci/rig1/log"})
     topics = {item.topic for item in recorded.messages}
     assert {"vmci/rig1/frames", "vmci/rig1/labels", "vmci/rig1/segments", "vmci/rig1/metrics"} <= topics
     assert recorded.frames() == source.frames() and recorded.labels() == source.labels()

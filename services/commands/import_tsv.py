@@ -8,6 +8,7 @@ from pathlib import Path
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from vmci_stream.errors import InputError
+from vmci_stream.io import foxglove_channels
 from vmci_stream.io.labels import labels_path_for, read_labels
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.io.recording import write_demonstration
@@ -22,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig", default="rig1", help="rig name of the frames (Zenoh key vmci/<rig>/frames)")
     parser.add_argument("--demo", help="demonstration name (default: the TSV's stem)")
     parser.add_argument("--markers", nargs="+", metavar="NAME", help="markers to keep (default: all)")
+    parser.add_argument("--json-only", action="store_true",
+                        help="only the JSON channels, not Foxglove's 3D markers, hand speed and log (those are "
+                             "written when the foxglove extra is installed)")
     parser.add_argument("--time-zone", default="UTC", metavar="ZONE",
                         help="time zone of the PC that ran QTM, e.g. Europe/Berlin: the TSV's TIME_STAMP is its "
                              "local time, and it sets the recording's wall-clock times (default: UTC)")
@@ -45,7 +49,8 @@ def main(args: argparse.Namespace) -> int:
         for name in args.markers or []:
             recording.marker(name)
         frames = write_demonstration(output, recording, labels, rig=args.rig, demo=args.demo or args.tsv.stem,
-                                     markers=args.markers, time_zone=time_zone)
+                                     markers=args.markers, time_zone=time_zone,
+                                     foxglove_channels=not args.json_only and foxglove_channels.available())
     except (InputError, KeyError) as error:
         print(f"vmci import: {error}", file=sys.stderr)
         return 2

@@ -31,6 +31,7 @@ from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel
 
 from vmci_stream.errors import FileFormatError, InputError
+from vmci_stream.io.foxglove_channels import VIEW_SCHEMA_PREFIXES, FoxgloveChannels
 from vmci_stream.io.labels import LabelSegment
 from vmci_stream.io.qtm_tsv import QtmRecording
 from vmci_stream.wire.frames import MocapFrame, encode_frame, frame_from_json, frame_to_json
@@ -72,6 +73,8 @@ class Recording:
     """True when the file ended early (a crashed writer): ``messages`` holds what came before the damage."""
     skipped: int = 0
     """Messages on channels without a vmci schema, or that failed to decode."""
+    views: int = 0
+    """Messages of channels for people to look at (Foxglove's well-known schemas, hand speed): not read."""
     problem: str | None = None
 
     def of_type(self, kind: type[RecordedMessage]) -> list[Recorded]:
@@ -131,6 +134,26 @@ class RecordingWriter:
                                  publish_time=log_time_ns, sequence=self._sequence)
         self._sequence += 1
         self.messages_written += 1
+        self._pending_bytes += len(data) + len(topic)
+        if self._pending_bytes >= self._chunk_bytes:
+            self.flush()
+
+    def write_view(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                   message_encoding: str, data: bytes, log_time_ns: int) -> None:
+        """Append a message of a channel for people to look at (Foxglove's well-known schemas, see
+        :mod:`vmci_stream.io.foxglove_channels`); readers of vmci messages pass over these channels."""
+        key = (topic, schema_name)
+        channel = self._channels.get(key)
+        if channel is None:
+            schema = self._schemas.get(schema_name)
+            if schema is None:
+                schema = self._writer.register_schema(schema_name, schema_encoding, schema_data)
+                self._schemas[schema_name] = schema
+            channel = self._writer.register_channel(topic, message_encoding, schema)
+            self._channels[key] = channel
+        self._writer.add_message(channel, log_time=log_time_ns, data=data, publish_time=log_time_ns,
+                                 sequence=self._sequence)
+        self._sequence += 1
         self._pending_bytes += len(data) + len(topic)
         if self._pending_bytes >= self._chunk_bytes:
             self.flush()
@@ -210,6 +233,9 @@ def read_recording(path: str | Path, topics: Iterable[str] | None = None) -> Rec
                 if channel.id not in kinds:
                     kinds[channel.id] = _kind_of(schema, channel)
                 kind = kinds[channel.id]
+                if kind is None and schema is not None and schema.name.startswith(VIEW_SCHEMA_PREFIXES):
+                    recording.views += 1
+                    continue
                 if kind is None:
                     recording.skipped += 1
                     continue
@@ -260,13 +286,15 @@ def write_demonstration(
     markers: Iterable[str] | None = None,
     chunk_bytes: int = DEFAULT_CHUNK_BYTES,
     time_zone: tzinfo = timezone.utc,
+    foxglove_channels: bool = False,
 ) -> int:
     """Write one demonstration as an MCAP recording: its labels, its frames, an end-of-stream marker.
 
     The messages' log times are wall-clock: the measurement's start (``TIME_STAMP``, read in ``time_zone``,
     the zone of the PC that ran QTM) plus each frame's time, so Foxglove's timeline shows when it was
     recorded; without a ``TIME_STAMP`` they count from the epoch. The frames' own ``time_ns`` stay the
-    recording's times. Returns the number of frames written.
+    recording's times. ``foxglove_channels`` adds Foxglove's well-known channels (the ``foxglove`` extra,
+    :mod:`vmci_stream.io.foxglove_channels`). Returns the number of frames written.
     """
     start = recording.measurement_start
     start_ns = 0 if start is None else _epoch_ns(start.replace(tzinfo=time_zone))
@@ -276,6 +304,7 @@ def write_demonstration(
                          f"after the epoch")
     count, last_ns = 0, first_ns
     with RecordingWriter(path, chunk_bytes=chunk_bytes) as writer:
+        view = FoxgloveChannels(writer) if foxglove_channels else None
         if labels is not None:
             writer.write(Labels(rig=rig, demo=demo, rate_hz=recording.rate_hz,
                                 first_frame=int(recording.frame_numbers[0]),
@@ -283,6 +312,8 @@ def write_demonstration(
                                                             label=s.label) for s in labels]), first_ns)
         for frame in demonstration_frames(recording, rig, markers):
             writer.write(frame, start_ns + frame.time_ns)
+            if view is not None:
+                view.add(frame, start_ns + frame.time_ns)
             count, last_ns = count + 1, start_ns + frame.time_ns
         writer.write(EndOfStream(rig=rig, demo=demo, frames=count), last_ns)
     return count
