@@ -28,6 +28,7 @@ from vmci_stream.service.config import ServiceConfig, load_config, parse_config
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
 from vmci_stream.wire.keys import key_for, rig_of_key
 from vmci_stream.wire.messages import encode_message
+from vmci_stream.wire.ros2 import CDR_ENCODING, ROS2_KEY, ROS2_TOPIC, ROS2_TYPE, encode_string_message
 
 log = logging.getLogger("vmci.serve")
 
@@ -82,9 +83,12 @@ class EventOutput:
 class SegmenterService:
     """Segments every rig matching the configuration's key expressions, each with its own state."""
 
-    def __init__(self, session: zenoh.Session, config: ServiceConfig) -> None:
+    def __init__(self, session: zenoh.Session, config: ServiceConfig, ros2: bool = False) -> None:
         self.session = session
         self.config = config
+        self._ros2 = session.declare_publisher(ROS2_KEY, encoding=zenoh.Encoding(CDR_ENCODING),
+                                               congestion_control=zenoh.CongestionControl.BLOCK) if ros2 else None
+        """Every event also as a CDR std_msgs/String on the key zenoh-bridge-ros2dds maps to ROS2_TOPIC."""
         self.streams: dict[str, RigStream] = {}
         self._publishers: dict[str, tuple[EventOutput, zenoh.Publisher]] = {}
         self._routes: dict[str, tuple[str, RigStream, EventOutput, zenoh.Publisher]] = {}
@@ -182,7 +186,11 @@ class SegmenterService:
             log.info("rig %s: stream started (%s), epoch %d from frame %d", rig, outcome.started.reason,
                      outcome.started.epoch, outcome.started.first_frame_number)
         for event in outcome.events:
-            segments.put(encode_message(event), now)
+            event = event.model_copy(update={"wall_time_ns": time.time_ns()})
+            payload = encode_message(event)
+            segments.put(payload, now)
+            if self._ros2 is not None:
+                self._ros2.put(encode_string_message(payload.decode()))
         if outcome.events:
             stream.published(arrival, len(outcome.events))
         if outcome.end is not None:
@@ -227,6 +235,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="service configuration (.toml or .json); default: defaults")
     parser.add_argument("--rig", action="append", metavar="RIG",
                         help="rig name or key-expression chunk, repeatable (overrides the config's rigs)")
+    parser.add_argument("--ros2", action="store_true",
+                        help=f"also publish every event as a CDR {ROS2_TYPE} (its JSON) on the Zenoh key "
+                             f"{ROS2_KEY}, which zenoh-bridge-ros2dds maps to the ROS 2 topic {ROS2_TOPIC}")
     add_zenoh_arguments(parser, "overrides_config")
 
 
@@ -239,13 +250,13 @@ def config_with_overrides(args: argparse.Namespace) -> ServiceConfig:
                          **({"rigs": args.rig} if args.rig else {})}, args.config or "command line")
 
 
-async def _serve_until_signalled(config: ServiceConfig) -> None:
+async def _serve_until_signalled(config: ServiceConfig, ros2: bool = False) -> None:
     settings = config.zenoh
     # A client does not listen: it reaches everything through its router.
     listen = settings.listen if settings.mode == "peer" else []
     session = zenoh.open(session_config(listen, settings.connect, settings.mode, timestamping=True,
                                         connect_timeout_ms=10_000 if settings.mode == "client" else None))
-    service = SegmenterService(session, config)
+    service = SegmenterService(session, config, ros2=ros2)
     task = asyncio.create_task(service.run())
     loop = asyncio.get_running_loop()
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -268,5 +279,5 @@ def main(args: argparse.Namespace) -> int:
     except FileFormatError as error:
         print(f"vmci serve: {error}", file=sys.stderr)
         return 2
-    asyncio.run(_serve_until_signalled(config))
+    asyncio.run(_serve_until_signalled(config, ros2=args.ros2))
     return 0

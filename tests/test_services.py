@@ -341,3 +341,34 @@ async def test_every_publication_names_its_encoding(
     assert {("frames", "application/vnd.vmci.vmf1"), ("frames", "application/json"), ("labels", "application/json"),
             ("segments", "application/json"), ("metrics", "application/json"),
             ("report", "application/json")} <= set(by_channel)
+
+
+async def test_with_ros2_on_every_event_also_goes_out_as_a_cdr_string_a_ros2_subscriber_decodes(
+    imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session]
+) -> None:
+    """Decoded with rosbags' CDR deserializer and its ROS 2 type store, as a ROS 2 node behind
+    zenoh-bridge-ros2dds would receive them; each holds the event that went out on the JSON key."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from vmci_stream.wire.ros2 import ROS2_KEY, ROS2_TYPE
+
+    typestore = get_typestore(Stores.ROS2_HUMBLE)
+    service = SegmenterService(open_session([endpoint]), ServiceConfig(), ros2=True)
+    client = open_session(connect=[endpoint])
+    sink = Sink(client)
+    loop = asyncio.get_running_loop()
+    ros: list[tuple[str, bytes]] = []
+    subscriber = client.declare_subscriber(ROS2_KEY, lambda sample: loop.call_soon_threadsafe(
+        ros.append, (str(sample.encoding), sample.payload.to_bytes())))
+    started_ns = time.time_ns()
+    async with running(service):
+        await replay(client, replay_plan(read_recording(imported["subject2_run1"])), speed=math.inf)
+        await until(lambda: len(sink.ends()) == 1)
+        await until(lambda: len(ros) == len(sink.events("rig1")))
+    subscriber.undeclare()
+    events = sink.events("rig1")
+    assert len(events) >= 5 and {encoding for encoding, _ in ros} == {"application/cdr"}
+    decoded = [typestore.deserialize_cdr(payload, ROS2_TYPE).data for _, payload in ros]
+    assert [decode_message(text) for text in decoded] == events
+    assert all(started_ns <= e.wall_time_ns <= time.time_ns() for e in events if e.wall_time_ns is not None)
+    assert all(e.wall_time_ns is not None for e in events)

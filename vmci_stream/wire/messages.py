@@ -106,6 +106,8 @@ class SegmentEvent(_Message):
     processing_latency_ms: float = Field(
         ge=0, description="wall clock from the triggering frame's arrival to just before publication"
     )
+    wall_time_ns: int | None = Field(default=None, ge=0, description="wall clock (ns since the epoch) just before "
+                                     "publication, to align events with a receiver's own clock")
 
     @classmethod
     def from_change_point(
