@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "qualisys": ("vmci_services.qualisys", "bridge a Qualisys QTM real-time stream onto Zenoh"),
     "qtm-emulator": ("vmci_services.qtm_emulator", "serve a recording over the QTM RT protocol"),
     "soak": ("vmci_services.soak", "hours of accelerated stream through the real service path"),
+    "view": ("vmci_services.view", "show the rigs live in Foxglove (a WebSocket server; the foxglove extra)"),
 }
 
 DESCRIPTION = (

@@ -29,6 +29,7 @@ FLOOR_TESTS = [f"tests/{name}.py" for name in (
     "test_evidence",          # numpy, scipy: the model's maths against the reference
     "test_qualisys_bridge",   # qtm-rt against the emulator
     "test_live_evaluation",
+    "test_view",              # foxglove-sdk's WebSocket server, websockets as its client
 )]
 """Not the whole suite a second time: CI stays within its 10 minutes on a shared 2-core machine (the whole suite
 on the floors took 7.7 min there)."""

@@ -6,8 +6,9 @@ encoding), :class:`FoxgloveChannels` adds per rig:
 
 - ``vmci/<rig>/markers``: ``foxglove.SceneUpdate``, a sphere per visible marker
   (in metres, in the frame ``qualisys``), at most ``scene_rate_hz`` times a second;
-- ``vmci/<rig>/transforms``: one ``foxglove.FrameTransform`` placing ``qualisys``
-  in ``world`` (identity), so the 3D panel has its frame;
+- ``vmci/<rig>/transforms``: a ``foxglove.FrameTransform`` placing ``qualisys``
+  in ``world`` (identity), so the 3D panel has its frame; again every second, for
+  a live viewer that connects later;
 - ``vmci/<rig>/hand_speed``: the hand marker's speed in mm/s over the last
   ``speed_window_s`` (JSON, for the plot panel);
 - ``vmci/<rig>/log``: ``foxglove.Log``, one line per segment event, stream start and end.
@@ -21,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -32,12 +33,21 @@ from vmci_stream.wire.messages import EndOfStream, SegmentEvent, StreamStarted
 from vmci_stream.wire.schemas import schema_bytes
 
 if TYPE_CHECKING:
-    from vmci_stream.io.recording import RecordedMessage, RecordingWriter
+    from vmci_stream.io.recording import RecordedMessage
 
 EXTRA_HINT = "the Foxglove channels need the foxglove extra: pip install 'vmci-stream[foxglove]'"
 MOCAP_FRAME = "qualisys"
+TRANSFORM_PERIOD_NS = 1_000_000_000
 VIEW_SCHEMA_PREFIXES = ("foxglove.", "vmci.view.")
 """Schemas of channels for people to look at: a reader of vmci messages passes over them."""
+
+
+class ViewSink(Protocol):
+    """Where the channels go: an MCAP file (:class:`~vmci_stream.io.recording.RecordingWriter`) or a live
+    Foxglove WebSocket server (``vmci view``)."""
+
+    def write_view(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                   message_encoding: str, data: bytes, log_time_ns: int) -> None: ...
 
 
 class HandSpeed(BaseModel):
@@ -80,12 +90,12 @@ class _Speed:
 
 
 class FoxgloveChannels:
-    """Writes the well-known channels of every message given to :meth:`add` into ``writer``.
+    """Writes the well-known channels of every message given to :meth:`add` into ``writer`` (a :class:`ViewSink`).
 
     Raises ImportError (with :data:`EXTRA_HINT`) when the ``foxglove`` extra is missing.
     """
 
-    def __init__(self, writer: RecordingWriter, *, hand_marker: str = HAND_MARKER, scene_rate_hz: float = 50.0,
+    def __init__(self, writer: ViewSink, *, hand_marker: str = HAND_MARKER, scene_rate_hz: float = 50.0,
                  speed_window_s: float = 0.05) -> None:
         try:
             import foxglove.messages as messages
@@ -97,6 +107,7 @@ class FoxgloveChannels:
         self._scene_period_ns = int(1e9 / scene_rate_hz)
         self._window_ns = int(speed_window_s * 1e9)
         self._last_scene: dict[str, int] = {}
+        self._last_transform: dict[str, int] = {}
         self._speeds: dict[str, _Speed] = {}
         self.messages_written = 0
 
@@ -118,12 +129,13 @@ class FoxgloveChannels:
     def _frame(self, frame: MocapFrame, log_time_ns: int) -> None:
         m = self._messages
         rig = frame.rig
-        if rig not in self._last_scene:
+        if log_time_ns - self._last_transform.get(rig, log_time_ns - TRANSFORM_PERIOD_NS) >= TRANSFORM_PERIOD_NS:
+            self._last_transform[rig] = log_time_ns
             self._put(key_for(rig, "transforms"), m.FrameTransform(
                 timestamp=self._stamp(log_time_ns), parent_frame_id="world", child_frame_id=MOCAP_FRAME,
                 translation=m.Vector3(x=0.0, y=0.0, z=0.0), rotation=m.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
                 log_time_ns)
-            self._last_scene[rig] = log_time_ns - self._scene_period_ns
+        self._last_scene.setdefault(rig, log_time_ns - self._scene_period_ns)
         if log_time_ns - self._last_scene[rig] >= self._scene_period_ns:
             self._last_scene[rig] = log_time_ns
             spheres = [m.SpherePrimitive(
