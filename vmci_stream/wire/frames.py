@@ -5,7 +5,7 @@ Frames (hundreds per second per rig) travel in a compact binary layout, the
 ``schemas/README.md`` documents both and the measurement behind the choice.
 ``encode_frame``/``decode_frame`` are the only way frames are put on or
 taken off the wire; ``frame_to_json``/``frame_from_json`` are the JSON form
-MCAP recordings store (Foxglove can show it, the binary layout it cannot).
+MCAP recordings store (in the form Foxglove reads; the binary layout it cannot).
 
 ``VMF1`` frame layout, little-endian, no padding::
 
