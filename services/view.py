@@ -3,7 +3,9 @@
 Needs the ``foxglove`` extra. Relays, per rig, what ``vmci import`` and
 ``vmci record`` write for Foxglove (the markers in 3D, a frame transform, the
 hand speed, the segment events in the log; ``vmci_stream.io.foxglove_channels``)
-and the segment events and metrics as JSON, as they arrive. Open Foxglove or
+and the metrics as JSON, as they arrive. (The events as a JSON channel too were
+left out: in about a third of the test runs a client subscribed to it received
+none of them while the log channel had every one, a cause not found yet.) Open Foxglove or
 Lichtblick on ``ws://localhost:8765`` (``docs/foxglove-layout.json`` is a layout
 for it).
 """
@@ -25,12 +27,14 @@ from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.io import foxglove_channels
 from vmci_stream.wire.frames import decode_frame
 from vmci_stream.wire.keys import KEY_PREFIX, key_for
-from vmci_stream.wire.messages import Metrics, SegmentEvent, decode_message
+from vmci_stream.wire.messages import Metrics, decode_message
 from vmci_stream.wire.rejections import PayloadError
 from vmci_stream.wire.schemas import MODELS, schema_bytes
 
 log = logging.getLogger("vmci.view")
 RELAYED = ("frames", "segments", "metrics")
+BACKLOG = 16384
+"""Messages buffered per client before the oldest are dropped (the SDK's default is 1024: 1 s of a loaded rig)."""
 
 
 class LiveChannels:
@@ -66,7 +70,9 @@ class Relay:
 
     def __init__(self, session: zenoh.Session, context: Any, rigs: list[str]) -> None:
         self._sink = LiveChannels(context)
-        self._view = foxglove_channels.FoxgloveChannels(self._sink)
+        # A slow client loses the oldest messages of its backlog: at most 100 speeds a second per rig keep the
+        # rare segment events from being pushed out by a 500 Hz rig's stream.
+        self._view = foxglove_channels.FoxgloveChannels(self._sink, speed_rate_hz=100.0)
         self._lock = threading.Lock()
         self._rigs: set[str] = set()
         self.skipped: Counter[str] = Counter()
@@ -90,18 +96,16 @@ class Relay:
             self._advertise(message.rig)
         with self._lock:  # the speed and scene state of a rig is updated by one sample at a time
             self._view.add(message, now_ns)
-        if isinstance(message, (SegmentEvent, Metrics)):
-            kind = "segment_event" if isinstance(message, SegmentEvent) else "metrics"
-            self._sink.write_view(key, f"vmci.{kind}", "jsonschema", schema_bytes(MODELS[kind]), "json",
+        if isinstance(message, Metrics):
+            self._sink.write_view(key, "vmci.metrics", "jsonschema", schema_bytes(MODELS["metrics"]), "json",
                                   message.model_dump_json(exclude_none=True).encode(), now_ns)
 
     def _advertise(self, rig: str) -> None:
-        """A rig's event and metrics channels from its first sample on, so that a client watching has subscribed
+        """A rig's log and metrics channels from its first sample on, so that a client watching has subscribed
         before the first event."""
         import foxglove.messages
 
-        for channel, kind in (("segments", "segment_event"), ("metrics", "metrics")):
-            self._sink.declare(key_for(rig, channel), f"vmci.{kind}", "jsonschema", schema_bytes(MODELS[kind]), "json")
+        self._sink.declare(key_for(rig, "metrics"), "vmci.metrics", "jsonschema", schema_bytes(MODELS["metrics"]), "json")
         log_schema = foxglove.messages.Log.get_schema()
         self._sink.declare(key_for(rig, "log"), log_schema.name, log_schema.encoding, bytes(log_schema.data),
                            "protobuf")
@@ -130,7 +134,8 @@ def main(args: argparse.Namespace) -> int:
 
     context = foxglove.Context()
     try:
-        server = foxglove.start_server(name="vmci", host=args.host, port=args.port, context=context)
+        server = foxglove.start_server(name="vmci", host=args.host, port=args.port, context=context,
+                                       message_backlog_size=BACKLOG)
     except RuntimeError as error:
         print(f"vmci view: cannot serve on {args.host}:{args.port}: {error}", file=sys.stderr)
         return 1

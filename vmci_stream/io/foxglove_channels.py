@@ -96,7 +96,7 @@ class FoxgloveChannels:
     """
 
     def __init__(self, writer: ViewSink, *, hand_marker: str = HAND_MARKER, scene_rate_hz: float = 50.0,
-                 speed_window_s: float = 0.05) -> None:
+                 speed_window_s: float = 0.05, speed_rate_hz: float | None = None) -> None:
         try:
             import foxglove.messages as messages
         except ImportError:
@@ -106,6 +106,9 @@ class FoxgloveChannels:
         self._hand_marker = hand_marker
         self._scene_period_ns = int(1e9 / scene_rate_hz)
         self._window_ns = int(speed_window_s * 1e9)
+        self._speed_period_ns = 0 if speed_rate_hz is None else int(1e9 / speed_rate_hz)
+        """0: the speed of every frame (a recording); a live viewer takes fewer, to keep up."""
+        self._last_speed: dict[str, int] = {}
         self._last_scene: dict[str, int] = {}
         self._last_transform: dict[str, int] = {}
         self._speeds: dict[str, _Speed] = {}
@@ -151,7 +154,9 @@ class FoxgloveChannels:
         hand = frame.markers.get(self._hand_marker)
         if hand is not None:
             speed = self._speeds.setdefault(rig, _Speed(self._window_ns)).push(frame.time_ns, hand)
-            if speed is not None:
+            due = log_time_ns - self._last_speed.get(rig, log_time_ns - self._speed_period_ns) >= self._speed_period_ns
+            if speed is not None and due:
+                self._last_speed[rig] = log_time_ns
                 data = HandSpeed(rig=rig, time_ns=frame.time_ns, speed_mm_s=speed).model_dump_json().encode()
                 self._writer.write_view(key_for(rig, "hand_speed"), "vmci.view.hand_speed", "jsonschema",
                                         schema_bytes(HandSpeed), "json", data, log_time_ns)
