@@ -30,6 +30,8 @@ from vmci_stream.service.config import ServiceConfig
 from vmci_stream.service.percentiles import percentiles
 
 log = logging.getLogger("vmci.demo")
+LOG_LEVEL = "warning"
+"""The demo prints its own summary: the services' info lines would bury it."""
 
 
 async def run_demo(plans: list[ReplayPlan], *, speed: float, output_dir: Path | None,
@@ -120,23 +122,23 @@ def _print_summary(result: LiveEvaluationResult, service: SegmenterService, repl
 
 
 def main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     speed = math.inf if args.max else args.speed
     if not speed > 0:
-        print("vmci demo: --speed must be positive")
+        print("vmci demo: --speed must be positive", file=sys.stderr)
         return 2
     try:
         recordings = [read_recording(path) for path in args.recordings or [DEFAULT_RECORDING]]
         for recording in recordings:
             if recording.truncated:
-                print(f"vmci demo: {recording.path} is truncated ({recording.problem}); replaying what is readable")
+                print(f"vmci demo: {recording.path} is truncated ({recording.problem}); replaying what is readable",
+                      file=sys.stderr)
         plans = [replay_plan(recording) for recording in recordings]
     except InputError as error:
-        print(f"vmci demo: {error}")
-        return 1
+        print(f"vmci demo: {error}", file=sys.stderr)
+        return 2
     if not any(plan.frames for plan in plans):
-        print("vmci demo: no frames to replay")
-        return 1
+        print("vmci demo: no frames to replay", file=sys.stderr)
+        return 2
     print(f"replaying {sum(p.frames for p in plans)} frames of {len(plans)} recording(s) over loopback Zenoh"
           f"{' as fast as possible' if math.isinf(speed) else f' at {speed:g}x the recorded pace'} ...", flush=True)
     result, service, replays = asyncio.run(run_demo(plans, speed=speed, output_dir=args.output,

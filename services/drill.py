@@ -231,7 +231,7 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
         good_rig=DRILL_RIG, stream_s=stream_s, rate_hz=rate_hz, frames=len(payloads),
         frames_accepted=metrics.frames_accepted, good_rejected=metrics.rejected, good_frames_refused=refused,
         good_refused_s=refused / rate_hz, good_dropped=metrics.dropped, foreign_messages_on_good_keys=watch.foreign(),
-        service_refused=metrics.service_refused, live_rigs_at_end=metrics.live_rigs,
+        service_refused=metrics.service_refused.counts(), live_rigs_at_end=metrics.live_rigs,
         jump_rig_dropped=jump[-1].dropped if jump else -1, flood_rigs=FLOOD_RIGS, flood_s=attack.flood_s,
         rss_before_bytes=attack.rss_before, rss_after_bytes=rss_after, rss_growth_bytes=rss_after - attack.rss_before,
         cpu_before_attack=cpu_baseline, cpu_after_flood=attack.cpu_after, events=len(events),

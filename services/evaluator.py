@@ -24,6 +24,7 @@ from pathlib import Path
 
 import zenoh
 
+from vmci_services import encodings
 from vmci_services.queues import Inbox
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session
 from vmci_stream.errors import FileFormatError
@@ -138,7 +139,7 @@ class LiveEvaluator:
             # Declared with the rig's first report, not its first payload: a flood of fresh rig names on the
             # frames keys would otherwise cost a publisher (milliseconds) each.
             publisher = self._report_publishers[rig] = self.session.declare_publisher(
-                key_for(rig, "report", self.key_prefix))
+                key_for(rig, "report", self.key_prefix), encoding=encodings.JSON)
         publisher.put(encode_message(report))
         self.result.reports.append(report)
         self.result.latencies_ms.extend(outcome.latencies_ms)
@@ -160,7 +161,7 @@ class LiveEvaluator:
                               decided_at_s=outcome.decided_at_s, named_segments_s=outcome.named_segments_s)
             report = report.model_copy(update={"plot": str(png)})
         if report.labels is not None and report.labels.segments_scored:
-            confusion_png = plot_confusion(self.output_dir / f"{stem}_confusion.png", report.labels.confusion,
+            confusion_png = plot_confusion(self.output_dir / f"{stem}_confusion.png", report.labels.confusion_table(),
                                            f"{report.rig} {report.demo or ''}: names of the detected segments")
             report = report.model_copy(update={"confusion_plot": str(confusion_png)})
         self.output_dir.mkdir(parents=True, exist_ok=True)
@@ -261,7 +262,6 @@ async def _evaluate_until_done(args: argparse.Namespace, session: zenoh.Session,
 
 
 def main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     try:
         gallery = _gallery(args, SegmenterParams().rate_hz)
     except FileFormatError as error:
@@ -286,7 +286,6 @@ def main_live(args: argparse.Namespace) -> int:
     scored (else at Ctrl-C); Zenoh options default to connecting to
     ``vmci serve`` on this host.
     """
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     try:
         gallery = _gallery(args, args.rate)
     except FileFormatError as error:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import zenoh
 
+from vmci_services import encodings
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session, wait_matched
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording import ReplayPlan, read_recording, replay_plan
@@ -22,6 +23,10 @@ log = logging.getLogger("vmci.replay")
 
 # Frames published before yielding to the event loop when running flat out.
 _BURST = 64
+
+
+class NoSubscriberError(RuntimeError):
+    """Nobody subscribed to the keys a replay must reach within the wait: a run-time failure, not bad input."""
 
 
 @dataclass(frozen=True)
@@ -49,13 +54,14 @@ async def replay(
     """
     frames_pubs = {rig: session.declare_publisher(frames_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
                    for rig in plan.rigs}
-    labels_pubs = {rig: session.declare_publisher(labels_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
+    labels_pubs = {rig: session.declare_publisher(labels_key(rig), congestion_control=zenoh.CongestionControl.BLOCK,
+                                                  encoding=encodings.JSON)
                    for rig in {label.rig for label in plan.labels} | set(plan.rigs)}
     try:
         required = ([*frames_pubs.values()] if "frames" in wait_for else []) + (
             [*labels_pubs.values()] if "labels" in wait_for else [])
         if not await wait_matched(required, wait_s):
-            raise InputError(f"no subscriber on {'/'.join(wait_for)} of rig(s) {plan.rigs} within {wait_s:g} s")
+            raise NoSubscriberError(f"no subscriber on {'/'.join(wait_for)} of rig(s) {plan.rigs} within {wait_s:g} s")
         for labels in plan.labels:
             labels_pubs[labels.rig].put(encode_message(labels))
         loop = asyncio.get_running_loop()
@@ -69,7 +75,7 @@ async def replay(
             elif count % _BURST == 0:
                 await asyncio.sleep(0)
             late = max(0.0, loop.time() - due)
-            frames_pubs[item.rig].put(item.payload)
+            frames_pubs[item.rig].put(item.payload, encoding=encodings.FRAME if item.is_frame else encodings.JSON)
         return ReplaySummary(plan.frames, plan.rigs, loop.time() - start, late if math.isfinite(speed) else 0.0)
     finally:
         for publisher in [*frames_pubs.values(), *labels_pubs.values()]:
@@ -92,7 +98,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     if not args.max and not args.speed > 0:
         print("vmci replay: --speed must be positive", file=sys.stderr)
         return 2
@@ -102,19 +107,18 @@ def main(args: argparse.Namespace) -> int:
             log.warning("%s is truncated (%s): replaying the %d messages before the damage",
                         args.recording, recording.problem, len(recording.messages))
         plan = replay_plan(recording, rig=args.rig, frame_limit=args.frames)
+        if not plan.frames:
+            # A damaged file may yield nothing readable: replaying it would look like success and publish nothing.
+            damage = f" ({recording.problem})" if recording.truncated else ""
+            raise InputError(f"{args.recording}: no frames to replay{damage}")
     except InputError as error:
         print(f"vmci replay: {error}", file=sys.stderr)
-        return 1
-    if not plan.frames:
-        # A damaged file may yield nothing readable: replaying it would look like success and publish nothing.
-        damage = f" ({recording.problem})" if recording.truncated else ""
-        print(f"vmci replay: {args.recording} holds no frame to replay{damage}", file=sys.stderr)
         return 2
     session = open_session(config_from_args(args))
     try:
         summary = asyncio.run(replay(session, plan, speed=math.inf if args.max else args.speed,
                                      wait_for=tuple(args.wait_for), wait_s=args.wait))
-    except InputError as error:
+    except NoSubscriberError as error:
         print(f"vmci replay: {error}", file=sys.stderr)
         return 1
     finally:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import zenoh
 
+from vmci_services import encodings
 from vmci_services.queues import FrameQueue
 from vmci_services.zenoh_config import (
     add_zenoh_arguments, given_options, open_session, session_config, zenoh_config_path,
@@ -32,6 +33,7 @@ from vmci_stream.service.config import ServiceConfig, load_config, parse_config
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
 from vmci_stream.wire.keys import is_literal_rig, key_for, rig_of_key
 from vmci_stream.wire.messages import encode_message
+from vmci_stream.wire.ros2 import CDR_ENCODING, ROS2_KEY, ROS2_TOPIC, ROS2_TYPE, encode_string_message
 
 log = logging.getLogger("vmci.serve")
 
@@ -113,9 +115,13 @@ class SegmenterService:
     ended and it fell silent. Refusals are counted in ``refused`` and logged once per kind.
     """
 
-    def __init__(self, session: zenoh.Session, config: ServiceConfig, gallery: Gallery | None = None) -> None:
+    def __init__(self, session: zenoh.Session, config: ServiceConfig, gallery: Gallery | None = None,
+                 ros2: bool = False) -> None:
         self.session = session
         self.config = config
+        self._ros2 = session.declare_publisher(ROS2_KEY, encoding=zenoh.Encoding(CDR_ENCODING),
+                                               congestion_control=zenoh.CongestionControl.BLOCK) if ros2 else None
+        """Every event also as a CDR std_msgs/String on the key zenoh-bridge-ros2dds maps to ROS2_TOPIC."""
         self.classifier = NearestNeighbour(gallery) if gallery is not None else None
         """Names the building blocks (one for all rigs: it holds only the gallery)."""
         self.streams: dict[str, RigStream] = {}
@@ -155,9 +161,10 @@ class SegmenterService:
             # Events must not be lost to congestion: the publisher waits instead (events are rare).
             self._publishers[rig] = (
                 EventOutput(self.session.declare_publisher(key_for(rig, "segments", prefix),
-                                                           congestion_control=zenoh.CongestionControl.BLOCK),
+                                                           congestion_control=zenoh.CongestionControl.BLOCK,
+                                                           encoding=encodings.JSON),
                             time.monotonic()),
-                self.session.declare_publisher(key_for(rig, "metrics", prefix)),
+                self.session.declare_publisher(key_for(rig, "metrics", prefix), encoding=encodings.JSON),
             )
         segments, metrics = self._publishers[rig]
         return stream, segments, metrics
@@ -237,7 +244,11 @@ class SegmenterService:
             log.info("rig %s: stream started (%s), epoch %d from frame %d", rig, outcome.started.reason,
                      outcome.started.epoch, outcome.started.first_frame_number)
         for event in outcome.events:
-            segments.put(encode_message(event), now)
+            event = event.model_copy(update={"wall_time_ns": time.time_ns()})
+            payload = encode_message(event)
+            segments.put(payload, now)
+            if self._ros2 is not None:
+                self._ros2.put(encode_string_message(payload.decode()))
         if outcome.events:
             stream.published(arrival, len(outcome.events))
         if outcome.end is not None:
@@ -310,6 +321,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rig name or key-expression chunk, repeatable (overrides the config's rigs)")
     parser.add_argument("--gallery", metavar="GALLERY.json",
                         help="name each building block against this gallery (`vmci gallery`; overrides the config's)")
+    parser.add_argument("--ros2", action="store_true",
+                        help=f"also publish every event as a CDR {ROS2_TYPE} (its JSON) on the Zenoh key "
+                             f"{ROS2_KEY}, which zenoh-bridge-ros2dds maps to the ROS 2 topic {ROS2_TOPIC}")
     add_zenoh_arguments(parser, "overrides_config")
 
 
@@ -336,14 +350,15 @@ def load_service_gallery(config: ServiceConfig) -> Gallery | None:
     return check_rate(read_gallery(config.gallery), config.segmenter.rate_hz, config.gallery)
 
 
-async def _serve_until_signalled(config: ServiceConfig, explicit: set[str], gallery: Gallery | None = None) -> None:
+async def _serve_until_signalled(config: ServiceConfig, explicit: set[str], gallery: Gallery | None = None,
+                                 ros2: bool = False) -> None:
     settings = config.zenoh
     # A client does not listen: it reaches everything through its router.
     listen = settings.listen if settings.mode == "peer" else []
     session = open_session(session_config(listen, settings.connect, settings.mode, timestamping=True,
                                           connect_timeout_ms=10_000 if settings.mode == "client" else None,
                                           zenoh_config=zenoh_config_path(settings.config_file), explicit=explicit))
-    service = SegmenterService(session, config, gallery)
+    service = SegmenterService(session, config, gallery, ros2=ros2)
     task = asyncio.create_task(service.run())
     loop = asyncio.get_running_loop()
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -367,5 +382,5 @@ def main(args: argparse.Namespace) -> int:
     except FileFormatError as error:
         print(f"vmci serve: {error}", file=sys.stderr)
         return 2
-    asyncio.run(_serve_until_signalled(config, explicit, gallery))
+    asyncio.run(_serve_until_signalled(config, explicit, gallery, ros2=args.ros2))
     return 0

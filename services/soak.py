@@ -28,6 +28,7 @@ from typing import TextIO
 
 import zenoh
 
+from vmci_services import encodings
 from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
 from vmci_stream.bench.soak import (
     DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
@@ -191,7 +192,7 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
                 if published - watch.frames_in >= lead:
                     watch.wait(lambda m: published - m.frames_in <= resume, f"frame {published - resume}",
                                processes.check_alive)
-                frames.put(payload)
+                frames.put(payload, encoding=encodings.FRAME)
                 published += 1
                 if published == checkpoint_frames:
                     first = drained(f"frame {published} (the checkpoint)")
@@ -201,7 +202,7 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
                 _progress(progress, published, rate_hz, hours, now - stream_start, watch.latest)
         end = drained(f"frame {published} (the end)")
         assert first is not None  # the checkpoint lies at or before half the stream
-        frames.put(encode_message(EndOfStream(rig=rig, demo="soak", frames=published)))
+        frames.put(encode_message(EndOfStream(rig=rig, demo="soak", frames=published)), encoding=encodings.JSON)
         offline = reference.finish()
         final = watch.wait(lambda m: m.epoch >= 1, "the end of the stream", processes.check_alive)
         try:
@@ -236,7 +237,7 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
         frames=published, frames_segmented=final.frames_accepted, events=len(events),
         events_published=final.events_published, events_offline=len(offline),
         events_lost=max(sequence.missing, final.events_published - len(events)), dropped=final.dropped,
-        rejected=final.rejected, checkpoint_hours=checkpoint_frames / rate_hz / 3600.0,
+        rejected=final.rejected.counts(), checkpoint_hours=checkpoint_frames / rate_hz / 3600.0,
         rss_bytes_first_hour=first[0], rss_bytes_end=end[0], rss_growth=end[0] / first[0] - 1.0,
         state_bytes_first_hour=first[1], state_bytes_end=end[1], events_match_offline=comparison.match,
         comparison=comparison.detail, wall_s=wall_s, stream_speedup=hours * 3600.0 / wall_s,
@@ -270,7 +271,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     if not args.hours > 0 or not args.checkpoint_hours > 0:
-        print("vmci soak: --hours and --checkpoint-hours must be positive")
+        print("vmci soak: --hours and --checkpoint-hours must be positive", file=sys.stderr)
         return 2
     try:
         if args.keep is not None:
@@ -280,10 +281,10 @@ def main(args: argparse.Namespace) -> int:
             with tempfile.TemporaryDirectory(prefix="vmci-soak-") as workdir:
                 report = _run(args, Path(workdir))
     except (InputError, ValueError) as error:
-        print(f"vmci soak: {error}")
+        print(f"vmci soak: {error}", file=sys.stderr)
         return 2
     except SoakError as error:
-        print(f"vmci soak: failed: {error}")
+        print(f"vmci soak: failed: {error}", file=sys.stderr)
         return 1
     print(f"soak: {report.stream_hours:g} h of stream at {report.rate_hz:g} Hz (segmented at "
           f"{report.segmentation_rate_hz:g} Hz) in {report.wall_s:.0f} s wall ({report.stream_speedup:.0f}x)")

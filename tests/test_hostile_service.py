@@ -154,4 +154,4 @@ def test_replay_of_a_recording_that_yields_nothing_is_an_error(tmp_path: Path) -
     path = tmp_path / "flipped.mcap"
     path.write_bytes(damaged)
     done = subprocess.run([*VMCI, "replay", str(path), "--wait", "1"], capture_output=True, text=True, timeout=60)
-    assert done.returncode == 2 and "no frame to replay" in done.stderr, done.stderr
+    assert done.returncode == 2 and "no message is readable" in done.stderr, done.stderr

@@ -106,3 +106,13 @@ def test_naming_on_the_serving_path_imports_neither_scipy_nor_matplotlib() -> No
              "import vmci_services.serve; print('matplotlib' in sys.modules)")
     result = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert result.stdout.split("\n")[:2] == ["[]", "False"], result.stderr
+
+
+def test_the_serving_path_never_loads_the_foxglove_extra() -> None:
+    """foxglove-sdk (19 MB of compiled code) is an optional extra: ``vmci serve`` and ``vmci replay`` never load it,
+    even where it is installed (as in the test extra)."""
+    probe = ("import sys, importlib.util, vmci_services.serve, vmci_services.replay; "
+             "print(importlib.util.find_spec('foxglove') is not None, "
+             "sorted(m for m in ('foxglove', 'google.protobuf') if m in sys.modules))")
+    result = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.stdout.split(maxsplit=1) == ["True", "[]\n"], result.stdout + result.stderr

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from foxglove_reading import assert_foxglove_reads
 from service_helpers import running, until
 from vmci_services.cli import main as vmci
 from vmci_services.evaluator import run_live_evaluation
@@ -26,6 +27,7 @@ from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint
 from vmci_stream.evaluation.demos import evaluate_demo, evaluate_demos
 from vmci_stream.evaluation.plot import hand_speed
 from vmci_stream.evaluation.scoring import inner
+from vmci_stream.io.foxglove_channels import FoxgloveChannels
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.io.recording import RecordingWriter, read_recording, replay_plan
 from vmci_stream.service.config import ServiceConfig
@@ -251,7 +253,8 @@ async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
     sink = Sink(client)
     output = tmp_path / "live.mcap"
     writer = RecordingWriter(output, chunk_bytes=16 * 1024)
-    recorder = Recorder(open_session(connect=[endpoint]), writer, ["*"], flush_interval_s=0.2)
+    recorder = Recorder(open_session(connect=[endpoint]), writer, ["*"], flush_interval_s=0.2,
+                        view=FoxgloveChannels(writer))
     source = read_recording(imported["subject2_run1"])
     async with running(service), running(recorder):
         await asyncio.sleep(0.3)  # let the recorder's subscriptions reach the replayer's session
@@ -262,6 +265,8 @@ async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
     writer.close()
     recorded = read_recording(output)
     assert not recorded.truncated and recorded.skipped == 0
+    assert_foxglove_reads(output, {"vmci/rig1/frames", "vmci/rig1/labels", "vmci/rig1/segments", "vmci/rig1/metrics",
+                                   "vmci/rig1/markers", "vmci/rig1/hand_speed", "vmci/rig1/log"})
     topics = {item.topic for item in recorded.messages}
     assert {"vmci/rig1/frames", "vmci/rig1/labels", "vmci/rig1/segments", "vmci/rig1/metrics"} <= topics
     assert recorded.frames() == source.frames() and recorded.labels() == source.labels()
@@ -303,3 +308,68 @@ def test_hand_speed_is_finite_where_the_marker_is_seen() -> None:
     t = np.arange(100) / 500.0
     position = np.column_stack([t * 1000.0, np.zeros(100), np.zeros(100)])
     np.testing.assert_allclose(hand_speed(t, position), 1000.0)
+
+
+async def test_every_publication_names_its_encoding(
+    imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session]
+) -> None:
+    """Frames go out as ``application/vnd.vmci.vmf1``, every JSON message as ``application/json``: a receiver
+    can tell them apart without looking at the bytes."""
+    service = SegmenterService(open_session([endpoint]), ServiceConfig(metrics_interval_s=0.2))
+    client = open_session(connect=[endpoint])
+    sink = Sink(client)
+    loop = asyncio.get_running_loop()
+    seen: list[tuple[str, str, bytes]] = []
+    watcher = client.declare_subscriber("vmci/**", lambda sample: loop.call_soon_threadsafe(
+        seen.append, (str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes()[:4])))
+    ready = asyncio.Event()
+    evaluation = asyncio.create_task(run_live_evaluation(open_session(connect=[endpoint]), demos=1, ready=ready,
+                                                         timeout_s=60))
+    async with running(service):
+        await asyncio.wait_for(ready.wait(), 10)
+        await replay(client, replay_plan(read_recording(imported["subject2_run1"])), speed=math.inf,
+                     wait_for=("frames", "labels"))
+        await until(lambda: len(sink.ends()) == 1 and bool(sink.metrics("rig1")))
+        await evaluation
+        await until(lambda: any(key.endswith("/report") for key, _, _ in seen))
+    watcher.undeclare()
+    by_channel: dict[tuple[str, str], int] = {}
+    for key, encoding, head in seen:
+        assert encoding == ("application/vnd.vmci.vmf1" if head == b"VMF1" else "application/json"), (key, head)
+        assert head == b"VMF1" or head.startswith(b"{")
+        channel = (key.rsplit("/", 1)[-1], encoding)
+        by_channel[channel] = by_channel.get(channel, 0) + 1
+    assert {("frames", "application/vnd.vmci.vmf1"), ("frames", "application/json"), ("labels", "application/json"),
+            ("segments", "application/json"), ("metrics", "application/json"),
+            ("report", "application/json")} <= set(by_channel)
+
+
+async def test_with_ros2_on_every_event_also_goes_out_as_a_cdr_string_a_ros2_subscriber_decodes(
+    imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session]
+) -> None:
+    """Decoded with rosbags' CDR deserializer and its ROS 2 type store, as a ROS 2 node behind
+    zenoh-bridge-ros2dds would receive them; each holds the event that went out on the JSON key."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from vmci_stream.wire.ros2 import ROS2_KEY, ROS2_TYPE
+
+    typestore = get_typestore(Stores.ROS2_HUMBLE)
+    service = SegmenterService(open_session([endpoint]), ServiceConfig(), ros2=True)
+    client = open_session(connect=[endpoint])
+    sink = Sink(client)
+    loop = asyncio.get_running_loop()
+    ros: list[tuple[str, bytes]] = []
+    subscriber = client.declare_subscriber(ROS2_KEY, lambda sample: loop.call_soon_threadsafe(
+        ros.append, (str(sample.encoding), sample.payload.to_bytes())))
+    started_ns = time.time_ns()
+    async with running(service):
+        await replay(client, replay_plan(read_recording(imported["subject2_run1"])), speed=math.inf)
+        await until(lambda: len(sink.ends()) == 1)
+        await until(lambda: len(ros) == len(sink.events("rig1")))
+    subscriber.undeclare()
+    events = sink.events("rig1")
+    assert len(events) >= 5 and {encoding for encoding, _ in ros} == {"application/cdr"}
+    decoded = [typestore.deserialize_cdr(payload, ROS2_TYPE).data for _, payload in ros]
+    assert [decode_message(text) for text in decoded] == events
+    assert all(started_ns <= e.wall_time_ns <= time.time_ns() for e in events if e.wall_time_ns is not None)
+    assert all(e.wall_time_ns is not None for e in events)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from foxglove_reading import assert_foxglove_reads
 from vmci_stream.bench.soak import OfflineReference, compare_events, soak_chunks, soak_simulation
 from vmci_stream.events import ChangePoint
 from vmci_stream.stream.pipeline import SegmenterParams
@@ -45,6 +46,7 @@ def test_a_few_stream_minutes_through_replayer_zenoh_segmenter_recorder(tmp_path
     assert "soak: 0.05 of 0.05 stream hours at 60 Hz" in result.stderr  # progress on stderr
     # The recorder's MCAP is the evidence: it is kept with --keep.
     assert (tmp_path / "work" / "soak.mcap").stat().st_size > 0
+    assert_foxglove_reads(tmp_path / "work" / "soak.mcap", {"vmci/soak/segments"})
 
 
 def test_the_source_rate_is_configurable(tmp_path: Path) -> None:
@@ -56,9 +58,9 @@ def test_the_source_rate_is_configurable(tmp_path: Path) -> None:
 
 def test_bad_arguments_are_refused_before_anything_starts(tmp_path: Path) -> None:
     result, _ = soak(tmp_path, "--hours", "0.01", "--lead", "0")
-    assert result.returncode == 2 and "--lead must be" in result.stdout
+    assert result.returncode == 2 and "--lead must be" in result.stderr and result.stdout == ""
     result, _ = soak(tmp_path, "--hours", "0.01", "--rate", "50")  # not a multiple of the 20 Hz segmentation rate
-    assert result.returncode == 2 and "50" in result.stdout
+    assert result.returncode == 2 and "50 Hz" in result.stderr and result.stdout == ""
 
 
 @pytest.fixture(scope="module")

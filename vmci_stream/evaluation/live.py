@@ -229,7 +229,8 @@ class RigEvaluation:
             table = confusion(pairs)
             true_pairs = self._name_true_segments(trajectory, spans)
             name_scores = NameScores(segments_scored=len(pairs), accuracy_detected_segments=accuracy_of(table) or 0.0,
-                                     macro_f1=macro_f1_of(table), confusion=table, true_segments=len(true_pairs),
+                                     macro_f1=macro_f1_of(table), confusion=NameScores.cells(table),
+                                     true_segments=len(true_pairs),
                                      true_segments_named_right=sum(t == p for t, p in true_pairs))
         report = EvaluationReport(
             rig=self.rig, demo=demo, epoch=end.epoch, tolerance_samples=tolerance, sample_rate_hz=rate,
@@ -268,7 +269,7 @@ def named_segments(finals: Sequence[SegmentEvent]) -> list[tuple[int, int, str]]
 
 def pooled_names(named: Sequence[NameScores]) -> dict[str, object]:
     """The names of several demonstrations scored together, as ``vmci evaluate --gallery`` reports them."""
-    table = pooled_confusion([n.confusion for n in named])
+    table = pooled_confusion([n.confusion_table() for n in named])
     true_segments = sum(n.true_segments for n in named)
     right = sum(n.true_segments_named_right for n in named)
     return {

@@ -2,7 +2,7 @@
 
 Topics are the Zenoh keys the messages flow on (``vmci/<rig>/frames`` ...);
 every channel is JSON with a ``jsonschema`` schema generated from the message
-model, so Foxglove shows every channel as it is. A key carrying two kinds
+model in the form Foxglove's parser reads. A key carrying two kinds
 (frames and their end-of-stream marker) gets one channel per kind.
 
 The writer compresses chunk by chunk (zstd) and writes each finished chunk
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from datetime import datetime, timezone, tzinfo
 from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO
@@ -24,12 +25,13 @@ import struct
 import numpy as np
 import zstandard
 from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.reader import NonSeekingReader
+from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel
 
 from vmci_stream.errors import FileFormatError, InputError
+from vmci_stream.io.foxglove_channels import VIEW_SCHEMA_PREFIXES, FoxgloveChannels
 from vmci_stream.io.labels import LabelSegment
 from vmci_stream.io.qtm_tsv import QtmRecording
 from vmci_stream.wire.frames import MocapFrame, encode_frame, frame_from_json, frame_to_json
@@ -48,7 +50,8 @@ DEFAULT_RECORDING = Path(__file__).resolve().parent / "recordings" / "default.mc
 :mod:`vmci_stream.sim.default_recording`)."""
 SCHEMA_PREFIX = "vmci."
 DEFAULT_CHUNK_BYTES = 1 << 20
-_KIND_OF_MODEL: dict[type[BaseModel], str] = {model: kind for kind, model in MODELS.items()}
+_KIND_OF_MODEL: dict[type[BaseModel], str] = {**{model: kind for kind, model in JSON_MESSAGES.items()},
+                                              MocapFrame: "frame"}
 _DEFAULT_CHANNEL = {"frame": "frames", "end_of_stream": "frames", "labels": "labels", "stream_started": "segments",
                     "segment_event": "segments", "metrics": "metrics", "evaluation_report": "report"}
 
@@ -70,6 +73,8 @@ class Recording:
     """True when the file ended early (a crashed writer): ``messages`` holds what came before the damage."""
     skipped: int = 0
     """Messages on channels without a vmci schema, or that failed to decode."""
+    views: int = 0
+    """Messages of channels for people to look at (Foxglove's well-known schemas, hand speed): not read."""
     problem: str | None = None
 
     def of_type(self, kind: type[RecordedMessage]) -> list[Recorded]:
@@ -97,7 +102,9 @@ class RecordingWriter:
         self._file = self.path.open("wb")
         # The writer never closes a chunk by itself: this class does, and flushes the file with it,
         # so a finished chunk reaches the OS at once and only the chunk in progress is at risk.
-        self._writer = Writer(self._file, chunk_size=1 << 62, compression=CompressionType.ZSTD)
+        # The data-section CRC too: damage outside the chunks (their indexes) is then reported, not passed over.
+        self._writer = Writer(self._file, chunk_size=1 << 62, compression=CompressionType.ZSTD,
+                              enable_data_crcs=True)
         self._chunk_bytes = chunk_bytes
         self._pending_bytes = 0
         self._writer.start(profile=profile, library="vmci-stream")
@@ -122,11 +129,31 @@ class RecordingWriter:
         """Append ``message`` at ``log_time_ns`` (>= 0) on ``topic`` (default: its usual key)."""
         kind = _KIND_OF_MODEL[type(message)]
         topic = topic or key_for(message.rig, _DEFAULT_CHANNEL[kind])
-        data = frame_to_json(message) if isinstance(message, MocapFrame) else message.model_dump_json().encode()
+        data = frame_to_json(message) if isinstance(message, MocapFrame) else encode_message(message)
         self._writer.add_message(self._channel(topic, kind), log_time=log_time_ns, data=data,
                                  publish_time=log_time_ns, sequence=self._sequence)
         self._sequence += 1
         self.messages_written += 1
+        self._pending_bytes += len(data) + len(topic)
+        if self._pending_bytes >= self._chunk_bytes:
+            self.flush()
+
+    def write_view(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                   message_encoding: str, data: bytes, log_time_ns: int) -> None:
+        """Append a message of a channel for people to look at (Foxglove's well-known schemas, see
+        :mod:`vmci_stream.io.foxglove_channels`); readers of vmci messages pass over these channels."""
+        key = (topic, schema_name)
+        channel = self._channels.get(key)
+        if channel is None:
+            schema = self._schemas.get(schema_name)
+            if schema is None:
+                schema = self._writer.register_schema(schema_name, schema_encoding, schema_data)
+                self._schemas[schema_name] = schema
+            channel = self._writer.register_channel(topic, message_encoding, schema)
+            self._channels[key] = channel
+        self._writer.add_message(channel, log_time=log_time_ns, data=data, publish_time=log_time_ns,
+                                 sequence=self._sequence)
+        self._sequence += 1
         self._pending_bytes += len(data) + len(topic)
         if self._pending_bytes >= self._chunk_bytes:
             self.flush()
@@ -173,64 +200,68 @@ class _Capped:
         return data
 
 
-def _records(path: Path) -> Iterator[object]:
-    with path.open("rb") as stream:
-        size = path.stat().st_size
-        # Chunks whole: a chunk cut off by a crash fails as a unit instead of yielding half its messages;
-        # its CRC turns a damaged byte inside it into the end of the readable part, not a changed message.
-        reader = StreamReader(_Capped(stream, size), emit_chunks=True, record_size_limit=size)  # type: ignore[arg-type]
-        for record in reader.records:
-            if isinstance(record, Chunk):
-                yield from breakup_chunk(record, validate_crc=True)
-            else:
-                yield record
+def _kind_of(schema: Schema | None, channel: Channel) -> str | None:
+    """The vmci message kind a channel carries, or None for a channel of another program."""
+    if schema is None or not schema.name.startswith(SCHEMA_PREFIX) or channel.message_encoding != "json":
+        return None
+    kind = schema.name.removeprefix(SCHEMA_PREFIX)
+    return kind if kind in MODELS else None
 
 
 def read_recording(path: str | Path, topics: Iterable[str] | None = None) -> Recording:
-    """Every vmci message of an MCAP file, recovering a truncated one up to the damage."""
+    """Every vmci message of an MCAP file, recovering a truncated or damaged one up to the damage.
+
+    The file is read front to back by ``mcap``'s ``NonSeekingReader`` with every CRC checked, so a damaged
+    byte ends the readable part (a chunk fails as a unit) instead of changing a message. A file that is not
+    MCAP, or whose damage comes before its first message, is a :class:`FileFormatError`: a recording that
+    yields nothing is not a recording.
+    """
     path = Path(path)
-    wanted = None if topics is None else set(topics)
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, str | None]] = {}
     recording = Recording(path, [])
-    complete = False
-    records = _records(path)
     try:
-        for record in records:
-            if isinstance(record, Schema):
-                schemas[record.id] = record.name.removeprefix(SCHEMA_PREFIX) if record.name.startswith(SCHEMA_PREFIX) else ""
-            elif isinstance(record, Channel):
-                kind = schemas.get(record.schema_id)
-                channels[record.id] = (record.topic, kind if kind in MODELS and record.message_encoding == "json" else None)
-            elif isinstance(record, Message):
-                topic, kind = channels.get(record.channel_id, ("", None))
-                if wanted is not None and topic not in wanted:
+        stream = path.open("rb")
+        size = path.stat().st_size
+    except OSError as error:
+        raise FileFormatError(path, f"cannot read: {error}") from None
+    with stream:
+        # The size caps every length field: a damaged one reads short and fails, never allocates gigabytes.
+        reader = NonSeekingReader(_Capped(stream, size), validate_crcs=True,  # type: ignore[arg-type]
+                                  record_size_limit=size)
+        kinds: dict[int, str | None] = {}
+        try:
+            for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
+                if channel.id not in kinds:
+                    kinds[channel.id] = _kind_of(schema, channel)
+                kind = kinds[channel.id]
+                if kind is None and schema is not None and schema.name.startswith(VIEW_SCHEMA_PREFIXES):
+                    recording.views += 1
                     continue
                 if kind is None:
                     recording.skipped += 1
                     continue
                 try:
-                    recording.messages.append(Recorded(topic, record.log_time, _decode(kind, record.data)))
+                    recording.messages.append(Recorded(channel.topic, message.log_time, _decode(kind, message.data)))
                 except PayloadError:
                     recording.skipped += 1
-            elif isinstance(record, (DataEnd, Footer)):
-                complete = True
-    except FileNotFoundError as error:
-        raise FileFormatError(path, f"cannot read: {error}") from None
-    except (McapError, struct.error, ValueError, IndexError, KeyError, OverflowError, zstandard.ZstdError) as error:
-        # Damage past the last whole chunk (a crashed writer) ends the readable part.
-        if not recording.messages and not schemas and not complete and _not_mcap(path):
-            raise FileFormatError(path, "not an MCAP file") from None
-        recording.problem = f"{type(error).__name__}: {error}"
-        recording.truncated = True
-    if not complete and not recording.truncated:
-        recording.truncated, recording.problem = True, "file ends before the MCAP data-end record"
+        except (McapError, struct.error, ValueError, IndexError, KeyError, OverflowError, zstandard.ZstdError) as error:
+            if not recording.messages and _not_mcap(path):
+                raise FileFormatError(path, "not an MCAP file") from None
+            recording.truncated, recording.problem = True, f"{type(error).__name__}: {error}"
+    if recording.truncated and not recording.messages and not recording.skipped:
+        raise FileFormatError(path, f"no message is readable, the file is damaged before its first one "
+                                    f"({recording.problem}); `mcap recover` may save what is left")
     return recording
 
 
 def _not_mcap(path: Path) -> bool:
     with path.open("rb") as stream:
         return stream.read(8) != b"\x89MCAP0\r\n"
+
+
+def _epoch_ns(moment: datetime) -> int:
+    """Nanoseconds since the epoch, exactly (a float timestamp would round at the microsecond)."""
+    since = moment - datetime(1970, 1, 1, tzinfo=timezone.utc)
+    return (since.days * 86_400 + since.seconds) * 1_000_000_000 + since.microseconds * 1000
 
 
 def demonstration_frames(recording: QtmRecording, rig: str, markers: Iterable[str] | None = None) -> Iterator[MocapFrame]:
@@ -254,24 +285,36 @@ def write_demonstration(
     demo: str,
     markers: Iterable[str] | None = None,
     chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    time_zone: tzinfo = timezone.utc,
+    foxglove_channels: bool = False,
 ) -> int:
     """Write one demonstration as an MCAP recording: its labels, its frames, an end-of-stream marker.
 
-    Returns the number of frames written.
+    The messages' log times are wall-clock: the measurement's start (``TIME_STAMP``, read in ``time_zone``,
+    the zone of the PC that ran QTM) plus each frame's time, so Foxglove's timeline shows when it was
+    recorded; without a ``TIME_STAMP`` they count from the epoch. The frames' own ``time_ns`` stay the
+    recording's times. ``foxglove_channels`` adds Foxglove's well-known channels (the ``foxglove`` extra,
+    :mod:`vmci_stream.io.foxglove_channels`). Returns the number of frames written.
     """
-    if recording.time_s[0] < 0:
-        raise InputError(f"{demo}: MCAP log times cannot be negative, the first frame is at {recording.time_s[0]} s")
-    first_ns = int(round(recording.time_s[0] * 1e9))
+    start = recording.measurement_start
+    start_ns = 0 if start is None else _epoch_ns(start.replace(tzinfo=time_zone))
+    first_ns = start_ns + int(round(recording.time_s[0] * 1e9))
+    if first_ns < 0:
+        raise InputError(f"{demo}: MCAP log times cannot be negative, the first frame is at {first_ns / 1e9} s "
+                         f"after the epoch")
     count, last_ns = 0, first_ns
     with RecordingWriter(path, chunk_bytes=chunk_bytes) as writer:
+        view = FoxgloveChannels(writer) if foxglove_channels else None
         if labels is not None:
             writer.write(Labels(rig=rig, demo=demo, rate_hz=recording.rate_hz,
                                 first_frame=int(recording.frame_numbers[0]),
                                 segments=[LabelSegmentModel(start_frame=s.start_frame, end_frame=s.end_frame,
                                                             label=s.label) for s in labels]), first_ns)
         for frame in demonstration_frames(recording, rig, markers):
-            writer.write(frame, frame.time_ns)
-            count, last_ns = count + 1, frame.time_ns
+            writer.write(frame, start_ns + frame.time_ns)
+            if view is not None:
+                view.add(frame, start_ns + frame.time_ns)
+            count, last_ns = count + 1, start_ns + frame.time_ns
         writer.write(EndOfStream(rig=rig, demo=demo, frames=count), last_ns)
     return count
 

@@ -8,13 +8,17 @@ documents the messages; ``schemas/*.schema.json`` is generated from these models
 from __future__ import annotations
 
 import json
-from typing import Annotated, Any, Literal
+from collections.abc import Mapping
+from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, WithJsonSchema, model_serializer
-from pydantic.json_schema import SkipJsonSchema
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from vmci_stream.events import ChangePoint
-from vmci_stream.wire.rejections import PayloadError
+from vmci_stream.wire.rejections import PAYLOAD_ERROR_KINDS, SERVICE_REFUSAL_KINDS, PayloadError
+
+
+JSON_ENCODING = "application/json"
+"""The media type every JSON message is published with (Zenoh's predefined ``APPLICATION_JSON`` encoding)."""
 
 
 class _Message(BaseModel):
@@ -77,15 +81,8 @@ class StreamStarted(_Message):
     first_time_ns: int = Field(description="source timestamp of the stream's first frame")
 
 
-def _no_default(schema: dict[str, Any]) -> None:
-    """An optional field's schema without ``"default": null``: absent fields are omitted, never null."""
-    schema.pop("default", None)
-
-
 NAME_FIELDS = ("label", "label_distance", "runner_up", "runner_up_distance")
 """The segment event's naming fields: present together with a gallery (``vmci serve --gallery``), else omitted."""
-_Name = Annotated[str | None, WithJsonSchema({"type": "string", "minLength": 1})]
-_NameDistance = Annotated[float | None, WithJsonSchema({"type": "number", "minimum": 0})]
 
 
 class SegmentEvent(_Message):
@@ -118,23 +115,17 @@ class SegmentEvent(_Message):
     processing_latency_ms: float = Field(
         ge=0, description="wall clock from the triggering frame's arrival to just before publication"
     )
-    label: _Name = Field(None, json_schema_extra=_no_default, description=(
+    label: str | None = Field(None, min_length=1, description=(
         "name of the closed building block: the nearest gallery class, or 'unknown' when farther from every "
         "example than the gallery's threshold; omitted without a gallery"))
-    label_distance: _NameDistance = Field(None, json_schema_extra=_no_default, description=(
+    label_distance: float | None = Field(None, ge=0, description=(
         "distance (mm) from the segment to the nearest example of the nearest class"))
-    runner_up: _Name = Field(None, json_schema_extra=_no_default, description=(
+    runner_up: str | None = Field(None, min_length=1, description=(
         "the next class (for 'unknown': the nearest class)"))
-    runner_up_distance: _NameDistance = Field(None, json_schema_extra=_no_default, description=(
+    runner_up_distance: float | None = Field(None, ge=0, description=(
         "distance (mm) to the runner-up class's nearest example"))
-
-    @model_serializer(mode="wrap")
-    def _omit_absent_name(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        data = handler(self)
-        if self.label is None:
-            for name in NAME_FIELDS:
-                data.pop(name, None)
-        return data
+    wall_time_ns: int | None = Field(default=None, ge=0, description="wall clock (ns since the epoch) just before "
+                                     "publication, to align events with a receiver's own clock")
 
     @classmethod
     def from_change_point(
@@ -162,6 +153,42 @@ class Percentiles(_Message):
     max: float | None = None
 
 
+class _RejectionCounts(_Message):
+    """Counters by rejection kind that compare, and test true, like the ``{kind: count}`` dict of the kinds that
+    occurred (what the service counts in), so a receiver can treat them as one."""
+
+    def counts(self) -> dict[str, int]:
+        """The kinds that occurred, with their counts."""
+        return {kind: count for kind, count in self if count}
+
+    def __eq__(self, other: object) -> bool:
+        # Equal to the {kind: count} dict of the kinds that occurred, as the counters it is built from.
+        if isinstance(other, Mapping):
+            return self.counts() == dict(other)
+        return super().__eq__(other)
+
+    def __hash__(self) -> int:
+        return hash(tuple(self.counts().items()))
+
+    def __bool__(self) -> bool:
+        return any(count for _, count in self)
+
+
+RejectionCounts = create_model(
+    "RejectionCounts", __base__=_RejectionCounts, __doc__="Rejected payloads by kind (see schemas/README.md).",
+    **{kind: (int, Field(default=0, ge=0, description=meaning)) for kind, meaning in PAYLOAD_ERROR_KINDS.items()},
+)
+"""One counter field per rejection kind, generated from ``PAYLOAD_ERROR_KINDS`` (a map of kinds would be a JSON
+object without ``properties``, which Foxglove cannot read); validates from a ``{kind: count}`` dict too."""
+
+ServiceRefusalCounts = create_model(
+    "ServiceRefusalCounts", __base__=_RejectionCounts,
+    __doc__="Payloads the service refused before any rig, by kind (see schemas/README.md).",
+    **{kind: (int, Field(default=0, ge=0, description=meaning)) for kind, meaning in SERVICE_REFUSAL_KINDS.items()},
+)
+"""One counter field per service refusal kind (``SERVICE_REFUSAL_KINDS``), for the same reason."""
+
+
 class Metrics(_Message):
     """Periodic health of one rig's stream in the segmenter; counters are totals since the service started."""
 
@@ -178,7 +205,7 @@ class Metrics(_Message):
                                            "service's full queue (oldest first), or lost before it")
     occluded_frames: int = Field(ge=0, description="accepted frames whose hand marker was occluded (NaN)")
     gaps: int = Field(ge=0, description="occlusion gaps: bridged, or long enough to restart the segmenter")
-    rejected: dict[str, int] = Field(description="rejected payloads by kind (see schemas/README.md)")
+    rejected: RejectionCounts = Field(description="rejected payloads by kind (see schemas/README.md)")  # type: ignore[valid-type]
     queue_depth: int = Field(ge=0, description="service-wide frames the segmenter found queued at its latest turn "
                                                "(at most 256, what one turn takes)")
     queue_capacity: int = Field(ge=1)
@@ -188,8 +215,8 @@ class Metrics(_Message):
     latency_ms: Percentiles = Field(description="triggering frame's arrival to event publication over the interval")
     alive_particles: int = Field(ge=0, description="hypotheses the rig's segmenter keeps now")
     state_bytes: int = Field(ge=0, description="segmenter state memory of the rig")
-    service_refused: dict[str, int] = Field(
-        default_factory=dict, description="service-wide payloads refused before reaching any rig, by kind "
+    service_refused: ServiceRefusalCounts = Field(  # type: ignore[valid-type]
+        default_factory=ServiceRefusalCounts, description="service-wide payloads refused before reaching any rig, by kind "
                                           "(non-literal rig keys, rigs beyond the live-rig cap; schemas/README.md)")
     live_rigs: int = Field(default=0, ge=0, description="rigs the service holds state for now")
 
@@ -212,6 +239,14 @@ class DeadlineScore(_Message):
     f1: float
 
 
+class ConfusionCount(_Message):
+    """One cell of a confusion matrix: how many segments of a labelled class were given a name."""
+
+    labelled: str = Field(description="the class of the labelled span the segment overlaps most")
+    named: str = Field(description="the name the segment got (a class or unknown)")
+    count: int = Field(ge=0)
+
+
 class NameScores(_Message):
     """How the building blocks of a demonstration were named: each final segment against the class of the
     labelled span it overlaps most (segments overlapping none, or mostly ``idle``, are not scored)."""
@@ -219,10 +254,24 @@ class NameScores(_Message):
     segments_scored: int = Field(ge=0)
     accuracy_detected_segments: float = Field(ge=0, le=1, description="share named right (0 when none scored)")
     macro_f1: float = Field(ge=0, le=1, description="mean F1 over the true classes")
-    confusion: dict[str, dict[str, int]] = Field(description="true class -> predicted class (or unknown) -> count")
+    confusion: list[ConfusionCount] = Field(description="every cell of the confusion matrix, row by row (a list, "
+                                                        "not a map, so that Foxglove reads the schema)")
     true_segments: int = Field(0, ge=0, description="labelled building blocks named by the evaluator's own gallery "
                                                     "(0 without one)")
     true_segments_named_right: int = Field(0, ge=0)
+
+    @staticmethod
+    def cells(table: dict[str, dict[str, int]]) -> list[ConfusionCount]:
+        """A confusion table (labelled class -> name -> count) as the message's list of cells."""
+        return [ConfusionCount(labelled=labelled, named=named, count=count)
+                for labelled, row in table.items() for named, count in row.items()]
+
+    def confusion_table(self) -> dict[str, dict[str, int]]:
+        """The cells back as a table (labelled class -> name -> count), rows and columns in their order."""
+        table: dict[str, dict[str, int]] = {}
+        for cell in self.confusion:
+            table.setdefault(cell.labelled, {})[cell.named] = cell.count
+        return table
 
 
 class EvaluationReport(_Message):
@@ -230,13 +279,14 @@ class EvaluationReport(_Message):
 
     kind: Literal["evaluation_report"] = "evaluation_report"
     rig: str
-    demo: str | None
+    demo: str | None = None
     epoch: int
     tolerance_samples: int
     sample_rate_hz: float
     truth: list[int] = Field(description="scored true change points (segmentation-rate samples); [] unlabelled")
     detected: list[int] = Field(description="scored detected change points (final events)")
-    score: DemoScore | None = Field(description="None when no labels were published for the demonstration")
+    score: DemoScore | None = Field(default=None, description="left out when no labels were published for the "
+                                                                "demonstration")
     events: int = Field(ge=0, description="final events received")
     missing_sequences: int = Field(ge=0, description="gaps in the event sequence numbers (lost events)")
     processing_latency_ms: Percentiles
@@ -245,19 +295,9 @@ class EvaluationReport(_Message):
         default_factory=list, description="F1 at each decision deadline ([] unlabelled); at any delay it is score.f1"
     )
     plot: str | None = Field(default=None, description="path of the PNG the evaluator wrote")
-    labels: NameScores | SkipJsonSchema[None] = Field(
-        None, json_schema_extra=_no_default,
-        description="the names the events carried, scored; omitted when they carried none or no labels came")
-    confusion_plot: str | SkipJsonSchema[None] = Field(
-        None, json_schema_extra=_no_default, description="path of the confusion-matrix PNG the evaluator wrote")
-
-    @model_serializer(mode="wrap")
-    def _omit_absent_names(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        data = handler(self)
-        for name in ("labels", "confusion_plot"):
-            if getattr(self, name) is None:
-                data.pop(name, None)
-        return data
+    labels: NameScores | None = Field(
+        None, description="the names the events carried, scored; omitted when they carried none or no labels came")
+    confusion_plot: str | None = Field(None, description="path of the confusion-matrix PNG the evaluator wrote")
 
 
 JSON_MESSAGES: dict[str, type[BaseModel]] = {
@@ -271,7 +311,8 @@ JSON_MESSAGES: dict[str, type[BaseModel]] = {
 
 
 def encode_message(message: BaseModel) -> bytes:
-    return message.model_dump_json().encode()
+    """The JSON payload of ``message``; absent (None) fields are left out, never null (Foxglove reads no null)."""
+    return message.model_dump_json(exclude_none=True).encode()
 
 
 MAX_MESSAGE_BYTES = 1 << 20
