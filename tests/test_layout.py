@@ -100,7 +100,7 @@ def test_each_folder_imports_only_what_the_readme_allows() -> None:
 
 def test_naming_on_the_serving_path_imports_neither_scipy_nor_matplotlib() -> None:
     """What `vmci serve` uses of labelling/ (the gallery, the classifier) stays light, and the service
-    draws nothing: only building galleries from files (labelling/examples.py) may use the signal path's scipy."""
+    draws nothing (building galleries from files, labelling/examples.py, is offline and may use more)."""
     probe = ("import sys; import vmci_stream.labelling.classifier, vmci_stream.labelling.gallery; "
              "print(sorted(m for m in ('scipy', 'matplotlib') if m in sys.modules)); "
              "import vmci_services.serve; print('matplotlib' in sys.modules)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -13,7 +14,6 @@ from vmci_services.zenoh_config import add_zenoh_arguments
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings
 from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, evaluate_demos, format_table
-from vmci_stream.evaluation.plot import plot_log_probability
 from vmci_stream.evaluation.table import format_paper_table, run_table
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.labelling.gallery import check_rate, read_gallery
@@ -86,6 +86,8 @@ def _log(line: str) -> None:
 
 
 def _plot_traces(args: argparse.Namespace, report: dict) -> None:
+    from vmci_stream.evaluation.plot import plot_log_probability  # matplotlib only where a figure is drawn
+
     plot_log_probability(args.traces, report["bparhmm"]["log_probability"],
                          f"BP-AR-HMM: {args.chains} chains, {args.bparhmm_iterations} sweeps, "
                          f"{len(args.demos)} demonstrations (seed {args.seed})")
@@ -102,15 +104,7 @@ def _table(args: argparse.Namespace, params: SegmenterParams, protocol: Evaluati
                       reuse=reuse)
     if args.traces is not None:
         _plot_traces(args, next(report for report in table["reports"] if report["method"] == "bparhmm"))
-    if args.json is not None and str(args.json) == "-":
-        json.dump(table, sys.stdout, indent=1)
-        print()
-        return 0
-    print(format_paper_table(table))
-    if args.json is not None:
-        args.json.write_text(json.dumps(table, indent=1))
-        print(f"wrote {args.json}", file=sys.stderr)
-    return 0
+    return _write(args, table, format_paper_table)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -145,12 +139,17 @@ def main(args: argparse.Namespace) -> int:
     except (InputError, KeyError, ValidationError, OSError, ValueError) as error:
         print(f"vmci evaluate: {error}", file=sys.stderr)
         return 2
+    return _write(args, report, format_table)
+
+
+def _write(args: argparse.Namespace, result: dict, formatted: Callable[[dict], str]) -> int:
+    """The result as JSON on stdout (``--json -``), or as a table on stdout and JSON in ``--json PATH``."""
     if args.json is not None and str(args.json) == "-":
-        json.dump(report, sys.stdout, indent=1)
+        json.dump(result, sys.stdout, indent=1)
         print()
         return 0
-    print(format_table(report))
+    print(formatted(result))
     if args.json is not None:
-        args.json.write_text(json.dumps(report, indent=1))
+        args.json.write_text(json.dumps(result, indent=1))
         print(f"wrote {args.json}", file=sys.stderr)
     return 0

@@ -145,9 +145,7 @@ def plot_log_probability(path: str | Path, traces: dict, title: str) -> Path:
         axes.set_ylabel("joint log-probability")
         axes.set_title(title)
         axes.legend(loc="lower right", fontsize="small")
-        figure.tight_layout()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        figure.savefig(path, format="png")
-    finally:
+    except BaseException:
         plt.close(figure)
-    return path
+        raise
+    return _save(figure, path)
