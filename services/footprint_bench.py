@@ -23,6 +23,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from vmci_services.stream_bench import PUBLISHER_SLACK_S
 from vmci_services.zenoh_config import free_loopback_endpoint, session_config
 
 _PREFIX = "vmci"
@@ -108,7 +109,7 @@ def _under_load(pid: int, endpoint: str, rigs: int, seconds: float) -> dict[str,
     fraction = cpu / wall
     return {"rigs": rigs, "cpu_fraction": round(fraction, 4), "cpu_fraction_per_rig": round(fraction / rigs, 4),
             "rss_mb": round(rss_mb(pid), 1), "published": sent["published"],
-            "publisher_kept_pace": sent["wall_s"] <= seconds + 0.5}
+            "publisher_kept_pace": sent["wall_s"] <= seconds + PUBLISHER_SLACK_S}
 
 
 # ---------------------------------------------------------------- one interpreter's figures

@@ -26,7 +26,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     listen = args.listen or [DEFAULT_ENDPOINT]
     connect = args.connect or []
     stop = threading.Event()

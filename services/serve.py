@@ -375,7 +375,6 @@ async def _serve_until_signalled(config: ServiceConfig, explicit: set[str], gall
 
 
 def main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     try:
         config, explicit = config_with_overrides(args)
         gallery = load_service_gallery(config)

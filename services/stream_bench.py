@@ -231,7 +231,8 @@ async def run_stream_bench(
             "note": "CPU of the segmenter process per frame: segmenter_us_per_frame is RigStream.handle (decode + "
                     "StreamSegmenter.push, the engine); zenoh_and_bridge_us_per_frame is the rest (Zenoh's threads "
                     "receiving and queueing, taking samples from its ring channel, the event loop). At one rig "
-                    "much of it is the loop's 1 ms polling; under load a turn takes many frames. The publisher "
+                    "much of it is Zenoh's own reception and one loop wake-up per frame (the doorbell); under "
+                    "load the loop polls and a turn takes many frames. The publisher "
                     "process shares the machine's 2 cores.",
         },
         "max_rigs_without_drops": best if search_rigs else None,

@@ -86,6 +86,13 @@ class DemoResult:
         }
 
 
+def _check_gallery_method(gallery: Gallery | None, method: str, online: bool) -> None:
+    """Names come from the online segmenter's closed segments: a gallery with any other method is refused."""
+    if gallery is not None and (method not in ("vmci", "mci") or not online):
+        raise InputError(f"naming building blocks (a gallery) needs the online segmenter: --method vmci or mci, "
+                         f"without --offline (got {method}{'' if online else ', offline'})")
+
+
 def evaluate_demo(
     tsv_path: str | Path,
     method: Method = "vmci",
@@ -102,9 +109,7 @@ def evaluate_demo(
     tell whether the filter kept the exact MAP segmentation. With a ``gallery``, the
     building blocks are named as well (online vMCI or MCI only: it names what the stream emits).
     """
-    if gallery is not None and (method == "locmin" or not online):
-        raise InputError("naming building blocks (a gallery) needs the online segmenter: --method vmci or mci, "
-                         "without --offline")
+    _check_gallery_method(gallery, method, online)
     started = time.perf_counter()
     tsv_path = Path(tsv_path)
     recording = read_tsv(tsv_path)
@@ -214,9 +219,7 @@ def evaluate_demos(
     ``log`` receives their progress lines.
     """
     if method in ("bparhmm", "probs"):
-        if gallery is not None:
-            raise InputError("naming building blocks (a gallery) needs the online segmenter: --method vmci or mci, "
-                             f"not the batch method {method}")
+        _check_gallery_method(gallery, method, online)
         # Imported here: evaluation.batch builds on this module's DemoResult and EvaluationProtocol.
         from vmci_stream.evaluation.batch import BatchSettings, evaluate_batch_demos
 
