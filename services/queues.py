@@ -15,13 +15,13 @@ POLL_S = 0.001
 """How long the loop sleeps, in polling mode, when it found the queue empty: frames wait at most about this
 long (the event loop's timers have millisecond resolution)."""
 IDLE_WAKE_S = 0.02
-"""Longest sleep in doorbell mode without a frame: a bound on the wait should a ring come before its frame
-is in the ring channel, and what an idle service wakes for."""
+"""Longest sleep in doorbell mode without a frame: what an idle service wakes for."""
 BUSY_FRAMES_PER_S = 1500.0
 """Above this many frames per second (three 500 Hz rigs) the doorbell's Python callback per frame costs more
 than polling (``vmci bench --footprint``: at eight 500 Hz rigs it took more CPU than the 1 ms poll), so the
 queue polls. It rings again below half of it."""
 _RATE_WINDOW_S = 0.5
+_RING_BEFORE_FRAME_POLLS = 5
 
 
 class FrameQueue:
@@ -111,6 +111,13 @@ class FrameQueue:
             except TimeoutError:
                 pass
             taken = self.take(limit)
+            # Zenoh may ring the doorbell before it has put the same sample into the ring channel: poll a few
+            # milliseconds for it rather than sleep until the next frame or idle_wake_s.
+            for _ in range(_RING_BEFORE_FRAME_POLLS):
+                if taken or not self._bell.is_set():
+                    break
+                await asyncio.sleep(POLL_S)
+                taken = self.take(limit)
         self._sleeping = False
         return taken
 
