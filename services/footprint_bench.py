@@ -1,7 +1,8 @@
 """Footprint benchmark (``vmci bench --footprint``): what ``vmci serve`` costs a small computer.
 
 Each figure is measured on a real ``vmci serve`` process (``python -m vmci_services.cli serve``) fed over
-loopback Zenoh by a separate publisher process replaying the embedded 500 Hz recording in real time:
+loopback Zenoh by a separate publisher process of the same checkout, sending 500 Hz frames in real time as
+that checkout's sources do (with this one, ``frames_per_message`` frames per message):
 start-up to the first log line, idle RSS and CPU, RSS and CPU with 1 and with 8 rigs after
 ``seconds``, and the engine step (``vmci bench``'s shared-demos run at 20 Hz). With ``--baseline PYTHON``
 every figure is also measured for the interpreter of another checkout (the code before a change), in
@@ -90,15 +91,16 @@ class ServiceProcess:
             self.process.wait()
 
 
-def _publish(endpoint: str, rigs: int, seconds: float) -> subprocess.Popen[str]:
+def _publish(python: str, endpoint: str, rigs: int, seconds: float) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, "-m", "vmci_services.stream_bench", "--publish", endpoint, "--rigs", str(rigs),
+        [python, "-m", "vmci_services.stream_bench", "--publish", endpoint, "--rigs", str(rigs),
          "--rate", "500", "--duration", str(seconds), "--prefix", _PREFIX], stdout=subprocess.PIPE, text=True)
 
 
-def _under_load(pid: int, endpoint: str, rigs: int, seconds: float) -> dict[str, float]:
-    """CPU fraction of one core and RSS of process ``pid`` while ``rigs`` 500 Hz rigs stream for ``seconds``."""
-    publisher = _publish(endpoint, rigs, seconds)
+def _under_load(pid: int, endpoint: str, rigs: int, seconds: float, python: str = sys.executable) -> dict[str, float]:
+    """CPU fraction of one core and RSS of process ``pid`` while ``rigs`` 500 Hz rigs stream for ``seconds``,
+    sent by ``python``'s publisher (each code's own source: how many frames it sends per message)."""
+    publisher = _publish(python, endpoint, rigs, seconds)
     time.sleep(_SETTLE_S)
     cpu_before, wall_before = cpu_s(pid), time.perf_counter()
     out, _ = publisher.communicate(timeout=seconds + 60)
@@ -109,6 +111,7 @@ def _under_load(pid: int, endpoint: str, rigs: int, seconds: float) -> dict[str,
     fraction = cpu / wall
     return {"rigs": rigs, "cpu_fraction": round(fraction, 4), "cpu_fraction_per_rig": round(fraction / rigs, 4),
             "rss_mb": round(rss_mb(pid), 1), "published": sent["published"],
+            "frames_per_message": sent.get("frames_per_message", 1),
             "publisher_kept_pace": sent["wall_s"] <= seconds + PUBLISHER_SLACK_S}
 
 
@@ -128,7 +131,7 @@ def _idle_and_one_rig(python: str, wrap: list[str], seconds: float, idle_s: floa
         time.sleep(idle_s)
         idle_cpu = (cpu_s(service.pid) - cpu_before) / idle_s
         return {"idle_rss_mb": round(idle_rss, 1), "idle_cpu_fraction": round(idle_cpu, 4),
-                "one_rig": _under_load(service.pid, service.endpoint, 1, seconds)}
+                "one_rig": _under_load(service.pid, service.endpoint, 1, seconds, python)}
     finally:
         service.stop()
 
@@ -136,7 +139,7 @@ def _idle_and_one_rig(python: str, wrap: list[str], seconds: float, idle_s: floa
 def _eight_rigs(python: str, wrap: list[str], seconds: float) -> dict[str, object]:
     service = ServiceProcess(python, wrap)
     try:
-        return {"eight_rigs": _under_load(service.pid, service.endpoint, 8, seconds)}
+        return {"eight_rigs": _under_load(service.pid, service.endpoint, 8, seconds, python)}
     finally:
         service.stop()
 

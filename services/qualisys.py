@@ -49,13 +49,15 @@ from qtm_rt import QRTCommandException, QRTConnection, QRTEvent, QRTPacket
 from qtm_rt.protocol import QTMProtocol
 
 from vmci_services import encodings
-from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session, wait_matched
+from vmci_services.zenoh_config import (
+    add_batch_hold_argument, add_zenoh_arguments, config_from_args, open_session, wait_matched,
+)
 from vmci_stream.errors import InputError
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.qtm.framing import PacketDecoder, QtmProtocolError, encode_packet
 from vmci_stream.qtm.packets import Frame3D, QtmEvent, parse_data_3d
 from vmci_stream.qtm.parameters import parse_parameters
-from vmci_stream.wire.frames import MocapFrame, encode_frame
+from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, MocapFrame, encode_frame, frames_per_message
 from vmci_stream.wire.keys import frames_key, key_for
 from vmci_stream.wire.messages import EndOfStream, encode_message
 
@@ -136,6 +138,8 @@ class BridgeSettings:
     """Before streaming, wait up to this long for a subscriber to the frames key."""
     max_queued_frames: int = 5000
     """Frames waiting for publication beyond which new ones are dropped (10 s at 500 Hz)."""
+    batch_hold_s: float = BATCH_HOLD_S
+    """Longest a frame waits to be published with later ones (:func:`frames_per_message`); 0 sends each alone."""
 
 
 class _CheckedProtocol(QTMProtocol):
@@ -263,6 +267,9 @@ class QualisysBridge:
         self._streaming = False
         self._stream_frames = 0
         """Frames published since the stream started, for its end-of-stream message."""
+        self._batcher: FrameBatcher | None = None
+        self._held_until = 0.0
+        """Loop time by which the held frames must be published."""
 
     def stop(self) -> None:
         self._stopping.set()
@@ -385,13 +392,38 @@ class QualisysBridge:
         self._queue.put_nowait(_QtmEventNote(QtmEvent(event.value)))
 
     async def _publish_loop(self) -> None:
-        while (item := await self._queue.get()) is not None:
+        while (item := await self._next_item()) is not None:
             if isinstance(item, _ReceivedFrame):
                 self._publish_frame(item)
-            elif isinstance(item, _QtmEventNote):
+                continue
+            self._flush_frames()  # what follows a frame is published after it
+            if isinstance(item, _QtmEventNote):
                 self._follow_qtm_event(item.event)
             else:
                 self._publish_status(item.event, item.detail)
+        self._flush_frames()
+
+    async def _next_item(self) -> _ReceivedFrame | _StatusNote | _QtmEventNote | None:
+        """The next queued item; held frames are published when none comes within their hold time."""
+        if self._batcher is None or not self._batcher.held:
+            return await self._queue.get()
+        try:
+            async with asyncio.timeout(self._held_until - asyncio.get_running_loop().time()):
+                return await self._queue.get()
+        except TimeoutError:
+            self._flush_frames()
+            return await self._queue.get()
+
+    def _flush_frames(self) -> None:
+        self._put_frames(self._batcher.flush() if self._batcher is not None else None)
+
+    def _end_batch(self) -> None:
+        """Publish the held frames; the next frame starts the batching of a new stream (it goes out alone)."""
+        self._put_frames(self._batcher.end_stream() if self._batcher is not None else None)
+
+    def _put_frames(self, payload: bytes | None) -> None:
+        if payload is not None:
+            self._frames.put(payload, encoding=encodings.FRAME)
 
     def _publish_frame(self, item: _ReceivedFrame) -> None:
         frame, subscription = item.frame, item.subscription
@@ -400,13 +432,20 @@ class QualisysBridge:
             self._start_stream("frames arrived")
         self._account(frame.frame_number, subscription.frame_step)
         positions = frame.positions[subscription.indices].tolist()
-        self._frames.put(encode_frame(MocapFrame(
+        encoded = encode_frame(MocapFrame(
             rig=self.settings.rig,
             frame_number=frame.frame_number,
             time_ns=frame.timestamp_us * 1000,
             markers={name: tuple(xyz) for name, xyz in zip(subscription.names, positions, strict=True)},
             rate_hz=subscription.rate_hz,
-        )), encoding=encodings.FRAME)
+        ))
+        frames = frames_per_message(subscription.rate_hz, self.settings.batch_hold_s)
+        if self._batcher is None or self._batcher.frames != frames:
+            self._end_batch()
+            self._batcher = FrameBatcher(frames)
+        if not self._batcher.held:
+            self._held_until = asyncio.get_running_loop().time() + self.settings.batch_hold_s
+        self._put_frames(self._batcher.add(encoded))
         self.counters.frames += 1
         self._stream_frames += 1
 
@@ -431,6 +470,7 @@ class QualisysBridge:
         if event in STREAM_START_EVENTS and not self._streaming:
             self._start_stream(event.name)
         elif event in STREAM_END_EVENTS and self._streaming:
+            self._end_batch()
             self._streaming = False
             self._frames.put(encode_message(EndOfStream(rig=self.settings.rig, frames=self._stream_frames)),
                              encoding=encodings.JSON)
@@ -438,6 +478,7 @@ class QualisysBridge:
             self._last_frame_number = None
 
     def _start_stream(self, reason: str) -> None:
+        self._end_batch()
         self._streaming = True
         self._last_frame_number = None
         self._stream_frames = 0
@@ -467,6 +508,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ask QTM for about N frames per second (default: every frame)")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S",
                         help="seconds between stats messages on vmci/<rig>/status (default: %(default)s)")
+    add_batch_hold_argument(parser)
     parser.add_argument("--wait-for-subscriber", type=float, default=0.0, metavar="S",
                         help="wait up to S seconds for a frames subscriber before streaming (default: %(default)s)")
     add_zenoh_arguments(parser, "connects")
@@ -480,6 +522,7 @@ def main(args: argparse.Namespace) -> int:
     settings = BridgeSettings(
         host=args.host, port=args.port, rig=args.rig, markers=markers, frequency_hz=args.frequency,
         status_interval_s=args.status_interval, wait_for_subscriber_s=args.wait_for_subscriber,
+        batch_hold_s=args.batch_hold,
     )
     return asyncio.run(_bridge(settings, config_from_args(args)))
 

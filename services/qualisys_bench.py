@@ -4,7 +4,8 @@ One process, three parties: the emulator serves a synthetic recording at
 ``rate_hz``; the bridge streams it with ``qtm-rt`` and publishes on its own
 Zenoh session; a second session, connected over loopback TCP, subscribes.
 Latency runs from the emulator's write of a frame (its ``on_frame_sent``
-hook) to the subscriber's callback, both on this host's monotonic clock.
+hook) to the subscriber's callback, both on this host's monotonic clock: for
+a frame the bridge held to publish with later ones, its hold time included.
 ``lost`` counts frames the emulator sent that never reached the subscriber.
 """
 
@@ -24,7 +25,7 @@ from vmci_services.qtm_emulator import QtmEmulator
 from vmci_services.qualisys import BridgeSettings, QualisysBridge
 from vmci_services.zenoh_config import free_loopback_endpoint, session_config
 from vmci_stream.io.qtm_tsv import HAND_MARKER, QtmRecording
-from vmci_stream.wire.frames import FRAME_MAGIC, decode_frame
+from vmci_stream.wire.frames import BATCH_HOLD_S, FRAME_MAGIC, decode_frames
 from vmci_stream.wire.keys import frames_key
 
 RIG = "bench"
@@ -43,7 +44,7 @@ def bench_recording(seconds: float, rate_hz: float) -> QtmRecording:
     return QtmRecording(frame_numbers=np.arange(1, frames + 1), time_s=time_s, markers=markers, rate_hz=rate_hz)
 
 
-async def run_qualisys_bench(seconds: float = 60, rate_hz: float = 500) -> dict:
+async def run_qualisys_bench(seconds: float = 60, rate_hz: float = 500, batch_hold_s: float = BATCH_HOLD_S) -> dict:
     sent_ns: dict[int, int] = {}
     emulator = QtmEmulator(bench_recording(seconds, rate_hz), on_frame_sent=sent_ns.__setitem__)
     arrivals: list[tuple[int, bytes]] = []
@@ -55,7 +56,8 @@ async def run_qualisys_bench(seconds: float = 60, rate_hz: float = 500) -> dict:
             frames_key(RIG), lambda sample: arrivals.append((time.monotonic_ns(), sample.payload.to_bytes()))
         )
         port = await emulator.start()
-        bridge = QualisysBridge(BridgeSettings("127.0.0.1", port, rig=RIG, wait_for_subscriber_s=10), bridge_side)
+        bridge = QualisysBridge(BridgeSettings("127.0.0.1", port, rig=RIG, wait_for_subscriber_s=10,
+                                               batch_hold_s=batch_hold_s), bridge_side)
         running = asyncio.create_task(bridge.run())
         try:
             await asyncio.wait_for(emulator.wait_finished(), seconds + 30)
@@ -74,11 +76,13 @@ async def run_qualisys_bench(seconds: float = 60, rate_hz: float = 500) -> dict:
     received = {}
     for arrival_ns, payload in arrivals:
         if payload.startswith(FRAME_MAGIC):
-            received[decode_frame(payload).frame_number] = arrival_ns
+            received.update((frame.frame_number, arrival_ns) for frame in decode_frames(payload))
     latency_ms = np.array([(arrival_ns - sent_ns[number]) / 1e6 for number, arrival_ns in received.items()])
     return {"qualisys": {
         "rate_hz": rate_hz,
         "seconds": seconds,
+        "batch_hold_s": batch_hold_s,
+        "messages": sum(payload.startswith(FRAME_MAGIC) for _, payload in arrivals),
         "markers": len(MARKERS),
         "frames_sent": len(sent_ns),
         "frames": len(received),

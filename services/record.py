@@ -24,7 +24,7 @@ from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, op
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import FoxgloveChannels
 from vmci_stream.io.recording import RecordedMessage, RecordingWriter
-from vmci_stream.wire.frames import decode_frame
+from vmci_stream.wire.frames import decode_frames, held_ns
 from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX
 from vmci_stream.wire.messages import EndOfStream, decode_message
 from vmci_stream.wire.rejections import PayloadError
@@ -65,9 +65,8 @@ class Recorder:
         try:
             while True:
                 for key, payload, arrival in await inbox.take(1024, timeout_s=self.flush_interval_s):
-                    message = self._decode(key, payload)
-                    if message is not None:
-                        self._write(message, arrival + wall_offset, key)
+                    for message, log_time_ns in self._decode(key, payload, arrival + wall_offset):
+                        self._write(message, log_time_ns, key)
                         if isinstance(message, EndOfStream):
                             self.ends[key.rsplit("/", 1)[-1]] += 1
                 if loop.time() - last_flush >= self.flush_interval_s:
@@ -77,25 +76,27 @@ class Recorder:
             for subscriber in subscribers:
                 subscriber.undeclare()
             for key, payload, arrival in inbox.drain():
-                message = self._decode(key, payload)
-                if message is not None:
-                    self._write(message, arrival + wall_offset, key)
+                for message, log_time_ns in self._decode(key, payload, arrival + wall_offset):
+                    self._write(message, log_time_ns, key)
 
     def _write(self, message: RecordedMessage, log_time_ns: int, key: str) -> None:
         self.writer.write(message, log_time_ns, topic=key)
         if self.view is not None:
             self.view.add(message, log_time_ns)
 
-    def _decode(self, key: str, payload: bytes) -> RecordedMessage | None:
+    def _decode(self, key: str, payload: bytes, log_time_ns: int) -> list[tuple[RecordedMessage, int]]:
+        """The messages of a payload with their log times: each frame of a multi-frame payload its own
+        message, logged when it would have arrived alone, so that a replay keeps the recorded pace."""
         try:
             if key.endswith("/frames") and payload[:1] != b"{":
-                return decode_frame(payload)
-            return decode_message(payload)
+                frames = decode_frames(payload)
+                return [(frame, log_time_ns - held_ns(frame.time_ns, frames[-1].time_ns)) for frame in frames]
+            return [(decode_message(payload), log_time_ns)]
         except PayloadError as error:
             if not self.skipped[error.kind]:
                 log.warning("%s: not recorded (%s); further ones of this kind are only counted", key, error)
             self.skipped[error.kind] += 1
-            return None
+            return []
 
 
 async def _record_until_done(recorder: Recorder, duration_s: float | None, ends: int | None) -> None:

@@ -13,9 +13,12 @@ from pathlib import Path
 import zenoh
 
 from vmci_services import encodings
-from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session, wait_matched
+from vmci_services.zenoh_config import (
+    add_batch_hold_argument, add_zenoh_arguments, config_from_args, open_session, wait_matched,
+)
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording import ReplayPlan, read_recording, replay_plan
+from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, decode_frame, frames_per_message
 from vmci_stream.wire.keys import frames_key, labels_key
 from vmci_stream.wire.messages import encode_message
 
@@ -45,12 +48,15 @@ async def replay(
     speed: float = 1.0,
     wait_for: tuple[str, ...] = ("frames",),
     wait_s: float = 10.0,
+    batch_hold_s: float = BATCH_HOLD_S,
 ) -> ReplaySummary:
     """Publish ``plan`` at ``speed`` x the recorded pace (``math.inf``: as fast as possible).
 
     First waits up to ``wait_s`` for a subscriber on each rig's ``wait_for``
     keys (``frames``, ``labels``): publications before that are lost.
     Publishers block rather than drop under congestion, so every frame arrives.
+    Each rig's frames go out as a live source sends them (:class:`FrameBatcher`): several per message,
+    none held longer than ``batch_hold_s`` of the replay's time.
     """
     frames_pubs = {rig: session.declare_publisher(frames_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
                    for rig in plan.rigs}
@@ -64,22 +70,52 @@ async def replay(
             raise NoSubscriberError(f"no subscriber on {'/'.join(wait_for)} of rig(s) {plan.rigs} within {wait_s:g} s")
         for labels in plan.labels:
             labels_pubs[labels.rig].put(encode_message(labels))
+        batchers = {rig: FrameBatcher(_frames_per_message(plan, rig, batch_hold_s)) for rig in plan.rigs}
+        held_until: dict[str, float] = {}
+        """Per rig holding frames: the loop time by which they must be out."""
+
+        def put_frames(rig: str, payload: bytes | None) -> None:
+            held_until.pop(rig, None)
+            if payload is not None:
+                frames_pubs[rig].put(payload, encoding=encodings.FRAME)
+
         loop = asyncio.get_running_loop()
         start = loop.time()
         late = 0.0
         for count, item in enumerate(plan.items):
             due = start + item.offset_s / speed if math.isfinite(speed) else start
+            while held_until and (rig := min(held_until, key=held_until.__getitem__)) and held_until[rig] < due:
+                await asyncio.sleep(max(0.0, held_until[rig] - loop.time()))
+                put_frames(rig, batchers[rig].flush())
             ahead = due - loop.time()
             if ahead > 0:
                 await asyncio.sleep(ahead)
             elif count % _BURST == 0:
                 await asyncio.sleep(0)
             late = max(0.0, loop.time() - due)
-            frames_pubs[item.rig].put(item.payload, encoding=encodings.FRAME if item.is_frame else encodings.JSON)
+            batcher = batchers[item.rig]
+            if not item.is_frame:  # the end of a stream, after its frames
+                put_frames(item.rig, batcher.end_stream())
+                frames_pubs[item.rig].put(item.payload, encoding=encodings.JSON)
+                continue
+            payload = batcher.add(item.payload)
+            if payload is not None:
+                put_frames(item.rig, payload)
+            elif batcher.held == 1:
+                held_until[item.rig] = due + batch_hold_s
+        for rig, batcher in batchers.items():
+            put_frames(rig, batcher.end_stream())
         return ReplaySummary(plan.frames, plan.rigs, loop.time() - start, late if math.isfinite(speed) else 0.0)
     finally:
         for publisher in [*frames_pubs.values(), *labels_pubs.values()]:
             publisher.undeclare()
+
+
+def _frames_per_message(plan: ReplayPlan, rig: str, batch_hold_s: float) -> int:
+    """As a live source of the rig's rate would send (its first frame's ``rate_hz``; 1 without one)."""
+    first = next((item.payload for item in plan.items if item.rig == rig and item.is_frame), None)
+    rate_hz = decode_frame(first).rate_hz if first is not None else None
+    return frames_per_message(rate_hz, batch_hold_s) if rate_hz else 1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -94,6 +130,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-for", nargs="+", choices=["frames", "labels"], default=["frames"],
                         help="keys that must have a subscriber before publishing starts (default: frames; "
                              "add labels when an evaluator must get them)")
+    add_batch_hold_argument(parser)
     add_zenoh_arguments(parser, "connects")
 
 
@@ -117,7 +154,7 @@ def main(args: argparse.Namespace) -> int:
     session = open_session(config_from_args(args))
     try:
         summary = asyncio.run(replay(session, plan, speed=math.inf if args.max else args.speed,
-                                     wait_for=tuple(args.wait_for), wait_s=args.wait))
+                                     wait_for=tuple(args.wait_for), wait_s=args.wait, batch_hold_s=args.batch_hold))
     except NoSubscriberError as error:
         print(f"vmci replay: {error}", file=sys.stderr)
         return 1

@@ -228,16 +228,15 @@ class SegmenterService:
                               rig)
             stream.abandon()
             return
-        if outcome is NOTHING:
-            return
+        if outcome is not NOTHING:
+            self._publish(rig, stream, segments, outcome)
+
+    def _publish(self, rig: str, stream: RigStream, segments: EventOutput, outcome: Outcome) -> None:
+        if outcome.previous is not None:
+            self._publish(rig, stream, segments, outcome.previous)
         if outcome.rejected is not None and outcome.first_of_kind:
             log.warning("rig %s: rejected payload (%s); further ones of this kind are only counted",
                         rig, outcome.rejected)
-        self._publish(rig, stream, segments, outcome, arrival)
-
-    def _publish(self, rig: str, stream: RigStream, segments: EventOutput, outcome: Outcome, arrival: int) -> None:
-        if outcome.previous is not None:
-            self._publish(rig, stream, segments, outcome.previous, arrival)
         now = time.monotonic()
         if outcome.started is not None:
             segments.put(encode_message(outcome.started), now)
@@ -250,7 +249,7 @@ class SegmenterService:
             if self._ros2 is not None:
                 self._ros2.put(encode_string_message(payload.decode()))
         if outcome.events:
-            stream.published(arrival, len(outcome.events))
+            stream.published(outcome.arrival_ns, len(outcome.events))
         if outcome.end is not None:
             segments.put(encode_message(outcome.end), now)
             log.info("rig %s: end of stream %s after %d frames%s", rig, outcome.end.demo or "", outcome.end.frames,
@@ -284,7 +283,7 @@ class SegmenterService:
         for rig, stream in self.streams.items():
             outcome = stream.expire(now, idle_ns)
             if outcome is not None:
-                self._publish(rig, stream, self._publishers[rig][0], outcome, now)
+                self._publish(rig, stream, self._publishers[rig][0], outcome)
 
     async def _publish_metrics(self) -> None:
         interval = self.config.metrics_interval_s

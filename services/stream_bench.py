@@ -27,6 +27,7 @@ from vmci_services.serve import SegmenterService
 from vmci_services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
 from vmci_stream.bench.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
 from vmci_stream.service.config import ServiceConfig
+from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, frames_per_message
 from vmci_stream.service.percentiles import percentiles
 from vmci_stream.wire.messages import EndOfStream, SegmentEvent, decode_message, encode_message
 
@@ -49,9 +50,11 @@ _PREFIX = "bench"
 
 
 # ---------------------------------------------------------------- publisher process
-def publish(endpoint: str, rigs: int, rate_hz: float, duration_s: float, prefix: str = _PREFIX) -> dict[str, float]:
+def publish(endpoint: str, rigs: int, rate_hz: float, duration_s: float, prefix: str = _PREFIX,
+            hold_s: float = BATCH_HOLD_S) -> dict[str, float]:
     """Publish ``rigs`` rigs at ``rate_hz`` for ``duration_s`` in real time on ``<prefix>/<rig>/frames``, frames
-    spread over each period."""
+    spread over each period, each rig's frames sent as a source holding them up to ``hold_s`` does
+    (:func:`~vmci_stream.wire.frames.frames_per_message` frames per message)."""
     source = LoadSource(rate_hz)
     session = zenoh.open(session_config([], [endpoint]))
     names = [f"r{k:03d}" for k in range(rigs)]
@@ -61,6 +64,7 @@ def publish(endpoint: str, rigs: int, rate_hz: float, duration_s: float, prefix:
         if not asyncio.run(wait_matched(publishers, 15.0)):
             raise SystemExit("publisher: no subscriber")
         frames = int(duration_s * rate_hz)
+        batchers = [FrameBatcher(frames_per_message(rate_hz, hold_s)) for _ in names]
         period = 1.0 / rate_hz
         slot = period / rigs
         start = time.perf_counter() + 0.05
@@ -73,11 +77,16 @@ def publish(endpoint: str, rigs: int, rate_hz: float, duration_s: float, prefix:
                     time.sleep(ahead)
                 else:
                     max_lag = max(max_lag, -ahead)
-                publisher.put(source.payload(names[k], k, i), encoding=encodings.FRAME)
+                payload = batchers[k].add(source.payload(names[k], k, i))
+                if payload is not None:
+                    publisher.put(payload, encoding=encodings.FRAME)
         wall = time.perf_counter() - start
-        for name, publisher in zip(names, publishers):
+        for name, publisher, batcher in zip(names, publishers, batchers):
+            if (payload := batcher.flush()) is not None:
+                publisher.put(payload, encoding=encodings.FRAME)
             publisher.put(encode_message(EndOfStream(rig=name, frames=frames)), encoding=encodings.JSON)
-        return {"published": frames * rigs, "wall_s": wall, "max_lag_ms": max_lag * 1e3}
+        return {"published": frames * rigs, "wall_s": wall, "max_lag_ms": max_lag * 1e3,
+                "frames_per_message": batchers[0].frames}
     finally:
         for publisher in publishers:
             publisher.undeclare()
@@ -136,6 +145,7 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
                                 sum(len(s.processing_us.run_values()) for s in streams))
     return {
         "rigs": rigs, "rate_hz": rate_hz, "duration_s": duration_s, "frames": accepted, "published": sent["published"],
+        "frames_per_message": sent["frames_per_message"],
         "dropped": dropped, "rejected": rejected, "sustained": sustained, "backlog_s": round(backlog_s, 3),
         "publisher_max_lag_ms": sent["max_lag_ms"], "publisher_wall_s": round(sent["wall_s"], 3),
         "publisher_kept_pace": publisher_kept_pace,
@@ -216,6 +226,7 @@ async def run_stream_bench(
     busiest = trials.get(best, single)
     return {"stream": {
         "rate_hz": rate_hz,
+        "frames_per_message": single["frames_per_message"],
         "frames": single["frames"],
         "dropped": single["dropped"],
         "latency_ms": single["latency_ms"],
@@ -258,6 +269,7 @@ def main() -> None:
     parser.add_argument("--publish", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--rigs", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--prefix", default=_PREFIX, help=argparse.SUPPRESS)
+    parser.add_argument("--hold", type=float, default=BATCH_HOLD_S, help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, default=500.0, help="source rate in Hz (default 500)")
     parser.add_argument("--duration", type=float, default=30.0, help="single-rig run in seconds (default 30)")
     parser.add_argument("--rig-trial", type=float, default=RIG_TRIAL_S,
@@ -267,7 +279,8 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write the result here")
     args = parser.parse_args()
     if args.publish:
-        print(json.dumps(publish(args.publish, args.rigs, args.rate, args.duration, args.prefix)), flush=True)
+        print(json.dumps(publish(args.publish, args.rigs, args.rate, args.duration, args.prefix, args.hold)),
+              flush=True)
         return
     result = asyncio.run(run_stream_bench(rate_hz=args.rate, duration_s=args.duration, rig_trial_s=args.rig_trial,
                                           max_rigs=args.max_rigs, search_rigs=not args.no_search,

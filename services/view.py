@@ -25,7 +25,8 @@ import zenoh
 
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.io import foxglove_channels
-from vmci_stream.wire.frames import decode_frame
+from vmci_stream.io.recording import RecordedMessage
+from vmci_stream.wire.frames import decode_frames
 from vmci_stream.wire.keys import KEY_PREFIX, key_for
 from vmci_stream.wire.messages import Metrics, decode_message
 from vmci_stream.wire.rejections import PayloadError
@@ -84,13 +85,17 @@ class Relay:
         stamp = sample.timestamp
         now_ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else time.time_ns()
         try:
-            message = decode_frame(payload) if key.endswith("/frames") and payload[:1] != b"{" else \
-                decode_message(payload)
+            messages = decode_frames(payload) if key.endswith("/frames") and payload[:1] != b"{" else \
+                [decode_message(payload)]
         except PayloadError as error:
             if not self.skipped[error.kind]:
                 log.warning("%s: not shown (%s); further ones of this kind are only counted", key, error)
             self.skipped[error.kind] += 1
             return
+        for message in messages:
+            self._show(key, message, now_ns)
+
+    def _show(self, key: str, message: RecordedMessage, now_ns: int) -> None:
         if message.rig not in self._rigs:
             self._rigs.add(message.rig)
             self._advertise(message.rig)

@@ -17,6 +17,7 @@ import zenoh
 
 from vmci_services.session_errors import SessionOpenError, ZenohConfigError
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
+from vmci_stream.wire.frames import BATCH_HOLD_S
 
 
 ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
@@ -156,6 +157,10 @@ _DEFAULTS_HELP: dict[ZenohRole, tuple[str, str]] = {
 }
 
 
+MAX_BATCH_HOLD_S = 1.0
+"""A frame held longer would be late for any controller (their budget is half a second)."""
+
+
 def add_zenoh_arguments(parser: argparse.ArgumentParser, role: ZenohRole) -> None:
     """``--listen``, ``--connect`` and (but for the router, always in router mode) ``--mode``, for every program.
 
@@ -176,6 +181,24 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, role: ZenohRole) -> Non
                        help=f"a full Zenoh configuration file (JSON5: TLS, user/password, access control; default: "
                             f"${ZENOH_CONFIG_ENV} if set); the options above win over it, our safe defaults fill "
                             f"what it leaves unset (docs/multi-host.md)")
+
+
+def add_batch_hold_argument(parser: argparse.ArgumentParser) -> None:
+    """``--batch-hold S`` of the programs that publish frames: how long a frame may wait to go with later ones."""
+    parser.add_argument("--batch-hold", type=_hold_seconds, default=BATCH_HOLD_S, metavar="S",
+                        help="longest a frame waits to be published with later ones, in seconds: fewer messages "
+                             "cost the receiver less CPU (default: %(default)s, 5 frames per message at 500 Hz; "
+                             "0 publishes every frame alone)")
+
+
+def _hold_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not 0 <= value <= MAX_BATCH_HOLD_S:
+        raise argparse.ArgumentTypeError(f"must be between 0 and {MAX_BATCH_HOLD_S:g} s, got {text}")
+    return value
 
 
 def given_options(args: argparse.Namespace) -> set[str]:

@@ -51,7 +51,7 @@ from vmci_stream.qtm.packets import (
     build_xml,
 )
 from vmci_stream.qtm.parameters import Parameters, build_parameters_xml, parse_parameters
-from vmci_stream.wire.frames import FRAME_ENCODING, MocapFrame, decode_frame
+from vmci_stream.wire.frames import FRAME_ENCODING, MocapFrame, decode_frames
 from vmci_stream.wire.keys import frames_key
 from vmci_stream.wire.messages import JSON_ENCODING, EndOfStream, decode_message
 
@@ -104,7 +104,7 @@ class Received:
         # Told apart by their Zenoh encoding, as a receiver may: the bridge names it on every put.
         payload = sample.payload.to_bytes()
         if str(sample.encoding) == FRAME_ENCODING:
-            self.frames.append(decode_frame(payload))
+            self.frames.extend(decode_frames(payload))
         else:
             end = decode_message(payload)
             assert isinstance(end, EndOfStream)

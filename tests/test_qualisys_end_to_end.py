@@ -18,7 +18,7 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
-from vmci_stream.wire.frames import FRAME_MAGIC, MocapFrame, decode_frame
+from vmci_stream.wire.frames import FRAME_MAGIC, MocapFrame, decode_frames
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, decode_message
 
 RATE_HZ = 500.0
@@ -42,7 +42,7 @@ class Observer:
     def _on_frame(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         if payload.startswith(FRAME_MAGIC):
-            self.frames.append(decode_frame(payload))
+            self.frames.extend(decode_frames(payload))
 
     def of(self, kind: type) -> list:
         return [m for m in self.messages if isinstance(m, kind)]

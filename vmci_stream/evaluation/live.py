@@ -31,7 +31,7 @@ from vmci_stream.labelling.examples import LabelledDemo, LabelledSpan, labelled_
 from vmci_stream.labelling.gallery import UNKNOWN
 from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.signal import Downsampler, decimation_factor
-from vmci_stream.wire.frames import FRAME_MAGIC, decode_marker
+from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder
 from vmci_stream.wire.messages import (
     DeadlineScore, DemoScore, EndOfStream, EvaluationReport, Labels, NameScores, SegmentEvent, decode_message,
 )
@@ -105,6 +105,7 @@ class RigEvaluation:
         self.classifier = classifier
         """With a gallery's classifier, the labelled segments are named too (``accuracy_true_segments``)."""
         self.hand_marker = hand_marker
+        self._decoder = MarkerDecoder(hand_marker)
         self.sample_rate_hz = sample_rate_hz
         self.tolerance_s = tolerance_s
         self.labels: dict[str | None, Labels] = {}
@@ -138,8 +139,8 @@ class RigEvaluation:
         self._frames_seen = True
         try:
             if payload[:4] == FRAME_MAGIC:
-                sample = decode_marker(payload, self.hand_marker)
-                self._trajectory.add(sample.time_ns / 1e9, sample.position_mm, sample.rate_hz)
+                for sample in self._decoder.decode_all(payload):
+                    self._trajectory.add(sample.time_ns / 1e9, sample.position_mm, sample.rate_hz)
                 return None
             message = decode_message(payload)
         except PayloadError:

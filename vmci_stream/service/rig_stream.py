@@ -18,7 +18,7 @@ from vmci_stream.events import ChangePoint
 from vmci_stream.labelling.classifier import NearestNeighbour, StreamLabeller, history_samples
 from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
-from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder, MarkerSample
+from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder, MarkerSample, held_ns
 from vmci_stream.wire.messages import (
     EndOfStream, Metrics, Percentiles, SegmentEvent, StartReason, StreamStarted, decode_message,
 )
@@ -73,7 +73,18 @@ class Outcome:
     rejected: PayloadError | None = None
     first_of_kind: bool = False
     previous: Outcome | None = None
-    """Published before this one: the end of the stream that this payload's stream replaces."""
+    """Published before this one: the end of the stream that this payload's stream replaces, or what the
+    earlier frames of the same payload produced."""
+    arrival_ns: int = 0
+    """The triggering frame's arrival (``perf_counter_ns``): for a frame sent with later ones, the payload's
+    arrival less the source time between it and the payload's last frame (see :meth:`RigStream.handle`)."""
+
+
+def _after(earlier: Outcome | None, later: Outcome) -> Outcome:
+    """``later`` to be published after ``earlier`` (and after what ``later`` itself publishes first)."""
+    if earlier is None:
+        return later
+    return replace(later, previous=earlier if later.previous is None else _after(earlier, later.previous))
 
 
 NOTHING = Outcome()
@@ -120,7 +131,8 @@ class RigStream:
         self.processing_us = Samples(1e-3)
         """Per frame: decoding and segmenting it."""
         self.frame_latency_ms = Samples(1e-6)
-        """Per frame: from its arrival (Zenoh's reception stamp) to the end of its processing, queueing included."""
+        """Per frame: from its arrival (Zenoh's reception stamp; for a frame held by the source to be sent with
+        later ones, from when it would have arrived alone) to the end of its processing, queueing included."""
         self.latency_ms = Samples(1e-6)
         """Per event: from the triggering frame's arrival to the event's publication."""
         self.last_payload_ns = time.perf_counter_ns()
@@ -150,39 +162,71 @@ class RigStream:
 
     # ------------------------------------------------------------ payloads
     def handle(self, payload: bytes, arrival_ns: int) -> Outcome:
-        """One payload of the rig's frames key, ``arrival_ns`` its ``perf_counter_ns`` arrival stamp."""
+        """One payload of the rig's frames key, ``arrival_ns`` its ``perf_counter_ns`` arrival stamp.
+
+        A payload of several frames is taken frame by frame, as if each had come alone: the outcomes of its
+        frames are chained in order (:attr:`Outcome.previous`). The frames were held by their source, so
+        each one's latency counts from when it would have arrived alone: the payload's arrival less the
+        source time from it to the payload's last frame (:func:`~vmci_stream.wire.frames.held_ns`, bounded
+        so that forged times cannot skew the figures further). The clock checks use the payload's own arrival.
+        """
         started = time.perf_counter_ns()
-        self.frames_in += 1
         self.last_payload_ns = arrival_ns
-        try:
-            if payload[:1] == b"{":
+        if payload[:1] == b"{":
+            self.frames_in += 1
+            try:
                 outcome = self._end_of_stream(payload, arrival_ns)
-            else:
-                outcome = self._frame(payload, arrival_ns)
+            except PayloadError as error:
+                outcome = self._rejection(error)
+            self._measure(started, arrival_ns)
+            return outcome
+        try:
+            if payload[:4] != FRAME_MAGIC:
+                raise PayloadError("wrong_type", f"not a VMF1 frame nor JSON (starts with {bytes(payload[:8])!r})")
+            samples = self._decoder.decode_all(payload)
         except PayloadError as error:
-            first = error.kind not in self.rejected
-            self.rejected[error.kind] += 1
-            self._rejected_since_accepted += 1
-            outcome = Outcome(rejected=error, first_of_kind=first)
+            self.frames_in += 1
+            outcome = self._rejection(error)
+            self._measure(started, arrival_ns)
+            return outcome
+        last_time_ns = samples[-1].time_ns
+        combined: Outcome | None = None
+        for sample in samples:
+            self.frames_in += 1
+            held = held_ns(sample.time_ns, last_time_ns)
+            try:
+                outcome = self._frame(sample, arrival_ns, arrival_ns - held)
+            except PayloadError as error:
+                outcome = self._rejection(error)
+            if outcome is not NOTHING:
+                combined = _after(combined, outcome)
+            started = self._measure(started, arrival_ns - held)
+        return NOTHING if combined is None else combined
+
+    def _measure(self, started: int, arrival_ns: int) -> int:
+        """Record one frame's processing (since ``started``) and latency; returns now."""
         done = time.perf_counter_ns()
         self.processing_us.add(done - started)
         self.frame_latency_ms.add(done - arrival_ns)
-        return outcome
+        return done
 
-    def _frame(self, payload: bytes, arrival_ns: int) -> Outcome:
-        if payload[:4] != FRAME_MAGIC:
-            raise PayloadError("wrong_type", f"not a VMF1 frame nor JSON (starts with {bytes(payload[:8])!r})")
-        sample = self._decoder.decode(payload)
+    def _rejection(self, error: PayloadError) -> Outcome:
+        first = error.kind not in self.rejected
+        self.rejected[error.kind] += 1
+        self._rejected_since_accepted += 1
+        return Outcome(rejected=error, first_of_kind=first)
+
+    def _frame(self, sample: MarkerSample, arrival_ns: int, latency_from_ns: int) -> Outcome:
         if sample.rig != self.rig:
             raise PayloadError("rig_mismatch", f"frame of rig {sample.rig!r} on the key of rig {self.rig!r}")
         last_time_ns = self._last_time_ns
         if last_time_ns is not None:
             if sample.time_ns <= last_time_ns:
-                return self._against_clock(payload, arrival_ns, sample, PayloadError(
+                return self._against_clock(sample, arrival_ns, latency_from_ns, PayloadError(
                     "time_backwards", f"frame {sample.frame_number} at {sample.time_ns} ns, not after the "
                                       f"previous frame's {last_time_ns} ns"))
             if self._jumps(sample, arrival_ns, last_time_ns, self._last_arrival_ns, self._last_frame_number):
-                return self._against_clock(payload, arrival_ns, sample, PayloadError(
+                return self._against_clock(sample, arrival_ns, latency_from_ns, PayloadError(
                     "time_jump", f"frame {sample.frame_number} at {sample.time_ns} ns, "
                                  f"{(sample.time_ns - last_time_ns) / 1e9:.3g} s after the previous frame, which "
                                  f"arrived {(arrival_ns - self._last_arrival_ns) / 1e9:.3g} s before it and is "
@@ -215,8 +259,8 @@ class RigStream:
             started = StreamStarted(rig=self.rig, run_id=self.run_id, epoch=self.epoch, sequence=self._sequence,
                                     reason=self._start_reason, first_frame_number=sample.frame_number,
                                     first_time_ns=sample.time_ns)
-            return Outcome(started=started, events=self._events(points, arrival_ns))
-        return Outcome(events=self._events(points, arrival_ns)) if points else NOTHING
+            return Outcome(started=started, events=self._events(points, latency_from_ns), arrival_ns=latency_from_ns)
+        return Outcome(events=self._events(points, latency_from_ns), arrival_ns=latency_from_ns) if points else NOTHING
 
     def _jumps(self, sample: MarkerSample, arrival_ns: int, since_time_ns: int, since_arrival_ns: int,
                since_frame_number: int) -> bool:
@@ -229,7 +273,7 @@ class RigStream:
         explained_ns = max(arrival_ns - since_arrival_ns, numbered_ns, 0)
         return sample.time_ns - since_time_ns - explained_ns > self._max_jump_ns
 
-    def _against_clock(self, payload: bytes, arrival_ns: int, sample: MarkerSample,
+    def _against_clock(self, sample: MarkerSample, arrival_ns: int, latency_from_ns: int,
                        refusal: PayloadError) -> Outcome:
         """A frame the stream's clock refuses: refused, unless it completes a run of ``clock_change_frames``
         that agree with each other, which restarts the stream on the new clock with this frame."""
@@ -240,8 +284,8 @@ class RigStream:
         self._disagreeing_frame = sample.frame_number
         if self._disagreeing < self._clock_change_frames:
             raise refusal
-        ended = self._end(None, arrival_ns, reason="clock_changed")
-        return replace(self._frame(payload, arrival_ns), previous=ended)
+        ended = self._end(None, latency_from_ns, reason="clock_changed")
+        return replace(self._frame(sample, arrival_ns, latency_from_ns), previous=ended)
 
     def _segmenter_for(self, rate_hz: float | None) -> StreamSegmenter:
         if rate_hz is None:
@@ -289,7 +333,7 @@ class RigStream:
         end = EndOfStream(rig=self.rig, demo=demo, frames=self._epoch_frames, epoch=self.epoch, run_id=self.run_id,
                           sequence=self._sequence, timed_out=reason == "idle_timeout")
         self._new_epoch(reason)
-        return Outcome(events=events, end=end)
+        return Outcome(events=events, end=end, arrival_ns=arrival_ns)
 
     def _new_epoch(self, reason: StartReason) -> None:
         self._segmenter, self._labeller, self._last_time_ns, self._epoch_frames = None, None, None, 0

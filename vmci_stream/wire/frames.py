@@ -20,8 +20,12 @@ MCAP recordings store (in the form Foxglove reads; the binary layout it cannot).
     ...     ...   marker_count x (u8 name_len, UTF-8 name)
     ...     24*n  marker_count x 3 x f64 positions in mm, NaN where occluded
 
-The size is fully determined by the header and the names: a payload of any
-other size is rejected as ``wrong_size``.
+A frame's size is fully determined by its header and names. A payload holds
+one frame, or up to ``MAX_FRAMES_PER_PAYLOAD`` frames of one rig back to back
+(oldest first), each a complete ``VMF1`` frame: a source at hundreds of hertz
+sends a few frames per message, because the receiver's cost is mostly per
+message (Zenoh's receive path and the wake-up of its loop), not per byte. A
+payload whose frames do not end exactly at its end is rejected as ``wrong_size``.
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ FRAME_ENCODING = "application/vnd.vmci.vmf1"
 _FRAME_HEADER = struct.Struct("<4sqIdBB")
 _FIXED_FIELDS = struct.Struct("<4sqId")
 _NAMES_CACHE_LIMIT = 4096
+MAX_FRAMES_PER_PAYLOAD = 64
+"""Most frames one payload may hold: bounds what one message costs the receiver before it is refused."""
 
 
 def _nan_for_null(value: object) -> object:
@@ -136,6 +142,95 @@ def encode_frame_values(rig: str, frame_number: int, time_ns: int, rate_hz: floa
     ))
 
 
+BATCH_HOLD_S = 0.01
+"""How long a source may hold a frame to send it with later ones, by default: 10 ms adds at most that to a
+frame's latency (a fiftieth of a controller's half-second decision budget) and at 500 Hz sends five frames per
+message, a fifth of the receiver's per-message cost."""
+
+
+MAX_HELD_NS = 250_000_000
+"""Most time a frame is taken to have waited at its source (:func:`held_ns`): sources hold frames for
+milliseconds, and a payload's times are not trusted further."""
+
+
+def held_ns(time_ns: int, last_time_ns: int) -> int:
+    """How long the source held a frame (at ``time_ns``) to send it with later ones, up to the payload's last
+    frame (at ``last_time_ns``), in source time: its arrival alone would have been that much earlier."""
+    return min(max(last_time_ns - time_ns, 0), MAX_HELD_NS)
+
+
+def frames_per_message(rate_hz: float, hold_s: float = BATCH_HOLD_S) -> int:
+    """Frames a source at ``rate_hz`` sends per message so that none waits longer than ``hold_s`` (at least 1).
+
+    Examples
+    --------
+    >>> frames_per_message(500.0), frames_per_message(60.0), frames_per_message(500.0, hold_s=0.0)
+    (5, 1, 1)
+    """
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"rate_hz must be a positive number, got {rate_hz}")
+    if not (math.isfinite(hold_s) and hold_s >= 0):
+        raise ValueError(f"hold_s must be a non-negative number of seconds, got {hold_s}")
+    return max(1, min(MAX_FRAMES_PER_PAYLOAD, int(rate_hz * hold_s + 1e-9)))
+
+
+class FrameBatcher:
+    """One rig's ``VMF1`` frames grouped into payloads of up to ``frames`` frames, oldest first.
+
+    :meth:`add` returns the payload to send once ``frames`` frames are held; a source sends what is held
+    with :meth:`flush` when its stream pauses (its hold time runs out), so that no frame waits for a next
+    one that may not come, and calls :meth:`end_stream` when a stream ends.
+
+    A stream's first frame goes out alone, then ``frames`` at a time. The segmenter samples every
+    ``factor``-th frame from a stream's first (:class:`~vmci_stream.stream.signal.Downsampler`), so when
+    ``frames`` divides the factor (5 divides 25, from 500 Hz to 20 Hz) every frame it samples, the ones
+    that can trigger an event, is the last of its payload and waits for no later frame.
+
+    Examples
+    --------
+    >>> batcher = FrameBatcher(2)
+    >>> payloads = [encode_frame_values("rig1", k, k * 2_000_000, 500.0, ("hand",), [0.0, 0.0, float(k)])
+    ...             for k in range(4)]
+    >>> [batcher.add(p) is not None for p in payloads], batcher.held
+    ([True, False, True, False], 1)
+    >>> [sample.position_mm[2] for sample in MarkerDecoder("hand").decode_all(batcher.end_stream())]
+    [3.0]
+    """
+
+    def __init__(self, frames: int) -> None:
+        if not (isinstance(frames, int) and 1 <= frames <= MAX_FRAMES_PER_PAYLOAD):
+            raise ValueError(f"frames per message must be an integer in 1..{MAX_FRAMES_PER_PAYLOAD}, got {frames!r}")
+        self.frames = frames
+        self._held: list[bytes] = []
+        self._streaming = False
+
+    @property
+    def held(self) -> int:
+        """Frames waiting to be sent."""
+        return len(self._held)
+
+    def add(self, frame: bytes) -> bytes | None:
+        """Hold one frame; the payload to send when there is one (``frames`` held, or a stream's first frame)."""
+        if self.frames == 1 or not self._streaming:
+            self._streaming = True
+            return frame
+        self._held.append(frame)
+        return self.flush() if len(self._held) >= self.frames else None
+
+    def flush(self) -> bytes | None:
+        """The payload of the held frames (None when none is held); nothing is held afterwards."""
+        if not self._held:
+            return None
+        payload = b"".join(self._held)
+        self._held.clear()
+        return payload
+
+    def end_stream(self) -> bytes | None:
+        """:meth:`flush`, and the next frame is the first of a new stream."""
+        self._streaming = False
+        return self.flush()
+
+
 class _Names(NamedTuple):
     rig: str
     names: tuple[str, ...]
@@ -215,6 +310,45 @@ def decode_frame(data: bytes) -> MocapFrame:
     )
 
 
+def split_frames(data: bytes) -> list[bytes]:
+    """The ``VMF1`` frames of a payload, oldest first (a one-frame payload is returned as it is).
+
+    Only the framing is checked here (magic, sizes, the frame count); each frame's content is checked
+    when it is decoded.
+    """
+    size = len(data)
+    frames: list[bytes] = []
+    at = 0
+    while at < size:
+        if len(frames) == MAX_FRAMES_PER_PAYLOAD:
+            raise PayloadError("malformed", f"more than {MAX_FRAMES_PER_PAYLOAD} frames in one payload")
+        if not data.startswith(FRAME_MAGIC, at):
+            raise PayloadError("wrong_type", f"not a VMF1 frame at byte {at} (starts with {bytes(data[at:at + 8])!r})")
+        names_at = at + _FRAME_HEADER.size
+        if names_at > size:
+            raise PayloadError("wrong_size", f"{size} bytes, truncated inside the header of the frame at byte {at}")
+        end = names_at + data[at + _NAMES_AT]
+        for _ in range(data[at + _NAMES_AT + 1]):
+            if end >= size:
+                raise PayloadError("wrong_size", f"{size} bytes, truncated inside the names of the frame at byte {at}")
+            end += 1 + data[end]
+        end += 24 * data[at + _NAMES_AT + 1]
+        if end > size:
+            raise PayloadError("wrong_size", f"{size} bytes, truncated inside the frame at byte {at}")
+        if at == 0 and end == size:
+            return [data]
+        frames.append(bytes(data[at:end]))
+        at = end
+    if not frames:
+        raise PayloadError("wrong_size", "an empty payload")
+    return frames
+
+
+def decode_frames(data: bytes) -> list[MocapFrame]:
+    """Every frame of a payload of one or more ``VMF1`` frames, oldest first (:func:`decode_frame` each)."""
+    return [decode_frame(frame) for frame in split_frames(data)]
+
+
 _XYZ = struct.Struct("<3d")
 
 
@@ -258,10 +392,32 @@ class MarkerDecoder:
         self._rig = ""
         self._fields: struct.Struct | None = None
 
+    def decode_all(self, data: bytes) -> list[MarkerSample]:
+        """The marker of every frame of a payload of one or more ``VMF1`` frames, oldest first; one bad frame
+        refuses the whole payload.
+
+        Frames of one layout back to back are read at fixed offsets, with no split.
+        """
+        size = self._size
+        if len(data) == size:
+            return [self.decode(data)]
+        count = len(data) // size if size > 0 else 0
+        if count < 2 or count * size != len(data) or count > MAX_FRAMES_PER_PAYLOAD:
+            return [self.decode(frame) for frame in split_frames(data)]
+        block, magic, fields, names_at = self._block, FRAME_MAGIC, self._fields, _NAMES_AT
+        samples = []
+        for at in range(0, len(data), size):
+            if not (data.startswith(magic, at) and data.startswith(block, at + names_at)):
+                return [self.decode(frame) for frame in split_frames(data)]
+            samples.append(self._sample(*fields.unpack_from(data, at)))  # type: ignore[union-attr]
+        return samples
+
     def decode(self, data: bytes) -> MarkerSample:
         if len(data) != self._size or not data.startswith(self._block, _NAMES_AT) or not data.startswith(FRAME_MAGIC):
             return self._learn(data)
-        time_ns, frame_number, rate_hz, x, y, z = self._fields.unpack_from(data)  # type: ignore[union-attr]
+        return self._sample(*self._fields.unpack_from(data))  # type: ignore[union-attr]
+
+    def _sample(self, time_ns: int, frame_number: int, rate_hz: float, x: float, y: float, z: float) -> MarkerSample:
         if not 0.0 <= rate_hz < math.inf:
             raise PayloadError("malformed", f"rate_hz {rate_hz} is not a non-negative number")
         total = x + y + z

@@ -1,0 +1,204 @@
+"""Several frames per message: the layout, its refusals, and a rig's stream taking them as if they came alone."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import pytest
+import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vmci_services.replay import replay
+from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_stream.bench.stream_load import LoadSource
+from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.io.recording import DEFAULT_RECORDING, read_recording, replay_plan
+from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
+from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
+from vmci_stream.stream.pipeline import SegmenterParams
+from vmci_stream.wire.frames import (
+    MAX_FRAMES_PER_PAYLOAD, MAX_HELD_NS, FrameBatcher, MarkerDecoder, decode_frame, decode_frames,
+    encode_frame_values, frames_per_message, split_frames,
+)
+from vmci_stream.wire.keys import frames_key
+from vmci_stream.wire.messages import EndOfStream, encode_message
+from vmci_stream.wire.rejections import PayloadError
+
+RIG = "rig1"
+NAMES = ("Elbow", HAND_MARKER)
+PERIOD_NS = 2_000_000
+
+
+def frame(k: int, hand: tuple[float, float, float] = (1.0, 2.0, 3.0), names: tuple[str, ...] = NAMES) -> bytes:
+    coordinates = [0.0, 0.0, 0.0] * (len(names) - 1) + [hand[0] + k, hand[1], hand[2]]
+    return encode_frame_values(RIG, k, k * PERIOD_NS, 500.0, names, coordinates)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(0, 2**31), min_size=1, max_size=MAX_FRAMES_PER_PAYLOAD), st.booleans())
+def test_a_payload_of_frames_decodes_as_its_frames_one_by_one(numbers: list[int], learnt: bool) -> None:
+    frames = [frame(n) for n in numbers]
+    decoder = MarkerDecoder(HAND_MARKER)
+    if learnt:  # the fixed-offset path: the layout is known from an earlier payload
+        decoder.decode(frames[0])
+    alone = MarkerDecoder(HAND_MARKER)
+    assert decoder.decode_all(b"".join(frames)) == [alone.decode(f) for f in frames]
+    assert decode_frames(b"".join(frames)) == [decode_frame(f) for f in frames]
+    assert split_frames(b"".join(frames)) == frames
+
+
+def test_frames_of_different_layouts_share_a_payload() -> None:
+    frames = [frame(1), frame(2, names=(HAND_MARKER,)), frame(3, names=("Thumb", "Index", HAND_MARKER))]
+    decoder = MarkerDecoder(HAND_MARKER)
+    decoder.decode(frames[0])
+    samples = decoder.decode_all(b"".join(frames))
+    assert [s.frame_number for s in samples] == [1, 2, 3]
+    assert [s.position_mm[0] for s in samples] == [2.0, 3.0, 4.0]
+
+
+@pytest.mark.parametrize(("payload", "kind"), [
+    (b"".join([frame(1), frame(2)])[:-1], "wrong_size"),  # the last frame cut short
+    (b"".join([frame(1), frame(2), b"VMF1"]), "wrong_size"),  # a header cut short
+    (b"".join([frame(1), b"junk", frame(2)]), "wrong_type"),  # bytes between frames
+    (b"".join(frame(k) for k in range(MAX_FRAMES_PER_PAYLOAD + 1)), "malformed"),
+    (b"".join([frame(1), frame(2, hand=(math.inf, 0.0, 0.0)), frame(3)]), "non_finite"),
+])
+def test_one_bad_frame_refuses_the_whole_payload(payload: bytes, kind: str) -> None:
+    for learnt in (False, True):
+        decoder = MarkerDecoder(HAND_MARKER)
+        if learnt:
+            decoder.decode(frame(0))
+        with pytest.raises(PayloadError) as error:
+            decoder.decode_all(payload)
+        assert error.value.kind == kind
+    stream = RigStream(RIG, SegmenterParams(), HAND_MARKER, None)
+    stream.handle(frame(0), time.perf_counter_ns())
+    outcome = stream.handle(payload, time.perf_counter_ns())
+    assert outcome.rejected is not None and outcome.rejected.kind == kind
+    assert (stream.frames_accepted, sum(stream.rejected.values())) == (1, 1)  # nothing of it was taken
+
+
+def test_the_batcher_sends_a_streams_first_frame_alone_then_a_message_per_frames() -> None:
+    batcher = FrameBatcher(3)
+    sent = [batcher.add(frame(k)) for k in range(8)]
+    assert [len(split_frames(p)) if p else 0 for p in sent] == [1, 0, 0, 3, 0, 0, 3, 0]
+    assert batcher.held == 1 and len(split_frames(batcher.flush())) == 1 and batcher.flush() is None
+    assert batcher.add(frame(9)) is None  # still the same stream: held
+    assert len(split_frames(batcher.end_stream())) == 1
+    assert batcher.add(frame(10)) == frame(10)  # a new stream's first frame goes at once
+    assert FrameBatcher(1).add(frame(1)) == frame(1)
+    for bad in (0, MAX_FRAMES_PER_PAYLOAD + 1, 2.0):
+        with pytest.raises(ValueError):
+            FrameBatcher(bad)  # type: ignore[arg-type]
+
+
+def test_frames_per_message_keeps_every_frame_within_its_hold() -> None:
+    assert [frames_per_message(r) for r in (60.0, 100.0, 500.0, 1000.0, 1e9)] == [1, 1, 5, 10, MAX_FRAMES_PER_PAYLOAD]
+    assert frames_per_message(500.0, hold_s=0.0) == 1
+    for rate, hold in ((0.0, 0.01), (math.nan, 0.01), (500.0, -1.0), (500.0, math.inf)):
+        with pytest.raises(ValueError):
+            frames_per_message(rate, hold)
+
+
+def _outcomes(outcome: Outcome) -> list[Outcome]:
+    """The chain of a payload's outcomes in publication order."""
+    chain = []
+    while outcome is not NOTHING and outcome is not None:
+        chain.append(outcome)
+        outcome = outcome.previous  # type: ignore[assignment]
+    return chain[::-1]
+
+
+def _run(frames_per: int, payloads: list[bytes]) -> tuple[RigStream, list[Outcome], list[int]]:
+    """A rig's stream fed ``payloads`` sent ``frames_per`` to a message; outcomes and each message's arrival."""
+    stream = RigStream(RIG, SegmenterParams(), HAND_MARKER, None, run_id=1)
+    batcher = FrameBatcher(frames_per)
+    outcomes: list[Outcome] = []
+    arrivals: list[int] = []
+    messages = [m for m in (batcher.add(p) for p in payloads) if m is not None]
+    messages += [m for m in (batcher.end_stream(), encode_message(EndOfStream(rig=RIG, frames=len(payloads))))
+                 if m is not None]
+    start = time.perf_counter_ns()
+    for message in messages:
+        arrival = start + len(decode_frames(message)) * PERIOD_NS if message[:1] != b"{" else start
+        start = arrival
+        arrivals.append(arrival)
+        outcomes += _outcomes(stream.handle(message, arrival))
+    return stream, outcomes, arrivals
+
+
+def _events(outcomes: list[Outcome]) -> list[tuple[object, ...]]:
+    return [(e.status, e.sample_index, e.segment_start_index, e.trigger_frame_number, e.sequence)
+            for o in outcomes for e in o.events]
+
+
+def test_a_rigs_stream_decides_the_same_however_its_frames_are_grouped() -> None:
+    source = LoadSource(500.0)
+    payloads = [source.payload(RIG, 0, i) for i in range(500 * 40)]
+    alone, alone_outcomes, _ = _run(1, payloads)
+    assert len(_events(alone_outcomes)) > 10
+    for frames_per in (frames_per_message(500.0), 7, MAX_FRAMES_PER_PAYLOAD):
+        grouped, outcomes, arrivals = _run(frames_per, payloads)
+        assert _events(outcomes) == _events(alone_outcomes), frames_per
+        assert [o.started.first_frame_number for o in outcomes if o.started] == [1]
+        assert (grouped.frames_in, grouped.frames_accepted, grouped.dropped) == (
+            alone.frames_in, alone.frames_accepted, 0)
+        assert len(grouped.processing_us.interval) == min(alone.frames_in, 1 << 14)  # one figure per frame
+
+
+def test_at_500_hz_every_frame_that_triggers_events_ends_its_message() -> None:
+    # 5 frames per message divide the 25 frames between segmentation samples: a frame that triggers events
+    # waited for no later frame, so its latency counts from its message's arrival. (A stream without long
+    # occlusions: after one the segmenter restarts on whichever frame comes next, and this alignment is lost
+    # until the next stream.)
+    recording, _ = simulate_demonstration(SimulationParams(rate_hz=500.0, reaches=12), seed=3)
+    hand = recording.marker(HAND_MARKER)
+    assert not math.isnan(hand.sum())
+    payloads = [encode_frame_values(RIG, k + 1, k * PERIOD_NS, 500.0, (HAND_MARKER,), list(map(float, hand[k])))
+                for k in range(len(hand))]
+    _, outcomes, arrivals = _run(frames_per_message(500.0), payloads)
+    triggering = [o.arrival_ns for o in outcomes if o.events and o.end is None]
+    assert len(triggering) > 10 and set(triggering) <= set(arrivals)
+
+
+def test_a_frames_latency_counts_from_when_it_would_have_come_alone_within_a_bound() -> None:
+    stream = RigStream(RIG, SegmenterParams(), HAND_MARKER, None)
+    stream.handle(frame(0), time.perf_counter_ns())
+    arrival = time.perf_counter_ns()
+    forged_span = [encode_frame_values(RIG, 1, 1, 500.0, NAMES, [0.0] * 6),
+                   encode_frame_values(RIG, 2, 10**10, 500.0, NAMES, [0.0] * 6)]  # 10 s of source time apart
+    stream.handle(b"".join(forged_span), arrival)
+    latencies = list(stream.frame_latency_ms.interval)[-2:]
+    assert MAX_HELD_NS - 10**7 <= latencies[0] - latencies[1] <= MAX_HELD_NS  # held 10 s, counted 0.25 s
+
+
+async def test_replay_sends_a_500_hz_recordings_frames_five_to_a_message_in_order_and_on_time() -> None:
+    endpoint = free_loopback_endpoint()
+    publisher_side = zenoh.open(session_config([endpoint], []))
+    subscriber_side = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
+    received: list[tuple[int, bytes]] = []
+    subscriber = subscriber_side.declare_subscriber(
+        frames_key(RIG), lambda sample: received.append((time.perf_counter_ns(), sample.payload.to_bytes())))
+    try:
+        recording = read_recording(DEFAULT_RECORDING)
+        plan = replay_plan(recording, rig=RIG, frame_limit=500)
+        assert decode_frame(next(i.payload for i in plan.items if i.is_frame)).rate_hz == 500.0
+        for hold_s, per_message in ((0.01, 5), (0.0, 1)):
+            received.clear()
+            summary = await replay(publisher_side, plan, speed=1.0, batch_hold_s=hold_s)
+            deadline = time.monotonic() + 10
+            while not (received and received[-1][1][:1] == b"{") and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+            frames = [decode_frame(f) for _, payload in received if payload[:1] != b"{" for f in split_frames(payload)]
+            assert [f.frame_number for f in frames] == [decode_frame(i.payload).frame_number
+                                                        for i in plan.items if i.is_frame]
+            sizes = [len(split_frames(p)) for _, p in received if p[:1] != b"{"]
+            assert sizes[0] == 1 and set(sizes[1:-1]) == {per_message}, hold_s
+            assert summary.wall_s == pytest.approx(499 / 500, abs=0.25)  # real time: a second for 500 frames
+    finally:
+        subscriber.undeclare()
+        subscriber_side.close()
+        publisher_side.close()
