@@ -1,8 +1,8 @@
 """Footprint benchmark (``vmci bench --footprint``): what ``vmci serve`` costs a small computer.
 
 Each figure is measured on a real ``vmci serve`` process (``python -m vmci_services.cli serve``) fed over
-loopback Zenoh by a separate publisher process of the same checkout, sending 500 Hz frames in real time as
-that checkout's sources do (with this one, ``frames_per_message`` frames per message):
+loopback Zenoh by a separate publisher process sending 500 Hz frames in real time as each code's sources
+do (this code's ``frames_per_message`` frames per message; the baseline's one):
 start-up to the first log line, idle RSS and CPU, RSS and CPU with 1 and with 8 rigs after
 ``seconds``, and the engine step (``vmci bench``'s shared-demos run at 20 Hz). With ``--baseline PYTHON``
 every figure is also measured for the interpreter of another checkout (the code before a change), in
@@ -26,6 +26,7 @@ from pathlib import Path
 
 from vmci_services.stream_bench import PUBLISHER_SLACK_S
 from vmci_services.zenoh_config import free_loopback_endpoint, session_config
+from vmci_stream.wire.frames import BATCH_HOLD_S
 
 _PREFIX = "vmci"
 READY_LINE = "segmenting"
@@ -91,16 +92,17 @@ class ServiceProcess:
             self.process.wait()
 
 
-def _publish(python: str, endpoint: str, rigs: int, seconds: float) -> subprocess.Popen[str]:
+def _publish(endpoint: str, rigs: int, seconds: float, hold_s: float) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [python, "-m", "vmci_services.stream_bench", "--publish", endpoint, "--rigs", str(rigs),
-         "--rate", "500", "--duration", str(seconds), "--prefix", _PREFIX], stdout=subprocess.PIPE, text=True)
+        [sys.executable, "-m", "vmci_services.stream_bench", "--publish", endpoint, "--rigs", str(rigs),
+         "--rate", "500", "--duration", str(seconds), "--prefix", _PREFIX, "--hold", str(hold_s)],
+        stdout=subprocess.PIPE, text=True)
 
 
-def _under_load(pid: int, endpoint: str, rigs: int, seconds: float, python: str = sys.executable) -> dict[str, float]:
+def _under_load(pid: int, endpoint: str, rigs: int, seconds: float, hold_s: float = BATCH_HOLD_S) -> dict[str, float]:
     """CPU fraction of one core and RSS of process ``pid`` while ``rigs`` 500 Hz rigs stream for ``seconds``,
-    sent by ``python``'s publisher (each code's own source: how many frames it sends per message)."""
-    publisher = _publish(python, endpoint, rigs, seconds)
+    their frames held up to ``hold_s`` to go several per message (0: each alone)."""
+    publisher = _publish(endpoint, rigs, seconds, hold_s)
     time.sleep(_SETTLE_S)
     cpu_before, wall_before = cpu_s(pid), time.perf_counter()
     out, _ = publisher.communicate(timeout=seconds + 60)
@@ -111,7 +113,7 @@ def _under_load(pid: int, endpoint: str, rigs: int, seconds: float, python: str 
     fraction = cpu / wall
     return {"rigs": rigs, "cpu_fraction": round(fraction, 4), "cpu_fraction_per_rig": round(fraction / rigs, 4),
             "rss_mb": round(rss_mb(pid), 1), "published": sent["published"],
-            "frames_per_message": sent.get("frames_per_message", 1),
+            "frames_per_message": sent["frames_per_message"],
             "publisher_kept_pace": sent["wall_s"] <= seconds + PUBLISHER_SLACK_S}
 
 
@@ -122,7 +124,8 @@ def _start_to_ready_s(python: str, wrap: list[str]) -> float:
     return service.start_to_ready_s
 
 
-def _idle_and_one_rig(python: str, wrap: list[str], seconds: float, idle_s: float) -> dict[str, object]:
+def _idle_and_one_rig(python: str, wrap: list[str], seconds: float, idle_s: float,
+                      hold_s: float) -> dict[str, object]:
     service = ServiceProcess(python, wrap)
     try:
         time.sleep(1.0)
@@ -131,15 +134,15 @@ def _idle_and_one_rig(python: str, wrap: list[str], seconds: float, idle_s: floa
         time.sleep(idle_s)
         idle_cpu = (cpu_s(service.pid) - cpu_before) / idle_s
         return {"idle_rss_mb": round(idle_rss, 1), "idle_cpu_fraction": round(idle_cpu, 4),
-                "one_rig": _under_load(service.pid, service.endpoint, 1, seconds, python)}
+                "one_rig": _under_load(service.pid, service.endpoint, 1, seconds, hold_s)}
     finally:
         service.stop()
 
 
-def _eight_rigs(python: str, wrap: list[str], seconds: float) -> dict[str, object]:
+def _eight_rigs(python: str, wrap: list[str], seconds: float, hold_s: float) -> dict[str, object]:
     service = ServiceProcess(python, wrap)
     try:
-        return {"eight_rigs": _under_load(service.pid, service.endpoint, 8, seconds, python)}
+        return {"eight_rigs": _under_load(service.pid, service.endpoint, 8, seconds, hold_s)}
     finally:
         service.stop()
 
@@ -216,12 +219,14 @@ def run_footprint_bench(
             start_times[name].append(_start_to_ready_s(python, prefix))
     for name in pythons:
         figures[name]["start_to_ready_s"] = round(statistics.median(start_times[name]), 3)
+    # The code before several frames per message read one frame per payload: its rigs send each frame alone.
+    holds = {"this": BATCH_HOLD_S, "baseline": 0.0}
     for name, python in pythons.items():
         progress(f"{name}: idle {idle_s:g} s, then 1 rig for {seconds:g} s")
-        figures[name].update(_idle_and_one_rig(python, prefix, seconds, idle_s))
+        figures[name].update(_idle_and_one_rig(python, prefix, seconds, idle_s, holds[name]))
     for name, python in pythons.items():
         progress(f"{name}: 8 rigs for {seconds:g} s")
-        figures[name].update(_eight_rigs(python, prefix, seconds))
+        figures[name].update(_eight_rigs(python, prefix, seconds, holds[name]))
         progress(f"{name}: {json.dumps(figures[name])}")
     progress(f"bare Zenoh subscriber, 1 rig for {seconds:g} s")
     result: dict[str, object] = {"footprint": figures, "bare_zenoh_subscriber_one_rig": _bare_floor(seconds),

@@ -187,7 +187,8 @@ def add_batch_hold_argument(parser: argparse.ArgumentParser) -> None:
     """``--batch-hold S`` of the programs that publish frames: how long a frame may wait to go with later ones."""
     parser.add_argument("--batch-hold", type=_hold_seconds, default=BATCH_HOLD_S, metavar="S",
                         help="longest a frame waits to be published with later ones, in seconds: fewer messages "
-                             "cost the receiver less CPU (default: %(default)s, 5 frames per message at 500 Hz; "
+                             "cost the receiver less CPU (default: %(default)s, one 20 Hz segmentation period: 25 frames per "
+                             "message at 500 Hz, each ending with the frame the segmenter samples; "
                              "0 publishes every frame alone)")
 
 

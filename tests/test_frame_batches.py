@@ -96,7 +96,10 @@ def test_the_batcher_sends_a_streams_first_frame_alone_then_a_message_per_frames
 
 
 def test_frames_per_message_keeps_every_frame_within_its_hold() -> None:
-    assert [frames_per_message(r) for r in (60.0, 100.0, 500.0, 1000.0, 1e9)] == [1, 1, 5, 10, MAX_FRAMES_PER_PAYLOAD]
+    # The default hold is one 20 Hz segmentation period: a message per segmentation sample at any rate.
+    assert [frames_per_message(r) for r in (20.0, 60.0, 100.0, 500.0, 1000.0, 1e9)] == [1, 3, 5, 25, 50,
+                                                                                        MAX_FRAMES_PER_PAYLOAD]
+    assert frames_per_message(500.0, hold_s=0.01) == 5
     assert frames_per_message(500.0, hold_s=0.0) == 1
     for rate, hold in ((0.0, 0.01), (math.nan, 0.01), (500.0, -1.0), (500.0, math.inf)):
         with pytest.raises(ValueError):
@@ -150,7 +153,7 @@ def test_a_rigs_stream_decides_the_same_however_its_frames_are_grouped() -> None
 
 
 def test_at_500_hz_every_frame_that_triggers_events_ends_its_message() -> None:
-    # 5 frames per message divide the 25 frames between segmentation samples: a frame that triggers events
+    # 25 frames per message, the 25 frames between segmentation samples: a frame that triggers events
     # waited for no later frame, so its latency counts from its message's arrival. (A stream without long
     # occlusions: after one the segmenter restarts on whichever frame comes next, and this alignment is lost
     # until the next stream.)
@@ -175,7 +178,7 @@ def test_a_frames_latency_counts_from_when_it_would_have_come_alone_within_a_bou
     assert MAX_HELD_NS - 10**7 <= latencies[0] - latencies[1] <= MAX_HELD_NS  # held 10 s, counted 0.25 s
 
 
-async def test_replay_sends_a_500_hz_recordings_frames_five_to_a_message_in_order_and_on_time() -> None:
+async def test_replay_sends_a_500_hz_recordings_frames_a_segmentation_period_to_a_message_in_order_on_time() -> None:
     endpoint = free_loopback_endpoint()
     publisher_side = zenoh.open(session_config([endpoint], []))
     subscriber_side = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
@@ -186,7 +189,7 @@ async def test_replay_sends_a_500_hz_recordings_frames_five_to_a_message_in_orde
         recording = read_recording(DEFAULT_RECORDING)
         plan = replay_plan(recording, rig=RIG, frame_limit=500)
         assert decode_frame(next(i.payload for i in plan.items if i.is_frame)).rate_hz == 500.0
-        for hold_s, per_message in ((0.01, 5), (0.0, 1)):
+        for hold_s, per_message in ((0.05, 25), (0.01, 5), (0.0, 1)):
             received.clear()
             summary = await replay(publisher_side, plan, speed=1.0, batch_hold_s=hold_s)
             deadline = time.monotonic() + 10

@@ -142,15 +142,18 @@ def encode_frame_values(rig: str, frame_number: int, time_ns: int, rate_hz: floa
     ))
 
 
-BATCH_HOLD_S = 0.01
-"""How long a source may hold a frame to send it with later ones, by default: 10 ms adds at most that to a
-frame's latency (a fiftieth of a controller's half-second decision budget) and at 500 Hz sends five frames per
-message, a fifth of the receiver's per-message cost."""
+BATCH_HOLD_S = 0.05
+"""How long a source may hold a frame to send it with later ones, by default: one period of the segmenter's
+default 20 Hz. A message then carries the frames of one segmentation sample (25 at 500 Hz, 3 at 60 Hz) and
+ends with the frame that completes it (:class:`FrameBatcher`), so segment events wait for no held frame;
+only other consumers of the raw frames see them up to 50 ms late. On a 2-core VM each message costs the
+receiving service hundreds of microseconds of CPU in thread wake-ups (Zenoh's, its event loop's), whatever
+its size: 20 messages a second instead of 500 is most of what one rig costs it (``vmci bench --footprint``)."""
 
 
 MAX_HELD_NS = 250_000_000
 """Most time a frame is taken to have waited at its source (:func:`held_ns`): sources hold frames for
-milliseconds, and a payload's times are not trusted further."""
+tens of milliseconds, and a payload's times are not trusted further."""
 
 
 def held_ns(time_ns: int, last_time_ns: int) -> int:
@@ -165,7 +168,7 @@ def frames_per_message(rate_hz: float, hold_s: float = BATCH_HOLD_S) -> int:
     Examples
     --------
     >>> frames_per_message(500.0), frames_per_message(60.0), frames_per_message(500.0, hold_s=0.0)
-    (5, 1, 1)
+    (25, 3, 1)
     """
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz must be a positive number, got {rate_hz}")
@@ -183,8 +186,8 @@ class FrameBatcher:
 
     A stream's first frame goes out alone, then ``frames`` at a time. The segmenter samples every
     ``factor``-th frame from a stream's first (:class:`~vmci_stream.stream.signal.Downsampler`), so when
-    ``frames`` divides the factor (5 divides 25, from 500 Hz to 20 Hz) every frame it samples, the ones
-    that can trigger an event, is the last of its payload and waits for no later frame.
+    ``frames`` divides the factor (as the default hold makes it: 25 frames from 500 Hz to 20 Hz) every frame
+    it samples, the ones that can trigger an event, is the last of its payload and waits for no later frame.
 
     Examples
     --------
