@@ -35,6 +35,7 @@ from vmci_stream.bench.soak import (
     rss_bytes, soak_chunks, soak_simulation,
 )
 from vmci_stream.errors import InputError
+from vmci_stream.wire.frames import FrameBatcher, frames_per_message
 from vmci_stream.evaluation.event_sequence import EventSequence
 from vmci_stream.io.recording import read_recording
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
@@ -186,20 +187,30 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
         resume = lead // 2  # waiting for half the lead to drain amortises the wake-ups
         stream_start = time.perf_counter()
         next_progress = stream_start + PROGRESS_INTERVAL_S
+        # As a live source sends them: several frames per message (the hold is the source's, not the soak's).
+        batcher = FrameBatcher(frames_per_message(rate_hz))
+
+        def send(payload: bytes | None) -> None:
+            if payload is not None:
+                frames.put(payload, encoding=encodings.FRAME)
+
         for chunk in soak_chunks(simulation, seed, rig):
             reference.push(chunk)
             for payload in chunk.payloads:
                 if published - watch.frames_in >= lead:
+                    send(batcher.flush())  # what is waited for must be out
                     watch.wait(lambda m: published - m.frames_in <= resume, f"frame {published - resume}",
                                processes.check_alive)
-                frames.put(payload, encoding=encodings.FRAME)
+                send(batcher.add(payload))
                 published += 1
                 if published == checkpoint_frames:
+                    send(batcher.flush())
                     first = drained(f"frame {published} (the checkpoint)")
             now = time.perf_counter()
             if now >= next_progress:
                 next_progress = now + PROGRESS_INTERVAL_S
                 _progress(progress, published, rate_hz, hours, now - stream_start, watch.latest)
+        send(batcher.end_stream())
         end = drained(f"frame {published} (the end)")
         assert first is not None  # the checkpoint lies at or before half the stream
         frames.put(encode_message(EndOfStream(rig=rig, demo="soak", frames=published)), encoding=encodings.JSON)
