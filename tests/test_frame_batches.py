@@ -152,19 +152,22 @@ def test_a_rigs_stream_decides_the_same_however_its_frames_are_grouped() -> None
         assert len(grouped.processing_us.interval) == min(alone.frames_in, 1 << 14)  # one figure per frame
 
 
-def test_at_500_hz_every_frame_that_triggers_events_ends_its_message() -> None:
-    # 25 frames per message, the 25 frames between segmentation samples: a frame that triggers events
-    # waited for no later frame, so its latency counts from its message's arrival. (A stream without long
-    # occlusions: after one the segmenter restarts on whichever frame comes next, and this alignment is lost
-    # until the next stream.)
+def test_at_500_hz_every_frame_that_triggers_events_ends_its_message_even_after_a_long_occlusion() -> None:
+    # 25 frames per message, the 25 frames between segmentation samples: a frame that triggers events waited
+    # for no later frame, so its latency counts from its message's arrival. A long occlusion restarts the
+    # segmenter; it restarts on the stream's sampling grid, so that still holds after it.
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=500.0, reaches=12), seed=3)
-    hand = recording.marker(HAND_MARKER)
-    assert not math.isnan(hand.sum())
+    hand = recording.marker(HAND_MARKER).copy()
+    middle = len(hand) // 2
+    hand[middle : middle + 251] = math.nan  # 0.5 s: longer than the 0.25 s bridged
     payloads = [encode_frame_values(RIG, k + 1, k * PERIOD_NS, 500.0, (HAND_MARKER,), list(map(float, hand[k])))
                 for k in range(len(hand))]
-    _, outcomes, arrivals = _run(frames_per_message(500.0), payloads)
-    triggering = [o.arrival_ns for o in outcomes if o.events and o.end is None]
-    assert len(triggering) > 10 and set(triggering) <= set(arrivals)
+    stream, outcomes, arrivals = _run(frames_per_message(500.0), payloads)
+    assert stream.metrics(interval_s=1.0, queue_depth=0, queue_capacity=1).gaps == 1
+    triggering = [(o.events[0].trigger_frame_number, o.arrival_ns) for o in outcomes if o.events and o.end is None]
+    after = [frame for frame, _ in triggering if frame > middle + 251]
+    assert len(triggering) > 10 and len(after) > 3
+    assert {arrival for _, arrival in triggering} <= set(arrivals)
 
 
 def test_a_frames_latency_counts_from_when_it_would_have_come_alone_within_a_bound() -> None:

@@ -234,7 +234,8 @@ class StreamSegmenter:
 
     Occluded frames (NaN) are bridged by linear interpolation when the gap is at most
     ``bridge_gap_s``; a longer gap ends the current segment (its change points are
-    flushed) and restarts the engine with fresh state, keeping the normalisation.
+    flushed) and restarts the engine with fresh state, keeping the normalisation and the
+    sampling grid (the frames sampled after the gap are those the stream would have sampled).
     Sample indices and times of the emitted change points are those of the whole stream.
 
     Examples
@@ -350,10 +351,13 @@ class StreamSegmenter:
                 bridged = (1 - w) * np.asarray(last_position) + w * position
                 self._frame(last_time + w * (time_s - last_time), tuple(bridged.tolist()))
             return []
-        # A long gap: the movement across it is unknown, so segmentation restarts after it.
+        # A long gap: the movement across it is unknown, so segmentation restarts after it, on the stream's
+        # sampling grid: a source sending a segmentation period of frames per message ends each message with a
+        # frame this samples (FrameBatcher), and after the gap it still does.
         self.restarts += 1
         emitted = self._end_engine()
-        self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample)
+        phase = (self._downsampler.phase + missing) % self._downsampler.factor
+        self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample, phase=phase)
         self._normaliser._previous = None
         return emitted
 

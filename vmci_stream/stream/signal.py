@@ -86,8 +86,11 @@ class Downsampler:
     [True, False, False, True]
     """
 
-    def __init__(self, source_rate_hz: float, target_rate_hz: float, mode: DownsampleMode = "filter") -> None:
+    def __init__(self, source_rate_hz: float, target_rate_hz: float, mode: DownsampleMode = "filter", *,
+                 phase: int = 0) -> None:
         self.factor = decimation_factor(source_rate_hz, target_rate_hz)
+        if not (isinstance(phase, int) and 0 <= phase < self.factor):
+            raise ValueError(f"phase must be an integer in [0, {self.factor}), got {phase!r}")
         if mode not in ("filter", "pick"):
             raise ValueError(f"downsample mode must be 'filter' or 'pick', got {mode!r}")
         self.mode = mode
@@ -97,7 +100,12 @@ class Downsampler:
             self._zi = step_steady_state(self._b0, self._b1, self._b2, self._a1, self._a2)
         self._z1: list[float] | None = None
         self._z2: list[float] | None = None
-        self._phase = 0
+        self._phase = phase
+
+    @property
+    def phase(self) -> int:
+        """Where the next frame falls in the cycle of ``factor`` frames: 0 when it is sampled."""
+        return self._phase
 
     @property
     def state_bytes(self) -> int:
