@@ -14,8 +14,11 @@ import zenoh
 POLL_S = 0.001
 """How long the loop sleeps, in polling mode, when it found the queue empty: frames wait at most about this
 long (the event loop's timers have millisecond resolution)."""
-IDLE_WAKE_S = 0.02
-"""Longest sleep in doorbell mode without a frame: what an idle service wakes for."""
+IDLE_WAKE_S = 0.25
+"""Longest sleep in doorbell mode without a frame: what an idle service wakes for, and the most a frame
+waits when Zenoh rang for it before the loop slept and queued it after the loop looked (the next message's
+ring comes sooner at any live rate). Every wake-up costs hundreds of microseconds of CPU on a small VM: at
+0.02 s they were most of what a rig sending 20 messages a second cost."""
 BUSY_FRAMES_PER_S = 1500.0
 """Above this many frames per second (three 500 Hz rigs) the doorbell's Python callback per frame costs more
 than polling (``vmci bench --footprint``: at eight 500 Hz rigs it took more CPU than the 1 ms poll), so the
@@ -91,9 +94,10 @@ class FrameQueue:
         self._window_frames += len(taken)
         return taken
 
-    async def next_batch(self, limit: int) -> list[tuple[str, bytes, int]]:
+    async def next_batch(self, limit: int, wait_s: float | None = None) -> list[tuple[str, bytes, int]]:
         """Up to ``limit`` samples, as :meth:`take`; when none is queued, wait for one first (doorbell at low
-        load, a ``POLL_S`` poll at high load), at most ``idle_wake_s``, then return what is there (maybe none)."""
+        load, a ``POLL_S`` poll at high load), at most ``wait_s`` (default ``idle_wake_s``), then return what
+        is there (maybe none)."""
         taken = self.take(limit)
         self._track_load()
         if taken:
@@ -106,7 +110,7 @@ class FrameQueue:
         taken = self.take(limit)  # a frame that came before the doorbell could see the loop asleep
         if not taken:
             try:
-                async with asyncio.timeout(self.idle_wake_s):
+                async with asyncio.timeout(self.idle_wake_s if wait_s is None else wait_s):
                     await self._bell.wait()
             except TimeoutError:
                 pass

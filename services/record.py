@@ -24,7 +24,7 @@ from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, op
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import FoxgloveChannels
 from vmci_stream.io.recording import RecordedMessage, RecordingWriter
-from vmci_stream.wire.frames import decode_frames, held_ns
+from vmci_stream.wire.frames import decode_frames
 from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX
 from vmci_stream.wire.messages import EndOfStream, decode_message
 from vmci_stream.wire.rejections import PayloadError
@@ -86,11 +86,10 @@ class Recorder:
 
     def _decode(self, key: str, payload: bytes, log_time_ns: int) -> list[tuple[RecordedMessage, int]]:
         """The messages of a payload with their log times: each frame of a multi-frame payload its own
-        message, logged when it would have arrived alone, so that a replay keeps the recorded pace."""
+        message, all logged when the payload arrived (the log times stay in the order they were written)."""
         try:
             if key.endswith("/frames") and payload[:1] != b"{":
-                frames = decode_frames(payload)
-                return [(frame, log_time_ns - held_ns(frame.time_ns, frames[-1].time_ns)) for frame in frames]
+                return [(frame, log_time_ns) for frame in decode_frames(payload)]
             return [(decode_message(payload), log_time_ns)]
         except PayloadError as error:
             if not self.skipped[error.kind]:

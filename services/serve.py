@@ -46,6 +46,8 @@ QUIET_METRICS_EVERY = 10
 """A rig that sent nothing since its last metrics gets them only every this many intervals (a heartbeat):
 after a flood of fresh names, metrics for every rig each interval cost the service a core's tenth."""
 
+HELD_EVENTS_CHECK_S = 0.02
+"""How often the loop looks whether held events may go out while there are some (see :class:`EventOutput`)."""
 MATCH_GRACE_S = 2.0
 """How long a new rig's events wait for a subscriber to match before they are published anyway."""
 
@@ -179,7 +181,8 @@ class SegmenterService:
         self.ready.set()
         try:
             while True:
-                batch = await queue.next_batch(_BATCH)
+                # Held events are flushed between batches: while some wait, the loop looks often.
+                batch = await queue.next_batch(_BATCH, HELD_EVENTS_CHECK_S if self._holding else None)
                 self.queue_depth = len(batch)
                 for key, payload, arrival in batch:
                     self._handle(key, payload, arrival)
