@@ -81,18 +81,31 @@ def test_one_bad_frame_refuses_the_whole_payload(payload: bytes, kind: str) -> N
     assert (stream.frames_accepted, sum(stream.rejected.values())) == (1, 1)  # nothing of it was taken
 
 
-def test_the_batcher_sends_a_streams_first_frame_alone_then_a_message_per_frames() -> None:
+def _sizes(sent: list[bytes | None]) -> list[int]:
+    return [len(split_frames(p)) if p else 0 for p in sent]
+
+
+def test_the_batcher_sends_a_streams_first_frame_alone_then_groups_on_the_grid_of_frame_numbers() -> None:
     batcher = FrameBatcher(3)
-    sent = [batcher.add(frame(k)) for k in range(8)]
-    assert [len(split_frames(p)) if p else 0 for p in sent] == [1, 0, 0, 3, 0, 0, 3, 0]
+    assert _sizes([batcher.add(frame(k)) for k in range(100, 108)]) == [1, 0, 0, 3, 0, 0, 3, 0]
     assert batcher.held == 1 and len(split_frames(batcher.flush())) == 1 and batcher.flush() is None
-    assert batcher.add(frame(9)) is None  # still the same stream: held
-    assert len(split_frames(batcher.end_stream())) == 1
-    assert batcher.add(frame(10)) == frame(10)  # a new stream's first frame goes at once
+    assert batcher.add(frame(108)) is None  # still the stream's grid: 108 is held, 109 ends its group
+    # Frame 109, which would end the group, is lost: the next group's first frame sends the held one on.
+    assert _sizes([batcher.add(frame(k)) for k in (110, 111, 112)]) == [1, 0, 3]
+    assert _sizes([batcher.end_stream(), batcher.add(frame(7))]) == [0, 1]  # a new stream's first frame: at once
+    assert _sizes([batcher.add(frame(3))]) == [1]  # numbers that go back: a new numbering, a new grid
     assert FrameBatcher(1).add(frame(1)) == frame(1)
     for bad in (0, MAX_FRAMES_PER_PAYLOAD + 1, 2.0):
         with pytest.raises(ValueError):
             FrameBatcher(bad)  # type: ignore[arg-type]
+
+
+def test_a_frame_in_which_a_marker_reappears_goes_at_once_and_the_grid_stays() -> None:
+    batcher = FrameBatcher(5)
+    hidden = (math.nan,) * 3
+    sent = [batcher.add(frame(k, hand=hidden if k in (2, 3) else (1.0, 2.0, 3.0))) for k in range(12)]
+    # 0 alone; 1-3 held (2 and 3 occluded); 4: the hand is back, so 1-4 go now; 5 ends its group; 10 too.
+    assert _sizes(sent) == [1, 0, 0, 0, 4, 1, 0, 0, 0, 0, 5, 0]
 
 
 def test_frames_per_message_keeps_every_frame_within_its_hold() -> None:
@@ -202,7 +215,9 @@ async def test_replay_sends_a_500_hz_recordings_frames_a_segmentation_period_to_
             assert [f.frame_number for f in frames] == [decode_frame(i.payload).frame_number
                                                         for i in plan.items if i.is_frame]
             sizes = [len(split_frames(p)) for _, p in received if p[:1] != b"{"]
-            assert sizes[0] == 1 and set(sizes[1:-1]) == {per_message}, hold_s
+            # Whole groups, but where a marker reappears (the recording has occlusions): that frame goes at once.
+            assert sizes[0] == 1 and max(sizes) == per_message, hold_s
+            assert sizes.count(per_message) >= 0.8 * len(frames) / per_message, hold_s
             assert summary.wall_s == pytest.approx(499 / 500, abs=0.25)  # real time: a second for 500 frames
     finally:
         subscriber.undeclare()

@@ -177,17 +177,29 @@ def frames_per_message(rate_hz: float, hold_s: float = BATCH_HOLD_S) -> int:
     return max(1, min(MAX_FRAMES_PER_PAYLOAD, int(rate_hz * hold_s + 1e-9)))
 
 
+_FRAME_NUMBER = struct.Struct("<I")
+
+
+def _occlusions(frame: bytes) -> tuple[bool, ...]:
+    """Which markers of an encoded frame are occluded (NaN), in frame order."""
+    count = frame[_NAMES_AT + 1]
+    values = struct.unpack_from(f"<{3 * count}d", frame, len(frame) - 24 * count)
+    return tuple(x != x for x in values[::3])
+
+
 class FrameBatcher:
     """One rig's ``VMF1`` frames grouped into payloads of up to ``frames`` frames, oldest first.
 
-    :meth:`add` returns the payload to send once ``frames`` frames are held; a source sends what is held
-    with :meth:`flush` when its stream pauses (its hold time runs out), so that no frame waits for a next
-    one that may not come, and calls :meth:`end_stream` when a stream ends.
-
-    A stream's first frame goes out alone, then ``frames`` at a time. The segmenter samples every
-    ``factor``-th frame from a stream's first (:class:`~vmci_stream.stream.signal.Downsampler`), so when
-    ``frames`` divides the factor (as the default hold makes it: 25 frames from 500 Hz to 20 Hz) every frame
-    it samples, the ones that can trigger an event, is the last of its payload and waits for no later frame.
+    Frames go out in groups on the stream's grid of frame numbers: the stream's first frame alone, then
+    each group ends with the frame numbered ``first + n * frames``. The segmenter samples every
+    ``factor``-th frame from a stream's first (:class:`~vmci_stream.stream.signal.Downsampler`; bridged
+    occlusions and lost frames keep its count in step with the frame numbers), so when ``frames`` divides
+    the factor (as the default hold makes it: 25 frames from 500 Hz to 20 Hz) every frame it samples ends
+    its payload and waits for no later frame. A frame in which an occluded marker reappears goes out at
+    once with what is held: it completes the samples bridged across the occlusion, which can decide
+    change points. A source sends what is held with :meth:`flush` when its stream pauses (the hold time
+    runs out), so that no frame waits for a next one that may not come, and calls :meth:`end_stream` when
+    a stream ends.
 
     Examples
     --------
@@ -205,7 +217,10 @@ class FrameBatcher:
             raise ValueError(f"frames per message must be an integer in 1..{MAX_FRAMES_PER_PAYLOAD}, got {frames!r}")
         self.frames = frames
         self._held: list[bytes] = []
-        self._streaming = False
+        self._first: int | None = None
+        """The stream's first frame number: the grid's origin."""
+        self._group = 0
+        self._occluded: tuple[bool, ...] = ()
 
     @property
     def held(self) -> int:
@@ -213,12 +228,32 @@ class FrameBatcher:
         return len(self._held)
 
     def add(self, frame: bytes) -> bytes | None:
-        """Hold one frame; the payload to send when there is one (``frames`` held, or a stream's first frame)."""
-        if self.frames == 1 or not self._streaming:
-            self._streaming = True
+        """Hold one encoded frame; the payload to send when there is one (its group is complete, or the frame
+        must go at once)."""
+        if self.frames == 1:
             return frame
+        number = _FRAME_NUMBER.unpack_from(frame, 12)[0]
+        occluded = _occlusions(frame)
+        reappeared = len(occluded) == len(self._occluded) and any(
+            before and not now for before, now in zip(self._occluded, occluded))
+        self._occluded = occluded
+        if self._first is None or not 0 <= number - self._first < 2**31:  # a new stream, or a new numbering
+            out = self._held[:]
+            self._held.clear()
+            self._first = number
+        else:
+            out = []
+        offset = number - self._first
+        group = -(-offset // self.frames)
+        if self._held and group != self._group:  # the frame that ended the held group was lost
+            out += self._held
+            self._held.clear()
+        self._group = group
         self._held.append(frame)
-        return self.flush() if len(self._held) >= self.frames else None
+        if offset % self.frames == 0 or reappeared:
+            out += self._held
+            self._held.clear()
+        return b"".join(out) if out else None
 
     def flush(self) -> bytes | None:
         """The payload of the held frames (None when none is held); nothing is held afterwards."""
@@ -229,8 +264,9 @@ class FrameBatcher:
         return payload
 
     def end_stream(self) -> bytes | None:
-        """:meth:`flush`, and the next frame is the first of a new stream."""
-        self._streaming = False
+        """:meth:`flush`, and the next frame starts a new stream (and grid)."""
+        self._first = None
+        self._occluded = ()
         return self.flush()
 
 
