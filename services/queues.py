@@ -20,9 +20,10 @@ waits when Zenoh rang for it before the loop slept and queued it after the loop 
 ring comes sooner at any live rate). Every wake-up costs hundreds of microseconds of CPU on a small VM: at
 0.02 s they were most of what a rig sending 20 messages a second cost."""
 BUSY_FRAMES_PER_S = 1500.0
-"""Above this many frames per second (three 500 Hz rigs) the doorbell's Python callback per frame costs more
-than polling (``vmci bench --footprint``: at eight 500 Hz rigs it took more CPU than the 1 ms poll), so the
-queue polls. It rings again below half of it."""
+"""Above this many payloads per second (three 500 Hz rigs sending each frame alone; 60 rigs sending 25 frames
+per message) the doorbell's Python callback per payload costs more than polling (``vmci bench --footprint``:
+at eight 500 Hz rigs of single frames it took more CPU than the 1 ms poll), so the queue polls. It rings
+again below half of it. The cost is per payload, however many frames it holds."""
 _RATE_WINDOW_S = 0.5
 _RING_BEFORE_FRAME_POLLS = 5
 
