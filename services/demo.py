@@ -26,7 +26,7 @@ from vmci_services.serve import SegmenterService
 from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording import DEFAULT_RECORDING, ReplayPlan, read_recording, replay_plan
-from vmci_stream.service.config import ServiceConfig
+from vmci_stream.service.config import ServiceConfig, ZenohSettings
 from vmci_stream.service.percentiles import percentiles
 
 log = logging.getLogger("vmci.demo")
@@ -42,8 +42,7 @@ async def run_demo(plans: list[ReplayPlan], *, speed: float, output_dir: Path | 
     The evaluation stops after ``timeout_s`` (default: a minute more than twice the recordings' duration);
     the result's ``awaiting`` then names what it still waited for."""
     endpoint = free_loopback_endpoint()
-    config = (config or ServiceConfig()).model_copy(update={
-        "zenoh": ServiceConfig().zenoh.model_copy(update={"listen": [endpoint], "connect": []})})
+    config = (config or ServiceConfig()).replace(zenoh=ZenohSettings(listen=[endpoint], connect=[]))
     sessions = [zenoh.open(session_config([endpoint], [], timestamping=True)),
                 zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint])),
                 zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))]

@@ -20,6 +20,7 @@ import threading
 import time
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
@@ -152,7 +153,7 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
     endpoint = free_loopback_endpoint()
     config = ServiceConfig(zenoh=ZenohSettings(listen=[endpoint]))
     config_path = workdir / "serve.json"
-    config_path.write_text(json.dumps(config.model_dump(mode="json"), indent=1), encoding="utf-8")
+    config_path.write_text(json.dumps(msgspec.to_builtins(config), indent=1), encoding="utf-8")
     log_path = workdir / "serve.log"
     chunks = list(soak_chunks(soak_simulation(stream_s / 3600.0, rate_hz), seed, DRILL_RIG))
     payloads = [payload for chunk in chunks for payload in chunk.payloads]
@@ -259,7 +260,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"vmci drill: failed: {error}", file=sys.stderr)
         return 1
     if args.json:
-        print(json.dumps({**report.model_dump(), "cpu_added_by_flood": report.cpu_added_by_flood,
+        print(json.dumps({**msgspec.to_builtins(report), "cpu_added_by_flood": report.cpu_added_by_flood,
                           "passed": report.passed}, indent=1))
     else:
         print(f"drill: {report.foreign_messages_on_good_keys} foreign messages on {report.good_rig}'s keys; "

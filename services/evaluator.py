@@ -22,6 +22,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from vmci_services import encodings
@@ -159,13 +160,13 @@ class LiveEvaluator:
             plot_segmentation(png, trajectory.time_s, trajectory.position_mm, outcome.true_boundaries_s,
                               outcome.detected_boundaries_s, f"{report.rig} {report.demo or ''}".strip(),
                               decided_at_s=outcome.decided_at_s, named_segments_s=outcome.named_segments_s)
-            report = report.model_copy(update={"plot": str(png)})
+            report = msgspec.structs.replace(report, plot=str(png))
         if report.labels is not None and report.labels.segments_scored:
             confusion_png = plot_confusion(self.output_dir / f"{stem}_confusion.png", report.labels.confusion_table(),
                                            f"{report.rig} {report.demo or ''}: names of the detected segments")
-            report = report.model_copy(update={"confusion_plot": str(confusion_png)})
+            report = msgspec.structs.replace(report, confusion_plot=str(confusion_png))
         self.output_dir.mkdir(parents=True, exist_ok=True)
-        (self.output_dir / f"{stem}.json").write_text(report.model_dump_json(indent=1), encoding="utf-8")
+        (self.output_dir / f"{stem}.json").write_text(json.dumps(msgspec.to_builtins(report), indent=1), encoding="utf-8")
         return report
 
     def write_summary(self) -> Path | None:
@@ -178,7 +179,7 @@ class LiveEvaluator:
                            f"names of the detected segments, {summary['demonstrations']} demonstrations")
         path = self.output_dir / "summary.json"
         path.write_text(json.dumps({"summary": summary,
-                                    "reports": [r.model_dump() for r in self.result.reports]}, indent=1),
+                                    "reports": msgspec.to_builtins(self.result.reports)}, indent=1),
                         encoding="utf-8")
         return path
 
@@ -308,7 +309,7 @@ def main_live(args: argparse.Namespace) -> int:
         result = asyncio.run(evaluate())
     finally:
         session.close()
-    text = json.dumps({"summary": result.summary(), "reports": [r.model_dump() for r in result.reports]}, indent=1)
+    text = json.dumps({"summary": result.summary(), "reports": msgspec.to_builtins(result.reports)}, indent=1)
     if getattr(args, "json", None) is not None and str(args.json) != "-":
         Path(args.json).write_text(text + "\n", encoding="utf-8")
     print(text)

@@ -42,9 +42,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
+import msgspec
 import numpy as np
 import zenoh
-from pydantic import BaseModel
 from qtm_rt import QRTCommandException, QRTConnection, QRTEvent, QRTPacket
 from qtm_rt.protocol import QTMProtocol
 
@@ -84,7 +84,7 @@ class QtmUnavailable(ConnectionError):
     """QTM cannot be reached, or refused the session."""
 
 
-class BridgeCounters(BaseModel):
+class BridgeCounters(msgspec.Struct, kw_only=True):
     frames: int = 0
     """Frames published."""
     lost: int = 0
@@ -97,7 +97,7 @@ class BridgeCounters(BaseModel):
     protocol_errors: int = 0
 
 
-class BridgeStatus(BaseModel):
+class BridgeStatus(msgspec.Struct, frozen=True, kw_only=True):
     rig: str
     event: StatusEvent
     time_ns: int
@@ -111,11 +111,11 @@ class BridgeStatus(BaseModel):
 
 
 def encode_status(status: BridgeStatus) -> bytes:
-    return status.model_dump_json().encode()
+    return msgspec.json.encode(status)
 
 
 def decode_status(data: bytes) -> BridgeStatus:
-    return BridgeStatus.model_validate_json(data)
+    return msgspec.json.decode(data, type=BridgeStatus)
 
 
 @dataclass(frozen=True)
@@ -446,7 +446,7 @@ class QualisysBridge:
     def _publish_status(self, event: StatusEvent, detail: str = "", *, lost: int = 0) -> None:
         self._status.put(encode_status(BridgeStatus(
             rig=self.settings.rig, event=event, time_ns=time.time_ns(), frame_number=self._last_frame_number,
-            lost=lost, detail=detail, counters=self.counters.model_copy(),
+            lost=lost, detail=detail, counters=msgspec.structs.replace(self.counters),
         )))
 
     async def _report_loop(self) -> None:

@@ -19,6 +19,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from vmci_services import encodings
@@ -29,7 +30,7 @@ from vmci_services.zenoh_config import (
 from vmci_stream.errors import FileFormatError
 from vmci_stream.labelling.classifier import NearestNeighbour
 from vmci_stream.labelling.gallery import Gallery, check_rate, read_gallery
-from vmci_stream.service.config import ServiceConfig, load_config, parse_config
+from vmci_stream.service.config import ServiceConfig, parse_config, read_config_payload
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
 from vmci_stream.wire.keys import is_literal_rig, key_for, rig_of_key
 from vmci_stream.wire.messages import encode_message
@@ -244,7 +245,7 @@ class SegmenterService:
             log.info("rig %s: stream started (%s), epoch %d from frame %d", rig, outcome.started.reason,
                      outcome.started.epoch, outcome.started.first_frame_number)
         for event in outcome.events:
-            event = event.model_copy(update={"wall_time_ns": time.time_ns()})
+            event = msgspec.structs.replace(event, wall_time_ns=time.time_ns())
             payload = encode_message(event)
             segments.put(payload, now)
             if self._ros2 is not None:
@@ -331,16 +332,17 @@ def config_with_overrides(args: argparse.Namespace) -> tuple[ServiceConfig, set[
     """The configuration with the command line's options applied, and which of the Zenoh ``mode``, ``listen``
     and ``connect`` were given (in the file's ``[zenoh]`` or on the command line: they win over a Zenoh
     configuration file)."""
-    config = load_config(args.config) if args.config else ServiceConfig()
-    explicit = config.zenoh.model_fields_set | given_options(args)
-    zenoh_settings = config.zenoh.model_copy(update={
+    source = args.config or "command line"
+    payload = read_config_payload(args.config) if args.config else {}
+    config = parse_config(payload, source)  # a valid file is a table of tables: its [zenoh] keys are what it sets
+    explicit = set(payload.get("zenoh", {})) | given_options(args)  # type: ignore[union-attr]
+    settings = msgspec.to_builtins(config)
+    settings["zenoh"].update({
         name: value for name, value in (("listen", args.listen), ("connect", args.connect), ("mode", args.mode),
                                         ("config_file", args.zenoh_config and str(args.zenoh_config)))
         if value is not None})
-    return parse_config({**config.model_dump(), "zenoh": zenoh_settings.model_dump(),
-                         **({"rigs": args.rig} if args.rig else {}),
-                         **({"gallery": args.gallery} if getattr(args, "gallery", None) else {})},
-                        args.config or "command line"), explicit
+    return parse_config({**settings, **({"rigs": args.rig} if args.rig else {}),
+                         **({"gallery": args.gallery} if getattr(args, "gallery", None) else {})}, source), explicit
 
 
 def load_service_gallery(config: ServiceConfig) -> Gallery | None:

@@ -26,6 +26,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TextIO
 
+import msgspec
 import zenoh
 
 from vmci_services import encodings
@@ -149,7 +150,7 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
     if not 0 < lead <= config.queue_capacity // 2:
         raise InputError(f"--lead must be 1..{config.queue_capacity // 2} (half the segmenter's queue), got {lead}")
     config_path = workdir / "serve.json"
-    config_path.write_text(json.dumps(config.model_dump(mode="json"), indent=1), encoding="utf-8")
+    config_path.write_text(json.dumps(msgspec.to_builtins(config), indent=1), encoding="utf-8")
     recording_path = workdir / "soak.mcap"
     checkpoint_frames = max(1, round(min(checkpoint_hours, hours / 2) * 3600.0 * rate_hz))
     reference = OfflineReference(config.segmenter, rate_hz)
@@ -297,7 +298,7 @@ def main(args: argparse.Namespace) -> int:
           f"{report.state_bytes_first_hour} B -> {report.state_bytes_end} B")
     print(f"  {'passed' if report.passed else 'FAILED'}")
     if args.json is not None:
-        args.json.write_text(report.model_dump_json(indent=1) + "\n", encoding="utf-8")
+        args.json.write_text(json.dumps(report.as_json(), indent=1) + "\n", encoding="utf-8")
     return 0 if report.passed else 1
 
 

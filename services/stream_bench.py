@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from vmci_services import encodings
@@ -28,7 +29,7 @@ from vmci_services.zenoh_config import free_loopback_endpoint, session_config, w
 from vmci_stream.bench.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.service.percentiles import percentiles
-from vmci_stream.wire.messages import EndOfStream, SegmentEvent, decode_message, encode_message
+from vmci_stream.wire.messages import EndOfStream, Percentiles, SegmentEvent, decode_message, encode_message
 
 SUSTAINED_BACKLOG_S = 1.0
 PUBLISHER_SLACK_S = 0.5
@@ -177,9 +178,8 @@ def _keep_event(sample: zenoh.Sample, events: list[SegmentEvent]) -> None:
         events.append(message)
 
 
-def _rounded(summary: object) -> dict[str, float | int | None]:
-    values = summary.model_dump()  # type: ignore[attr-defined]
-    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in values.items()}
+def _rounded(summary: Percentiles) -> dict[str, float | int | None]:
+    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in msgspec.structs.asdict(summary).items()}
 
 
 # ---------------------------------------------------------------- the benchmark

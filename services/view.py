@@ -27,7 +27,7 @@ from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.io import foxglove_channels
 from vmci_stream.wire.frames import decode_frame
 from vmci_stream.wire.keys import KEY_PREFIX, key_for
-from vmci_stream.wire.messages import Metrics, decode_message
+from vmci_stream.wire.messages import Metrics, decode_message, encode_message
 from vmci_stream.wire.rejections import PayloadError
 from vmci_stream.wire.schemas import MODELS, schema_bytes
 
@@ -98,7 +98,7 @@ class Relay:
             self._view.add(message, now_ns)
         if isinstance(message, Metrics):
             self._sink.write_view(key, "vmci.metrics", "jsonschema", schema_bytes(MODELS["metrics"]), "json",
-                                  message.model_dump_json(exclude_none=True).encode(), now_ns)
+                                  encode_message(message), now_ns)
 
     def _advertise(self, rig: str) -> None:
         """A rig's log and metrics channels from its first sample on, so that a client watching has subscribed

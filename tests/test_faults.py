@@ -12,6 +12,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgspec
 import pytest
 import zenoh
 
@@ -285,8 +286,8 @@ async def test_a_segmenter_killed_mid_stream_restarts_with_fresh_state_and_says_
 ) -> None:
     endpoint = free_loopback_endpoint()
     config = tmp_path / "serve.json"
-    config.write_text(ServiceConfig(rigs=["crash"], metrics_interval_s=0.1,
-                                    zenoh=ZenohSettings(listen=[endpoint])).model_dump_json())
+    config.write_bytes(msgspec.json.encode(ServiceConfig(rigs=["crash"], metrics_interval_s=0.1,
+                                                         zenoh=ZenohSettings(listen=[endpoint]))))
     stream = simulated("crash", 150, seed=5)
     killed_at, back_at = 3600, 4200  # frames: 60 s of stream, then 10 s while no segmenter runs
     first = processes(["serve", "--config", str(config)])

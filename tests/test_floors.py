@@ -22,7 +22,7 @@ from conftest import REPO
 
 CONSTRAINTS = REPO / "constraints-floors.txt"
 FLOOR_TESTS = [f"tests/{name}.py" for name in (
-    "test_messages",          # pydantic, hypothesis: the wire models and their schemas
+    "test_messages",          # msgspec, hypothesis: the wire messages and their schemas
     "test_recording",         # mcap, zstandard: writing, flushing, CRC-checked reading
     "test_services",          # eclipse-zenoh, pytest-asyncio: the services over loopback
     "test_demo",              # all of them end to end, matplotlib's figures included

@@ -50,8 +50,9 @@ def test_log_multivariate_gamma_from_math_lgamma_equals_scipy(d: int) -> None:
     assert float(log_multivariate_gamma(2.5, d)) == pytest.approx(float(scalar), rel=1e-12)  # scalars work too
 
 
-def test_serve_process_loads_neither_scipy_nor_matplotlib_while_it_segments() -> None:
-    """``-X importtime`` reports every import the process makes, lazy ones while frames flow included."""
+def test_serve_process_loads_neither_scipy_nor_matplotlib_nor_pydantic_while_it_segments() -> None:
+    """``-X importtime`` reports every import the process makes, lazy ones while frames flow included.
+    pydantic is ~15 MB of RSS and ~100 ms of start-up: the messages and the configuration are msgspec's."""
     endpoint = free_loopback_endpoint()
     serve = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "vmci_services.cli", "serve",
                               "--listen", endpoint], stderr=subprocess.PIPE, text=True)
@@ -67,7 +68,7 @@ def test_serve_process_loads_neither_scipy_nor_matplotlib_while_it_segments() ->
         _, log = serve.communicate(timeout=20)
     imported = {line.split("|")[-1].strip() for line in log.splitlines() if line.startswith("import time:")}
     assert "vmci_stream.stream.pipeline" in imported and "numpy.linalg" in imported, "the segmenter never ran"
-    heavy = sorted(m for m in imported if m.split(".")[0] in ("scipy", "matplotlib"))
+    heavy = sorted(m for m in imported if m.split(".")[0] in ("scipy", "matplotlib", "pydantic", "pydantic_core"))
     assert heavy == [], f"vmci serve imported {heavy[:5]}"
     assert "end of stream" in log, "the frames did not reach the service"
 

@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 import zenoh
@@ -212,8 +213,8 @@ def test_without_a_gallery_the_report_and_events_carry_no_names(dataset_dir: Pat
                                            epoch=0, sample_rate_hz=20.0, trigger_frame_number=1,
                                            processing_latency_ms=0.1)
     assert "label" not in json.loads(encode_message(event))
-    named = event.model_copy(update={"label": "lift", "label_distance": 1.0, "runner_up": "reach",
-                                     "runner_up_distance": 2.0})
+    named = msgspec.structs.replace(event, label="lift", label_distance=1.0, runner_up="reach",
+                                    runner_up_distance=2.0)
     assert decode_message(encode_message(named)) == named
 
 

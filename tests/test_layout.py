@@ -98,6 +98,15 @@ def test_each_folder_imports_only_what_the_readme_allows() -> None:
     assert not _project_imports([REPO / "vmci_stream" / "errors.py", REPO / "vmci_stream" / "events.py"])
 
 
+def test_nothing_imports_pydantic() -> None:
+    """msgspec validates every message and configuration: one validation library, and the serving path is spared
+    pydantic's ~15 MB and ~100 ms of start-up (tests/test_footprint.py checks the running service)."""
+    imports = re.compile(r"^\s*(from|import)\s+pydantic", re.MULTILINE)
+    offenders = [str(path.relative_to(REPO)) for top in ("vmci_stream", "services", "tests")
+                 for path in sorted((REPO / top).rglob("*.py")) if imports.search(path.read_text(encoding="utf-8"))]
+    assert not offenders
+
+
 def test_naming_on_the_serving_path_imports_neither_scipy_nor_matplotlib() -> None:
     """What `vmci serve` uses of labelling/ (the gallery, the classifier) stays light, and the service
     draws nothing (building galleries from files, labelling/examples.py, is offline and may use more)."""

@@ -4,6 +4,7 @@ import json
 import math
 import struct
 
+import msgspec
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -165,12 +166,10 @@ def test_messages_leave_absent_values_out_instead_of_null() -> None:
 
 
 def test_a_model_foxglove_cannot_read_is_refused_at_generation() -> None:
-    from pydantic import BaseModel
-
-    class WithAMap(BaseModel):
+    class WithAMap(msgspec.Struct):
         counts: dict[str, int]
 
-    class WithATuple(BaseModel):
+    class WithATuple(msgspec.Struct):
         xyz: tuple[float, float, float]
 
     for model in (WithAMap, WithATuple):
@@ -192,10 +191,10 @@ def test_frames_recorded_with_the_older_marker_map_still_read() -> None:
 def test_rejection_counts_are_one_field_per_kind_and_read_like_the_dict_they_come_from() -> None:
     from vmci_stream.wire.messages import RejectionCounts
 
-    assert list(RejectionCounts.model_fields) == list(PAYLOAD_ERROR_KINDS)
-    counts = RejectionCounts.model_validate({"malformed": 2})
+    assert list(RejectionCounts.__struct_fields__) == list(PAYLOAD_ERROR_KINDS)
+    counts = msgspec.convert({"malformed": 2}, RejectionCounts)
     assert counts == {"malformed": 2} and counts != {} and counts.counts() == {"malformed": 2} and counts
     assert not RejectionCounts() and RejectionCounts() == {}
-    assert RejectionCounts.model_validate_json(counts.model_dump_json()) == counts
+    assert msgspec.json.decode(encode_message(counts), type=RejectionCounts) == counts
     with pytest.raises(ValueError):
-        RejectionCounts.model_validate({"invented_kind": 1})
+        msgspec.convert({"invented_kind": 1}, RejectionCounts)

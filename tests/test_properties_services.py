@@ -334,7 +334,7 @@ def test_after_the_bad_payloads_the_service_segments_a_good_stream(
 # ---------------------------------------------------------------- MCAP files cut short or damaged
 def key(item: Recorded) -> tuple[object, ...]:
     message = item.message
-    body = frame_to_json(message) if isinstance(message, MocapFrame) else message.model_dump_json()
+    body = frame_to_json(message) if isinstance(message, MocapFrame) else encode_message(message)
     return item.topic, item.log_time_ns, type(message).__name__, body
 
 

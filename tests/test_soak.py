@@ -15,7 +15,7 @@ from foxglove_reading import assert_foxglove_reads
 from vmci_stream.bench.soak import OfflineReference, compare_events, soak_chunks, soak_simulation
 from vmci_stream.events import ChangePoint
 from vmci_stream.stream.pipeline import SegmenterParams
-from vmci_stream.wire.messages import SegmentEvent
+from vmci_stream.wire.messages import SegmentEvent, decode_message, encode_message
 
 REQUIRED = {"stream_hours", "rate_hz", "frames", "events", "dropped", "rss_bytes_first_hour", "rss_bytes_end",
             "state_bytes_first_hour", "state_bytes_end", "events_match_offline", "wall_s"}
@@ -76,9 +76,9 @@ def offline_points() -> list[ChangePoint]:
 
 def as_received(points: list[ChangePoint]) -> list[SegmentEvent]:
     """What the recorder holds for these change points: published events, through their JSON."""
-    return [SegmentEvent.model_validate_json(SegmentEvent.from_change_point(
+    return [decode_message(encode_message(SegmentEvent.from_change_point(
         point, rig="soak", sequence=i, epoch=0, run_id=123, sample_rate_hz=20.0, trigger_frame_number=7 * i,
-        processing_latency_ms=0.5).model_dump_json()) for i, point in enumerate(points)]
+        processing_latency_ms=0.5))) for i, point in enumerate(points)]
 
 
 def test_events_match_offline_when_every_field_of_every_change_point_is_equal(

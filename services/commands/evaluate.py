@@ -8,8 +8,6 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from pydantic import ValidationError
-
 from vmci_services.zenoh_config import add_zenoh_arguments
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings
@@ -136,7 +134,7 @@ def main(args: argparse.Namespace) -> int:
                                 compare_exact=args.compare_exact, gallery=gallery, batch=batch, log=_log)
         if args.traces is not None:
             _plot_traces(args, report)
-    except (InputError, KeyError, ValidationError, OSError, ValueError) as error:
+    except (InputError, KeyError, OSError, ValueError) as error:
         print(f"vmci evaluate: {error}", file=sys.stderr)
         return 2
     return _write(args, report, format_table)

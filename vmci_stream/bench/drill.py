@@ -3,7 +3,10 @@ throws everything of issue 15 at the service; the report and its verdict (the is
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from typing import Annotated
+
+import msgspec
+from msgspec import Meta
 
 DRILL_RIG = "good"
 FLOOD_RIGS = 10_000
@@ -20,34 +23,34 @@ CPU_AFTER_S = 10.0
 CPU_WINDOW_S = 2.0
 
 
-class DrillReport(BaseModel):
+class DrillReport(msgspec.Struct, frozen=True, kw_only=True):
     """What ``vmci drill --json`` prints."""
 
-    model_config = ConfigDict(frozen=True)
-
     good_rig: str
-    stream_s: float = Field(description="stream time of the good rig, published in real time")
+    stream_s: Annotated[float, Meta(description="stream time of the good rig, published in real time")]
     rate_hz: float
-    frames: int = Field(description="good frames published")
+    frames: Annotated[int, Meta(description="good frames published")]
     frames_accepted: int
-    good_rejected: dict[str, int] = Field(description="payloads refused on the good rig's key, by kind (the "
-                                                      "attacker's forged and nested ones among them)")
-    good_frames_refused: int = Field(description="good frames refused after the forged far-future frame")
-    good_refused_s: float = Field(description="the same in stream seconds")
+    good_rejected: Annotated[dict[str, int], Meta(description=(
+        "payloads refused on the good rig's key, by kind (the attacker's forged and nested ones among them)"))]
+    good_frames_refused: Annotated[int, Meta(description="good frames refused after the forged far-future frame")]
+    good_refused_s: Annotated[float, Meta(description="the same in stream seconds")]
     good_dropped: int
-    foreign_messages_on_good_keys: int = Field(description="messages of other rigs received on the good rig's "
-                                                           "segments and metrics keys")
-    service_refused: dict[str, int] = Field(description="what the service refused before any rig (its metrics)")
+    foreign_messages_on_good_keys: Annotated[int, Meta(description=(
+        "messages of other rigs received on the good rig's segments and metrics keys"))]
+    service_refused: Annotated[dict[str, int], Meta(description=(
+        "what the service refused before any rig (its metrics)"))]
     live_rigs_at_end: int
-    jump_rig_dropped: int = Field(description="metrics.dropped of a rig sent one frame numbered 2**32 - 1")
+    jump_rig_dropped: Annotated[int, Meta(description="metrics.dropped of a rig sent one frame numbered 2**32 - 1")]
     flood_rigs: int
-    flood_s: float = Field(description="wall time to publish the flood of fresh rig names")
+    flood_s: Annotated[float, Meta(description="wall time to publish the flood of fresh rig names")]
     rss_before_bytes: int
     rss_after_bytes: int
     rss_growth_bytes: int
-    cpu_before_attack: float = Field(description="service CPU, fraction of a core, over the good rig's stream alone "
-                                                 f"({CPU_WINDOW_S:g} s before the attack)")
-    cpu_after_flood: float = Field(description=f"service CPU, fraction of a core, {CPU_AFTER_S:g} s after the flood")
+    cpu_before_attack: Annotated[float, Meta(description=(
+        f"service CPU, fraction of a core, over the good rig's stream alone ({CPU_WINDOW_S:g} s before the attack)"))]
+    cpu_after_flood: Annotated[float, Meta(description=(
+        f"service CPU, fraction of a core, {CPU_AFTER_S:g} s after the flood"))]
     events: int
     events_offline: int
     change_points_match_offline: bool

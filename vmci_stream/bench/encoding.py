@@ -13,6 +13,7 @@ import math
 import time
 from collections.abc import Callable
 
+import msgspec
 import numpy as np
 
 from vmci_stream.io.qtm_tsv import HAND_MARKER
@@ -33,7 +34,7 @@ def sample_frame(marker_count: int = len(QTM_MARKERS)) -> MocapFrame:
 
 
 def _plain_json_encode(frame: MocapFrame) -> bytes:
-    payload = frame.model_dump()
+    payload = msgspec.structs.asdict(frame)
     payload["markers"] = {n: [None if math.isnan(c) else c for c in xyz] for n, xyz in frame.markers.items()}
     return json.dumps(payload, separators=(",", ":")).encode()
 
@@ -55,7 +56,7 @@ def _per_call_us(function: Callable[[], object], repeats: int) -> float:
 def measure_frame_encodings(marker_count: int = len(QTM_MARKERS), repeats: int = 5000) -> dict[str, dict[str, float]]:
     """Size (bytes) and best-of-3 microseconds per call of each candidate encoding."""
     frame = sample_frame(marker_count)
-    binary, pydantic_json, plain_json = encode_frame(frame), frame_to_json(frame), _plain_json_encode(frame)
+    binary, validated_json, plain_json = encode_frame(frame), frame_to_json(frame), _plain_json_encode(frame)
     return {
         "binary VMF1": {
             "bytes": len(binary),
@@ -63,11 +64,11 @@ def measure_frame_encodings(marker_count: int = len(QTM_MARKERS), repeats: int =
             "decode_frame_us": _per_call_us(lambda: decode_frame(binary), repeats),
             "decode_hand_us": _per_call_us(lambda: decode_marker(binary, HAND_MARKER), repeats),
         },
-        "JSON, pydantic validated": {
-            "bytes": len(pydantic_json),
+        "JSON, msgspec validated": {
+            "bytes": len(validated_json),
             "encode_us": _per_call_us(lambda: frame_to_json(frame), repeats),
-            "decode_frame_us": _per_call_us(lambda: frame_from_json(pydantic_json), repeats),
-            "decode_hand_us": _per_call_us(lambda: frame_from_json(pydantic_json).markers[HAND_MARKER], repeats),
+            "decode_frame_us": _per_call_us(lambda: frame_from_json(validated_json), repeats),
+            "decode_hand_us": _per_call_us(lambda: frame_from_json(validated_json).markers[HAND_MARKER], repeats),
         },
         "JSON, plain json module": {
             "bytes": len(plain_json),

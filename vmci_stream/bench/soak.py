@@ -14,9 +14,11 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Any
 
+import msgspec
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, computed_field
+from msgspec import Meta
 
 from vmci_stream.events import ChangePoint
 from vmci_stream.io.qtm_tsv import HAND_MARKER
@@ -99,6 +101,10 @@ class EventComparison:
         return self.first_difference is None
 
 
+def _compared(event: SegmentEvent) -> dict[str, Any]:
+    return {name: getattr(event, name) for name in _COMPARED}
+
+
 def compare_events(live: Sequence[SegmentEvent], offline: Sequence[ChangePoint],
                    sample_rate_hz: float) -> EventComparison:
     """Do the published events carry exactly the offline change points, in order?"""
@@ -107,10 +113,10 @@ def compare_events(live: Sequence[SegmentEvent], offline: Sequence[ChangePoint],
             side = "offline" if index >= len(live) else "live"
             return EventComparison(len(live), len(offline), index, f"event {index}: only the {side} path has it "
                                                                    f"({len(live)} live, {len(offline)} offline)")
-        want = SegmentEvent.from_change_point(offline[index], rig=live[index].rig, sequence=0, epoch=0,
-                                              sample_rate_hz=sample_rate_hz, trigger_frame_number=0,
-                                              processing_latency_ms=0.0).model_dump(include=_COMPARED)
-        got = live[index].model_dump(include=_COMPARED)
+        want = _compared(SegmentEvent.from_change_point(offline[index], rig=live[index].rig, sequence=0, epoch=0,
+                                                        sample_rate_hz=sample_rate_hz, trigger_frame_number=0,
+                                                        processing_latency_ms=0.0))
+        got = _compared(live[index])
         if got != want:
             fields = sorted(name for name in _COMPARED if got[name] != want[name])
             return EventComparison(len(live), len(offline), index, f"event {index} differs in {fields}: "
@@ -126,38 +132,41 @@ def rss_bytes(pid: int) -> int:
     raise ValueError(f"process {pid} reports no VmRSS")
 
 
-class SoakReport(BaseModel):
-    """What ``vmci soak --json`` writes."""
-
-    model_config = ConfigDict(frozen=True)
+class SoakReport(msgspec.Struct, frozen=True, kw_only=True):
+    """What ``vmci soak --json`` writes (:meth:`as_json`)."""
 
     stream_hours: float
-    rate_hz: float = Field(description="source frame rate of the stream")
+    rate_hz: Annotated[float, Meta(description="source frame rate of the stream")]
     segmentation_rate_hz: float
     source: str
-    frames: int = Field(description="frames published")
-    frames_segmented: int = Field(description="frames the segmenter accepted")
-    events: int = Field(description="events recorded (MCAP written by the recorder)")
-    events_published: int = Field(description="events the segmenter says it published")
+    frames: Annotated[int, Meta(description="frames published")]
+    frames_segmented: Annotated[int, Meta(description="frames the segmenter accepted")]
+    events: Annotated[int, Meta(description="events recorded (MCAP written by the recorder)")]
+    events_published: Annotated[int, Meta(description="events the segmenter says it published")]
     events_offline: int
-    events_lost: int = Field(description="gaps in the recorded sequence numbers plus published but not recorded")
-    dropped: int = Field(description="frames the segmenter's queue dropped")
+    events_lost: Annotated[int, Meta(description=(
+        "gaps in the recorded sequence numbers plus published but not recorded"))]
+    dropped: Annotated[int, Meta(description="frames the segmenter's queue dropped")]
     rejected: dict[str, int]
-    checkpoint_hours: float = Field(description="stream time of the first measurement (1 h, or half a shorter stream)")
+    checkpoint_hours: Annotated[float, Meta(description=(
+        "stream time of the first measurement (1 h, or half a shorter stream)"))]
     rss_bytes_first_hour: int
     rss_bytes_end: int
-    rss_growth: float = Field(description="rss_bytes_end / rss_bytes_first_hour - 1")
+    rss_growth: Annotated[float, Meta(description="rss_bytes_end / rss_bytes_first_hour - 1")]
     state_bytes_first_hour: int
     state_bytes_end: int
     events_match_offline: bool
     comparison: str
     wall_s: float
-    stream_speedup: float = Field(description="stream seconds per wall second")
+    stream_speedup: Annotated[float, Meta(description="stream seconds per wall second")]
 
-    @computed_field  # type: ignore[prop-decorator]
     @property
     def passed(self) -> bool:
         """No frame dropped or rejected, every frame segmented, no event lost, events equal to the offline
         path's, RSS at the end within ``RSS_TOLERANCE`` of the checkpoint's."""
         return (self.dropped == 0 and self.events_lost == 0 and not self.rejected and self.events_match_offline
                 and self.frames_segmented == self.frames and abs(self.rss_growth) <= RSS_TOLERANCE)
+
+    def as_json(self) -> dict[str, Any]:
+        """The report's fields and the verdict, as JSON values."""
+        return {**msgspec.to_builtins(self), "passed": self.passed}

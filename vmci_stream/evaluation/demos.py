@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
+import msgspec
 import numpy as np
 
 from vmci_stream.errors import InputError
@@ -117,7 +118,7 @@ def evaluate_demo(
     hand = recording.marker(protocol.hand_marker)
     factor = decimation_factor(recording.rate_hz, protocol.rate_hz)
     truth = ground_truth_indices(labels, int(recording.frame_numbers[0]), factor)
-    params = (params or SegmenterParams()).model_copy(update={"rate_hz": protocol.rate_hz})
+    params = (params or SegmenterParams()).replace(rate_hz=protocol.rate_hz)
     delays: dict[int, float] = {}
     exact_change_points: list[int] | None = None
     announced: list[ChangePoint] = []
@@ -133,7 +134,7 @@ def evaluate_demo(
         change_points = [0, *detected, samples - 1]
         delays = {k: half / protocol.rate_hz for k in detected}
     else:
-        params = params.model_copy(update={"method": method})
+        params = params.replace(method=method)
         # Naming needs the segments' hand positions: the whole stream's are kept (the labeller itself
         # looks back no further than vmci serve's history holds).
         keep = len(recording.time_s) // factor + 1 if gallery is not None else 0
@@ -150,7 +151,7 @@ def evaluate_demo(
             announced = [cp for cp in result.events if cp.status == "tentative"]
             retracted = sum(cp.status == "retracted" for cp in result.events)
         if compare_exact and params.particles is not None:
-            exact = params.model_copy(update={"particles": None})
+            exact = params.replace(particles=None)
             exact_change_points = segment(recording.time_s, hand, exact, source_rate_hz=recording.rate_hz,
                                           reference=not online).change_points
     score = score_detections(detected, inner(truth), protocol.tolerance)
@@ -242,7 +243,7 @@ def evaluate_demos(
         "protocol": {"hand_marker": protocol.hand_marker, "rate_hz": protocol.rate_hz, "margin_s": protocol.margin_s,
                      "tolerance_samples": protocol.tolerance,
                      **({"locmin_window_s": protocol.locmin_window_s} if method == "locmin" else {})},
-        "params": params.model_dump() if method != "locmin" else None,
+        "params": msgspec.to_builtins(params) if method != "locmin" else None,
         "demos": [r.as_dict() for r in results],
         "mean": mean_scores(scores),
         "pooled": pooled_scores(scores),

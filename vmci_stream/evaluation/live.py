@@ -16,6 +16,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
 
 from vmci_stream.evaluation.label_scores import (
@@ -213,7 +214,7 @@ class RigEvaluation:
             segments = [LabelSegment(s.start_frame, s.end_frame, s.label) for s in labels.segments]
             truth = inner(ground_truth_indices(segments, labels.first_frame, decimation_factor(labels.rate_hz, rate)))
             result = score_detections(detected, truth, tolerance)
-            score = DemoScore.model_validate(result, from_attributes=True)
+            score = msgspec.convert(result, DemoScore, from_attributes=True)
             at_delay = f1_at_delay([(e.sample_index, e.detection_delay_s) for e in events], truth, tolerance,
                                    [d for d in DECISION_DEADLINES_S if math.isfinite(d)])
             deadline_scores = [DeadlineScore(deadline_s=float(key), f1=f1) for key, f1 in at_delay.items()]
@@ -297,5 +298,5 @@ def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]
         "pooled": pooled_scores(scores),
         "events": sum(r.events for r in reports),
         "missing_sequences": sum(r.missing_sequences for r in reports),
-        "processing_latency_ms": percentiles(list(latencies_ms)).model_dump(),
+        "processing_latency_ms": msgspec.to_builtins(percentiles(list(latencies_ms))),
     }

@@ -22,14 +22,15 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Annotated, Any, Protocol
 
-from pydantic import BaseModel, ConfigDict, Field
+import msgspec
+from msgspec import Meta
 
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.wire.frames import MocapFrame
 from vmci_stream.wire.keys import key_for
-from vmci_stream.wire.messages import EndOfStream, SegmentEvent, StreamStarted
+from vmci_stream.wire.messages import EndOfStream, Message, SegmentEvent, StreamStarted
 from vmci_stream.wire.schemas import schema_bytes
 
 if TYPE_CHECKING:
@@ -50,14 +51,12 @@ class ViewSink(Protocol):
                    message_encoding: str, data: bytes, log_time_ns: int) -> None: ...
 
 
-class HandSpeed(BaseModel):
+class HandSpeed(Message, kw_only=True):
     """The hand marker's speed, for Foxglove's plot panel (not a wire message: recordings only)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
     rig: str
-    time_ns: int = Field(description="source timestamp of the frame")
-    speed_mm_s: float = Field(ge=0, description="distance the hand moved over the window, per second")
+    time_ns: Annotated[int, Meta(description="source timestamp of the frame")]
+    speed_mm_s: Annotated[float, Meta(ge=0, description="distance the hand moved over the window, per second")]
 
 
 def available() -> bool:
@@ -157,7 +156,7 @@ class FoxgloveChannels:
             due = log_time_ns - self._last_speed.get(rig, log_time_ns - self._speed_period_ns) >= self._speed_period_ns
             if speed is not None and due:
                 self._last_speed[rig] = log_time_ns
-                data = HandSpeed(rig=rig, time_ns=frame.time_ns, speed_mm_s=speed).model_dump_json().encode()
+                data = msgspec.json.encode(HandSpeed(rig=rig, time_ns=frame.time_ns, speed_mm_s=speed))
                 self._writer.write_view(key_for(rig, "hand_speed"), "vmci.view.hand_speed", "jsonschema",
                                         schema_bytes(HandSpeed), "json", data, log_time_ns)
                 self.messages_written += 1

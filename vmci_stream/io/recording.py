@@ -22,13 +22,13 @@ from typing import BinaryIO
 
 import struct
 
+import msgspec
 import numpy as np
 import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
-from pydantic import BaseModel
 
 from vmci_stream.errors import FileFormatError, InputError
 from vmci_stream.io.foxglove_channels import VIEW_SCHEMA_PREFIXES, FoxgloveChannels
@@ -50,7 +50,7 @@ DEFAULT_RECORDING = Path(__file__).resolve().parent / "recordings" / "default.mc
 :mod:`vmci_stream.sim.default_recording`)."""
 SCHEMA_PREFIX = "vmci."
 DEFAULT_CHUNK_BYTES = 1 << 20
-_KIND_OF_MODEL: dict[type[BaseModel], str] = {**{model: kind for kind, model in JSON_MESSAGES.items()},
+_KIND_OF_MODEL: dict[type[msgspec.Struct], str] = {**{model: kind for kind, model in JSON_MESSAGES.items()},
                                               MocapFrame: "frame"}
 _DEFAULT_CHANNEL = {"frame": "frames", "end_of_stream": "frames", "labels": "labels", "stream_started": "segments",
                     "segment_event": "segments", "metrics": "metrics", "evaluation_report": "report"}
@@ -181,8 +181,8 @@ def _decode(kind: str, data: bytes) -> RecordedMessage:
         return frame_from_json(data)
     model = JSON_MESSAGES[kind]
     try:
-        return model.model_validate_json(data)  # type: ignore[return-value]
-    except ValueError as error:
+        return msgspec.json.decode(data, type=model)  # type: ignore[return-value]
+    except msgspec.DecodeError as error:
         raise PayloadError("malformed", str(error)) from None
 
 
@@ -351,7 +351,7 @@ def replay_plan(recording: Recording, rig: str | None = None, frame_limit: int |
     if rig is not None and len(frame_rigs) > 1:
         raise InputError(f"{recording.path}: --rig renames a single rig, the recording has {frame_rigs}")
     rename = {name: rig for name in frame_rigs} if rig is not None else {}
-    labels = [label.model_copy(update={"rig": rename.get(label.rig, label.rig)}) for label in recording.labels()]
+    labels = [msgspec.structs.replace(label, rig=rename.get(label.rig, label.rig)) for label in recording.labels()]
     demo_of = {label.rig: label.demo for label in labels}
     items: list[ReplayItem] = []
     start_ns: int | None = None
@@ -368,7 +368,7 @@ def replay_plan(recording: Recording, rig: str | None = None, frame_limit: int |
         name = rename.get(message.rig, message.rig)
         offset = max((recorded.log_time_ns - start_ns) / 1e9, items[-1].offset_s if items else 0.0)
         if isinstance(message, MocapFrame):
-            frame = message if name == message.rig else message.model_copy(update={"rig": name})
+            frame = message if name == message.rig else msgspec.structs.replace(message, rig=name)
             items.append(ReplayItem(offset, name, encode_frame(frame), True))
             since_end[name] = since_end.get(name, 0) + 1
             frames += 1

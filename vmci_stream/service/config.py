@@ -1,4 +1,4 @@
-"""Configuration of the segmenter service (``vmci serve --config FILE``), validated by pydantic.
+"""Configuration of the segmenter service (``vmci serve --config FILE``), validated by msgspec.
 
 A TOML or JSON file; every field has a default, so an empty file is a valid
 configuration. Errors name the file and the bad field, e.g.
@@ -34,13 +34,15 @@ import json
 import re
 import tomllib
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+import msgspec
+from msgspec import Meta
 
 from vmci_stream.errors import FileFormatError
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.stream.pipeline import SegmenterParams
+from vmci_stream.validated import ValidatedStruct
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 from vmci_stream.wire.keys import KEY_PREFIX
 from vmci_stream.wire.messages import MAX_MESSAGE_BYTES, check_json_bounds
@@ -54,111 +56,113 @@ _RIG = re.compile(r"^(\*|[^/*$#?@]*(\$\*[^/*$#?@]+)*(\$\*)?)$")
 _PREFIX = r"^[^/*$#?@]+(/[^/*$#?@]+)*$"
 
 
-class ZenohSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+def _endpoints(endpoints: list[str]) -> None:
+    for endpoint in endpoints:
+        if not _ENDPOINT.match(endpoint):
+            raise ValueError(f"{endpoint!r} is not a Zenoh endpoint like 'tcp/127.0.0.1:7447'")
 
+
+class ZenohSettings(ValidatedStruct):
     mode: Literal["peer", "client"] = "peer"
-    listen: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
-    connect: list[str] = Field(default_factory=list)
-    config_file: str | None = Field(
-        None, min_length=1,
-        description="a full Zenoh configuration file (JSON5): TLS, user/password, access control; mode, listen "
-                    "and connect set here win over it (docs/multi-host.md). Default: $ZENOH_CONFIG if set")
+    listen: list[str] = msgspec.field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    connect: list[str] = msgspec.field(default_factory=list)
+    config_file: Annotated[str, Meta(min_length=1, description=(
+        "a full Zenoh configuration file (JSON5): TLS, user/password, access control; mode, listen and connect set "
+        "here win over it (docs/multi-host.md). Default: $ZENOH_CONFIG if set"))] | None = None
 
-    @field_validator("listen", "connect")
-    @classmethod
-    def _endpoints(cls, endpoints: list[str]) -> list[str]:
-        for endpoint in endpoints:
-            if not _ENDPOINT.match(endpoint):
-                raise ValueError(f"{endpoint!r} is not a Zenoh endpoint like 'tcp/127.0.0.1:7447'")
-        return endpoints
+    def __post_init__(self) -> None:
+        _endpoints(self.listen)
+        _endpoints(self.connect)
 
 
-class ServiceConfig(BaseModel):
+class ServiceConfig(ValidatedStruct):
     """What ``vmci serve`` runs: which rigs, which marker, how much buffering, which model."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    zenoh: ZenohSettings = msgspec.field(default_factory=ZenohSettings)
+    key_prefix: Annotated[str, Meta(min_length=1, pattern=_PREFIX)] = KEY_PREFIX
+    rigs: Annotated[list[str], Meta(min_length=1, description=(
+        "rig names or key-expression chunks ('*', 'lab-$*'): one subscriber on <prefix>/<rig>/frames each"
+    ))] = msgspec.field(default_factory=lambda: ["*"])
+    hand_marker: Annotated[str, Meta(min_length=1)] = HAND_MARKER
+    source_rate_hz: Annotated[float, Meta(gt=0, le=100_000, description=(
+        "source rate for frames that do not carry it"))] | None = None
+    queue_capacity: Annotated[int, Meta(ge=1, le=1 << 20, description=(
+        "frames buffered between Zenoh and the segmenter per key expression of `rigs` (all rigs it matches "
+        "together): 0.65 s of 50 rigs at 500 Hz; when full the oldest is dropped"))] = 32768
+    metrics_interval_s: Annotated[float, Meta(ge=0.01, le=3600)] = 1.0
+    idle_end_s: Annotated[float, Meta(ge=0, le=86_400, description=(
+        "a rig whose frames stop this long (wall clock) without an end of stream has its stream ended by the "
+        "service: its last change points are flushed and what comes next is a new stream; 0 = never. Checked "
+        "every metrics interval."))] = 30.0
+    max_rigs: Annotated[int, Meta(ge=1, le=10_000, description=(
+        "live rigs at most: a new rig beyond them is refused (counted as too_many_rigs) until one is evicted; each "
+        "costs ~13 kB, two publishers and a metrics message per interval"))] = 256
+    new_rigs_per_s: Annotated[float, Meta(gt=0, le=10_000, description=(
+        "rigs taken on per second at most (a burst of as many): taking one on declares two publishers, ~3 ms, and "
+        "a flood of names must not starve the running rigs; frames of a rig not yet taken on are refused "
+        "(admission_limited)"))] = 50.0
+    evict_after_s: Annotated[float, Meta(ge=0, le=86_400, description=(
+        "a rig whose stream has ended (end of stream or idle_end_s) and that sent nothing since for this long is "
+        "forgotten: its state, publishers and metrics go; if it comes back it starts a new run"))] = 10.0
+    max_time_jump_s: Annotated[float, Meta(gt=0, le=86_400, description=(
+        "a frame whose time runs further ahead of the previous frame's than the wall time between their arrivals "
+        "plus this is refused (time_jump)"))] = 1.0
+    clock_change_frames: Annotated[int, Meta(ge=2, le=100_000, description=(
+        "this many frames in a row refused by the stream's clock that agree with each other restart the stream on "
+        "their clock (stream_started reason clock_changed)"))] = 10
+    segmenter: SegmenterParams = msgspec.field(default_factory=SegmenterParams)
+    gallery: Annotated[str, Meta(min_length=1, description=(
+        "gallery file (`vmci gallery`): each segment event names the building block it closes; relative paths "
+        "from the working directory"))] | None = None
 
-    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
-    key_prefix: str = Field(KEY_PREFIX, min_length=1, pattern=_PREFIX)
-    rigs: list[str] = Field(
-        default_factory=lambda: ["*"], min_length=1,
-        description="rig names or key-expression chunks ('*', 'lab-$*'): one subscriber on <prefix>/<rig>/frames each",
-    )
-    hand_marker: str = Field(HAND_MARKER, min_length=1)
-    source_rate_hz: float | None = Field(None, gt=0, le=100_000,
-                                         description="source rate for frames that do not carry it")
-    queue_capacity: int = Field(
-        32768, ge=1, le=1 << 20,
-        description="frames buffered between Zenoh and the segmenter per key expression of `rigs` (all rigs it "
-                    "matches together): 0.65 s of 50 rigs at 500 Hz; when full the oldest is dropped")
-    metrics_interval_s: float = Field(1.0, ge=0.01, le=3600)
-    idle_end_s: float = Field(
-        30.0, ge=0, le=86_400,
-        description="a rig whose frames stop this long (wall clock) without an end of stream has its stream ended "
-                    "by the service: its last change points are flushed and what comes next is a new stream; "
-                    "0 = never. Checked every metrics interval.")
-    max_rigs: int = Field(
-        256, ge=1, le=10_000,
-        description="live rigs at most: a new rig beyond them is refused (counted as too_many_rigs) until one "
-                    "is evicted; each costs ~13 kB, two publishers and a metrics message per interval")
-    new_rigs_per_s: float = Field(
-        50.0, gt=0, le=10_000,
-        description="rigs taken on per second at most (a burst of as many): taking one on declares two "
-                    "publishers, ~3 ms, and a flood of names must not starve the running rigs; frames of a rig "
-                    "not yet taken on are refused (admission_limited)")
-    evict_after_s: float = Field(
-        10.0, ge=0, le=86_400,
-        description="a rig whose stream has ended (end of stream or idle_end_s) and that sent nothing since "
-                    "for this long is forgotten: its state, publishers and metrics go; if it comes back it "
-                    "starts a new run")
-    max_time_jump_s: float = Field(
-        1.0, gt=0, le=86_400,
-        description="a frame whose time runs further ahead of the previous frame's than the wall time between "
-                    "their arrivals plus this is refused (time_jump)")
-    clock_change_frames: int = Field(
-        10, ge=2, le=100_000,
-        description="this many frames in a row refused by the stream's clock that agree with each other restart "
-                    "the stream on their clock (stream_started reason clock_changed)")
-    segmenter: SegmenterParams = Field(default_factory=SegmenterParams)
-    gallery: str | None = Field(
-        None, min_length=1, description="gallery file (`vmci gallery`): each segment event names the building "
-                                        "block it closes; relative paths from the working directory")
-
-    @field_validator("rigs")
-    @classmethod
-    def _rigs(cls, rigs: list[str]) -> list[str]:
-        for rig in rigs:
+    def __post_init__(self) -> None:
+        for rig in self.rigs:
             if not rig or not _RIG.match(rig):
                 raise ValueError(f"{rig!r} is not a rig name or a one-chunk key expression like '*' or 'lab-$*'")
-        return rigs
 
     def frames_key_expressions(self) -> list[str]:
         return [f"{self.key_prefix}/{rig}/frames" for rig in self.rigs]
 
 
-def describe_validation_error(error: ValidationError) -> str:
-    """One line per bad field: ``segmenter.rate_hz: Input should be greater than 0 (got -5)``."""
-    lines = []
-    for problem in error.errors():
-        where = ".".join(str(part) for part in problem["loc"]) or "(top level)"
-        got = f" (got {problem['input']!r})" if problem["type"] != "missing" and "input" in problem else ""
-        if problem["type"] == "extra_forbidden":
-            lines.append(f"{where}: unknown field")
-        else:
-            lines.append(f"{where}: {problem['msg']}{got}")
-    return "; ".join(lines)
+_BOUND = re.compile(r"^Expected `\w+` (>=|<=|>|<) (\S+)$")
+_BOUND_WORDS = {">": "greater than", ">=": "greater than or equal to", "<": "less than",
+                "<=": "less than or equal to"}
+_UNKNOWN = re.compile(r"^Object contains unknown field `(.*)`$")
+_PART = re.compile(r"\.([^.\[]+)|\[(\d+)\]")
+
+
+def describe_validation_error(error: msgspec.ValidationError, payload: object) -> str:
+    """One line naming the bad field of ``payload``: ``segmenter.rate_hz: Input should be greater than 0 (got -5)``."""
+    problem, _, at = str(error).partition(" - at `$")
+    parts: list[str | int] = [int(index) if index else name for name, index in _PART.findall(at.rstrip("`"))]
+    got: Any = payload
+    for part in parts:
+        got = got[part]  # the path msgspec names is in the payload it converted
+    if unknown := _UNKNOWN.match(problem):
+        return ".".join(map(str, [*parts, unknown.group(1)])) + ": unknown field"
+    if bound := _BOUND.match(problem):
+        problem = f"Input should be {_BOUND_WORDS[bound.group(1)]} {bound.group(2).removesuffix('.0')}"
+    if not parts:  # the whole configuration, or a check of several fields that names them itself
+        return problem
+    # A table's own check (a __post_init__) names what it checks; the table's value would only repeat it.
+    return f"{'.'.join(map(str, parts))}: {problem}" + ("" if isinstance(got, dict) else f" (got {got!r})")
 
 
 def parse_config(payload: object, source: object = "<config>") -> ServiceConfig:
     try:
-        return ServiceConfig.model_validate(payload)
-    except ValidationError as error:
-        raise FileFormatError(source, describe_validation_error(error)) from None
+        return msgspec.convert(payload, ServiceConfig)
+    except msgspec.ValidationError as error:
+        raise FileFormatError(source, describe_validation_error(error, payload)) from None
 
 
 def load_config(path: str | Path) -> ServiceConfig:
     """Read a ``.toml`` or ``.json`` service configuration; errors name the file and the field."""
+    return parse_config(read_config_payload(path), path)
+
+
+def read_config_payload(path: str | Path) -> object:
+    """The tables and values of a ``.toml`` or ``.json`` file, not yet checked as a configuration (which of
+    them the file sets is the caller's to see); FileFormatError when the file cannot be read or parsed."""
     path = Path(path)
     try:
         with path.open("rb") as file:
@@ -174,4 +178,4 @@ def load_config(path: str | Path) -> ServiceConfig:
         raise FileFormatError(path, f"invalid JSON: {error.msg}", error.lineno) from None
     except tomllib.TOMLDecodeError as error:
         raise FileFormatError(path, f"invalid TOML: {error}") from None
-    return parse_config(payload, path)
+    return payload

@@ -20,7 +20,8 @@ from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder, MarkerSample
 from vmci_stream.wire.messages import (
-    EndOfStream, Metrics, Percentiles, SegmentEvent, StartReason, StreamStarted, decode_message,
+    EndOfStream, Metrics, Percentiles, RejectionCounts, SegmentEvent, ServiceRefusalCounts, StartReason, StreamStarted,
+    decode_message,
 )
 from vmci_stream.wire.rejections import PayloadError
 
@@ -349,12 +350,12 @@ class RigStream:
             rig=self.rig, sequence=self._metrics_sequence, wall_time_ns=time.time_ns(), interval_s=interval_s,
             epoch=self.epoch, frames_in=self.frames_in, frames_accepted=self.frames_accepted, dropped=self.dropped,
             run_id=self.run_id, occluded_frames=self.occluded_frames, gaps=self._gaps_before + self._segmenter_gaps(),
-            rejected=dict(self.rejected), queue_depth=queue_depth, queue_capacity=queue_capacity,
+            rejected=RejectionCounts(**self.rejected), queue_depth=queue_depth, queue_capacity=queue_capacity,
             events_published=self.events_published, processing_us=self.processing_us.take(),
             frame_latency_ms=self.frame_latency_ms.take(), latency_ms=self.latency_ms.take(),
             alive_particles=0 if segmenter is None else segmenter.alive_particles,
             state_bytes=0 if segmenter is None else segmenter.state_bytes,
-            service_refused=service_refused or {}, live_rigs=live_rigs,
+            service_refused=ServiceRefusalCounts(**(service_refused or {})), live_rigs=live_rigs,
         )
         self._metrics_sequence += 1
         self._at_metrics = (self.frames_in, self.epoch)

@@ -27,10 +27,10 @@ import dataclasses
 import math
 from collections import deque
 from collections.abc import Sequence
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from msgspec import Meta
 
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
@@ -38,6 +38,7 @@ from vmci_stream.model.engine import ModelPriors, VmciSegmenter, speed_tables
 from vmci_stream.model.evidence import PAPER_PEAKS, RegressionPrior, SpeedProfile
 from vmci_stream.stream.history import SampleHistory
 from vmci_stream.stream.signal import DownsampleMode, Downsampler
+from vmci_stream.validated import ValidatedStruct
 
 
 CATCH_UP_SAMPLES_PER_FRAME = 2
@@ -45,63 +46,70 @@ CATCH_UP_SAMPLES_PER_FRAME = 2
 MAX_COORDINATE_MM = 1e12
 
 
-class SegmenterParams(BaseModel):
-    """Model, filter and signal-path parameters of one stream (defaults are the product's defaults)."""
+class SegmenterParams(ValidatedStruct):
+    """Model, filter and signal-path parameters of one stream (defaults are the product's defaults).
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    Checked when constructed (and by :meth:`replace`): a bad value raises a ValueError naming the field.
+    """
 
     method: Literal["vmci", "mci"] = "vmci"
-    rate_hz: float = Field(20.0, gt=0, le=500, description="segmentation rate")
+    rate_hz: Annotated[float, Meta(gt=0, le=500, description="segmentation rate")] = 20.0
     # Upper bounds: the state and the time per sample grow with both, and a configuration file is input.
-    particles: int | None = Field(100, ge=1, le=10_000, description="hypotheses kept per step (None: exact MAP)")
-    alpha: float = Field(1e-20, gt=0, lt=1, description="relative weight kept without resampling")
+    particles: Annotated[int, Meta(ge=1, le=10_000, description="hypotheses kept per step (None: exact MAP)")] | None = 100
+    alpha: Annotated[float, Meta(gt=0, lt=1, description="relative weight kept without resampling")] = 1e-20
     seed: int = 0
-    mean_segment_s: float = Field(2.0, gt=0, description="mean of the geometric segment-length prior")
-    max_segment_s: float = Field(10.0, gt=0, le=60, description="L_max: longest segment, also the settling horizon")
-    min_segment_s: float = Field(0.3, ge=0, description="shortest segment the MAP may choose (a reach lasts longer)")
-    priors: Literal["physical", "warmup"] = Field(
-        "physical", description="normalisation and priors: physical units from the first sample, or fixed from a "
-                                "buffered warm-up"
-    )
-    hand_speed_unit_mm_s: float = Field(300.0, gt=0, description="physical priors: the unit of normalised hand speed")
-    step_rms_mm_s: float = Field(
-        420.0, gt=0, description="physical priors: per-axis RMS hand speed of a demonstration, the AR noise prior S"
-    )
-    peak_speed_mm_s: float = Field(1200.0, gt=0, description="physical priors: typical peak speed of a reach")
-    speed_noise_mm_s: float = Field(
-        60.0, gt=0, description="physical priors: RMS change of the hand speed from one sample to the next (per sample)"
-    )
-    warmup_s: float = Field(5.0, gt=0, description="warm-up priors: samples used to fix the causal normalisation")
-    min_step_mm_s: float = Field(50.0, gt=0, description="warm-up priors: floor of the per-axis hand speed scale (mm/s)")
-    position_prior_delta: float = Field(10.0, gt=0, description="AR weights prior: D = delta^2 I")
-    position_frame: Literal["origin", "goal"] = Field(
-        "goal", description="AR(1) position model centred on the segment's newest sample (where a goal-directed "
-                            "movement converges), or in the normalised coordinates (origin: the first sample)"
-    )
-    decision_lag_s: float | None = Field(
-        0.3, gt=0, description="every change point is decided this long after it (None: when all hypotheses agree)"
-    )
-    decision_epsilon: float = Field(
-        0.1, ge=0, lt=0.5, description="decide earlier once 1 - epsilon of the posterior weight agrees"
-    )
-    decision_reach_s: float = Field(
-        0.15, ge=0, description="change points this near each other are one boundary when weighing agreement"
-    )
-    rest_model: bool = Field(False, description="also model rest segments (constant speed, no bell)")
-    speed_profile: SpeedProfile = Field(
-        "minimum_jerk", description="bell of the speed model: the paper's RBF, or one vanishing at the segment ends"
-    )
-    speed_peaks: tuple[float, ...] = Field(PAPER_PEAKS, min_length=1, description="where the Q speed bells peak")
+    mean_segment_s: Annotated[float, Meta(gt=0, description="mean of the geometric segment-length prior")] = 2.0
+    max_segment_s: Annotated[float, Meta(gt=0, le=60, description="L_max: longest segment, also the settling "
+                                                                  "horizon")] = 10.0
+    min_segment_s: Annotated[float, Meta(ge=0, description="shortest segment the MAP may choose (a reach lasts "
+                                                           "longer)")] = 0.3
+    priors: Annotated[Literal["physical", "warmup"], Meta(
+        description="normalisation and priors: physical units from the first sample, or fixed from a buffered warm-up"
+    )] = "physical"
+    hand_speed_unit_mm_s: Annotated[float, Meta(gt=0, description="physical priors: the unit of normalised hand "
+                                                                  "speed")] = 300.0
+    step_rms_mm_s: Annotated[float, Meta(
+        gt=0, description="physical priors: per-axis RMS hand speed of a demonstration, the AR noise prior S"
+    )] = 420.0
+    peak_speed_mm_s: Annotated[float, Meta(gt=0, description="physical priors: typical peak speed of a reach")] = 1200.0
+    speed_noise_mm_s: Annotated[float, Meta(
+        gt=0, description="physical priors: RMS change of the hand speed from one sample to the next (per sample)"
+    )] = 60.0
+    warmup_s: Annotated[float, Meta(gt=0, description="warm-up priors: samples used to fix the causal "
+                                                      "normalisation")] = 5.0
+    min_step_mm_s: Annotated[float, Meta(gt=0, description="warm-up priors: floor of the per-axis hand speed scale "
+                                                           "(mm/s)")] = 50.0
+    position_prior_delta: Annotated[float, Meta(gt=0, description="AR weights prior: D = delta^2 I")] = 10.0
+    position_frame: Annotated[Literal["origin", "goal"], Meta(
+        description="AR(1) position model centred on the segment's newest sample (where a goal-directed movement "
+                    "converges), or in the normalised coordinates (origin: the first sample)"
+    )] = "goal"
+    decision_lag_s: Annotated[float, Meta(
+        gt=0, description="every change point is decided this long after it (None: when all hypotheses agree)"
+    )] | None = 0.3
+    decision_epsilon: Annotated[float, Meta(
+        ge=0, lt=0.5, description="decide earlier once 1 - epsilon of the posterior weight agrees"
+    )] = 0.1
+    decision_reach_s: Annotated[float, Meta(
+        ge=0, description="change points this near each other are one boundary when weighing agreement"
+    )] = 0.15
+    rest_model: Annotated[bool, Meta(description="also model rest segments (constant speed, no bell)")] = False
+    speed_profile: Annotated[SpeedProfile, Meta(
+        description="bell of the speed model: the paper's RBF, or one vanishing at the segment ends"
+    )] = "minimum_jerk"
+    speed_peaks: Annotated[tuple[float, ...], Meta(min_length=1, description="where the Q speed bells peak")] = (
+        PAPER_PEAKS)
     downsample: DownsampleMode = "filter"
-    bridge_gap_s: float = Field(0.25, ge=0, description="occlusion gaps up to this long are interpolated")
-    boundary_refine_s: float = Field(
-        0.15, ge=0, description="report each boundary at the slowest sample within this distance of the MAP one"
-    )
+    bridge_gap_s: Annotated[float, Meta(ge=0, description="occlusion gaps up to this long are interpolated")] = 0.25
+    boundary_refine_s: Annotated[float, Meta(
+        ge=0, description="report each boundary at the slowest sample within this distance of the MAP one"
+    )] = 0.15
     tentative: bool = False
-    tentative_hold_s: float = Field(0.25, gt=0, description="a MAP boundary stable this long is announced as tentative")
+    tentative_hold_s: Annotated[float, Meta(gt=0, description="a MAP boundary stable this long is announced as "
+                                                              "tentative")] = 0.25
 
-    @model_validator(mode="after")
-    def _consistent(self) -> SegmenterParams:
+    def __post_init__(self) -> None:
+        # The fields' own bounds are checked before this runs; these are the ones between fields.
         if self.max_segment_samples < 2:
             raise ValueError(f"max_segment_s = {self.max_segment_s} gives fewer than 2 samples at {self.rate_hz} Hz")
         if not all(0 < m < 1 for m in self.speed_peaks):
@@ -117,7 +125,6 @@ class SegmenterParams(BaseModel):
             raise ValueError(f"tentative events need a change point to be announced before it is decided: "
                              f"min_segment_s + tentative_hold_s must be below decision_lag_s = {self.decision_lag_s} "
                              "(or decision_lag_s = None)")
-        return self
 
     @property
     def decision_lag_samples(self) -> int | None:

@@ -31,7 +31,8 @@ import struct
 from itertools import chain
 from typing import Annotated, NamedTuple
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+import msgspec
+from msgspec import Meta
 
 from vmci_stream.wire.rejections import PayloadError
 
@@ -43,50 +44,55 @@ _FIXED_FIELDS = struct.Struct("<4sqId")
 _NAMES_CACHE_LIMIT = 4096
 
 
-def _nan_for_null(value: object) -> object:
+def _nan_for_null(payload: object) -> object:
     # JSON has no NaN: recordings written before the list form stored occluded coordinates as null.
-    if isinstance(value, dict):
-        return {name: [math.nan if c is None else c for c in xyz] if isinstance(xyz, (list, tuple)) else xyz
-                for name, xyz in value.items()}
-    return value
+    markers = payload.get("markers") if isinstance(payload, dict) else None
+    if not isinstance(markers, dict):
+        return payload
+    return {**payload, "markers": {name: [math.nan if c is None else c for c in xyz] if isinstance(xyz, list) else xyz
+                                   for name, xyz in markers.items()}}
 
 
-class MocapFrame(BaseModel):
-    """One motion-capture frame: marker positions in millimetres, NaN where occluded."""
-
-    model_config = ConfigDict(frozen=True)
-
-    rig: str = Field(min_length=1, max_length=255)
-    frame_number: int = Field(ge=0, lt=2**32)
-    time_ns: int = Field(ge=-(2**63), lt=2**63, description="source timestamp of the frame, integer nanoseconds")
-    markers: Annotated[dict[str, tuple[float, float, float]], BeforeValidator(_nan_for_null)] = Field(
-        max_length=255, description="marker name -> (x, y, z) in mm"
-    )
-    rate_hz: float | None = Field(default=None, gt=0, description="source frame rate, when the source knows it")
+FrameNumber = Annotated[int, Meta(ge=0, lt=2**32)]
+TimeNs = Annotated[int, Meta(ge=-(2**63), le=2**63 - 1, description="source timestamp of the frame, integer nanoseconds")]
+Name = Annotated[str, Meta(min_length=1, max_length=255)]
+RateHz = Annotated[float, Meta(gt=0, description="source frame rate, when the source knows it")] | None
 
 
-class MarkerPosition(BaseModel):
+class MocapFrame(msgspec.Struct, frozen=True, kw_only=True):
+    """One motion-capture frame: marker positions in millimetres, NaN where occluded.
+
+    Constructing one checks nothing (the decoders check what they read, and a frame the codec cannot carry
+    fails in :func:`encode_frame`)."""
+
+    rig: Name
+    frame_number: FrameNumber
+    time_ns: TimeNs
+    markers: Annotated[dict[str, tuple[float, float, float]], Meta(
+        max_length=255, description="marker name -> (x, y, z) in mm")]
+    rate_hz: RateHz = None
+
+
+# Every default of the frame's JSON form is None: omit_defaults leaves out exactly the absent values.
+class MarkerPosition(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True, omit_defaults=True):
     """One marker in a frame's JSON form; an occluded marker has only its name."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    name: str = Field(min_length=1, max_length=255)
-    x: float | None = Field(default=None, allow_inf_nan=False, description="mm; left out where occluded")
-    y: float | None = Field(default=None, allow_inf_nan=False, description="mm; left out where occluded")
-    z: float | None = Field(default=None, allow_inf_nan=False, description="mm; left out where occluded")
+    name: Name
+    x: Annotated[float, Meta(description="mm; left out where occluded")] | None = None
+    y: Annotated[float, Meta(description="mm; left out where occluded")] | None = None
+    z: Annotated[float, Meta(description="mm; left out where occluded")] | None = None
 
 
-class FrameRecord(BaseModel):
+class FrameRecord(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True, omit_defaults=True):
     """A motion-capture frame in the JSON form MCAP recordings store: markers as a list of ``{name, x, y, z}``
     (Foxglove's schema parser reads no maps), absent values left out rather than null."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", title="MocapFrame")
-
-    rig: str = Field(min_length=1, max_length=255)
-    frame_number: int = Field(ge=0, lt=2**32)
-    time_ns: int = Field(ge=-(2**63), lt=2**63, description="source timestamp of the frame, integer nanoseconds")
-    markers: list[MarkerPosition] = Field(max_length=255, description="marker positions in mm, in frame order")
-    rate_hz: float | None = Field(default=None, gt=0, description="source frame rate, when the source knows it")
+    rig: Name
+    frame_number: FrameNumber
+    time_ns: TimeNs
+    markers: Annotated[list[MarkerPosition], Meta(
+        max_length=255, description="marker positions in mm, in frame order")]
+    rate_hz: RateHz = None
 
 
 class MarkerSample(NamedTuple):
@@ -209,10 +215,7 @@ def decode_frame(data: bytes) -> MocapFrame:
     if not math.isfinite(sum(values)):  # a finite sum proves every coordinate finite: one check per frame
         for name, xyz in markers.items():
             _check_marker(*xyz, name)
-    # Every field has been checked above; validating again would double the cost per frame.
-    return MocapFrame.model_construct(
-        rig=names.rig, frame_number=frame_number, time_ns=time_ns, markers=markers, rate_hz=rate_hz
-    )
+    return MocapFrame(rig=names.rig, frame_number=frame_number, time_ns=time_ns, markers=markers, rate_hz=rate_hz)
 
 
 _XYZ = struct.Struct("<3d")
@@ -278,23 +281,20 @@ class MarkerDecoder:
 
 def frame_to_json(frame: MocapFrame) -> bytes:
     """The JSON form of a frame (:class:`FrameRecord`: occluded markers without coordinates), as MCAP stores it."""
-    # The frame is valid already: constructing without validation keeps a recorder's cost per frame low.
-    markers = [MarkerPosition.model_construct(name=name) if math.isnan(x)
-               else MarkerPosition.model_construct(name=name, x=x, y=y, z=z)
+    markers = [MarkerPosition(name=name) if math.isnan(x) else MarkerPosition(name=name, x=x, y=y, z=z)
                for name, (x, y, z) in frame.markers.items()]
-    record = FrameRecord.model_construct(rig=frame.rig, frame_number=frame.frame_number, time_ns=frame.time_ns,
-                                         markers=markers, rate_hz=frame.rate_hz)
-    return record.model_dump_json(exclude_none=True).encode()
+    return msgspec.json.encode(FrameRecord(rig=frame.rig, frame_number=frame.frame_number, time_ns=frame.time_ns,
+                                    markers=markers, rate_hz=frame.rate_hz))
 
 
 def frame_from_json(data: bytes | str) -> MocapFrame:
     """The frame in a JSON form: :class:`FrameRecord`, or the marker map of recordings written before it."""
     try:
-        record = FrameRecord.model_validate_json(data)
-    except ValueError as error:
+        record = msgspec.json.decode(data, type=FrameRecord)
+    except msgspec.DecodeError as error:
         try:
-            return MocapFrame.model_validate_json(data)
-        except ValueError:
+            return msgspec.convert(_nan_for_null(msgspec.json.decode(data)), MocapFrame)
+        except msgspec.DecodeError:
             raise PayloadError("malformed", str(error)) from None
     markers: dict[str, tuple[float, float, float]] = {}
     for marker in record.markers:
@@ -304,5 +304,5 @@ def frame_from_json(data: bytes | str) -> MocapFrame:
         if None in xyz and xyz != (None, None, None):
             raise PayloadError("non_finite", f"marker {marker.name!r} has only some of x, y, z: {xyz}")
         markers[marker.name] = (math.nan,) * 3 if marker.x is None else xyz  # type: ignore[assignment]
-    return MocapFrame.model_construct(rig=record.rig, frame_number=record.frame_number, time_ns=record.time_ns,
-                                      markers=markers, rate_hz=record.rate_hz)
+    return MocapFrame(rig=record.rig, frame_number=record.frame_number, time_ns=record.time_ns, markers=markers,
+                      rate_hz=record.rate_hz)

@@ -1,17 +1,21 @@
-"""The JSON wire messages (pydantic models): one object with a ``kind`` discriminator each.
+"""The JSON wire messages (msgspec structs): one object with a ``kind`` discriminator each.
 
 Everything but frames is JSON: low-rate, readable by Foxglove and by hand
 (frames are binary, :mod:`vmci_stream.wire.frames`). ``schemas/README.md``
-documents the messages; ``schemas/*.schema.json`` is generated from these models.
+documents the messages; ``schemas/*.schema.json`` is generated from these structs.
+
+A message is checked where it enters, by :func:`decode_message`; the service
+builds its outgoing ones from values it has checked, so constructing one
+validates nothing (an event costs no validation on the hot path).
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+import msgspec
+from msgspec import Meta
 
 from vmci_stream.events import ChangePoint
 from vmci_stream.wire.rejections import PAYLOAD_ERROR_KINDS, SERVICE_REFUSAL_KINDS, PayloadError
@@ -21,47 +25,54 @@ JSON_ENCODING = "application/json"
 """The media type every JSON message is published with (Zenoh's predefined ``APPLICATION_JSON`` encoding)."""
 
 
-class _Message(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """What every JSON message and its parts are: frozen, and refused with a field they do not have (each
+    subclass says ``kw_only=True``: msgspec applies it to the fields a class defines, not to inherited ones)."""
 
 
-class LabelSegmentModel(_Message):
-    start_frame: int = Field(description="first source frame number of the segment (QTM Frame column), inclusive")
-    end_frame: int = Field(description="last source frame number, inclusive")
+NonNegative = Annotated[int, Meta(ge=0)]
+RigName = Annotated[str, Meta(min_length=1)]
+
+
+class LabelSegmentModel(Message, kw_only=True):
+    start_frame: Annotated[int, Meta(description=(
+        "first source frame number of the segment (QTM Frame column), inclusive"))]
+    end_frame: Annotated[int, Meta(description="last source frame number, inclusive")]
     label: str
 
 
-class Labels(_Message):
+class Labels(Message, kw_only=True):
     """Manual segment labels of one demonstration, published before its frames."""
 
     kind: Literal["labels"] = "labels"
-    rig: str = Field(min_length=1)
-    demo: str = Field(description="demonstration name, e.g. the TSV's stem")
-    rate_hz: float = Field(gt=0, description="source frame rate of the demonstration")
-    first_frame: int = Field(description="frame number of the demonstration's first frame")
+    rig: RigName
+    demo: Annotated[str, Meta(description="demonstration name, e.g. the TSV's stem")]
+    rate_hz: Annotated[float, Meta(gt=0, description="source frame rate of the demonstration")]
+    first_frame: Annotated[int, Meta(description="frame number of the demonstration's first frame")]
     segments: list[LabelSegmentModel]
 
 
-class EndOfStream(_Message):
+class EndOfStream(Message, kw_only=True):
     """Sent after a demonstration's last frame on the frames key, and by the segmenter on the segments key
     once every change point of that stream is published."""
 
     kind: Literal["end_of_stream"] = "end_of_stream"
-    rig: str = Field(min_length=1)
+    rig: RigName
     demo: str | None = None
-    frames: int = Field(ge=0, description="frames the sender published (replayer) or accepted (segmenter)")
-    epoch: int = Field(default=0, ge=0, description="segmenter restart counter of the stream that ended")
-    run_id: int = Field(default=0, ge=0, description="segmenter run of the stream that ended (0 from a replayer)")
-    sequence: int = Field(default=0, ge=0, description="segmenter: the sequence number after the stream's last event, "
-                                                       "so a receiver can tell that it missed the last ones")
-    timed_out: bool = Field(default=False, description="segmenter: ended because the rig's frames stopped "
-                                                       "(no end of stream from the sender)")
+    frames: Annotated[int, Meta(ge=0, description="frames the sender published (replayer) or accepted (segmenter)")]
+    epoch: Annotated[int, Meta(ge=0, description="segmenter restart counter of the stream that ended")] = 0
+    run_id: Annotated[int, Meta(ge=0, description="segmenter run of the stream that ended (0 from a replayer)")] = 0
+    sequence: Annotated[int, Meta(ge=0, description=(
+        "segmenter: the sequence number after the stream's last event, so a receiver can tell that it missed the last"
+        " ones"))] = 0
+    timed_out: Annotated[bool, Meta(description=(
+        "segmenter: ended because the rig's frames stopped (no end of stream from the sender)"))] = False
 
 
 StartReason = Literal["service_started", "end_of_stream", "idle_timeout", "segmenter_failed", "clock_changed"]
 
 
-class StreamStarted(_Message):
+class StreamStarted(Message, kw_only=True):
     """Published by the segmenter on the segments key before a stream's first event: from
     ``first_frame_number`` on, the rig is segmented with fresh state (sample indices count from that frame).
 
@@ -72,20 +83,21 @@ class StreamStarted(_Message):
     """
 
     kind: Literal["stream_started"] = "stream_started"
-    rig: str = Field(min_length=1)
-    run_id: int = Field(ge=0, description="segmenter run: wall-clock ns when this service process took the rig on")
-    epoch: int = Field(ge=0, description="segmenter restart counter within the run")
-    sequence: int = Field(ge=0, description="sequence number the stream's first event will carry")
+    rig: RigName
+    run_id: Annotated[int, Meta(ge=0, description=(
+        "segmenter run: wall-clock ns when this service process took the rig on"))]
+    epoch: Annotated[int, Meta(ge=0, description="segmenter restart counter within the run")]
+    sequence: Annotated[int, Meta(ge=0, description="sequence number the stream's first event will carry")]
     reason: StartReason
-    first_frame_number: int = Field(ge=0, lt=2**32)
-    first_time_ns: int = Field(description="source timestamp of the stream's first frame")
+    first_frame_number: Annotated[int, Meta(ge=0, lt=2**32)]
+    first_time_ns: Annotated[int, Meta(description="source timestamp of the stream's first frame")]
 
 
 NAME_FIELDS = ("label", "label_distance", "runner_up", "runner_up_distance")
 """The segment event's naming fields: present together with a gallery (``vmci serve --gallery``), else omitted."""
 
 
-class SegmentEvent(_Message):
+class SegmentEvent(Message, kw_only=True):
     """One change point as the segmenter publishes it (design §5).
 
     With a gallery the closed building block is named (final events; tentative ones provisionally):
@@ -93,39 +105,41 @@ class SegmentEvent(_Message):
     """
 
     kind: Literal["segment_event"] = "segment_event"
-    rig: str = Field(min_length=1)
-    sequence: int = Field(ge=0, description="per rig and run, +1 for every event the service publishes")
-    epoch: int = Field(ge=0, description="segmenter restart counter: +1 after every end of stream")
-    run_id: int = Field(default=0, ge=0, description="segmenter run (see stream_started): a new value means the "
-                                                     "service restarted and sequence numbers began again at 0")
+    rig: RigName
+    sequence: Annotated[int, Meta(ge=0, description="per rig and run, +1 for every event the service publishes")]
+    epoch: Annotated[int, Meta(ge=0, description="segmenter restart counter: +1 after every end of stream")]
+    run_id: Annotated[int, Meta(ge=0, description=(
+        "segmenter run (see stream_started): a new value means the service restarted and sequence numbers began again"
+        " at 0"))] = 0
     status: Literal["final", "tentative", "retracted"]
-    sample_index: int = Field(ge=0, description="segmentation-rate sample index of the change point")
-    time_s: float = Field(description="stream time of the change point")
-    segment_start_index: int = Field(ge=0)
+    sample_index: Annotated[int, Meta(ge=0, description="segmentation-rate sample index of the change point")]
+    time_s: Annotated[float, Meta(description="stream time of the change point")]
+    segment_start_index: NonNegative
     segment_start_s: float
-    segment_end_index: int = Field(ge=0, description="exclusive end of the closed segment (= sample_index)")
+    segment_end_index: Annotated[int, Meta(ge=0, description="exclusive end of the closed segment (= sample_index)")]
     segment_end_s: float
-    centre: int = Field(ge=0, le=3, description="winning speed-model centre (1, 2, 3 = 1/4, 1/2, 3/4; 0 for MCI)")
-    posterior: float = Field(ge=0, le=1)
-    forced: bool = Field(description="nothing settled within the maximum segment length")
-    emitted_at_s: float = Field(description="stream time of the sample whose arrival decided the event")
-    detection_delay_s: float = Field(description="emitted_at_s - time_s")
-    sample_rate_hz: float = Field(gt=0, description="segmentation rate the indices count")
-    trigger_frame_number: int = Field(ge=0, description="source frame whose arrival decided the event")
-    processing_latency_ms: float = Field(
-        ge=0, description="wall clock from the triggering frame's arrival to just before publication"
-    )
-    label: str | None = Field(None, min_length=1, description=(
-        "name of the closed building block: the nearest gallery class, or 'unknown' when farther from every "
-        "example than the gallery's threshold; omitted without a gallery"))
-    label_distance: float | None = Field(None, ge=0, description=(
-        "distance (mm) from the segment to the nearest example of the nearest class"))
-    runner_up: str | None = Field(None, min_length=1, description=(
-        "the next class (for 'unknown': the nearest class)"))
-    runner_up_distance: float | None = Field(None, ge=0, description=(
-        "distance (mm) to the runner-up class's nearest example"))
-    wall_time_ns: int | None = Field(default=None, ge=0, description="wall clock (ns since the epoch) just before "
-                                     "publication, to align events with a receiver's own clock")
+    centre: Annotated[int, Meta(ge=0, le=3, description=(
+        "winning speed-model centre (1, 2, 3 = 1/4, 1/2, 3/4; 0 for MCI)"))]
+    posterior: Annotated[float, Meta(ge=0, le=1)]
+    forced: Annotated[bool, Meta(description="nothing settled within the maximum segment length")]
+    emitted_at_s: Annotated[float, Meta(description="stream time of the sample whose arrival decided the event")]
+    detection_delay_s: Annotated[float, Meta(description="emitted_at_s - time_s")]
+    sample_rate_hz: Annotated[float, Meta(gt=0, description="segmentation rate the indices count")]
+    trigger_frame_number: Annotated[int, Meta(ge=0, description="source frame whose arrival decided the event")]
+    processing_latency_ms: Annotated[float, Meta(ge=0, description=(
+        "wall clock from the triggering frame's arrival to just before publication"))]
+    label: Annotated[str, Meta(min_length=1, description=(
+        "name of the closed building block: the nearest gallery class, or 'unknown' when farther from every example "
+        "than the gallery's threshold; omitted without a gallery"))] | None = None
+    label_distance: Annotated[float, Meta(ge=0, description=(
+        "distance (mm) from the segment to the nearest example of the nearest class"))] | None = None
+    runner_up: Annotated[str, Meta(min_length=1, description=(
+        "the next class (for 'unknown': the nearest class)"))] | None = None
+    runner_up_distance: Annotated[float, Meta(ge=0, description=(
+        "distance (mm) to the runner-up class's nearest example"))] | None = None
+    wall_time_ns: Annotated[int, Meta(ge=0, description=(
+        "wall clock (ns since the epoch) just before publication, to align events with a receiver's own "
+        "clock"))] | None = None
 
     @classmethod
     def from_change_point(
@@ -146,119 +160,128 @@ class SegmentEvent(_Message):
         )
 
 
-class Percentiles(_Message):
-    count: int = Field(ge=0)
+class Percentiles(Message, kw_only=True):
+    count: NonNegative
     p50: float | None = None
     p99: float | None = None
     max: float | None = None
 
 
-class _RejectionCounts(_Message):
+class _RejectionCounts(Message, kw_only=True):
     """Counters by rejection kind that compare, and test true, like the ``{kind: count}`` dict of the kinds that
     occurred (what the service counts in), so a receiver can treat them as one."""
 
     def counts(self) -> dict[str, int]:
         """The kinds that occurred, with their counts."""
-        return {kind: count for kind, count in self if count}
+        return {kind: count for kind in self.__struct_fields__ if (count := getattr(self, kind))}
 
     def __eq__(self, other: object) -> bool:
         # Equal to the {kind: count} dict of the kinds that occurred, as the counters it is built from.
         if isinstance(other, Mapping):
             return self.counts() == dict(other)
-        return super().__eq__(other)
+        if type(other) is type(self):
+            return self.counts() == other.counts()  # type: ignore[attr-defined]
+        return NotImplemented
 
     def __hash__(self) -> int:
         return hash(tuple(self.counts().items()))
 
     def __bool__(self) -> bool:
-        return any(count for _, count in self)
+        return any(getattr(self, kind) for kind in self.__struct_fields__)
 
 
-RejectionCounts = create_model(
-    "RejectionCounts", __base__=_RejectionCounts, __doc__="Rejected payloads by kind (see schemas/README.md).",
-    **{kind: (int, Field(default=0, ge=0, description=meaning)) for kind, meaning in PAYLOAD_ERROR_KINDS.items()},
-)
-"""One counter field per rejection kind, generated from ``PAYLOAD_ERROR_KINDS`` (a map of kinds would be a JSON
-object without ``properties``, which Foxglove cannot read); validates from a ``{kind: count}`` dict too."""
-
-ServiceRefusalCounts = create_model(
-    "ServiceRefusalCounts", __base__=_RejectionCounts,
-    __doc__="Payloads the service refused before any rig, by kind (see schemas/README.md).",
-    **{kind: (int, Field(default=0, ge=0, description=meaning)) for kind, meaning in SERVICE_REFUSAL_KINDS.items()},
-)
-"""One counter field per service refusal kind (``SERVICE_REFUSAL_KINDS``), for the same reason."""
+def _counters(name: str, kinds: Mapping[str, str], doc: str) -> type[_RejectionCounts]:
+    # One counter field per kind (a map of kinds would be a JSON object without ``properties``, which Foxglove
+    # cannot read); converts from a {kind: count} dict too.
+    fields = [(kind, Annotated[int, Meta(ge=0, description=meaning)], 0) for kind, meaning in kinds.items()]
+    return msgspec.defstruct(name, fields,
+                             bases=(_RejectionCounts,), module=__name__, namespace={"__doc__": doc})
 
 
-class Metrics(_Message):
+RejectionCounts = _counters("RejectionCounts", PAYLOAD_ERROR_KINDS,
+                            "Rejected payloads by kind (see schemas/README.md).")
+"""One counter field per rejection kind, generated from ``PAYLOAD_ERROR_KINDS``."""
+
+ServiceRefusalCounts = _counters("ServiceRefusalCounts", SERVICE_REFUSAL_KINDS,
+                                 "Payloads the service refused before any rig, by kind (see schemas/README.md).")
+"""One counter field per service refusal kind (``SERVICE_REFUSAL_KINDS``)."""
+
+
+class Metrics(Message, kw_only=True):
     """Periodic health of one rig's stream in the segmenter; counters are totals since the service started."""
 
     kind: Literal["metrics"] = "metrics"
-    rig: str = Field(min_length=1)
-    sequence: int = Field(ge=0)
+    rig: RigName
+    sequence: NonNegative
     wall_time_ns: int
-    interval_s: float = Field(ge=0, description="wall time the percentiles cover")
-    epoch: int = Field(ge=0)
-    run_id: int = Field(default=0, ge=0, description="segmenter run (see stream_started)")
-    frames_in: int = Field(ge=0, description="payloads received on the rig's frames key")
-    frames_accepted: int = Field(ge=0)
-    dropped: int = Field(ge=0, description="frames missing from the rig's frame-number sequence: dropped from the "
-                                           "service's full queue (oldest first), or lost before it")
-    occluded_frames: int = Field(ge=0, description="accepted frames whose hand marker was occluded (NaN)")
-    gaps: int = Field(ge=0, description="occlusion gaps: bridged, or long enough to restart the segmenter")
-    rejected: RejectionCounts = Field(description="rejected payloads by kind (see schemas/README.md)")  # type: ignore[valid-type]
-    queue_depth: int = Field(ge=0, description="service-wide frames the segmenter found queued at its latest turn "
-                                               "(at most 256, what one turn takes)")
-    queue_capacity: int = Field(ge=1)
-    events_published: int = Field(ge=0)
-    processing_us: Percentiles = Field(description="per-frame decode + segmenter time over the interval")
-    frame_latency_ms: Percentiles = Field(description="frame arrival to the end of its processing (queueing included)")
-    latency_ms: Percentiles = Field(description="triggering frame's arrival to event publication over the interval")
-    alive_particles: int = Field(ge=0, description="hypotheses the rig's segmenter keeps now")
-    state_bytes: int = Field(ge=0, description="segmenter state memory of the rig")
-    service_refused: ServiceRefusalCounts = Field(  # type: ignore[valid-type]
-        default_factory=ServiceRefusalCounts, description="service-wide payloads refused before reaching any rig, by kind "
-                                          "(non-literal rig keys, rigs beyond the live-rig cap; schemas/README.md)")
-    live_rigs: int = Field(default=0, ge=0, description="rigs the service holds state for now")
+    interval_s: Annotated[float, Meta(ge=0, description="wall time the percentiles cover")]
+    epoch: NonNegative
+    run_id: Annotated[int, Meta(ge=0, description="segmenter run (see stream_started)")] = 0
+    frames_in: Annotated[int, Meta(ge=0, description="payloads received on the rig's frames key")]
+    frames_accepted: NonNegative
+    dropped: Annotated[int, Meta(ge=0, description=(
+        "frames missing from the rig's frame-number sequence: dropped from the service's full queue (oldest first), "
+        "or lost before it"))]
+    occluded_frames: Annotated[int, Meta(ge=0, description="accepted frames whose hand marker was occluded (NaN)")]
+    gaps: Annotated[int, Meta(ge=0, description="occlusion gaps: bridged, or long enough to restart the segmenter")]
+    rejected: Annotated[RejectionCounts, Meta(  # type: ignore[valid-type]
+        description="rejected payloads by kind (see schemas/README.md)")]
+    queue_depth: Annotated[int, Meta(ge=0, description=(
+        "service-wide frames the segmenter found queued at its latest turn (at most 256, what one turn takes)"))]
+    queue_capacity: Annotated[int, Meta(ge=1)]
+    events_published: NonNegative
+    processing_us: Annotated[Percentiles, Meta(description="per-frame decode + segmenter time over the interval")]
+    frame_latency_ms: Annotated[Percentiles, Meta(description=(
+        "frame arrival to the end of its processing (queueing included)"))]
+    latency_ms: Annotated[Percentiles, Meta(description=(
+        "triggering frame's arrival to event publication over the interval"))]
+    alive_particles: Annotated[int, Meta(ge=0, description="hypotheses the rig's segmenter keeps now")]
+    state_bytes: Annotated[int, Meta(ge=0, description="segmenter state memory of the rig")]
+    service_refused: Annotated[ServiceRefusalCounts, Meta(description=(  # type: ignore[valid-type]
+        "service-wide payloads refused before reaching any rig, by kind (non-literal rig keys, rigs beyond the "
+        "live-rig cap; schemas/README.md)"))] = msgspec.field(default_factory=ServiceRefusalCounts)
+    live_rigs: Annotated[int, Meta(ge=0, description="rigs the service holds state for now")] = 0
 
 
-class DemoScore(_Message):
+class DemoScore(Message, kw_only=True):
     """The paper protocol's counts and ratios of one demonstration (its scoring's ``Score`` without the matches)."""
 
-    tp: int = Field(ge=0, description="true positives")
-    fp: int = Field(ge=0, description="false positives")
-    fn: int = Field(ge=0, description="false negatives")
+    tp: Annotated[int, Meta(ge=0, description="true positives")]
+    fp: Annotated[int, Meta(ge=0, description="false positives")]
+    fn: Annotated[int, Meta(ge=0, description="false negatives")]
     precision: float
     recall: float
     f1: float
 
 
-class DeadlineScore(_Message):
+class DeadlineScore(Message, kw_only=True):
     """F1 of a demonstration when only the final events decided within a deadline count."""
 
-    deadline_s: float = Field(gt=0, description="stream seconds from a change point to its decision")
+    deadline_s: Annotated[float, Meta(gt=0, description="stream seconds from a change point to its decision")]
     f1: float
 
 
-class ConfusionCount(_Message):
+class ConfusionCount(Message, kw_only=True):
     """One cell of a confusion matrix: how many segments of a labelled class were given a name."""
 
-    labelled: str = Field(description="the class of the labelled span the segment overlaps most")
-    named: str = Field(description="the name the segment got (a class or unknown)")
-    count: int = Field(ge=0)
+    labelled: Annotated[str, Meta(description="the class of the labelled span the segment overlaps most")]
+    named: Annotated[str, Meta(description="the name the segment got (a class or unknown)")]
+    count: NonNegative
 
 
-class NameScores(_Message):
+class NameScores(Message, kw_only=True):
     """How the building blocks of a demonstration were named: each final segment against the class of the
     labelled span it overlaps most (segments overlapping none, or mostly ``idle``, are not scored)."""
 
-    segments_scored: int = Field(ge=0)
-    accuracy_detected_segments: float = Field(ge=0, le=1, description="share named right (0 when none scored)")
-    macro_f1: float = Field(ge=0, le=1, description="mean F1 over the true classes")
-    confusion: list[ConfusionCount] = Field(description="every cell of the confusion matrix, row by row (a list, "
-                                                        "not a map, so that Foxglove reads the schema)")
-    true_segments: int = Field(0, ge=0, description="labelled building blocks named by the evaluator's own gallery "
-                                                    "(0 without one)")
-    true_segments_named_right: int = Field(0, ge=0)
+    segments_scored: NonNegative
+    accuracy_detected_segments: Annotated[float, Meta(ge=0, le=1, description=(
+        "share named right (0 when none scored)"))]
+    macro_f1: Annotated[float, Meta(ge=0, le=1, description="mean F1 over the true classes")]
+    confusion: Annotated[list[ConfusionCount], Meta(description=(
+        "every cell of the confusion matrix, row by row (a list, not a map, so that Foxglove reads the schema)"))]
+    true_segments: Annotated[int, Meta(ge=0, description=(
+        "labelled building blocks named by the evaluator's own gallery (0 without one)"))] = 0
+    true_segments_named_right: NonNegative = 0
 
     @staticmethod
     def cells(table: dict[str, dict[str, int]]) -> list[ConfusionCount]:
@@ -274,7 +297,7 @@ class NameScores(_Message):
         return table
 
 
-class EvaluationReport(_Message):
+class EvaluationReport(Message, kw_only=True):
     """Scores of one demonstration with the paper protocol, published and written by the evaluator."""
 
     kind: Literal["evaluation_report"] = "evaluation_report"
@@ -283,24 +306,27 @@ class EvaluationReport(_Message):
     epoch: int
     tolerance_samples: int
     sample_rate_hz: float
-    truth: list[int] = Field(description="scored true change points (segmentation-rate samples); [] unlabelled")
-    detected: list[int] = Field(description="scored detected change points (final events)")
-    score: DemoScore | None = Field(default=None, description="left out when no labels were published for the "
-                                                                "demonstration")
-    events: int = Field(ge=0, description="final events received")
-    missing_sequences: int = Field(ge=0, description="gaps in the event sequence numbers (lost events)")
+    truth: Annotated[list[int], Meta(description=(
+        "scored true change points (segmentation-rate samples); [] unlabelled"))]
+    detected: Annotated[list[int], Meta(description="scored detected change points (final events)")]
+    # The description outside the union: msgspec drops one on a struct inside it.
+    score: Annotated[DemoScore | None, Meta(description=(
+        "left out when no labels were published for the demonstration"))] = None
+    events: Annotated[int, Meta(ge=0, description="final events received")]
+    missing_sequences: Annotated[int, Meta(ge=0, description="gaps in the event sequence numbers (lost events)")]
     processing_latency_ms: Percentiles
     detection_delay_s: Percentiles
-    f1_at_delay: list[DeadlineScore] = Field(
-        default_factory=list, description="F1 at each decision deadline ([] unlabelled); at any delay it is score.f1"
-    )
-    plot: str | None = Field(default=None, description="path of the PNG the evaluator wrote")
-    labels: NameScores | None = Field(
-        None, description="the names the events carried, scored; omitted when they carried none or no labels came")
-    confusion_plot: str | None = Field(None, description="path of the confusion-matrix PNG the evaluator wrote")
+    f1_at_delay: Annotated[list[DeadlineScore], Meta(description=(
+        "F1 at each decision deadline ([] unlabelled); at any delay it is score.f1"))] = msgspec.field(
+        default_factory=list)
+    plot: Annotated[str, Meta(description="path of the PNG the evaluator wrote")] | None = None
+    labels: Annotated[NameScores | None, Meta(description=(
+        "the names the events carried, scored; omitted when they carried none or no labels came"))] = None
+    confusion_plot: Annotated[str, Meta(description=(
+        "path of the confusion-matrix PNG the evaluator wrote"))] | None = None
 
 
-JSON_MESSAGES: dict[str, type[BaseModel]] = {
+JSON_MESSAGES: dict[str, type[Message]] = {
     "labels": Labels,
     "end_of_stream": EndOfStream,
     "stream_started": StreamStarted,
@@ -310,9 +336,23 @@ JSON_MESSAGES: dict[str, type[BaseModel]] = {
 }
 
 
-def encode_message(message: BaseModel) -> bytes:
+def _present(value: Any) -> Any:
+    # Absent (None) values left out at every level, as the schemas promise.
+    if isinstance(value, dict):
+        return {name: _present(item) for name, item in value.items() if item is not None}
+    if isinstance(value, list):
+        return [_present(item) for item in value]
+    return value
+
+
+def to_json_object(message: msgspec.Struct) -> dict[str, Any]:
+    """``message`` as plain JSON values without its absent (None) fields, e.g. to write it beside others."""
+    return _present(msgspec.to_builtins(message))
+
+
+def encode_message(message: msgspec.Struct) -> bytes:
     """The JSON payload of ``message``; absent (None) fields are left out, never null (Foxglove reads no null)."""
-    return message.model_dump_json(exclude_none=True).encode()
+    return msgspec.json.encode(to_json_object(message))
 
 
 MAX_MESSAGE_BYTES = 1 << 20
@@ -367,14 +407,14 @@ def decode_message(
     (``malformed`` for one too large or nested too deep, refused before parsing)."""
     raw = check_json_bounds(data)
     try:
-        payload = json.loads(raw)
-    except (ValueError, UnicodeDecodeError, RecursionError) as error:
+        payload = msgspec.json.decode(raw)
+    except msgspec.DecodeError as error:
         raise PayloadError("wrong_type", f"not JSON: {error}") from None
     kind = payload.get("kind") if isinstance(payload, dict) else None
     model = JSON_MESSAGES.get(kind) if isinstance(kind, str) else None
     if model is None:
         raise PayloadError("wrong_type", f"JSON without a known 'kind' (got {kind!r})")
     try:
-        return model.model_validate(payload)  # type: ignore[return-value]
-    except ValueError as error:
+        return msgspec.convert(payload, model)  # type: ignore[return-value]
+    except msgspec.ValidationError as error:
         raise PayloadError("malformed", str(error)) from None

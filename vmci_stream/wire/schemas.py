@@ -1,6 +1,6 @@
-"""JSON Schema files of the wire messages, generated from the pydantic models in the form Foxglove reads.
+"""JSON Schema files of the wire messages, generated from their msgspec structs in the form Foxglove reads.
 
-Pydantic's schemas use ``$ref``, ``anyOf`` with ``null`` for optional
+msgspec's schemas use ``$ref``, ``anyOf`` with ``null`` for optional
 fields, and maps; Foxglove's parser refuses all three
 (:mod:`vmci_stream.wire.foxglove_rules`). :func:`schema_of` therefore inlines
 the references and turns ``X | None`` into ``X`` (the messages leave absent
@@ -14,11 +14,12 @@ the same schemas in their channels.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 from collections.abc import Mapping
 from pathlib import Path
 
-from pydantic import BaseModel
+import msgspec
 
 from vmci_stream.wire.foxglove_rules import schema_problems
 from vmci_stream.wire.frames import FrameRecord
@@ -28,23 +29,17 @@ SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 SCHEMA_DIR = Path(__file__).resolve().parent / "json_schemas"
 """Where the schema files are: package data of the library (``schemas/`` in a checkout links here)."""
 
-MODELS: dict[str, type[BaseModel]] = {"frame": FrameRecord, **JSON_MESSAGES}
-"""Schema name -> model; the frame's schema describes its JSON form (the one MCAP files store)."""
+MODELS: dict[str, type[msgspec.Struct]] = {"frame": FrameRecord, **JSON_MESSAGES}
+"""Schema name -> struct; the frame's schema describes its JSON form (the one MCAP files store)."""
 
 
 class SchemaFormError(ValueError):
-    """A model whose JSON Schema cannot be put in the form Foxglove reads (a map, a union, a tuple ...)."""
+    """A struct whose JSON Schema cannot be put in the form Foxglove reads (a map, a union, a tuple ...)."""
 
 
 def _foxglove_form(node: Mapping[str, object], definitions: Mapping[str, Mapping[str, object]],
                    where: str) -> dict[str, object]:
     node = dict(node)
-    wrapped = node.pop("allOf", None)
-    if isinstance(wrapped, list):
-        # Older pydantic wraps a described reference as allOf of one: the same as the reference itself.
-        if len(wrapped) != 1:
-            raise SchemaFormError(f"{where}: allOf of several schemas")
-        node = {**wrapped[0], **node}
     reference = node.pop("$ref", None)
     if isinstance(reference, str):
         node = {**definitions[reference.rsplit("/", 1)[-1]], **node}
@@ -57,13 +52,12 @@ def _foxglove_form(node: Mapping[str, object], definitions: Mapping[str, Mapping
             raise SchemaFormError(f"{where}: an optional field must default to None")
         node.pop("default", None)
         node = {**_foxglove_form(present[0], definitions, where), **node}
-    for bound in ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum"):
-        # Pydantic versions differ in writing a float field's bound 0 as 0 or 0.0: one spelling, stable files.
-        if isinstance(node.get(bound), float) and node[bound].is_integer():
-            node[bound] = int(node[bound])
+    if isinstance(node.get("description"), str):
+        # msgspec 0.21 writes a docstring as it is, indentation and all; later ones clean it: stable files.
+        node["description"] = inspect.cleandoc(node["description"])
     values = [node["const"]] if "const" in node else node.get("enum")
     if "type" not in node and isinstance(values, list) and values:
-        # Older pydantic writes a Literal's const or enum without its type, which Foxglove needs.
+        # msgspec writes a Literal as its enum without the type, which Foxglove needs.
         node["type"] = _json_type(values, where)
     if "additionalProperties" in node and "properties" not in node:
         raise SchemaFormError(f"{where}: a map (use a list of objects or a model with a field per key)")
@@ -85,9 +79,9 @@ def _json_type(values: list[object], where: str) -> str:
     return kinds.pop()
 
 
-def schema_of(model: type[BaseModel]) -> dict[str, object]:
+def schema_of(model: type[msgspec.Struct]) -> dict[str, object]:
     """The JSON Schema of ``model`` as Foxglove reads it; :class:`SchemaFormError` when it cannot be."""
-    generated = model.model_json_schema()
+    generated = msgspec.json.schema(model)
     definitions = generated.pop("$defs", {})
     schema = {"$schema": SCHEMA_DIALECT, **_foxglove_form(generated, definitions, model.__name__)}
     problems = schema_problems(schema)
@@ -96,7 +90,7 @@ def schema_of(model: type[BaseModel]) -> dict[str, object]:
     return schema
 
 
-def schema_bytes(model: type[BaseModel]) -> bytes:
+def schema_bytes(model: type[msgspec.Struct]) -> bytes:
     return json.dumps(schema_of(model), sort_keys=True).encode()
 
 

@@ -1,0 +1,33 @@
+"""Structs that validate when they are constructed: the parameters and configuration people write.
+
+msgspec checks a struct's types and constraints when it decodes or converts
+one, not in ``__init__``: the messages the service builds for every event
+rely on that (constructing one costs nothing). Parameters and configuration
+come from people, so constructing a :class:`ValidatedStruct` goes through
+:func:`msgspec.convert`, and a bad value, an unknown field or a failed
+``__post_init__`` check raises :class:`msgspec.ValidationError` (a ValueError)
+naming the field: ``Expected `float` > 0.0 - at `$.rate_hz```.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Self
+
+import msgspec
+
+
+class _ValidatingMeta(type(msgspec.Struct)):  # type: ignore[misc]
+    def __call__(cls, *args: object, **fields: Any) -> Any:
+        if args:
+            raise TypeError(f"{cls.__name__} takes keyword arguments only")
+        # convert builds the instance itself (not through this call), checking every field on the way.
+        return msgspec.convert(fields, cls)
+
+
+class ValidatedStruct(msgspec.Struct, metaclass=_ValidatingMeta, frozen=True,
+                      forbid_unknown_fields=True):
+    """A frozen struct checked on construction; :meth:`replace` checks the changed copy too."""
+
+    def replace(self, **changes: Any) -> Self:
+        """A copy with ``changes``, validated (``msgspec.structs.replace`` would not check them)."""
+        return type(self)(**{**msgspec.structs.asdict(self), **changes})
