@@ -180,6 +180,8 @@ def test_reference_mode_refuses_occluded_recordings():
 def test_params_name_the_bad_field(field, value):
     with pytest.raises(ValueError, match=field if field != "max_segment_s" else "max_segment"):
         SegmenterParams(**{field: value})
+    with pytest.raises(ValueError, match=field if field != "max_segment_s" else "max_segment"):
+        SegmenterParams().replace(**{field: value})  # a changed copy is checked as well
 
 
 # ---------------------------------------------- generic checks on every estimator

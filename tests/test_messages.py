@@ -105,6 +105,8 @@ def test_json_messages_round_trip_and_reject_strangers() -> None:
     assert event.segment_end_index == 12 and event.detection_delay_s == pytest.approx(0.4)
     for message in (labels, event, EndOfStream(rig="lab", demo="d", frames=10)):
         assert decode_message(encode_message(message)) == message
+    with pytest.raises(AttributeError):
+        event.sequence = 8  # type: ignore[misc]  # messages are frozen
     for payload, kind in [(b"\xff", "wrong_type"), (b"[1]", "wrong_type"), (b'{"kind": "nope"}', "wrong_type"),
                           (json.dumps({"kind": "end_of_stream", "rig": "", "frames": 1}).encode(), "malformed")]:
         with pytest.raises(PayloadError) as error:

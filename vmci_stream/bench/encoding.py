@@ -30,7 +30,7 @@ def sample_frame(marker_count: int = len(QTM_MARKERS)) -> MocapFrame:
     names = (QTM_MARKERS * (marker_count // len(QTM_MARKERS) + 1))[:marker_count]
     names = [name if i < len(QTM_MARKERS) else f"{name} {i}" for i, name in enumerate(names)]
     return MocapFrame(rig="rig1", frame_number=123456, time_ns=1_234_567_890_123, rate_hz=500.0,
-                      markers={name: tuple(rng.normal(0.0, 500.0, 3).round(3)) for name in names})
+                      markers={name: tuple(rng.normal(0.0, 500.0, 3).round(3).tolist()) for name in names})
 
 
 def _plain_json_encode(frame: MocapFrame) -> bytes:

@@ -11,6 +11,7 @@ validates nothing (an event costs no validation on the hot path).
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Mapping
 from typing import Annotated, Any, Literal
 
@@ -345,9 +346,20 @@ def _present(value: Any) -> Any:
     return value
 
 
+def _json_number(value: object) -> object:
+    # A numpy scalar where a caller computed a value with numpy (np.float64 is a float, np.int64 is no int):
+    # written as the number it is, as pydantic's coercion on construction did.
+    if isinstance(value, float):
+        return float(value)
+    try:
+        return operator.index(value)
+    except TypeError:
+        raise TypeError(f"{type(value).__name__} is not a JSON value") from None
+
+
 def to_json_object(message: msgspec.Struct) -> dict[str, Any]:
     """``message`` as plain JSON values without its absent (None) fields, e.g. to write it beside others."""
-    return _present(msgspec.to_builtins(message))
+    return _present(msgspec.to_builtins(message, enc_hook=_json_number))
 
 
 def encode_message(message: msgspec.Struct) -> bytes:
