@@ -166,7 +166,8 @@ class LiveEvaluator:
                                            f"{report.rig} {report.demo or ''}: names of the detected segments")
             report = msgspec.structs.replace(report, confusion_plot=str(confusion_png))
         self.output_dir.mkdir(parents=True, exist_ok=True)
-        (self.output_dir / f"{stem}.json").write_text(json.dumps(msgspec.to_builtins(report), indent=1), encoding="utf-8")
+        (self.output_dir / f"{stem}.json").write_text(json.dumps(msgspec.to_builtins(report), indent=1),
+                                                      encoding="utf-8")
         return report
 
     def write_summary(self) -> Path | None:

@@ -18,10 +18,15 @@ import msgspec
 
 class _ValidatingMeta(type(msgspec.Struct)):  # type: ignore[misc]
     def __call__(cls, *args: object, **fields: Any) -> Any:
-        if args:
-            raise TypeError(f"{cls.__name__} takes keyword arguments only")
+        # Positional values are the fields in order: what pickle's reconstruction of a struct passes.
+        names: tuple[str, ...] = cls.__struct_fields__
+        if len(args) > len(names):
+            raise TypeError(f"{cls.__name__} takes at most {len(names)} values, got {len(args)}")
+        given = dict(zip(names, args))
+        if twice := given.keys() & fields.keys():
+            raise TypeError(f"{cls.__name__} got {sorted(twice)} both by position and by name")
         # convert builds the instance itself (not through this call), checking every field on the way.
-        return msgspec.convert(fields, cls)
+        return msgspec.convert({**given, **fields}, cls)
 
 
 class ValidatedStruct(msgspec.Struct, metaclass=_ValidatingMeta, frozen=True,

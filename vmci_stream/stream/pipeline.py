@@ -55,7 +55,8 @@ class SegmenterParams(ValidatedStruct):
     method: Literal["vmci", "mci"] = "vmci"
     rate_hz: Annotated[float, Meta(gt=0, le=500, description="segmentation rate")] = 20.0
     # Upper bounds: the state and the time per sample grow with both, and a configuration file is input.
-    particles: Annotated[int, Meta(ge=1, le=10_000, description="hypotheses kept per step (None: exact MAP)")] | None = 100
+    particles: Annotated[int, Meta(ge=1, le=10_000, description=(
+        "hypotheses kept per step (None: exact MAP)"))] | None = 100
     alpha: Annotated[float, Meta(gt=0, lt=1, description="relative weight kept without resampling")] = 1e-20
     seed: int = 0
     mean_segment_s: Annotated[float, Meta(gt=0, description="mean of the geometric segment-length prior")] = 2.0

@@ -54,7 +54,8 @@ def _nan_for_null(payload: object) -> object:
 
 
 FrameNumber = Annotated[int, Meta(ge=0, lt=2**32)]
-TimeNs = Annotated[int, Meta(ge=-(2**63), le=2**63 - 1, description="source timestamp of the frame, integer nanoseconds")]
+TimeNs = Annotated[int, Meta(ge=-(2**63), le=2**63 - 1,
+                             description="source timestamp of the frame, integer nanoseconds")]
 Name = Annotated[str, Meta(min_length=1, max_length=255)]
 RateHz = Annotated[float, Meta(gt=0, description="source frame rate, when the source knows it")] | None
 
