@@ -29,8 +29,7 @@ class _ValidatingMeta(type(msgspec.Struct)):  # type: ignore[misc]
         return msgspec.convert({**given, **fields}, cls)
 
 
-class ValidatedStruct(msgspec.Struct, metaclass=_ValidatingMeta, frozen=True,
-                      forbid_unknown_fields=True):
+class ValidatedStruct(msgspec.Struct, metaclass=_ValidatingMeta, frozen=True, forbid_unknown_fields=True):
     """A frozen struct checked on construction; :meth:`replace` checks the changed copy too."""
 
     def replace(self, **changes: Any) -> Self:
