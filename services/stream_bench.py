@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from vmci_services import encodings
@@ -29,7 +30,7 @@ from vmci_stream.bench.stream_load import LoadSource, difference, merged_percent
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, frames_per_message
 from vmci_stream.service.percentiles import percentiles
-from vmci_stream.wire.messages import EndOfStream, SegmentEvent, decode_message, encode_message
+from vmci_stream.wire.messages import EndOfStream, Percentiles, SegmentEvent, decode_message, encode_message
 
 SUSTAINED_BACKLOG_S = 1.0
 PUBLISHER_SLACK_S = 0.5
@@ -187,9 +188,8 @@ def _keep_event(sample: zenoh.Sample, events: list[SegmentEvent]) -> None:
         events.append(message)
 
 
-def _rounded(summary: object) -> dict[str, float | int | None]:
-    values = summary.model_dump()  # type: ignore[attr-defined]
-    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in values.items()}
+def _rounded(summary: Percentiles) -> dict[str, float | int | None]:
+    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in msgspec.structs.asdict(summary).items()}
 
 
 # ---------------------------------------------------------------- the benchmark
