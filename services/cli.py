@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.metadata
 import logging
 import sys
 
@@ -46,11 +45,31 @@ EPILOG = "Start with 'vmci demo'. 'vmci COMMAND --help' lists a command's option
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 """The one log format of every service (on stderr)."""
 LOG_LEVELS = ("debug", "info", "warning", "error")
+WITHOUT_PYTHON_SSL = frozenset({"serve"})
+"""Commands that run beside a rig on small computers and open no TLS stream in Python (Zenoh's TLS is its
+own, in Rust): asyncio imports Python's ssl module for streams they never open, 4.7 MB of RSS, so it is kept
+out of them (``import ssl`` raises ImportError there, and asyncio runs without it)."""
+
+
+class _Version(argparse.Action):
+    """``--version``, looked up only when asked: ``importlib.metadata`` costs every command about 5 MB of RSS
+    and 40 ms of start-up (the email and zipfile machinery it imports), ``vmci serve`` included."""
+
+    def __init__(self, option_strings: list[str], dest: str = argparse.SUPPRESS) -> None:
+        super().__init__(option_strings, dest=dest, default=argparse.SUPPRESS, nargs=0,
+                         help="show the version and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
+                 option_string: str | None = None) -> None:
+        import importlib.metadata
+
+        print(f"vmci {importlib.metadata.version('vmci-stream')}")
+        parser.exit()
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vmci", description=DESCRIPTION, epilog=EPILOG)
-    parser.add_argument("--version", action="version", version=f"vmci {importlib.metadata.version('vmci-stream')}")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_text) in COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
@@ -66,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
         build_parser().parse_args(argv)  # --help and --version exit 0; anything else is a usage error, exit 2
         return 2
     name = argv[0]
+    if name in WITHOUT_PYTHON_SSL:
+        sys.modules.setdefault("ssl", None)  # type: ignore[arg-type]
     module = importlib.import_module(COMMANDS[name][0])
     parser = argparse.ArgumentParser(prog=f"vmci {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)

@@ -50,9 +50,10 @@ def test_log_multivariate_gamma_from_math_lgamma_equals_scipy(d: int) -> None:
     assert float(log_multivariate_gamma(2.5, d)) == pytest.approx(float(scalar), rel=1e-12)  # scalars work too
 
 
-def test_serve_process_loads_neither_scipy_nor_matplotlib_nor_pydantic_while_it_segments() -> None:
+def test_serve_process_loads_neither_scipy_nor_matplotlib_nor_pydantic_nor_ssl_while_it_segments() -> None:
     """``-X importtime`` reports every import the process makes, lazy ones while frames flow included.
-    pydantic is ~15 MB of RSS and ~100 ms of start-up: the messages and the configuration are msgspec's."""
+    pydantic is ~15 MB of RSS and ~100 ms of start-up: the messages and the configuration are msgspec's.
+    Python's ssl (4.7 MB) is kept out: Zenoh does its own TLS."""
     endpoint = free_loopback_endpoint()
     serve = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "vmci_services.cli", "serve",
                               "--listen", endpoint], stderr=subprocess.PIPE, text=True)
@@ -68,7 +69,9 @@ def test_serve_process_loads_neither_scipy_nor_matplotlib_nor_pydantic_while_it_
         _, log = serve.communicate(timeout=20)
     imported = {line.split("|")[-1].strip() for line in log.splitlines() if line.startswith("import time:")}
     assert "vmci_stream.stream.pipeline" in imported and "numpy.linalg" in imported, "the segmenter never ran"
-    heavy = sorted(m for m in imported if m.split(".")[0] in ("scipy", "matplotlib", "pydantic", "pydantic_core"))
+    # ssl's refused import is listed too; _ssl is the module that loads OpenSSL.
+    heavy = sorted(m for m in imported if m.split(".")[0] in ("scipy", "matplotlib", "pydantic", "pydantic_core",
+                                                              "_ssl"))
     assert heavy == [], f"vmci serve imported {heavy[:5]}"
     assert "end of stream" in log, "the frames did not reach the service"
 

@@ -87,8 +87,9 @@ class ServiceConfig(ValidatedStruct):
     source_rate_hz: Annotated[float, Meta(gt=0, le=100_000, description=(
         "source rate for frames that do not carry it"))] | None = None
     queue_capacity: Annotated[int, Meta(ge=1, le=1 << 20, description=(
-        "frames buffered between Zenoh and the segmenter per key expression of `rigs` (all rigs it matches "
-        "together): 0.65 s of 50 rigs at 500 Hz; when full the oldest is dropped"))] = 32768
+        "payloads buffered between Zenoh and the segmenter per key expression of `rigs` (all rigs it matches "
+        "together; a payload is a frame or several of one rig): 0.65 s of 50 rigs at 500 Hz sending each frame "
+        "alone; when full the oldest is dropped"))] = 32768
     metrics_interval_s: Annotated[float, Meta(ge=0.01, le=3600)] = 1.0
     idle_end_s: Annotated[float, Meta(ge=0, le=86_400, description=(
         "a rig whose frames stop this long (wall clock) without an end of stream has its stream ended by the "
