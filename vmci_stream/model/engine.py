@@ -19,6 +19,8 @@ entries, and nothing else grows with the stream.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from vmci_stream.errors import InputError
@@ -230,9 +232,9 @@ class VmciSegmenter:
         hypotheses.open_segment(t, float(backpointers.log_map[t % backpointers.window]))
         hypotheses.absorb(t, position if t == 0 else self._previous_position, position, float(hand_speed))
         self._previous_position = position
-        length = hypotheses.score(t, self._log_hazard, self._log_stay)
-        self._record_map(t, length)
-        hypotheses.drop_full_segments(length)
+        slot_length = hypotheses.score(t, self._log_hazard, self._log_stay)
+        self._record_map(t, slot_length)
+        hypotheses.drop_full_segments(slot_length)
         hypotheses.resample(self.particles, self._log_alpha, self._rng)
         self._t = t + 1
         emitted = self._read(self._decision.decide(self._t, hypotheses, backpointers))
@@ -260,23 +262,26 @@ class VmciSegmenter:
         return float(bp.log_map[k]), int(bp.segment_start[k]), int(bp.model[k]) + 1
 
     # ---------------------------------------------------------------- the step
-    def _record_map(self, t: int, length: np.ndarray) -> None:
+    def _record_map(self, t: int, slot_length: np.ndarray) -> None:
         """``log P_{t+1}^MAP``: the best hypothesis whose segment is long enough ends a segment at t."""
         hypotheses = self._hypotheses
-        eligible = np.where(length >= self.min_len, hypotheses.viterbi, NEG_INF)
-        best = int(np.argmax(eligible))  # first maximum: smallest start, then smallest model
-        top = eligible[best]
-        if not np.isfinite(top) and not np.isfinite(hypotheses.potential).any():
+        viterbi = hypotheses.viterbi
+        # Slots go oldest first and hypotheses by slot, so those long enough to end a segment are a prefix.
+        long_enough = int(np.searchsorted(-slot_length, -self.min_len, side="right"))
+        eligible = viterbi[: int(np.searchsorted(hypotheses.part_slot[: hypotheses.n_parts], long_enough))]
+        best = int(np.argmax(eligible)) if eligible.size else 0  # first maximum: smallest start, then smallest model
+        top = float(eligible[best]) if eligible.size else NEG_INF
+        if not math.isfinite(top) and not np.isfinite(hypotheses.potential).any():
             # No change point at t+1 is possible (-inf is the exact answer) and no alive hypothesis
             # has any weight left: every later one would inherit -inf. Start afresh from here,
             # from the oldest alive start, as at the stream's first sample.
             best, top = 0, hypotheses.log_model_prior
         finite = eligible[np.isfinite(eligible)]
         self._backpointers.record(
-            t + 1, log_map=float(top),
+            t + 1, log_map=top,
             segment_start=int(hypotheses.slot_start[hypotheses.part_slot[best]]),
             model=int(hypotheses.part_model[best]),
-            posterior=float(1.0 / np.exp(finite - top).sum()) if finite.size and np.isfinite(top) else 0.0,
+            posterior=float(1.0 / np.exp(finite - top).sum()) if finite.size and math.isfinite(top) else 0.0,
         )
 
     def _read(self, decisions: list[Decision]) -> list[ChangePoint]:

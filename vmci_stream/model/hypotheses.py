@@ -9,6 +9,7 @@ Capacity is fixed when the set is made; nothing here grows with the stream.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -39,8 +40,10 @@ def speed_tables(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Bell tables shared by every stream with the same maximum length (read-only).
 
-    ``reversed_phi[q, n, m]`` weights the m-th newest sample of an n-sample segment,
-    so a segment ending now gets ``sum phi * v`` as one dot product with the newest-first speeds.
+    ``reversed_phi[n, q, m]`` weights the m-th newest sample of an n-sample segment under bell q,
+    so a segment ending now gets ``sum phi * v`` as one dot product with the newest-first speeds;
+    length before bell, so that the rows of all bells of one length lie together (one gather per step).
+    ``sum_phi[q, n]`` and ``sum_phi_sq[q, n]`` are the sums of the bell and of its square.
     """
     phi = speed_basis_table(max_length, peaks, profile)
     n = np.arange(max_length + 1)
@@ -48,6 +51,7 @@ def speed_tables(
     source = np.clip(n[:, None] - 1 - m[None, :], 0, max_length - 1)
     reversed_phi = np.take_along_axis(phi, np.broadcast_to(source, phi.shape), axis=2)
     reversed_phi = np.where(m[None, None, :] < n[None, :, None], reversed_phi, 0.0)
+    reversed_phi = np.ascontiguousarray(reversed_phi.transpose(1, 0, 2))
     sum_phi = phi.sum(axis=2)
     sum_phi_sq = (phi**2).sum(axis=2)
     for table in (reversed_phi, sum_phi, sum_phi_sq):
@@ -56,28 +60,31 @@ def speed_tables(
 
 
 @lru_cache(maxsize=8)
-def bell_evidence_tables(
-    max_length: int, peaks: tuple[float, ...], profile: SpeedProfile, speed_D_inv: tuple[float, float, float]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Everything of the bell model's evidence that depends only on (bell, segment length), shared read-only.
+def bell_evidence_table(
+    max_length: int, peaks: tuple[float, ...], profile: SpeedProfile, speed_D_inv: tuple[float, float, float],
+    nu: float,
+) -> np.ndarray:
+    """Everything of the bell model's evidence that depends only on (segment length, bell), shared read-only.
 
-    ``a11, a12, a22`` (the posterior precision ``H'H + D^-1`` of bump weight and constant), its determinant,
-    and ``-n/2 log(pi) - log|A|/2``, each ``(Q, max_length + 1)``; ``speed_D_inv`` is ``D^-1``'s entries
-    ``(0, 0), (0, 1), (1, 1)``. The same arithmetic in the same order as a step would do it, so the scores
-    are bit for bit those of computing them per hypothesis.
+    Row ``n Q + q`` (the layout of :func:`speed_tables`' ``reversed_phi``) holds, for bell q and an n-sample
+    segment: ``a11, a12, a22`` (the posterior precision ``H'H + D^-1`` of bump weight and constant), its
+    determinant, ``-n/2 log(pi) - log|A|/2``, ``(n + nu)/2`` and ``log Gamma((n + nu)/2)``; ``speed_D_inv``
+    is ``D^-1``'s entries ``(0, 0), (0, 1), (1, 1)``. The same arithmetic in the same order as a step
+    would do it, so the scores are bit for bit those of computing them per hypothesis.
     """
     _, sum_phi, sum_phi_sq = speed_tables(max_length, peaks, profile)
     lengths = np.arange(max_length + 1)
     a11 = sum_phi_sq + speed_D_inv[0]
     a12 = sum_phi + speed_D_inv[1]
-    a22 = np.broadcast_to(lengths + speed_D_inv[2], a11.shape).copy()
+    a22 = np.broadcast_to(lengths + speed_D_inv[2], a11.shape)
     det = a11 * a22 - a12 * a12
     with np.errstate(invalid="ignore", divide="ignore"):
         log_det_term = -lengths / 2 * LOG_PI - 0.5 * np.log(det)
-    tables = (a11, a12, a22, det, log_det_term)
-    for table in tables:
-        table.setflags(write=False)
-    return tables
+    per_length = [np.broadcast_to(column, a11.shape)
+                  for column in ((lengths + nu) / 2, log_multivariate_gamma((lengths + nu) / 2, 1))]
+    table = np.stack([a11, a12, a22, det, log_det_term, *per_length], axis=-1).transpose(1, 0, 2).reshape(-1, 7)
+    table.setflags(write=False)
+    return table
 
 
 class HypothesisSet:
@@ -102,6 +109,13 @@ class HypothesisSet:
     After :meth:`score`, ``viterbi[i]`` is hypothesis i's Viterbi score ``log P_t(j, q)`` and
     ``potential[i]`` the same with the speed evidence taken without the no-bell rejection
     (a segment still growing is often not bell-shaped yet); :meth:`keep` keeps both aligned.
+
+    Slots are ordered by start (oldest first) and hypotheses by (slot, model): a new slot is the
+    newest and its hypotheses go last, and pruning preserves the order. The step relies on it
+    (the oldest slot is the longest segment; the slots long enough to end are a prefix).
+    A step is a fixed sequence of numpy calls on arrays of tens of entries, so its cost is
+    the number of calls: per-(length, bell) constants come from one table row per hypothesis,
+    and each kind of per-slot statistic lives in one array.
     """
 
     def __init__(
@@ -126,6 +140,11 @@ class HypothesisSet:
         lengths = np.arange(self.max_len + 1)
         self._position_constant = priors.position.constant()
         self._position_gamma = log_multivariate_gamma((lengths + priors.position.nu) / 2, d)
+        n = lengths.astype(np.float64)
+        # Per segment length: -n d/2 log(pi), (n + nu)/2 and log Gamma_d((n + nu)/2), one row per length.
+        self._position_rows = np.column_stack([-n * d / 2 * LOG_PI, (lengths + priors.position.nu) / 2,
+                                               self._position_gamma])
+        self._position_rows.setflags(write=False)
         # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample: only the last column
         # changes from step to step.
         self._centring = np.zeros((2 * d, 2 * d + 1))
@@ -134,15 +153,17 @@ class HypothesisSet:
         self._prior_block[:d, :d] = priors.position.D_inv
         self._prior_block[d:, d:] = priors.position.S
         if priors.speed is not None:
-            self._reversed_phi, self._sum_phi, self._sum_phi_sq = speed_tables(self.max_len, peaks, speed_profile)
+            reversed_phi, _, _ = speed_tables(self.max_len, peaks, speed_profile)
+            # Row n Q + q: bell q of an n-sample segment (a view: the table is shared).
+            self._phi_rows = reversed_phi.reshape(-1, self.max_len)
             self._speed_D_inv = priors.speed.D_inv
             self._speed_S = float(priors.speed.S[0, 0])
             self._speed_constant = priors.speed.constant()
             self._speed_gamma = log_multivariate_gamma((lengths + priors.speed.nu) / 2, 1)
-            (self._bell_a11, self._bell_a12, self._bell_a22, self._bell_det,
-             self._bell_log_det_term) = bell_evidence_tables(
+            self._bell_rows = bell_evidence_table(
                 self.max_len, peaks, speed_profile,
-                (float(self._speed_D_inv[0, 0]), float(self._speed_D_inv[0, 1]), float(self._speed_D_inv[1, 1])))
+                (float(self._speed_D_inv[0, 0]), float(self._speed_D_inv[0, 1]), float(self._speed_D_inv[1, 1])),
+                float(priors.speed.nu))
             # The rest model is the speed regression on the constant alone, with the bell model's prior on it.
             rest_D = float(priors.speed.D[1, 1])
             self._rest_D_inv = 1.0 / rest_D
@@ -155,30 +176,38 @@ class HypothesisSet:
         # Position statistics as one moment matrix sum z z' of z = [h, y, 1] (regressor, target, 1):
         # H'H, H'Y, Y'Y are its blocks, and the sums in the last row re-centre them on the goal.
         self.slot_moments = np.zeros((slots, 2 * d + 1, 2 * d + 1))
-        self.slot_speed_sum = np.zeros(slots)
-        self.slot_speed_sq = np.zeros(slots)
+        # Speed statistics: sum v and sum v^2 (one array, so that one gather serves the hypotheses).
+        self.slot_speed = np.zeros((slots, 2))
         self.n_slots = 0
-        self.part_slot = np.zeros(capacity, dtype=np.int64)
-        self.part_model = np.zeros(capacity, dtype=np.int64)
+        # Slot and model of each hypothesis as the two columns of one array: pruning gathers both at once.
+        self._parts = np.zeros((capacity, 2), dtype=np.int64)
+        self.part_slot = self._parts[:, 0]
+        self.part_model = self._parts[:, 1]
         self.n_parts = 0
-        self.viterbi = np.zeros(0)
-        self.potential = np.zeros(0)
+        self._new_models = np.arange(self.models)
+        # Viterbi scores and potentials (rows), the hypotheses' log posterior speed residual beside them.
+        self._scores = np.zeros((3, capacity))
+        self.viterbi = self._scores[0, :0]
+        self.potential = self._scores[1, :0]
         self.speed_ring = np.zeros(self.max_len)
+        # The speeds newest first: each is written twice, at w and w + L, so that the newest L of them are
+        # always the contiguous slice [w, w + L) (w steps down by one per sample).
+        self._newest_first = np.zeros(2 * self.max_len)
+        self._speed_pair = np.zeros(2)
         self._moment = np.ones(2 * d + 1)
-        self._newest_position = np.zeros(d)
 
     @property
     def state_bytes(self) -> int:
-        arrays = [self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum, self.slot_speed_sq,
-                  self.part_slot, self.part_model, self.viterbi, self.potential, self.speed_ring, self._moment,
-                  self._newest_position, self._centring, self._prior_block, self._position_gamma,
+        arrays = [self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed, self._parts,
+                  self._new_models, self._scores, self.speed_ring, self._newest_first, self._speed_pair,
+                  self._moment, self._centring, self._prior_block, self._position_gamma, self._position_rows,
                   self.priors.position.D, self.priors.position.S]
         if self.priors.speed is not None:
             arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S]
         return int(sum(a.nbytes for a in arrays))
 
     def starts(self) -> np.ndarray:
-        """Segment start of every alive hypothesis (a view)."""
+        """Segment start of every alive hypothesis."""
         return self.slot_start[self.part_slot[: self.n_parts]]
 
     def models_of(self) -> np.ndarray:
@@ -191,83 +220,84 @@ class HypothesisSet:
         self.slot_start[s] = t
         self.slot_prior[s] = log_prior + self.log_model_prior
         self.slot_moments[s] = 0.0
-        self.slot_speed_sum[s] = 0.0
-        self.slot_speed_sq[s] = 0.0
+        self.slot_speed[s] = 0.0
         self.n_slots = s + 1
         p = self.n_parts
-        self.part_slot[p : p + self.models] = s
-        self.part_model[p : p + self.models] = np.arange(self.models)
+        parts = self._parts[p : p + self.models]
+        parts[:, 0] = s
+        parts[:, 1] = self._new_models
         self.n_parts = p + self.models
 
     def absorb(self, t: int, regressor: np.ndarray, position: np.ndarray, speed: float) -> None:
         """Add sample t to the statistics of every alive segment."""
         s = self.n_slots
+        d = self.d
         z = self._moment
-        z[: self.d] = regressor
-        z[self.d : 2 * self.d] = position
-        self._newest_position[:] = position
-        self.slot_moments[:s] += np.outer(z, z)
-        self.slot_speed_sum[:s] += speed
-        self.slot_speed_sq[:s] += speed * speed
-        self.speed_ring[t % self.max_len] = speed
+        z[:d] = regressor
+        z[d : 2 * d] = position
+        self._centring[:d, -1] = self._centring[d:, -1] = -position
+        self.slot_moments[:s] += z[:, None] * z
+        pair = self._speed_pair
+        pair[0] = speed
+        pair[1] = speed * speed
+        self.slot_speed[:s] += pair
+        L = self.max_len
+        self.speed_ring[t % L] = speed
+        w = L - 1 - t % L
+        self._newest_first[w] = self._newest_first[w + L] = speed
 
     def score(self, t: int, log_hazard: float, log_stay: float) -> np.ndarray:
-        """Viterbi score and potential of every hypothesis for its segment ending at t; returns the lengths."""
-        slot = self.part_slot[: self.n_parts]
-        slot_length = t - self.slot_start[: self.n_slots] + 1
-        slot_fit = self.slot_prior[: self.n_slots] + self._position_evidence(slot_length)
-        length = slot_length[slot]
-        scores = slot_fit[slot] + log_hazard + (length - 1) * log_stay
+        """Viterbi score and potential of every hypothesis for its segment ending at t; returns the
+        length of each slot's segment (oldest slot first, so decreasing)."""
+        S, P = self.n_slots, self.n_parts
+        slot_length = t + 1 - self.slot_start[:S]
+        slot_score = self.slot_prior[:S] + self._position_evidence(slot_length) + log_hazard
+        slot_score += (slot_length - 1) * log_stay
+        slot = self.part_slot[:P]
+        scores = slot_score[slot]
+        self.viterbi = viterbi = self._scores[0, :P]
+        self.potential = potential = self._scores[1, :P]
         if self.priors.speed is None:
-            self.viterbi = self.potential = scores
+            viterbi[:] = potential[:] = scores
         else:
-            speed, unrejected = self._speed_evidence(t, length)
-            self.viterbi = scores + speed
-            self.potential = scores + unrejected
-        return length
+            speed, unrejected = self._speed_evidence(t, slot_length, slot)
+            np.add(scores, speed, out=viterbi)
+            np.add(scores, unrejected, out=potential)
+        return slot_length
 
     def _position_evidence(self, lengths: np.ndarray) -> np.ndarray:
-        prior = self.priors.position
         d = self.d
-        n = lengths.astype(np.float64)
         moments = self.slot_moments[: self.n_slots]
         if self.position_frame == "goal":
             K = self._centring
-            K[:d, -1] = K[d:, -1] = -self._newest_position
             centred = K @ moments @ K.T
         else:
             centred = moments[:, : 2 * d, : 2 * d]
         log_det_A, log_det_post = _mniw_log_dets(centred + self._prior_block, d)
-        return (
-            -n * d / 2 * LOG_PI
-            - d / 2 * log_det_A
-            - (n + prior.nu) / 2 * log_det_post
-            + self._position_gamma[lengths]
-            + self._position_constant
-        )
+        pi_term, half, gamma = self._position_rows[lengths].T
+        return pi_term - d / 2 * log_det_A - half * log_det_post + gamma + self._position_constant
 
-    def _speed_evidence(self, t: int, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _speed_evidence(self, t: int, slot_length: np.ndarray, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Speed-model log evidence per hypothesis: -inf where the bump weight is negative (no bell),
         and the same without that rejection."""
-        slot = self.part_slot[: self.n_parts]
-        model = self.part_model[: self.n_parts]
-        bell_model = np.minimum(model, self.bells - 1)
-        longest = int(n.max())
-        newest_first = self.speed_ring[(t - np.arange(longest)) % self.max_len]
-        hy_phi = self._reversed_phi[bell_model, n, :longest] @ newest_first
-        hy_one = self.slot_speed_sum[slot]
-        yy = self.slot_speed_sq[slot]
-        a11 = self._bell_a11[bell_model, n]
-        a12 = self._bell_a12[bell_model, n]
-        a22 = self._bell_a22[bell_model, n]
-        det = self._bell_det[bell_model, n]
+        P = self.n_parts
+        model = self.part_model[:P]
+        n = slot_length[slot]
+        bell_model = np.minimum(model, self.bells - 1) if self.rest_model else model
+        row = n * self.bells + bell_model
+        longest = int(slot_length[0])
+        w = self.max_len - 1 - t % self.max_len
+        hy_phi = self._phi_rows[row, :longest] @ self._newest_first[w : w + longest]
+        hy_one, yy = self.slot_speed[slot].T
+        a11, a12, a22, det, log_det_term, half, gamma = self._bell_rows[row].T
         w1 = (a22 * hy_phi - a12 * hy_one) / det
         w2 = (a11 * hy_one - a12 * hy_phi) / det
         post = self._speed_S + yy - (hy_phi * w1 + hy_one * w2)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            log_p = (self._bell_log_det_term[bell_model, n] - (n + self.priors.speed.nu) / 2 * np.log(post)
-                     + self._speed_gamma[n] + self._speed_constant)
-        log_p = np.where(post > 0, log_p, NEG_INF)
+        # The log only where it is defined (no floating-point warnings, no errstate): elsewhere it is
+        # whatever the buffer held, and the segment gets no support below.
+        positive = post > 0
+        log_post = np.log(post, out=self._scores[2, :P], where=positive)
+        log_p = np.where(positive, log_det_term - half * log_post + gamma + self._speed_constant, NEG_INF)
         if self.rest_model:
             rest = model == self.bells
             a = n + self._rest_D_inv
@@ -289,31 +319,32 @@ class HypothesisSet:
         if keep.all():  # every slot is always in use by some hypothesis, so keeping all changes nothing
             return
         P = self.n_parts
-        slot = self.part_slot[:P][keep]
-        model = self.part_model[:P][keep]
-        self.viterbi = self.viterbi[keep]
-        self.potential = self.potential[keep]
+        parts = self._parts[:P][keep]
+        n = len(parts)
+        self._scores[:2, :n] = self._scores[:2, :P][:, keep]
+        slot = parts[:, 0]
         # part_slot never decreases (a new slot is the highest and its hypotheses go last; keeping preserves the
         # order), so the slots still used are where a run of equal slots starts: np.unique without its sort.
-        first_of_run = np.empty(slot.size, dtype=bool)
+        first_of_run = np.empty(n, dtype=bool)
         first_of_run[:1] = True
         np.not_equal(slot[1:], slot[:-1], out=first_of_run[1:])
         used = slot[first_of_run]
         s = used.size
         if s < self.n_slots:  # some slot lost its last hypothesis: close the gaps
-            for array in (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum,
-                          self.slot_speed_sq):
+            for array in (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed):
                 array[:s] = array[used]
-            slot = np.cumsum(first_of_run) - 1
+            np.cumsum(first_of_run, out=slot)
+            slot -= 1
         self.n_slots = s
-        self.n_parts = slot.size
-        self.part_slot[: slot.size] = slot
-        self.part_model[: slot.size] = model
+        self.n_parts = n
+        self._parts[:n] = parts
+        self.viterbi = self._scores[0, :n]
+        self.potential = self._scores[1, :n]
 
-    def drop_full_segments(self, length: np.ndarray) -> None:
-        full = length >= self.max_len
-        if full.any():
-            self.keep(~full)
+    def drop_full_segments(self, slot_length: np.ndarray) -> None:
+        """Drop the hypotheses whose segment reached ``L_max`` (``slot_length`` as :meth:`score` returned it)."""
+        if self.n_slots and slot_length[0] >= self.max_len:  # the oldest slot is the longest
+            self.keep(slot_length[self.part_slot[: self.n_parts]] < self.max_len)
 
     def resample(self, particles: int | None, log_alpha: float, rng: np.random.Generator) -> None:
         """Stratified rejection control: drop hypotheses below relative weight alpha, and keep at
@@ -326,6 +357,14 @@ class HypothesisSet:
         N = particles
         potential = self.potential
         if N is None:  # no filter: the exact MAP recursion
+            return
+        top = float(potential.max()) if self.n_parts else NEG_INF
+        if self.n_parts <= N and math.isfinite(top):
+            # The usual step: the best potential is finite, so the rest are finite or -inf (no NaN: max would
+            # be NaN); nothing to resample, only the hypotheses below relative weight alpha go.
+            alive = potential >= top + log_alpha
+            if not alive.all():
+                self.keep(alive)
             return
         finite = np.isfinite(potential)
         if not finite.any():  # nothing to weigh by (numerically degenerate): keep the newest hypotheses
