@@ -65,9 +65,14 @@ class DecisionRule:
     def decide(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> list[Decision]:
         """Decisions after sample ``t - 1`` (``t`` samples seen)."""
         decisions: list[Decision] = []
-        members = set(hypotheses.slot_start[: hypotheses.n_slots].tolist())
-        members.add(t)
-        common = backpointers.common_ancestor(members, self.floor)
+        # Every chain passes through the oldest alive start or an older change point: when that start is
+        # decided already, so is their common ancestor (skip the search).
+        if not hypotheses.n_slots or hypotheses.slot_start[0] > self.floor:
+            members = set(hypotheses.slot_start[: hypotheses.n_slots].tolist())
+            members.add(t)
+            common = backpointers.common_ancestor(members, self.floor)
+        else:
+            common = self.floor
         if common > self.floor:
             chain = backpointers.chain(common, stop=self.floor) + [common]
             decisions.append(Decision(chain))
@@ -112,10 +117,19 @@ class DecisionRule:
     def _settle_older_than_lag(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> None:
         """Whatever is older than the lag and not final is no change point: drop hypotheses that say otherwise."""
         horizon = t - 1 - self.lag
-        if horizon <= self.floor:
+        floor = self.floor
+        if horizon <= floor:
             return
-        landed = backpointers.landing(hypotheses.slot_start[: hypotheses.n_slots], horizon)
-        hypotheses.keep((landed <= self.floor)[hypotheses.part_slot[: hypotheses.n_parts]])
+        # A handful of slots, each chain a step or two: plain Python beats numpy's per-call cost here, and
+        # most steps drop nothing.
+        start_of = backpointers.start_of
+        settled = []
+        for start in hypotheses.slot_start[: hypotheses.n_slots].tolist():
+            while start > horizon:
+                start = start_of(start)
+            settled.append(start <= floor)
+        if not all(settled):
+            hypotheses.keep(np.array(settled)[hypotheses.part_slot[: hypotheses.n_parts]])
         self.floor = horizon
 
     def _force(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> list[Decision]:

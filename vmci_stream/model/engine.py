@@ -221,7 +221,8 @@ class VmciSegmenter:
         position = np.array(hand_position, dtype=np.float64)
         if position.shape != (self.d,):
             raise InputError(f"hand_position must have shape ({self.d},), got {position.shape}")
-        if not (np.all(np.isfinite(position)) and np.isfinite(hand_speed) and np.isfinite(time_s)):
+        # math on the d scalars: a fraction of numpy's per-call cost on an array this small.
+        if not (all(map(math.isfinite, position.tolist())) and math.isfinite(hand_speed) and math.isfinite(time_s)):
             raise InputError(f"non-finite sample at index {self._t}: time {time_s}, position {position}, speed {hand_speed}")
         backpointers = self._backpointers
         if self._t > 0 and not time_s > backpointers.time_s[(self._t - 1) % backpointers.window]:

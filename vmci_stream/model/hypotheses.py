@@ -141,8 +141,8 @@ class HypothesisSet:
         self._position_constant = priors.position.constant()
         self._position_gamma = log_multivariate_gamma((lengths + priors.position.nu) / 2, d)
         n = lengths.astype(np.float64)
-        # Per segment length: -n d/2 log(pi), (n + nu)/2 and log Gamma_d((n + nu)/2), one row per length.
-        self._position_rows = np.column_stack([-n * d / 2 * LOG_PI, (lengths + priors.position.nu) / 2,
+        # Per segment length: -n d/2 log(pi), n + nu and log Gamma_d((n + nu)/2), one row per length.
+        self._position_rows = np.column_stack([-n * d / 2 * LOG_PI, lengths + priors.position.nu,
                                                self._position_gamma])
         self._position_rows.setflags(write=False)
         # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample: only the last column
@@ -172,34 +172,54 @@ class HypothesisSet:
         slots = self.max_len if particles is None else min(particles + 1, self.max_len)
         capacity = slots * self.models if particles is None else particles + self.models
         self.slot_start = np.zeros(slots, dtype=np.int64)
-        self.slot_prior = np.zeros(slots)
-        # Position statistics as one moment matrix sum z z' of z = [h, y, 1] (regressor, target, 1):
-        # H'H, H'Y, Y'Y are its blocks, and the sums in the last row re-centre them on the goal.
-        self.slot_moments = np.zeros((slots, 2 * d + 1, 2 * d + 1))
-        # Speed statistics: sum v and sum v^2 (one array, so that one gather serves the hypotheses).
-        self.slot_speed = np.zeros((slots, 2))
+        # Per slot, one row: the position statistics as one moment matrix sum z z' of z = [h, y, 1] (regressor,
+        # target, 1; H'H, H'Y, Y'Y are its blocks, and the sums in the last row re-centre them on the goal), then
+        # the slot's prior, sum v and sum v^2. One row per slot makes a sample one addition and pruning one gather.
+        self._moment_size = (2 * d + 1) ** 2
+        self._slots = np.zeros((slots, self._moment_size + 3))
         self.n_slots = 0
         # Slot and model of each hypothesis as the two columns of one array: pruning gathers both at once.
         self._parts = np.zeros((capacity, 2), dtype=np.int64)
-        self.part_slot = self._parts[:, 0]
-        self.part_model = self._parts[:, 1]
         self.n_parts = 0
         self._new_models = np.arange(self.models)
-        # Viterbi scores and potentials (rows), the hypotheses' log posterior speed residual beside them.
+        # Viterbi scores and potentials (rows), the hypotheses' log posterior speed residual below them.
         self._scores = np.zeros((3, capacity))
-        self.viterbi = self._scores[0, :0]
-        self.potential = self._scores[1, :0]
         self.speed_ring = np.zeros(self.max_len)
         # The speeds newest first: each is written twice, at w and w + L, so that the newest L of them are
         # always the contiguous slice [w, w + L) (w steps down by one per sample).
         self._newest_first = np.zeros(2 * self.max_len)
-        self._speed_pair = np.zeros(2)
+        # What a sample adds to every slot's row (z z', 0, v, v^2).
+        self._increment = np.zeros(self._moment_size + 3)
         self._moment = np.ones(2 * d + 1)
+        self._bind_views()
+        self.viterbi = self._scores[0, :0]
+        self.potential = self._scores[1, :0]
+
+    def _bind_views(self) -> None:
+        """Named views of the state arrays (made again after unpickling, which copies views)."""
+        d, size = self.d, self._moment_size
+        self.slot_moments = self._slots[:, :size].reshape(-1, 2 * d + 1, 2 * d + 1)
+        self.slot_prior = self._slots[:, size]
+        self.slot_speed = self._slots[:, size + 1 : size + 3]
+        self.part_slot = self._parts[:, 0]
+        self.part_model = self._parts[:, 1]
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "viterbi", "potential"):
+            del state[view]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind_views()
+        self.viterbi = self._scores[0, : self.n_parts]
+        self.potential = self._scores[1, : self.n_parts]
 
     @property
     def state_bytes(self) -> int:
-        arrays = [self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed, self._parts,
-                  self._new_models, self._scores, self.speed_ring, self._newest_first, self._speed_pair,
+        arrays = [self.slot_start, self._slots, self._parts, self._new_models, self._scores, self.speed_ring,
+                  self._newest_first, self._increment,
                   self._moment, self._centring, self._prior_block, self._position_gamma, self._position_rows,
                   self.priors.position.D, self.priors.position.S]
         if self.priors.speed is not None:
@@ -218,9 +238,9 @@ class HypothesisSet:
         """One hypothesis per model for a segment starting at sample t, with prior ``log P_t^MAP + log(1/Q)``."""
         s = self.n_slots
         self.slot_start[s] = t
-        self.slot_prior[s] = log_prior + self.log_model_prior
-        self.slot_moments[s] = 0.0
-        self.slot_speed[s] = 0.0
+        row = self._slots[s]
+        row[:] = 0.0
+        row[self._moment_size] = log_prior + self.log_model_prior
         self.n_slots = s + 1
         p = self.n_parts
         parts = self._parts[p : p + self.models]
@@ -236,11 +256,12 @@ class HypothesisSet:
         z[:d] = regressor
         z[d : 2 * d] = position
         self._centring[:d, -1] = self._centring[d:, -1] = -position
-        self.slot_moments[:s] += z[:, None] * z
-        pair = self._speed_pair
-        pair[0] = speed
-        pair[1] = speed * speed
-        self.slot_speed[:s] += pair
+        increment = self._increment
+        size = self._moment_size
+        np.multiply(z[:, None], z, out=increment[:size].reshape(z.size, z.size))
+        increment[size + 1] = speed
+        increment[size + 2] = speed * speed
+        self._slots[:s] += increment
         L = self.max_len
         self.speed_ring[t % L] = speed
         w = L - 1 - t % L
@@ -273,9 +294,10 @@ class HypothesisSet:
             centred = K @ moments @ K.T
         else:
             centred = moments[:, : 2 * d, : 2 * d]
-        log_det_A, log_det_post = _mniw_log_dets(centred + self._prior_block, d)
-        pi_term, half, gamma = self._position_rows[lengths].T
-        return pi_term - d / 2 * log_det_A - half * log_det_post + gamma + self._position_constant
+        half_log_det_A, half_log_det_post = _mniw_half_log_dets(centred + self._prior_block, d)
+        pi_term, n_nu, gamma = self._position_rows[lengths].T
+        # (d/2) log|A| = d (log|A| / 2) and ((n + nu)/2) log|.| = (n + nu) (log|.| / 2) bit for bit: halving is exact.
+        return pi_term - d * half_log_det_A - n_nu * half_log_det_post + gamma + self._position_constant
 
     def _speed_evidence(self, t: int, slot_length: np.ndarray, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Speed-model log evidence per hypothesis: -inf where the bump weight is negative (no bell),
@@ -331,8 +353,8 @@ class HypothesisSet:
         used = slot[first_of_run]
         s = used.size
         if s < self.n_slots:  # some slot lost its last hypothesis: close the gaps
-            for array in (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed):
-                array[:s] = array[used]
+            self.slot_start[:s] = self.slot_start[used]
+            self._slots[:s] = self._slots[used]
             np.cumsum(first_of_run, out=slot)
             slot -= 1
         self.n_slots = s
@@ -398,22 +420,25 @@ class HypothesisSet:
         self.keep(keep)
 
 
-def _mniw_log_dets(joint: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
-    """``log|A|`` and ``log|S + Y'PY|`` from the joint matrix ``[[A, H'Y], [Y'H, S + Y'Y]]`` of a batch.
+def _mniw_half_log_dets(joint: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """``log|A| / 2`` and ``log|S + Y'PY| / 2`` from the joint matrix ``[[A, H'Y], [Y'H, S + Y'Y]]`` of a batch.
 
     ``S + Y'PY`` is the Schur complement of ``A = H'H + D^-1`` in the joint matrix, so one
-    Cholesky factor gives both determinants. Where rounding made a block indefinite
-    (near-stationary segments cancel ~11 digits) the segment gets no support (+inf).
+    Cholesky factor gives both determinants: the sums of the logs of its diagonal's two parts.
+    Where rounding made a block indefinite (near-stationary segments cancel ~11 digits) the
+    segment gets no support (+inf).
     """
     try:
-        diagonal = np.log(np.diagonal(np.linalg.cholesky(joint), axis1=-2, axis2=-1))
-        return 2 * diagonal[:, :d].sum(axis=1), 2 * diagonal[:, d:].sum(axis=1)
+        factor = np.linalg.cholesky(joint)
     except np.linalg.LinAlgError:
         sign_A, log_det_A = np.linalg.slogdet(joint[:, :d, :d])
         sign_J, log_det_J = np.linalg.slogdet(joint)
         valid = (sign_A > 0) & (sign_J > 0)
         with np.errstate(invalid="ignore"):
-            return np.where(valid, log_det_A, 0.0), np.where(valid, log_det_J - log_det_A, np.inf)
+            return np.where(valid, 0.5 * log_det_A, 0.0), np.where(valid, 0.5 * (log_det_J - log_det_A), np.inf)
+    m = joint.shape[-1]
+    log_diagonal = np.log(factor.reshape(-1, m * m)[:, :: m + 1])
+    return log_diagonal[:, :d].sum(axis=1), log_diagonal[:, d:].sum(axis=1)
 
 
 def _stratified_threshold(weights: np.ndarray, budget: int) -> float:
