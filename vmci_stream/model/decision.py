@@ -129,7 +129,7 @@ class DecisionRule:
                 start = start_of(start)
             settled.append(start <= floor)
         if not all(settled):
-            hypotheses.keep(np.array(settled)[hypotheses.part_slot[: hypotheses.n_parts]])
+            hypotheses.keep_slots(np.array(settled))
         self.floor = horizon
 
     def _force(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> list[Decision]:

@@ -268,9 +268,9 @@ class VmciSegmenter:
         hypotheses = self._hypotheses
         viterbi = hypotheses.viterbi
         # Slots go oldest first and hypotheses by slot, so those long enough to end a segment are a prefix.
-        long_enough = int(np.searchsorted(-slot_length, -self.min_len, side="right"))
-        eligible = viterbi[: int(np.searchsorted(hypotheses.part_slot[: hypotheses.n_parts], long_enough))]
-        best = int(np.argmax(eligible)) if eligible.size else 0  # first maximum: smallest start, then smallest model
+        long_enough = int(hypotheses.slot_start[: hypotheses.n_slots].searchsorted(t + 1 - self.min_len, "right"))
+        eligible = viterbi[: int(hypotheses.part_slot[: hypotheses.n_parts].searchsorted(long_enough))]
+        best = int(eligible.argmax()) if eligible.size else 0  # first maximum: smallest start, then smallest model
         top = float(eligible[best]) if eligible.size else NEG_INF
         if not math.isfinite(top) and not np.isfinite(hypotheses.potential).any():
             # No change point at t+1 is possible (-inf is the exact answer) and no alive hypothesis

@@ -18,6 +18,7 @@ import numpy as np
 from vmci_stream.model.evidence import LOG_PI, RegressionPrior, SpeedProfile, log_multivariate_gamma, speed_basis_table
 
 NEG_INF = -np.inf
+_SMALLEST_SUBNORMAL = 5e-324
 
 
 @dataclass(frozen=True)
@@ -191,6 +192,8 @@ class HypothesisSet:
         # What a sample adds to every slot's row (z z', 0, v, v^2).
         self._increment = np.zeros(self._moment_size + 3)
         self._moment = np.ones(2 * d + 1)
+        self._renumber = np.zeros(slots, dtype=np.int64)
+        self._slot_numbers = np.arange(slots)
         self._bind_views()
         self.viterbi = self._scores[0, :0]
         self.potential = self._scores[1, :0]
@@ -219,7 +222,7 @@ class HypothesisSet:
     @property
     def state_bytes(self) -> int:
         arrays = [self.slot_start, self._slots, self._parts, self._new_models, self._scores, self.speed_ring,
-                  self._newest_first, self._increment,
+                  self._newest_first, self._increment, self._renumber, self._slot_numbers,
                   self._moment, self._centring, self._prior_block, self._position_gamma, self._position_rows,
                   self.priors.position.D, self.priors.position.S]
         if self.priors.speed is not None:
@@ -275,7 +278,7 @@ class HypothesisSet:
         slot_score = self.slot_prior[:S] + self._position_evidence(slot_length) + log_hazard
         slot_score += (slot_length - 1) * log_stay
         slot = self.part_slot[:P]
-        scores = slot_score[slot]
+        scores = slot_score.take(slot)
         self.viterbi = viterbi = self._scores[0, :P]
         self.potential = potential = self._scores[1, :P]
         if self.priors.speed is None:
@@ -295,7 +298,7 @@ class HypothesisSet:
         else:
             centred = moments[:, : 2 * d, : 2 * d]
         half_log_det_A, half_log_det_post = _mniw_half_log_dets(centred + self._prior_block, d)
-        pi_term, n_nu, gamma = self._position_rows[lengths].T
+        pi_term, n_nu, gamma = self._position_rows.take(lengths, axis=0).T
         # (d/2) log|A| = d (log|A| / 2) and ((n + nu)/2) log|.| = (n + nu) (log|.| / 2) bit for bit: halving is exact.
         return pi_term - d * half_log_det_A - n_nu * half_log_det_post + gamma + self._position_constant
 
@@ -304,21 +307,21 @@ class HypothesisSet:
         and the same without that rejection."""
         P = self.n_parts
         model = self.part_model[:P]
-        n = slot_length[slot]
+        n = slot_length.take(slot)
         bell_model = np.minimum(model, self.bells - 1) if self.rest_model else model
         row = n * self.bells + bell_model
         longest = int(slot_length[0])
         w = self.max_len - 1 - t % self.max_len
         hy_phi = self._phi_rows[row, :longest] @ self._newest_first[w : w + longest]
-        hy_one, yy = self.slot_speed[slot].T
-        a11, a12, a22, det, log_det_term, half, gamma = self._bell_rows[row].T
+        hy_one, yy = self.slot_speed.take(slot, axis=0).T
+        a11, a12, a22, det, log_det_term, half, gamma = self._bell_rows.take(row, axis=0).T
         w1 = (a22 * hy_phi - a12 * hy_one) / det
         w2 = (a11 * hy_one - a12 * hy_phi) / det
         post = self._speed_S + yy - (hy_phi * w1 + hy_one * w2)
-        # The log only where it is defined (no floating-point warnings, no errstate): elsewhere it is
-        # whatever the buffer held, and the segment gets no support below.
+        # No floating-point warnings and no errstate: max(post, smallest subnormal) is post wherever post > 0,
+        # and where it is not the segment gets no support below.
         positive = post > 0
-        log_post = np.log(post, out=self._scores[2, :P], where=positive)
+        log_post = np.log(np.maximum(post, _SMALLEST_SUBNORMAL))
         log_p = np.where(positive, log_det_term - half * log_post + gamma + self._speed_constant, NEG_INF)
         if self.rest_model:
             rest = model == self.bells
@@ -338,25 +341,34 @@ class HypothesisSet:
     # ------------------------------------------------------------ pruning
     def keep(self, keep: np.ndarray) -> None:
         """Keep the hypotheses where ``keep`` is true (order preserved); drop slots no hypothesis uses."""
-        if keep.all():  # every slot is always in use by some hypothesis, so keeping all changes nothing
-            return
-        P = self.n_parts
-        parts = self._parts[:P][keep]
-        n = len(parts)
-        self._scores[:2, :n] = self._scores[:2, :P][:, keep]
-        slot = parts[:, 0]
+        if not keep.size or keep[keep.argmin()]:  # all kept (argmin: a fraction of all()'s cost). Every slot
+            return  # is always in use by some hypothesis, so keeping all changes nothing.
+        index = keep.nonzero()[0]
+        slot = self.part_slot.take(index)
         # part_slot never decreases (a new slot is the highest and its hypotheses go last; keeping preserves the
         # order), so the slots still used are where a run of equal slots starts: np.unique without its sort.
-        first_of_run = np.empty(n, dtype=bool)
+        first_of_run = np.empty(index.size, dtype=bool)
         first_of_run[:1] = True
         np.not_equal(slot[1:], slot[:-1], out=first_of_run[1:])
-        used = slot[first_of_run]
-        s = used.size
+        self._compact(index, slot[first_of_run])
+
+    def keep_slots(self, keep: np.ndarray) -> None:
+        """Keep the slots where ``keep`` is true, with all their hypotheses, and drop the others'."""
+        if not keep.size or keep[keep.argmin()]:
+            return
+        self._compact(keep.take(self.part_slot[: self.n_parts]).nonzero()[0], keep.nonzero()[0])
+
+    def _compact(self, index: np.ndarray, used: np.ndarray) -> None:
+        """Move the hypotheses ``index`` and the slots ``used`` (both ascending) to the front, renumbering slots."""
+        n, s = index.size, used.size
+        parts = self._parts.take(index, axis=0)
+        self._scores[:2, :n] = self._scores[:2].take(index, axis=1)
         if s < self.n_slots:  # some slot lost its last hypothesis: close the gaps
-            self.slot_start[:s] = self.slot_start[used]
-            self._slots[:s] = self._slots[used]
-            np.cumsum(first_of_run, out=slot)
-            slot -= 1
+            self.slot_start[:s] = self.slot_start.take(used)
+            self._slots[:s] = self._slots.take(used, axis=0)
+            renumber = self._renumber
+            renumber[used] = self._slot_numbers[:s]
+            parts[:, 0] = renumber.take(parts[:, 0])
         self.n_slots = s
         self.n_parts = n
         self._parts[:n] = parts
@@ -366,7 +378,7 @@ class HypothesisSet:
     def drop_full_segments(self, slot_length: np.ndarray) -> None:
         """Drop the hypotheses whose segment reached ``L_max`` (``slot_length`` as :meth:`score` returned it)."""
         if self.n_slots and slot_length[0] >= self.max_len:  # the oldest slot is the longest
-            self.keep(slot_length[self.part_slot[: self.n_parts]] < self.max_len)
+            self.keep_slots(slot_length < self.max_len)
 
     def resample(self, particles: int | None, log_alpha: float, rng: np.random.Generator) -> None:
         """Stratified rejection control: drop hypotheses below relative weight alpha, and keep at
@@ -380,13 +392,11 @@ class HypothesisSet:
         potential = self.potential
         if N is None:  # no filter: the exact MAP recursion
             return
-        top = float(potential.max()) if self.n_parts else NEG_INF
+        top = float(potential[potential.argmax()]) if self.n_parts else NEG_INF
         if self.n_parts <= N and math.isfinite(top):
-            # The usual step: the best potential is finite, so the rest are finite or -inf (no NaN: max would
-            # be NaN); nothing to resample, only the hypotheses below relative weight alpha go.
-            alive = potential >= top + log_alpha
-            if not alive.all():
-                self.keep(alive)
+            # The usual step: the best potential is finite, so the rest are finite or -inf (no NaN: argmax would
+            # have found it); nothing to resample, only the hypotheses below relative weight alpha go.
+            self.keep(potential >= top + log_alpha)
             return
         finite = np.isfinite(potential)
         if not finite.any():  # nothing to weigh by (numerically degenerate): keep the newest hypotheses
