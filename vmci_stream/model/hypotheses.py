@@ -67,11 +67,12 @@ def bell_evidence_table(
 ) -> np.ndarray:
     """Everything of the bell model's evidence that depends only on (segment length, bell), shared read-only.
 
-    Row ``n Q + q`` (the layout of :func:`speed_tables`' ``reversed_phi``) holds, for bell q and an n-sample
-    segment: ``a11, a12, a22`` (the posterior precision ``H'H + D^-1`` of bump weight and constant), its
-    determinant, ``-n/2 log(pi) - log|A|/2``, ``(n + nu)/2`` and ``log Gamma((n + nu)/2)``; ``speed_D_inv``
-    is ``D^-1``'s entries ``(0, 0), (0, 1), (1, 1)``. The same arithmetic in the same order as a step
-    would do it, so the scores are bit for bit those of computing them per hypothesis.
+    Column ``n Q + q`` (the layout of :func:`speed_tables`' ``reversed_phi``) holds, for bell q and an n-sample
+    segment, with ``a11, a12, a22`` the posterior precision ``A = H'H + D^-1`` of bump weight and constant:
+    the adjugate of A by rows ``a22, -a12, -a12, a11`` (posterior weights ``adj(A) H'y / |A|``), ``|A|``,
+    ``-n/2 log(pi) - log|A|/2``, ``(n + nu)/2`` and ``log Gamma((n + nu)/2)``; ``speed_D_inv`` is ``D^-1``'s
+    entries ``(0, 0), (0, 1), (1, 1)``. The same arithmetic in the same order as a step would do it, so the
+    scores are bit for bit those of computing them per hypothesis.
     """
     _, sum_phi, sum_phi_sq = speed_tables(max_length, peaks, profile)
     lengths = np.arange(max_length + 1)
@@ -83,7 +84,7 @@ def bell_evidence_table(
         log_det_term = -lengths / 2 * LOG_PI - 0.5 * np.log(det)
     per_length = [np.broadcast_to(column, a11.shape)
                   for column in ((lengths + nu) / 2, log_multivariate_gamma((lengths + nu) / 2, 1))]
-    table = np.stack([a11, a12, a22, det, log_det_term, *per_length], axis=-1).transpose(1, 0, 2).reshape(-1, 7)
+    table = np.stack([a22, -a12, -a12, a11, det, log_det_term, *per_length]).transpose(0, 2, 1).reshape(8, -1)
     table.setflags(write=False)
     return table
 
@@ -142,14 +143,16 @@ class HypothesisSet:
         self._position_constant = priors.position.constant()
         self._position_gamma = log_multivariate_gamma((lengths + priors.position.nu) / 2, d)
         n = lengths.astype(np.float64)
-        # Per segment length: -n d/2 log(pi), n + nu and log Gamma_d((n + nu)/2), one row per length.
-        self._position_rows = np.column_stack([-n * d / 2 * LOG_PI, lengths + priors.position.nu,
-                                               self._position_gamma])
-        self._position_rows.setflags(write=False)
+        # Per segment length n (columns): -n d/2 log(pi), n + nu, log Gamma_d((n + nu)/2) and n - 1 (rows, so
+        # that one gather of the slots' lengths gives each as a contiguous array).
+        self._position_columns = np.stack([-n * d / 2 * LOG_PI, lengths + priors.position.nu,
+                                           self._position_gamma, lengths - 1.0])
+        self._position_columns.setflags(write=False)
         # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample: only the last column
-        # changes from step to step.
+        # changes from step to step. K' is kept as an array of its own: matmul is twice as fast on it.
         self._centring = np.zeros((2 * d, 2 * d + 1))
         self._centring[:, : 2 * d] = np.eye(2 * d)
+        self._centring_T = self._centring.T.copy()
         self._prior_block = np.zeros((2 * d, 2 * d))
         self._prior_block[:d, :d] = priors.position.D_inv
         self._prior_block[d:, d:] = priors.position.S
@@ -161,7 +164,7 @@ class HypothesisSet:
             self._speed_S = float(priors.speed.S[0, 0])
             self._speed_constant = priors.speed.constant()
             self._speed_gamma = log_multivariate_gamma((lengths + priors.speed.nu) / 2, 1)
-            self._bell_rows = bell_evidence_table(
+            self._bell_columns = bell_evidence_table(
                 self.max_len, peaks, speed_profile,
                 (float(self._speed_D_inv[0, 0]), float(self._speed_D_inv[0, 1]), float(self._speed_D_inv[1, 1])),
                 float(priors.speed.nu))
@@ -179,12 +182,12 @@ class HypothesisSet:
         self._moment_size = (2 * d + 1) ** 2
         self._slots = np.zeros((slots, self._moment_size + 3))
         self.n_slots = 0
-        # Slot and model of each hypothesis as the two columns of one array: pruning gathers both at once.
-        self._parts = np.zeros((capacity, 2), dtype=np.int64)
+        # Slot and model of each hypothesis as the two rows of one array: pruning gathers both at once.
+        self._parts = np.zeros((2, capacity), dtype=np.int64)
         self.n_parts = 0
         self._new_models = np.arange(self.models)
-        # Viterbi scores and potentials (rows), the hypotheses' log posterior speed residual below them.
-        self._scores = np.zeros((3, capacity))
+        # Viterbi scores and potentials (rows).
+        self._scores = np.zeros((2, capacity))
         self.speed_ring = np.zeros(self.max_len)
         # The speeds newest first: each is written twice, at w and w + L, so that the newest L of them are
         # always the contiguous slice [w, w + L) (w steps down by one per sample).
@@ -204,8 +207,8 @@ class HypothesisSet:
         self.slot_moments = self._slots[:, :size].reshape(-1, 2 * d + 1, 2 * d + 1)
         self.slot_prior = self._slots[:, size]
         self.slot_speed = self._slots[:, size + 1 : size + 3]
-        self.part_slot = self._parts[:, 0]
-        self.part_model = self._parts[:, 1]
+        self.part_slot = self._parts[0]
+        self.part_model = self._parts[1]
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -223,7 +226,8 @@ class HypothesisSet:
     def state_bytes(self) -> int:
         arrays = [self.slot_start, self._slots, self._parts, self._new_models, self._scores, self.speed_ring,
                   self._newest_first, self._increment, self._renumber, self._slot_numbers,
-                  self._moment, self._centring, self._prior_block, self._position_gamma, self._position_rows,
+                  self._moment, self._centring, self._centring_T, self._prior_block, self._position_gamma,
+                  self._position_columns,
                   self.priors.position.D, self.priors.position.S]
         if self.priors.speed is not None:
             arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S]
@@ -246,9 +250,9 @@ class HypothesisSet:
         row[self._moment_size] = log_prior + self.log_model_prior
         self.n_slots = s + 1
         p = self.n_parts
-        parts = self._parts[p : p + self.models]
-        parts[:, 0] = s
-        parts[:, 1] = self._new_models
+        parts = self._parts[:, p : p + self.models]
+        parts[0] = s
+        parts[1] = self._new_models
         self.n_parts = p + self.models
 
     def absorb(self, t: int, regressor: np.ndarray, position: np.ndarray, speed: float) -> None:
@@ -258,7 +262,8 @@ class HypothesisSet:
         z = self._moment
         z[:d] = regressor
         z[d : 2 * d] = position
-        self._centring[:d, -1] = self._centring[d:, -1] = -position
+        goal = -position
+        self._centring[:d, -1] = self._centring[d:, -1] = self._centring_T[-1, :d] = self._centring_T[-1, d:] = goal
         increment = self._increment
         size = self._moment_size
         np.multiply(z[:, None], z, out=increment[:size].reshape(z.size, z.size))
@@ -272,64 +277,58 @@ class HypothesisSet:
 
     def score(self, t: int, log_hazard: float, log_stay: float) -> np.ndarray:
         """Viterbi score and potential of every hypothesis for its segment ending at t; returns the
-        length of each slot's segment (oldest slot first, so decreasing)."""
-        S, P = self.n_slots, self.n_parts
+        length of each slot's segment (oldest slot first, so decreasing).
+
+        One function (the position evidence per slot, then the speed evidence per hypothesis): at
+        tens of entries per array every numpy call costs about the same, so what counts is how many.
+        """
+        S, P, d = self.n_slots, self.n_parts, self.d
         slot_length = t + 1 - self.slot_start[:S]
-        slot_score = self.slot_prior[:S] + self._position_evidence(slot_length) + log_hazard
-        slot_score += (slot_length - 1) * log_stay
-        slot = self.part_slot[:P]
+        moments = self.slot_moments[:S]
+        if self.position_frame == "goal":
+            centred = self._centring @ moments @ self._centring_T
+        else:
+            centred = moments[:, : 2 * d, : 2 * d]
+        half_log_det_A, half_log_det_post = _mniw_half_log_dets(centred + self._prior_block, d).T
+        pi_term, n_nu, gamma, stay = self._position_columns.take(slot_length, axis=1)
+        # (d/2) log|A| = d (log|A| / 2) and ((n + nu)/2) log|.| = (n + nu) (log|.| / 2) bit for bit: halving is exact.
+        position = pi_term - d * half_log_det_A - n_nu * half_log_det_post + gamma + self._position_constant
+        slot_score = self.slot_prior[:S] + position + log_hazard
+        slot_score += stay * log_stay
+        parts = self._parts[:, :P]
+        slot = parts[0]
         scores = slot_score.take(slot)
         self.viterbi = viterbi = self._scores[0, :P]
         self.potential = potential = self._scores[1, :P]
         if self.priors.speed is None:
             viterbi[:] = potential[:] = scores
-        else:
-            speed, unrejected = self._speed_evidence(t, slot_length, slot)
-            np.add(scores, speed, out=viterbi)
-            np.add(scores, unrejected, out=potential)
-        return slot_length
-
-    def _position_evidence(self, lengths: np.ndarray) -> np.ndarray:
-        d = self.d
-        moments = self.slot_moments[: self.n_slots]
-        if self.position_frame == "goal":
-            K = self._centring
-            centred = K @ moments @ K.T
-        else:
-            centred = moments[:, : 2 * d, : 2 * d]
-        half_log_det_A, half_log_det_post = _mniw_half_log_dets(centred + self._prior_block, d)
-        pi_term, n_nu, gamma = self._position_rows.take(lengths, axis=0).T
-        # (d/2) log|A| = d (log|A| / 2) and ((n + nu)/2) log|.| = (n + nu) (log|.| / 2) bit for bit: halving is exact.
-        return pi_term - d * half_log_det_A - n_nu * half_log_det_post + gamma + self._position_constant
-
-    def _speed_evidence(self, t: int, slot_length: np.ndarray, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Speed-model log evidence per hypothesis: -inf where the bump weight is negative (no bell),
-        and the same without that rejection."""
-        P = self.n_parts
-        model = self.part_model[:P]
+            return slot_length
+        model = parts[1]
         n = slot_length.take(slot)
-        bell_model = np.minimum(model, self.bells - 1) if self.rest_model else model
-        row = n * self.bells + bell_model
+        row = n * self.bells + (np.minimum(model, self.bells - 1) if self.rest_model else model)
         longest = int(slot_length[0])
         w = self.max_len - 1 - t % self.max_len
         hy_phi = self._phi_rows[row, :longest] @ self._newest_first[w : w + longest]
-        hy_one, yy = self.slot_speed.take(slot, axis=0).T
-        a11, a12, a22, det, log_det_term, half, gamma = self._bell_rows.take(row, axis=0).T
-        w1 = (a22 * hy_phi - a12 * hy_one) / det
-        w2 = (a11 * hy_one - a12 * hy_phi) / det
+        hy_one, yy = self.slot_speed[:S].take(slot, axis=0).T
+        table = self._bell_columns.take(row, axis=1)
+        det, log_det_term, half, gamma = table[4:]
+        # Both posterior weights at once, (a22 hy_phi - a12 hy_one, a11 hy_one - a12 hy_phi) / |A|, as rows.
+        w1, w2 = (table[0:2] * hy_phi + table[2:4] * hy_one) / det
         post = self._speed_S + yy - (hy_phi * w1 + hy_one * w2)
         # No floating-point warnings and no errstate: max(post, smallest subnormal) is post wherever post > 0,
-        # and where it is not the segment gets no support below.
-        positive = post > 0
+        # and where it is not the segment gets no support.
         log_post = np.log(np.maximum(post, _SMALLEST_SUBNORMAL))
-        log_p = np.where(positive, log_det_term - half * log_post + gamma + self._speed_constant, NEG_INF)
+        log_p = np.where(post > 0, log_det_term - half * log_post + gamma + self._speed_constant, NEG_INF)
+        bell = w1 >= 0  # a negative bump weight is no bell
         if self.rest_model:
             rest = model == self.bells
             a = n + self._rest_D_inv
             rest_log_p = self._speed_log_evidence(n, a, self._speed_S + yy - hy_one * hy_one / a, self._rest_constant)
             log_p = np.where(rest, rest_log_p, log_p)
-            return np.where((w1 >= 0) | rest, log_p, NEG_INF), log_p
-        return np.where(w1 >= 0, log_p, NEG_INF), log_p
+            bell |= rest
+        np.add(scores, np.where(bell, log_p, NEG_INF), out=viterbi)
+        np.add(scores, log_p, out=potential)
+        return slot_length
 
     def _speed_log_evidence(self, n: np.ndarray, det: np.ndarray, post: np.ndarray, constant: float) -> np.ndarray:
         nu = self.priors.speed.nu
@@ -361,17 +360,17 @@ class HypothesisSet:
     def _compact(self, index: np.ndarray, used: np.ndarray) -> None:
         """Move the hypotheses ``index`` and the slots ``used`` (both ascending) to the front, renumbering slots."""
         n, s = index.size, used.size
-        parts = self._parts.take(index, axis=0)
-        self._scores[:2, :n] = self._scores[:2].take(index, axis=1)
+        parts = self._parts.take(index, axis=1)
+        self._scores[:, :n] = self._scores.take(index, axis=1)
         if s < self.n_slots:  # some slot lost its last hypothesis: close the gaps
             self.slot_start[:s] = self.slot_start.take(used)
             self._slots[:s] = self._slots.take(used, axis=0)
             renumber = self._renumber
             renumber[used] = self._slot_numbers[:s]
-            parts[:, 0] = renumber.take(parts[:, 0])
+            parts[0] = renumber.take(parts[0])
         self.n_slots = s
         self.n_parts = n
-        self._parts[:n] = parts
+        self._parts[:, :n] = parts
         self.viterbi = self._scores[0, :n]
         self.potential = self._scores[1, :n]
 
@@ -430,8 +429,9 @@ class HypothesisSet:
         self.keep(keep)
 
 
-def _mniw_half_log_dets(joint: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
-    """``log|A| / 2`` and ``log|S + Y'PY| / 2`` from the joint matrix ``[[A, H'Y], [Y'H, S + Y'Y]]`` of a batch.
+def _mniw_half_log_dets(joint: np.ndarray, d: int) -> np.ndarray:
+    """``log|A| / 2`` and ``log|S + Y'PY| / 2`` (columns) from the joint matrix ``[[A, H'Y], [Y'H, S + Y'Y]]``
+    of each of a batch.
 
     ``S + Y'PY`` is the Schur complement of ``A = H'H + D^-1`` in the joint matrix, so one
     Cholesky factor gives both determinants: the sums of the logs of its diagonal's two parts.
@@ -445,10 +445,11 @@ def _mniw_half_log_dets(joint: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarr
         sign_J, log_det_J = np.linalg.slogdet(joint)
         valid = (sign_A > 0) & (sign_J > 0)
         with np.errstate(invalid="ignore"):
-            return np.where(valid, 0.5 * log_det_A, 0.0), np.where(valid, 0.5 * (log_det_J - log_det_A), np.inf)
-    m = joint.shape[-1]
-    log_diagonal = np.log(factor.reshape(-1, m * m)[:, :: m + 1])
-    return log_diagonal[:, :d].sum(axis=1), log_diagonal[:, d:].sum(axis=1)
+            return np.column_stack([np.where(valid, 0.5 * log_det_A, 0.0),
+                                    np.where(valid, 0.5 * (log_det_J - log_det_A), np.inf)])
+    # The diagonal as a strided view, its two halves as the rows of an (n, 2, d) array: one reduction for both.
+    log_diagonal = np.log(factor.reshape(-1, 4 * d * d)[:, :: 2 * d + 1])
+    return log_diagonal.reshape(-1, 2, d).sum(axis=2)
 
 
 def _stratified_threshold(weights: np.ndarray, budget: int) -> float:
