@@ -123,13 +123,14 @@ class DecisionRule:
         # A handful of slots, each chain a step or two: plain Python beats numpy's per-call cost here, and
         # most steps drop nothing.
         start_of = backpointers.start_of
-        settled = []
-        for start in hypotheses.slot_start[: hypotheses.n_slots].tolist():
+        unsettled = []
+        for slot, start in enumerate(hypotheses.slot_start[: hypotheses.n_slots].tolist()):
             while start > horizon:
                 start = start_of(start)
-            settled.append(start <= floor)
-        if not all(settled):
-            hypotheses.keep_slots(np.array(settled))
+            if start > floor:
+                unsettled.append(slot)
+        if unsettled:
+            hypotheses.drop_slots(unsettled)
         self.floor = horizon
 
     def _force(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> list[Decision]:

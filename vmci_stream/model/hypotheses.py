@@ -351,11 +351,26 @@ class HypothesisSet:
         np.not_equal(slot[1:], slot[:-1], out=first_of_run[1:])
         self._compact(index, slot[first_of_run])
 
-    def keep_slots(self, keep: np.ndarray) -> None:
-        """Keep the slots where ``keep`` is true, with all their hypotheses, and drop the others'."""
-        if not keep.size or keep[keep.argmin()]:
-            return
-        self._compact(keep.take(self.part_slot[: self.n_parts]).nonzero()[0], keep.nonzero()[0])
+    def drop_slots(self, slots: list[int]) -> None:
+        """Drop the slots ``slots`` (ascending) with all their hypotheses.
+
+        A slot's hypotheses are contiguous, so each slot goes by shifting what follows it down by
+        slices: cheaper than the gathers of a general compaction for the one or two slots that
+        the decision rule drops in a typical step.
+        """
+        parts, scores, slot_start, rows = self._parts, self._scores, self.slot_start, self._slots
+        for slot in reversed(slots):
+            S, P = self.n_slots, self.n_parts
+            first, stop = parts[0, :P].searchsorted((slot, slot + 1)).tolist()
+            end = P - (stop - first)
+            parts[:, first:end] = parts[:, stop:P]
+            parts[0, first:end] -= 1
+            scores[:, first:end] = scores[:, stop:P]
+            slot_start[slot : S - 1] = slot_start[slot + 1 : S]
+            rows[slot : S - 1] = rows[slot + 1 : S]
+            self.n_slots, self.n_parts = S - 1, end
+        self.viterbi = scores[0, : self.n_parts]
+        self.potential = scores[1, : self.n_parts]
 
     def _compact(self, index: np.ndarray, used: np.ndarray) -> None:
         """Move the hypotheses ``index`` and the slots ``used`` (both ascending) to the front, renumbering slots."""
@@ -376,8 +391,8 @@ class HypothesisSet:
 
     def drop_full_segments(self, slot_length: np.ndarray) -> None:
         """Drop the hypotheses whose segment reached ``L_max`` (``slot_length`` as :meth:`score` returned it)."""
-        if self.n_slots and slot_length[0] >= self.max_len:  # the oldest slot is the longest
-            self.keep_slots(slot_length < self.max_len)
+        if self.n_slots and slot_length[0] >= self.max_len:  # only the oldest slot can be (one slot a step)
+            self.drop_slots([0])
 
     def resample(self, particles: int | None, log_alpha: float, rng: np.random.Generator) -> None:
         """Stratified rejection control: drop hypotheses below relative weight alpha, and keep at

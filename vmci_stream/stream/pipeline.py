@@ -209,7 +209,10 @@ class CausalNormaliser:
 
     def _normalise(self, time_s: float, hand_position_mm: np.ndarray) -> tuple[float, np.ndarray, float]:
         position = (hand_position_mm - self.origin) / self.scale
-        speed = 0.0 if self._previous is None else float(np.linalg.norm(position - self._previous))
+        speed = 0.0
+        if self._previous is not None:
+            step = position - self._previous
+            speed = math.sqrt(step @ step)  # np.linalg.norm's own arithmetic, without its Python-level dispatch
         self._previous = position
         return time_s, position, speed
 
