@@ -209,10 +209,14 @@ class HypothesisSet:
         self.slot_speed = self._slots[:, size + 1 : size + 3]
         self.part_slot = self._parts[0]
         self.part_model = self._parts[1]
+        # -g in K's last column and K''s last row, as (2, d): one write each per sample.
+        self._goal_column = self._centring[:, -1].reshape(2, d)
+        self._goal_row = self._centring_T[-1].reshape(2, d)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "viterbi", "potential"):
+        for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "_goal_column", "_goal_row",
+                     "viterbi", "potential"):
             del state[view]
         return state
 
@@ -262,8 +266,8 @@ class HypothesisSet:
         z = self._moment
         z[:d] = regressor
         z[d : 2 * d] = position
-        goal = -position
-        self._centring[:d, -1] = self._centring[d:, -1] = self._centring_T[-1, :d] = self._centring_T[-1, d:] = goal
+        np.negative(position, out=self._goal_column)
+        np.negative(position, out=self._goal_row)
         increment = self._increment
         size = self._moment_size
         np.multiply(z[:, None], z, out=increment[:size].reshape(z.size, z.size))

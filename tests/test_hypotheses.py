@@ -1,0 +1,116 @@
+"""The hypothesis set's fast paths (log-dets, bell tables, the speed ring, pruning by slices) against the plain ones."""
+
+from __future__ import annotations
+
+import copy
+import pickle
+import warnings
+
+import numpy as np
+import pytest
+
+from vmci_stream.model.evidence import RegressionPrior, reference_log_evidence, speed_basis_table
+from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors, _mniw_half_log_dets
+
+PRIORS = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.diag([1.0, 2.0, 0.5])),
+                     RegressionPrior(4 * np.eye(2), 3.0, 0.3 * np.eye(1)))
+
+
+def _joint(rng: np.random.Generator, batch: int, scale: float = 1.0) -> np.ndarray:
+    samples = rng.normal(0, scale, (batch, 20, 6))
+    return samples.transpose(0, 2, 1) @ samples + np.diag([0.01] * 3 + [1.0] * 3)
+
+
+def _numpy_half_log_dets(joint: np.ndarray) -> np.ndarray:
+    log_det_A = np.linalg.slogdet(joint[:, :3, :3])[1]
+    return np.column_stack([log_det_A, np.linalg.slogdet(joint)[1] - log_det_A]) / 2
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-6, 1e4])
+def test_half_log_dets_equal_numpy_linalg(scale):
+    """Well-conditioned and near-singular batches (tiny or huge moments beside the prior) alike."""
+    joint = _joint(np.random.default_rng(1), 12, scale)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        halves = _mniw_half_log_dets(joint, 3)
+    np.testing.assert_allclose(halves, _numpy_half_log_dets(joint), rtol=1e-9, atol=1e-9)
+    # Bit for bit the halves of the Cholesky factor's log-diagonal sums.
+    log_diagonal = np.log(np.diagonal(np.linalg.cholesky(joint), axis1=1, axis2=2))
+    assert np.array_equal(halves, np.column_stack([log_diagonal[:, :3].sum(axis=1), log_diagonal[:, 3:].sum(axis=1)]))
+
+
+def test_an_indefinite_joint_matrix_gets_no_support_and_no_warning():
+    joint = _joint(np.random.default_rng(2), 5)
+    joint[3, 4, 4] = -50.0  # the Schur block is indefinite: that segment has no support
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        halves = _mniw_half_log_dets(joint, 3)
+    assert halves[3, 1] == np.inf and np.isfinite(halves[3, 0])
+    others = [0, 1, 2, 4]
+    np.testing.assert_allclose(halves[others], _numpy_half_log_dets(joint[others]), rtol=1e-9)
+
+
+def _drive(T: int, max_len: int, particles: int | None, seed: int = 0) -> tuple[HypothesisSet, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    positions = np.cumsum(rng.normal(0, 1, (T, 3)), axis=0)
+    speeds = np.abs(rng.normal(1, 0.5, T))
+    hypotheses = HypothesisSet(PRIORS, max_segment_samples=max_len, particles=particles, peaks=(0.25, 0.5, 0.75),
+                               speed_profile="minimum_jerk", rest_model=False, position_frame="goal")
+    for t in range(T):
+        hypotheses.open_segment(t, 0.0)
+        hypotheses.absorb(t, positions[max(t - 1, 0)], positions[t], float(speeds[t]))
+        hypotheses.drop_full_segments(hypotheses.score(t, log_hazard=0.0, log_stay=0.0))
+        hypotheses.resample(particles, np.log(1e-20), rng)
+    return hypotheses, positions, speeds
+
+
+def test_evidence_past_the_ring_and_after_dropping_full_segments_equals_the_formula():
+    """Longer than L_max: the newest-first speeds wrap around their ring, and full segments are dropped."""
+    T, max_len = 31, 10
+    hypotheses, positions, speeds = _drive(T, max_len, particles=None)
+    table = speed_basis_table(max_len, (0.25, 0.5, 0.75), "minimum_jerk")
+    regressors = np.vstack([positions[:1], positions[:-1]])
+    goal = positions[-1]
+    starts = hypotheses.starts()
+    assert starts.min() == T - max_len + 1 and hypotheses.n_slots == max_len - 1
+    for start, model, potential in zip(starts, hypotheses.models_of(), hypotheses.potential):
+        n = T - int(start)
+        H, Y = regressors[start:] - goal, positions[start:] - goal
+        position, _ = reference_log_evidence(PRIORS.position, H.T @ H, H.T @ Y, Y.T @ Y, np.array(n))
+        Hv = np.column_stack([table[model, n, :n], np.ones(n)])
+        Yv = speeds[start:, None]
+        speed, _ = reference_log_evidence(PRIORS.speed, Hv.T @ Hv, Hv.T @ Yv, Yv.T @ Yv, np.array(n))
+        assert potential == pytest.approx(hypotheses.log_model_prior + float(position) + float(speed), abs=1e-7)
+
+
+def _state(hypotheses: HypothesisSet) -> tuple:
+    S, P = hypotheses.n_slots, hypotheses.n_parts
+    return (S, P, hypotheses.slot_start[:S].tolist(), hypotheses.slot_moments[:S].tolist(),
+            hypotheses.slot_prior[:S].tolist(), hypotheses.slot_speed[:S].tolist(), hypotheses.part_slot[:P].tolist(),
+            hypotheses.part_model[:P].tolist(), hypotheses.viterbi.tolist(), hypotheses.potential.tolist())
+
+
+@pytest.mark.parametrize("dropped", [[0], [3], [2, 3, 7], [11]])
+def test_dropping_slots_by_slices_equals_keeping_the_rest(dropped):
+    hypotheses, _, _ = _drive(12, 40, particles=None)
+    # Some slots with fewer hypotheses than models, as after pruning.
+    hypotheses.keep(~np.isin(np.arange(hypotheses.n_parts), [1, 5, 6, 20]))
+    by_slices, by_mask = copy.deepcopy(hypotheses), copy.deepcopy(hypotheses)
+    by_slices.drop_slots(dropped)
+    by_mask.keep(~np.isin(by_mask.part_slot[: by_mask.n_parts], dropped))
+    assert _state(by_slices) == _state(by_mask)
+    assert by_slices.n_slots == hypotheses.n_slots - len(dropped)
+
+
+def test_a_restored_set_keeps_its_views_on_its_own_arrays():
+    """Unpickling copies views: the named views must be bound again to the restored arrays."""
+    hypotheses, positions, speeds = _drive(8, 20, particles=5)
+    restored = pickle.loads(pickle.dumps(hypotheses))
+    for h in (hypotheses, restored):
+        h.open_segment(8, 0.0)
+        assert h.n_parts <= 5 + h.models
+        h.absorb(8, positions[-1], positions[-1] + 0.5, 1.0)
+        h.score(8, log_hazard=-1.0, log_stay=-0.1)
+    assert _state(restored) == _state(hypotheses)
+    assert np.shares_memory(restored.slot_moments, restored._slots)
+    assert np.shares_memory(restored.part_slot, restored._parts)
