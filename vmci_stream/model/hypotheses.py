@@ -18,7 +18,7 @@ import numpy as np
 from vmci_stream.model.evidence import LOG_PI, RegressionPrior, SpeedProfile, log_multivariate_gamma, speed_basis_table
 
 NEG_INF = -np.inf
-_SMALLEST_SUBNORMAL = 5e-324
+_SMALLEST_SUBNORMAL = float(np.finfo(np.float64).smallest_subnormal)
 
 
 @dataclass(frozen=True)
@@ -466,9 +466,8 @@ def _mniw_half_log_dets(joint: np.ndarray, d: int) -> np.ndarray:
         with np.errstate(invalid="ignore"):
             return np.column_stack([np.where(valid, 0.5 * log_det_A, 0.0),
                                     np.where(valid, 0.5 * (log_det_J - log_det_A), np.inf)])
-    # The diagonal as a strided view, its two halves as the rows of an (n, 2, d) array: one reduction for both.
-    log_diagonal = np.log(factor.reshape(-1, 4 * d * d)[:, :: 2 * d + 1])
-    return log_diagonal.reshape(-1, 2, d).sum(axis=2)
+    # The diagonal's two halves as the rows of an (n, 2, d) array: one reduction for both.
+    return np.log(factor.diagonal(0, 1, 2)).reshape(-1, 2, d).sum(axis=2)
 
 
 def _stratified_threshold(weights: np.ndarray, budget: int) -> float:
