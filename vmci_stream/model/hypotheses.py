@@ -89,6 +89,20 @@ def bell_evidence_table(
     return table
 
 
+@lru_cache(maxsize=8)
+def position_evidence_table(max_length: int, d: int, nu: float) -> np.ndarray:
+    """What the position model's evidence takes from the segment length n alone, shared read-only.
+
+    Column n holds ``-n d/2 log(pi)``, ``n + nu``, ``log Gamma_d((n + nu)/2)`` and ``n - 1`` (the
+    segment-length prior's exponent): one gather of the slots' lengths gives each as a contiguous row.
+    """
+    lengths = np.arange(max_length + 1)
+    n = lengths.astype(np.float64)
+    table = np.stack([-n * d / 2 * LOG_PI, lengths + nu, log_multivariate_gamma((lengths + nu) / 2, d), lengths - 1.0])
+    table.setflags(write=False)
+    return table
+
+
 class HypothesisSet:
     """Alive hypotheses, their shared statistics and their scores of the newest step.
 
@@ -141,13 +155,7 @@ class HypothesisSet:
         self.position_frame = position_frame
         lengths = np.arange(self.max_len + 1)
         self._position_constant = priors.position.constant()
-        self._position_gamma = log_multivariate_gamma((lengths + priors.position.nu) / 2, d)
-        n = lengths.astype(np.float64)
-        # Per segment length n (columns): -n d/2 log(pi), n + nu, log Gamma_d((n + nu)/2) and n - 1 (rows, so
-        # that one gather of the slots' lengths gives each as a contiguous array).
-        self._position_columns = np.stack([-n * d / 2 * LOG_PI, lengths + priors.position.nu,
-                                           self._position_gamma, lengths - 1.0])
-        self._position_columns.setflags(write=False)
+        self._position_columns = position_evidence_table(self.max_len, d, float(priors.position.nu))
         # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample: only the last column
         # changes from step to step. K' is kept as an array of its own: matmul is twice as fast on it.
         self._centring = np.zeros((2 * d, 2 * d + 1))
@@ -230,8 +238,7 @@ class HypothesisSet:
     def state_bytes(self) -> int:
         arrays = [self.slot_start, self._slots, self._parts, self._new_models, self._scores, self.speed_ring,
                   self._newest_first, self._increment, self._renumber, self._slot_numbers,
-                  self._moment, self._centring, self._centring_T, self._prior_block, self._position_gamma,
-                  self._position_columns,
+                  self._moment, self._centring, self._centring_T, self._prior_block,
                   self.priors.position.D, self.priors.position.S]
         if self.priors.speed is not None:
             arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S]
