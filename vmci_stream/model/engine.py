@@ -234,7 +234,7 @@ class VmciSegmenter:
         hypotheses.absorb(t, position if t == 0 else self._previous_position, position, float(hand_speed))
         self._previous_position = position
         slot_length = hypotheses.score(t, self._log_hazard, self._log_stay)
-        self._record_map(t, slot_length)
+        self._record_map(t)
         hypotheses.drop_full_segments(slot_length)
         hypotheses.resample(self.particles, self._log_alpha, self._rng)
         self._t = t + 1
@@ -263,7 +263,7 @@ class VmciSegmenter:
         return float(bp.log_map[k]), int(bp.segment_start[k]), int(bp.model[k]) + 1
 
     # ---------------------------------------------------------------- the step
-    def _record_map(self, t: int, slot_length: np.ndarray) -> None:
+    def _record_map(self, t: int) -> None:
         """``log P_{t+1}^MAP``: the best hypothesis whose segment is long enough ends a segment at t."""
         hypotheses = self._hypotheses
         viterbi = hypotheses.viterbi

@@ -220,11 +220,13 @@ class HypothesisSet:
         # -g in K's last column and K''s last row, as (2, d): one write each per sample.
         self._goal_column = self._centring[:, -1].reshape(2, d)
         self._goal_row = self._centring_T[-1].reshape(2, d)
+        self._moment_column = self._moment[:, None]
+        self._moment_increment = self._increment[:size].reshape(2 * d + 1, 2 * d + 1)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "_goal_column", "_goal_row",
-                     "viterbi", "potential"):
+                     "_moment_column", "_moment_increment", "viterbi", "potential"):
             del state[view]
         return state
 
@@ -275,9 +277,9 @@ class HypothesisSet:
         z[d : 2 * d] = position
         np.negative(position, out=self._goal_column)
         np.negative(position, out=self._goal_row)
+        np.multiply(self._moment_column, z, out=self._moment_increment)
         increment = self._increment
         size = self._moment_size
-        np.multiply(z[:, None], z, out=increment[:size].reshape(z.size, z.size))
         increment[size + 1] = speed
         increment[size + 2] = speed * speed
         self._slots[:s] += increment
@@ -372,8 +374,10 @@ class HypothesisSet:
         parts, scores, slot_start, rows = self._parts, self._scores, self.slot_start, self._slots
         for slot in reversed(slots):
             S, P = self.n_slots, self.n_parts
-            first, stop = parts[0, :P].searchsorted((slot, slot + 1)).tolist()
-            end = P - (stop - first)
+            part_slot = parts[0, :P].tolist()
+            first = part_slot.index(slot)
+            end = P - part_slot.count(slot)
+            stop = first + P - end
             parts[:, first:end] = parts[:, stop:P]
             parts[0, first:end] -= 1
             scores[:, first:end] = scores[:, stop:P]
