@@ -120,8 +120,8 @@ class DecisionRule:
         floor = self.floor
         if horizon <= floor:
             return
-        # A handful of slots, each chain a step or two: plain Python beats numpy's per-call cost here, and
-        # most steps drop nothing.
+        # A handful of slots, each chain a step or two: plain Python beats numpy's per-call cost here. A typical
+        # step drops one slot (the one that just passed the horizon undecided), if any.
         start_of = backpointers.start_of
         unsettled = []
         for slot, start in enumerate(hypotheses.slot_start[: hypotheses.n_slots].tolist()):
