@@ -9,6 +9,7 @@ Capacity is fixed when the set is made; nothing here grows with the stream.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -17,6 +18,7 @@ import numpy as np
 from vmci_stream.model.evidence import LOG_PI, RegressionPrior, SpeedProfile, log_multivariate_gamma, speed_basis_table
 
 NEG_INF = -np.inf
+_SMALLEST_SUBNORMAL = float(np.finfo(np.float64).smallest_subnormal)
 
 
 @dataclass(frozen=True)
@@ -39,8 +41,10 @@ def speed_tables(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Bell tables shared by every stream with the same maximum length (read-only).
 
-    ``reversed_phi[q, n, m]`` weights the m-th newest sample of an n-sample segment,
-    so a segment ending now gets ``sum phi * v`` as one dot product with the newest-first speeds.
+    ``reversed_phi[n, q, m]`` weights the m-th newest sample of an n-sample segment under bell q,
+    so a segment ending now gets ``sum phi * v`` as one dot product with the newest-first speeds;
+    length before bell, so that the rows of all bells of one length lie together (one gather per step).
+    ``sum_phi[q, n]`` and ``sum_phi_sq[q, n]`` are the sums of the bell and of its square.
     """
     phi = speed_basis_table(max_length, peaks, profile)
     n = np.arange(max_length + 1)
@@ -48,6 +52,7 @@ def speed_tables(
     source = np.clip(n[:, None] - 1 - m[None, :], 0, max_length - 1)
     reversed_phi = np.take_along_axis(phi, np.broadcast_to(source, phi.shape), axis=2)
     reversed_phi = np.where(m[None, None, :] < n[None, :, None], reversed_phi, 0.0)
+    reversed_phi = np.ascontiguousarray(reversed_phi.transpose(1, 0, 2))
     sum_phi = phi.sum(axis=2)
     sum_phi_sq = (phi**2).sum(axis=2)
     for table in (reversed_phi, sum_phi, sum_phi_sq):
@@ -56,28 +61,46 @@ def speed_tables(
 
 
 @lru_cache(maxsize=8)
-def bell_evidence_tables(
-    max_length: int, peaks: tuple[float, ...], profile: SpeedProfile, speed_D_inv: tuple[float, float, float]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Everything of the bell model's evidence that depends only on (bell, segment length), shared read-only.
+def bell_evidence_table(
+    max_length: int, peaks: tuple[float, ...], profile: SpeedProfile, speed_D_inv: tuple[float, float, float],
+    nu: float,
+) -> np.ndarray:
+    """Everything of the bell model's evidence that depends only on (segment length, bell), shared read-only.
 
-    ``a11, a12, a22`` (the posterior precision ``H'H + D^-1`` of bump weight and constant), its determinant,
-    and ``-n/2 log(pi) - log|A|/2``, each ``(Q, max_length + 1)``; ``speed_D_inv`` is ``D^-1``'s entries
-    ``(0, 0), (0, 1), (1, 1)``. The same arithmetic in the same order as a step would do it, so the scores
-    are bit for bit those of computing them per hypothesis.
+    Column ``n Q + q`` (the layout of :func:`speed_tables`' ``reversed_phi``) holds, for bell q and an n-sample
+    segment, with ``a11, a12, a22`` the posterior precision ``A = H'H + D^-1`` of bump weight and constant:
+    the adjugate of A by rows ``a22, -a12, -a12, a11`` (posterior weights ``adj(A) H'y / |A|``), ``|A|``,
+    ``-n/2 log(pi) - log|A|/2``, ``(n + nu)/2`` and ``log Gamma((n + nu)/2)``; ``speed_D_inv`` is ``D^-1``'s
+    entries ``(0, 0), (0, 1), (1, 1)``. The same arithmetic in the same order as a step would do it, so the
+    scores are bit for bit those of computing them per hypothesis.
     """
     _, sum_phi, sum_phi_sq = speed_tables(max_length, peaks, profile)
     lengths = np.arange(max_length + 1)
     a11 = sum_phi_sq + speed_D_inv[0]
     a12 = sum_phi + speed_D_inv[1]
-    a22 = np.broadcast_to(lengths + speed_D_inv[2], a11.shape).copy()
+    a22 = np.broadcast_to(lengths + speed_D_inv[2], a11.shape)
     det = a11 * a22 - a12 * a12
     with np.errstate(invalid="ignore", divide="ignore"):
         log_det_term = -lengths / 2 * LOG_PI - 0.5 * np.log(det)
-    tables = (a11, a12, a22, det, log_det_term)
-    for table in tables:
-        table.setflags(write=False)
-    return tables
+    per_length = [np.broadcast_to(column, a11.shape)
+                  for column in ((lengths + nu) / 2, log_multivariate_gamma((lengths + nu) / 2, 1))]
+    table = np.stack([a22, -a12, -a12, a11, det, log_det_term, *per_length]).transpose(0, 2, 1).reshape(8, -1)
+    table.setflags(write=False)
+    return table
+
+
+@lru_cache(maxsize=8)
+def position_evidence_table(max_length: int, d: int, nu: float) -> np.ndarray:
+    """What the position model's evidence takes from the segment length n alone, shared read-only.
+
+    Column n holds ``-n d/2 log(pi)``, ``n + nu``, ``log Gamma_d((n + nu)/2)`` and ``n - 1`` (the
+    segment-length prior's exponent): one gather of the slots' lengths gives each as a contiguous row.
+    """
+    lengths = np.arange(max_length + 1)
+    n = lengths.astype(np.float64)
+    table = np.stack([-n * d / 2 * LOG_PI, lengths + nu, log_multivariate_gamma((lengths + nu) / 2, d), lengths - 1.0])
+    table.setflags(write=False)
+    return table
 
 
 class HypothesisSet:
@@ -102,6 +125,13 @@ class HypothesisSet:
     After :meth:`score`, ``viterbi[i]`` is hypothesis i's Viterbi score ``log P_t(j, q)`` and
     ``potential[i]`` the same with the speed evidence taken without the no-bell rejection
     (a segment still growing is often not bell-shaped yet); :meth:`keep` keeps both aligned.
+
+    Slots are ordered by start (oldest first) and hypotheses by (slot, model): a new slot is the
+    newest and its hypotheses go last, and pruning preserves the order. The step relies on it
+    (the oldest slot is the longest segment; the slots long enough to end are a prefix).
+    A step is a fixed sequence of numpy calls on arrays of tens of entries, so its cost is
+    the number of calls: per-(length, bell) constants come from one table row per hypothesis,
+    and each kind of per-slot statistic lives in one array.
     """
 
     def __init__(
@@ -125,24 +155,27 @@ class HypothesisSet:
         self.position_frame = position_frame
         lengths = np.arange(self.max_len + 1)
         self._position_constant = priors.position.constant()
-        self._position_gamma = log_multivariate_gamma((lengths + priors.position.nu) / 2, d)
+        self._position_columns = position_evidence_table(self.max_len, d, float(priors.position.nu))
         # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample: only the last column
-        # changes from step to step.
+        # changes from step to step. K' is kept as an array of its own: matmul is twice as fast on it.
         self._centring = np.zeros((2 * d, 2 * d + 1))
         self._centring[:, : 2 * d] = np.eye(2 * d)
+        self._centring_T = self._centring.T.copy()
         self._prior_block = np.zeros((2 * d, 2 * d))
         self._prior_block[:d, :d] = priors.position.D_inv
         self._prior_block[d:, d:] = priors.position.S
         if priors.speed is not None:
-            self._reversed_phi, self._sum_phi, self._sum_phi_sq = speed_tables(self.max_len, peaks, speed_profile)
+            reversed_phi, _, _ = speed_tables(self.max_len, peaks, speed_profile)
+            # Row n Q + q: bell q of an n-sample segment (a view: the table is shared).
+            self._phi_rows = reversed_phi.reshape(-1, self.max_len)
             self._speed_D_inv = priors.speed.D_inv
             self._speed_S = float(priors.speed.S[0, 0])
             self._speed_constant = priors.speed.constant()
             self._speed_gamma = log_multivariate_gamma((lengths + priors.speed.nu) / 2, 1)
-            (self._bell_a11, self._bell_a12, self._bell_a22, self._bell_det,
-             self._bell_log_det_term) = bell_evidence_tables(
+            self._bell_columns = bell_evidence_table(
                 self.max_len, peaks, speed_profile,
-                (float(self._speed_D_inv[0, 0]), float(self._speed_D_inv[0, 1]), float(self._speed_D_inv[1, 1])))
+                (float(self._speed_D_inv[0, 0]), float(self._speed_D_inv[0, 1]), float(self._speed_D_inv[1, 1])),
+                float(priors.speed.nu))
             # The rest model is the speed regression on the constant alone, with the bell model's prior on it.
             rest_D = float(priors.speed.D[1, 1])
             self._rest_D_inv = 1.0 / rest_D
@@ -151,34 +184,70 @@ class HypothesisSet:
         slots = self.max_len if particles is None else min(particles + 1, self.max_len)
         capacity = slots * self.models if particles is None else particles + self.models
         self.slot_start = np.zeros(slots, dtype=np.int64)
-        self.slot_prior = np.zeros(slots)
-        # Position statistics as one moment matrix sum z z' of z = [h, y, 1] (regressor, target, 1):
-        # H'H, H'Y, Y'Y are its blocks, and the sums in the last row re-centre them on the goal.
-        self.slot_moments = np.zeros((slots, 2 * d + 1, 2 * d + 1))
-        self.slot_speed_sum = np.zeros(slots)
-        self.slot_speed_sq = np.zeros(slots)
+        # Per slot, one row: the position statistics as one moment matrix sum z z' of z = [h, y, 1] (regressor,
+        # target, 1; H'H, H'Y, Y'Y are its blocks, and the sums in the last row re-centre them on the goal), then
+        # the slot's prior, sum v and sum v^2. One row per slot makes a sample one addition and pruning one gather.
+        self._moment_size = (2 * d + 1) ** 2
+        self._slots = np.zeros((slots, self._moment_size + 3))
         self.n_slots = 0
-        self.part_slot = np.zeros(capacity, dtype=np.int64)
-        self.part_model = np.zeros(capacity, dtype=np.int64)
+        # Slot and model of each hypothesis as the two rows of one array: pruning gathers both at once.
+        self._parts = np.zeros((2, capacity), dtype=np.int64)
         self.n_parts = 0
-        self.viterbi = np.zeros(0)
-        self.potential = np.zeros(0)
+        self._new_models = np.arange(self.models)
+        # Viterbi scores and potentials (rows).
+        self._scores = np.zeros((2, capacity))
         self.speed_ring = np.zeros(self.max_len)
+        # The speeds newest first: each is written twice, at w and w + L, so that the newest L of them are
+        # always the contiguous slice [w, w + L) (w steps down by one per sample).
+        self._newest_first = np.zeros(2 * self.max_len)
+        # What a sample adds to every slot's row (z z', 0, v, v^2).
+        self._increment = np.zeros(self._moment_size + 3)
         self._moment = np.ones(2 * d + 1)
-        self._newest_position = np.zeros(d)
+        self._renumber = np.zeros(slots, dtype=np.int64)
+        self._slot_numbers = np.arange(slots)
+        self._bind_views()
+        self.viterbi = self._scores[0, :0]
+        self.potential = self._scores[1, :0]
+
+    def _bind_views(self) -> None:
+        """Named views of the state arrays (made again after unpickling, which copies views)."""
+        d, size = self.d, self._moment_size
+        self.slot_moments = self._slots[:, :size].reshape(-1, 2 * d + 1, 2 * d + 1)
+        self.slot_prior = self._slots[:, size]
+        self.slot_speed = self._slots[:, size + 1 : size + 3]
+        self.part_slot = self._parts[0]
+        self.part_model = self._parts[1]
+        # -g in K's last column and K''s last row, as (2, d): one write each per sample.
+        self._goal_column = self._centring[:, -1].reshape(2, d)
+        self._goal_row = self._centring_T[-1].reshape(2, d)
+        self._moment_column = self._moment[:, None]
+        self._moment_increment = self._increment[:size].reshape(2 * d + 1, 2 * d + 1)
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "_goal_column", "_goal_row",
+                     "_moment_column", "_moment_increment", "viterbi", "potential"):
+            del state[view]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind_views()
+        self.viterbi = self._scores[0, : self.n_parts]
+        self.potential = self._scores[1, : self.n_parts]
 
     @property
     def state_bytes(self) -> int:
-        arrays = [self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum, self.slot_speed_sq,
-                  self.part_slot, self.part_model, self.viterbi, self.potential, self.speed_ring, self._moment,
-                  self._newest_position, self._centring, self._prior_block, self._position_gamma,
+        arrays = [self.slot_start, self._slots, self._parts, self._new_models, self._scores, self.speed_ring,
+                  self._newest_first, self._increment, self._renumber, self._slot_numbers,
+                  self._moment, self._centring, self._centring_T, self._prior_block,
                   self.priors.position.D, self.priors.position.S]
         if self.priors.speed is not None:
             arrays += [self._speed_D_inv, self._speed_gamma, self.priors.speed.D, self.priors.speed.S]
         return int(sum(a.nbytes for a in arrays))
 
     def starts(self) -> np.ndarray:
-        """Segment start of every alive hypothesis (a view)."""
+        """Segment start of every alive hypothesis."""
         return self.slot_start[self.part_slot[: self.n_parts]]
 
     def models_of(self) -> np.ndarray:
@@ -189,92 +258,90 @@ class HypothesisSet:
         """One hypothesis per model for a segment starting at sample t, with prior ``log P_t^MAP + log(1/Q)``."""
         s = self.n_slots
         self.slot_start[s] = t
-        self.slot_prior[s] = log_prior + self.log_model_prior
-        self.slot_moments[s] = 0.0
-        self.slot_speed_sum[s] = 0.0
-        self.slot_speed_sq[s] = 0.0
+        row = self._slots[s]
+        row[:] = 0.0
+        row[self._moment_size] = log_prior + self.log_model_prior
         self.n_slots = s + 1
         p = self.n_parts
-        self.part_slot[p : p + self.models] = s
-        self.part_model[p : p + self.models] = np.arange(self.models)
+        parts = self._parts[:, p : p + self.models]
+        parts[0] = s
+        parts[1] = self._new_models
         self.n_parts = p + self.models
 
     def absorb(self, t: int, regressor: np.ndarray, position: np.ndarray, speed: float) -> None:
         """Add sample t to the statistics of every alive segment."""
         s = self.n_slots
+        d = self.d
         z = self._moment
-        z[: self.d] = regressor
-        z[self.d : 2 * self.d] = position
-        self._newest_position[:] = position
-        self.slot_moments[:s] += np.outer(z, z)
-        self.slot_speed_sum[:s] += speed
-        self.slot_speed_sq[:s] += speed * speed
-        self.speed_ring[t % self.max_len] = speed
+        z[:d] = regressor
+        z[d : 2 * d] = position
+        np.negative(position, out=self._goal_column)
+        np.negative(position, out=self._goal_row)
+        np.multiply(self._moment_column, z, out=self._moment_increment)
+        increment = self._increment
+        size = self._moment_size
+        increment[size + 1] = speed
+        increment[size + 2] = speed * speed
+        self._slots[:s] += increment
+        L = self.max_len
+        self.speed_ring[t % L] = speed
+        w = L - 1 - t % L
+        self._newest_first[w] = self._newest_first[w + L] = speed
 
     def score(self, t: int, log_hazard: float, log_stay: float) -> np.ndarray:
-        """Viterbi score and potential of every hypothesis for its segment ending at t; returns the lengths."""
-        slot = self.part_slot[: self.n_parts]
-        slot_length = t - self.slot_start[: self.n_slots] + 1
-        slot_fit = self.slot_prior[: self.n_slots] + self._position_evidence(slot_length)
-        length = slot_length[slot]
-        scores = slot_fit[slot] + log_hazard + (length - 1) * log_stay
-        if self.priors.speed is None:
-            self.viterbi = self.potential = scores
-        else:
-            speed, unrejected = self._speed_evidence(t, length)
-            self.viterbi = scores + speed
-            self.potential = scores + unrejected
-        return length
+        """Viterbi score and potential of every hypothesis for its segment ending at t; returns the
+        length of each slot's segment (oldest slot first, so decreasing).
 
-    def _position_evidence(self, lengths: np.ndarray) -> np.ndarray:
-        prior = self.priors.position
-        d = self.d
-        n = lengths.astype(np.float64)
-        moments = self.slot_moments[: self.n_slots]
+        One function (the position evidence per slot, then the speed evidence per hypothesis): at
+        tens of entries per array every numpy call costs about the same, so what counts is how many.
+        """
+        S, P, d = self.n_slots, self.n_parts, self.d
+        slot_length = t + 1 - self.slot_start[:S]
+        moments = self.slot_moments[:S]
         if self.position_frame == "goal":
-            K = self._centring
-            K[:d, -1] = K[d:, -1] = -self._newest_position
-            centred = K @ moments @ K.T
+            centred = self._centring @ moments @ self._centring_T
         else:
             centred = moments[:, : 2 * d, : 2 * d]
-        log_det_A, log_det_post = _mniw_log_dets(centred + self._prior_block, d)
-        return (
-            -n * d / 2 * LOG_PI
-            - d / 2 * log_det_A
-            - (n + prior.nu) / 2 * log_det_post
-            + self._position_gamma[lengths]
-            + self._position_constant
-        )
-
-    def _speed_evidence(self, t: int, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Speed-model log evidence per hypothesis: -inf where the bump weight is negative (no bell),
-        and the same without that rejection."""
-        slot = self.part_slot[: self.n_parts]
-        model = self.part_model[: self.n_parts]
-        bell_model = np.minimum(model, self.bells - 1)
-        longest = int(n.max())
-        newest_first = self.speed_ring[(t - np.arange(longest)) % self.max_len]
-        hy_phi = self._reversed_phi[bell_model, n, :longest] @ newest_first
-        hy_one = self.slot_speed_sum[slot]
-        yy = self.slot_speed_sq[slot]
-        a11 = self._bell_a11[bell_model, n]
-        a12 = self._bell_a12[bell_model, n]
-        a22 = self._bell_a22[bell_model, n]
-        det = self._bell_det[bell_model, n]
-        w1 = (a22 * hy_phi - a12 * hy_one) / det
-        w2 = (a11 * hy_one - a12 * hy_phi) / det
+        half_log_det_A, half_log_det_post = _mniw_half_log_dets(centred + self._prior_block, d).T
+        pi_term, n_nu, gamma, stay = self._position_columns.take(slot_length, axis=1)
+        # (d/2) log|A| = d (log|A| / 2) and ((n + nu)/2) log|.| = (n + nu) (log|.| / 2) bit for bit: halving is exact.
+        position = pi_term - d * half_log_det_A - n_nu * half_log_det_post + gamma + self._position_constant
+        slot_score = self.slot_prior[:S] + position + log_hazard
+        slot_score += stay * log_stay
+        parts = self._parts[:, :P]
+        slot = parts[0]
+        scores = slot_score.take(slot)
+        self.viterbi = viterbi = self._scores[0, :P]
+        self.potential = potential = self._scores[1, :P]
+        if self.priors.speed is None:
+            viterbi[:] = potential[:] = scores
+            return slot_length
+        model = parts[1]
+        n = slot_length.take(slot)
+        row = n * self.bells + (np.minimum(model, self.bells - 1) if self.rest_model else model)
+        longest = int(slot_length[0])
+        w = self.max_len - 1 - t % self.max_len
+        hy_phi = self._phi_rows[row, :longest] @ self._newest_first[w : w + longest]
+        hy_one, yy = self.slot_speed[:S].take(slot, axis=0).T
+        table = self._bell_columns.take(row, axis=1)
+        det, log_det_term, half, gamma = table[4:]
+        # Both posterior weights at once, (a22 hy_phi - a12 hy_one, a11 hy_one - a12 hy_phi) / |A|, as rows.
+        w1, w2 = (table[0:2] * hy_phi + table[2:4] * hy_one) / det
         post = self._speed_S + yy - (hy_phi * w1 + hy_one * w2)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            log_p = (self._bell_log_det_term[bell_model, n] - (n + self.priors.speed.nu) / 2 * np.log(post)
-                     + self._speed_gamma[n] + self._speed_constant)
-        log_p = np.where(post > 0, log_p, NEG_INF)
+        # No floating-point warnings and no errstate: max(post, smallest subnormal) is post wherever post > 0,
+        # and where it is not the segment gets no support.
+        log_post = np.log(np.maximum(post, _SMALLEST_SUBNORMAL))
+        log_p = np.where(post > 0, log_det_term - half * log_post + gamma + self._speed_constant, NEG_INF)
+        bell = w1 >= 0  # a negative bump weight is no bell
         if self.rest_model:
             rest = model == self.bells
             a = n + self._rest_D_inv
             rest_log_p = self._speed_log_evidence(n, a, self._speed_S + yy - hy_one * hy_one / a, self._rest_constant)
             log_p = np.where(rest, rest_log_p, log_p)
-            return np.where((w1 >= 0) | rest, log_p, NEG_INF), log_p
-        return np.where(w1 >= 0, log_p, NEG_INF), log_p
+            bell |= rest
+        np.add(scores, np.where(bell, log_p, NEG_INF), out=viterbi)
+        np.add(scores, log_p, out=potential)
+        return slot_length
 
     def _speed_log_evidence(self, n: np.ndarray, det: np.ndarray, post: np.ndarray, constant: float) -> np.ndarray:
         nu = self.priors.speed.nu
@@ -286,34 +353,61 @@ class HypothesisSet:
     # ------------------------------------------------------------ pruning
     def keep(self, keep: np.ndarray) -> None:
         """Keep the hypotheses where ``keep`` is true (order preserved); drop slots no hypothesis uses."""
-        if keep.all():  # every slot is always in use by some hypothesis, so keeping all changes nothing
-            return
-        P = self.n_parts
-        slot = self.part_slot[:P][keep]
-        model = self.part_model[:P][keep]
-        self.viterbi = self.viterbi[keep]
-        self.potential = self.potential[keep]
+        if not keep.size or keep[keep.argmin()]:  # all kept (argmin: a fraction of all()'s cost). Every slot
+            return  # is always in use by some hypothesis, so keeping all changes nothing.
+        index = keep.nonzero()[0]
+        slot = self.part_slot.take(index)
         # part_slot never decreases (a new slot is the highest and its hypotheses go last; keeping preserves the
         # order), so the slots still used are where a run of equal slots starts: np.unique without its sort.
-        first_of_run = np.empty(slot.size, dtype=bool)
+        first_of_run = np.empty(index.size, dtype=bool)
         first_of_run[:1] = True
         np.not_equal(slot[1:], slot[:-1], out=first_of_run[1:])
-        used = slot[first_of_run]
-        s = used.size
-        if s < self.n_slots:  # some slot lost its last hypothesis: close the gaps
-            for array in (self.slot_start, self.slot_prior, self.slot_moments, self.slot_speed_sum,
-                          self.slot_speed_sq):
-                array[:s] = array[used]
-            slot = np.cumsum(first_of_run) - 1
-        self.n_slots = s
-        self.n_parts = slot.size
-        self.part_slot[: slot.size] = slot
-        self.part_model[: slot.size] = model
+        self._compact(index, slot[first_of_run])
 
-    def drop_full_segments(self, length: np.ndarray) -> None:
-        full = length >= self.max_len
-        if full.any():
-            self.keep(~full)
+    def drop_slots(self, slots: list[int]) -> None:
+        """Drop the slots ``slots`` (ascending) with all their hypotheses.
+
+        A slot's hypotheses are contiguous, so each slot goes by shifting what follows it down by
+        slices: cheaper than the gathers of a general compaction for the one or two slots that
+        the decision rule drops in a typical step.
+        """
+        parts, scores, slot_start, rows = self._parts, self._scores, self.slot_start, self._slots
+        for slot in reversed(slots):
+            S, P = self.n_slots, self.n_parts
+            part_slot = parts[0, :P].tolist()
+            first = part_slot.index(slot)
+            end = P - part_slot.count(slot)
+            stop = first + P - end
+            parts[:, first:end] = parts[:, stop:P]
+            parts[0, first:end] -= 1
+            scores[:, first:end] = scores[:, stop:P]
+            slot_start[slot : S - 1] = slot_start[slot + 1 : S]
+            rows[slot : S - 1] = rows[slot + 1 : S]
+            self.n_slots, self.n_parts = S - 1, end
+        self.viterbi = scores[0, : self.n_parts]
+        self.potential = scores[1, : self.n_parts]
+
+    def _compact(self, index: np.ndarray, used: np.ndarray) -> None:
+        """Move the hypotheses ``index`` and the slots ``used`` (both ascending) to the front, renumbering slots."""
+        n, s = index.size, used.size
+        parts = self._parts.take(index, axis=1)
+        self._scores[:, :n] = self._scores.take(index, axis=1)
+        if s < self.n_slots:  # some slot lost its last hypothesis: close the gaps
+            self.slot_start[:s] = self.slot_start.take(used)
+            self._slots[:s] = self._slots.take(used, axis=0)
+            renumber = self._renumber
+            renumber[used] = self._slot_numbers[:s]
+            parts[0] = renumber.take(parts[0])
+        self.n_slots = s
+        self.n_parts = n
+        self._parts[:, :n] = parts
+        self.viterbi = self._scores[0, :n]
+        self.potential = self._scores[1, :n]
+
+    def drop_full_segments(self, slot_length: np.ndarray) -> None:
+        """Drop the hypotheses whose segment reached ``L_max`` (``slot_length`` as :meth:`score` returned it)."""
+        if self.n_slots and slot_length[0] >= self.max_len:  # only the oldest slot can be (one slot a step)
+            self.drop_slots([0])
 
     def resample(self, particles: int | None, log_alpha: float, rng: np.random.Generator) -> None:
         """Stratified rejection control: drop hypotheses below relative weight alpha, and keep at
@@ -326,6 +420,12 @@ class HypothesisSet:
         N = particles
         potential = self.potential
         if N is None:  # no filter: the exact MAP recursion
+            return
+        top = float(potential[potential.argmax()]) if self.n_parts else NEG_INF
+        if self.n_parts <= N and math.isfinite(top):
+            # The usual step: the best potential is finite, so the rest are finite or -inf (no NaN: argmax would
+            # have found it); nothing to resample, only the hypotheses below relative weight alpha go.
+            self.keep(potential >= top + log_alpha)
             return
         finite = np.isfinite(potential)
         if not finite.any():  # nothing to weigh by (numerically degenerate): keep the newest hypotheses
@@ -359,22 +459,26 @@ class HypothesisSet:
         self.keep(keep)
 
 
-def _mniw_log_dets(joint: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
-    """``log|A|`` and ``log|S + Y'PY|`` from the joint matrix ``[[A, H'Y], [Y'H, S + Y'Y]]`` of a batch.
+def _mniw_half_log_dets(joint: np.ndarray, d: int) -> np.ndarray:
+    """``log|A| / 2`` and ``log|S + Y'PY| / 2`` (columns) from the joint matrix ``[[A, H'Y], [Y'H, S + Y'Y]]``
+    of each of a batch.
 
     ``S + Y'PY`` is the Schur complement of ``A = H'H + D^-1`` in the joint matrix, so one
-    Cholesky factor gives both determinants. Where rounding made a block indefinite
-    (near-stationary segments cancel ~11 digits) the segment gets no support (+inf).
+    Cholesky factor gives both determinants: the sums of the logs of its diagonal's two parts.
+    Where rounding made a block indefinite (near-stationary segments cancel ~11 digits) the
+    segment gets no support (+inf).
     """
     try:
-        diagonal = np.log(np.diagonal(np.linalg.cholesky(joint), axis1=-2, axis2=-1))
-        return 2 * diagonal[:, :d].sum(axis=1), 2 * diagonal[:, d:].sum(axis=1)
+        factor = np.linalg.cholesky(joint)
     except np.linalg.LinAlgError:
         sign_A, log_det_A = np.linalg.slogdet(joint[:, :d, :d])
         sign_J, log_det_J = np.linalg.slogdet(joint)
         valid = (sign_A > 0) & (sign_J > 0)
         with np.errstate(invalid="ignore"):
-            return np.where(valid, log_det_A, 0.0), np.where(valid, log_det_J - log_det_A, np.inf)
+            return np.column_stack([np.where(valid, 0.5 * log_det_A, 0.0),
+                                    np.where(valid, 0.5 * (log_det_J - log_det_A), np.inf)])
+    # The diagonal's two halves as the rows of an (n, 2, d) array: one reduction for both.
+    return np.log(factor.diagonal(0, 1, 2)).reshape(-1, 2, d).sum(axis=2)
 
 
 def _stratified_threshold(weights: np.ndarray, budget: int) -> float:
