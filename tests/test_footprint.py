@@ -50,10 +50,10 @@ def test_log_multivariate_gamma_from_math_lgamma_equals_scipy(d: int) -> None:
     assert float(log_multivariate_gamma(2.5, d)) == pytest.approx(float(scalar), rel=1e-12)  # scalars work too
 
 
-def test_serve_process_loads_neither_scipy_nor_matplotlib_nor_pydantic_nor_ssl_while_it_segments() -> None:
+def test_serve_process_loads_no_scipy_matplotlib_pydantic_ssl_or_numpy_random_while_it_segments() -> None:
     """``-X importtime`` reports every import the process makes, lazy ones while frames flow included.
     pydantic is ~15 MB of RSS and ~100 ms of start-up: the messages and the configuration are msgspec's.
-    Python's ssl (4.7 MB) is kept out: Zenoh does its own TLS."""
+    Python's ssl (4.7 MB) is kept out: Zenoh does its own TLS; so is numpy.random."""
     endpoint = free_loopback_endpoint()
     serve = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "vmci_services.cli", "serve",
                               "--listen", endpoint], stderr=subprocess.PIPE, text=True)
@@ -69,9 +69,10 @@ def test_serve_process_loads_neither_scipy_nor_matplotlib_nor_pydantic_nor_ssl_w
         _, log = serve.communicate(timeout=20)
     imported = {line.split("|")[-1].strip() for line in log.splitlines() if line.startswith("import time:")}
     assert "vmci_stream.stream.pipeline" in imported and "numpy.linalg" in imported, "the segmenter never ran"
-    # ssl's refused import is listed too; _ssl is the module that loads OpenSSL.
+    # ssl's refused import is listed too; _ssl is the module that loads OpenSSL. numpy.random is 6.7 MB for the
+    # one uniform a step draws (vmci_stream.model.pcg64 draws it).
     heavy = sorted(m for m in imported if m.split(".")[0] in ("scipy", "matplotlib", "pydantic", "pydantic_core",
-                                                              "_ssl"))
+                                                              "_ssl") or m.startswith("numpy.random"))
     assert heavy == [], f"vmci serve imported {heavy[:5]}"
     assert "end of stream" in log, "the frames did not reach the service"
 

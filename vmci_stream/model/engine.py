@@ -28,6 +28,7 @@ from vmci_stream.events import ChangePoint
 from vmci_stream.model.evidence import PAPER_PEAKS, SpeedProfile
 from vmci_stream.model.backpointers import BackPointerWindow
 from vmci_stream.model.decision import Decision, DecisionRule
+from vmci_stream.model.pcg64 import Pcg64
 from vmci_stream.model.hypotheses import ModelPriors, HypothesisSet, speed_tables
 from vmci_stream.model.readout import ChangePointReadout
 
@@ -171,7 +172,7 @@ class VmciSegmenter:
         self.alpha = float(alpha)
         self.min_len = min_segment_samples
         self.seed = seed
-        self._rng = np.random.default_rng(seed)
+        self._rng = Pcg64(seed)  # numpy's default_rng(seed), without importing numpy.random
         self._log_alpha = float(np.log(self.alpha))
         self._log_hazard = float(np.log(self.hazard))
         self._log_stay = float(np.log1p(-self.hazard))

@@ -15,6 +15,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from vmci_stream.model.pcg64 import Pcg64
 from vmci_stream.model.evidence import LOG_PI, RegressionPrior, SpeedProfile, log_multivariate_gamma, speed_basis_table
 
 NEG_INF = -np.inf
@@ -409,7 +410,7 @@ class HypothesisSet:
         if self.n_slots and slot_length[0] >= self.max_len:  # only the oldest slot can be (one slot a step)
             self.drop_slots([0])
 
-    def resample(self, particles: int | None, log_alpha: float, rng: np.random.Generator) -> None:
+    def resample(self, particles: int | None, log_alpha: float, rng: Pcg64) -> None:
         """Stratified rejection control: drop hypotheses below relative weight alpha, and keep at
         most N, the heaviest outright and the rest by stratified resampling.
 
