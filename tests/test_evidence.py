@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from evidence_reference import assert_potentials_equal_the_formula
 from vmci_stream.model.evidence import RegressionPrior, rbf_design, reference_log_evidence, speed_basis_table
 from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors
 
@@ -115,13 +116,5 @@ def test_engine_fast_path_equals_the_reference_formula(position_frame):
         hypotheses.absorb(t, positions[max(t - 1, 0)], positions[t], float(speeds[t]))
         hypotheses.score(t, log_hazard=0.0, log_stay=0.0)
     table = speed_basis_table(40, peaks, "minimum_jerk")
-    regressors = np.vstack([positions[:1], positions[:-1]])
     goal = positions[-1] if position_frame == "goal" else np.zeros(3)
-    for start, model, potential in zip(hypotheses.starts(), hypotheses.models_of(), hypotheses.potential):
-        n = T - int(start)
-        H, Y = regressors[start:] - goal, positions[start:] - goal
-        position, _ = reference_log_evidence(priors.position, H.T @ H, H.T @ Y, Y.T @ Y, np.array(n))
-        Hv = np.column_stack([table[model, n, :n], np.ones(n)])
-        Yv = speeds[start:, None]
-        speed, _ = reference_log_evidence(priors.speed, Hv.T @ Hv, Hv.T @ Yv, Yv.T @ Yv, np.array(n))
-        assert potential == pytest.approx(hypotheses.log_model_prior + float(position) + float(speed), abs=1e-7)
+    assert_potentials_equal_the_formula(hypotheses, priors, table, positions, speeds, goal)

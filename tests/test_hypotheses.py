@@ -9,7 +9,8 @@ import warnings
 import numpy as np
 import pytest
 
-from vmci_stream.model.evidence import RegressionPrior, reference_log_evidence, speed_basis_table
+from evidence_reference import assert_potentials_equal_the_formula
+from vmci_stream.model.evidence import RegressionPrior, speed_basis_table
 from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors, _mniw_half_log_dets
 
 PRIORS = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.diag([1.0, 2.0, 0.5])),
@@ -69,18 +70,8 @@ def test_evidence_past_the_ring_and_after_dropping_full_segments_equals_the_form
     T, max_len = 31, 10
     hypotheses, positions, speeds = _drive(T, max_len, particles=None)
     table = speed_basis_table(max_len, (0.25, 0.5, 0.75), "minimum_jerk")
-    regressors = np.vstack([positions[:1], positions[:-1]])
-    goal = positions[-1]
-    starts = hypotheses.starts()
-    assert starts.min() == T - max_len + 1 and hypotheses.n_slots == max_len - 1
-    for start, model, potential in zip(starts, hypotheses.models_of(), hypotheses.potential):
-        n = T - int(start)
-        H, Y = regressors[start:] - goal, positions[start:] - goal
-        position, _ = reference_log_evidence(PRIORS.position, H.T @ H, H.T @ Y, Y.T @ Y, np.array(n))
-        Hv = np.column_stack([table[model, n, :n], np.ones(n)])
-        Yv = speeds[start:, None]
-        speed, _ = reference_log_evidence(PRIORS.speed, Hv.T @ Hv, Hv.T @ Yv, Yv.T @ Yv, np.array(n))
-        assert potential == pytest.approx(hypotheses.log_model_prior + float(position) + float(speed), abs=1e-7)
+    assert hypotheses.starts().min() == T - max_len + 1 and hypotheses.n_slots == max_len - 1
+    assert_potentials_equal_the_formula(hypotheses, PRIORS, table, positions, speeds, goal=positions[-1])
 
 
 def _state(hypotheses: HypothesisSet) -> tuple:
