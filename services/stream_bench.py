@@ -40,7 +40,9 @@ SUSTAINED_STEADY_P99_MS = 50.0
 STEADY_AFTER_S = 10.0
 """A rig count is sustained when no frame is dropped, the backlog left when the publisher stops is
 processed within ``SUSTAINED_BACKLOG_S``, and in the steady state (frames from ``STEADY_AFTER_S``
-into the trial) the frame arrival-to-processed p99 stays under ``SUSTAINED_STEADY_P99_MS``: a queue
+into the trial) the frame arrival-to-processed p99 stays under ``SUSTAINED_STEADY_P99_MS`` beyond the longest
+a frame was held at the source to go with later ones (a frame's latency counts from when it would have
+arrived alone: see ``RigStream.handle``): a queue
 that keeps growing (a segmenter falling behind on average) would drop frames in a longer run even
 when a short trial shows none. Every rig starts in the same frame (as after a restart of the
 service). With the warm-up priors (``priors="warmup"``) all finish their 5 s warm-up together and
@@ -94,6 +96,11 @@ def publish(endpoint: str, rigs: int, rate_hz: float, duration_s: float, prefix:
         session.close()
 
 
+def _held_ms(frames_per_message: int, rate_hz: float) -> float:
+    """The longest a frame waits at its source for the rest of its message."""
+    return 1000.0 * (frames_per_message - 1) / rate_hz
+
+
 # ---------------------------------------------------------------- one trial
 async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, object]:
     endpoint = free_loopback_endpoint()
@@ -141,7 +148,8 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
     publisher_kept_pace = sent["wall_s"] <= duration_s + PUBLISHER_SLACK_S
     sustained = (dropped == 0 and rejected == 0 and accepted == sent["published"] and publisher_kept_pace
                  and backlog_s <= SUSTAINED_BACKLOG_S
-                 and steady_latency.p99 is not None and steady_latency.p99 < SUSTAINED_STEADY_P99_MS)
+                 and steady_latency.p99 is not None
+                 and steady_latency.p99 < SUSTAINED_STEADY_P99_MS + _held_ms(sent["frames_per_message"], rate_hz))
     mean_processing = per_frame(sum(sum(s.processing_us.run_values()) for s in streams),
                                 sum(len(s.processing_us.run_values()) for s in streams))
     return {
@@ -248,11 +256,12 @@ async def run_stream_bench(
         },
         "max_rigs_without_drops": best if search_rigs else None,
         "max_rigs_without_drops_in_a_trial": no_drops if search_rigs else None,
-        "sustained_criterion": f"0 dropped (queue {ServiceConfig().queue_capacity} frames), every frame processed, "
+        "sustained_criterion": f"0 dropped (queue {ServiceConfig().queue_capacity} payloads), every frame processed, "
                                f"the publisher within {PUBLISHER_SLACK_S:g} s of real time, "
                                f"backlog at the publisher's end processed within {SUSTAINED_BACKLOG_S:g} s, frame "
                                f"arrival-to-processed p99 from {STEADY_AFTER_S:g} s into the trial "
-                               f"< {SUSTAINED_STEADY_P99_MS:g} ms",
+                               f"< {SUSTAINED_STEADY_P99_MS:g} ms + the source's longest hold "
+                               f"({_held_ms(single['frames_per_message'], rate_hz):g} ms)",
         "rig_trials": [trials[n] for n in sorted(trials)],
         "single_rig_trial": single,
     }}
