@@ -17,8 +17,8 @@ long (the event loop's timers have millisecond resolution)."""
 IDLE_WAKE_S = 0.25
 """Longest sleep in doorbell mode without a frame: what an idle service wakes for, and the most a frame
 waits when Zenoh rang for it before the loop slept and queued it after the loop looked (the next message's
-ring comes sooner at any live rate). Every wake-up costs hundreds of microseconds of CPU on a small VM: at
-0.02 s they were most of what a rig sending 20 messages a second cost."""
+ring comes sooner at any live rate). At 0.02 s the timer woke the loop twice between the messages of a rig
+sending 20 a second, and a wake-up costs far more than the work it finds."""
 BUSY_FRAMES_PER_S = 1500.0
 """Above this many payloads per second (three 500 Hz rigs sending each frame alone; 60 rigs sending 25 frames
 per message) the doorbell's Python callback per payload costs more than polling (``vmci bench --footprint``:

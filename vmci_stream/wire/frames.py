@@ -153,9 +153,9 @@ BATCH_HOLD_S = 0.05
 """How long a source may hold a frame to send it with later ones, by default: one period of the segmenter's
 default 20 Hz. A message then carries the frames of one segmentation sample (25 at 500 Hz, 3 at 60 Hz) and
 ends with the frame that completes it (:class:`FrameBatcher`), so segment events wait for no held frame;
-only other consumers of the raw frames see them up to 50 ms late. On a 2-core VM each message costs the
-receiving service hundreds of microseconds of CPU in thread wake-ups (Zenoh's, its event loop's), whatever
-its size: 20 messages a second instead of 500 is most of what one rig costs it (``vmci bench --footprint``)."""
+only other consumers of the raw frames see them up to 50 ms late. A receiver's cost is mostly per message
+(thread wake-ups), whatever its size: a bare Zenoh subscriber fed one 500 Hz rig takes about a fifth of the
+CPU at 25 frames per message that it takes at one (``vmci bench --footprint``)."""
 
 
 MAX_HELD_NS = 250_000_000
