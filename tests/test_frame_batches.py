@@ -165,12 +165,17 @@ def test_a_rigs_stream_decides_the_same_however_its_frames_are_grouped() -> None
         assert len(grouped.processing_us.interval) == min(alone.frames_in, 1 << 14)  # one figure per frame
 
 
-def test_at_500_hz_every_frame_that_triggers_events_ends_its_message_even_after_a_long_occlusion() -> None:
+@pytest.mark.parametrize("occluded_at_start", [0, 103])
+def test_at_500_hz_every_frame_that_triggers_events_ends_its_message_even_after_a_long_occlusion(
+    occluded_at_start: int,
+) -> None:
     # 25 frames per message, the 25 frames between segmentation samples: a frame that triggers events waited
     # for no later frame, so its latency counts from its message's arrival. A long occlusion restarts the
-    # segmenter; it restarts on the stream's sampling grid, so that still holds after it.
+    # segmenter; it restarts on the stream's sampling grid, so that still holds after it, and a stream that
+    # begins occluded samples on the grid of its first frame.
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=500.0, reaches=12), seed=3)
     hand = recording.marker(HAND_MARKER).copy()
+    hand[:occluded_at_start] = math.nan
     middle = len(hand) // 2
     hand[middle : middle + 251] = math.nan  # 0.5 s: longer than the 0.25 s bridged
     payloads = [encode_frame_values(RIG, k + 1, k * PERIOD_NS, 500.0, (HAND_MARKER,), list(map(float, hand[k])))

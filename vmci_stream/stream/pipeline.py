@@ -246,7 +246,8 @@ class StreamSegmenter:
     Occluded frames (NaN) are bridged by linear interpolation when the gap is at most
     ``bridge_gap_s``; a longer gap ends the current segment (its change points are
     flushed) and restarts the engine with fresh state, keeping the normalisation and the
-    sampling grid (the frames sampled after the gap are those the stream would have sampled).
+    sampling grid (the frames sampled after the gap are those the stream would have sampled);
+    a stream that begins occluded samples on the grid of its first frame too.
     Sample indices and times of the emitted change points are those of the whole stream.
 
     Examples
@@ -336,6 +337,11 @@ class StreamSegmenter:
             if self._last_valid is not None and time_s - self._last_valid[0] > 1.5 * self._frame_period:
                 missing = int(round((time_s - self._last_valid[0]) / self._frame_period)) - 1
                 emitted += self._bridge(time_s, np.array(position), missing)
+            elif self._last_valid is None and self._gap_started is not None:
+                # The stream began occluded: sample on the grid of its first frame, as its source groups frames.
+                skipped = int(round((time_s - self._gap_started) / self._frame_period))
+                self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample,
+                                                phase=skipped % self._downsampler.factor)
             self._gap_started = None
             self._frame(time_s, position)
         if self._backlog:
