@@ -48,10 +48,28 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError(f"process {pid} reports no VmRSS")
 
 
+def _cpu_ticks(stat: str) -> int:
+    fields = stat.rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])
+
+
 def cpu_s(pid: int) -> float:
     """User + system CPU seconds of a process (all its threads) so far."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) * _CLOCK_TICK_S
+    return _cpu_ticks(Path(f"/proc/{pid}/stat").read_text()) * _CLOCK_TICK_S
+
+
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds so far of a process's threads, summed by thread name (Python's main thread has the interpreter's name,
+    Zenoh's runtimes ``rx-0``, ``tx-0``, ``acc-0``, ..., Python callbacks ``Thread-N (pyo3-closure)``)."""
+    by_name: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            stat = (task / "stat").read_text()
+        except FileNotFoundError:  # the thread ended meanwhile
+            continue
+        name = stat[stat.index("(") + 1 : stat.rindex(")")]
+        by_name[name] = by_name.get(name, 0.0) + _cpu_ticks(stat) * _CLOCK_TICK_S
+    return by_name
 
 
 class ServiceProcess:
@@ -104,9 +122,10 @@ def _under_load(pid: int, endpoint: str, rigs: int, seconds: float, hold_s: floa
     their frames held up to ``hold_s`` to go several per message (0: each alone)."""
     publisher = _publish(endpoint, rigs, seconds, hold_s)
     time.sleep(_SETTLE_S)
-    cpu_before, wall_before = cpu_s(pid), time.perf_counter()
+    cpu_before, threads_before, wall_before = cpu_s(pid), thread_cpu_s(pid), time.perf_counter()
     out, _ = publisher.communicate(timeout=seconds + 60)
     cpu, wall = cpu_s(pid) - cpu_before, time.perf_counter() - wall_before
+    threads = {name: (total - threads_before.get(name, 0.0)) / wall for name, total in thread_cpu_s(pid).items()}
     if publisher.returncode != 0:
         raise RuntimeError(f"publisher of {rigs} rigs failed with exit code {publisher.returncode}")
     sent = json.loads(out.strip().splitlines()[-1])
@@ -114,6 +133,8 @@ def _under_load(pid: int, endpoint: str, rigs: int, seconds: float, hold_s: floa
     return {"rigs": rigs, "cpu_fraction": round(fraction, 4), "cpu_fraction_per_rig": round(fraction / rigs, 4),
             "rss_mb": round(rss_mb(pid), 1), "published": sent["published"],
             "frames_per_message": sent["frames_per_message"],
+            "cpu_fraction_by_thread": {name: round(share, 4) for name, share in
+                                       sorted(threads.items(), key=lambda item: -item[1]) if share >= 5e-4},
             "publisher_kept_pace": sent["wall_s"] <= seconds + PUBLISHER_SLACK_S}
 
 
@@ -173,7 +194,7 @@ def bare_subscriber(endpoint: str) -> None:
         session.close()
 
 
-def _bare_floor(seconds: float) -> dict[str, float]:
+def _bare_floor(seconds: float, batch_hold_s: float) -> dict[str, float]:
     endpoint = free_loopback_endpoint()
     process = subprocess.Popen([sys.executable, "-m", "vmci_services.footprint_bench", "--bare-subscriber", endpoint],
                                stderr=subprocess.PIPE, text=True)
@@ -181,7 +202,7 @@ def _bare_floor(seconds: float) -> dict[str, float]:
         assert process.stderr is not None
         process.stderr.readline()
         time.sleep(0.5)
-        return _under_load(process.pid, endpoint, 1, seconds)
+        return _under_load(process.pid, endpoint, 1, seconds, batch_hold_s)
     finally:
         process.kill()
         process.wait()
@@ -189,12 +210,13 @@ def _bare_floor(seconds: float) -> dict[str, float]:
 
 def run_footprint_bench(
     *, dataset: Path, baseline: str | None = None, seconds: float = 60.0, idle_s: float = 5.0, starts: int = 3,
-    wrap: str = "", progress: Callable[[str], None] = lambda line: None,
+    wrap: str = "", batch_hold_s: float = BATCH_HOLD_S, progress: Callable[[str], None] = lambda line: None,
 ) -> dict[str, object]:
     """Every footprint figure for this code and, with ``baseline`` (an interpreter), for that code too.
 
     ``wrap`` is a command line that runs the service in a budget and then execs it (same process), e.g.
-    ``"taskset -c 1"`` or ``"systemd-run --scope -p MemoryMax=80M -p CPUQuota=10%"``.
+    ``"taskset -c 1"`` or ``"systemd-run --scope -p MemoryMax=80M -p CPUQuota=10%"``. ``batch_hold_s`` is how
+    long this code's rigs hold a frame to send it with later ones (the baseline's send each alone).
     """
     prefix = shlex.split(wrap)
     pythons = {"this": sys.executable, **({"baseline": baseline} if baseline else {})}
@@ -220,7 +242,7 @@ def run_footprint_bench(
     for name in pythons:
         figures[name]["start_to_ready_s"] = round(statistics.median(start_times[name]), 3)
     # The code before several frames per message read one frame per payload: its rigs send each frame alone.
-    holds = {"this": BATCH_HOLD_S, "baseline": 0.0}
+    holds = {"this": batch_hold_s, "baseline": 0.0}
     for name, python in pythons.items():
         progress(f"{name}: idle {idle_s:g} s, then 1 rig for {seconds:g} s")
         figures[name].update(_idle_and_one_rig(python, prefix, seconds, idle_s, holds[name]))
@@ -229,8 +251,9 @@ def run_footprint_bench(
         figures[name].update(_eight_rigs(python, prefix, seconds, holds[name]))
         progress(f"{name}: {json.dumps(figures[name])}")
     progress(f"bare Zenoh subscriber, 1 rig for {seconds:g} s")
-    result: dict[str, object] = {"footprint": figures, "bare_zenoh_subscriber_one_rig": _bare_floor(seconds),
-                                 "seconds": seconds, "rate_hz": 500.0, "service_wrapped_in": wrap}
+    result: dict[str, object] = {"footprint": figures, "bare_zenoh_subscriber_one_rig": _bare_floor(seconds, batch_hold_s),
+                                 "seconds": seconds, "rate_hz": 500.0, "service_wrapped_in": wrap,
+                                 "batch_hold_s": batch_hold_s}
     if baseline:
         result["ratios_this_over_baseline"] = _ratios(figures["this"], figures["baseline"])
     return result
