@@ -289,6 +289,28 @@ async def test_bridge_survives_an_emulator_restart_and_counts_the_gap(
         assert_positions(frame, recording, first_frame=1)
 
 
+async def test_frames_held_for_a_message_are_published_when_qtm_goes_away_mid_message(
+    sessions: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """25 frames per message at 500 Hz: when QTM goes away, the frames held for the message it did not finish
+    go out at once (before the disconnection is reported), not when QTM comes back."""
+    bridge_side, subscriber_side = sessions
+    sent: list[int] = []
+    emulator = QtmEmulator(make_recording(1500, 500.0), on_frame_sent=lambda number, _ns: sent.append(number))
+    received = Received(subscriber_side, "rig1")
+    async with serving(emulator) as port:
+        bridge = QualisysBridge(settings(port, status_interval_s=5.0), bridge_side)
+        async with running(bridge):
+            await until(lambda: len(received.frames) >= 200, 10)
+            await emulator.stop()
+            stopped = asyncio.get_running_loop().time()
+            await until(lambda: received.frames[-1].frame_number == sent[-1], 2,
+                        what=f"frame {sent[-1]}, the last QTM sent before it went away")
+            waited = asyncio.get_running_loop().time() - stopped
+    assert waited < 0.5
+    assert [frame.frame_number for frame in received.frames] == sent
+
+
 class FakeQtm:
     """A QTM that follows the protocol until ``streamframes``, then sends ``after_stream`` (and maybe hangs up)."""
 
