@@ -268,8 +268,6 @@ class QualisysBridge:
         self._stream_frames = 0
         """Frames published since the stream started, for its end-of-stream message."""
         self._batcher: FrameBatcher | None = None
-        self._held_until = 0.0
-        """Loop time by which the held frames must be published."""
 
     def stop(self) -> None:
         self._stopping.set()
@@ -405,10 +403,11 @@ class QualisysBridge:
 
     async def _next_item(self) -> _ReceivedFrame | _StatusNote | _QtmEventNote | None:
         """The next queued item; held frames are published when none comes within their hold time."""
-        if self._batcher is None or not self._batcher.held:
+        due = self._batcher.due(self.settings.batch_hold_s) if self._batcher is not None else None
+        if due is None:
             return await self._queue.get()
         try:
-            async with asyncio.timeout(self._held_until - asyncio.get_running_loop().time()):
+            async with asyncio.timeout(due - asyncio.get_running_loop().time()):
                 return await self._queue.get()
         except TimeoutError:
             self._flush_frames()
@@ -443,9 +442,7 @@ class QualisysBridge:
         if self._batcher is None or self._batcher.frames != frames:
             self._end_batch()
             self._batcher = FrameBatcher(frames)
-        if not self._batcher.held:
-            self._held_until = asyncio.get_running_loop().time() + self.settings.batch_hold_s
-        self._put_frames(self._batcher.add(encoded))
+        self._put_frames(self._batcher.add(encoded, asyncio.get_running_loop().time()))
         self.counters.frames += 1
         self._stream_frames += 1
 

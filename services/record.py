@@ -23,10 +23,9 @@ from vmci_services.queues import Inbox
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import FoxgloveChannels
-from vmci_stream.io.recording import RecordedMessage, RecordingWriter
-from vmci_stream.wire.frames import decode_frames
+from vmci_stream.io.recording import RecordedMessage, RecordingWriter, decode_published
 from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX
-from vmci_stream.wire.messages import EndOfStream, decode_message
+from vmci_stream.wire.messages import EndOfStream
 from vmci_stream.wire.rejections import PayloadError
 
 log = logging.getLogger("vmci.record")
@@ -88,9 +87,7 @@ class Recorder:
         """The messages of a payload with their log times: each frame of a multi-frame payload its own
         message, all logged when the payload arrived (the log times stay in the order they were written)."""
         try:
-            if key.endswith("/frames") and payload[:1] != b"{":
-                return [(frame, log_time_ns) for frame in decode_frames(payload)]
-            return [(decode_message(payload), log_time_ns)]
+            return [(message, log_time_ns) for message in decode_published(key, payload)]
         except PayloadError as error:
             if not self.skipped[error.kind]:
                 log.warning("%s: not recorded (%s); further ones of this kind are only counted", key, error)

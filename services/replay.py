@@ -71,22 +71,24 @@ async def replay(
         for labels in plan.labels:
             labels_pubs[labels.rig].put(encode_message(labels))
         batchers = {rig: FrameBatcher(_frames_per_message(plan, rig, batch_hold_s)) for rig in plan.rigs}
-        held_until: dict[str, float] = {}
-        """Per rig holding frames: the loop time by which they must be out."""
 
         def put_frames(rig: str, payload: bytes | None) -> None:
-            held_until.pop(rig, None)
             if payload is not None:
                 frames_pubs[rig].put(payload, encoding=encodings.FRAME)
+
+        def first_due() -> tuple[float, str] | None:
+            """The rig whose held frames must go out first, and when."""
+            due = [(when, rig) for rig, batcher in batchers.items() if (when := batcher.due(batch_hold_s)) is not None]
+            return min(due) if due else None
 
         loop = asyncio.get_running_loop()
         start = loop.time()
         late = 0.0
         for count, item in enumerate(plan.items):
             due = start + item.offset_s / speed if math.isfinite(speed) else start
-            while held_until and (rig := min(held_until, key=held_until.__getitem__)) and held_until[rig] < due:
-                await asyncio.sleep(max(0.0, held_until[rig] - loop.time()))
-                put_frames(rig, batchers[rig].flush())
+            while (held := first_due()) is not None and held[0] < due:
+                await asyncio.sleep(max(0.0, held[0] - loop.time()))
+                put_frames(held[1], batchers[held[1]].flush())
             ahead = due - loop.time()
             if ahead > 0:
                 await asyncio.sleep(ahead)
@@ -98,11 +100,7 @@ async def replay(
                 put_frames(item.rig, batcher.end_stream())
                 frames_pubs[item.rig].put(item.payload, encoding=encodings.JSON)
                 continue
-            payload = batcher.add(item.payload)
-            if payload is not None:
-                put_frames(item.rig, payload)
-            elif batcher.held == 1:
-                held_until[item.rig] = due + batch_hold_s
+            put_frames(item.rig, batcher.add(item.payload, due))
         for rig, batcher in batchers.items():
             put_frames(rig, batcher.end_stream())
         return ReplaySummary(plan.frames, plan.rigs, loop.time() - start, late if math.isfinite(speed) else 0.0)

@@ -25,10 +25,9 @@ import zenoh
 
 from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.io import foxglove_channels
-from vmci_stream.io.recording import RecordedMessage
-from vmci_stream.wire.frames import decode_frames
+from vmci_stream.io.recording import RecordedMessage, decode_published
 from vmci_stream.wire.keys import KEY_PREFIX, key_for
-from vmci_stream.wire.messages import Metrics, decode_message, encode_message
+from vmci_stream.wire.messages import Metrics, encode_message
 from vmci_stream.wire.rejections import PayloadError
 from vmci_stream.wire.schemas import MODELS, schema_bytes
 
@@ -85,8 +84,7 @@ class Relay:
         stamp = sample.timestamp
         now_ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else time.time_ns()
         try:
-            messages = decode_frames(payload) if key.endswith("/frames") and payload[:1] != b"{" else \
-                [decode_message(payload)]
+            messages = decode_published(key, payload)
         except PayloadError as error:
             if not self.skipped[error.kind]:
                 log.warning("%s: not shown (%s); further ones of this kind are only counted", key, error)

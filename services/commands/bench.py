@@ -11,6 +11,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from vmci_services.zenoh_config import add_batch_hold_argument
+
 DEFAULT_DATASET = Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "pick_and_place"
 
 
@@ -27,9 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "an older checkout's .venv/bin/python) in the same run")
     parser.add_argument("--seconds", type=float, default=60.0,
                         help="with --footprint: seconds of each 1-rig and 8-rig run (default 60)")
-    parser.add_argument("--batch-hold", type=float, default=None, metavar="S",
-                        help="with --footprint: how long this code's rigs hold a frame to send it with later ones "
-                             "(default: the sources' default; the baseline's rigs send each frame alone)")
+    add_batch_hold_argument(parser)  # with --footprint: this code's rigs (the baseline's send each frame alone)
     parser.add_argument("--wrap", default="", metavar="COMMAND",
                         help="with --footprint: run vmci serve under this command, which must exec it, e.g. "
                              "'taskset -c 1' or 'systemd-run --scope -p MemoryMax=80M -p CPUQuota=10%%'")
@@ -62,14 +62,8 @@ def main(args: argparse.Namespace) -> int:
         if args.seconds <= 0:
             print("vmci bench: --seconds must be positive", file=sys.stderr)
             return 2
-        from vmci_stream.wire.frames import BATCH_HOLD_S
-
-        hold = BATCH_HOLD_S if args.batch_hold is None else args.batch_hold
-        if not 0 <= hold <= 1:
-            print("vmci bench: --batch-hold must be between 0 and 1 s", file=sys.stderr)
-            return 2
         result = run_footprint_bench(dataset=args.dataset, baseline=args.baseline, seconds=args.seconds, wrap=args.wrap,
-                                     batch_hold_s=hold,
+                                     batch_hold_s=args.batch_hold,
                                      progress=lambda line: print(f"  footprint: {line}", file=sys.stderr, flush=True))
     elif args.stream:
         from vmci_services.stream_bench import main_bench as stream_main

@@ -34,16 +34,24 @@ from vmci_stream.errors import FileFormatError, InputError
 from vmci_stream.io.foxglove_channels import VIEW_SCHEMA_PREFIXES, FoxgloveChannels
 from vmci_stream.io.labels import LabelSegment
 from vmci_stream.io.qtm_tsv import QtmRecording
-from vmci_stream.wire.frames import MocapFrame, encode_frame, frame_from_json, frame_to_json
+from vmci_stream.wire.frames import MocapFrame, decode_frames, encode_frame, frame_from_json, frame_to_json
 from vmci_stream.wire.keys import key_for
 from vmci_stream.wire.messages import (
     JSON_MESSAGES, EndOfStream, EvaluationReport, LabelSegmentModel, Labels, Metrics, SegmentEvent, StreamStarted,
-    encode_message,
+    decode_message, encode_message,
 )
 from vmci_stream.wire.rejections import PayloadError
 from vmci_stream.wire.schemas import MODELS, schema_bytes
 
 RecordedMessage = MocapFrame | Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport
+
+
+def decode_published(key: str, payload: bytes) -> list[RecordedMessage]:
+    """The messages of a payload published on ``key``: every frame of a frames payload, or one JSON message;
+    :class:`PayloadError` names what is wrong with a bad one."""
+    if key.endswith("/frames") and payload[:1] != b"{":
+        return list(decode_frames(payload))
+    return [decode_message(payload)]  # type: ignore[list-item]
 
 DEFAULT_RECORDING = Path(__file__).resolve().parent / "recordings" / "default.mcap"
 """The embedded recording ``vmci demo`` replays, installed as package data (its recipe:

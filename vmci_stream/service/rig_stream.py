@@ -173,21 +173,18 @@ class RigStream:
         """
         started = time.perf_counter_ns()
         self.last_payload_ns = arrival_ns
-        if payload[:1] == b"{":
-            self.frames_in += 1
-            try:
-                outcome = self._end_of_stream(payload, arrival_ns)
-            except PayloadError as error:
-                outcome = self._rejection(error)
-            self._measure(started, arrival_ns)
-            return outcome
+        samples: list[MarkerSample] = []
         try:
-            if payload[:4] != FRAME_MAGIC:
+            if payload[:1] == b"{":
+                outcome = self._end_of_stream(payload, arrival_ns)
+            elif payload[:4] != FRAME_MAGIC:
                 raise PayloadError("wrong_type", f"not a VMF1 frame nor JSON (starts with {bytes(payload[:8])!r})")
-            samples = self._decoder.decode_all(payload)
+            else:
+                samples = self._decoder.decode_all(payload)
         except PayloadError as error:
-            self.frames_in += 1
             outcome = self._rejection(error)
+        if not samples:  # one message: an end of stream, or a payload refused whole
+            self.frames_in += 1
             self._measure(started, arrival_ns)
             return outcome
         last_time_ns = samples[-1].time_ns

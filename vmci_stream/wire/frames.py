@@ -224,6 +224,7 @@ class FrameBatcher:
             raise ValueError(f"frames per message must be an integer in 1..{MAX_FRAMES_PER_PAYLOAD}, got {frames!r}")
         self.frames = frames
         self._held: list[bytes] = []
+        self._held_since = 0.0
         self._first: int | None = None
         """The stream's first frame number: the grid's origin."""
         self._group = 0
@@ -234,27 +235,31 @@ class FrameBatcher:
         """Frames waiting to be sent."""
         return len(self._held)
 
-    def add(self, frame: bytes) -> bytes | None:
-        """Hold one encoded frame; the payload to send when there is one (its group is complete, or the frame
-        must go at once)."""
+    def due(self, hold_s: float) -> float | None:
+        """When the held frames must be sent (the first one's :meth:`add` time plus ``hold_s``); None if none is."""
+        return self._held_since + hold_s if self._held else None
+
+    def add(self, frame: bytes, now: float = 0.0) -> bytes | None:
+        """Hold one encoded frame, added at time ``now`` (any clock, for :meth:`due`); the payload to send when
+        there is one (its group is complete, or the frame must go at once)."""
         if self.frames == 1:
             return frame
         number = _FRAME_NUMBER.unpack_from(frame, 12)[0]
         occluded = _occlusions(frame)
         reappeared = len(occluded) == len(self._occluded) and any(
-            before and not now for before, now in zip(self._occluded, occluded))
+            was_hidden and not is_hidden for was_hidden, is_hidden in zip(self._occluded, occluded))
         self._occluded = occluded
-        if self._first is None or not 0 <= number - self._first < 2**31:  # a new stream, or a new numbering
-            out = self._held[:]
-            self._held.clear()
+        new_grid = self._first is None or not 0 <= number - self._first < 2**31  # a new stream, or numbering
+        if new_grid:
             self._first = number
-        else:
-            out = []
-        offset = number - self._first
+        offset = number - self._first  # type: ignore[operator]
         group = -(-offset // self.frames)
-        if self._held and group != self._group:  # the frame that ended the held group was lost
-            out += self._held
+        # What is held belongs to an earlier grid, or to a group whose last frame was lost: it goes first.
+        out = self._held[:] if new_grid or group != self._group else []
+        if out:
             self._held.clear()
+        if not self._held:
+            self._held_since = now
         self._group = group
         self._held.append(frame)
         if offset % self.frames == 0 or reappeared:
