@@ -7,7 +7,9 @@ start-up to the first log line, idle RSS and CPU, RSS and CPU with 1 and with 8 
 ``seconds``, and the engine step (``vmci bench``'s shared-demos run at 20 Hz). With ``--baseline PYTHON``
 every figure is also measured for the interpreter of another checkout (the code before a change), in
 the same run and interleaved with this one, so that the ratios hold on a machine whose speed drifts.
-A bare Zenoh subscriber fed the same single rig gives the floor that no segmenter code can go below.
+A bare Zenoh subscriber fed the same single rig gives the floor that no segmenter code can go below, and
+``paced_in_process`` (this code only) what one rig's payloads and engine steps cost when they come 50 ms apart,
+as in service, against back to back (:mod:`vmci_stream.bench.paced`): where the service's CPU per rig goes.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from pathlib import Path
 
 from vmci_services.stream_bench import PUBLISHER_SLACK_S
 from vmci_services.zenoh_config import free_loopback_endpoint, session_config
+from vmci_stream.bench.paced import paced_costs
 from vmci_stream.wire.frames import BATCH_HOLD_S
 
 _PREFIX = "vmci"
@@ -35,6 +38,8 @@ _CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 ENGINE_ROUNDS = 5
 """Rounds of the engine-step run per interpreter, interleaved. Other work on the machine only ever slows a
 round down, so the fastest round (``p50_us_best``) is the steadiest figure; the median is reported beside it."""
+PACED_S = 12.0
+"""Stream seconds of the in-process paced run (:func:`~vmci_stream.bench.paced.paced_costs`), each way."""
 _SETTLE_S = 2.0
 """CPU is counted from this long after the publisher starts (past its start-up and the service's first rig)."""
 
@@ -251,7 +256,10 @@ def run_footprint_bench(
         figures[name].update(_eight_rigs(python, prefix, seconds, holds[name]))
         progress(f"{name}: {json.dumps(figures[name])}")
     progress(f"bare Zenoh subscriber, 1 rig for {seconds:g} s")
-    result: dict[str, object] = {"footprint": figures, "bare_zenoh_subscriber_one_rig": _bare_floor(seconds, batch_hold_s),
+    floor = _bare_floor(seconds, batch_hold_s)
+    progress(f"this code in-process: one rig's payloads and engine steps back to back and paced, {PACED_S:g} s each")
+    result: dict[str, object] = {"footprint": figures, "bare_zenoh_subscriber_one_rig": floor,
+                                 "paced_in_process": paced_costs(seconds=PACED_S, hold_s=batch_hold_s),
                                  "seconds": seconds, "rate_hz": 500.0, "service_wrapped_in": wrap,
                                  "batch_hold_s": batch_hold_s}
     if baseline:

@@ -114,3 +114,20 @@ async def test_frame_queue_wakes_on_the_doorbell_at_rest_and_polls_under_load(se
     finally:
         publisher.undeclare()
         queue.undeclare()
+
+
+def test_paced_costs_pace_in_real_time_and_change_no_event() -> None:
+    """The paced run sleeps between payloads as a live rig's service does; the pause changes only the time."""
+    from vmci_stream.bench.paced import paced_costs
+
+    started = time.perf_counter()
+    result = paced_costs(seconds=1.5)
+    # Two paced runs of 1.5 s each (payloads, then engine steps), the back-to-back ones on top.
+    assert time.perf_counter() - started >= 2 * 1.5 - 0.1
+    assert result["frames_accepted"] == {"back_to_back": 750, "paced": 750}
+    assert result["frames_per_message"] == 25 and 30 <= result["payloads"] <= 32  # the first alone, the rest by 25
+    assert result["engine_steps"] == 30
+    assert result["events_equal"] is True
+    for part in ("payload", "engine_step"):
+        for run in result[part].values():
+            assert 0 < run["p50_us"] <= run["p90_us"] and run["mean_us"] > 0

@@ -29,6 +29,12 @@ class LoadSource:
         self._coordinates = [list(chain.from_iterable(f.markers.values())) for f in frames]
         self._period_ns = round(1e9 / rate_hz)
 
+    def position_mm(self, marker: str, i: int) -> tuple[float, float, float]:
+        """``marker``'s coordinates in frame ``i`` of the first rig (the one :meth:`payload` sends as ``rig_index`` 0)."""
+        at = 3 * self.names.index(marker)
+        x, y, z = self._coordinates[i % len(self._coordinates)][at : at + 3]
+        return x, y, z
+
     def payload(self, rig: str, rig_index: int, i: int) -> bytes:
         """Frame ``i`` (0, 1, ...) of the ``rig_index``-th rig."""
         coordinates = self._coordinates[(i + rig_index * _PHASE_STEP) % len(self._coordinates)]
