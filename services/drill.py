@@ -1,6 +1,7 @@
 """``vmci drill``: a good rig streams in real time into ``vmci serve`` while an attacker on the same network
 sends, at the same moment, wildcard rig names, a forged far-future frame, a frame-number jump, 10 000 fresh rig
-names, nested JSON and a 100 MB payload; reports what reached the good rig and what the service paid.
+names, nested JSON, a 100 MB payload and 2 s of 1 MB payloads as fast as it can; reports what reached the good
+rig and what the service paid.
 
 Two processes on loopback Zenoh, multicast scouting off: ``vmci serve`` with its default limits (the
 production configuration but for the endpoint), and this one, with three sessions: the good rig's source
@@ -25,12 +26,13 @@ import zenoh
 
 from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
 from vmci_stream.bench.drill import (
-    CPU_AFTER_S, CPU_WINDOW_S, DRILL_RIG, FLOOD_RIGS, HUGE_PAYLOAD_BYTES, WILDCARD_RIGS, DrillReport, nested_json,
+    BIG_FLOOD_RIG, BIG_FLOOD_S, BIG_PAYLOAD_BYTES, CPU_AFTER_S, CPU_WINDOW_S, DRILL_RIG, FLOOD_RIGS,
+    HUGE_PAYLOAD_BYTES, WILDCARD_RIGS, DrillReport, nested_json,
 )
 from vmci_stream.bench.soak import OfflineReference, compare_events, rss_bytes, soak_chunks, soak_simulation
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
-from vmci_stream.wire.frames import encode_frame_values
+from vmci_stream.wire.frames import FRAME_MAGIC, encode_frame_values
 from vmci_stream.wire.keys import frames_key, metrics_key, segments_key
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, decode_message, encode_message
 from vmci_stream.wire.rejections import PayloadError
@@ -96,6 +98,8 @@ class _Attack(threading.Thread):
         self.pid = pid
         self.last_frame_number = last_frame_number
         self.rss_before = 0
+        self.rss_peak = 0
+        self.big_payloads = 0
         self.flood_s = 0.0
         self.cpu_after = 0.0
         self.error: BaseException | None = None
@@ -138,11 +142,34 @@ class _Attack(threading.Thread):
             huge.put(frames_key(DRILL_RIG), b"{" + b" " * (HUGE_PAYLOAD_BYTES - 1))
         finally:
             huge.close()
+        self._big_payloads()
         flood_end = time.monotonic()
         time.sleep(max(0.0, flood_end + CPU_AFTER_S - time.monotonic()))
         before = _cpu_s(self.pid)
         time.sleep(CPU_WINDOW_S)
         self.cpu_after = (_cpu_s(self.pid) - before) / CPU_WINDOW_S
+
+
+    def _big_payloads(self) -> None:
+        """Big payloads on one literal rig's frames key for ``BIG_FLOOD_S``, dropped by Zenoh when it cannot keep
+        up (as a flooding source would not wait): copying each out of the queue was slower than they came."""
+        session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [self.endpoint]))
+        publisher = session.declare_publisher(frames_key(BIG_FLOOD_RIG), congestion_control=zenoh.CongestionControl.DROP)
+        payload = FRAME_MAGIC + bytes(BIG_PAYLOAD_BYTES - len(FRAME_MAGIC))
+        self.rss_peak = rss_bytes(self.pid)
+        try:
+            deadline = time.monotonic() + BIG_FLOOD_S
+            while time.monotonic() < deadline:
+                publisher.put(payload)
+                self.big_payloads += 1
+                if self.big_payloads % 64 == 0:
+                    self.rss_peak = max(self.rss_peak, rss_bytes(self.pid))
+        finally:
+            publisher.undeclare()
+            session.close()
+        for _ in range(10):  # what was queued when the flood stopped is still being taken out
+            time.sleep(0.05)
+            self.rss_peak = max(self.rss_peak, rss_bytes(self.pid))
 
 
 def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> DrillReport:
@@ -227,14 +254,16 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
     jump = watch.of(Metrics, JUMP_RIG)
     events = watch.of(SegmentEvent, DRILL_RIG)
     comparison = compare_events(events, offline, config.segmenter.rate_hz)
-    refused = metrics.rejected.get("time_backwards", 0)
+    refused = metrics.rejected.time_backwards
     return DrillReport(
         good_rig=DRILL_RIG, stream_s=stream_s, rate_hz=rate_hz, frames=len(payloads),
-        frames_accepted=metrics.frames_accepted, good_rejected=metrics.rejected, good_frames_refused=refused,
+        frames_accepted=metrics.frames_accepted, good_rejected=metrics.rejected.counts(), good_frames_refused=refused,
         good_refused_s=refused / rate_hz, good_dropped=metrics.dropped, foreign_messages_on_good_keys=watch.foreign(),
         service_refused=metrics.service_refused.counts(), live_rigs_at_end=metrics.live_rigs,
         jump_rig_dropped=jump[-1].dropped if jump else -1, flood_rigs=FLOOD_RIGS, flood_s=attack.flood_s,
         rss_before_bytes=attack.rss_before, rss_after_bytes=rss_after, rss_growth_bytes=rss_after - attack.rss_before,
+        big_flood_payloads=attack.big_payloads, big_flood_refused=metrics.service_refused.counts().get("too_large", 0),
+        rss_peak_bytes=max(attack.rss_peak, rss_after),
         cpu_before_attack=cpu_baseline, cpu_after_flood=attack.cpu_after, events=len(events),
         events_offline=len(offline),
         change_points_match_offline=comparison.match, comparison=comparison.detail,
@@ -265,7 +294,9 @@ def main(args: argparse.Namespace) -> int:
     else:
         print(f"drill: {report.foreign_messages_on_good_keys} foreign messages on {report.good_rig}'s keys; "
               f"{report.good_frames_refused} good frames refused after the forged one ({report.good_refused_s:.2f} s); "
-              f"service RSS {report.rss_growth_bytes / 2**20:+.1f} MiB; CPU {report.cpu_after_flood:.1%} of a core "
+              f"service RSS {report.rss_growth_bytes / 2**20:+.1f} MiB (at most "
+              f"{(report.rss_peak_bytes - report.rss_before_bytes) / 2**20:+.1f} MiB, {report.big_flood_payloads} "
+              f"payloads of {BIG_PAYLOAD_BYTES / 1e6:g} MB among the attack); CPU {report.cpu_after_flood:.1%} of a core "
               f"{CPU_AFTER_S:g} s after the flood ({report.cpu_before_attack:.1%} before the attack); change points "
               f"equal offline: {report.change_points_match_offline} "
               f"({report.comparison}); {'passed' if report.passed else 'FAILED'}")

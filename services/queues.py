@@ -7,8 +7,11 @@ import asyncio
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 
 import zenoh
+
+from vmci_stream.wire.frames import MAX_PAYLOAD_BYTES
 
 
 POLL_S = 0.001
@@ -53,8 +56,10 @@ class FrameQueue:
     """
 
     def __init__(self, session: zenoh.Session, key_expressions: list[str], capacity: int, *,
-                 busy_frames_per_s: float = BUSY_FRAMES_PER_S, idle_wake_s: float = IDLE_WAKE_S) -> None:
+                 busy_frames_per_s: float = BUSY_FRAMES_PER_S, idle_wake_s: float = IDLE_WAKE_S,
+                 on_too_large: Callable[[str], None] = lambda key: None) -> None:
         self._session = session
+        self._on_too_large = on_too_large
         self._key_expressions = key_expressions
         self._subscribers = [session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
                              for key in key_expressions]
@@ -77,7 +82,8 @@ class FrameQueue:
 
     def take(self, limit: int) -> list[tuple[str, bytes, int]]:
         """Up to ``limit`` queued samples (key, payload, arrival ``perf_counter_ns``), oldest first per
-        subscription; empty when none is queued."""
+        subscription; empty when none is queued. A payload over ``MAX_PAYLOAD_BYTES`` is dropped uncopied
+        (``on_too_large`` gets its key) and counts toward neither ``limit`` nor the load."""
         taken: list[tuple[str, bytes, int]] = []
         clock_offset = time.perf_counter_ns() - time.time_ns()
         for subscriber in self._subscribers:
@@ -85,6 +91,9 @@ class FrameQueue:
                 sample = subscriber.try_recv()
                 if sample is None:
                     break
+                if len(sample.payload) > MAX_PAYLOAD_BYTES:
+                    self._on_too_large(str(sample.key_expr))
+                    continue
                 stamp = sample.timestamp
                 if stamp is None:
                     self.unstamped += 1

@@ -174,7 +174,8 @@ class SegmenterService:
 
     async def run(self) -> None:
         """Serve until cancelled."""
-        self.queue = queue = FrameQueue(self.session, self.config.frames_key_expressions(), self.config.queue_capacity)
+        self.queue = queue = FrameQueue(self.session, self.config.frames_key_expressions(), self.config.queue_capacity,
+                                        on_too_large=lambda key: self._refuse("too_large", key))
         metrics_task = asyncio.create_task(self._publish_metrics())
         # What exists now lives as long as the service: keep it out of the collector's full passes,
         # which otherwise walk it every few thousand frames and stall one frame for milliseconds.

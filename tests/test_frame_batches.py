@@ -20,8 +20,8 @@ from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.wire.frames import (
-    MAX_FRAMES_PER_PAYLOAD, MAX_HELD_NS, FrameBatcher, MarkerDecoder, decode_frame, decode_frames,
-    encode_frame_values, frames_per_message, split_frames,
+    MAX_FRAME_BYTES, MAX_FRAMES_PER_PAYLOAD, MAX_HELD_NS, MAX_PAYLOAD_BYTES, FrameBatcher, MarkerDecoder, decode_frame,
+    decode_frames, encode_frame_values, frames_per_message, split_frames,
 )
 from vmci_stream.wire.keys import frames_key
 from vmci_stream.wire.messages import EndOfStream, encode_message
@@ -228,3 +228,31 @@ async def test_replay_sends_a_500_hz_recordings_frames_a_segmentation_period_to_
         subscriber.undeclare()
         subscriber_side.close()
         publisher_side.close()
+
+
+def test_payloads_of_the_largest_frames_stay_within_the_size_limit_and_end_on_the_sampled_frames() -> None:
+    """255 markers with 255-byte names: 72 kB a frame, so a message holds one, never two (25 has no divisor
+    between); 2 kB frames go 25 a message; a frame of another size mid-stream starts a new grid."""
+    names = tuple(f"{k:03d}".ljust(255, "m") for k in range(255))
+    big = [encode_frame_values("rig", n, n * 2_000_000, 500.0, names, [float(n)] * 765) for n in range(1, 8)]
+    assert len(big[0]) == MAX_FRAME_BYTES - 255 + 3
+    batcher = FrameBatcher(25)
+    payloads = [p for f in big if (p := batcher.add(f)) is not None]
+    assert payloads == big  # each alone
+    small_names = tuple(f"marker{k:02d}" for k in range(50))
+    small = [encode_frame_values("rig", n, n * 2_000_000, 500.0, small_names, [float(n)] * 150) for n in range(8, 108)]
+    payloads = [p for f in small if (p := batcher.add(f)) is not None]
+    # The new size starts a grid at frame 8: it goes alone, then groups end at 33, 58, 83.
+    assert [len(MarkerDecoder("marker00").decode_all(p)) for p in payloads] == [1, 25, 25, 25]
+    assert all(len(p) <= MAX_PAYLOAD_BYTES for p in payloads)
+    assert max(len(p) for p in payloads) > 25 * 1500
+
+
+def test_a_payload_over_the_size_limit_is_refused_whole() -> None:
+    frames = [encode_frame_values("rig", n, n * 2_000_000, 500.0, ("hand",), [0.0, 0.0, float(n)]) for n in range(1, 65)]
+    payload = b"".join(frames) + bytes(MAX_PAYLOAD_BYTES)
+    with pytest.raises(PayloadError, match="over the 131072 bytes") as refused:
+        split_frames(payload)
+    assert refused.value.kind == "wrong_size"
+    with pytest.raises(PayloadError, match="over the 131072 bytes"):
+        MarkerDecoder("hand").decode_all(payload)

@@ -4,6 +4,7 @@ names, floods of fresh rig names, and the programs' exit codes for sessions that
 from __future__ import annotations
 
 import asyncio
+import json
 import socket
 import subprocess
 import sys
@@ -19,7 +20,7 @@ from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.io.recording import DEFAULT_RECORDING
 from vmci_stream.service.config import ServiceConfig
-from vmci_stream.wire.frames import encode_frame_values
+from vmci_stream.wire.frames import FRAME_MAGIC, MAX_PAYLOAD_BYTES, encode_frame_values
 from vmci_stream.wire.messages import EndOfStream, Metrics, StreamStarted, decode_message, encode_message
 
 VMCI = [sys.executable, "-m", "vmci_services.cli"]
@@ -115,6 +116,43 @@ async def test_live_rigs_are_capped_taken_on_at_a_bounded_rate_and_forgotten_onc
         await asyncio.sleep(1.0)  # the admission budget refills
         source.put("vmci/late/frames", frame("late", 1))
         await until(lambda: "late" in service.streams, 10)
+
+
+async def test_payloads_over_the_size_limit_are_refused_uncopied_and_the_good_rigs_frames_all_come_through(
+    sessions: Callable[..., zenoh.Session],
+) -> None:
+    endpoint = free_loopback_endpoint()
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1))
+    controller = sessions(connect=[endpoint])
+    metrics = Received(controller, "vmci/good/metrics")
+    async with running(service):
+        source = sessions(connect=[endpoint])
+        good = source.declare_publisher("vmci/good/frames", congestion_control=zenoh.CongestionControl.BLOCK)
+        await until(lambda: bool(good.matching_status.matching), 10)
+        big = FRAME_MAGIC + bytes(MAX_PAYLOAD_BYTES - len(FRAME_MAGIC) + 1)
+        for number in range(1, 21):
+            good.put(frame("good", number))
+            source.put("vmci/bulk/frames", big)
+            source.put("vmci/good/frames", big)
+        await until(lambda: service.refused["too_large"] == 40, 10)
+        await until(lambda: any(isinstance(m, Metrics) and m.frames_in == 20 for m in metrics.messages), 10)
+    # Refused before any rig: no stream for the big payloads' rig, nothing counted against the good rig.
+    assert service.refused == {"too_large": 40} and set(service.streams) == {"good"}
+    stream = service.streams["good"]
+    assert (stream.frames_accepted, dict(stream.rejected), stream.dropped) == (20, {}, 0)
+    assert metrics.messages[-1].service_refused == {"too_large": 40}
+
+
+def test_the_drill_passes_and_its_big_payloads_are_refused_by_size() -> None:
+    """``vmci drill`` end to end at its shortest: every attack at once, the good rig's events those of the
+    offline path, the service's RSS within the limit at its peak too."""
+    done = subprocess.run([*VMCI, "drill", "--seconds", "20", "--json"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = json.loads(done.stdout)
+    assert report["passed"] and report["change_points_match_offline"] and report["good_dropped"] == 0
+    assert report["big_flood_payloads"] > 0
+    # What Zenoh delivered of them before the attacker's session closed; each refused by its length alone.
+    assert 0 < report["service_refused"]["too_large"] == report["big_flood_refused"] <= report["big_flood_payloads"]
 
 
 def _port_in_use() -> tuple[socket.socket, str]:

@@ -32,7 +32,7 @@ from vmci_stream.service.rig_stream import RigStream
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import (
-    FRAME_MAGIC, MocapFrame, decode_frame, decode_marker, encode_frame_values, frame_to_json,
+    FRAME_MAGIC, MAX_PAYLOAD_BYTES, MocapFrame, decode_frame, decode_marker, encode_frame_values, frame_to_json,
 )
 from vmci_stream.wire.messages import (
     EndOfStream, Labels, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message,
@@ -288,7 +288,10 @@ def test_the_service_counts_any_payloads_on_a_frames_key_as_the_library_does_and
 ) -> None:
     service, client, listener = served
     rig = f"p{next(_rigs)}"
-    payloads = data.draw(st.lists(payloads_for(rig), max_size=20))
+    sent = data.draw(st.lists(payloads_for(rig), max_size=20))
+    # Those over the size limit the service refuses by their length, before the rig (``too_large``).
+    payloads = [p for p in sent if len(p) <= MAX_PAYLOAD_BYTES]
+    too_large_before = service.service.refused["too_large"]
     closing = encode_message(EndOfStream(rig=rig, demo="closing", frames=0))
     expected = RigStream(rig, PARAMS, HAND_MARKER, None)
     expected_events: list[SegmentEvent] = []
@@ -303,7 +306,7 @@ def test_the_service_counts_any_payloads_on_a_frames_key_as_the_library_does_and
         while not publisher.matching_status.matching:
             assert time.monotonic() < deadline
             time.sleep(0.002)
-        for payload in [*payloads, closing]:
+        for payload in [*sent, closing]:
             publisher.put(payload)
         messages = listener.wait(rig, lambda ms: any(isinstance(m, EndOfStream) and m.demo == "closing" for m in ms)
                                  and any(isinstance(m, Metrics) and m.frames_in == len(payloads) + 1 for m in ms))
@@ -313,6 +316,7 @@ def test_the_service_counts_any_payloads_on_a_frames_key_as_the_library_does_and
     assert metrics.rejected == dict(expected.rejected) and metrics.frames_accepted == expected.frames_accepted
     assert metrics.dropped == 0
     assert fields([m for m in messages if isinstance(m, SegmentEvent)]) == fields(expected_events)
+    assert service.service.refused["too_large"] - too_large_before == len(sent) - len(payloads)
     assert not service.task.done()  # still serving
 
 

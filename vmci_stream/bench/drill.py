@@ -11,6 +11,11 @@ from msgspec import Meta
 DRILL_RIG = "good"
 FLOOD_RIGS = 10_000
 HUGE_PAYLOAD_BYTES = 100 * 2**20
+BIG_PAYLOAD_BYTES = 10**6
+"""Each payload of the big-payload flood: under Zenoh's 16 MiB message limit, over ``MAX_PAYLOAD_BYTES``."""
+BIG_FLOOD_S = 2.0
+"""How long the attacker sends big payloads, as fast as its session takes them."""
+BIG_FLOOD_RIG = "bulk"
 NESTING = 100_000
 WILDCARD_RIGS = ("*", "**", "a$*", "$*b")
 """Rig chunks Zenoh accepts in a put's key that are not one literal rig name (``?`` and ``#`` it refuses itself)."""
@@ -47,6 +52,10 @@ class DrillReport(msgspec.Struct, frozen=True, kw_only=True):
     rss_before_bytes: int
     rss_after_bytes: int
     rss_growth_bytes: int
+    big_flood_payloads: Annotated[int, Meta(description=(
+        f"payloads of {BIG_PAYLOAD_BYTES} bytes sent on {BIG_FLOOD_RIG}'s frames key for {BIG_FLOOD_S:g} s"))]
+    big_flood_refused: Annotated[int, Meta(description="of them, refused as too_large by the service")]
+    rss_peak_bytes: Annotated[int, Meta(description="the service's largest RSS seen during the attack")]
     cpu_before_attack: Annotated[float, Meta(description=(
         f"service CPU, fraction of a core, over the good rig's stream alone ({CPU_WINDOW_S:g} s before the attack)"))]
     cpu_after_flood: Annotated[float, Meta(description=(
@@ -66,7 +75,9 @@ class DrillReport(msgspec.Struct, frozen=True, kw_only=True):
     @property
     def passed(self) -> bool:
         return (self.foreign_messages_on_good_keys == 0 and self.good_refused_s < MAX_REFUSED_GOOD_S
-                and self.rss_growth_bytes < MAX_RSS_GROWTH_BYTES and self.cpu_added_by_flood < MAX_CPU_AFTER
+                and self.rss_growth_bytes < MAX_RSS_GROWTH_BYTES
+                and self.rss_peak_bytes - self.rss_before_bytes < MAX_RSS_GROWTH_BYTES
+                and self.cpu_added_by_flood < MAX_CPU_AFTER
                 and self.change_points_match_offline and self.jump_rig_dropped == 0)
 
 

@@ -48,6 +48,16 @@ _FIXED_FIELDS = struct.Struct("<4sqId")
 _NAMES_CACHE_LIMIT = 4096
 MAX_FRAMES_PER_PAYLOAD = 64
 """Most frames one payload may hold: bounds what one message costs the receiver before it is refused."""
+MAX_FRAME_BYTES = _FRAME_HEADER.size + 255 + 255 * (1 + 255) + 255 * 24
+"""The largest one ``VMF1`` frame can be: a 255-byte rig name and 255 markers with 255-byte names."""
+MAX_PAYLOAD_BYTES = 128 << 10
+"""Most bytes a frames payload may have; a receiver refuses a larger one before copying it out of Zenoh.
+
+Zenoh's queue bounds the payloads it holds by count, not size, and taking one out copies it: a flood
+of 1 MB payloads outran that copy and grew ``vmci serve`` to 600 MB (``vmci drill --flood-bytes``), while refusing
+them by their length alone kept it within 30 MB. One frame of any layout fits, and a source's
+:class:`FrameBatcher` keeps its payloads under this: a 25-frame payload of a 500 Hz rig with 50
+named markers is about 50 kB."""
 
 
 def _nan_for_null(payload: object) -> object:
@@ -223,6 +233,10 @@ class FrameBatcher:
         if not (isinstance(frames, int) and 1 <= frames <= MAX_FRAMES_PER_PAYLOAD):
             raise ValueError(f"frames per message must be an integer in 1..{MAX_FRAMES_PER_PAYLOAD}, got {frames!r}")
         self.frames = frames
+        self._group_frames = frames
+        """``frames``, or fewer where the stream's frames are so large that as many would not fit in
+        ``MAX_PAYLOAD_BYTES``; fixed with the grid."""
+        self._frame_bytes = 0
         self._held: list[bytes] = []
         self._held_since = 0.0
         self._first: int | None = None
@@ -249,11 +263,18 @@ class FrameBatcher:
         reappeared = len(occluded) == len(self._occluded) and any(
             was_hidden and not is_hidden for was_hidden, is_hidden in zip(self._occluded, occluded))
         self._occluded = occluded
-        new_grid = self._first is None or not 0 <= number - self._first < 2**31  # a new stream, or numbering
+        # A new stream, a new numbering, or frames of another layout (whose size the grid's group was made for).
+        new_grid = self._first is None or not 0 <= number - self._first < 2**31 or len(frame) != self._frame_bytes
         if new_grid:
             self._first = number
+            self._frame_bytes = len(frame)
+            # What is held (frames of the old size, fewer than its group) and one frame of any size must fit too;
+            # a divisor of ``frames``, so that groups still end on the frames the segmenter samples.
+            fit = (MAX_PAYLOAD_BYTES - MAX_FRAME_BYTES) // len(frame)
+            self._group_frames = max(n for n in range(1, self.frames + 1) if self.frames % n == 0 and n <= max(fit, 1))
+        frames = self._group_frames
         offset = number - self._first  # type: ignore[operator]
-        group = -(-offset // self.frames)
+        group = -(-offset // frames)
         # What is held belongs to an earlier grid, or to a group whose last frame was lost: it goes first.
         out = self._held[:] if new_grid or group != self._group else []
         if out:
@@ -262,7 +283,7 @@ class FrameBatcher:
             self._held_since = now
         self._group = group
         self._held.append(frame)
-        if offset % self.frames == 0 or reappeared:
+        if offset % frames == 0 or reappeared:
             out += self._held
             self._held.clear()
         return b"".join(out) if out else None
@@ -365,6 +386,8 @@ def split_frames(data: bytes) -> list[bytes]:
     when it is decoded.
     """
     size = len(data)
+    if size > MAX_PAYLOAD_BYTES:
+        raise PayloadError("wrong_size", f"{size} bytes, over the {MAX_PAYLOAD_BYTES} bytes a frames payload may have")
     frames: list[bytes] = []
     at = 0
     while at < size:
@@ -450,7 +473,7 @@ class MarkerDecoder:
         if len(data) == size:
             return [self.decode(data)]
         count = len(data) // size if size > 0 else 0
-        if count < 2 or count * size != len(data) or count > MAX_FRAMES_PER_PAYLOAD:
+        if count < 2 or count * size != len(data) or count > MAX_FRAMES_PER_PAYLOAD or len(data) > MAX_PAYLOAD_BYTES:
             return [self.decode(frame) for frame in split_frames(data)]
         block, magic, fields, names_at = self._block, FRAME_MAGIC, self._fields, _NAMES_AT
         samples = []

@@ -24,6 +24,9 @@ SERVICE_REFUSAL_KINDS: dict[str, str] = {
     "too_many_rigs": "a new rig beyond the configuration's max_rigs live rigs",
     "admission_limited": "a new rig beyond the configuration's new_rigs_per_s: rigs are taken on at a bounded rate "
                          "so that a flood of names cannot starve the running ones; its later frames are taken",
+    "too_large": "a payload on a frames key over MAX_PAYLOAD_BYTES (128 KiB; a source's frames never are): refused by "
+                 "its length alone, before it is copied out of Zenoh, so that a flood of big payloads cannot outrun the "
+                 "service and pile up in its queue",
 }
 """What ``vmci serve`` refuses before any rig's state is touched (``metrics.service_refused``)."""
 
