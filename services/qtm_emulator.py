@@ -118,6 +118,10 @@ class QtmEmulator:
         self._server: asyncio.Server | None = None
         self._playback: asyncio.Task[None] | None = None
         self._start_ns: int | None = None
+        self._paused_at_ns: int | None = None
+        self._next_index = 0
+        """The frame after the last one sent."""
+        self._resume_index: int | None = None
         self._finished = asyncio.Event()
         self.state = MeasurementState.WAITING
         self.frames_played = 0
@@ -155,6 +159,23 @@ class QtmEmulator:
             await self._server.wait_closed()
             self._server = None
 
+    async def pause(self) -> None:
+        """Stop sending frames, clients staying connected, as QTM does when its playback is paused."""
+        if self._playback is not None:
+            self._playback.cancel()
+            await asyncio.gather(self._playback, return_exceptions=True)
+            self._playback = None
+        self._paused_at_ns = time.monotonic_ns()
+
+    def resume(self) -> None:
+        """Go on from the frame after the last one sent: the pause moves the measurement's clock on with it."""
+        if self._paused_at_ns is None or self._start_ns is None:
+            raise RuntimeError("resume() without a pause() during a measurement")
+        self._start_ns = time.monotonic_ns() - round(self._next_index * self._period_ns)
+        self._paused_at_ns = None
+        self._resume_index = self._next_index
+        self._playback = asyncio.create_task(self._play())
+
     async def wait_finished(self) -> None:
         """Return once the measurement has played its last frame."""
         await self._finished.wait()
@@ -167,12 +188,14 @@ class QtmEmulator:
 
     async def _play(self) -> None:
         assert self._start_ns is not None
-        index = self._due_index(time.monotonic_ns())
+        index = self._due_index(time.monotonic_ns()) if self._resume_index is None else self._resume_index
+        self._resume_index = None
         while index < self.frame_count:
             due = self._due_index(time.monotonic_ns())
             while index <= due and index < self.frame_count:
                 self._send_frame(index)
                 index += 1
+                self._next_index = index
             next_ns = self._start_ns + index * self._period_ns
             await asyncio.sleep(max(0.0, (next_ns - time.monotonic_ns()) / 1e9))
         self._finish_measurement()

@@ -311,6 +311,33 @@ async def test_frames_held_for_a_message_are_published_when_qtm_goes_away_mid_me
     assert [frame.frame_number for frame in received.frames] == sent
 
 
+async def test_frames_held_for_a_message_are_published_after_their_hold_when_qtm_pauses_connected(
+    sessions: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """QTM pauses its playback mid-message and stays connected: the held frames go out once their 50 ms hold
+    runs out, not when QTM resumes; after the pause the stream goes on with every frame, none twice."""
+    bridge_side, subscriber_side = sessions
+    sent: list[int] = []
+    emulator = QtmEmulator(make_recording(600, 500.0), on_frame_sent=lambda number, _ns: sent.append(number))
+    received = Received(subscriber_side, "rig1")
+    async with serving(emulator) as port:
+        bridge = QualisysBridge(settings(port, status_interval_s=5.0), bridge_side)
+        async with running(bridge):
+            await until(lambda: len(sent) >= 110 and len(sent) % 25 not in (0, 1), 10)
+            await emulator.pause()
+            paused = asyncio.get_running_loop().time()
+            await until(lambda: bool(received.frames) and received.frames[-1].frame_number == sent[-1], 2,
+                        what=f"frame {sent[-1]}, the last QTM sent before it paused")
+            waited = asyncio.get_running_loop().time() - paused
+            assert len(sent) % 25 not in (0, 1)  # the pause did leave frames held mid-message
+            await asyncio.sleep(0.3)
+            emulator.resume()
+            await until(lambda: received.ended(), 10, what="the end of the measurement")
+    assert 0.0 < waited < 0.5
+    assert [frame.frame_number for frame in received.frames] == sent == list(range(1, 601))
+    assert not received.events("gap")
+
+
 class FakeQtm:
     """A QTM that follows the protocol until ``streamframes``, then sends ``after_stream`` (and maybe hangs up)."""
 
