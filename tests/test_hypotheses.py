@@ -11,6 +11,7 @@ import pytest
 
 from evidence_reference import assert_potentials_equal_the_formula
 from vmci_stream.model.evidence import RegressionPrior, speed_basis_table
+from vmci_stream.model import hypotheses
 from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors, _mniw_half_log_dets
 
 PRIORS = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.diag([1.0, 2.0, 0.5])),
@@ -49,6 +50,26 @@ def test_an_indefinite_joint_matrix_gets_no_support_and_no_warning():
     assert halves[3, 1] == np.inf and np.isfinite(halves[3, 0])
     others = [0, 1, 2, 4]
     np.testing.assert_allclose(halves[others], _numpy_half_log_dets(joint[others]), rtol=1e-9)
+
+
+@pytest.mark.parametrize("caller_errors", ["warn", "raise"])
+def test_the_cholesky_gufunc_gives_np_linalg_cholesky_bit_for_bit_and_it_stands_in(monkeypatch, caller_errors):
+    """The step calls numpy's private Cholesky gufunc: the same factor as the public function, the same
+    half log-dets with it and without it (a numpy without it), an indefinite matrix included, whatever
+    the caller's floating-point error state, and no warning."""
+    assert hypotheses._cholesky_lower is not None  # this numpy has it: the fast path is what the engine runs
+    joint = _joint(np.random.default_rng(3), 7)
+    assert np.array_equal(hypotheses._cholesky_lower(joint), np.linalg.cholesky(joint))
+    indefinite = joint.copy()
+    indefinite[2, 5, 5] = -50.0
+    with warnings.catch_warnings(), np.errstate(all=caller_errors):
+        warnings.simplefilter("error")
+        fast = [_mniw_half_log_dets(j, 3) for j in (joint, indefinite)]
+        monkeypatch.setattr(hypotheses, "_cholesky_lower", None)
+        public = [_mniw_half_log_dets(j, 3) for j in (joint, indefinite)]
+    assert fast[1][2, 1] == np.inf
+    for ours, theirs in zip(fast, public):
+        assert np.array_equal(ours, theirs)
 
 
 def _drive(T: int, max_len: int, particles: int | None, seed: int = 0) -> tuple[HypothesisSet, np.ndarray, np.ndarray]:

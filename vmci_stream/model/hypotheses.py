@@ -19,6 +19,27 @@ from vmci_stream.model.pcg64 import Pcg64
 from vmci_stream.model.evidence import LOG_PI, RegressionPrior, SpeedProfile, log_multivariate_gamma, speed_basis_table
 
 NEG_INF = -np.inf
+
+
+def _cholesky_gufunc() -> np.ufunc | None:
+    """The gufunc behind ``np.linalg.cholesky`` (lower factor), or None where this numpy has no such one.
+
+    np.linalg.cholesky is a Python wrapper (array conversion, type checks, errstate, astype) around
+    it; called directly for the (S, 2d, 2d) batch of every step, the wrapper was half its cost, and most
+    of it when the step runs with cold caches, as it does between a service's messages. It is
+    private API: the checks below fall back to the public function where it changed.
+    """
+    try:
+        from numpy.linalg import _umath_linalg
+    except ImportError:
+        return None
+    gufunc = getattr(_umath_linalg, "cholesky_lo", None)
+    if isinstance(gufunc, np.ufunc) and gufunc.signature == "(m,m)->(m,m)" and "d->d" in gufunc.types:
+        return gufunc
+    return None
+
+
+_cholesky_lower = _cholesky_gufunc()
 _SMALLEST_SUBNORMAL = float(np.finfo(np.float64).smallest_subnormal)
 
 
@@ -470,16 +491,22 @@ def _mniw_half_log_dets(joint: np.ndarray, d: int) -> np.ndarray:
     segment gets no support (+inf).
     """
     try:
-        factor = np.linalg.cholesky(joint)
-    except np.linalg.LinAlgError:
+        if _cholesky_lower is None:
+            factor = np.linalg.cholesky(joint)
+        else:
+            # np.linalg.cholesky's own call: its gufunc flags a matrix that is not positive definite as an
+            # invalid operation, which this errstate turns into an exception as np.linalg's does.
+            with np.errstate(invalid="raise", over="ignore", divide="ignore", under="ignore"):
+                factor = _cholesky_lower(joint)
+    except (FloatingPointError, np.linalg.LinAlgError):
         sign_A, log_det_A = np.linalg.slogdet(joint[:, :d, :d])
         sign_J, log_det_J = np.linalg.slogdet(joint)
         valid = (sign_A > 0) & (sign_J > 0)
         with np.errstate(invalid="ignore"):
             return np.column_stack([np.where(valid, 0.5 * log_det_A, 0.0),
                                     np.where(valid, 0.5 * (log_det_J - log_det_A), np.inf)])
-    # The diagonal's two halves as the rows of an (n, 2, d) array: one reduction for both.
-    return np.log(factor.diagonal(0, 1, 2)).reshape(-1, 2, d).sum(axis=2)
+    # The diagonal's two halves as the rows of an (n, 2, d) array: one reduction for both (ndarray.sum's own).
+    return np.add.reduce(np.log(factor.diagonal(0, 1, 2)).reshape(-1, 2, d), axis=2)
 
 
 def _stratified_threshold(weights: np.ndarray, budget: int) -> float:
