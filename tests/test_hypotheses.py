@@ -95,11 +95,40 @@ def test_evidence_past_the_ring_and_after_dropping_full_segments_equals_the_form
     assert_potentials_equal_the_formula(hypotheses, PRIORS, table, positions, speeds, goal=positions[-1])
 
 
+def test_a_segment_whose_speed_residual_is_not_positive_gets_no_support_and_the_others_keep_their_scores():
+    """The step takes log(post) unguarded when every residual is positive; one that is not (rounding) takes
+    the guarded path, where that segment gets no support and the rest the same bits."""
+    hypotheses, positions, speeds = _drive(9, 20, particles=None)
+    t = 9
+    hypotheses.open_segment(t, 0.0)
+    hypotheses.absorb(t, positions[-1], positions[-1] + 0.5, 1.0)
+    hypotheses.score(t, log_hazard=-1.0, log_stay=-0.1)
+    usual = (hypotheses.viterbi.copy(), hypotheses.potential.copy())
+    hypotheses.slot_speed[4, 1] = -1e6  # sum v^2 far below what the fit explains: post < 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        hypotheses.score(t, log_hazard=-1.0, log_stay=-0.1)
+    degenerate = hypotheses.part_slot[: hypotheses.n_parts] == 4
+    assert degenerate.any()
+    for ours, theirs in zip((hypotheses.viterbi, hypotheses.potential), usual):
+        assert np.all(ours[degenerate] == -np.inf)
+        assert np.array_equal(ours[~degenerate], theirs[~degenerate])
+
+
+def test_each_hypothesis_row_is_its_segment_length_times_the_bells_plus_its_bell():
+    """The bell-table row moves on by Q with every sample instead of being computed from the length."""
+    hypotheses, _, _ = _drive(25, 10, particles=4)
+    P = hypotheses.n_parts
+    lengths = 25 - hypotheses.starts()
+    assert np.array_equal(hypotheses.part_row[:P], lengths * hypotheses.bells + hypotheses.models_of())
+
+
 def _state(hypotheses: HypothesisSet) -> tuple:
     S, P = hypotheses.n_slots, hypotheses.n_parts
     return (S, P, hypotheses.slot_start[:S].tolist(), hypotheses.slot_moments[:S].tolist(),
             hypotheses.slot_prior[:S].tolist(), hypotheses.slot_speed[:S].tolist(), hypotheses.part_slot[:P].tolist(),
-            hypotheses.part_model[:P].tolist(), hypotheses.viterbi.tolist(), hypotheses.potential.tolist())
+            hypotheses.part_model[:P].tolist(), hypotheses.part_row[:P].tolist(), hypotheses.viterbi.tolist(),
+            hypotheses.potential.tolist())
 
 
 @pytest.mark.parametrize("dropped", [[0], [3], [2, 3, 7], [11]])

@@ -176,7 +176,10 @@ class HypothesisSet:
         self.log_model_prior = -float(np.log(self.models))
         self.position_frame = position_frame
         lengths = np.arange(self.max_len + 1)
-        self._position_constant = priors.position.constant()
+        # Constants of the step as 0-d arrays: a ufunc takes one for two thirds of what converting a Python float
+        # on every call costs it, and the arithmetic is the same.
+        self._position_constant = np.array(priors.position.constant())
+        self._d = np.array(float(d))
         self._position_columns = position_evidence_table(self.max_len, d, float(priors.position.nu))
         # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample: only the last column
         # changes from step to step. K' is kept as an array of its own: matmul is twice as fast on it.
@@ -191,8 +194,9 @@ class HypothesisSet:
             # Row n Q + q: bell q of an n-sample segment (a view: the table is shared).
             self._phi_rows = reversed_phi.reshape(-1, self.max_len)
             self._speed_D_inv = priors.speed.D_inv
-            self._speed_S = float(priors.speed.S[0, 0])
-            self._speed_constant = priors.speed.constant()
+            self._speed_S = np.array(priors.speed.S[0, 0])
+            self._speed_constant = np.array(priors.speed.constant())
+            self._zero = np.array(0.0)
             self._speed_gamma = log_multivariate_gamma((lengths + priors.speed.nu) / 2, 1)
             self._bell_columns = bell_evidence_table(
                 self.max_len, peaks, speed_profile,
@@ -212,10 +216,14 @@ class HypothesisSet:
         self._moment_size = (2 * d + 1) ** 2
         self._slots = np.zeros((slots, self._moment_size + 3))
         self.n_slots = 0
-        # Slot and model of each hypothesis as the two rows of one array: pruning gathers both at once.
-        self._parts = np.zeros((2, capacity), dtype=np.int64)
+        # Slot, model and bell-table row (n Q + q, n its segment's length) of each hypothesis as the rows of one
+        # array: pruning gathers all at once, and a sample moves every row on by Q in one addition.
+        self._parts = np.zeros((3, capacity), dtype=np.int64)
         self.n_parts = 0
-        self._new_models = np.arange(self.models)
+        self._new_parts = np.zeros((2, self.models), dtype=np.int64)
+        self._new_parts[0] = np.arange(self.models)
+        # The rest model takes the (unused) constants of the last bell from the table, as n Q + Q - 1.
+        self._new_parts[1] = np.minimum(self._new_parts[0], self.bells - 1) if self.rest_model else self._new_parts[0]
         # Viterbi scores and potentials (rows).
         self._scores = np.zeros((2, capacity))
         self.speed_ring = np.zeros(self.max_len)
@@ -239,6 +247,7 @@ class HypothesisSet:
         self.slot_speed = self._slots[:, size + 1 : size + 3]
         self.part_slot = self._parts[0]
         self.part_model = self._parts[1]
+        self.part_row = self._parts[2]
         # -g in K's last column and K''s last row, as (2, d): one write each per sample.
         self._goal_column = self._centring[:, -1].reshape(2, d)
         self._goal_row = self._centring_T[-1].reshape(2, d)
@@ -247,8 +256,8 @@ class HypothesisSet:
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "_goal_column", "_goal_row",
-                     "_moment_column", "_moment_increment", "viterbi", "potential"):
+        for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "part_row", "_goal_column",
+                     "_goal_row", "_moment_column", "_moment_increment", "viterbi", "potential"):
             del state[view]
         return state
 
@@ -260,7 +269,7 @@ class HypothesisSet:
 
     @property
     def state_bytes(self) -> int:
-        arrays = [self.slot_start, self._slots, self._parts, self._new_models, self._scores, self.speed_ring,
+        arrays = [self.slot_start, self._slots, self._parts, self._new_parts, self._scores, self.speed_ring,
                   self._newest_first, self._increment, self._renumber, self._slot_numbers,
                   self._moment, self._centring, self._centring_T, self._prior_block,
                   self.priors.position.D, self.priors.position.S]
@@ -287,7 +296,7 @@ class HypothesisSet:
         p = self.n_parts
         parts = self._parts[:, p : p + self.models]
         parts[0] = s
-        parts[1] = self._new_models
+        parts[1:] = self._new_parts  # length 0: absorb makes it 1
         self.n_parts = p + self.models
 
     def absorb(self, t: int, regressor: np.ndarray, position: np.ndarray, speed: float) -> None:
@@ -305,6 +314,8 @@ class HypothesisSet:
         increment[size + 1] = speed
         increment[size + 2] = speed * speed
         self._slots[:s] += increment
+        if self.bells:
+            self.part_row[: self.n_parts] += self.bells
         L = self.max_len
         self.speed_ring[t % L] = speed
         w = L - 1 - t % L
@@ -321,15 +332,20 @@ class HypothesisSet:
         slot_length = t + 1 - self.slot_start[:S]
         moments = self.slot_moments[:S]
         if self.position_frame == "goal":
-            centred = self._centring @ moments @ self._centring_T
+            joint = self._centring @ moments @ self._centring_T
+            joint += self._prior_block
         else:
-            centred = moments[:, : 2 * d, : 2 * d]
-        half_log_det_A, half_log_det_post = _mniw_half_log_dets(centred + self._prior_block, d).T
+            joint = moments[:, : 2 * d, : 2 * d] + self._prior_block
+        half_log_det_A, half_log_det_post = _mniw_half_log_dets(joint, d).T
         pi_term, n_nu, gamma, stay = self._position_columns.take(slot_length, axis=1)
         # (d/2) log|A| = d (log|A| / 2) and ((n + nu)/2) log|.| = (n + nu) (log|.| / 2) bit for bit: halving is exact.
-        position = pi_term - d * half_log_det_A - n_nu * half_log_det_post + gamma + self._position_constant
-        slot_score = self.slot_prior[:S] + position + log_hazard
-        slot_score += stay * log_stay
+        position = pi_term - self._d * half_log_det_A
+        position -= np.multiply(n_nu, half_log_det_post, out=n_nu)
+        position += gamma
+        position += self._position_constant
+        slot_score = np.add(self.slot_prior[:S], position, out=position)
+        slot_score += log_hazard
+        slot_score += np.multiply(stay, log_stay, out=stay)
         parts = self._parts[:, :P]
         slot = parts[0]
         scores = slot_score.take(slot)
@@ -338,9 +354,7 @@ class HypothesisSet:
         if self.priors.speed is None:
             viterbi[:] = potential[:] = scores
             return slot_length
-        model = parts[1]
-        n = slot_length.take(slot)
-        row = n * self.bells + (np.minimum(model, self.bells - 1) if self.rest_model else model)
+        row = parts[2]
         longest = int(slot_length[0])
         w = self.max_len - 1 - t % self.max_len
         hy_phi = self._phi_rows[row, :longest] @ self._newest_first[w : w + longest]
@@ -348,15 +362,26 @@ class HypothesisSet:
         table = self._bell_columns.take(row, axis=1)
         det, log_det_term, half, gamma = table[4:]
         # Both posterior weights at once, (a22 hy_phi - a12 hy_one, a11 hy_one - a12 hy_phi) / |A|, as rows.
-        w1, w2 = (table[0:2] * hy_phi + table[2:4] * hy_one) / det
-        post = self._speed_S + yy - (hy_phi * w1 + hy_one * w2)
-        # No floating-point warnings and no errstate: max(post, smallest subnormal) is post wherever post > 0,
-        # and where it is not the segment gets no support.
-        log_post = np.log(np.maximum(post, _SMALLEST_SUBNORMAL))
-        log_p = np.where(post > 0, log_det_term - half * log_post + gamma + self._speed_constant, NEG_INF)
-        bell = w1 >= 0  # a negative bump weight is no bell
+        weights = table[0:2] * hy_phi
+        weights += np.multiply(table[2:4], hy_one, out=table[2:4])
+        w1, w2 = np.divide(weights, det, out=weights)
+        post = self._speed_S + yy
+        post -= np.add(np.multiply(hy_phi, w1, out=hy_phi), hy_one * w2, out=hy_phi)
+        if np.minimum.reduce(post) > 0:  # the usual step: log(post) needs no guard
+            log_p = np.log(post, out=post)
+        else:
+            # No floating-point warnings and no errstate: max(post, smallest subnormal) is post wherever post > 0,
+            # and where it is not the segment gets no support, as log(+inf) gives it below.
+            log_p = np.log(np.maximum(post, _SMALLEST_SUBNORMAL))
+            log_p[~(post > 0)] = np.inf
+        log_p *= half
+        log_p = np.subtract(log_det_term, log_p, out=log_p)
+        log_p += gamma
+        log_p += self._speed_constant
+        bell = w1 >= self._zero  # a negative bump weight is no bell
         if self.rest_model:
-            rest = model == self.bells
+            rest = parts[1] == self.bells
+            n = slot_length.take(slot)
             a = n + self._rest_D_inv
             rest_log_p = self._speed_log_evidence(n, a, self._speed_S + yy - hy_one * hy_one / a, self._rest_constant)
             log_p = np.where(rest, rest_log_p, log_p)
