@@ -471,8 +471,11 @@ class HypothesisSet:
         top = float(potential[potential.argmax()]) if self.n_parts else NEG_INF
         if self.n_parts <= N and math.isfinite(top):
             # The usual step: the best potential is finite, so the rest are finite or -inf (no NaN: argmax would
-            # have found it); nothing to resample, only the hypotheses below relative weight alpha go.
-            self.keep(potential >= top + log_alpha)
+            # have found it); nothing to resample, only the hypotheses below relative weight alpha go (when the
+            # lowest is not, none: one reduction instead of the mask keep would test).
+            threshold = top + log_alpha
+            if not np.minimum.reduce(potential) >= threshold:
+                self.keep(potential >= threshold)
             return
         finite = np.isfinite(potential)
         if not finite.any():  # nothing to weigh by (numerically degenerate): keep the newest hypotheses
