@@ -30,15 +30,17 @@ class BackPointerWindow:
 
     def __init__(self, window: int) -> None:
         self.window = window
-        self.segment_start = np.zeros(window, dtype=np.int64)
-        self.model = np.zeros(window, dtype=np.int64)
-        self.log_map = np.full(window, NEG_INF)
-        self.posterior = np.zeros(window)
-        self.time_s = np.zeros(window)
+        # Lists, not arrays: every access is to one entry (a record, a step along a chain), and indexing a list
+        # costs a fraction of an array's element access and its conversion to a Python number.
+        self.segment_start = [0] * window
+        self.model = [0] * window
+        self.log_map = [NEG_INF] * window
+        self.posterior = [0.0] * window
+        self.time_s = [0.0] * window
 
     @property
     def state_bytes(self) -> int:
-        return int(sum(a.nbytes for a in (self.segment_start, self.model, self.log_map, self.posterior, self.time_s)))
+        return 8 * sum(len(a) for a in (self.segment_start, self.model, self.log_map, self.posterior, self.time_s))
 
     def record(self, k: int, *, log_map: float, segment_start: int, model: int, posterior: float) -> None:
         i = k % self.window
@@ -49,26 +51,30 @@ class BackPointerWindow:
 
     def start_of(self, k: int) -> int:
         """Start of the last segment of the MAP segmentation of the samples before k (k's parent)."""
-        return int(self.segment_start[k % self.window])
+        return self.segment_start[k % self.window]
 
     def chain(self, index: int, stop: int) -> list[int]:
         """Change points on the chain from ``index`` down to ``stop`` (exclusive), ascending."""
+        parent, window = self.segment_start, self.window
         chain = []
-        c = self.start_of(index)
+        c = parent[index % window]
         while c > stop:
             chain.append(c)
-            c = self.start_of(c)
+            c = parent[c % window]
         chain.reverse()
         return chain
 
     def landing(self, starts: np.ndarray, above: int) -> np.ndarray:
         """For each segment start, the newest change point at or below ``above`` on its chain
         (the start itself when it is not above)."""
-        landed = np.array(starts, dtype=np.int64)
-        # All chains step back together; each pass moves every chain still above by one change point.
-        while (pending := landed > above).any():
-            landed[pending] = self.segment_start[landed[pending] % self.window]
-        return landed
+        parent, window = self.segment_start, self.window
+        # A handful of starts, each a step or two: plain Python beats numpy's per-call cost.
+        landed = []
+        for c in starts.tolist():
+            while c > above:
+                c = parent[c % window]
+            landed.append(c)
+        return np.array(landed, dtype=np.int64)
 
     def common_ancestor(self, members: set[int], floor: int) -> int:
         """The newest change point every member's chain passes through, or ``floor`` when that is older.

@@ -122,11 +122,11 @@ class DecisionRule:
             return
         # A handful of slots, each chain a step or two: plain Python beats numpy's per-call cost here. A typical
         # step drops one slot (the one that just passed the horizon undecided), if any.
-        start_of = backpointers.start_of
+        parent, window = backpointers.segment_start, backpointers.window
         unsettled = []
         for slot, start in enumerate(hypotheses.slot_start[: hypotheses.n_slots].tolist()):
             while start > horizon:
-                start = start_of(start)
+                start = parent[start % window]
             if start > floor:
                 unsettled.append(slot)
         if unsettled:

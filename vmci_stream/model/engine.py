@@ -230,8 +230,8 @@ class VmciSegmenter:
             raise InputError(f"time must increase: sample {self._t} at {time_s} s is not after the previous one")
         t = self._t
         hypotheses = self._hypotheses
-        backpointers.time_s[t % backpointers.window] = time_s
-        hypotheses.open_segment(t, float(backpointers.log_map[t % backpointers.window]))
+        backpointers.time_s[t % backpointers.window] = float(time_s)
+        hypotheses.open_segment(t, backpointers.log_map[t % backpointers.window])
         hypotheses.absorb(t, position if t == 0 else self._previous_position, position, float(hand_speed))
         self._previous_position = position
         slot_length = hypotheses.score(t, self._log_hazard, self._log_stay)
@@ -261,7 +261,7 @@ class VmciSegmenter:
         """``(log P^MAP, argmax j, argmax q)`` of the newest step, q counted from 1 (checks against the reference)."""
         bp = self._backpointers
         k = self._t % bp.window
-        return float(bp.log_map[k]), int(bp.segment_start[k]), int(bp.model[k]) + 1
+        return bp.log_map[k], bp.segment_start[k], bp.model[k] + 1
 
     # ---------------------------------------------------------------- the step
     def _record_map(self, t: int) -> None:
@@ -278,12 +278,15 @@ class VmciSegmenter:
             # has any weight left: every later one would inherit -inf. Start afresh from here,
             # from the oldest alive start, as at the stream's first sample.
             best, top = 0, hypotheses.log_model_prior
+        posterior = 0.0
         finite = eligible[np.isfinite(eligible)]
+        if finite.size and math.isfinite(top):
+            posterior = 1.0 / float(np.add.reduce(np.exp(finite - top)))  # ndarray.sum's own, without its wrapper
         self._backpointers.record(
             t + 1, log_map=top,
             segment_start=int(hypotheses.slot_start[hypotheses.part_slot[best]]),
             model=int(hypotheses.part_model[best]),
-            posterior=float(1.0 / np.exp(finite - top).sum()) if finite.size and math.isfinite(top) else 0.0,
+            posterior=posterior,
         )
 
     def _read(self, decisions: list[Decision]) -> list[ChangePoint]:
