@@ -65,6 +65,7 @@ def test_the_cholesky_gufunc_gives_np_linalg_cholesky_bit_for_bit_and_it_stands_
     with warnings.catch_warnings(), np.errstate(all=caller_errors):
         warnings.simplefilter("error")
         fast = [_mniw_half_log_dets(j, 3) for j in (joint, indefinite)]
+        assert set(np.geterr().values()) == {caller_errors}  # the caller's error state is back, after either
         monkeypatch.setattr(hypotheses, "_cholesky_lower", None)
         public = [_mniw_half_log_dets(j, 3) for j in (joint, indefinite)]
     assert fast[1][2, 1] == np.inf

@@ -10,6 +10,7 @@ Capacity is fixed when the set is made; nothing here grows with the stream.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -21,13 +22,16 @@ from vmci_stream.model.evidence import LOG_PI, RegressionPrior, SpeedProfile, lo
 NEG_INF = -np.inf
 
 
-def _cholesky_gufunc() -> np.ufunc | None:
-    """The gufunc behind ``np.linalg.cholesky`` (lower factor), or None where this numpy has no such one.
+def _cholesky_gufunc() -> Callable[[np.ndarray], np.ndarray] | None:
+    """The gufunc behind ``np.linalg.cholesky`` (lower factor) under that function's error state, or None
+    where this numpy has no such gufunc.
 
     np.linalg.cholesky is a Python wrapper (array conversion, type checks, errstate, astype) around
     it; called directly for the (S, 2d, 2d) batch of every step, the wrapper was half its cost, and most
     of it when the step runs with cold caches, as it does between a service's messages. It is
-    private API: the checks below fall back to the public function where it changed.
+    private API: the checks below fall back to the public function where it changed. The gufunc flags
+    a matrix that is not positive definite as an invalid operation; np.errstate as a decorator (one
+    Python call, where ``with`` makes three) turns that into an exception, as np.linalg's own does.
     """
     try:
         from numpy.linalg import _umath_linalg
@@ -35,7 +39,7 @@ def _cholesky_gufunc() -> np.ufunc | None:
         return None
     gufunc = getattr(_umath_linalg, "cholesky_lo", None)
     if isinstance(gufunc, np.ufunc) and gufunc.signature == "(m,m)->(m,m)" and "d->d" in gufunc.types:
-        return gufunc
+        return np.errstate(invalid="raise", over="ignore", divide="ignore", under="ignore")(gufunc)
     return None
 
 
@@ -519,13 +523,7 @@ def _mniw_half_log_dets(joint: np.ndarray, d: int) -> np.ndarray:
     segment gets no support (+inf).
     """
     try:
-        if _cholesky_lower is None:
-            factor = np.linalg.cholesky(joint)
-        else:
-            # np.linalg.cholesky's own call: its gufunc flags a matrix that is not positive definite as an
-            # invalid operation, which this errstate turns into an exception as np.linalg's does.
-            with np.errstate(invalid="raise", over="ignore", divide="ignore", under="ignore"):
-                factor = _cholesky_lower(joint)
+        factor = np.linalg.cholesky(joint) if _cholesky_lower is None else _cholesky_lower(joint)
     except (FloatingPointError, np.linalg.LinAlgError):
         sign_A, log_det_A = np.linalg.slogdet(joint[:, :d, :d])
         sign_J, log_det_J = np.linalg.slogdet(joint)
