@@ -310,8 +310,8 @@ class HypothesisSet:
         z = self._moment
         z[:d] = regressor
         z[d : 2 * d] = position
-        np.negative(position, out=self._goal_column)
         np.negative(position, out=self._goal_row)
+        self._goal_column[...] = self._goal_row  # a copy costs half a second negation
         np.multiply(self._moment_column, z, out=self._moment_increment)
         increment = self._increment
         size = self._moment_size
