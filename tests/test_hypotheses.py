@@ -124,6 +124,19 @@ def test_each_hypothesis_row_is_its_segment_length_times_the_bells_plus_its_bell
     assert np.array_equal(hypotheses.part_row[:P], lengths * hypotheses.bells + hypotheses.models_of())
 
 
+@pytest.mark.parametrize("log_alpha", [-1000.0, -20.0])
+def test_resampling_below_the_budget_keeps_exactly_the_hypotheses_within_alpha(log_alpha):
+    """The usual step skips the mask when the lowest potential is within alpha; either way it keeps
+    what the plain rule keeps (-20: some go)."""
+    hypotheses, _, _ = _drive(15, 30, particles=None)
+    hypotheses.keep(np.isfinite(hypotheses.potential))
+    plain, before = copy.deepcopy(hypotheses), hypotheses.n_parts
+    hypotheses.resample(10_000, log_alpha, np.random.default_rng(0))
+    plain.keep(plain.potential >= plain.potential.max() + log_alpha)
+    assert _state(hypotheses) == _state(plain)
+    assert (hypotheses.n_parts == before) == (log_alpha == -1000.0)
+
+
 def _state(hypotheses: HypothesisSet) -> tuple:
     S, P = hypotheses.n_slots, hypotheses.n_parts
     return (S, P, hypotheses.slot_start[:S].tolist(), hypotheses.slot_moments[:S].tolist(),

@@ -374,8 +374,8 @@ class HypothesisSet:
         if np.minimum.reduce(post) > 0:  # the usual step: log(post) needs no guard
             log_p = np.log(post, out=post)
         else:
-            # No floating-point warnings and no errstate: max(post, smallest subnormal) is post wherever post > 0,
-            # and where it is not the segment gets no support, as log(+inf) gives it below.
+            # No floating-point warnings and no errstate: max(post, smallest subnormal) is post wherever post > 0;
+            # where it is not, +inf in place of its log gives the segment no support (-inf) below.
             log_p = np.log(np.maximum(post, _SMALLEST_SUBNORMAL))
             log_p[~(post > 0)] = np.inf
         log_p *= half
