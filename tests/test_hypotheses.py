@@ -11,6 +11,7 @@ import pytest
 
 from evidence_reference import assert_potentials_equal_the_formula
 from vmci_stream.model.evidence import RegressionPrior, speed_basis_table
+from vmci_stream.model import hypotheses
 from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors, _mniw_half_log_dets
 
 PRIORS = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.diag([1.0, 2.0, 0.5])),
@@ -51,6 +52,27 @@ def test_an_indefinite_joint_matrix_gets_no_support_and_no_warning():
     np.testing.assert_allclose(halves[others], _numpy_half_log_dets(joint[others]), rtol=1e-9)
 
 
+@pytest.mark.parametrize("caller_errors", ["warn", "raise"])
+def test_the_cholesky_gufunc_gives_np_linalg_cholesky_bit_for_bit_and_it_stands_in(monkeypatch, caller_errors):
+    """The step calls numpy's private Cholesky gufunc: the same factor as the public function, the same
+    half log-dets with it and without it (a numpy without it), an indefinite matrix included, whatever
+    the caller's floating-point error state, and no warning."""
+    assert hypotheses._cholesky_lower is not None  # this numpy has it: the fast path is what the engine runs
+    joint = _joint(np.random.default_rng(3), 7)
+    assert np.array_equal(hypotheses._cholesky_lower(joint), np.linalg.cholesky(joint))
+    indefinite = joint.copy()
+    indefinite[2, 5, 5] = -50.0
+    with warnings.catch_warnings(), np.errstate(all=caller_errors):
+        warnings.simplefilter("error")
+        fast = [_mniw_half_log_dets(j, 3) for j in (joint, indefinite)]
+        assert set(np.geterr().values()) == {caller_errors}  # the caller's error state is back, after either
+        monkeypatch.setattr(hypotheses, "_cholesky_lower", None)
+        public = [_mniw_half_log_dets(j, 3) for j in (joint, indefinite)]
+    assert fast[1][2, 1] == np.inf
+    for ours, theirs in zip(fast, public):
+        assert np.array_equal(ours, theirs)
+
+
 def _drive(T: int, max_len: int, particles: int | None, seed: int = 0) -> tuple[HypothesisSet, np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     positions = np.cumsum(rng.normal(0, 1, (T, 3)), axis=0)
@@ -74,11 +96,53 @@ def test_evidence_past_the_ring_and_after_dropping_full_segments_equals_the_form
     assert_potentials_equal_the_formula(hypotheses, PRIORS, table, positions, speeds, goal=positions[-1])
 
 
+def test_a_segment_whose_speed_residual_is_not_positive_gets_no_support_and_the_others_keep_their_scores():
+    """The step takes log(post) unguarded when every residual is positive; one that is not (rounding) takes
+    the guarded path, where that segment gets no support and the rest the same bits."""
+    hypotheses, positions, speeds = _drive(9, 20, particles=None)
+    t = 9
+    hypotheses.open_segment(t, 0.0)
+    hypotheses.absorb(t, positions[-1], positions[-1] + 0.5, 1.0)
+    hypotheses.score(t, log_hazard=-1.0, log_stay=-0.1)
+    usual = (hypotheses.viterbi.copy(), hypotheses.potential.copy())
+    hypotheses.slot_speed[4, 1] = -1e6  # sum v^2 far below what the fit explains: post < 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        hypotheses.score(t, log_hazard=-1.0, log_stay=-0.1)
+    degenerate = hypotheses.part_slot[: hypotheses.n_parts] == 4
+    assert degenerate.any()
+    for ours, theirs in zip((hypotheses.viterbi, hypotheses.potential), usual):
+        assert np.all(ours[degenerate] == -np.inf)
+        assert np.array_equal(ours[~degenerate], theirs[~degenerate])
+
+
+def test_each_hypothesis_row_is_its_segment_length_times_the_bells_plus_its_bell():
+    """The bell-table row moves on by Q with every sample instead of being computed from the length."""
+    hypotheses, _, _ = _drive(25, 10, particles=4)
+    P = hypotheses.n_parts
+    lengths = 25 - hypotheses.starts()
+    assert np.array_equal(hypotheses.part_row[:P], lengths * hypotheses.bells + hypotheses.models_of())
+
+
+@pytest.mark.parametrize("log_alpha", [-1000.0, -20.0])
+def test_resampling_below_the_budget_keeps_exactly_the_hypotheses_within_alpha(log_alpha):
+    """The usual step skips the mask when the lowest potential is within alpha; either way it keeps
+    what the plain rule keeps (-20: some go)."""
+    hypotheses, _, _ = _drive(15, 30, particles=None)
+    hypotheses.keep(np.isfinite(hypotheses.potential))
+    plain, before = copy.deepcopy(hypotheses), hypotheses.n_parts
+    hypotheses.resample(10_000, log_alpha, np.random.default_rng(0))
+    plain.keep(plain.potential >= plain.potential.max() + log_alpha)
+    assert _state(hypotheses) == _state(plain)
+    assert (hypotheses.n_parts == before) == (log_alpha == -1000.0)
+
+
 def _state(hypotheses: HypothesisSet) -> tuple:
     S, P = hypotheses.n_slots, hypotheses.n_parts
     return (S, P, hypotheses.slot_start[:S].tolist(), hypotheses.slot_moments[:S].tolist(),
             hypotheses.slot_prior[:S].tolist(), hypotheses.slot_speed[:S].tolist(), hypotheses.part_slot[:P].tolist(),
-            hypotheses.part_model[:P].tolist(), hypotheses.viterbi.tolist(), hypotheses.potential.tolist())
+            hypotheses.part_model[:P].tolist(), hypotheses.part_row[:P].tolist(), hypotheses.viterbi.tolist(),
+            hypotheses.potential.tolist())
 
 
 @pytest.mark.parametrize("dropped", [[0], [3], [2, 3, 7], [11]])

@@ -10,6 +10,7 @@ Capacity is fixed when the set is made; nothing here grows with the stream.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -19,6 +20,30 @@ from vmci_stream.model.pcg64 import Pcg64
 from vmci_stream.model.evidence import LOG_PI, RegressionPrior, SpeedProfile, log_multivariate_gamma, speed_basis_table
 
 NEG_INF = -np.inf
+
+
+def _cholesky_gufunc() -> Callable[[np.ndarray], np.ndarray] | None:
+    """The gufunc behind ``np.linalg.cholesky`` (lower factor) under that function's error state, or None
+    where this numpy has no such gufunc.
+
+    np.linalg.cholesky is a Python wrapper (array conversion, type checks, errstate, astype) around
+    it; called directly for the (S, 2d, 2d) batch of every step, the wrapper was half its cost, and most
+    of it when the step runs with cold caches, as it does between a service's messages. It is
+    private API: the checks below fall back to the public function where it changed. The gufunc flags
+    a matrix that is not positive definite as an invalid operation; np.errstate as a decorator (one
+    Python call, where ``with`` makes three) turns that into an exception, as np.linalg's own does.
+    """
+    try:
+        from numpy.linalg import _umath_linalg
+    except ImportError:
+        return None
+    gufunc = getattr(_umath_linalg, "cholesky_lo", None)
+    if isinstance(gufunc, np.ufunc) and gufunc.signature == "(m,m)->(m,m)" and "d->d" in gufunc.types:
+        return np.errstate(invalid="raise", over="ignore", divide="ignore", under="ignore")(gufunc)
+    return None
+
+
+_cholesky_lower = _cholesky_gufunc()
 _SMALLEST_SUBNORMAL = float(np.finfo(np.float64).smallest_subnormal)
 
 
@@ -155,7 +180,10 @@ class HypothesisSet:
         self.log_model_prior = -float(np.log(self.models))
         self.position_frame = position_frame
         lengths = np.arange(self.max_len + 1)
-        self._position_constant = priors.position.constant()
+        # Constants of the step as 0-d arrays: a ufunc takes one for two thirds of what converting a Python float
+        # on every call costs it, and the arithmetic is the same.
+        self._position_constant = np.array(priors.position.constant())
+        self._d = np.array(float(d))
         self._position_columns = position_evidence_table(self.max_len, d, float(priors.position.nu))
         # [h - g, y - g] = K z with K = [[I, 0, -g], [0, I, -g]], g the newest sample: only the last column
         # changes from step to step. K' is kept as an array of its own: matmul is twice as fast on it.
@@ -170,8 +198,9 @@ class HypothesisSet:
             # Row n Q + q: bell q of an n-sample segment (a view: the table is shared).
             self._phi_rows = reversed_phi.reshape(-1, self.max_len)
             self._speed_D_inv = priors.speed.D_inv
-            self._speed_S = float(priors.speed.S[0, 0])
-            self._speed_constant = priors.speed.constant()
+            self._speed_S = np.array(priors.speed.S[0, 0])
+            self._speed_constant = np.array(priors.speed.constant())
+            self._zero = np.array(0.0)
             self._speed_gamma = log_multivariate_gamma((lengths + priors.speed.nu) / 2, 1)
             self._bell_columns = bell_evidence_table(
                 self.max_len, peaks, speed_profile,
@@ -191,10 +220,14 @@ class HypothesisSet:
         self._moment_size = (2 * d + 1) ** 2
         self._slots = np.zeros((slots, self._moment_size + 3))
         self.n_slots = 0
-        # Slot and model of each hypothesis as the two rows of one array: pruning gathers both at once.
-        self._parts = np.zeros((2, capacity), dtype=np.int64)
+        # Slot, model and bell-table row (n Q + q, n its segment's length) of each hypothesis as the rows of one
+        # array: pruning gathers all at once, and a sample moves every row on by Q in one addition.
+        self._parts = np.zeros((3, capacity), dtype=np.int64)
         self.n_parts = 0
-        self._new_models = np.arange(self.models)
+        self._new_parts = np.zeros((2, self.models), dtype=np.int64)
+        self._new_parts[0] = np.arange(self.models)
+        # The rest model takes the (unused) constants of the last bell from the table, as n Q + Q - 1.
+        self._new_parts[1] = np.minimum(self._new_parts[0], self.bells - 1) if self.rest_model else self._new_parts[0]
         # Viterbi scores and potentials (rows).
         self._scores = np.zeros((2, capacity))
         self.speed_ring = np.zeros(self.max_len)
@@ -218,6 +251,7 @@ class HypothesisSet:
         self.slot_speed = self._slots[:, size + 1 : size + 3]
         self.part_slot = self._parts[0]
         self.part_model = self._parts[1]
+        self.part_row = self._parts[2]
         # -g in K's last column and K''s last row, as (2, d): one write each per sample.
         self._goal_column = self._centring[:, -1].reshape(2, d)
         self._goal_row = self._centring_T[-1].reshape(2, d)
@@ -226,8 +260,8 @@ class HypothesisSet:
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "_goal_column", "_goal_row",
-                     "_moment_column", "_moment_increment", "viterbi", "potential"):
+        for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "part_row", "_goal_column",
+                     "_goal_row", "_moment_column", "_moment_increment", "viterbi", "potential"):
             del state[view]
         return state
 
@@ -239,7 +273,7 @@ class HypothesisSet:
 
     @property
     def state_bytes(self) -> int:
-        arrays = [self.slot_start, self._slots, self._parts, self._new_models, self._scores, self.speed_ring,
+        arrays = [self.slot_start, self._slots, self._parts, self._new_parts, self._scores, self.speed_ring,
                   self._newest_first, self._increment, self._renumber, self._slot_numbers,
                   self._moment, self._centring, self._centring_T, self._prior_block,
                   self.priors.position.D, self.priors.position.S]
@@ -266,7 +300,7 @@ class HypothesisSet:
         p = self.n_parts
         parts = self._parts[:, p : p + self.models]
         parts[0] = s
-        parts[1] = self._new_models
+        parts[1:] = self._new_parts  # length 0: absorb makes it 1
         self.n_parts = p + self.models
 
     def absorb(self, t: int, regressor: np.ndarray, position: np.ndarray, speed: float) -> None:
@@ -276,14 +310,16 @@ class HypothesisSet:
         z = self._moment
         z[:d] = regressor
         z[d : 2 * d] = position
-        np.negative(position, out=self._goal_column)
         np.negative(position, out=self._goal_row)
+        self._goal_column[...] = self._goal_row  # a copy costs half a second negation
         np.multiply(self._moment_column, z, out=self._moment_increment)
         increment = self._increment
         size = self._moment_size
         increment[size + 1] = speed
         increment[size + 2] = speed * speed
         self._slots[:s] += increment
+        if self.bells:
+            self.part_row[: self.n_parts] += self.bells
         L = self.max_len
         self.speed_ring[t % L] = speed
         w = L - 1 - t % L
@@ -300,15 +336,20 @@ class HypothesisSet:
         slot_length = t + 1 - self.slot_start[:S]
         moments = self.slot_moments[:S]
         if self.position_frame == "goal":
-            centred = self._centring @ moments @ self._centring_T
+            joint = self._centring @ moments @ self._centring_T
+            joint += self._prior_block
         else:
-            centred = moments[:, : 2 * d, : 2 * d]
-        half_log_det_A, half_log_det_post = _mniw_half_log_dets(centred + self._prior_block, d).T
+            joint = moments[:, : 2 * d, : 2 * d] + self._prior_block
+        half_log_det_A, half_log_det_post = _mniw_half_log_dets(joint, d).T
         pi_term, n_nu, gamma, stay = self._position_columns.take(slot_length, axis=1)
         # (d/2) log|A| = d (log|A| / 2) and ((n + nu)/2) log|.| = (n + nu) (log|.| / 2) bit for bit: halving is exact.
-        position = pi_term - d * half_log_det_A - n_nu * half_log_det_post + gamma + self._position_constant
-        slot_score = self.slot_prior[:S] + position + log_hazard
-        slot_score += stay * log_stay
+        position = pi_term - self._d * half_log_det_A
+        position -= np.multiply(n_nu, half_log_det_post, out=n_nu)
+        position += gamma
+        position += self._position_constant
+        slot_score = np.add(self.slot_prior[:S], position, out=position)
+        slot_score += log_hazard
+        slot_score += np.multiply(stay, log_stay, out=stay)
         parts = self._parts[:, :P]
         slot = parts[0]
         scores = slot_score.take(slot)
@@ -317,9 +358,7 @@ class HypothesisSet:
         if self.priors.speed is None:
             viterbi[:] = potential[:] = scores
             return slot_length
-        model = parts[1]
-        n = slot_length.take(slot)
-        row = n * self.bells + (np.minimum(model, self.bells - 1) if self.rest_model else model)
+        row = parts[2]
         longest = int(slot_length[0])
         w = self.max_len - 1 - t % self.max_len
         hy_phi = self._phi_rows[row, :longest] @ self._newest_first[w : w + longest]
@@ -327,15 +366,26 @@ class HypothesisSet:
         table = self._bell_columns.take(row, axis=1)
         det, log_det_term, half, gamma = table[4:]
         # Both posterior weights at once, (a22 hy_phi - a12 hy_one, a11 hy_one - a12 hy_phi) / |A|, as rows.
-        w1, w2 = (table[0:2] * hy_phi + table[2:4] * hy_one) / det
-        post = self._speed_S + yy - (hy_phi * w1 + hy_one * w2)
-        # No floating-point warnings and no errstate: max(post, smallest subnormal) is post wherever post > 0,
-        # and where it is not the segment gets no support.
-        log_post = np.log(np.maximum(post, _SMALLEST_SUBNORMAL))
-        log_p = np.where(post > 0, log_det_term - half * log_post + gamma + self._speed_constant, NEG_INF)
-        bell = w1 >= 0  # a negative bump weight is no bell
+        weights = table[0:2] * hy_phi
+        weights += np.multiply(table[2:4], hy_one, out=table[2:4])
+        w1, w2 = np.divide(weights, det, out=weights)
+        post = self._speed_S + yy
+        post -= np.add(np.multiply(hy_phi, w1, out=hy_phi), hy_one * w2, out=hy_phi)
+        if np.minimum.reduce(post) > 0:  # the usual step: log(post) needs no guard
+            log_p = np.log(post, out=post)
+        else:
+            # No floating-point warnings and no errstate: max(post, smallest subnormal) is post wherever post > 0;
+            # where it is not, +inf in place of its log gives the segment no support (-inf) below.
+            log_p = np.log(np.maximum(post, _SMALLEST_SUBNORMAL))
+            log_p[~(post > 0)] = np.inf
+        log_p *= half
+        log_p = np.subtract(log_det_term, log_p, out=log_p)
+        log_p += gamma
+        log_p += self._speed_constant
+        bell = w1 >= self._zero  # a negative bump weight is no bell
         if self.rest_model:
-            rest = model == self.bells
+            rest = parts[1] == self.bells
+            n = slot_length.take(slot)
             a = n + self._rest_D_inv
             rest_log_p = self._speed_log_evidence(n, a, self._speed_S + yy - hy_one * hy_one / a, self._rest_constant)
             log_p = np.where(rest, rest_log_p, log_p)
@@ -425,8 +475,11 @@ class HypothesisSet:
         top = float(potential[potential.argmax()]) if self.n_parts else NEG_INF
         if self.n_parts <= N and math.isfinite(top):
             # The usual step: the best potential is finite, so the rest are finite or -inf (no NaN: argmax would
-            # have found it); nothing to resample, only the hypotheses below relative weight alpha go.
-            self.keep(potential >= top + log_alpha)
+            # have found it); nothing to resample, only the hypotheses below relative weight alpha go (when the
+            # lowest is not, none: one reduction instead of the mask keep would test).
+            threshold = top + log_alpha
+            if not np.minimum.reduce(potential) >= threshold:
+                self.keep(potential >= threshold)
             return
         finite = np.isfinite(potential)
         if not finite.any():  # nothing to weigh by (numerically degenerate): keep the newest hypotheses
@@ -470,16 +523,16 @@ def _mniw_half_log_dets(joint: np.ndarray, d: int) -> np.ndarray:
     segment gets no support (+inf).
     """
     try:
-        factor = np.linalg.cholesky(joint)
-    except np.linalg.LinAlgError:
+        factor = np.linalg.cholesky(joint) if _cholesky_lower is None else _cholesky_lower(joint)
+    except (FloatingPointError, np.linalg.LinAlgError):
         sign_A, log_det_A = np.linalg.slogdet(joint[:, :d, :d])
         sign_J, log_det_J = np.linalg.slogdet(joint)
         valid = (sign_A > 0) & (sign_J > 0)
         with np.errstate(invalid="ignore"):
             return np.column_stack([np.where(valid, 0.5 * log_det_A, 0.0),
                                     np.where(valid, 0.5 * (log_det_J - log_det_A), np.inf)])
-    # The diagonal's two halves as the rows of an (n, 2, d) array: one reduction for both.
-    return np.log(factor.diagonal(0, 1, 2)).reshape(-1, 2, d).sum(axis=2)
+    # The diagonal's two halves as the rows of an (n, 2, d) array: one reduction for both (ndarray.sum's own).
+    return np.add.reduce(np.log(factor.diagonal(0, 1, 2)).reshape(-1, 2, d), axis=2)
 
 
 def _stratified_threshold(weights: np.ndarray, budget: int) -> float:
