@@ -104,7 +104,9 @@ def _held_ms(frames_per_message: int, rate_hz: float) -> float:
 # ---------------------------------------------------------------- one trial
 async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, object]:
     endpoint = free_loopback_endpoint()
-    config = ServiceConfig(key_prefix=_PREFIX)  # the service's defaults: queue, metrics every second
+    # The service's defaults (queue, metrics every second) but admission: every rig of a trial starts at once,
+    # and at the default 50 new rigs a second the 51st's first frames were refused. The drill measures admission.
+    config = ServiceConfig(key_prefix=_PREFIX, new_rigs_per_s=10_000)
     session = zenoh.open(session_config([endpoint], [], timestamping=True))
     service = SegmenterService(session, config)
     events: list[SegmentEvent] = []
@@ -146,7 +148,8 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
     event_latency = merged_percentiles([s.latency_ms.run_values() for s in streams])
     rejected = sum(sum(s.rejected.values()) for s in streams)
     publisher_kept_pace = sent["wall_s"] <= duration_s + PUBLISHER_SLACK_S
-    sustained = (dropped == 0 and rejected == 0 and accepted == sent["published"] and publisher_kept_pace
+    sustained = (dropped == 0 and rejected == 0 and not service.refused and accepted == sent["published"]
+                 and publisher_kept_pace
                  and backlog_s <= SUSTAINED_BACKLOG_S
                  and steady_latency.p99 is not None
                  and steady_latency.p99 < SUSTAINED_STEADY_P99_MS + _held_ms(sent["frames_per_message"], rate_hz))
@@ -155,7 +158,8 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
     return {
         "rigs": rigs, "rate_hz": rate_hz, "duration_s": duration_s, "frames": accepted, "published": sent["published"],
         "frames_per_message": sent["frames_per_message"],
-        "dropped": dropped, "rejected": rejected, "sustained": sustained, "backlog_s": round(backlog_s, 3),
+        "dropped": dropped, "rejected": rejected, "service_refused": dict(service.refused), "sustained": sustained,
+        "backlog_s": round(backlog_s, 3),
         "publisher_max_lag_ms": sent["max_lag_ms"], "publisher_wall_s": round(sent["wall_s"], 3),
         "publisher_kept_pace": publisher_kept_pace,
         "latency_ms": _rounded(event_latency), "latency_after_warmup_ms": _rounded(steady_events),
@@ -256,7 +260,7 @@ async def run_stream_bench(
         },
         "max_rigs_without_drops": best if search_rigs else None,
         "max_rigs_without_drops_in_a_trial": no_drops if search_rigs else None,
-        "sustained_criterion": f"0 dropped (queue {ServiceConfig().queue_capacity} payloads), every frame processed, "
+        "sustained_criterion": f"0 dropped (queue {ServiceConfig().queue_capacity} payloads), none refused, every frame processed, "
                                f"the publisher within {PUBLISHER_SLACK_S:g} s of real time, "
                                f"backlog at the publisher's end processed within {SUSTAINED_BACKLOG_S:g} s, frame "
                                f"arrival-to-processed p99 from {STEADY_AFTER_S:g} s into the trial "
