@@ -151,6 +151,7 @@ def test_the_drill_passes_and_its_big_payloads_are_refused_by_size() -> None:
     report = json.loads(done.stdout)
     assert report["passed"] and report["change_points_match_offline"] and report["good_dropped"] == 0
     assert report["big_flood_payloads"] > 0
+    assert report["good_rejected"] == {"malformed": 1, "time_jump": 1}  # the nested JSON, the forged frame
     # What Zenoh delivered of them before the attacker's session closed; each refused by its length alone.
     assert 0 < report["service_refused"]["too_large"] == report["big_flood_refused"] <= report["big_flood_payloads"]
 

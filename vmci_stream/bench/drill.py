@@ -16,7 +16,9 @@ BIG_PAYLOAD_BYTES = 10**6
 BIG_FLOOD_S = 2.0
 """How long the attacker sends big payloads, as fast as its session takes them."""
 BIG_FLOOD_RIG = "bulk"
-NESTING = 100_000
+NESTING = 20_000
+"""Deep enough that a recursive parser fails (Python's recursion limit is 1000), small enough (120 kB) to reach
+the JSON check: a payload over ``MAX_PAYLOAD_BYTES`` is refused by its length before it is read."""
 WILDCARD_RIGS = ("*", "**", "a$*", "$*b")
 """Rig chunks Zenoh accepts in a put's key that are not one literal rig name (``?`` and ``#`` it refuses itself)."""
 

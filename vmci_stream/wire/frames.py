@@ -55,7 +55,7 @@ MAX_PAYLOAD_BYTES = 128 << 10
 
 Zenoh's queue bounds the payloads it holds by count, not size, and taking one out copies it: a flood
 of 1 MB payloads outran that copy and grew ``vmci serve`` from 57 to 578 MB (``vmci drill``), while refusing
-them by their length alone kept it at 93 MB. One frame of any layout fits, and a source's
+them by their length alone kept it under 100 MB. One frame of any layout fits, and a source's
 :class:`FrameBatcher` keeps its payloads under this: a 25-frame payload of a 500 Hz rig with 50
 named markers is about 50 kB."""
 
