@@ -289,24 +289,32 @@ async def test_bridge_survives_an_emulator_restart_and_counts_the_gap(
         assert_positions(frame, recording, first_frame=1)
 
 
+@asynccontextmanager
+async def bridged_at_500_hz(
+    sessions: tuple[zenoh.Session, zenoh.Session], frames: int,
+) -> AsyncIterator[tuple[QtmEmulator, list[int], Received]]:
+    """A 500 Hz emulator of ``frames`` frames, the bridge from it (25 frames per message), what the emulator sent
+    (frame numbers) and what the subscriber received."""
+    bridge_side, subscriber_side = sessions
+    sent: list[int] = []
+    emulator = QtmEmulator(make_recording(frames, 500.0), on_frame_sent=lambda number, _ns: sent.append(number))
+    received = Received(subscriber_side, "rig1")
+    async with serving(emulator) as port, running(QualisysBridge(settings(port, status_interval_s=5.0), bridge_side)):
+        yield emulator, sent, received
+
+
 async def test_frames_held_for_a_message_are_published_when_qtm_goes_away_mid_message(
     sessions: tuple[zenoh.Session, zenoh.Session],
 ) -> None:
     """25 frames per message at 500 Hz: when QTM goes away, the frames held for the message it did not finish
     go out at once (before the disconnection is reported), not when QTM comes back."""
-    bridge_side, subscriber_side = sessions
-    sent: list[int] = []
-    emulator = QtmEmulator(make_recording(1500, 500.0), on_frame_sent=lambda number, _ns: sent.append(number))
-    received = Received(subscriber_side, "rig1")
-    async with serving(emulator) as port:
-        bridge = QualisysBridge(settings(port, status_interval_s=5.0), bridge_side)
-        async with running(bridge):
-            await until(lambda: len(received.frames) >= 200, 10)
-            await emulator.stop()
-            stopped = asyncio.get_running_loop().time()
-            await until(lambda: received.frames[-1].frame_number == sent[-1], 2,
-                        what=f"frame {sent[-1]}, the last QTM sent before it went away")
-            waited = asyncio.get_running_loop().time() - stopped
+    async with bridged_at_500_hz(sessions, 1500) as (emulator, sent, received):
+        await until(lambda: len(received.frames) >= 200, 10)
+        await emulator.stop()
+        stopped = asyncio.get_running_loop().time()
+        await until(lambda: received.frames[-1].frame_number == sent[-1], 2,
+                    what=f"frame {sent[-1]}, the last QTM sent before it went away")
+        waited = asyncio.get_running_loop().time() - stopped
     assert waited < 0.5
     assert [frame.frame_number for frame in received.frames] == sent
 
@@ -316,23 +324,17 @@ async def test_frames_held_for_a_message_are_published_after_their_hold_when_qtm
 ) -> None:
     """QTM pauses its playback mid-message and stays connected: the held frames go out once their 50 ms hold
     runs out, not when QTM resumes; after the pause the stream goes on with every frame, none twice."""
-    bridge_side, subscriber_side = sessions
-    sent: list[int] = []
-    emulator = QtmEmulator(make_recording(600, 500.0), on_frame_sent=lambda number, _ns: sent.append(number))
-    received = Received(subscriber_side, "rig1")
-    async with serving(emulator) as port:
-        bridge = QualisysBridge(settings(port, status_interval_s=5.0), bridge_side)
-        async with running(bridge):
-            await until(lambda: len(sent) >= 110 and len(sent) % 25 not in (0, 1), 10)
-            await emulator.pause()
-            paused = asyncio.get_running_loop().time()
-            await until(lambda: bool(received.frames) and received.frames[-1].frame_number == sent[-1], 2,
-                        what=f"frame {sent[-1]}, the last QTM sent before it paused")
-            waited = asyncio.get_running_loop().time() - paused
-            assert len(sent) % 25 not in (0, 1)  # the pause did leave frames held mid-message
-            await asyncio.sleep(0.3)
-            emulator.resume()
-            await until(lambda: received.ended(), 10, what="the end of the measurement")
+    async with bridged_at_500_hz(sessions, 600) as (emulator, sent, received):
+        await until(lambda: len(sent) >= 110 and len(sent) % 25 not in (0, 1), 10)
+        await emulator.pause()
+        paused = asyncio.get_running_loop().time()
+        await until(lambda: bool(received.frames) and received.frames[-1].frame_number == sent[-1], 2,
+                    what=f"frame {sent[-1]}, the last QTM sent before it paused")
+        waited = asyncio.get_running_loop().time() - paused
+        assert len(sent) % 25 not in (0, 1)  # the pause did leave frames held mid-message
+        await asyncio.sleep(0.3)
+        emulator.resume()
+        await until(lambda: received.ended(), 10, what="the end of the measurement")
     assert 0.0 < waited < 0.5
     assert [frame.frame_number for frame in received.frames] == sent == list(range(1, 601))
     assert not received.events("gap")
