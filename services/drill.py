@@ -290,7 +290,7 @@ def main(args: argparse.Namespace) -> int:
         return 1
     if args.json:
         print(json.dumps({**msgspec.to_builtins(report), "cpu_added_by_flood": report.cpu_added_by_flood,
-                          "passed": report.passed}, indent=1))
+                          "failed_checks": report.failed_checks, "passed": report.passed}, indent=1))
     else:
         print(f"drill: {report.foreign_messages_on_good_keys} foreign messages on {report.good_rig}'s keys; "
               f"{report.good_frames_refused} good frames refused after the forged one ({report.good_refused_s:.2f} s); "
@@ -299,5 +299,5 @@ def main(args: argparse.Namespace) -> int:
               f"payloads of {BIG_PAYLOAD_BYTES / 1e6:g} MB among the attack); CPU {report.cpu_after_flood:.1%} of a core "
               f"{CPU_AFTER_S:g} s after the flood ({report.cpu_before_attack:.1%} before the attack); change points "
               f"equal offline: {report.change_points_match_offline} "
-              f"({report.comparison}); {'passed' if report.passed else 'FAILED'}")
+              f"({report.comparison}); {'passed' if report.passed else 'FAILED: ' + ', '.join(report.failed_checks)}")
     return 0 if report.passed else 1

@@ -75,12 +75,22 @@ class DrillReport(msgspec.Struct, frozen=True, kw_only=True):
         return self.cpu_after_flood - self.cpu_before_attack
 
     @property
+    def failed_checks(self) -> list[str]:
+        """The limits the run broke, by name (none: the drill passed)."""
+        checks = {
+            "foreign_messages_on_good_keys": self.foreign_messages_on_good_keys == 0,
+            "good_refused_s": self.good_refused_s < MAX_REFUSED_GOOD_S,
+            "rss_growth_bytes": self.rss_growth_bytes < MAX_RSS_GROWTH_BYTES,
+            "rss_peak_bytes": self.rss_peak_bytes - self.rss_before_bytes < MAX_RSS_GROWTH_BYTES,
+            "cpu_added_by_flood": self.cpu_added_by_flood < MAX_CPU_AFTER,
+            "change_points_match_offline": self.change_points_match_offline,
+            "jump_rig_dropped": self.jump_rig_dropped == 0,
+        }
+        return [name for name, ok in checks.items() if not ok]
+
+    @property
     def passed(self) -> bool:
-        return (self.foreign_messages_on_good_keys == 0 and self.good_refused_s < MAX_REFUSED_GOOD_S
-                and self.rss_growth_bytes < MAX_RSS_GROWTH_BYTES
-                and self.rss_peak_bytes - self.rss_before_bytes < MAX_RSS_GROWTH_BYTES
-                and self.cpu_added_by_flood < MAX_CPU_AFTER
-                and self.change_points_match_offline and self.jump_rig_dropped == 0)
+        return not self.failed_checks
 
 
 def nested_json(levels: int = NESTING) -> bytes:
