@@ -19,6 +19,7 @@ import sys
 import tempfile
 import threading
 import time
+from functools import partial
 from pathlib import Path
 
 import msgspec
@@ -113,20 +114,24 @@ class _Attack(threading.Thread):
     def _attack(self) -> None:
         self.rss_before = rss_bytes(self.pid)
         session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [self.endpoint]))
+        # Each of these must arrive for the verdict to mean anything: a put's default congestion control drops
+        # what a busy machine's link cannot take at once (under the test suite's load, the nested JSON and the
+        # jump rig's frames were lost).
+        put = partial(session.put, congestion_control=zenoh.CongestionControl.BLOCK)
         try:
             frame_ns = 2_000_000
             for rig in WILDCARD_RIGS:
                 for number in range(1, 4):
-                    session.put(f"vmci/{rig}/frames", encode_frame_values(
+                    put(f"vmci/{rig}/frames", encode_frame_values(
                         rig, number, number * frame_ns, 500.0, (HAND_MARKER,), [float(number), 0.0, 0.0]))
-                session.put(f"vmci/{rig}/frames", encode_message(EndOfStream(rig=rig, frames=3)))
+                put(f"vmci/{rig}/frames", encode_message(EndOfStream(rig=rig, frames=3)))
             # One frame far in the future, numbered as the good rig's next: on the old code, every later good
             # frame was refused as older than it.
-            session.put(frames_key(DRILL_RIG), encode_frame_values(
+            put(frames_key(DRILL_RIG), encode_frame_values(
                 DRILL_RIG, self.last_frame_number[0] + 1, 2**62, 0.0, (HAND_MARKER,), [0.0, 0.0, 0.0]))
-            session.put(frames_key(DRILL_RIG), nested_json())
+            put(frames_key(DRILL_RIG), nested_json())
             for number, time_ns in ((1, frame_ns), (2**32 - 1, 2 * frame_ns), (2**32 - 1, 3 * frame_ns)):
-                session.put(frames_key(JUMP_RIG), encode_frame_values(
+                put(frames_key(JUMP_RIG), encode_frame_values(
                     JUMP_RIG, number, time_ns, 500.0, (HAND_MARKER,), [0.0, 0.0, 0.0]))
             started = time.perf_counter()
             for i in range(FLOOD_RIGS):
