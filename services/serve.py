@@ -237,8 +237,10 @@ class SegmenterService:
             self._publish(rig, stream, segments, outcome)
 
     def _publish(self, rig: str, stream: RigStream, segments: EventOutput, outcome: Outcome) -> None:
-        if outcome.previous is not None:
-            self._publish(rig, stream, segments, outcome.previous)
+        for part in outcome.in_order():
+            self._publish_one(rig, stream, segments, part)
+
+    def _publish_one(self, rig: str, stream: RigStream, segments: EventOutput, outcome: Outcome) -> None:
         if outcome.rejected is not None and outcome.first_of_kind:
             log.warning("rig %s: rejected payload (%s); further ones of this kind are only counted",
                         rig, outcome.rejected)

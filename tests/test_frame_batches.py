@@ -16,7 +16,7 @@ from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint
 from vmci_stream.bench.stream_load import LoadSource
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.io.recording import DEFAULT_RECORDING, read_recording, replay_plan
-from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
+from vmci_stream.service.rig_stream import Outcome, RigStream
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.wire.frames import (
@@ -119,15 +119,6 @@ def test_frames_per_message_keeps_every_frame_within_its_hold() -> None:
             frames_per_message(rate, hold)
 
 
-def _outcomes(outcome: Outcome) -> list[Outcome]:
-    """The chain of a payload's outcomes in publication order."""
-    chain = []
-    while outcome is not NOTHING and outcome is not None:
-        chain.append(outcome)
-        outcome = outcome.previous  # type: ignore[assignment]
-    return chain[::-1]
-
-
 def _run(frames_per: int, payloads: list[bytes]) -> tuple[RigStream, list[Outcome], list[int]]:
     """A rig's stream fed ``payloads`` sent ``frames_per`` to a message; outcomes and each message's arrival."""
     stream = RigStream(RIG, SegmenterParams(), HAND_MARKER, None, run_id=1)
@@ -142,7 +133,7 @@ def _run(frames_per: int, payloads: list[bytes]) -> tuple[RigStream, list[Outcom
         arrival = start + len(decode_frames(message)) * PERIOD_NS if message[:1] != b"{" else start
         start = arrival
         arrivals.append(arrival)
-        outcomes += _outcomes(stream.handle(message, arrival))
+        outcomes += stream.handle(message, arrival).in_order()
     return stream, outcomes, arrivals
 
 

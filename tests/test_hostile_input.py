@@ -68,11 +68,7 @@ def live(payloads: list[bytes], *, real_time: bool = True) -> tuple[RigStream, l
 def messages(outcomes: list[Outcome]) -> list[object]:
     out: list[object] = []
     for outcome in outcomes:
-        chain = []
-        while outcome is not None:
-            chain.append(outcome)
-            outcome = outcome.previous
-        for part in reversed(chain):
+        for part in outcome.in_order():
             out += [*([part.started] if part.started else []), *part.events, *([part.end] if part.end else [])]
     return out
 

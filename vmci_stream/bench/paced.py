@@ -23,7 +23,6 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.service.rig_stream import Outcome, RigStream
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, frames_per_message
-from vmci_stream.wire.messages import SegmentEvent
 
 _RIG = "paced"
 
@@ -82,7 +81,7 @@ def paced_costs(*, seconds: float = 12.0, rate_hz: float = 500.0, hold_s: float 
         outcomes: list[Outcome] = []
         payload_costs[name] = _cpu_us(
             [lambda p=p: outcomes.append(stream.handle(p, time.perf_counter_ns())) for p in payloads], pause)
-        events[name] = [(e.sample_index, e.time_s) for o in outcomes for e in _events(o)]
+        events[name] = [(e.sample_index, e.time_s) for o in outcomes for part in o.in_order() for e in part.events]
         accepted[name] = stream.frames_accepted
     # The engine alone: one sample of the segmentation rate per call, as the message's last frame brings it.
     step = round(rate_hz / params.rate_hz)
@@ -102,13 +101,3 @@ def paced_costs(*, seconds: float = 12.0, rate_hz: float = 500.0, hold_s: float 
             "engine_step_p50": round(engine["paced"]["p50_us"] / engine["back_to_back"]["p50_us"], 2)},
         "events": len(events["paced"]), "events_equal": events["paced"] == events["back_to_back"],
     }
-
-
-def _events(outcome: Outcome) -> list[SegmentEvent]:
-    """The segment events of an outcome and of those published before it, oldest first."""
-    chained: list[Outcome] = []
-    link: Outcome | None = outcome
-    while link is not None:
-        chained.append(link)
-        link = link.previous
-    return [event for o in reversed(chained) for event in o.events]

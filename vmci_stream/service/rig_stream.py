@@ -80,6 +80,15 @@ class Outcome:
     """The triggering frame's arrival (``perf_counter_ns``): for a frame sent with later ones, the payload's
     arrival less the source time between it and the payload's last frame (see :meth:`RigStream.handle`)."""
 
+    def in_order(self) -> list[Outcome]:
+        """This outcome and those to be published before it (:attr:`previous`), in publication order."""
+        chain: list[Outcome] = []
+        link: Outcome | None = self
+        while link is not None:
+            chain.append(link)
+            link = link.previous
+        return chain[::-1]
+
 
 def _after(earlier: Outcome | None, later: Outcome) -> Outcome:
     """``later`` to be published after ``earlier`` (and after what ``later`` itself publishes first)."""
