@@ -64,17 +64,21 @@ class BackPointerWindow:
         chain.reverse()
         return chain
 
-    def landing(self, starts: np.ndarray, above: int) -> np.ndarray:
+    def land(self, starts: list[int], above: int) -> list[int]:
         """For each segment start, the newest change point at or below ``above`` on its chain
         (the start itself when it is not above)."""
         parent, window = self.segment_start, self.window
         # A handful of starts, each a step or two: plain Python beats numpy's per-call cost.
         landed = []
-        for c in starts.tolist():
+        for c in starts:
             while c > above:
                 c = parent[c % window]
             landed.append(c)
-        return np.array(landed, dtype=np.int64)
+        return landed
+
+    def landing(self, starts: np.ndarray, above: int) -> np.ndarray:
+        """:meth:`land` for an array of starts, as an array (to index the hypotheses' slots with)."""
+        return np.array(self.land(starts.tolist(), above), dtype=np.int64)
 
     def common_ancestor(self, members: set[int], floor: int) -> int:
         """The newest change point every member's chain passes through, or ``floor`` when that is older.

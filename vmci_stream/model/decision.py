@@ -120,15 +120,9 @@ class DecisionRule:
         floor = self.floor
         if horizon <= floor:
             return
-        # A handful of slots, each chain a step or two: plain Python beats numpy's per-call cost here. A typical
-        # step drops one slot (the one that just passed the horizon undecided), if any.
-        parent, window = backpointers.segment_start, backpointers.window
-        unsettled = []
-        for slot, start in enumerate(hypotheses.slot_start[: hypotheses.n_slots].tolist()):
-            while start > horizon:
-                start = parent[start % window]
-            if start > floor:
-                unsettled.append(slot)
+        # A typical step drops one slot (the one that just passed the horizon undecided), if any.
+        landed = backpointers.land(hypotheses.slot_start[: hypotheses.n_slots].tolist(), horizon)
+        unsettled = [slot for slot, change_point in enumerate(landed) if change_point > floor]
         if unsettled:
             hypotheses.drop_slots(unsettled)
         self.floor = horizon
