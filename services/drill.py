@@ -154,7 +154,6 @@ class _Attack(threading.Thread):
         time.sleep(CPU_WINDOW_S)
         self.cpu_after = (_cpu_s(self.pid) - before) / CPU_WINDOW_S
 
-
     def _big_payloads(self) -> None:
         """Big payloads on one literal rig's frames key for ``BIG_FLOOD_S``, dropped by Zenoh when it cannot keep
         up (as a flooding source would not wait): copying each out of the queue was slower than they came."""
@@ -267,7 +266,7 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
         service_refused=metrics.service_refused.counts(), live_rigs_at_end=metrics.live_rigs,
         jump_rig_dropped=jump[-1].dropped if jump else -1, flood_rigs=FLOOD_RIGS, flood_s=attack.flood_s,
         rss_before_bytes=attack.rss_before, rss_after_bytes=rss_after, rss_growth_bytes=rss_after - attack.rss_before,
-        big_flood_payloads=attack.big_payloads, big_flood_refused=metrics.service_refused.counts().get("too_large", 0),
+        big_flood_payloads=attack.big_payloads, big_flood_refused=metrics.service_refused.too_large,
         rss_peak_bytes=max(attack.rss_peak, rss_after),
         cpu_before_attack=cpu_baseline, cpu_after_flood=attack.cpu_after, events=len(events),
         events_offline=len(offline),

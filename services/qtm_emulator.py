@@ -118,10 +118,9 @@ class QtmEmulator:
         self._server: asyncio.Server | None = None
         self._playback: asyncio.Task[None] | None = None
         self._start_ns: int | None = None
-        self._paused_at_ns: int | None = None
+        self._paused = False
         self._next_index = 0
         """The frame after the last one sent."""
-        self._resume_index: int | None = None
         self._finished = asyncio.Event()
         self.state = MeasurementState.WAITING
         self.frames_played = 0
@@ -165,16 +164,15 @@ class QtmEmulator:
             self._playback.cancel()
             await asyncio.gather(self._playback, return_exceptions=True)
             self._playback = None
-        self._paused_at_ns = time.monotonic_ns()
+        self._paused = True
 
     def resume(self) -> None:
         """Go on from the frame after the last one sent: the pause moves the measurement's clock on with it."""
-        if self._paused_at_ns is None or self._start_ns is None:
+        if not self._paused or self._start_ns is None:
             raise RuntimeError("resume() without a pause() during a measurement")
         self._start_ns = time.monotonic_ns() - round(self._next_index * self._period_ns)
-        self._paused_at_ns = None
-        self._resume_index = self._next_index
-        self._playback = asyncio.create_task(self._play())
+        self._paused = False
+        self._playback = asyncio.create_task(self._play(self._next_index))
 
     async def wait_finished(self) -> None:
         """Return once the measurement has played its last frame."""
@@ -186,10 +184,11 @@ class QtmEmulator:
         self._broadcast(build_event(QtmEvent.RT_FROM_FILE_STARTED))
         self._playback = asyncio.create_task(self._play())
 
-    async def _play(self) -> None:
+    async def _play(self, index: int | None = None) -> None:
+        """Send the frames as they fall due, from ``index`` (default: the one due now) to the end."""
         assert self._start_ns is not None
-        index = self._due_index(time.monotonic_ns()) if self._resume_index is None else self._resume_index
-        self._resume_index = None
+        if index is None:
+            index = self._due_index(time.monotonic_ns())
         while index < self.frame_count:
             due = self._due_index(time.monotonic_ns())
             while index <= due and index < self.frame_count:

@@ -214,9 +214,11 @@ class FrameBatcher:
     the factor (as the default hold makes it: 25 frames from 500 Hz to 20 Hz) every frame it samples ends
     its payload and waits for no later frame. A frame in which an occluded marker reappears goes out at
     once with what is held: it completes the samples bridged across the occlusion, which can decide
-    change points. A source sends what is held with :meth:`flush` when its stream pauses (the hold time
-    runs out), so that no frame waits for a next one that may not come, and calls :meth:`end_stream` when
-    a stream ends.
+    change points. Frames so large that ``frames`` of them would not fit in ``MAX_PAYLOAD_BYTES`` go fewer
+    to a message (a divisor of ``frames``, so that groups still end on the sampled frames), and a frame of
+    another size starts a new grid. A source sends what is held with :meth:`flush` when its stream pauses
+    (the hold time runs out), so that no frame waits for a next one that may not come, and calls
+    :meth:`end_stream` when a stream ends.
 
     Examples
     --------
