@@ -15,7 +15,7 @@ import importlib
 import logging
 import sys
 
-from vmci_services.session_errors import SessionStartError
+from vmci_services.transport.session_errors import SessionStartError
 from vmci_stream.errors import InputError
 
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -24,16 +24,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "gallery": ("vmci_services.commands.gallery", "a gallery of labelled building blocks, for naming segments"),
     "bench": ("vmci_services.commands.bench", "per-sample time and state memory of the online segmenter"),
     "import": ("vmci_services.commands.import_tsv", "convert a QTM TSV + label JSON into an MCAP recording"),
-    "replay": ("vmci_services.replay", "publish a recording's frames and labels over Zenoh"),
-    "serve": ("vmci_services.serve", "segmenter service: frames in, segment events and metrics out"),
-    "record": ("vmci_services.record", "write what flows on the Zenoh keys into MCAP"),
-    "demo": ("vmci_services.demo", "replayer + segmenter + evaluator over loopback Zenoh"),
-    "router": ("vmci_services.router", "run a Zenoh router for multi-host set-ups"),
-    "qualisys": ("vmci_services.qualisys", "bridge a Qualisys QTM real-time stream onto Zenoh"),
-    "qtm-emulator": ("vmci_services.qtm_emulator", "serve a recording over the QTM RT protocol"),
-    "soak": ("vmci_services.soak", "hours of accelerated stream through the real service path"),
-    "drill": ("vmci_services.drill", "a good rig in real time against a hostile network: what got through, what it cost"),
-    "view": ("vmci_services.view", "show the rigs live in Foxglove (a WebSocket server; the foxglove extra)"),
+    "replay": ("vmci_services.programs.replay", "publish a recording's frames and labels over Zenoh"),
+    "serve": ("vmci_services.programs.serve", "segmenter service: frames in, segment events and metrics out"),
+    "record": ("vmci_services.programs.record", "write what flows on the Zenoh keys into MCAP"),
+    "demo": ("vmci_services.programs.demo", "replayer + segmenter + evaluator over loopback Zenoh"),
+    "router": ("vmci_services.programs.router", "run a Zenoh router for multi-host set-ups"),
+    "qualisys": ("vmci_services.programs.qualisys", "bridge a Qualisys QTM real-time stream onto Zenoh"),
+    "qtm-emulator": ("vmci_services.programs.qtm_emulator", "serve a recording over the QTM RT protocol"),
+    "soak": ("vmci_services.harness.soak", "hours of accelerated stream through the real service path"),
+    "drill": ("vmci_services.harness.drill", "a good rig in real time against a hostile network: what got through, what it cost"),
+    "view": ("vmci_services.programs.view", "show the rigs live in Foxglove (a WebSocket server; the foxglove extra)"),
 }
 
 DESCRIPTION = (

@@ -17,9 +17,9 @@ import pytest
 import zenoh
 
 from service_helpers import running, still_running, until
-from vmci_services.record import Recorder
-from vmci_services.serve import SegmenterService
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
+from vmci_services.programs.record import Recorder
+from vmci_services.programs.serve import SegmenterService
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
 from vmci_stream.bench.soak import compare_events, soak_chunks, soak_simulation
 from vmci_stream.evaluation.event_sequence import MAX_GAPS_KEPT, EventSequence, Gap
 from vmci_stream.events import ChangePoint
@@ -196,7 +196,7 @@ def test_a_long_outage_keeps_the_counts_in_bounded_memory() -> None:
 # ---------------------------------------------------------------- overload
 FLOOD = """
 import json, sys, time, zenoh
-from vmci_services.zenoh_config import session_config
+from vmci_services.transport.zenoh_config import session_config
 from vmci_stream.wire.messages import EndOfStream, encode_message
 from vmci_stream.bench.soak import soak_chunks, soak_simulation
 endpoint, rigs, rate, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])

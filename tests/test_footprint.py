@@ -14,8 +14,8 @@ import pytest
 import zenoh
 from scipy import signal, special
 
-from vmci_services.queues import FrameQueue
-from vmci_services.zenoh_config import free_loopback_endpoint, session_config, wait_listening
+from vmci_services.transport.queues import FrameQueue
+from vmci_services.transport.zenoh_config import free_loopback_endpoint, session_config, wait_listening
 from vmci_stream.model.evidence import log_multivariate_gamma
 from vmci_stream.stream.signal import butterworth_low_pass, step_steady_state
 
@@ -60,7 +60,7 @@ def test_serve_process_loads_no_scipy_matplotlib_pydantic_ssl_or_numpy_random_wh
     try:
         wait_listening(endpoint, 20.0, check=lambda: serve.poll() is None or pytest.fail("vmci serve exited"))
         published = subprocess.run(
-            [sys.executable, "-m", "vmci_services.stream_bench", "--publish", endpoint, "--rigs", "2", "--rate", "500",
+            [sys.executable, "-m", "vmci_services.harness.stream_bench", "--publish", endpoint, "--rigs", "2", "--rate", "500",
              "--duration", "3", "--prefix", "vmci"], capture_output=True, text=True, timeout=60)
         assert published.returncode == 0, f"publisher failed: {published.stderr[-500:]}"
         time.sleep(1.5)  # the metrics timer's first turns, after the last frame

@@ -11,8 +11,8 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vmci_services.replay import replay
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.programs.replay import replay
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.bench.stream_load import LoadSource
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.io.recording import DEFAULT_RECORDING, read_recording, replay_plan

@@ -15,8 +15,8 @@ import pytest
 import zenoh
 
 from service_helpers import running, until
-from vmci_services.serve import SegmenterService
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.programs.serve import SegmenterService
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.io.recording import DEFAULT_RECORDING
 from vmci_stream.service.config import ServiceConfig

@@ -19,11 +19,11 @@ import zenoh
 
 from service_helpers import running, still_running, until
 from vmci_services.cli import main as vmci
-from vmci_services.evaluator import run_live_evaluation
-from vmci_services.replay import replay
-from vmci_services.serve import SegmenterService, add_arguments as add_serve_arguments, config_with_overrides
-from vmci_services.serve import main as serve_main
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
+from vmci_services.programs.evaluator import run_live_evaluation
+from vmci_services.programs.replay import replay
+from vmci_services.programs.serve import SegmenterService, add_arguments as add_serve_arguments, config_with_overrides
+from vmci_services.programs.serve import main as serve_main
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
 from vmci_stream.errors import FileFormatError
 from vmci_stream.evaluation.demos import evaluate_demo, evaluate_demos
 from vmci_stream.evaluation.label_scores import confusion, label_report

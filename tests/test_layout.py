@@ -112,7 +112,7 @@ def test_naming_on_the_serving_path_imports_neither_scipy_nor_matplotlib() -> No
     draws nothing (building galleries from files, labelling/examples.py, is offline and may use more)."""
     probe = ("import sys; import vmci_stream.labelling.classifier, vmci_stream.labelling.gallery; "
              "print(sorted(m for m in ('scipy', 'matplotlib') if m in sys.modules)); "
-             "import vmci_services.serve; print('matplotlib' in sys.modules)")
+             "import vmci_services.programs.serve; print('matplotlib' in sys.modules)")
     result = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert result.stdout.split("\n")[:2] == ["[]", "False"], result.stderr
 
@@ -120,8 +120,27 @@ def test_naming_on_the_serving_path_imports_neither_scipy_nor_matplotlib() -> No
 def test_the_serving_path_never_loads_the_foxglove_extra() -> None:
     """foxglove-sdk (19 MB of compiled code) is an optional extra: ``vmci serve`` and ``vmci replay`` never load it,
     even where it is installed (as in the test extra)."""
-    probe = ("import sys, importlib.util, vmci_services.serve, vmci_services.replay; "
+    probe = ("import sys, importlib.util, vmci_services.programs.serve, vmci_services.programs.replay; "
              "print(importlib.util.find_spec('foxglove') is not None, "
              "sorted(m for m in ('foxglove', 'google.protobuf') if m in sys.modules))")
     result = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert result.stdout.split(maxsplit=1) == ["True", "[]\n"], result.stdout + result.stderr
+
+
+def _readme_tree() -> str:
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    return readme.split("## Where things are", 1)[1].split("```", 2)[1]
+
+
+def test_the_readme_tree_names_every_program_module() -> None:
+    """Each folder under services/ is a line of the README's tree, and the modules it holds are the ones named
+    there: moving a program without the map fails here."""
+    tree = _readme_tree()
+    for folder in sorted(p for p in (REPO / "services").iterdir() if (p / "__init__.py").is_file()):
+        if folder.name == "commands":
+            continue
+        section = re.search(rf"^  {folder.name}/ +(.*(?:\n {{24}}.*)*)", tree, re.MULTILINE)
+        assert section, f"services/{folder.name}/ is not in the README's tree"
+        named = set(re.findall(r"(\w+\.py)", section.group(1)))
+        on_disk = {p.name for p in folder.glob("*.py") if p.name != "__init__.py"}
+        assert named == on_disk, f"services/{folder.name}/: README names {sorted(named)}, disk has {sorted(on_disk)}"

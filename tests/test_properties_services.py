@@ -19,8 +19,8 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from vmci_services.serve import SegmenterService
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.programs.serve import SegmenterService
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import FileFormatError
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.io.recording import Recorded, RecordingWriter, read_recording, replay_plan

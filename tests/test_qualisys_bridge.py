@@ -24,8 +24,8 @@ import zenoh
 from qtm_rt import QRTCommandException, QRTEvent
 
 from service_helpers import until
-from vmci_services.qtm_emulator import QTM_VERSION, MeasurementState, QtmEmulator
-from vmci_services.qualisys import (
+from vmci_services.programs.qtm_emulator import QTM_VERSION, MeasurementState, QtmEmulator
+from vmci_services.programs.qualisys import (
     BridgeSettings,
     BridgeStatus,
     QtmUnavailable,
@@ -35,8 +35,8 @@ from vmci_services.qualisys import (
     open_connection,
     status_key,
 )
-from vmci_services.qualisys_bench import run_qualisys_bench
-from vmci_services.zenoh_config import session_config
+from vmci_services.harness.qualisys_bench import run_qualisys_bench
+from vmci_services.transport.zenoh_config import session_config
 from vmci_stream.io.qtm_tsv import QtmRecording, write_tsv
 from vmci_stream.qtm.framing import HEADER
 from vmci_stream.qtm.packets import (

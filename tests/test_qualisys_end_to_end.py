@@ -10,10 +10,10 @@ import itertools
 import zenoh
 
 from service_helpers import until
-from vmci_services.qtm_emulator import QtmEmulator
-from vmci_services.qualisys import BridgeSettings, BridgeStatus, QualisysBridge, decode_status, status_key
-from vmci_services.serve import SegmenterService
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.programs.qtm_emulator import QtmEmulator
+from vmci_services.programs.qualisys import BridgeSettings, BridgeStatus, QualisysBridge, decode_status, status_key
+from vmci_services.programs.serve import SegmenterService
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration

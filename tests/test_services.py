@@ -17,13 +17,13 @@ import zenoh
 from foxglove_reading import assert_foxglove_reads
 from service_helpers import running, until
 from vmci_services.cli import main as vmci
-from vmci_services.evaluator import run_live_evaluation
-from vmci_services.record import Recorder
-from vmci_services.replay import replay
-from vmci_services.serve import SegmenterService, config_with_overrides
-from vmci_services.serve import add_arguments as add_serve_arguments
-from vmci_services.serve import main as serve_main
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.programs.evaluator import run_live_evaluation
+from vmci_services.programs.record import Recorder
+from vmci_services.programs.replay import replay
+from vmci_services.programs.serve import SegmenterService, config_with_overrides
+from vmci_services.programs.serve import add_arguments as add_serve_arguments
+from vmci_services.programs.serve import main as serve_main
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.evaluation.demos import evaluate_demo, evaluate_demos
 from vmci_stream.evaluation.plot import hand_speed
 from vmci_stream.evaluation.scoring import inner

@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from vmci_services.stream_bench import run_stream_bench
+from vmci_services.harness.stream_bench import run_stream_bench
 from vmci_stream.bench.stream_load import next_rig_count
 from vmci_stream.service.rig_stream import Samples
 

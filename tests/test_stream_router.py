@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from vmci_services.cli import main as vmci
-from vmci_services.zenoh_config import free_loopback_endpoint, wait_listening
+from vmci_services.transport.zenoh_config import free_loopback_endpoint, wait_listening
 from vmci_stream.evaluation.demos import evaluate_demo
 from vmci_stream.evaluation.scoring import inner
 
@@ -44,7 +44,7 @@ def test_router_segmenter_evaluator_and_replayer_as_separate_processes(dataset_d
         router = start([*vmci_command, "router", "--listen", router_endpoint])
         wait_listening(router_endpoint, 30)
         serve = start([*vmci_command, "serve", *client])
-        evaluator = start([sys.executable, "-m", "vmci_services.evaluator", *client, "--demos", "1",
+        evaluator = start([sys.executable, "-m", "vmci_services.programs.evaluator", *client, "--demos", "1",
                            "--output", str(output), "--timeout", "90"])
         replay = subprocess.run([*vmci_command, "replay", str(recording), "--max", *client,
                                  "--wait-for", "frames", "labels", "--wait", "60"],

@@ -20,9 +20,9 @@ import zenoh
 
 from foxglove_reading import protobuf_class
 from service_helpers import running, until
-from vmci_services.replay import replay
-from vmci_services.serve import SegmenterService
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.programs.replay import replay
+from vmci_services.programs.serve import SegmenterService
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.io.recording import read_recording, replay_plan
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.sim.default_recording import DEFAULT_RECORDING

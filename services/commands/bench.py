@@ -11,7 +11,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from vmci_services.zenoh_config import add_batch_hold_argument
+from vmci_services.transport.zenoh_config import add_batch_hold_argument
 
 DEFAULT_DATASET = Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "pick_and_place"
 
@@ -57,7 +57,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"vmci bench: no interpreter {args.baseline} (--baseline)", file=sys.stderr)
         return 2
     if args.footprint:
-        from vmci_services.footprint_bench import run_footprint_bench
+        from vmci_services.harness.footprint_bench import run_footprint_bench
 
         if args.seconds <= 0:
             print("vmci bench: --seconds must be positive", file=sys.stderr)
@@ -66,13 +66,13 @@ def main(args: argparse.Namespace) -> int:
                                      batch_hold_s=args.batch_hold,
                                      progress=lambda line: print(f"  footprint: {line}", file=sys.stderr, flush=True))
     elif args.stream:
-        from vmci_services.stream_bench import main_bench as stream_main
+        from vmci_services.harness.stream_bench import main_bench as stream_main
 
         result = stream_main()
         if args.baseline is not None:
             result = {"this": result, "baseline": _baseline_stream_bench(args.baseline)}
     elif args.qualisys:
-        from vmci_services.qualisys_bench import main_bench as qualisys_main
+        from vmci_services.harness.qualisys_bench import main_bench as qualisys_main
 
         result = qualisys_main()
     else:

@@ -8,7 +8,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from vmci_services.zenoh_config import add_zenoh_arguments
+from vmci_services.transport.zenoh_config import add_zenoh_arguments
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings
 from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, evaluate_demos, format_table
@@ -107,7 +107,7 @@ def _table(args: argparse.Namespace, params: SegmenterParams, protocol: Evaluati
 
 def main(args: argparse.Namespace) -> int:
     if args.live:
-        from vmci_services.evaluator import main_live
+        from vmci_services.programs.evaluator import main_live
 
         return main_live(args)
     if not args.demos:

@@ -23,7 +23,7 @@ from typing import Any
 
 import zenoh
 
-from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args
+from vmci_services.transport.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.recording import RecordedMessage, decode_published
 from vmci_stream.wire.keys import KEY_PREFIX, key_for

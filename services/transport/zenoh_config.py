@@ -15,7 +15,7 @@ from typing import Literal
 
 import zenoh
 
-from vmci_services.session_errors import SessionOpenError, ZenohConfigError
+from vmci_services.transport.session_errors import SessionOpenError, ZenohConfigError
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 from vmci_stream.wire.frames import BATCH_HOLD_S
 
@@ -69,7 +69,7 @@ def session_config(
     real network; everything in vmci-stream goes through this function instead.
     ``connect_timeout_ms`` lets a client wait for a router that starts later
     (without it a client fails at once when none is up). ``timestamping`` stamps
-    every sample on reception that has no timestamp yet (:class:`~vmci_services.queues.FrameQueue`
+    every sample on reception that has no timestamp yet (:class:`~vmci_services.transport.queues.FrameQueue`
     reads the arrival time from it); a router is opened without it, so that
     frames keep no router's clock and the segmenter stamps them itself.
 

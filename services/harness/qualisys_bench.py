@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from vmci_services.qtm_emulator import QtmEmulator
-from vmci_services.qualisys import BridgeSettings, QualisysBridge
-from vmci_services.zenoh_config import free_loopback_endpoint, session_config
+from vmci_services.programs.qtm_emulator import QtmEmulator
+from vmci_services.programs.qualisys import BridgeSettings, QualisysBridge
+from vmci_services.transport.zenoh_config import free_loopback_endpoint, session_config
 from vmci_stream.io.qtm_tsv import HAND_MARKER, QtmRecording
 from vmci_stream.wire.frames import BATCH_HOLD_S, FRAME_MAGIC, decode_frames
 from vmci_stream.wire.keys import frames_key
@@ -103,7 +103,7 @@ def main_bench(seconds: float = 60.0, rate_hz: float = 500.0) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m vmci_services.qualisys_bench", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m vmci_services.harness.qualisys_bench", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--rate", type=float, default=500.0, metavar="HZ")
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write the result here")

@@ -1,6 +1,6 @@
 """``vmci serve``: the segmenter service. Frames in on ``vmci/<rig>/frames``; segment events and metrics out.
 
-Zenoh delivers samples on its own threads into a :class:`~vmci_services.queues.FrameQueue`
+Zenoh delivers samples on its own threads into a :class:`~vmci_services.transport.queues.FrameQueue`
 (bounded, drop-oldest, never waiting on the segmenter), which the event loop
 takes them from, woken by a doorbell at low load and polling at high load. Each rig has its own :class:`~vmci_stream.service.rig_stream.RigStream`, which
 also counts the frames dropped (holes in its frame numbers).
@@ -22,9 +22,9 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from vmci_services import encodings
-from vmci_services.queues import FrameQueue
-from vmci_services.zenoh_config import (
+from vmci_services.transport import encodings
+from vmci_services.transport.queues import FrameQueue
+from vmci_services.transport.zenoh_config import (
     add_zenoh_arguments, given_options, open_session, session_config, zenoh_config_path,
 )
 from vmci_stream.errors import FileFormatError

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import zenoh
 
-from vmci_services import encodings
-from vmci_services.zenoh_config import (
+from vmci_services.transport import encodings
+from vmci_services.transport.zenoh_config import (
     add_batch_hold_argument, add_zenoh_arguments, config_from_args, open_session, wait_matched,
 )
 from vmci_stream.errors import InputError

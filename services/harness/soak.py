@@ -29,8 +29,8 @@ from typing import TextIO
 import msgspec
 import zenoh
 
-from vmci_services import encodings
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
+from vmci_services.transport import encodings
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
 from vmci_stream.bench.soak import (
     DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
     rss_bytes, soak_chunks, soak_simulation,

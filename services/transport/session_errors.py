@@ -1,6 +1,6 @@
 """Why a program could not start its Zenoh session: one line for the user and an exit code, never a traceback.
 
-Apart from :mod:`vmci_services.zenoh_config` so that the ``vmci`` command catches them without importing
+Apart from :mod:`vmci_services.transport.zenoh_config` so that the ``vmci`` command catches them without importing
 Zenoh for commands that do not use it.
 """
 

@@ -23,9 +23,9 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from vmci_services import encodings
-from vmci_services.serve import SegmenterService
-from vmci_services.zenoh_config import free_loopback_endpoint, session_config, wait_matched
+from vmci_services.transport import encodings
+from vmci_services.programs.serve import SegmenterService
+from vmci_services.transport.zenoh_config import free_loopback_endpoint, session_config, wait_matched
 from vmci_stream.bench.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, frames_per_message
@@ -117,7 +117,7 @@ async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, obje
         await service.ready.wait()
         cpu_before, wall_before = time.process_time(), time.perf_counter()
         publisher = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "vmci_services.stream_bench", "--publish", endpoint, "--rigs", str(rigs),
+            sys.executable, "-m", "vmci_services.harness.stream_bench", "--publish", endpoint, "--rigs", str(rigs),
             "--rate", str(rate_hz), "--duration", str(duration_s), stdout=asyncio.subprocess.PIPE)
         out, _ = await asyncio.wait_for(publisher.communicate(), duration_s + 60)
         if publisher.returncode != 0:

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import zenoh
 
-from vmci_services.evaluator import LiveEvaluationResult, run_live_evaluation
-from vmci_services.replay import ReplaySummary, replay
-from vmci_services.serve import SegmenterService
-from vmci_services.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.programs.evaluator import LiveEvaluationResult, run_live_evaluation
+from vmci_services.programs.replay import ReplaySummary, replay
+from vmci_services.programs.serve import SegmenterService
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording import DEFAULT_RECORDING, ReplayPlan, read_recording, replay_plan
 from vmci_stream.service.config import ServiceConfig, ZenohSettings

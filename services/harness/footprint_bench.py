@@ -26,8 +26,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from vmci_services.stream_bench import PUBLISHER_SLACK_S
-from vmci_services.zenoh_config import free_loopback_endpoint, session_config
+from vmci_services.harness.stream_bench import PUBLISHER_SLACK_S
+from vmci_services.transport.zenoh_config import free_loopback_endpoint, session_config
 from vmci_stream.bench.paced import paced_costs
 from vmci_stream.wire.frames import BATCH_HOLD_S
 
@@ -117,7 +117,7 @@ class ServiceProcess:
 
 def _publish(endpoint: str, rigs: int, seconds: float, hold_s: float) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, "-m", "vmci_services.stream_bench", "--publish", endpoint, "--rigs", str(rigs),
+        [sys.executable, "-m", "vmci_services.harness.stream_bench", "--publish", endpoint, "--rigs", str(rigs),
          "--rate", "500", "--duration", str(seconds), "--prefix", _PREFIX, "--hold", str(hold_s)],
         stdout=subprocess.PIPE, text=True)
 
@@ -201,7 +201,7 @@ def bare_subscriber(endpoint: str) -> None:
 
 def _bare_floor(seconds: float, batch_hold_s: float) -> dict[str, float]:
     endpoint = free_loopback_endpoint()
-    process = subprocess.Popen([sys.executable, "-m", "vmci_services.footprint_bench", "--bare-subscriber", endpoint],
+    process = subprocess.Popen([sys.executable, "-m", "vmci_services.harness.footprint_bench", "--bare-subscriber", endpoint],
                                stderr=subprocess.PIPE, text=True)
     try:
         assert process.stderr is not None

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import zenoh
 
-from vmci_services.queues import Inbox
-from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session
+from vmci_services.transport.queues import Inbox
+from vmci_services.transport.zenoh_config import add_zenoh_arguments, config_from_args, open_session
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import FoxgloveChannels
 from vmci_stream.io.recording import RecordedMessage, RecordingWriter, decode_published

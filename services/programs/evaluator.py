@@ -5,7 +5,7 @@ demonstration publishes an ``evaluation_report`` on ``vmci/<rig>/report`` and
 writes ``<output>/<rig>_<demo>.json`` and ``.png`` (like the paper's Fig. 8, with each
 segment's name when the events carry names, and then ``_confusion.png`` beside it);
 at the end ``<output>/summary.json`` (and ``confusion.png`` over all demonstrations).
-Run it as ``python -m vmci_services.evaluator``
+Run it as ``python -m vmci_services.programs.evaluator``
 or through ``vmci evaluate --live``, or call :func:`run_live_evaluation`.
 """
 
@@ -25,9 +25,9 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from vmci_services import encodings
-from vmci_services.queues import Inbox
-from vmci_services.zenoh_config import add_zenoh_arguments, config_from_args, open_session
+from vmci_services.transport import encodings
+from vmci_services.transport.queues import Inbox
+from vmci_services.transport.zenoh_config import add_zenoh_arguments, config_from_args, open_session
 from vmci_stream.errors import FileFormatError
 from vmci_stream.evaluation.live import PAPER_TOLERANCE_S, LiveDemoResult, RigEvaluation, summarise
 from vmci_stream.evaluation.plot import plot_confusion, plot_segmentation
@@ -318,6 +318,6 @@ def main_live(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    cli = argparse.ArgumentParser(prog="python -m vmci_services.evaluator", description=__doc__.splitlines()[0])
+    cli = argparse.ArgumentParser(prog="python -m vmci_services.programs.evaluator", description=__doc__.splitlines()[0])
     add_arguments(cli)
     raise SystemExit(main(cli.parse_args()))

@@ -1,0 +1,1 @@
+"""Benchmarks, the soak and the drill: they start the programs and measure them."""

@@ -1,0 +1,1 @@
+"""The Zenoh programs: each a thin asyncio program with ``add_arguments`` and ``main``."""

@@ -1,0 +1,1 @@
+"""Zenoh plumbing the programs share: session configuration, start-up errors, queues, encodings."""
