@@ -12,7 +12,7 @@ import pytest
 
 from vmci_services.cli import COMMANDS
 from vmci_services.cli import main as vmci_main
-from vmci_stream.io.recording import DEFAULT_RECORDING
+from vmci_stream.io.recording.reader import DEFAULT_RECORDING
 
 LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} (DEBUG|INFO|WARNING|ERROR) vmci\.\w+: ", re.MULTILINE)
 

@@ -9,7 +9,9 @@ import pytest
 
 from foxglove_reading import assert_foxglove_reads
 from vmci_services.cli import main as vmci
-from vmci_stream.io.recording import RecordingWriter, read_recording, replay_plan
+from vmci_stream.io.recording.reader import read_recording
+from vmci_stream.io.recording.replay import replay_plan
+from vmci_stream.io.recording.writer import RecordingWriter
 from vmci_stream.sim.default_recording import DEFAULT_RECORDING, DEMO, RIG, SIMULATION, default_demonstration
 from vmci_stream.wire.frames import MocapFrame
 

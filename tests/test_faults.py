@@ -23,7 +23,8 @@ from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopbac
 from vmci_stream.bench.soak import compare_events, soak_chunks, soak_simulation
 from vmci_stream.evaluation.event_sequence import MAX_GAPS_KEPT, EventSequence, Gap
 from vmci_stream.events import ChangePoint
-from vmci_stream.io.recording import RecordingWriter, read_recording
+from vmci_stream.io.recording.reader import read_recording
+from vmci_stream.io.recording.writer import RecordingWriter
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import decode_marker

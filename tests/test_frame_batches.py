@@ -15,7 +15,8 @@ from vmci_services.programs.replay import replay
 from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.bench.stream_load import LoadSource
 from vmci_stream.io.qtm_tsv import HAND_MARKER
-from vmci_stream.io.recording import DEFAULT_RECORDING, read_recording, replay_plan
+from vmci_stream.io.recording.reader import DEFAULT_RECORDING, read_recording
+from vmci_stream.io.recording.replay import replay_plan
 from vmci_stream.service.rig_stream import Outcome, RigStream
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams

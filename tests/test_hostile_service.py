@@ -18,7 +18,7 @@ from service_helpers import running, until
 from vmci_services.programs.serve import SegmenterService
 from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.io.qtm_tsv import HAND_MARKER
-from vmci_stream.io.recording import DEFAULT_RECORDING
+from vmci_stream.io.recording.reader import DEFAULT_RECORDING
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.wire.frames import FRAME_MAGIC, MAX_PAYLOAD_BYTES, encode_frame_values
 from vmci_stream.wire.messages import EndOfStream, Metrics, StreamStarted, decode_message, encode_message

@@ -28,7 +28,8 @@ from vmci_stream.errors import FileFormatError
 from vmci_stream.evaluation.demos import evaluate_demo, evaluate_demos
 from vmci_stream.evaluation.label_scores import confusion, label_report
 from vmci_stream.events import ChangePoint
-from vmci_stream.io.recording import read_recording, replay_plan
+from vmci_stream.io.recording.reader import read_recording
+from vmci_stream.io.recording.replay import replay_plan
 from vmci_stream.labelling.classifier import NearestNeighbour, StreamLabeller
 from vmci_stream.labelling.distance import dtw_distances, euclidean_distances
 from vmci_stream.labelling.examples import gallery_from_demos

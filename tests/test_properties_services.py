@@ -23,7 +23,9 @@ from vmci_services.programs.serve import SegmenterService
 from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import FileFormatError
 from vmci_stream.io.qtm_tsv import HAND_MARKER
-from vmci_stream.io.recording import Recorded, RecordingWriter, read_recording, replay_plan
+from vmci_stream.io.recording.reader import Recorded, read_recording
+from vmci_stream.io.recording.replay import replay_plan
+from vmci_stream.io.recording.writer import RecordingWriter
 from vmci_stream.qtm.framing import HEADER, PacketDecoder, QtmProtocolError, encode_packet
 from vmci_stream.qtm.packets import parse_data_3d, parse_event, parse_text
 from vmci_stream.qtm.parameters import parse_parameters

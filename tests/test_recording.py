@@ -15,7 +15,8 @@ from vmci_services.cli import main as vmci
 from vmci_stream.errors import FileFormatError
 from vmci_stream.io.labels import read_labels
 from vmci_stream.io.qtm_tsv import read_tsv
-from vmci_stream.io.recording import RecordingWriter, read_recording
+from vmci_stream.io.recording.reader import read_recording
+from vmci_stream.io.recording.writer import RecordingWriter
 from vmci_stream.wire.frames import MocapFrame
 from vmci_stream.wire.messages import EndOfStream, Labels
 
@@ -91,7 +92,7 @@ def test_crashed_writer_loses_at_most_the_chunk_in_progress(tmp_path: Path) -> N
     path = tmp_path / "crash.mcap"
     script = f"""
 import os, math
-from vmci_stream.io.recording import RecordingWriter
+from vmci_stream.io.recording.writer import RecordingWriter
 from vmci_stream.wire.frames import MocapFrame
 writer = RecordingWriter({str(path)!r}, chunk_bytes=1 << 20)
 for i in range(300):
@@ -139,7 +140,7 @@ def test_labels_survive_and_other_messages_keep_their_topics(tmp_path: Path) -> 
 def test_one_flipped_bit_ends_the_readable_part_and_a_recording_that_yields_nothing_is_an_error(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from vmci_stream.io.recording import DEFAULT_RECORDING
+    from vmci_stream.io.recording.reader import DEFAULT_RECORDING
 
     data = DEFAULT_RECORDING.read_bytes()
     early = bytearray(data)

@@ -21,7 +21,7 @@ from vmci_services.programs.serve import SegmenterService
 from vmci_services.transport.session_errors import SessionOpenError, ZenohConfigError
 from vmci_services.transport.zenoh_config import free_loopback_endpoint, open_session, session_config, zenoh_config_path
 from vmci_stream.io.qtm_tsv import HAND_MARKER
-from vmci_stream.io.recording import DEFAULT_RECORDING
+from vmci_stream.io.recording.reader import DEFAULT_RECORDING
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter

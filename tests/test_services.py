@@ -29,7 +29,9 @@ from vmci_stream.evaluation.plot import hand_speed
 from vmci_stream.evaluation.scoring import inner
 from vmci_stream.io.foxglove_channels import FoxgloveChannels
 from vmci_stream.io.qtm_tsv import read_tsv
-from vmci_stream.io.recording import RecordingWriter, read_recording, replay_plan
+from vmci_stream.io.recording.reader import read_recording
+from vmci_stream.io.recording.replay import replay_plan
+from vmci_stream.io.recording.writer import RecordingWriter
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.service.rig_stream import RigStream
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter

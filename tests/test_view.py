@@ -23,7 +23,8 @@ from service_helpers import running, until
 from vmci_services.programs.replay import replay
 from vmci_services.programs.serve import SegmenterService
 from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
-from vmci_stream.io.recording import read_recording, replay_plan
+from vmci_stream.io.recording.reader import read_recording
+from vmci_stream.io.recording.replay import replay_plan
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.sim.default_recording import DEFAULT_RECORDING
 from vmci_stream.wire.messages import SegmentEvent, decode_message

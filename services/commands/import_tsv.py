@@ -11,7 +11,7 @@ from vmci_stream.errors import InputError
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.labels import labels_path_for, read_labels
 from vmci_stream.io.qtm_tsv import read_tsv
-from vmci_stream.io.recording import write_demonstration
+from vmci_stream.io.recording.writer import write_demonstration
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -38,7 +38,7 @@ from vmci_stream.bench.soak import (
 from vmci_stream.errors import InputError
 from vmci_stream.wire.frames import FrameBatcher, frames_per_message
 from vmci_stream.evaluation.event_sequence import EventSequence
-from vmci_stream.io.recording import read_recording
+from vmci_stream.io.recording.reader import read_recording
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
 from vmci_stream.wire.keys import frames_key, metrics_key, segments_key
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message

@@ -25,7 +25,8 @@ from vmci_services.programs.replay import ReplaySummary, replay
 from vmci_services.programs.serve import SegmenterService
 from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.errors import InputError
-from vmci_stream.io.recording import DEFAULT_RECORDING, ReplayPlan, read_recording, replay_plan
+from vmci_stream.io.recording.reader import DEFAULT_RECORDING, read_recording
+from vmci_stream.io.recording.replay import ReplayPlan, replay_plan
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
 from vmci_stream.service.percentiles import percentiles
 

@@ -23,7 +23,8 @@ from vmci_services.transport.queues import Inbox
 from vmci_services.transport.zenoh_config import add_zenoh_arguments, config_from_args, open_session
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import FoxgloveChannels
-from vmci_stream.io.recording import RecordedMessage, RecordingWriter, decode_published
+from vmci_stream.io.recording.writer import RecordingWriter
+from vmci_stream.wire.published import RecordedMessage, decode_published
 from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX
 from vmci_stream.wire.messages import EndOfStream
 from vmci_stream.wire.rejections import PayloadError

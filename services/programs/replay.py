@@ -17,7 +17,8 @@ from vmci_services.transport.zenoh_config import (
     add_batch_hold_argument, add_zenoh_arguments, config_from_args, open_session, wait_matched,
 )
 from vmci_stream.errors import InputError
-from vmci_stream.io.recording import ReplayPlan, read_recording, replay_plan
+from vmci_stream.io.recording.reader import read_recording
+from vmci_stream.io.recording.replay import ReplayPlan, replay_plan
 from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, decode_frame, frames_per_message
 from vmci_stream.wire.keys import frames_key, labels_key
 from vmci_stream.wire.messages import encode_message

@@ -25,7 +25,7 @@ import zenoh
 
 from vmci_services.transport.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.io import foxglove_channels
-from vmci_stream.io.recording import RecordedMessage, decode_published
+from vmci_stream.wire.published import RecordedMessage, decode_published
 from vmci_stream.wire.keys import KEY_PREFIX, key_for
 from vmci_stream.wire.messages import Metrics, encode_message
 from vmci_stream.wire.rejections import PayloadError

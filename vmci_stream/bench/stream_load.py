@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from itertools import chain
 from pathlib import Path
 
-from vmci_stream.io.recording import DEFAULT_RECORDING, read_recording
+from vmci_stream.io.recording.reader import DEFAULT_RECORDING, read_recording
 from vmci_stream.service.percentiles import percentiles
 from vmci_stream.wire.frames import encode_frame_values
 from vmci_stream.wire.messages import Percentiles

@@ -34,7 +34,7 @@ from vmci_stream.wire.messages import EndOfStream, Message, SegmentEvent, Stream
 from vmci_stream.wire.schemas import schema_bytes
 
 if TYPE_CHECKING:
-    from vmci_stream.io.recording import RecordedMessage
+    from vmci_stream.wire.published import RecordedMessage
 
 EXTRA_HINT = "the Foxglove channels need the foxglove extra: pip install 'vmci-stream[foxglove]'"
 MOCAP_FRAME = "qualisys"
@@ -44,7 +44,7 @@ VIEW_SCHEMA_PREFIXES = ("foxglove.", "vmci.view.")
 
 
 class ViewSink(Protocol):
-    """Where the channels go: an MCAP file (:class:`~vmci_stream.io.recording.RecordingWriter`) or a live
+    """Where the channels go: an MCAP file (:class:`~vmci_stream.io.recording.writer.RecordingWriter`) or a live
     Foxglove WebSocket server (``vmci view``)."""
 
     def write_view(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,

@@ -16,7 +16,8 @@ import numpy as np
 
 from vmci_stream.io.labels import LabelSegment
 from vmci_stream.io.qtm_tsv import QtmRecording
-from vmci_stream.io.recording import DEFAULT_RECORDING, write_demonstration
+from vmci_stream.io.recording.reader import DEFAULT_RECORDING
+from vmci_stream.io.recording.writer import write_demonstration
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 
 RIG = "rig1"

@@ -1,0 +1,148 @@
+"""Reading MCAP recordings: every vmci message, front to back, up to the first damage."""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+import msgspec
+import zstandard
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
+from mcap.records import Channel, Schema
+
+from vmci_stream.errors import FileFormatError
+from vmci_stream.io.foxglove_channels import VIEW_SCHEMA_PREFIXES
+from vmci_stream.io.recording import SCHEMA_PREFIX
+from vmci_stream.wire.frames import MocapFrame, frame_from_json
+from vmci_stream.wire.messages import JSON_MESSAGES, Labels
+from vmci_stream.wire.published import RecordedMessage
+from vmci_stream.wire.rejections import PayloadError
+from vmci_stream.wire.schemas import MODELS
+
+DEFAULT_RECORDING = Path(__file__).resolve().parent.parent / "recordings" / "default.mcap"
+"""The embedded recording ``vmci demo`` replays, installed as package data (its recipe:
+:mod:`vmci_stream.sim.default_recording`)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Recorded:
+    topic: str
+    log_time_ns: int
+    message: RecordedMessage
+
+
+@dataclass
+class Recording:
+    """Every message of a file in file order (which is arrival order for a live recording)."""
+
+    path: Path
+    messages: list[Recorded]
+    truncated: bool = False
+    """True when the file ended early (a crashed writer): ``messages`` holds what came before the damage."""
+    skipped: int = 0
+    """Messages on channels without a vmci schema, or that failed to decode."""
+    views: int = 0
+    """Messages of channels for people to look at (Foxglove's well-known schemas, hand speed): not read."""
+    problem: str | None = None
+
+    def of_type(self, kind: type[RecordedMessage]) -> list[Recorded]:
+        return [item for item in self.messages if isinstance(item.message, kind)]
+
+    def frames(self, rig: str | None = None) -> list[MocapFrame]:
+        return [item.message for item in self.messages
+                if isinstance(item.message, MocapFrame) and (rig is None or item.message.rig == rig)]
+
+    def labels(self) -> list[Labels]:
+        return [item.message for item in self.messages if isinstance(item.message, Labels)]
+
+    def rigs(self) -> list[str]:
+        seen: dict[str, None] = {}
+        for item in self.messages:
+            seen.setdefault(item.message.rig, None)
+        return list(seen)
+
+
+def _decode(kind: str, data: bytes) -> RecordedMessage:
+    if kind == "frame":
+        return frame_from_json(data)
+    model = JSON_MESSAGES[kind]
+    try:
+        return msgspec.json.decode(data, type=model)  # type: ignore[return-value]
+    except msgspec.DecodeError as error:
+        raise PayloadError("malformed", str(error)) from None
+
+
+class _Capped:
+    """A file whose reads never ask for more than it has left: a damaged length field in a record must read
+    short (and fail to parse), not allocate gigabytes or overflow."""
+
+    def __init__(self, stream: BinaryIO, size: int) -> None:
+        self._stream = stream
+        self._left = size
+
+    def read(self, size: int = -1) -> bytes:
+        data = self._stream.read(self._left if size < 0 or size > self._left else size)
+        self._left -= len(data)
+        return data
+
+
+def _kind_of(schema: Schema | None, channel: Channel) -> str | None:
+    """The vmci message kind a channel carries, or None for a channel of another program."""
+    if schema is None or not schema.name.startswith(SCHEMA_PREFIX) or channel.message_encoding != "json":
+        return None
+    kind = schema.name.removeprefix(SCHEMA_PREFIX)
+    return kind if kind in MODELS else None
+
+
+def read_recording(path: str | Path, topics: Iterable[str] | None = None) -> Recording:
+    """Every vmci message of an MCAP file, recovering a truncated or damaged one up to the damage.
+
+    The file is read front to back by ``mcap``'s ``NonSeekingReader`` with every CRC checked, so a damaged
+    byte ends the readable part (a chunk fails as a unit) instead of changing a message. A file that is not
+    MCAP, or whose damage comes before its first message, is a :class:`FileFormatError`: a recording that
+    yields nothing is not a recording.
+    """
+    path = Path(path)
+    recording = Recording(path, [])
+    try:
+        stream = path.open("rb")
+        size = path.stat().st_size
+    except OSError as error:
+        raise FileFormatError(path, f"cannot read: {error}") from None
+    with stream:
+        # The size caps every length field: a damaged one reads short and fails, never allocates gigabytes.
+        reader = NonSeekingReader(_Capped(stream, size), validate_crcs=True,  # type: ignore[arg-type]
+                                  record_size_limit=size)
+        kinds: dict[int, str | None] = {}
+        try:
+            for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
+                if channel.id not in kinds:
+                    kinds[channel.id] = _kind_of(schema, channel)
+                kind = kinds[channel.id]
+                if kind is None and schema is not None and schema.name.startswith(VIEW_SCHEMA_PREFIXES):
+                    recording.views += 1
+                    continue
+                if kind is None:
+                    recording.skipped += 1
+                    continue
+                try:
+                    recording.messages.append(Recorded(channel.topic, message.log_time, _decode(kind, message.data)))
+                except PayloadError:
+                    recording.skipped += 1
+        except (McapError, struct.error, ValueError, IndexError, KeyError, OverflowError, zstandard.ZstdError) as error:
+            if not recording.messages and _not_mcap(path):
+                raise FileFormatError(path, "not an MCAP file") from None
+            recording.truncated, recording.problem = True, f"{type(error).__name__}: {error}"
+    if recording.truncated and not recording.messages and not recording.skipped:
+        raise FileFormatError(path, f"no message is readable, the file is damaged before its first one "
+                                    f"({recording.problem}); `mcap recover` may save what is left")
+    return recording
+
+
+def _not_mcap(path: Path) -> bool:
+    with path.open("rb") as stream:
+        return stream.read(8) != b"\x89MCAP0\r\n"

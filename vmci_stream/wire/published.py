@@ -1,0 +1,31 @@
+"""Any message that travels on the vmci keys, and the messages of one published payload.
+
+A recorder, a viewer or a test receives ``(key, payload)`` from Zenoh; :func:`decode_published` turns it into
+the messages it holds, whatever their kind.
+"""
+
+from __future__ import annotations
+
+import msgspec
+
+from vmci_stream.wire.frames import MocapFrame, decode_frames
+from vmci_stream.wire.messages import (
+    JSON_MESSAGES, EndOfStream, EvaluationReport, Labels, Metrics, SegmentEvent, StreamStarted, decode_message,
+)
+
+RecordedMessage = MocapFrame | Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport
+
+KIND_OF_MODEL: dict[type[msgspec.Struct], str] = {**{model: kind for kind, model in JSON_MESSAGES.items()},
+                                                  MocapFrame: "frame"}
+"""The ``kind`` of each message type (a frame's is ``frame``: it has no JSON ``kind`` field on the wire)."""
+USUAL_CHANNEL = {"frame": "frames", "end_of_stream": "frames", "labels": "labels", "stream_started": "segments",
+                 "segment_event": "segments", "metrics": "metrics", "evaluation_report": "report"}
+"""The channel of ``vmci/<rig>/<channel>`` each kind is published on."""
+
+
+def decode_published(key: str, payload: bytes) -> list[RecordedMessage]:
+    """The messages of a payload published on ``key``: every frame of a frames payload, or one JSON message;
+    :class:`~vmci_stream.wire.rejections.PayloadError` names what is wrong with a bad one."""
+    if key.endswith("/frames") and payload[:1] != b"{":
+        return list(decode_frames(payload))
+    return [decode_message(payload)]  # type: ignore[list-item]
