@@ -14,8 +14,8 @@ from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import subject_of
 from vmci_stream.evaluation.scoring import score_detections
 from vmci_stream.evaluation.table import TABLE_3
-from vmci_stream.model.bparhmm import BetaProcessARHMM
-from vmci_stream.model.probs import ProbabilisticSegmentation
+from vmci_stream.batch_baselines.bparhmm import BetaProcessARHMM
+from vmci_stream.batch_baselines.probs import ProbabilisticSegmentation
 
 
 def _rotation(angle: float, axis: int) -> np.ndarray:

@@ -27,8 +27,8 @@ from vmci_stream.evaluation.scoring import (
 from vmci_stream.io.labels import labels_path_for, read_labels
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.model.baselines import local_minima
-from vmci_stream.model.bparhmm import BetaProcessARHMM
-from vmci_stream.model.probs import ProbabilisticSegmentation
+from vmci_stream.batch_baselines.bparhmm import BetaProcessARHMM
+from vmci_stream.batch_baselines.probs import ProbabilisticSegmentation
 from vmci_stream.model.reference import paper_speed, reference_inputs
 from vmci_stream.stream.signal import decimation_factor
 
