@@ -27,17 +27,16 @@ from service_helpers import until
 from vmci_services.programs.qtm_emulator import QTM_VERSION, MeasurementState, QtmEmulator
 from vmci_services.programs.qualisys import (
     BridgeSettings,
-    BridgeStatus,
     QtmUnavailable,
     QualisysBridge,
     UnknownMarkerError,
-    decode_status,
     open_connection,
-    status_key,
 )
 from vmci_services.harness.qualisys_bench import run_qualisys_bench
 from vmci_services.transport.zenoh_config import session_config
 from vmci_stream.io.qtm_tsv import QtmRecording, write_tsv
+from vmci_stream.wire.keys import status_key
+from vmci_stream.wire.messages import BridgeStatus, decode_message
 from vmci_stream.qtm.framing import HEADER
 from vmci_stream.qtm.packets import (
     COMPONENT_HEADER,
@@ -98,7 +97,7 @@ class Received:
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         if str(sample.encoding) == JSON_ENCODING:  # anything else is not counted, and the tests miss it
-            self.statuses.append(decode_status(sample.payload.to_bytes()))
+            self.statuses.append(decode_message(sample.payload.to_bytes()))
 
     def _on_frames(self, sample: zenoh.Sample) -> None:
         # Told apart by their Zenoh encoding, as a receiver may: the bridge names it on every put.

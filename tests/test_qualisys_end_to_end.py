@@ -11,7 +11,9 @@ import zenoh
 
 from service_helpers import until
 from vmci_services.programs.qtm_emulator import QtmEmulator
-from vmci_services.programs.qualisys import BridgeSettings, BridgeStatus, QualisysBridge, decode_status, status_key
+from vmci_services.programs.qualisys import BridgeSettings, QualisysBridge
+from vmci_stream.wire.keys import status_key
+from vmci_stream.wire.messages import BridgeStatus, decode_message
 from vmci_services.programs.serve import SegmenterService
 from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.io.qtm_tsv import HAND_MARKER
@@ -33,7 +35,7 @@ class Observer:
         self.statuses: list[BridgeStatus] = []
         self.messages: list[object] = []
         self._subscribers = [
-            session.declare_subscriber(status_key("rig1"), lambda s: self.statuses.append(decode_status(s.payload.to_bytes()))),
+            session.declare_subscriber(status_key("rig1"), lambda s: self.statuses.append(decode_message(s.payload.to_bytes()))),
             session.declare_subscriber("vmci/rig1/frames", self._on_frame),
             session.declare_subscriber("vmci/rig1/segments", lambda s: self.messages.append(decode_message(s.payload.to_bytes()))),
             session.declare_subscriber("vmci/rig1/metrics", lambda s: self.messages.append(decode_message(s.payload.to_bytes()))),

@@ -11,7 +11,7 @@ closed, QTM shutting down) it publishes :class:`~vmci_stream.wire.messages.EndOf
 on the frames key, as the replayer does; a dropped connection is not an end
 of stream.
 
-It reports on ``vmci/<rig>/status`` (JSON, :class:`BridgeStatus`):
+It reports on ``vmci/<rig>/status`` (JSON, :class:`~vmci_stream.wire.messages.BridgeStatus`):
 ``connected`` / ``disconnected`` (the TCP session with QTM), ``stream_started`` /
 ``end_of_stream`` (with the QTM event that caused it),
 ``gap`` (frame numbers skipped: frames lost, ``lost`` says how many; this
@@ -20,7 +20,7 @@ includes the frames QTM produced while the connection was down),
 ``error`` (QTM unreachable, a refused command, a protocol error: the detail
 says which and what), and ``stats`` every
 ``--status-interval`` seconds. Every message carries the cumulative
-:class:`BridgeCounters`.
+:class:`~vmci_stream.wire.messages.BridgeCounters`.
 
 Why not ``qtm_rt.connect``: its receiver spins forever, blocking the event
 loop, on a packet header whose size is below 8 bytes, its version handshake
@@ -40,7 +40,6 @@ import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
 
 import msgspec
 import numpy as np
@@ -58,8 +57,8 @@ from vmci_stream.qtm.framing import PacketDecoder, QtmProtocolError, encode_pack
 from vmci_stream.qtm.packets import Frame3D, QtmEvent, parse_data_3d
 from vmci_stream.qtm.parameters import parse_parameters
 from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, MocapFrame, encode_frame, frames_per_message
-from vmci_stream.wire.keys import frames_key, key_for
-from vmci_stream.wire.messages import EndOfStream, encode_message
+from vmci_stream.wire.keys import frames_key, status_key
+from vmci_stream.wire.messages import BridgeCounters, BridgeEvent, BridgeStatus, EndOfStream, encode_message
 
 LOG = logging.getLogger("vmci.qualisys")
 
@@ -69,55 +68,12 @@ STREAM_END_EVENTS = frozenset(
     {QtmEvent.CAPTURE_STOPPED, QtmEvent.RT_FROM_FILE_STOPPED, QtmEvent.CONNECTION_CLOSED, QtmEvent.QTM_SHUTTING_DOWN}
 )
 EventHandler = Callable[[QRTEvent], None]
-StatusEvent = Literal[
-    "connected", "disconnected", "stream_started", "end_of_stream", "gap", "frame_numbers_restarted", "error", "stats"
-]
-
-
-def status_key(rig: str) -> str:
-    return key_for(rig, "status")
-
-
 class UnknownMarkerError(InputError):
     """A configured marker QTM does not label; the message lists the ones it does."""
 
 
 class QtmUnavailable(ConnectionError):
     """QTM cannot be reached, or refused the session."""
-
-
-class BridgeCounters(msgspec.Struct, kw_only=True):
-    frames: int = 0
-    """Frames published."""
-    lost: int = 0
-    """Frames missing from the frame-number sequence (QTM's drops, and the frames of connection outages)."""
-    gaps: int = 0
-    dropped: int = 0
-    """Frames received but discarded because the publishing queue was full."""
-    connections: int = 0
-    disconnections: int = 0
-    protocol_errors: int = 0
-
-
-class BridgeStatus(msgspec.Struct, frozen=True, kw_only=True):
-    rig: str
-    event: StatusEvent
-    time_ns: int
-    """Wall-clock time of the bridge when it published this."""
-    frame_number: int | None = None
-    """The last frame number seen (for a gap: the first one after it)."""
-    lost: int = 0
-    """Frames lost in this gap."""
-    detail: str = ""
-    counters: BridgeCounters
-
-
-def encode_status(status: BridgeStatus) -> bytes:
-    return msgspec.json.encode(status)
-
-
-def decode_status(data: bytes) -> BridgeStatus:
-    return msgspec.json.decode(data, type=BridgeStatus)
 
 
 @dataclass(frozen=True)
@@ -235,7 +191,7 @@ class _ReceivedFrame:
 
 @dataclass(frozen=True, slots=True)
 class _StatusNote:
-    event: StatusEvent
+    event: BridgeEvent
     detail: str = ""
 
 
@@ -481,8 +437,8 @@ class QualisysBridge:
         self._stream_frames = 0
         self._publish_status("stream_started", reason)
 
-    def _publish_status(self, event: StatusEvent, detail: str = "", *, lost: int = 0) -> None:
-        self._status.put(encode_status(BridgeStatus(
+    def _publish_status(self, event: BridgeEvent, detail: str = "", *, lost: int = 0) -> None:
+        self._status.put(encode_message(BridgeStatus(
             rig=self.settings.rig, event=event, time_ns=time.time_ns(), frame_number=self._last_frame_number,
             lost=lost, detail=detail, counters=msgspec.structs.replace(self.counters),
         )))

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 KEY_PREFIX = "vmci"
-CHANNELS = ("frames", "labels", "segments", "metrics", "report")
+CHANNELS = ("frames", "labels", "segments", "metrics", "report", "status")
 """Per-rig key layout: ``vmci/<rig>/<channel>`` (Zenoh keys and MCAP topics alike)."""
 
 
@@ -50,3 +50,8 @@ def segments_key(rig: str) -> str:
 
 def metrics_key(rig: str) -> str:
     return key_for(rig, "metrics")
+
+
+def status_key(rig: str) -> str:
+    """Where the Qualisys bridge reports (:class:`~vmci_stream.wire.messages.BridgeStatus`)."""
+    return key_for(rig, "status")

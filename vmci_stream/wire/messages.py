@@ -327,6 +327,44 @@ class EvaluationReport(Message, kw_only=True):
         "path of the confusion-matrix PNG the evaluator wrote"))] | None = None
 
 
+BridgeEvent = Literal[
+    "connected", "disconnected", "stream_started", "end_of_stream", "gap", "frame_numbers_restarted", "error", "stats"
+]
+
+
+class BridgeCounters(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """The Qualisys bridge's cumulative counters. Not frozen, unlike the messages: the bridge counts into one
+    and publishes it inside each :class:`BridgeStatus`."""
+
+    frames: NonNegative = 0
+    """Frames published."""
+    lost: NonNegative = 0
+    """Frames missing from the frame-number sequence (QTM's drops, and the frames of connection outages)."""
+    gaps: NonNegative = 0
+    dropped: NonNegative = 0
+    """Frames received but discarded because the publishing queue was full."""
+    connections: NonNegative = 0
+    disconnections: NonNegative = 0
+    protocol_errors: NonNegative = 0
+
+
+class BridgeStatus(Message, kw_only=True):
+    """What ``vmci qualisys`` reports on ``vmci/<rig>/status``: its session with QTM, QTM's measurement, lost
+    frames, errors, and its counters every status interval."""
+
+    kind: Literal["bridge_status"] = "bridge_status"
+    rig: RigName
+    event: Annotated[BridgeEvent, Meta(description=(
+        "connected / disconnected (the TCP session with QTM), stream_started / end_of_stream (QTM's measurement), "
+        "gap (frame numbers skipped), frame_numbers_restarted, error, stats (periodic)"))]
+    time_ns: Annotated[int, Meta(description="wall-clock time of the bridge when it published this")]
+    frame_number: Annotated[int, Meta(description=(
+        "the last frame number seen (for a gap: the first one after it); omitted before the first frame"))] | None = None
+    lost: Annotated[NonNegative, Meta(description="frames lost in this gap")] = 0
+    detail: Annotated[str, Meta(description="for an error, a gap or an end of stream: what happened")] = ""
+    counters: BridgeCounters
+
+
 JSON_MESSAGES: dict[str, type[Message]] = {
     "labels": Labels,
     "end_of_stream": EndOfStream,
@@ -334,6 +372,7 @@ JSON_MESSAGES: dict[str, type[Message]] = {
     "segment_event": SegmentEvent,
     "metrics": Metrics,
     "evaluation_report": EvaluationReport,
+    "bridge_status": BridgeStatus,
 }
 
 
@@ -414,7 +453,7 @@ def check_json_bounds(data: bytes | str, max_bytes: int = MAX_MESSAGE_BYTES, max
 
 def decode_message(
     data: bytes | str,
-) -> Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport:
+) -> Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport | BridgeStatus:
     """Any JSON message, chosen by its ``kind``; :class:`PayloadError` says why a payload is not one
     (``malformed`` for one too large or nested too deep, refused before parsing)."""
     raw = check_json_bounds(data)

@@ -10,16 +10,18 @@ import msgspec
 
 from vmci_stream.wire.frames import MocapFrame, decode_frames
 from vmci_stream.wire.messages import (
-    JSON_MESSAGES, EndOfStream, EvaluationReport, Labels, Metrics, SegmentEvent, StreamStarted, decode_message,
+    JSON_MESSAGES, BridgeStatus, EndOfStream, EvaluationReport, Labels, Metrics, SegmentEvent, StreamStarted, decode_message,
 )
 
-RecordedMessage = MocapFrame | Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport
+RecordedMessage = (MocapFrame | Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport
+                   | BridgeStatus)
 
 KIND_OF_MODEL: dict[type[msgspec.Struct], str] = {**{model: kind for kind, model in JSON_MESSAGES.items()},
                                                   MocapFrame: "frame"}
 """The ``kind`` of each message type (a frame's is ``frame``: it has no JSON ``kind`` field on the wire)."""
 USUAL_CHANNEL = {"frame": "frames", "end_of_stream": "frames", "labels": "labels", "stream_started": "segments",
-                 "segment_event": "segments", "metrics": "metrics", "evaluation_report": "report"}
+                 "segment_event": "segments", "metrics": "metrics", "evaluation_report": "report",
+                 "bridge_status": "status"}
 """The channel of ``vmci/<rig>/<channel>`` each kind is published on."""
 
 
