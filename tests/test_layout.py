@@ -144,3 +144,17 @@ def test_the_readme_tree_names_every_program_module() -> None:
         named = set(re.findall(r"(\w+\.py)", section.group(1)))
         on_disk = {p.name for p in folder.glob("*.py") if p.name != "__init__.py"}
         assert named == on_disk, f"services/{folder.name}/: README names {sorted(named)}, disk has {sorted(on_disk)}"
+
+
+def test_every_design_citation_names_a_section_of_the_project_design() -> None:
+    """The code cites ``docs/design.md §N, title``: the design is the project's own file, and each cited
+    section is there under that title."""
+    design = (REPO / "docs" / "design.md").read_text(encoding="utf-8")
+    sections = {number: title.lower() for number, title in re.findall(r"^## (\d+)\. (.+)$", design, re.MULTILINE)}
+    citations = [(path, match) for top in ("vmci_stream", "services") for path in sorted((REPO / top).rglob("*.py"))
+                 for match in re.findall(r"docs/design\.md §(\d+), ([a-z ,]+?)\)", path.read_text(encoding="utf-8"))]
+    assert len(citations) >= 9, "the engine's modules cite the design: are the citations found at all?"
+    wrong = [(str(path.relative_to(REPO)), number, title) for path, (number, title) in citations
+             if not sections.get(number, "").startswith(title)]
+    assert not wrong
+    assert not [path for path in (REPO / "vmci_stream").rglob("*.py") if "shared/docs/design" in path.read_text()]

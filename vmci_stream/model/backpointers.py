@@ -4,7 +4,7 @@ Entry ``k`` holds what the recursion found once samples ``0..k-1`` were seen: ``
 (the best segmentation with a change point at k), the start of that segmentation's last
 segment, its speed model and that model's posterior share. Following starts back from any
 sample gives a chain of change points. The window is a ring of fixed length: the decision
-rule keeps everything that is still undecided inside it (design §3).
+rule keeps everything that is still undecided inside it (docs/design.md §3, online and fixed memory).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""When an inferred change point becomes final: the decision rule of online vMCI (design §3).
+"""When an inferred change point becomes final: the decision rule of online vMCI (docs/design.md §3, online and fixed memory).
 
 Two rules share the same bookkeeping:
 

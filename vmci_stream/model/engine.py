@@ -2,7 +2,7 @@
 
 One :class:`VmciSegmenter` per stream. It takes samples at the segmentation rate
 (normalised hand position and hand speed) and returns the change points that became
-final with each sample (design §3). It is a facade over four parts with one job each:
+final with each sample (docs/design.md §3, online and fixed memory). It is a facade over four parts with one job each:
 
 - :class:`~vmci_stream.model.hypotheses.HypothesisSet`: the alive hypotheses (last change
   point, speed model) as arrays, their evidence, and the particle filter;

@@ -3,7 +3,7 @@
 Both models are Bayesian linear regressions ``Y = H B + E`` with a matrix-normal
 prior ``B ~ MN(0, D, Sigma)`` and ``Sigma ~ IW(nu, S)``; their log marginal
 likelihood depends on the segment only through the sufficient statistics
-``H'H``, ``H'Y``, ``Y'Y`` and ``n`` (design §2):
+``H'H``, ``H'Y``, ``Y'Y`` and ``n`` (docs/design.md §2, the model):
 
     log p(Y) = -(n d / 2) log(pi) + (d / 2)(log|M| - log|D|)
                + (nu / 2) log|S| - ((n + nu) / 2) log|S + Y'PY|
@@ -127,7 +127,7 @@ def reference_log_evidence(
 
 
 def rbf_design(time_s: np.ndarray, centre_index: int) -> np.ndarray:
-    """Speed-model design matrix ``[exp(-(c - x)^2 / r^2), 1]`` of one segment (design §2).
+    """Speed-model design matrix ``[exp(-(c - x)^2 / r^2), 1]`` of one segment (docs/design.md §2, the model).
 
     ``c = x_first + q (x_last - x_first) / 4``, ``r = (x_last - x_first) / 4`` (1 when that is 0).
     """

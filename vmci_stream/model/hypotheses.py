@@ -3,7 +3,7 @@
 A hypothesis says "the newest segment started at sample ``j`` and its speed follows model
 ``q``". Hypotheses with the same start share one *slot* of sufficient statistics (the
 7 x 7 position moment matrix and the speed sums), so a step costs one batched Cholesky over
-the distinct starts and one dot product per hypothesis for the speed bells (design §2).
+the distinct starts and one dot product per hypothesis for the speed bells (docs/design.md §2, the model).
 Capacity is fixed when the set is made; nothing here grows with the stream.
 """
 

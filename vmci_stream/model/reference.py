@@ -1,6 +1,6 @@
 """The published reference implementation's whole-recording preprocessing and priors.
 
-Not causal: every statistic here looks at the whole recording (design §2). Used
+Not causal: every statistic here looks at the whole recording (docs/design.md §2, the model). Used
 by ``segment(..., reference=True)`` to reproduce published numbers, and as the
 offline yardstick for the causal online mode.
 """

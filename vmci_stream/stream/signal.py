@@ -1,4 +1,4 @@
-"""Signal path from source frames to segmentation-rate samples (design §4).
+"""Signal path from source frames to segmentation-rate samples (docs/design.md §4, signal path).
 
 Every stage keeps its own bounded state, so frames can be pushed one at a time
 at the source rate (up to 500 Hz) and the output equals what the same stage

@@ -99,7 +99,7 @@ NAME_FIELDS = ("label", "label_distance", "runner_up", "runner_up_distance")
 
 
 class SegmentEvent(Message, kw_only=True):
-    """One change point as the segmenter publishes it (design §5).
+    """One change point as the segmenter publishes it (docs/design.md §5, events, metrics and scoring).
 
     With a gallery the closed building block is named (final events; tentative ones provisionally):
     ``label``, ``label_distance``, ``runner_up``, ``runner_up_distance``; without one these are omitted.
