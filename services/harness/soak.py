@@ -35,6 +35,7 @@ from vmci_stream.bench.soak import (
     DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
     rss_bytes, soak_chunks, soak_simulation,
 )
+from vmci_stream.bench.takes import DEFAULT_MAX_S, DEFAULT_MIN_S, DEFAULT_TAKES, TakesReport
 from vmci_stream.errors import InputError
 from vmci_stream.wire.frames import FrameBatcher, frames_per_message
 from vmci_stream.evaluation.event_sequence import EventSequence
@@ -44,6 +45,8 @@ from vmci_stream.wire.keys import frames_key, metrics_key, segments_key
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message
 from vmci_stream.wire.rejections import PayloadError
 
+DEFAULT_SPEED = 20.0
+"""The takes soak's sources run this many times real time: a lab day of takes in well under an hour."""
 METRICS_INTERVAL_S = 0.1
 """The replayer's view of the segmenter's progress is at most this old."""
 DEFAULT_LEAD = 8192
@@ -95,7 +98,7 @@ class _MetricsWatch:
             return self.latest
 
 
-class _Processes:
+class Processes:
     """The segmenter and recorder child processes, their logs in the work directory."""
 
     def __init__(self, workdir: Path) -> None:
@@ -132,7 +135,7 @@ class _Processes:
                 process.wait()
 
 
-def _wait_matched(publisher: zenoh.Publisher, processes: _Processes, what: str) -> None:
+def wait_matched(publisher: zenoh.Publisher, processes: Processes, what: str) -> None:
     deadline = time.monotonic() + START_S
     while not publisher.matching_status.matching:
         processes.check_alive(tuple(processes.started))
@@ -156,7 +159,7 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
     checkpoint_frames = max(1, round(min(checkpoint_hours, hours / 2) * 3600.0 * rate_hz))
     reference = OfflineReference(config.segmenter, rate_hz)
 
-    processes = _Processes(workdir)
+    processes = Processes(workdir)
     session: zenoh.Session | None = None
     try:
         segmenter = processes.start("segmenter", ["serve", "--config", str(config_path)])
@@ -173,8 +176,8 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
         frames = session.declare_publisher(frames_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
         # Declared only to learn when the recorder's subscription has reached us; nothing is put on it.
         recorder_probe = session.declare_publisher(segments_key(rig))
-        _wait_matched(frames, processes, "segmenter")
-        _wait_matched(recorder_probe, processes, "recorder")
+        wait_matched(frames, processes, "segmenter")
+        wait_matched(recorder_probe, processes, "recorder")
         recorder_probe.undeclare()
 
         def drained(what: str) -> tuple[int, int]:
@@ -276,12 +279,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"most frames published ahead of the segmenter (default {DEFAULT_LEAD})")
     parser.add_argument("--checkpoint-hours", type=float, default=1.0, metavar="H",
                         help="stream time of the first memory measurement (default 1; at most half the stream)")
+    takes = parser.add_argument_group("a lab day of short takes (--takes N; vmci record and vmci view attached)")
+    takes.add_argument("--takes", type=int, metavar="N",
+                       help=f"run N short takes instead of one long stream (a lab day: {DEFAULT_TAKES})")
+    takes.add_argument("--take-seconds", type=float, nargs=2, default=(DEFAULT_MIN_S, DEFAULT_MAX_S),
+                       metavar=("MIN", "MAX"), help=f"stream time of a take, drawn between MIN and MAX "
+                                                    f"(default {DEFAULT_MIN_S:g} {DEFAULT_MAX_S:g})")
+    takes.add_argument("--speed", type=float, default=DEFAULT_SPEED,
+                       help=f"the sources' pace, times real time (default {DEFAULT_SPEED:g}; 0: as fast as they can)")
     parser.add_argument("--keep", type=Path, metavar="DIR",
                         help="keep the segmenter's config, both logs and the recording in DIR (default: a temporary "
                              "directory, removed)")
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.takes is not None:
+        return _main_takes(args)
     if not args.hours > 0 or not args.checkpoint_hours > 0:
         print("vmci soak: --hours and --checkpoint-hours must be positive", file=sys.stderr)
         return 2
@@ -316,3 +329,33 @@ def main(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, workdir: Path) -> SoakReport:
     return run_soak(args.hours, args.rate, seed=args.seed, lead=args.lead, checkpoint_hours=args.checkpoint_hours,
                     workdir=workdir, progress=sys.stderr)
+
+
+def _main_takes(args: argparse.Namespace) -> int:
+    from vmci_services.harness.takes_soak import print_report, run_takes
+
+    if args.speed < 0:
+        print(f"vmci soak: --speed must be 0 or more, got {args.speed:g}", file=sys.stderr)
+        return 2
+
+    def run(workdir: Path) -> TakesReport:
+        return run_takes(args.takes, seed=args.seed, min_s=args.take_seconds[0], max_s=args.take_seconds[1],
+                         speed=args.speed, workdir=workdir, progress=sys.stderr)
+
+    try:
+        if args.keep is not None:
+            args.keep.mkdir(parents=True, exist_ok=True)
+            report = run(args.keep)
+        else:
+            with tempfile.TemporaryDirectory(prefix="vmci-takes-") as workdir:
+                report = run(Path(workdir))
+    except ValueError as error:
+        print(f"vmci soak: {error}", file=sys.stderr)
+        return 2
+    except SoakError as error:
+        print(f"vmci soak: failed: {error}", file=sys.stderr)
+        return 1
+    print_report(report)
+    if args.json is not None:
+        args.json.write_text(json.dumps(report.as_json(), indent=1) + "\n", encoding="utf-8")
+    return 0 if report.passed else 1

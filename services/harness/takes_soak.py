@@ -1,0 +1,390 @@
+"""``vmci soak --takes N``: a lab day of short takes through serve, with a recorder and a viewer attached.
+
+Processes on loopback Zenoh, multicast scouting off: ``vmci serve`` (listening), ``vmci record`` (every
+rig, every channel, one file for the whole day) and ``vmci view`` (its WebSocket watched by a client
+written from the protocol, :mod:`.foxglove_client`), all started once and kept for every take; this
+process is the sources (the takes of :mod:`vmci_stream.bench.takes`, paced at ``--speed`` times real
+time) and a subscriber of what the segmenter publishes. After each take it waits until the segmenter
+has ended every stream of the take and published its final metrics, and the viewer has relayed them,
+then reads the three processes' RSS. At the end the recorder is stopped and its file read: every
+message is told to its take by its time (frames, events, stream starts), its name (labels) or the
+metrics this process saw, and each take's events are compared with the offline path's.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+import msgspec
+import zenoh
+
+from vmci_services.harness.foxglove_client import FoxgloveWatcher
+from vmci_services.harness.soak import START_S, STALL_S, Processes, SoakError, wait_matched
+from vmci_services.transport import encodings
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
+from vmci_stream.bench.soak import compare_events, rss_bytes
+from vmci_stream.events import ChangePoint
+from vmci_stream.bench.takes import (
+    KindCounts, ProcessMemory, RigTake, TakePlan, TakeResult, TakesReport, demo_name, growth, offline_change_points,
+    plan_takes, rss_reference, take_of_time, take_streams,
+)
+from vmci_stream.io.recording.reader import read_recording
+from vmci_stream.service.config import ServiceConfig, ZenohSettings
+from vmci_stream.wire.frames import FrameBatcher, MocapFrame, frames_per_message
+from vmci_stream.wire.keys import KEY_PREFIX, frames_key, labels_key, segments_key
+from vmci_stream.wire.messages import EndOfStream, Labels, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message
+from vmci_stream.wire.rejections import PayloadError
+
+METRICS_INTERVAL_S = 0.2
+IDLE_END_S = 1.0
+"""A silent source's stream ends this long after its last frame: a silence take costs a second, not 30."""
+EVICT_AFTER_S = 2.0
+"""Past the idle end and the final metrics after it (the rig is forgotten before the next take only if it sits
+the next one out)."""
+RSS_LIMIT_BYTES = 5 * 2**20
+"""Acceptance: each process's RSS after the last take within 5 MiB of its RSS after the reference take."""
+RELAY_WAIT_S = 10.0
+"""How long the viewer's client may take to receive a take's final metrics after this process did."""
+VIEW_CHANNELS = ("markers", "hand_speed", "log", "metrics")
+"""What ``vmci view`` shows of every rig that streams, each of which the client must receive in every take."""
+_EVENT_KINDS = (SegmentEvent, StreamStarted, EndOfStream)
+
+
+@dataclass
+class _RigSeen:
+    """What this process saw the segmenter publish for one rig during the current take."""
+
+    ends: int = 0
+    last_end_epoch: int = -1
+    metrics: list[tuple[int, int]] = field(default_factory=list)
+    """(epoch, Zenoh timestamp) of each metrics message: the segments and metrics keys may arrive in either
+    order, so the final metrics are found by their epoch, not by coming after the end."""
+
+    def final_metrics_ns(self) -> int | None:
+        """The timestamp of the first metrics of a stream after the last one that ended."""
+        return next((stamp for epoch, stamp in self.metrics if epoch > self.last_end_epoch), None)
+
+
+@dataclass
+class _Observer:
+    """The segmenter's segments and metrics as this process receives them (Zenoh threads -> the sources)."""
+
+    takes: list[TakePlan]
+    changed: threading.Condition = field(default_factory=threading.Condition)
+    take: TakePlan | None = None
+    seen: dict[str, _RigSeen] = field(default_factory=dict)
+    published: KindCounts = field(default_factory=KindCounts)
+    metrics_take: dict[tuple[str, int, int], int] = field(default_factory=dict)
+    """(rig, sequence, wall time) of every metrics message received -> its take."""
+    dropped: int = 0
+
+    def begin(self, take: TakePlan) -> None:
+        with self.changed:
+            self.take, self.published = take, KindCounts()
+            self.seen = {rig: _RigSeen() for rig in take.rigs}
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            message = decode_message(sample.payload.to_bytes())
+        except PayloadError:
+            return
+        stamp = sample.timestamp
+        stamp_ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else time.time_ns()
+        with self.changed:
+            take = self.take
+            seen = self.seen.get(message.rig)
+            if isinstance(message, Metrics):
+                self.dropped = max(self.dropped, message.dropped)
+                if take is not None:
+                    self.metrics_take[(message.rig, message.sequence, message.wall_time_ns)] = take.index
+                    self.published.add("metrics")
+                if seen is not None:
+                    seen.metrics.append((message.epoch, stamp_ns))
+            elif isinstance(message, _EVENT_KINDS):
+                if take is not None and _event_take(self.takes, message) in (take.index, None):
+                    self.published.add("events")
+                if isinstance(message, EndOfStream) and seen is not None:
+                    seen.ends += 1
+                    seen.last_end_epoch = max(seen.last_end_epoch, message.epoch)
+            self.changed.notify_all()
+
+    def wait(self, done: Callable[[], bool], what: str, alive: Callable[[], None]) -> None:
+        deadline = time.monotonic() + STALL_S
+        with self.changed:
+            while not done():
+                alive()
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise SoakError(f"{what} did not happen within {STALL_S:g} s")
+                self.changed.wait(min(left, 0.5))
+
+
+def _event_take(takes: list[TakePlan], message: SegmentEvent | StreamStarted | EndOfStream) -> int | None:
+    """The take of a message on the segments key by its stream time (an end of stream has none)."""
+    if isinstance(message, SegmentEvent):
+        return take_of_time(takes, round(message.time_s * 1e9))
+    if isinstance(message, StreamStarted):
+        return take_of_time(takes, message.first_time_ns)
+    return None
+
+
+class _Sources:
+    """The rigs' publishers for one take, and the pace of their frames."""
+
+    def __init__(self, session: zenoh.Session, streams: list[RigTake], rate_hz: float, speed: float) -> None:
+        self._session = session
+        self._streams = streams
+        self._speed = speed
+        self._frames = {s.rig: session.declare_publisher(frames_key(s.rig), encoding=encodings.FRAME,
+                                                         congestion_control=zenoh.CongestionControl.BLOCK)
+                        for s in streams}
+        self._per_message = frames_per_message(rate_hz)
+        self._rate_hz = rate_hz
+        self.published = KindCounts()
+
+    def run(self, ending: str) -> None:
+        for stream in self._streams:
+            self._session.put(labels_key(stream.rig), encode_message(stream.labels), encoding=encodings.JSON,
+                              congestion_control=zenoh.CongestionControl.BLOCK)
+            self.published.add("labels")
+        started = time.perf_counter()
+        offset_s = 0.0
+        parts = max(len(stream.parts) for stream in self._streams)
+        for part in range(parts):
+            # A restarted source begins its numbering again: its frames group from the new first frame on.
+            batchers = {stream.rig: FrameBatcher(self._per_message) for stream in self._streams}
+            length = max(len(stream.parts[part].payloads) for stream in self._streams)
+            for index in range(length):
+                if self._speed > 0:
+                    ahead = started + (offset_s + index / self._rate_hz) / self._speed - time.perf_counter()
+                    if ahead > 0.002:
+                        time.sleep(ahead)
+                for stream in self._streams:
+                    payloads = stream.parts[part].payloads
+                    if index < len(payloads):
+                        self._send(stream.rig, batchers[stream.rig].add(payloads[index]))
+                        self.published.add("frames")
+            for stream in self._streams:
+                self._send(stream.rig, batchers[stream.rig].end_stream())
+            offset_s += length / self._rate_hz
+        if ending != "silence":
+            for stream in self._streams:
+                # A source counts the frames it sent since it (re)started.
+                end = EndOfStream(rig=stream.rig, demo=stream.labels.demo, frames=len(stream.parts[-1].payloads))
+                self._frames[stream.rig].put(encode_message(end), encoding=encodings.JSON)
+                self.published.add("frames")
+
+    def _send(self, rig: str, payload: bytes | None) -> None:
+        if payload is not None:
+            self._frames[rig].put(payload)
+
+    def close(self) -> None:
+        for publisher in self._frames.values():
+            publisher.undeclare()
+
+
+def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float, workdir: Path,
+              progress: TextIO) -> TakesReport:
+    started_at = time.perf_counter()
+    takes = plan_takes(count, seed, min_s, max_s)
+    endpoint = free_loopback_endpoint()
+    config = ServiceConfig(metrics_interval_s=METRICS_INTERVAL_S, idle_end_s=IDLE_END_S,
+                           evict_after_s=EVICT_AFTER_S, zenoh=ZenohSettings(listen=[endpoint]))
+    config_path = workdir / "serve.json"
+    config_path.write_text(json.dumps(msgspec.to_builtins(config), indent=1), encoding="utf-8")
+    recording_path = workdir / "takes.mcap"
+    view_port = int(free_loopback_endpoint().rsplit(":", 1)[1])
+
+    processes = Processes(workdir)
+    session: zenoh.Session | None = None
+    watcher: FoxgloveWatcher | None = None
+    observer = _Observer(takes)
+    results: list[TakeResult] = []
+    offline: dict[tuple[int, str], list[list[ChangePoint]]] = {}
+    try:
+        serve = processes.start("segmenter", ["serve", "--config", str(config_path)])
+        try:
+            wait_listening(endpoint, START_S, check=processes.check_alive)
+        except TimeoutError:
+            raise SoakError(f"the segmenter did not listen on {endpoint} within {START_S:g} s") from None
+        record = processes.start("recorder", ["record", "-o", str(recording_path), "--connect", endpoint])
+        view = processes.start("viewer", ["view", "--port", str(view_port), "--connect", endpoint])
+        session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint], timestamping=True))
+        subscribers = [session.declare_subscriber(f"{KEY_PREFIX}/*/{channel}", observer.on_sample)
+                       for channel in ("segments", "metrics")]
+        _wait_subscribed(session, processes)
+        watcher = FoxgloveWatcher(f"ws://127.0.0.1:{view_port}")
+        _connect(watcher, processes)
+
+        def alive() -> None:
+            processes.check_alive(("segmenter", "recorder", "viewer"))
+
+        for take in takes:
+            observer.begin(take)
+            viewed_before = watcher.counts()
+            streams = take_streams(take, config.clock_change_frames)
+            sources = _Sources(session, streams, take.rate_hz, speed)
+            try:
+                sources.run(take.ending)
+            finally:
+                sources.close()
+            for stream in streams:
+                offline[(take.index, stream.rig)] = [
+                    offline_change_points(part, config.segmenter, take.rate_hz) for part in stream.parts]
+            observer.wait(lambda: all(seen.ends >= len(s.parts) and seen.final_metrics_ns() is not None
+                                      for s, seen in ((s, observer.seen[s.rig]) for s in streams)),
+                          f"take {take.index}: the segmenter's ends and final metrics", alive)
+            final = {rig: seen.final_metrics_ns() for rig, seen in observer.seen.items()}
+            _wait_relayed(watcher, final, alive)
+            viewed = watcher.counts() - viewed_before
+            memory = ProcessMemory(serve=rss_bytes(serve.pid), view=rss_bytes(view.pid), record=rss_bytes(record.pid))
+            results.append(TakeResult(
+                index=take.index, rigs=list(take.rigs), ending=take.ending, rate_hz=take.rate_hz,
+                stream_s=take.duration_s, rss_after=memory,
+                published=KindCounts(frames=sources.published.frames, labels=sources.published.labels,
+                                     events=observer.published.events, metrics=observer.published.metrics),
+                recorded=KindCounts(), viewed=_viewed_counts(viewed, take.rigs),
+                view_channels_missing=sorted(f"{KEY_PREFIX}/{rig}/{channel}" for rig in take.rigs
+                                             for channel in VIEW_CHANNELS if not viewed[f"{KEY_PREFIX}/{rig}/{channel}"]),
+                events_offline=sum(len(points) for rig in take.rigs for points in offline[(take.index, rig)]),
+                events_match_offline=False, comparison="not compared yet"))
+            _progress(progress, take, count, memory, started_at, results[-1])
+        for subscriber in subscribers:
+            subscriber.undeclare()
+        record.send_signal(signal.SIGINT)
+        try:
+            record.wait(timeout=STALL_S)
+        except subprocess.TimeoutExpired:
+            raise SoakError(f"the recorder did not stop within {STALL_S:g} s: {processes.log_tail('recorder')}") from None
+    finally:
+        if watcher is not None:
+            watcher.close()
+        processes.stop()
+        if session is not None:
+            session.close()
+
+    _score_recording(recording_path, takes, results, offline, observer.metrics_take, config.segmenter.rate_hz)
+    reference = rss_reference(count)
+    return TakesReport(takes=count, seed=seed, speed=speed, results=results, rss_reference_take=reference,
+                       rss_growth_bytes=growth(results[-1].rss_after, results[reference].rss_after),
+                       rss_limit_bytes=RSS_LIMIT_BYTES, wall_s=time.perf_counter() - started_at)
+
+
+def _wait_subscribed(session: zenoh.Session, processes: Processes) -> None:
+    """Until the recorder's subscriptions reach this process: a probe publisher on a labels key, which only the
+    recorder takes (the viewer is waited for by its WebSocket, :func:`_connect`)."""
+    probe = session.declare_publisher(labels_key("probe"))
+    wait_matched(probe, processes, "recorder")
+    probe.undeclare()
+
+
+def _connect(watcher: FoxgloveWatcher, processes: Processes) -> None:
+    deadline = time.monotonic() + START_S
+    while True:
+        processes.check_alive(("segmenter", "recorder", "viewer"))
+        if "showing" in (processes.workdir / "viewer.log").read_text(errors="replace"):
+            break
+        if time.monotonic() > deadline:
+            raise SoakError(f"the viewer did not start within {START_S:g} s: {processes.log_tail('viewer')}")
+        time.sleep(0.05)
+    watcher.start(START_S)
+
+
+def _wait_relayed(watcher: FoxgloveWatcher, final: dict[str, int | None], alive: Callable[[], None]) -> bool:
+    """Whether the viewer's client gets the final metrics of every rig of the take within ``RELAY_WAIT_S`` (the
+    viewer stamps a relayed message with its Zenoh timestamp, the one this process saw). A viewer that lost a
+    channel fails the take, not the soak: the report says which channels, take by take."""
+    deadline = time.monotonic() + RELAY_WAIT_S
+    for rig, stamp_ns in final.items():
+        topic = f"{KEY_PREFIX}/{rig}/metrics"
+        while (watcher.last_time_ns(topic) or 0) < (stamp_ns or 0):
+            alive()
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+    return True
+
+
+def _viewed_counts(viewed: dict[str, int], rigs: tuple[str, ...]) -> KindCounts:
+    return KindCounts(frames=sum(viewed[f"{KEY_PREFIX}/{rig}/markers"] for rig in rigs),
+                      events=sum(viewed[f"{KEY_PREFIX}/{rig}/log"] for rig in rigs),
+                      metrics=sum(viewed[f"{KEY_PREFIX}/{rig}/metrics"] for rig in rigs))
+
+
+def _score_recording(path: Path, takes: list[TakePlan], results: list[TakeResult],
+                     offline: dict[tuple[int, str], list[list[ChangePoint]]], metrics_take: dict[tuple[str, int, int], int],
+                     rate_hz: float) -> None:
+    """Each take's recorded messages counted by kind, and its events compared with the offline path's."""
+    recording = read_recording(path)
+    started_take: dict[tuple[str, int, int], int] = {}
+    events: dict[tuple[int, str], dict[tuple[int, int], list[SegmentEvent]]] = defaultdict(dict)
+    demos = {demo_name(take, rig): take.index for take in takes for rig in take.rigs}
+    for item in recording.messages:
+        message = item.message
+        take: int | None = None
+        kind = "frames"
+        if isinstance(message, MocapFrame):
+            take = take_of_time(takes, message.time_ns)
+        elif isinstance(message, Labels):
+            take, kind = demos.get(message.demo), "labels"
+        elif isinstance(message, Metrics):
+            take, kind = metrics_take.get((message.rig, message.sequence, message.wall_time_ns)), "metrics"
+        elif isinstance(message, EndOfStream) and item.topic.endswith("/frames"):
+            take = demos.get(message.demo or "")
+        elif isinstance(message, StreamStarted):
+            take, kind = take_of_time(takes, message.first_time_ns), "events"
+            if take is not None:
+                started_take[(message.rig, message.run_id, message.epoch)] = take
+                events[(take, message.rig)][(message.run_id, message.epoch)] = []
+        elif isinstance(message, SegmentEvent):
+            take, kind = take_of_time(takes, round(message.time_s * 1e9)), "events"
+            if take is not None:
+                events[(take, message.rig)].setdefault((message.run_id, message.epoch), []).append(message)
+        elif isinstance(message, EndOfStream):
+            take, kind = started_take.get((message.rig, message.run_id, message.epoch)), "events"
+        if take is not None and take < len(results):
+            results[take].recorded.add(kind)
+    for result in results:
+        comparisons = []
+        for rig in result.rigs:
+            parts = offline[(result.index, rig)]
+            live = list(events[(result.index, rig)].values())
+            if len(live) != len(parts):
+                comparisons.append(f"{rig}: {len(live)} streams recorded, {len(parts)} sent")
+                continue
+            for number, (got, want) in enumerate(zip(live, parts, strict=True)):
+                comparison = compare_events(got, want, rate_hz)
+                if not comparison.match:
+                    comparisons.append(f"{rig} stream {number}: {comparison.detail}")
+        result.events_match_offline = not comparisons
+        result.comparison = "; ".join(comparisons) or f"all {result.events_offline} events equal"
+
+
+def _progress(out: TextIO, take: TakePlan, count: int, memory: ProcessMemory, started_at: float,
+              result: TakeResult) -> None:
+    missing = f", view missing {result.view_channels_missing}" if result.view_channels_missing else ""
+    print(f"takes: {take.index + 1}/{count} ({take.ending}, {'+'.join(take.rigs)}, {take.duration_s:g} s at "
+          f"{take.rate_hz:g} Hz) in {time.perf_counter() - started_at:.0f} s; RSS serve {memory.serve / 2**20:.1f}, "
+          f"view {memory.view / 2**20:.1f}, record {memory.record / 2**20:.1f} MiB{missing}", file=out, flush=True)
+
+
+def print_report(report: TakesReport, out: TextIO = sys.stdout) -> None:
+    totals = report.totals()
+    growth_ = report.rss_growth_bytes
+    print(f"soak: {report.takes} takes in {report.wall_s:.0f} s wall (sources at {report.speed:g}x real time)", file=out)
+    for side in ("published", "recorded", "viewed"):
+        print(f"  {side}: " + ", ".join(f"{count} {kind}" for kind, count in totals[side].items()), file=out)
+    print(f"  RSS growth from take {report.rss_reference_take + 1} to {report.takes}: serve "
+          f"{growth_.serve / 2**20:+.1f}, view {growth_.view / 2**20:+.1f}, record {growth_.record / 2**20:+.1f} MiB "
+          f"(limit {report.rss_limit_bytes / 2**20:g})", file=out)
+    print(f"  {'passed' if report.passed else 'FAILED: takes ' + str(report.failed_takes[:20])}", file=out)
