@@ -75,10 +75,16 @@ def session_config(
 
     ``zenoh_config`` is a full Zenoh configuration file (JSON5, as ``zenohd`` reads): TLS, user/password
     authentication, access control, anything Zenoh offers. Our safe defaults fill what it leaves unset:
-    no multicast scouting (always: vmci never scouts), ``MAX_MESSAGE_BYTES``, ``BATCH_BYTES``, the connect
-    timeout, and
+    no multicast scouting (always: vmci never scouts), no shared memory (always: see below),
+    ``MAX_MESSAGE_BYTES``, ``BATCH_BYTES``, the connect timeout, and
     ``mode``, ``listen`` and ``connect`` unless they are ``explicit`` (given on the command line, which
     wins over the file). ``timestamping`` is always ours: the segmenter's latencies depend on it.
+
+    Shared memory is off because a receiver that takes it maps every sending session's pool (16 MiB by
+    default, and any size a sender picks) and Zenoh never unmaps it, not even after that session closed:
+    ``vmci serve`` kept ~20 MB per replayed take, for good. Off on the receiving side, the sender's Zenoh
+    sends the bytes over the link instead, so no sender can grow the receiver that way; off on the sending
+    side, no pool is made. Payloads of a few kB gain nothing from it.
     """
     if zenoh_config is None:
         config = zenoh.Config()
@@ -96,6 +102,7 @@ def session_config(
         if name in explicit or unset(key):
             config.insert_json5(key, json.dumps(value))
     config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("transport/shared_memory/enabled", "false")
     config.insert_json5("timestamping/enabled", json.dumps(timestamping))
     if unset("transport/link/rx/max_message_size"):
         config.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE_BYTES))

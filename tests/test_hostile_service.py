@@ -130,17 +130,77 @@ async def test_payloads_over_the_size_limit_are_refused_uncopied_and_the_good_ri
         good = source.declare_publisher("vmci/good/frames", congestion_control=zenoh.CongestionControl.BLOCK)
         await until(lambda: bool(good.matching_status.matching), 10)
         big = FRAME_MAGIC + bytes(MAX_PAYLOAD_BYTES - len(FRAME_MAGIC) + 1)
+        # Blocking, as a flood on a fast link is: 128 KiB goes as 16 batches, which a put that may drop loses.
+        block = zenoh.CongestionControl.BLOCK
         for number in range(1, 21):
             good.put(frame("good", number))
-            source.put("vmci/bulk/frames", big)
-            source.put("vmci/good/frames", big)
+            source.put("vmci/bulk/frames", big, congestion_control=block)
+            source.put("vmci/good/frames", big, congestion_control=block)
         await until(lambda: service.refused["too_large"] == 40, 10)
-        await until(lambda: any(isinstance(m, Metrics) and m.frames_in == 20 for m in metrics.messages), 10)
+        await until(lambda: any(isinstance(m, Metrics) and m.frames_in == 20 and m.service_refused.too_large == 40
+                                for m in metrics.messages), 10)
     # Refused before any rig: no stream for the big payloads' rig, nothing counted against the good rig.
     assert service.refused == {"too_large": 40} and set(service.streams) == {"good"}
     stream = service.streams["good"]
     assert (stream.frames_accepted, dict(stream.rejected), stream.dropped) == (20, {}, 0)
     assert metrics.messages[-1].service_refused == {"too_large": 40}
+
+
+SHM_SENDER = """
+import sys, time, zenoh
+from zenoh.shm import ShmProvider
+from vmci_services.zenoh_config import session_config
+from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.wire.frames import encode_frame_values
+from vmci_stream.wire.messages import EndOfStream, encode_message
+
+config = session_config(["tcp/127.0.0.1:0"], [sys.argv[1]])
+config.insert_json5("transport/shared_memory/enabled", "true")  # Zenoh's default, which any other program keeps
+session = zenoh.open(config)
+# Each payload in shared memory from the first: Zenoh's own copy into its 16 MiB pool (what `vmci replay` did)
+# starts only once the pool is ready, after a number of payloads that depends on the machine's load.
+pool = ShmProvider.default_backend(1 << 20)
+frames = session.declare_publisher("vmci/shm/frames", congestion_control=zenoh.CongestionControl.BLOCK)
+while not frames.matching_status.matching:
+    time.sleep(0.005)
+for first in range(1, 1201, 60):
+    payload = b"".join(encode_frame_values("shm", n, n * 2_000_000, 500.0, (HAND_MARKER,), [float(n), 0.0, 0.0])
+                       for n in range(first, first + 60))
+    buffer = pool.alloc(len(payload))
+    buffer[:] = payload
+    frames.put(buffer)
+frames.put(encode_message(EndOfStream(rig="shm", frames=1200)))
+sys.stdin.read()  # until the test has seen the take
+session.close()
+"""
+
+
+def mapped_zenoh_shared_memory() -> set[str]:
+    """The Zenoh shared-memory segments (``/dev/shm/*.zenoh``) this process has mapped."""
+    paths = {line.split()[-1] for line in Path("/proc/self/maps").read_text().splitlines()}
+    return {path for path in paths if path.startswith("/dev/shm/") and path.endswith(".zenoh")}
+
+
+async def test_takes_from_senders_offering_shared_memory_leave_no_segment_mapped_in_the_service(
+    sessions: Callable[..., zenoh.Session],
+) -> None:
+    """A receiver whose Zenoh takes shared memory maps each sender's pool (of the sender's chosen size) and
+    never unmaps it, not even once the sender is gone: ``vmci serve`` kept ~20 MB per replayed take (issue 22)."""
+    endpoint = free_loopback_endpoint()
+    service = SegmenterService(sessions([endpoint]), ServiceConfig())
+    before = mapped_zenoh_shared_memory()
+    async with running(service):
+        for take in range(3):  # a sender process per take, as `vmci replay` is
+            sender = subprocess.Popen([sys.executable, "-c", SHM_SENDER, endpoint], stdin=subprocess.PIPE)
+            try:
+                await until(lambda: "shm" in service.streams and service.streams["shm"].epoch == take + 1, 30,
+                            f"the end of take {take} of the shared-memory sender")
+            finally:
+                sender.communicate(timeout=30)
+            assert sender.returncode == 0
+    stream = service.streams["shm"]
+    assert (stream.frames_accepted, dict(stream.rejected)) == (3 * 1200, {})
+    assert mapped_zenoh_shared_memory() == before
 
 
 def test_the_drill_runs_end_to_end_and_its_big_payloads_are_refused_by_size() -> None:

@@ -183,10 +183,12 @@ def test_a_broken_zenoh_config_file_is_a_usage_error(tmp_path: Path) -> None:
 
 def test_a_zenoh_config_file_keeps_our_safe_defaults_where_it_says_nothing(tmp_path: Path) -> None:
     path = tmp_path / "zenoh.json5"
-    path.write_text('{transport: {auth: {usrpwd: {user: "bridge", password: "x"}}}, '
+    path.write_text('{transport: {auth: {usrpwd: {user: "bridge", password: "x"}}, shared_memory: {enabled: true}}, '
                     'connect: {endpoints: ["tcp/10.0.0.1:7447"]}}')
     config = session_config(["tcp/127.0.0.1:1"], ["tcp/127.0.0.1:2"], zenoh_config=path, explicit=("listen",))
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+    # Always off: a receiver maps each sender's pool for good (issue 22).
+    assert json.loads(config.get_json("transport/shared_memory/enabled")) is False
     assert json.loads(config.get_json("listen/endpoints")) == ["tcp/127.0.0.1:1"]  # given: wins over the file
     assert json.loads(config.get_json("connect/endpoints")) == ["tcp/10.0.0.1:7447"]  # the file's
     assert json.loads(config.get_json("transport/link/rx/max_message_size")) == 16 << 20
