@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from vmci_stream.bench.takes import (
-    LAB_RIGS, TAKE_ENDINGS, KindCounts, ProcessMemory, TakeResult, TakesReport, offline_change_points, plan_takes,
+    LAB_RIGS, TAKE_ENDINGS, EventLatency, KindCounts, ProcessMemory, TakeResult, TakesReport, offline_change_points, plan_takes,
     rss_reference, take_of_time, take_streams,
 )
 from vmci_stream.stream.pipeline import SegmenterParams
@@ -39,7 +39,7 @@ def test_a_short_lab_day_loses_nothing_and_keeps_memory_flat(tmp_path: Path) -> 
         assert take["published"]["frames"] > 0 and take["published"]["labels"] == len(take["rigs"])
         assert take["published"]["events"] > 0 and take["published"]["metrics"] > 0
         assert take["view_channels_missing"] == [], take
-        assert take["events_match_offline"], take["comparison"]
+        assert take["events_match_offline"] and take["recorded_events_match_offline"], take["comparison"]
     assert report["memory_flat"], report["rss_growth_bytes"]
     assert report["passed"] and result.returncode == 0, result.stdout + result.stderr
     assert f"takes: {SHORT_DAY_TAKES}/{SHORT_DAY_TAKES}" in result.stderr  # progress, take by take
@@ -92,7 +92,9 @@ def _result(index: int, **changes: object) -> TakeResult:
     fields = dict(index=index, rigs=["lab1"], ending="end_of_stream", rate_hz=60.0, stream_s=2.0,
                   rss_after=ProcessMemory(serve=50 << 20, view=60 << 20, record=60 << 20), published=counts,
                   recorded=KindCounts(frames=10, labels=1, events=3, metrics=2), viewed=KindCounts(frames=10),
-                  view_channels_missing=[], events_offline=2, events_match_offline=True, comparison="equal")
+                  view_channels_missing=[], events_offline=2, events_match_offline=True,
+                  recorded_events_match_offline=True, comparison="equal", event_latency_ms=EventLatency.of([1.0, 2.0]),
+                  stalled=[])
     fields.update(changes)
     return TakeResult(**fields)  # type: ignore[arg-type]
 
@@ -100,13 +102,18 @@ def _result(index: int, **changes: object) -> TakeResult:
 def test_the_verdict_fails_a_lost_message_a_missing_channel_a_different_event_or_growth() -> None:
     def report(*results: TakeResult, growth_mb: int = 0) -> TakesReport:
         grown = ProcessMemory(serve=growth_mb << 20, view=0, record=0)
-        return TakesReport(takes=len(results), seed=0, speed=20.0, results=list(results), rss_reference_take=0,
+        return TakesReport(takes=len(results), seed=0, speed=20.0, stalls=[], results=list(results),
+                           rss_reference_take=0,
                            rss_growth_bytes=grown, rss_limit_bytes=5 << 20, wall_s=1.0)
 
     assert report(_result(0), _result(1)).passed
     assert report(_result(0), _result(1, recorded=KindCounts(frames=9, labels=1, events=3, metrics=2))).failed_takes == [1]
     assert report(_result(0, view_channels_missing=["vmci/lab1/metrics"])).failed_takes == [0]
     assert report(_result(0, events_match_offline=False)).failed_takes == [0]
+    assert report(_result(0, recorded_events_match_offline=False)).failed_takes == [0]
+    stalled = _result(0, stalled=["recorder"], recorded=KindCounts())
+    assert report(stalled).passed, "a stalled recorder may miss what it did not read; the events must still come"
+    assert report(_result(0, stalled=["recorder"], events_match_offline=False)).failed_takes == [0]
     grown = report(_result(0), growth_mb=6)
     assert not grown.failed_takes and not grown.memory_flat and not grown.passed
     totals = report(_result(0), _result(1)).as_json()["totals"]

@@ -35,7 +35,7 @@ from vmci_stream.bench.soak import (
     DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
     rss_bytes, soak_chunks, soak_simulation,
 )
-from vmci_stream.bench.takes import DEFAULT_MAX_S, DEFAULT_MIN_S, DEFAULT_TAKES, TakesReport
+from vmci_stream.bench.takes import DEFAULT_MAX_S, DEFAULT_MIN_S, DEFAULT_TAKES, Stall, TakesReport
 from vmci_stream.errors import InputError
 from vmci_stream.wire.frames import FrameBatcher, frames_per_message
 from vmci_stream.evaluation.event_sequence import EventSequence
@@ -287,6 +287,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                     f"(default {DEFAULT_MIN_S:g} {DEFAULT_MAX_S:g})")
     takes.add_argument("--speed", type=float, default=DEFAULT_SPEED,
                        help=f"the sources' pace, times real time (default {DEFAULT_SPEED:g}; 0: as fast as they can)")
+    takes.add_argument("--stall-recorder", type=float, metavar="S",
+                       help="stop the recorder's process (SIGSTOP) for S seconds from the middle take on")
+    takes.add_argument("--stall-view", type=float, metavar="S",
+                       help="the WebSocket client stops reading for S seconds from the middle take on")
     parser.add_argument("--keep", type=Path, metavar="DIR",
                         help="keep the segmenter's config, both logs and the recording in DIR (default: a temporary "
                              "directory, removed)")
@@ -338,9 +342,15 @@ def _main_takes(args: argparse.Namespace) -> int:
         print(f"vmci soak: --speed must be 0 or more, got {args.speed:g}", file=sys.stderr)
         return 2
 
+    stalls = [Stall(what=what, first_take=args.takes // 2, seconds=seconds)
+              for what, seconds in (("recorder", args.stall_recorder), ("view_client", args.stall_view)) if seconds]
+    if any(stall.seconds < 0 for stall in stalls):
+        print("vmci soak: a stall lasts 0 seconds or more", file=sys.stderr)
+        return 2
+
     def run(workdir: Path) -> TakesReport:
         return run_takes(args.takes, seed=args.seed, min_s=args.take_seconds[0], max_s=args.take_seconds[1],
-                         speed=args.speed, workdir=workdir, progress=sys.stderr)
+                         speed=args.speed, workdir=workdir, progress=sys.stderr, stalls=stalls)
 
     try:
         if args.keep is not None:

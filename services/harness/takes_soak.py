@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import signal
+import statistics
 import subprocess
 import sys
 import threading
@@ -35,7 +36,7 @@ from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopbac
 from vmci_stream.bench.soak import compare_events, rss_bytes
 from vmci_stream.events import ChangePoint
 from vmci_stream.bench.takes import (
-    KindCounts, ProcessMemory, RigTake, TakePlan, TakeResult, TakesReport, demo_name, growth, offline_change_points,
+    EventLatency, KindCounts, ProcessMemory, RigTake, Stall, TakePlan, TakeResult, TakesReport, demo_name, growth, offline_change_points,
     plan_takes, rss_reference, take_of_time, take_streams,
 )
 from vmci_stream.io.recording.reader import read_recording
@@ -87,13 +88,23 @@ class _Observer:
     metrics_take: dict[tuple[str, int, int], int] = field(default_factory=dict)
     """(rig, sequence, wall time) of every metrics message received -> its take."""
     dropped: int = 0
+    sent_ns: dict[tuple[str, int], int] = field(default_factory=dict)
+    """(rig, frame number) -> when the sources put it (``perf_counter_ns``), for the take in progress."""
+    latencies_ms: list[float] = field(default_factory=list)
+    """Each segment event of the take: from the put of the frame that decided it to its arrival here."""
+    streams: _StreamsByTake = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.streams = _StreamsByTake(self.takes)
 
     def begin(self, take: TakePlan) -> None:
         with self.changed:
             self.take, self.published = take, KindCounts()
             self.seen = {rig: _RigSeen() for rig in take.rigs}
+            self.sent_ns, self.latencies_ms = {}, []
 
     def on_sample(self, sample: zenoh.Sample) -> None:
+        arrived_ns = time.perf_counter_ns()
         try:
             message = decode_message(sample.payload.to_bytes())
         except PayloadError:
@@ -111,8 +122,12 @@ class _Observer:
                 if seen is not None:
                     seen.metrics.append((message.epoch, stamp_ns))
             elif isinstance(message, _EVENT_KINDS):
-                if take is not None and _event_take(self.takes, message) in (take.index, None):
+                if take is not None and self.streams.add(message) == take.index:
                     self.published.add("events")
+                if isinstance(message, SegmentEvent):
+                    sent = self.sent_ns.get((message.rig, message.trigger_frame_number))
+                    if sent is not None:
+                        self.latencies_ms.append((arrived_ns - sent) / 1e6)
                 if isinstance(message, EndOfStream) and seen is not None:
                     seen.ends += 1
                     seen.last_end_epoch = max(seen.last_end_epoch, message.epoch)
@@ -129,20 +144,55 @@ class _Observer:
                 self.changed.wait(min(left, 0.5))
 
 
-def _event_take(takes: list[TakePlan], message: SegmentEvent | StreamStarted | EndOfStream) -> int | None:
-    """The take of a message on the segments key by its stream time (an end of stream has none)."""
-    if isinstance(message, SegmentEvent):
-        return take_of_time(takes, round(message.time_s * 1e9))
-    if isinstance(message, StreamStarted):
-        return take_of_time(takes, message.first_time_ns)
-    return None
+class _StreamsByTake:
+    """The segments key's messages grouped by take, rig and stream (run, epoch), as they come: a stream start
+    and an event tell their take by their stream time, an end of stream by the start of its stream."""
+
+    def __init__(self, takes: list[TakePlan]) -> None:
+        self._takes = takes
+        self._started: dict[tuple[str, int, int], int] = {}
+        self.streams: dict[tuple[int, str], dict[tuple[int, int], list[SegmentEvent]]] = defaultdict(dict)
+
+    def add(self, message: SegmentEvent | StreamStarted | EndOfStream) -> int | None:
+        """The take of ``message`` (None if it holds none of the takes' times or its stream never started)."""
+        stream = (message.rig, message.run_id, message.epoch)
+        if isinstance(message, StreamStarted):
+            take = take_of_time(self._takes, message.first_time_ns)
+            if take is not None:
+                self._started[stream] = take
+                self.streams[(take, message.rig)][stream[1:]] = []
+            return take
+        if isinstance(message, SegmentEvent):
+            take = take_of_time(self._takes, round(message.time_s * 1e9))
+            if take is not None:
+                self.streams[(take, message.rig)].setdefault(stream[1:], []).append(message)
+            return take
+        return self._started.get(stream)
+
+    def differences(self, take: int, rigs: list[str], offline: dict[tuple[int, str], list[list[ChangePoint]]],
+                    rate_hz: float) -> list[str]:
+        """How ``take``'s streams differ from the offline path's, rig by rig (none: every event equal)."""
+        found = []
+        for rig in rigs:
+            parts = offline[(take, rig)]
+            live = list(self.streams[(take, rig)].values())
+            if len(live) != len(parts):
+                found.append(f"{rig}: {len(live)} streams, {len(parts)} sent")
+                continue
+            for number, (got, want) in enumerate(zip(live, parts, strict=True)):
+                comparison = compare_events(got, want, rate_hz)
+                if not comparison.match:
+                    found.append(f"{rig} stream {number}: {comparison.detail}")
+        return found
 
 
 class _Sources:
     """The rigs' publishers for one take, and the pace of their frames."""
 
-    def __init__(self, session: zenoh.Session, streams: list[RigTake], rate_hz: float, speed: float) -> None:
+    def __init__(self, session: zenoh.Session, streams: list[RigTake], rate_hz: float, speed: float,
+                 sent_ns: dict[tuple[str, int], int]) -> None:
         self._session = session
+        self._sent_ns = sent_ns
         self._streams = streams
         self._speed = speed
         self._frames = {s.rig: session.declare_publisher(frames_key(s.rig), encoding=encodings.FRAME,
@@ -172,10 +222,17 @@ class _Sources:
                 for stream in self._streams:
                     payloads = stream.parts[part].payloads
                     if index < len(payloads):
-                        self._send(stream.rig, batchers[stream.rig].add(payloads[index]))
+                        payload = batchers[stream.rig].add(payloads[index])
+                        if payload is not None:
+                            self._frames[stream.rig].put(payload)
+                            # A restarted source numbers its frames again: the latest put of a number is the one.
+                            self._sent_ns[(stream.rig, stream.parts[part].frame_numbers[index])] = (
+                                time.perf_counter_ns())
                         self.published.add("frames")
             for stream in self._streams:
-                self._send(stream.rig, batchers[stream.rig].end_stream())
+                held = batchers[stream.rig].end_stream()
+                if held is not None:
+                    self._frames[stream.rig].put(held)
             offset_s += length / self._rate_hz
         if ending != "silence":
             for stream in self._streams:
@@ -184,19 +241,51 @@ class _Sources:
                 self._frames[stream.rig].put(encode_message(end), encoding=encodings.JSON)
                 self.published.add("frames")
 
-    def _send(self, rig: str, payload: bytes | None) -> None:
-        if payload is not None:
-            self._frames[rig].put(payload)
-
     def close(self) -> None:
         for publisher in self._frames.values():
             publisher.undeclare()
 
 
+class _Stalls:
+    """Consumers stopped for a while from a given take on: the recorder's process (SIGSTOP, as a laptop that
+    sleeps) or the WebSocket client's reading (as a frozen browser tab)."""
+
+    def __init__(self, stalls: list[Stall]) -> None:
+        self.stalls = stalls
+        self._until: dict[str, float] = {}
+        self._timers: list[threading.Timer] = []
+
+    def begin_take(self, take: int, recorder: subprocess.Popen[bytes], watcher: FoxgloveWatcher) -> None:
+        for stall in self.stalls:
+            if stall.first_take != take:
+                continue
+            if stall.what == "recorder":
+                recorder.send_signal(signal.SIGSTOP)
+                resume: Callable[[], None] = lambda: recorder.send_signal(signal.SIGCONT)  # noqa: E731
+            else:
+                watcher.pause()
+                resume = watcher.resume
+            self._until[stall.what] = time.monotonic() + stall.seconds
+            timer = threading.Timer(stall.seconds, resume)
+            timer.start()
+            self._timers.append(timer)
+
+    def active(self, since: float) -> list[str]:
+        """The consumers stalled at some time from ``since`` (``time.monotonic``) until now."""
+        return sorted(what for what, until in self._until.items() if until > since)
+
+    def cancel(self) -> None:
+        for timer in self._timers:
+            if timer.is_alive():
+                timer.cancel()
+                timer.function()  # a stopped process must not be left stopped
+
+
 def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float, workdir: Path,
-              progress: TextIO) -> TakesReport:
+              progress: TextIO, stalls: list[Stall] | None = None) -> TakesReport:
     started_at = time.perf_counter()
     takes = plan_takes(count, seed, min_s, max_s)
+    stalled = _Stalls(stalls or [])
     endpoint = free_loopback_endpoint()
     config = ServiceConfig(metrics_interval_s=METRICS_INTERVAL_S, idle_end_s=IDLE_END_S,
                            evict_after_s=EVICT_AFTER_S, zenoh=ZenohSettings(listen=[endpoint]))
@@ -230,10 +319,12 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
             processes.check_alive(("segmenter", "recorder", "viewer"))
 
         for take in takes:
+            take_started = time.monotonic()
+            stalled.begin_take(take.index, record, watcher)
             observer.begin(take)
             viewed_before = watcher.counts()
             streams = take_streams(take, config.clock_change_frames)
-            sources = _Sources(session, streams, take.rate_hz, speed)
+            sources = _Sources(session, streams, take.rate_hz, speed, observer.sent_ns)
             try:
                 sources.run(take.ending)
             finally:
@@ -247,6 +338,9 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
             final = {rig: seen.final_metrics_ns() for rig, seen in observer.seen.items()}
             _wait_relayed(watcher, final, alive)
             viewed = watcher.counts() - viewed_before
+            with observer.changed:
+                differences = observer.streams.differences(take.index, list(take.rigs), offline,
+                                                           config.segmenter.rate_hz)
             memory = ProcessMemory(serve=rss_bytes(serve.pid), view=rss_bytes(view.pid), record=rss_bytes(record.pid))
             results.append(TakeResult(
                 index=take.index, rigs=list(take.rigs), ending=take.ending, rate_hz=take.rate_hz,
@@ -257,7 +351,9 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
                 view_channels_missing=sorted(f"{KEY_PREFIX}/{rig}/{channel}" for rig in take.rigs
                                              for channel in VIEW_CHANNELS if not viewed[f"{KEY_PREFIX}/{rig}/{channel}"]),
                 events_offline=sum(len(points) for rig in take.rigs for points in offline[(take.index, rig)]),
-                events_match_offline=False, comparison="not compared yet"))
+                events_match_offline=not differences, recorded_events_match_offline=False,
+                comparison="; ".join(differences) or "every event equal",
+                event_latency_ms=EventLatency.of(observer.latencies_ms), stalled=stalled.active(take_started)))
             _progress(progress, take, count, memory, started_at, results[-1])
         for subscriber in subscribers:
             subscriber.undeclare()
@@ -267,6 +363,7 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
         except subprocess.TimeoutExpired:
             raise SoakError(f"the recorder did not stop within {STALL_S:g} s: {processes.log_tail('recorder')}") from None
     finally:
+        stalled.cancel()
         if watcher is not None:
             watcher.close()
         processes.stop()
@@ -275,7 +372,7 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
 
     _score_recording(recording_path, takes, results, offline, observer.metrics_take, config.segmenter.rate_hz)
     reference = rss_reference(count)
-    return TakesReport(takes=count, seed=seed, speed=speed, results=results, rss_reference_take=reference,
+    return TakesReport(takes=count, seed=seed, speed=speed, stalls=stalled.stalls, results=results, rss_reference_take=reference,
                        rss_growth_bytes=growth(results[-1].rss_after, results[reference].rss_after),
                        rss_limit_bytes=RSS_LIMIT_BYTES, wall_s=time.perf_counter() - started_at)
 
@@ -322,12 +419,11 @@ def _viewed_counts(viewed: dict[str, int], rigs: tuple[str, ...]) -> KindCounts:
 
 
 def _score_recording(path: Path, takes: list[TakePlan], results: list[TakeResult],
-                     offline: dict[tuple[int, str], list[list[ChangePoint]]], metrics_take: dict[tuple[str, int, int], int],
-                     rate_hz: float) -> None:
-    """Each take's recorded messages counted by kind, and its events compared with the offline path's."""
+                     offline: dict[tuple[int, str], list[list[ChangePoint]]],
+                     metrics_take: dict[tuple[str, int, int], int], rate_hz: float) -> None:
+    """Each take's recorded messages counted by kind, and its recorded events compared with the offline path's."""
     recording = read_recording(path)
-    started_take: dict[tuple[str, int, int], int] = {}
-    events: dict[tuple[int, str], dict[tuple[int, int], list[SegmentEvent]]] = defaultdict(dict)
+    streams = _StreamsByTake(takes)
     demos = {demo_name(take, rig): take.index for take in takes for rig in take.rigs}
     for item in recording.messages:
         message = item.message
@@ -341,33 +437,15 @@ def _score_recording(path: Path, takes: list[TakePlan], results: list[TakeResult
             take, kind = metrics_take.get((message.rig, message.sequence, message.wall_time_ns)), "metrics"
         elif isinstance(message, EndOfStream) and item.topic.endswith("/frames"):
             take = demos.get(message.demo or "")
-        elif isinstance(message, StreamStarted):
-            take, kind = take_of_time(takes, message.first_time_ns), "events"
-            if take is not None:
-                started_take[(message.rig, message.run_id, message.epoch)] = take
-                events[(take, message.rig)][(message.run_id, message.epoch)] = []
-        elif isinstance(message, SegmentEvent):
-            take, kind = take_of_time(takes, round(message.time_s * 1e9)), "events"
-            if take is not None:
-                events[(take, message.rig)].setdefault((message.run_id, message.epoch), []).append(message)
-        elif isinstance(message, EndOfStream):
-            take, kind = started_take.get((message.rig, message.run_id, message.epoch)), "events"
+        elif isinstance(message, _EVENT_KINDS):
+            take, kind = streams.add(message), "events"
         if take is not None and take < len(results):
             results[take].recorded.add(kind)
     for result in results:
-        comparisons = []
-        for rig in result.rigs:
-            parts = offline[(result.index, rig)]
-            live = list(events[(result.index, rig)].values())
-            if len(live) != len(parts):
-                comparisons.append(f"{rig}: {len(live)} streams recorded, {len(parts)} sent")
-                continue
-            for number, (got, want) in enumerate(zip(live, parts, strict=True)):
-                comparison = compare_events(got, want, rate_hz)
-                if not comparison.match:
-                    comparisons.append(f"{rig} stream {number}: {comparison.detail}")
-        result.events_match_offline = not comparisons
-        result.comparison = "; ".join(comparisons) or f"all {result.events_offline} events equal"
+        differences = streams.differences(result.index, result.rigs, offline, rate_hz)
+        result.recorded_events_match_offline = not differences
+        if differences:
+            result.comparison += "; recorded: " + "; ".join(differences)
 
 
 def _progress(out: TextIO, take: TakePlan, count: int, memory: ProcessMemory, started_at: float,
@@ -380,10 +458,19 @@ def _progress(out: TextIO, take: TakePlan, count: int, memory: ProcessMemory, st
 
 def print_report(report: TakesReport, out: TextIO = sys.stdout) -> None:
     totals = report.totals()
+    latencies = [r.event_latency_ms.p99 for r in report.results if r.event_latency_ms.p99 is not None]
     growth_ = report.rss_growth_bytes
     print(f"soak: {report.takes} takes in {report.wall_s:.0f} s wall (sources at {report.speed:g}x real time)", file=out)
     for side in ("published", "recorded", "viewed"):
         print(f"  {side}: " + ", ".join(f"{count} {kind}" for kind, count in totals[side].items()), file=out)
+    if latencies:
+        print(f"  frame put to event arrival, p99 per take: median {statistics.median(latencies):.1f} ms, worst "
+              f"{max(latencies):.1f} ms", file=out)
+    for stall in report.stalls:
+        during = [r for r in report.results if stall.what in r.stalled]
+        worst = max((r.event_latency_ms.max or 0.0 for r in during), default=0.0)
+        print(f"  {stall.what} stalled {stall.seconds:g} s from take {stall.first_take + 1}: {len(during)} takes, "
+              f"worst event latency {worst:.1f} ms", file=out)
     print(f"  RSS growth from take {report.rss_reference_take + 1} to {report.takes}: serve "
           f"{growth_.serve / 2**20:+.1f}, view {growth_.view / 2**20:+.1f}, record {growth_.record / 2**20:+.1f} MiB "
           f"(limit {report.rss_limit_bytes / 2**20:g})", file=out)

@@ -96,6 +96,7 @@ class StreamPart:
     """One stream the service must see: the frames a source sends, from ``accepted_from`` on accepted."""
 
     payloads: list[bytes]
+    frame_numbers: list[int]
     time_ns: list[int]
     positions_mm: list[list[float]]
     accepted_from: int
@@ -146,7 +147,7 @@ def _part(rig: str, rate_hz: float, numbers: list[int], time_ns: list[int], posi
           accepted_from: int) -> StreamPart:
     payloads = [encode_frame_values(rig, number, ns, rate_hz, _NAMES, position)
                 for number, ns, position in zip(numbers, time_ns, positions, strict=True)]
-    return StreamPart(payloads, time_ns, positions, accepted_from)
+    return StreamPart(payloads, numbers, time_ns, positions, accepted_from)
 
 
 def offline_change_points(part: StreamPart, params: SegmenterParams, rate_hz: float) -> list[ChangePoint]:
@@ -181,6 +182,31 @@ class ProcessMemory(msgspec.Struct, frozen=True, kw_only=True):
     record: int
 
 
+class EventLatency(msgspec.Struct, frozen=True, kw_only=True):
+    """From the put of the frame that decided an event to the event's arrival at a subscriber, in ms."""
+
+    events: int
+    p50: float | None = None
+    p99: float | None = None
+    max: float | None = None
+
+    @classmethod
+    def of(cls, values_ms: Sequence[float]) -> EventLatency:
+        if not values_ms:
+            return cls(events=0)
+        p50, p99 = np.percentile(values_ms, [50, 99]).tolist()
+        return cls(events=len(values_ms), p50=round(p50, 3), p99=round(p99, 3), max=round(max(values_ms), 3))
+
+
+class Stall(msgspec.Struct, frozen=True, kw_only=True):
+    """A consumer that stopped reading: ``recorder`` (its process stopped, SIGSTOP) or ``view_client`` (the
+    WebSocket client stops reading its socket)."""
+
+    what: Literal["recorder", "view_client"]
+    first_take: int
+    seconds: float
+
+
 class TakeResult(msgspec.Struct, kw_only=True):
     """One take, as ``vmci soak --takes --json`` reports it."""
 
@@ -200,8 +226,14 @@ class TakeResult(msgspec.Struct, kw_only=True):
     view_channels_missing: Annotated[list[str], Meta(description=(
         "topics of this take's rigs on which the WebSocket client received nothing during the take"))]
     events_offline: int
-    events_match_offline: bool
+    events_match_offline: Annotated[bool, Meta(description=(
+        "every event a subscriber beside the recorder received (as a controller would) equals the offline path's"))]
+    recorded_events_match_offline: Annotated[bool, Meta(description="so do the recorded ones")]
     comparison: str
+    event_latency_ms: Annotated[EventLatency, Meta(description=(
+        "segment events at this process, a subscriber beside the recorder and the viewer: from the put of the "
+        "frame that decided each to its arrival"))]
+    stalled: Annotated[list[str], Meta(description="consumers that were not reading during (part of) this take")]
 
     @property
     def recorded_everything(self) -> bool:
@@ -209,7 +241,8 @@ class TakeResult(msgspec.Struct, kw_only=True):
 
     @property
     def passed(self) -> bool:
-        return self.recorded_everything and not self.view_channels_missing and self.events_match_offline
+        return (self.recorded_everything and self.recorded_events_match_offline and not self.view_channels_missing
+                and self.events_match_offline)
 
 
 class TakesReport(msgspec.Struct, kw_only=True):
@@ -218,6 +251,7 @@ class TakesReport(msgspec.Struct, kw_only=True):
     takes: int
     seed: int
     speed: Annotated[float, Meta(description="stream seconds per wall second the sources keep (0: no pacing)")]
+    stalls: list[Stall]
     results: list[TakeResult]
     rss_reference_take: Annotated[int, Meta(description=(
         "the take whose RSS the last one's is compared with (20, or the middle of a shorter run)"))]
@@ -227,7 +261,10 @@ class TakesReport(msgspec.Struct, kw_only=True):
 
     @property
     def failed_takes(self) -> list[int]:
-        return [result.index for result in self.results if not result.passed]
+        """Takes that lost a message, a view channel or an event; a stalled consumer may lose what it did not
+        read (and must say so), so those takes are judged on their events only."""
+        return [result.index for result in self.results
+                if not (result.passed or (result.stalled and result.events_match_offline))]
 
     @property
     def memory_flat(self) -> bool:
