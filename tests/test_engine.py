@@ -12,6 +12,7 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.model.baselines import LocalMinimumDetector
 from vmci_stream.model.engine import ModelPriors, VmciSegmenter
 from vmci_stream.model.evidence import RegressionPrior
+from vmci_stream.model.reference import reference_settings
 from vmci_stream.sim.simulate import SimulationParams, iter_demonstration_chunks, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter, segment
 
@@ -186,12 +187,12 @@ def test_params_name_the_bad_field(field, value):
 
 # ---------------------------------------------- generic checks on every estimator
 def _engine(**overrides):
-    return VmciSegmenter(PRIORS, **{"hazard": 0.05, "max_segment_samples": 40, **overrides})
+    return VmciSegmenter(PRIORS, reference_settings(**{"hazard": 0.05, "max_segment_samples": 40, **overrides}))
 
 
 ESTIMATORS = {
     "vmci": lambda seed=0: _engine(seed=seed),
-    "mci": lambda seed=0: VmciSegmenter(ModelPriors(PRIORS.position, None), hazard=0.05, max_segment_samples=40, seed=seed),
+    "mci": lambda seed=0: VmciSegmenter(ModelPriors(PRIORS.position, None), reference_settings(0.05, 40, seed=seed)),
     "exact": lambda seed=0: _engine(particles=None, seed=seed),
 }
 

@@ -69,7 +69,7 @@ def test_evidence_is_vectorised_over_segments(cases):
 
 
 def test_basis_table_equals_design_on_a_uniform_grid():
-    table = speed_basis_table(12)
+    table = speed_basis_table(12, (0.25, 0.5, 0.75), "rbf")  # the paper's bells
     for n in (1, 2, 5, 12):
         x = 3.0 + 0.05 * np.arange(n)
         for q in (1, 2, 3):

@@ -9,7 +9,7 @@ import pytest
 
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.model.engine import VmciSegmenter
-from vmci_stream.model.reference import reference_inputs
+from vmci_stream.model.reference import reference_inputs, reference_settings
 from vmci_stream.stream.pipeline import SegmenterParams, segment
 
 
@@ -42,7 +42,7 @@ def test_log_map_trace_and_argmax(unfiltered, dataset_dir):
         recording = read_tsv(dataset_dir / f"{demo['name']}.tsv")
         inputs = reference_inputs(recording.time_s[::3], recording.marker("Hand top")[::3])
         T = inputs.time_s.size
-        engine = VmciSegmenter(inputs.priors, hazard=inputs.hazard, max_segment_samples=T, particles=None)
+        engine = VmciSegmenter(inputs.priors, reference_settings(inputs.hazard, T, particles=None))
         for k in range(T - 1):
             engine.update(inputs.time_s[k], inputs.position[k], inputs.speed_scaled[k])
             log_map, j, q = engine.map_trace()

@@ -10,6 +10,7 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
 from vmci_stream.model.baselines import LocalMinimumDetector
 from vmci_stream.model.engine import ModelPriors, VmciSegmenter
 from vmci_stream.model.evidence import RegressionPrior
+from vmci_stream.model.reference import reference_settings
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter, segment
 
@@ -30,16 +31,16 @@ def _engine_samples(demonstration):
 
 
 SEGMENTERS = {
-    "vmci, bounded lag": (lambda: VmciSegmenter(PRIORS, hazard=0.05, max_segment_samples=40, min_segment_samples=6,
-                                                decision_lag=6, decision_reach=3, refine_samples=3, seed=1),
+    "vmci, bounded lag": (lambda: VmciSegmenter(PRIORS, reference_settings(
+        0.05, 40, min_segment_samples=6, decision_lag=6, decision_reach=3, refine_samples=3, seed=1)),
                           lambda s, x: s.update(*x), _engine_samples),
-    "vmci, agreement, tentative": (lambda: VmciSegmenter(PRIORS, hazard=0.05, max_segment_samples=40,
-                                                         min_segment_samples=6, tentative=True, tentative_hold=2),
+    "vmci, agreement, tentative": (lambda: VmciSegmenter(PRIORS, reference_settings(
+        0.05, 40, min_segment_samples=6, tentative=True, tentative_hold=2)),
                                    lambda s, x: s.update(*x), _engine_samples),
-    "vmci, rest model": (lambda: VmciSegmenter(PRIORS, hazard=0.05, max_segment_samples=40, min_segment_samples=6,
-                                               decision_lag=6, rest_model=True),
+    "vmci, rest model": (lambda: VmciSegmenter(PRIORS, reference_settings(
+        0.05, 40, min_segment_samples=6, decision_lag=6, rest_model=True)),
                          lambda s, x: s.update(*x), _engine_samples),
-    "mci": (lambda: VmciSegmenter(ModelPriors(PRIORS.position, None), hazard=0.05, max_segment_samples=40),
+    "mci": (lambda: VmciSegmenter(ModelPriors(PRIORS.position, None), reference_settings(0.05, 40)),
             lambda s, x: s.update(*x), _engine_samples),
     "locmin": (lambda: LocalMinimumDetector(2), lambda s, x: s.update(*x),
                lambda demo: [(float(v),) for v in demo[2]]),
@@ -69,7 +70,7 @@ def _emits(make, step, samples) -> list:
 
 
 def test_state_bytes_check_catches_an_uncounted_list():
-    segmenter = VmciSegmenter(PRIORS, hazard=0.05, max_segment_samples=40, tentative=True)
+    segmenter = VmciSegmenter(PRIORS, reference_settings(0.05, 40, tentative=True))
     check_state_bytes_counts_everything(segmenter)
     segmenter.forgotten = list(range(1000))
     assert reachable_state_bytes(segmenter) > segmenter.state_bytes
@@ -80,8 +81,8 @@ def test_state_bytes_check_catches_an_uncounted_list():
 def test_reused_input_buffer_gives_the_same_change_points(demonstration):
     """update() used to keep the caller's array as the previous position."""
     samples = _engine_samples(demonstration)
-    fresh = VmciSegmenter(PRIORS, hazard=0.05, max_segment_samples=40)
-    reused = VmciSegmenter(PRIORS, hazard=0.05, max_segment_samples=40)
+    fresh = VmciSegmenter(PRIORS, reference_settings(0.05, 40))
+    reused = VmciSegmenter(PRIORS, reference_settings(0.05, 40))
     buffer = np.empty(3)
     expected, got = [], []
     for t, position, speed in samples:

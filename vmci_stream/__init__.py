@@ -19,7 +19,7 @@ __version__ = "0.1.0"
 
 _HOMES: dict[str, str] = {
     "StreamSegmenter": "vmci_stream.stream.pipeline",
-    "SegmenterParams": "vmci_stream.stream.pipeline",
+    "SegmenterParams": "vmci_stream.params",
     "segment": "vmci_stream.stream.pipeline",
     "VmciSegmenter": "vmci_stream.model.engine",
     "ChangePoint": "vmci_stream.events",
@@ -51,7 +51,8 @@ if TYPE_CHECKING:
     from vmci_stream.labelling.examples import gallery_from_demos
     from vmci_stream.labelling.gallery import Gallery, read_gallery
     from vmci_stream.model.engine import VmciSegmenter
-    from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter, segment
+    from vmci_stream.params import SegmenterParams
+    from vmci_stream.stream.pipeline import StreamSegmenter, segment
 
 
 def __getattr__(name: str) -> object:

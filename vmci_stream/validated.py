@@ -35,3 +35,23 @@ class ValidatedStruct(msgspec.Struct, metaclass=_ValidatingMeta, frozen=True, fo
     def replace(self, **changes: Any) -> Self:
         """A copy with ``changes``, validated (``msgspec.structs.replace`` would not check them)."""
         return type(self)(**{**msgspec.structs.asdict(self), **changes})
+
+
+def checked(value: object, kind: Any, name: str) -> Any:
+    """``value`` converted to ``kind`` (a type with msgspec constraints, often ``Annotated``) as a struct's field
+    would be, or a ValueError naming ``name``: a field's rule, applied where a value comes without its struct.
+
+    Examples
+    --------
+    >>> from typing import Annotated
+    >>> checked((0.5,), tuple[Annotated[float, msgspec.Meta(gt=0, lt=1)], ...], "peaks")
+    (0.5,)
+    >>> checked((1.5,), tuple[Annotated[float, msgspec.Meta(gt=0, lt=1)], ...], "peaks")
+    Traceback (most recent call last):
+    ...
+    ValueError: peaks: Expected `float` < 1.0 - at `$[0]`
+    """
+    try:
+        return msgspec.convert(value, kind)
+    except msgspec.ValidationError as error:
+        raise ValueError(f"{name}: {error}") from None

@@ -15,7 +15,7 @@ from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, evaluat
 from vmci_stream.evaluation.table import format_paper_table, run_table
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.labelling.gallery import check_rate, read_gallery
-from vmci_stream.stream.pipeline import SegmenterParams
+from vmci_stream.params import DEFAULT_PARAMS, SegmenterParams
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,12 +25,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bparhmm and probs are the paper's batch baselines (offline, slow: minutes)")
     parser.add_argument("--offline", action="store_true",
                         help="whole-recording preprocessing and priors of the published implementation (not causal)")
-    parser.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="segmentation rate (default 20)")
+    parser.add_argument("--rate", type=float, default=DEFAULT_PARAMS.rate_hz, metavar="HZ",
+                        help="segmentation rate (default %(default)g)")
     parser.add_argument("--margin", type=float, default=0.3, metavar="S", help="true-positive margin (default 0.3 s)")
     parser.add_argument("--window", type=float, default=0.2, metavar="S", help="locMin window (default 0.2 s)")
     parser.add_argument("--hand-marker", default=HAND_MARKER, help=f"marker used as the hand (default '{HAND_MARKER}')")
-    parser.add_argument("--particles", type=int, default=100, help="particles N; 0 keeps all (exact MAP)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--particles", type=int, default=DEFAULT_PARAMS.particles,
+                        help="particles N; 0 keeps all (exact MAP) (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=DEFAULT_PARAMS.seed)
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="set a segmenter parameter (JSON value or plain string), e.g. decision_lag_s=null "
                              "(the agreement rule), priors=warmup, speed_profile=rbf, position_frame=origin; repeatable")

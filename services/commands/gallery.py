@@ -12,6 +12,7 @@ from vmci_stream.labelling.distance import DISTANCES
 from vmci_stream.labelling.examples import gallery_from_demos
 from vmci_stream.labelling.features import DEFAULT_POINTS
 from vmci_stream.labelling.gallery import write_gallery
+from vmci_stream.params import DEFAULT_PARAMS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,7 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how segments are compared with the examples (default euclidean)")
     parser.add_argument("--points", type=int, default=DEFAULT_POINTS,
                         help=f"points of each resampled trajectory (default {DEFAULT_POINTS}: start and end)")
-    parser.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="segmentation rate (default 20)")
+    parser.add_argument("--rate", type=float, default=DEFAULT_PARAMS.rate_hz, metavar="HZ",
+                        help="segmentation rate (default %(default)g)")
     parser.add_argument("--hand-marker", default=HAND_MARKER)
 
 

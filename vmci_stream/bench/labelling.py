@@ -11,7 +11,8 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
 from vmci_stream.labelling.classifier import NearestNeighbour, StreamLabeller
 from vmci_stream.labelling.distance import Distance
 from vmci_stream.labelling.examples import gallery_from_demos
-from vmci_stream.stream.pipeline import SegmenterParams, segment
+from vmci_stream.params import SegmenterParams
+from vmci_stream.stream.pipeline import segment
 
 GALLERY_DEMOS = ("subject1_run1", "subject1_run2", "subject1_run3")
 CONFIGURATIONS: tuple[tuple[Distance, int, int], ...] = (("euclidean", 2, 1), ("euclidean", 2, 3),

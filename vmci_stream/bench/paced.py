@@ -20,8 +20,9 @@ import numpy as np
 
 from vmci_stream.bench.stream_load import LoadSource
 from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.params import SegmenterParams
 from vmci_stream.service.rig_stream import Outcome, RigStream
-from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import StreamSegmenter
 from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, frames_per_message
 
 _RIG = "paced"

@@ -11,8 +11,9 @@ import numpy as np
 
 from vmci_stream.bench.labelling import time_labelling
 from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
+from vmci_stream.params import SegmenterParams
 from vmci_stream.sim.simulate import SimulationParams, iter_demonstration_chunks
-from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import StreamSegmenter
 
 
 

@@ -22,8 +22,9 @@ from msgspec import Meta
 
 from vmci_stream.events import ChangePoint
 from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.params import SegmenterParams
 from vmci_stream.sim.simulate import SimulationParams, iter_demonstration_chunks
-from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import StreamSegmenter
 from vmci_stream.wire.frames import encode_frame_values
 from vmci_stream.wire.messages import SegmentEvent
 

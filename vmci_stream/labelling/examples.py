@@ -21,6 +21,7 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER, QtmRecording, read_tsv
 from vmci_stream.labelling.distance import Distance
 from vmci_stream.labelling.features import DEFAULT_POINTS, trajectory_features
 from vmci_stream.labelling.gallery import Gallery, GalleryExample, make_gallery
+from vmci_stream.params import DEFAULT_PARAMS
 from vmci_stream.stream.signal import Downsampler
 
 PART_SUFFIX = "_part"
@@ -71,7 +72,8 @@ def labelled_spans(segments: Sequence[LabelSegment], first_frame: int, decimatio
     return sorted(spans, key=lambda span: (span.start_index, span.end_index))
 
 
-def hand_samples(recording: QtmRecording, hand_marker: str = HAND_MARKER, rate_hz: float = 20.0) -> np.ndarray:
+def hand_samples(recording: QtmRecording, hand_marker: str = HAND_MARKER,
+                 rate_hz: float = DEFAULT_PARAMS.rate_hz) -> np.ndarray:
     """The hand marker at the segmentation rate through the stream's anti-aliasing filter (mm, ``n x 3``):
     the positions :class:`~vmci_stream.stream.pipeline.StreamSegmenter` keeps, for a recording without
     occlusions (occluded frames are interpolated linearly here, as the stream bridges short gaps)."""
@@ -105,7 +107,8 @@ class LabelledDemo:
         return self.positions_mm[span.start_index:span.end_index + 1]
 
 
-def read_labelled_demo(tsv_path: str | Path, hand_marker: str = HAND_MARKER, rate_hz: float = 20.0) -> LabelledDemo:
+def read_labelled_demo(tsv_path: str | Path, hand_marker: str = HAND_MARKER,
+                       rate_hz: float = DEFAULT_PARAMS.rate_hz) -> LabelledDemo:
     """A QTM TSV and its labels (``<stem>_manually_segmented.json`` beside it)."""
     tsv_path = Path(tsv_path)
     recording = read_tsv(tsv_path)
@@ -122,7 +125,7 @@ def gallery_from_demos(
     distance: Distance = "euclidean",
     points: int = DEFAULT_POINTS,
     hand_marker: str = HAND_MARKER,
-    rate_hz: float = 20.0,
+    rate_hz: float = DEFAULT_PARAMS.rate_hz,
 ) -> Gallery:
     """At most ``per_class`` examples of each class: the first ones, demonstrations in the order given."""
     if per_class < 1:

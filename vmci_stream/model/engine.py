@@ -25,12 +25,12 @@ import numpy as np
 
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
-from vmci_stream.model.evidence import PAPER_PEAKS, SpeedProfile
 from vmci_stream.model.backpointers import BackPointerWindow
 from vmci_stream.model.decision import Decision, DecisionRule
 from vmci_stream.model.pcg64 import Pcg64
 from vmci_stream.model.hypotheses import ModelPriors, HypothesisSet, speed_tables
 from vmci_stream.model.readout import ChangePointReadout
+from vmci_stream.params import DEFAULT_PARAMS, EngineSettings
 
 __all__ = ["ModelPriors", "VmciSegmenter", "speed_tables"]
 
@@ -43,56 +43,12 @@ class VmciSegmenter:
     Parameters
     ----------
     priors
-        Segment-model priors in the units of the samples given to :meth:`update`.
-    hazard
-        Segment-length prior ``p`` of the geometric law (mean length ``1/p`` samples).
-    max_segment_samples
-        ``L_max``: longest segment; also the length of the ring buffers.
-    particles
-        ``N``, most hypotheses kept after each step; ``None`` keeps all (exact MAP).
-    alpha
-        Relative weight (of the best hypothesis) below which a hypothesis is dropped.
-    min_segment_samples
-        Shortest segment the MAP may choose (1 reproduces the reference, which merges
-        length-1 segments in its read-out; this class does the same merge when it is 1).
-    peaks
-        Where in the segment each of the ``Q`` speed models peaks (the paper: 1/4, 1/2, 3/4
-        of the span); ignored for MCI.
-    speed_profile
-        ``"rbf"``: the paper's Gaussian bump; ``"minimum_jerk"``: a bell that vanishes at the
-        segment's ends (see :func:`~vmci_stream.model.evidence.speed_basis_table`).
-    seed
-        Seed of the resampling RNG.
-    tentative
-        Also announce the current MAP's newest change point as tentative once it has stayed
-        within ``min_segment_samples`` of where it first appeared for ``tentative_hold``
-        samples. When the settled chain passes it, a final change point within that distance
-        confirms it (its final event is the confirmation); otherwise a retracted event
-        withdraws it.
-    tentative_hold
-        Samples a MAP change point must stay put before it is announced as tentative.
-    refine_samples
-        Report each change point at the slowest sample within this many samples of the MAP
-        boundary (0: as inferred). The AR(1) position model sees a movement's smooth onset
-        as rest for a few samples, so its boundaries trail the speed minimum that separates
-        two building blocks; the inference itself is unchanged.
-    position_frame
-        ``"origin"``: the AR(1) position model ``p_k = B' p_k-1`` in the coordinates given
-        (the reference). ``"goal"``: the same model in coordinates centred on the segment's
-        newest sample, ``p_k - g = B' (p_k-1 - g)``: a goal-directed movement converges on
-        where it ends, and the fit no longer depends on where the world origin is.
-    decision_lag
-        ``None``: a change point is final when every alive hypothesis agrees on it (the
-        reference). Otherwise the bounded-lag rule of :mod:`~vmci_stream.model.decision`: every
-        change point is decided at most this many samples after it.
-    decision_epsilon
-        The bounded-lag rule makes a change point final early once hypotheses holding
-        ``1 - epsilon`` of the weight have a change point within ``decision_reach`` of it.
-    decision_reach
-        Change points this near each other are one boundary for the bounded-lag rule.
-    rest_model
-        Also consider rest segments (speed constant, no bell) beside the bells; their events
-        report centre 0.
+        Segment-model priors in the units of the samples given to :meth:`update`; without a speed
+        prior (``priors.speed`` None) the segmenter is MCI.
+    settings
+        What it runs with, in samples (:class:`~vmci_stream.params.EngineSettings`, which says what each
+        setting does; checked when it was built): by default the product's, ``SegmenterParams().engine()``
+        (at 20 Hz); the published implementation's are :func:`~vmci_stream.model.reference.reference_settings`.
 
     Examples
     --------
@@ -100,7 +56,7 @@ class VmciSegmenter:
     >>> from vmci_stream.model.evidence import RegressionPrior
     >>> priors = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.eye(3)),
     ...                      RegressionPrior(np.eye(2), 3.0, np.eye(1)))
-    >>> seg = VmciSegmenter(priors, hazard=0.05, max_segment_samples=60)
+    >>> seg = VmciSegmenter(priors)  # the product's settings at 20 Hz
     >>> t = np.arange(120) * 0.05
     >>> speed = np.abs(np.sin(np.pi * t / 1.5)) * 3
     >>> position = np.cumsum(speed)[:, None] * np.array([0.1, 0.05, 0.0]) / 3
@@ -110,87 +66,39 @@ class VmciSegmenter:
     True
     """
 
-    def __init__(
-        self,
-        priors: ModelPriors,
-        *,
-        hazard: float,
-        max_segment_samples: int,
-        particles: int | None = 100,
-        alpha: float = 1e-20,
-        min_segment_samples: int = 1,
-        peaks: tuple[float, ...] = PAPER_PEAKS,
-        speed_profile: SpeedProfile = "rbf",
-        seed: int = 0,
-        tentative: bool = False,
-        tentative_hold: int = 5,
-        refine_samples: int = 0,
-        position_frame: str = "origin",
-        decision_lag: int | None = None,
-        decision_epsilon: float = 0.1,
-        decision_reach: int = 0,
-        rest_model: bool = False,
-    ) -> None:
-        if not 0 < hazard < 1:
-            raise ValueError(f"hazard must be in (0, 1), got {hazard}")
-        if not (isinstance(max_segment_samples, int) and max_segment_samples >= 2):
-            raise ValueError(f"max_segment_samples must be an integer >= 2, got {max_segment_samples!r}")
-        if particles is not None and not (isinstance(particles, int) and particles >= 1):
-            raise ValueError(f"particles must be a positive integer or None, got {particles!r}")
-        if not 0 < alpha < 1:
-            raise ValueError(f"alpha must be in (0, 1), got {alpha}")
-        if not (isinstance(min_segment_samples, int) and 1 <= min_segment_samples < max_segment_samples):
-            raise ValueError(
-                f"min_segment_samples must be an integer in [1, max_segment_samples), got {min_segment_samples!r}"
-            )
-        peaks = tuple(float(m) for m in peaks)
-        if not peaks or not all(0 < m < 1 for m in peaks):
-            raise ValueError(f"peaks must be fractions strictly inside (0, 1), got {peaks!r}")
-        if speed_profile not in ("rbf", "minimum_jerk"):
-            raise ValueError(f"speed_profile must be 'rbf' or 'minimum_jerk', got {speed_profile!r}")
-        if position_frame not in ("origin", "goal"):
-            raise ValueError(f"position_frame must be 'origin' or 'goal', got {position_frame!r}")
-        if not (isinstance(tentative_hold, int) and tentative_hold >= 1):
-            raise ValueError(f"tentative_hold must be a positive integer, got {tentative_hold!r}")
-        if not (isinstance(refine_samples, int) and 0 <= refine_samples < max_segment_samples):
-            raise ValueError(f"refine_samples must be an integer in [0, max_segment_samples), got {refine_samples!r}")
-        if decision_lag is not None and not (
-            isinstance(decision_lag, int) and min_segment_samples <= decision_lag < max_segment_samples
-        ):
-            # A change point enters the MAP only once the segment after it is min_segment_samples long.
-            raise ValueError("decision_lag must be None or an integer in [min_segment_samples, max_segment_samples),"
-                             f" got {decision_lag!r}")
-        if not 0 <= decision_epsilon < 0.5:
-            raise ValueError(f"decision_epsilon must be in [0, 0.5), got {decision_epsilon}")
-        if not (isinstance(decision_reach, int) and 0 <= decision_reach < max_segment_samples):
-            raise ValueError(f"decision_reach must be an integer in [0, max_segment_samples), got {decision_reach!r}")
+    def __init__(self, priors: ModelPriors, settings: EngineSettings = DEFAULT_PARAMS.engine()) -> None:
+        # No checks here: EngineSettings checked every value and every rule between them when it was built,
+        # and the priors checked themselves (RegressionPrior); the step below needs nothing else of them.
+        self.settings = settings
         self.priors = priors
         self.d = priors.position.d
-        self.hazard = float(hazard)
-        self.max_len = max_segment_samples
-        self.particles = particles
-        self.alpha = float(alpha)
-        self.min_len = min_segment_samples
-        self.seed = seed
-        self._rng = Pcg64(seed)  # numpy's default_rng(seed), without importing numpy.random
+        self.hazard = float(settings.hazard)
+        self.max_len = settings.max_segment_samples
+        self.particles = settings.particles
+        self.alpha = float(settings.alpha)
+        self.min_len = settings.min_segment_samples
+        self.seed = settings.seed
+        self._rng = Pcg64(settings.seed)  # numpy's default_rng(seed), without importing numpy.random
         self._log_alpha = float(np.log(self.alpha))
         self._log_hazard = float(np.log(self.hazard))
         self._log_stay = float(np.log1p(-self.hazard))
         self._hypotheses = HypothesisSet(
-            priors, max_segment_samples=max_segment_samples, particles=particles, peaks=peaks,
-            speed_profile=speed_profile, rest_model=rest_model, position_frame=position_frame,
+            priors, max_segment_samples=self.max_len, particles=settings.particles, peaks=settings.peaks,
+            speed_profile=settings.speed_profile, rest_model=settings.rest_model,
+            position_frame=settings.position_frame,
         )
         # Back-pointers cover the undecided window (at most max_len deep, then forced) plus the
         # start of the oldest segment in it, hence twice max_len.
         self._backpointers = BackPointerWindow(2 * self.max_len + 2)
         self._backpointers.log_map[0] = self._hypotheses.log_model_prior
         self._decision = DecisionRule(
-            max_segment_samples=max_segment_samples, lag=decision_lag, epsilon=decision_epsilon, reach=decision_reach
+            max_segment_samples=self.max_len, lag=settings.decision_lag, epsilon=settings.decision_epsilon,
+            reach=settings.decision_reach,
         )
         self._readout = ChangePointReadout(
-            self._backpointers, self._hypotheses.speed_ring, min_segment_samples=min_segment_samples,
-            refine_samples=refine_samples, bells=self._hypotheses.bells, tentative=tentative,
-            tentative_hold=tentative_hold,
+            self._backpointers, self._hypotheses.speed_ring, min_segment_samples=self.min_len,
+            refine_samples=settings.refine_samples, bells=self._hypotheses.bells, tentative=settings.tentative,
+            tentative_hold=settings.tentative_hold,
         )
         self._t = 0
         self._previous_position = np.zeros(self.d)

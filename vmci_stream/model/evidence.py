@@ -16,9 +16,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
+
+from vmci_stream.params import SpeedPeaks, SpeedProfile
+from vmci_stream.validated import checked
 
 LOG_PI = float(np.log(np.pi))
 
@@ -137,11 +139,7 @@ def rbf_design(time_s: np.ndarray, centre_index: int) -> np.ndarray:
     return np.column_stack([np.exp(-((centre - time_s) ** 2) / width**2), np.ones_like(time_s)])
 
 
-SpeedProfile = Literal["rbf", "minimum_jerk"]
-PAPER_PEAKS = (0.25, 0.5, 0.75)
-
-
-def speed_basis_table(max_length: int, peaks: Sequence[float] = PAPER_PEAKS, profile: SpeedProfile = "rbf") -> np.ndarray:
+def speed_basis_table(max_length: int, peaks: Sequence[float], profile: SpeedProfile) -> np.ndarray:
     """``phi[q, n, k]``: the speed model's bell for a segment of ``n`` uniformly spaced samples.
 
     ``u = k / (n - 1)`` is the position in the segment, ``m = peaks[q]`` where the bell peaks.
@@ -157,14 +155,13 @@ def speed_basis_table(max_length: int, peaks: Sequence[float] = PAPER_PEAKS, pro
 
     Examples
     --------
-    >>> table = speed_basis_table(5, profile="minimum_jerk")
+    >>> table = speed_basis_table(5, (0.25, 0.5, 0.75), "minimum_jerk")
     >>> [round(float(v), 3) for v in table[1, 5, :5]]
     [0.0, 0.562, 1.0, 0.562, 0.0]
     """
-    if profile not in ("rbf", "minimum_jerk"):
-        raise ValueError(f"speed profile must be 'rbf' or 'minimum_jerk', got {profile!r}")
-    if not peaks or not all(0 < m < 1 for m in peaks):
-        raise ValueError(f"speed-model peaks must lie strictly inside (0, 1), got {peaks!r}")
+    # The settings' own rules (vmci_stream.params): the table is public, and may be built without them.
+    peaks = checked(tuple(peaks), SpeedPeaks, "speed-model peaks")
+    profile = checked(profile, SpeedProfile, "speed profile")
     n = np.arange(max_length + 1)[:, None]
     k = np.arange(max_length)[None, :]
     u = np.clip(k / np.maximum(n - 1, 1), 0.0, 1.0)[None]

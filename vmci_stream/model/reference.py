@@ -1,4 +1,4 @@
-"""The published reference implementation's whole-recording preprocessing and priors.
+"""The published reference implementation's whole-recording preprocessing and priors, and its engine settings.
 
 Not causal: every statistic here looks at the whole recording (docs/design.md §2, the model). Used
 by ``segment(..., reference=True)`` to reproduce published numbers, and as the
@@ -14,6 +14,7 @@ import numpy as np
 from vmci_stream.model.engine import ModelPriors
 from vmci_stream.errors import InputError
 from vmci_stream.model.evidence import RegressionPrior
+from vmci_stream.params import DEFAULT_PARAMS, EngineSettings
 
 
 @dataclass(frozen=True)
@@ -58,3 +59,24 @@ def reference_inputs(time_s: np.ndarray, hand_position: np.ndarray, with_speed: 
             D=(speed_scaled.max() / 2) * np.eye(2), nu=3.0, S=np.array([[np.diff(speed_scaled).var(ddof=1)]])
         )
     return ReferenceInputs(time_s, position, speed_scaled, ModelPriors(position_prior, speed_prior), 1.0 / len(time_s))
+
+
+def reference_settings(hazard: float, max_segment_samples: int, **changes: object) -> EngineSettings:
+    """The published implementation's engine settings with this segment-length prior and longest segment.
+
+    The paper's RBF bells in the normalised coordinates (``position_frame="origin"``), a change point final
+    when every hypothesis agrees, no shortest segment (length-1 segments merged in the read-out), no
+    boundary refinement; the filter (``particles``, ``alpha``, ``seed``) is the product's, which is the
+    paper's. ``changes`` replace any of these (checked, as :meth:`EngineSettings.replace` checks).
+
+    Examples
+    --------
+    >>> settings = reference_settings(0.01, 100, particles=None)
+    >>> settings.speed_profile, settings.position_frame, settings.decision_lag, settings.particles
+    ('rbf', 'origin', None, None)
+    """
+    return DEFAULT_PARAMS.engine().replace(**{
+        "hazard": hazard, "max_segment_samples": max_segment_samples, "min_segment_samples": 1,
+        "speed_profile": "rbf", "position_frame": "origin", "decision_lag": None, "decision_reach": 0,
+        "refine_samples": 0, **changes,
+    })

@@ -23,7 +23,7 @@ Example (TOML)::
     connect = []
     config_file = "zenoh.json5"    # TLS, user/password, access control: see docs/multi-host.md
 
-    [segmenter]                    # vmci_stream.stream.pipeline.SegmenterParams
+    [segmenter]                    # vmci_stream.params.SegmenterParams
     rate_hz = 20
     tentative = false
 """
@@ -41,7 +41,7 @@ from msgspec import Meta
 
 from vmci_stream.errors import FileFormatError
 from vmci_stream.io.qtm_tsv import HAND_MARKER
-from vmci_stream.stream.pipeline import SegmenterParams
+from vmci_stream.params import SegmenterParams
 from vmci_stream.validated import ValidatedStruct
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 from vmci_stream.wire.keys import KEY_PREFIX

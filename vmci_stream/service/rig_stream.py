@@ -16,8 +16,9 @@ from dataclasses import dataclass, replace
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
 from vmci_stream.labelling.classifier import NearestNeighbour, StreamLabeller, history_samples
+from vmci_stream.params import SegmenterParams
 from vmci_stream.service.percentiles import percentiles
-from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
+from vmci_stream.stream.pipeline import StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder, MarkerSample, held_ns
 from vmci_stream.wire.messages import (
     EndOfStream, Metrics, Percentiles, RejectionCounts, SegmentEvent, ServiceRefusalCounts, StartReason, StreamStarted,

@@ -27,121 +27,22 @@ import dataclasses
 import math
 from collections import deque
 from collections.abc import Sequence
-from typing import Annotated, Literal
 
 import numpy as np
-from msgspec import Meta
 
 from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
 from vmci_stream.model.engine import ModelPriors, VmciSegmenter, speed_tables
-from vmci_stream.model.evidence import PAPER_PEAKS, RegressionPrior, SpeedProfile
+from vmci_stream.model.evidence import RegressionPrior
+from vmci_stream.model.reference import reference_inputs, reference_settings
+from vmci_stream.params import SegmenterParams
 from vmci_stream.stream.history import SampleHistory
-from vmci_stream.stream.signal import DownsampleMode, Downsampler
-from vmci_stream.validated import ValidatedStruct
+from vmci_stream.stream.signal import Downsampler
 
 
 CATCH_UP_SAMPLES_PER_FRAME = 2
 # A million kilometres: far beyond any rig, far below where squared sums overflow float64.
 MAX_COORDINATE_MM = 1e12
-
-
-class SegmenterParams(ValidatedStruct):
-    """Model, filter and signal-path parameters of one stream (defaults are the product's defaults).
-
-    Checked when constructed (and by :meth:`replace`): a bad value raises a ValueError naming the field.
-    """
-
-    method: Literal["vmci", "mci"] = "vmci"
-    rate_hz: Annotated[float, Meta(gt=0, le=500, description="segmentation rate")] = 20.0
-    # Upper bounds: the state and the time per sample grow with both, and a configuration file is input.
-    particles: Annotated[int, Meta(ge=1, le=10_000, description=(
-        "hypotheses kept per step (None: exact MAP)"))] | None = 100
-    alpha: Annotated[float, Meta(gt=0, lt=1, description="relative weight kept without resampling")] = 1e-20
-    seed: int = 0
-    mean_segment_s: Annotated[float, Meta(gt=0, description="mean of the geometric segment-length prior")] = 2.0
-    max_segment_s: Annotated[float, Meta(gt=0, le=60, description="L_max: longest segment, also the settling "
-                                                                  "horizon")] = 10.0
-    min_segment_s: Annotated[float, Meta(ge=0, description="shortest segment the MAP may choose (a reach lasts "
-                                                           "longer)")] = 0.3
-    priors: Annotated[Literal["physical", "warmup"], Meta(
-        description="normalisation and priors: physical units from the first sample, or fixed from a buffered warm-up"
-    )] = "physical"
-    hand_speed_unit_mm_s: Annotated[float, Meta(gt=0, description="physical priors: the unit of normalised hand "
-                                                                  "speed")] = 300.0
-    step_rms_mm_s: Annotated[float, Meta(
-        gt=0, description="physical priors: per-axis RMS hand speed of a demonstration, the AR noise prior S"
-    )] = 420.0
-    peak_speed_mm_s: Annotated[float, Meta(gt=0, description="physical priors: typical peak speed of a reach")] = 1200.0
-    speed_noise_mm_s: Annotated[float, Meta(
-        gt=0, description="physical priors: RMS change of the hand speed from one sample to the next (per sample)"
-    )] = 60.0
-    warmup_s: Annotated[float, Meta(gt=0, description="warm-up priors: samples used to fix the causal "
-                                                      "normalisation")] = 5.0
-    min_step_mm_s: Annotated[float, Meta(gt=0, description="warm-up priors: floor of the per-axis hand speed scale "
-                                                           "(mm/s)")] = 50.0
-    position_prior_delta: Annotated[float, Meta(gt=0, description="AR weights prior: D = delta^2 I")] = 10.0
-    position_frame: Annotated[Literal["origin", "goal"], Meta(
-        description="AR(1) position model centred on the segment's newest sample (where a goal-directed movement "
-                    "converges), or in the normalised coordinates (origin: the first sample)"
-    )] = "goal"
-    decision_lag_s: Annotated[float, Meta(
-        gt=0, description="every change point is decided this long after it (None: when all hypotheses agree)"
-    )] | None = 0.3
-    decision_epsilon: Annotated[float, Meta(
-        ge=0, lt=0.5, description="decide earlier once 1 - epsilon of the posterior weight agrees"
-    )] = 0.1
-    decision_reach_s: Annotated[float, Meta(
-        ge=0, description="change points this near each other are one boundary when weighing agreement"
-    )] = 0.15
-    rest_model: Annotated[bool, Meta(description="also model rest segments (constant speed, no bell)")] = False
-    speed_profile: Annotated[SpeedProfile, Meta(
-        description="bell of the speed model: the paper's RBF, or one vanishing at the segment ends"
-    )] = "minimum_jerk"
-    speed_peaks: Annotated[tuple[float, ...], Meta(min_length=1, description="where the Q speed bells peak")] = (
-        PAPER_PEAKS)
-    downsample: DownsampleMode = "filter"
-    bridge_gap_s: Annotated[float, Meta(ge=0, description="occlusion gaps up to this long are interpolated")] = 0.25
-    boundary_refine_s: Annotated[float, Meta(
-        ge=0, description="report each boundary at the slowest sample within this distance of the MAP one"
-    )] = 0.15
-    tentative: bool = False
-    tentative_hold_s: Annotated[float, Meta(gt=0, description="a MAP boundary stable this long is announced as "
-                                                              "tentative")] = 0.25
-
-    def __post_init__(self) -> None:
-        # The fields' own bounds are checked before this runs; these are the ones between fields.
-        if self.max_segment_samples < 2:
-            raise ValueError(f"max_segment_s = {self.max_segment_s} gives fewer than 2 samples at {self.rate_hz} Hz")
-        if not all(0 < m < 1 for m in self.speed_peaks):
-            raise ValueError(f"speed_peaks must lie strictly inside (0, 1), got {self.speed_peaks}")
-        if self.min_segment_samples >= self.max_segment_samples:
-            raise ValueError("min_segment_s must be shorter than max_segment_s")
-        lag = self.decision_lag_samples
-        if lag is not None and not self.min_segment_samples <= lag < self.max_segment_samples:
-            raise ValueError(f"decision_lag_s = {self.decision_lag_s} must be at least min_segment_s (a change point "
-                             "enters the MAP only once the segment after it is that long) and below max_segment_s")
-        hold = max(1, int(round(self.tentative_hold_s * self.rate_hz)))
-        if self.tentative and lag is not None and self.min_segment_samples + hold > lag:
-            raise ValueError(f"tentative events need a change point to be announced before it is decided: "
-                             f"min_segment_s + tentative_hold_s must be below decision_lag_s = {self.decision_lag_s} "
-                             "(or decision_lag_s = None)")
-
-    @property
-    def decision_lag_samples(self) -> int | None:
-        return None if self.decision_lag_s is None else int(round(self.decision_lag_s * self.rate_hz))
-
-    @property
-    def max_segment_samples(self) -> int:
-        return int(round(self.max_segment_s * self.rate_hz))
-
-    @property
-    def min_segment_samples(self) -> int:
-        return max(1, int(round(self.min_segment_s * self.rate_hz)))
-
-    @property
-    def hazard(self) -> float:
-        return min(0.5, 1.0 / (self.mean_segment_s * self.rate_hz))
 
 
 def physical_priors(params: SegmenterParams, d: int = 3) -> ModelPriors:
@@ -264,13 +165,15 @@ class StreamSegmenter:
 
     def __init__(self, params: SegmenterParams | None = None, *, source_rate_hz: float, keep_samples: int = 0) -> None:
         self.params = params or SegmenterParams()
+        self._engine_settings = self.params.engine()
         self.history: SampleHistory | None = SampleHistory(keep_samples) if keep_samples > 0 else None
         self.source_rate_hz = float(source_rate_hz)
         self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample)
         self._frame_period = 1.0 / self.source_rate_hz
         if self.params.method == "vmci":
             # Build the shared speed tables now (once per process), not in the frame that ends the warm-up.
-            speed_tables(self.params.max_segment_samples, tuple(self.params.speed_peaks), self.params.speed_profile)
+            settings = self._engine_settings
+            speed_tables(settings.max_segment_samples, settings.peaks, settings.speed_profile)
         self._normaliser = CausalNormaliser(self.params)
         self._engine: VmciSegmenter | None = None
         self._engine_offset = 0  # stream sample index of the current engine's sample 0
@@ -401,26 +304,7 @@ class StreamSegmenter:
 
     def _to_engine(self, time_s: float, position: np.ndarray, speed: float) -> list[ChangePoint]:
         if self._engine is None:
-            p = self.params
-            self._engine = VmciSegmenter(
-                self._normaliser.priors,
-                hazard=p.hazard,
-                max_segment_samples=p.max_segment_samples,
-                particles=p.particles,
-                alpha=p.alpha,
-                min_segment_samples=p.min_segment_samples,
-                seed=p.seed,
-                tentative=p.tentative,
-                tentative_hold=max(1, int(round(p.tentative_hold_s * p.rate_hz))),
-                refine_samples=int(round(p.boundary_refine_s * p.rate_hz)),
-                position_frame=p.position_frame,
-                decision_lag=p.decision_lag_samples,
-                decision_epsilon=p.decision_epsilon,
-                decision_reach=int(round(p.decision_reach_s * p.rate_hz)),
-                rest_model=p.rest_model,
-                peaks=p.speed_peaks,
-                speed_profile=p.speed_profile,
-            )
+            self._engine = VmciSegmenter(self._normaliser.priors, self._engine_settings)
         return self._globalise(self._engine.update(time_s, position, speed))
 
     def _end_engine(self) -> list[ChangePoint]:
@@ -482,8 +366,6 @@ def segment(
     >>> result.change_points[0], result.change_points[-1] == result.samples - 1
     (0, True)
     """
-    from vmci_stream.model.reference import reference_inputs
-
     params = params or SegmenterParams()
     time_s = np.asarray(time_s, dtype=np.float64)
     hand_position_mm = np.asarray(hand_position_mm, dtype=np.float64)
@@ -503,10 +385,8 @@ def segment(
     times, hand = time_s[::factor], hand_position_mm[::factor]
     inputs = reference_inputs(times, hand, with_speed=params.method == "vmci")
     T = times.size
-    engine = VmciSegmenter(
-        inputs.priors, hazard=inputs.hazard, max_segment_samples=T, particles=params.particles,
-        alpha=params.alpha, min_segment_samples=1, seed=params.seed,
-    )
+    engine = VmciSegmenter(inputs.priors, reference_settings(inputs.hazard, T, particles=params.particles,
+                                                             alpha=params.alpha, seed=params.seed))
     events = [cp for k in range(T - 1) for cp in engine.update(times[k], inputs.position[k], inputs.speed_scaled[k])]
     events += engine.finish()
     return Segmentation([engine.segmentation_start, *[cp.sample_index for cp in events], T - 1], events, T, times)

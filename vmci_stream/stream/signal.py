@@ -8,15 +8,14 @@ gives on the whole recording at once.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
 
 import math
 
 import numpy as np
 
 from vmci_stream.errors import InputError
+from vmci_stream.params import DownsampleMode
 
-DownsampleMode = Literal["filter", "pick"]
 MAX_SOURCE_RATE_HZ = 100_000.0
 """Ten times any motion-capture camera's frame rate; far above it the anti-aliasing filter's design degrades
 (its initial state is a singular system at 1e12 Hz), so such a rate is refused as corrupt input."""
