@@ -9,11 +9,13 @@ import pytest
 
 from vmci_services.cli import main as vmci
 from vmci_stream.bench.segmenter import run_engine_bench
-from vmci_stream.evaluation.demos import EvaluationProtocol, evaluate_demos
+from vmci_stream.evaluation.demos import evaluate_demos
+from vmci_stream.evaluation.report import EvaluationProtocol
 from vmci_stream.evaluation.scoring import ground_truth_indices, inner, score_detections
 from vmci_stream.io.labels import labels_path_for, read_labels
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.model.baselines import LocalMinimumDetector, local_minima
+from vmci_stream.params import SegmenterParams
 
 
 @pytest.fixture(scope="module")
@@ -122,8 +124,8 @@ def test_evaluate_command_reports_bad_input(tmp_path, capsys):
 
 
 def test_offline_protocol_options_change_the_tolerance():
-    assert EvaluationProtocol(rate_hz=20, margin_s=0.3).tolerance == 6
-    assert EvaluationProtocol(rate_hz=60, margin_s=0.5).tolerance == 30
+    assert EvaluationProtocol(SegmenterParams(rate_hz=20), margin_s=0.3).tolerance == 6
+    assert EvaluationProtocol(SegmenterParams(rate_hz=60), margin_s=0.5).tolerance == 30
 
 
 def test_bench_reports_the_required_fields(dataset_dir):

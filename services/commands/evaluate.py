@@ -11,11 +11,15 @@ from pathlib import Path
 from vmci_services.transport.zenoh_config import add_zenoh_arguments
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings
-from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, evaluate_demos, format_table
+from vmci_stream.evaluation.demos import evaluate_demos, format_table
+from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol
 from vmci_stream.evaluation.table import format_paper_table, run_table
-from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.labelling.gallery import check_rate, read_gallery
 from vmci_stream.params import DEFAULT_PARAMS, SegmenterParams
+
+# The command's defaults are the library's: one home each.
+_PROTOCOL = EvaluationProtocol()
+_BATCH = BatchSettings()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,9 +31,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="whole-recording preprocessing and priors of the published implementation (not causal)")
     parser.add_argument("--rate", type=float, default=DEFAULT_PARAMS.rate_hz, metavar="HZ",
                         help="segmentation rate (default %(default)g)")
-    parser.add_argument("--margin", type=float, default=0.3, metavar="S", help="true-positive margin (default 0.3 s)")
-    parser.add_argument("--window", type=float, default=0.2, metavar="S", help="locMin window (default 0.2 s)")
-    parser.add_argument("--hand-marker", default=HAND_MARKER, help=f"marker used as the hand (default '{HAND_MARKER}')")
+    parser.add_argument("--margin", type=float, default=_PROTOCOL.margin_s, metavar="S",
+                        help="true-positive margin (default %(default)g s)")
+    parser.add_argument("--window", type=float, default=_PROTOCOL.locmin_window_s, metavar="S",
+                        help="locMin window (default %(default)g s)")
+    parser.add_argument("--hand-marker", default=_PROTOCOL.hand_marker,
+                        help="marker used as the hand (default '%(default)s')")
     parser.add_argument("--particles", type=int, default=DEFAULT_PARAMS.particles,
                         help="particles N; 0 keeps all (exact MAP) (default %(default)s)")
     parser.add_argument("--seed", type=int, default=DEFAULT_PARAMS.seed)
@@ -45,11 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "score the names: the report's 'labels'")
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the full report as JSON ('-' for stdout)")
     batch = parser.add_argument_group("batch baselines (--method bparhmm|probs, --table)")
-    batch.add_argument("--bparhmm-iterations", type=int, default=5000, metavar="N",
-                       help="Gibbs sweeps per BP-AR-HMM chain (default 5000, the paper's)")
-    batch.add_argument("--chains", type=int, default=5, metavar="N", help="BP-AR-HMM chains (default 5)")
-    batch.add_argument("--probs-iterations", type=int, default=50, metavar="N",
-                       help="ProbS EM iterations at most (default 50, the paper's)")
+    batch.add_argument("--bparhmm-iterations", type=int, default=_BATCH.bparhmm_iterations, metavar="N",
+                       help="Gibbs sweeps per BP-AR-HMM chain (default %(default)s, the paper's)")
+    batch.add_argument("--chains", type=int, default=_BATCH.chains, metavar="N",
+                       help="BP-AR-HMM chains (default %(default)s)")
+    batch.add_argument("--probs-iterations", type=int, default=_BATCH.probs_iterations, metavar="N",
+                       help="ProbS EM iterations at most (default %(default)s, the paper's)")
     batch.add_argument("--traces", type=Path, metavar="PNG",
                        help="with --method bparhmm: write the chains' log-probability traces as a figure")
     batch.add_argument("--table", action="store_true",
@@ -94,14 +102,12 @@ def _plot_traces(args: argparse.Namespace, report: dict) -> None:
     print(f"wrote {args.traces}", file=sys.stderr)
 
 
-def _table(args: argparse.Namespace, params: SegmenterParams, protocol: EvaluationProtocol,
-           batch: BatchSettings) -> int:
+def _table(args: argparse.Namespace, protocol: EvaluationProtocol, batch: BatchSettings) -> int:
     reuse = []
     for path in args.reuse:
         loaded = json.loads(path.read_text())
         reuse += loaded["reports"] if "reports" in loaded else [loaded]
-    table = run_table(args.demos, params=params, protocol=protocol, batch=batch, progress=_progress, log=_log,
-                      reuse=reuse)
+    table = run_table(args.demos, protocol=protocol, batch=batch, progress=_progress, log=_log, reuse=reuse)
     if args.traces is not None:
         _plot_traces(args, next(report for report in table["reports"] if report["method"] == "bparhmm"))
     return _write(args, table, format_paper_table)
@@ -125,13 +131,13 @@ def main(args: argparse.Namespace) -> int:
         params = SegmenterParams(particles=args.particles or None, seed=args.seed, rate_hz=args.rate,
                                  tentative=args.tentative,
                                  **parse_params(args.param))
-        protocol = EvaluationProtocol(args.hand_marker, args.rate, args.margin, args.window)
-        gallery = check_rate(read_gallery(args.gallery), args.rate, args.gallery) if args.gallery is not None else None
+        protocol = EvaluationProtocol(params, args.hand_marker, args.margin, args.window)
+        gallery = None if args.gallery is None else check_rate(read_gallery(args.gallery), params.rate_hz, args.gallery)
         batch = BatchSettings(seed=args.seed, bparhmm_iterations=args.bparhmm_iterations, chains=args.chains,
                               probs_iterations=args.probs_iterations)
         if args.table:
-            return _table(args, params, protocol, batch)
-        report = evaluate_demos(args.demos, args.method, online=not args.offline, params=params,
+            return _table(args, protocol, batch)
+        report = evaluate_demos(args.demos, args.method, online=not args.offline,
                                 protocol=protocol, progress=_progress,
                                 compare_exact=args.compare_exact, gallery=gallery, batch=batch, log=_log)
         if args.traces is not None:

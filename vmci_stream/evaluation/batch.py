@@ -1,9 +1,9 @@
 """The paper's batch baselines on labelled demonstrations: BP-AR-HMM and ProbS (``vmci evaluate --method``).
 
-Both see what MCI sees in the published protocol: the hand marker decimated to 20 Hz (every k-th frame) and
-normalised over the whole recording (mean zero, unit variance of the first differences;
-``model.reference.reference_inputs``). Neither can run online: every change point is decided when the
-recording has ended, so the decision delay is the time to its end.
+Both see what MCI sees in the published protocol: the hand marker decimated to the segmentation rate (every
+k-th frame; 20 Hz, the product's and the paper's) and normalised over the whole recording (mean zero, unit
+variance of the first differences; ``model.reference.reference_inputs``). Neither can run online: every
+change point is decided when the recording has ended, so the decision delay is the time to its end.
 
 - BP-AR-HMM segments all demonstrations given at once (the beta process shares behaviours across them).
 - ProbS runs once per subject (the name's part before the first ``_``: ``subject1_run3`` -> ``subject1``),
@@ -19,16 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol
-from vmci_stream.evaluation.scoring import (
-    DECISION_DEADLINES_S, deadline_key, delay_summary, f1_at_delay, ground_truth_indices, inner, mean_scores,
-    pooled_scores, score_detections,
-)
+from vmci_stream.batch_baselines.bparhmm import BetaProcessARHMM
+from vmci_stream.batch_baselines.probs import ProbabilisticSegmentation
+from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol, demos_report, score_change_points
+from vmci_stream.evaluation.scoring import ground_truth_indices
 from vmci_stream.io.labels import labels_path_for, read_labels
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.model.baselines import local_minima
-from vmci_stream.batch_baselines.bparhmm import BetaProcessARHMM
-from vmci_stream.batch_baselines.probs import ProbabilisticSegmentation
 from vmci_stream.model.reference import paper_speed, reference_inputs
 from vmci_stream.stream.signal import decimation_factor
 
@@ -75,10 +72,9 @@ def subject_of(name: str) -> str:
 
 
 def _result(demo: _Demo, change_points: list[int], protocol: EvaluationProtocol, seconds: float) -> DemoResult:
-    detected = inner(change_points)
-    score = score_detections(detected, inner(demo.truth), protocol.tolerance)
-    delays = [float(demo.time_s[-1] - demo.time_s[k]) for k in detected]
-    at_delay = f1_at_delay(list(zip(detected, delays)), inner(demo.truth), protocol.tolerance)
+    # Nothing is decided before the recording has ended: each decision comes at its end.
+    delays = [float(demo.time_s[-1] - demo.time_s[k]) for k in change_points[1:-1]]
+    score, at_delay = score_change_points(change_points, demo.truth, delays, protocol)
     return DemoResult(demo.name, len(demo.time_s), change_points, demo.truth, score, [], seconds,
                       decision_delays_s=delays, f1_at_delay=at_delay)
 
@@ -109,7 +105,6 @@ def evaluate_batch_demos(
     say = log or (lambda line: None)
     change_points: dict[str, list[int]] = {}
     seconds: dict[str, float] = {}
-    extra: dict = {}
     if method == "bparhmm":
         model = BetaProcessARHMM(iterations=settings.bparhmm_iterations, chains=settings.chains, seed=settings.seed,
                                  progress_every=settings.progress_every)
@@ -122,14 +117,14 @@ def evaluate_batch_demos(
         for demo, points in zip(demos, fit.change_points):
             change_points[demo.name] = points
             seconds[demo.name] = time.perf_counter() - started  # one fit segments every demonstration
-        extra = {"best_chain": fit.best_chain, "behaviours_used": int(fit.features.any(0).sum()),
-                 "log_probability": _thinned(fit.log_probability)}
+        extra: dict = {"best_chain": fit.best_chain, "behaviours_used": int(fit.features.any(0).sum()),
+                       "log_probability": _thinned(fit.log_probability)}
         params = {"iterations": model.iterations, "chains": model.chains, "max_behaviours": model.max_behaviours,
                   "alpha": model.alpha, "gamma": model.gamma, "kappa": model.kappa,
                   "prior_precision": model.prior_precision, "noise_scale": model.noise_scale, "seed": model.seed}
     else:
         model = ProbabilisticSegmentation(max_iterations=settings.probs_iterations, seed=settings.seed)
-        half = int(round(PROBS_LOCMIN_WINDOW_S * protocol.rate_hz / 2))
+        half = protocol.half_window(PROBS_LOCMIN_WINDOW_S)
         extra = {"subjects": {}}
         for subject in sorted({subject_of(d.name) for d in demos}):
             group = [d for d in demos if subject_of(d.name) == subject]
@@ -156,22 +151,6 @@ def evaluate_batch_demos(
         results.append(_result(demo, change_points[demo.name], protocol, seconds[demo.name]))
         if progress is not None:
             progress(i, len(demos), results[-1])
-    scores = [r.score for r in results]
-    return {
-        "method": method,
-        "online": False,
-        "protocol": {"hand_marker": protocol.hand_marker, "rate_hz": protocol.rate_hz, "margin_s": protocol.margin_s,
-                     "tolerance_samples": protocol.tolerance,
-                     **({"locmin_window_s": PROBS_LOCMIN_WINDOW_S} if method == "probs" else {})},
-        "params": params,
-        "settings": asdict(settings),
-        "demos": [r.as_dict() for r in results],
-        "mean": mean_scores(scores),
-        "pooled": pooled_scores(scores),
-        "detection_delay_s": {"median": None, "p90": None, "max": None},
-        "decision_delay_s": delay_summary([d for r in results for d in r.decision_delays_s]),
-        "f1_at_delay": {deadline_key(deadline): float(np.mean([r.f1_at_delay[deadline_key(deadline)] for r in results]))
-                        for deadline in DECISION_DEADLINES_S} if results else {},
-        method: extra,
-        "seconds": time.perf_counter() - started,
-    }
+    return demos_report(method, False, protocol, results, params=params, started=started,
+                        locmin_window_s=PROBS_LOCMIN_WINDOW_S if method == "probs" else None,
+                        extra={"settings": asdict(settings), method: extra})

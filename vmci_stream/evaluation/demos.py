@@ -4,87 +4,29 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import msgspec
-import numpy as np
 
 from vmci_stream.errors import InputError
+from vmci_stream.evaluation.batch import BatchSettings, evaluate_batch_demos
 from vmci_stream.evaluation.label_scores import label_report, overlapped_class
-from vmci_stream.evaluation.scoring import (
-    DECISION_DEADLINES_S, Score, deadline_key, delay_summary, f1_at_delay, ground_truth_indices, inner, mean_scores,
-    pooled_scores, score_detections,
-)
+from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol, demos_report, score_change_points
+from vmci_stream.evaluation.scoring import delay_summary, ground_truth_indices, inner
 from vmci_stream.events import ChangePoint
 from vmci_stream.io.labels import labels_path_for, read_labels
-from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
+from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.labelling.classifier import NearestNeighbour, StreamLabeller
 from vmci_stream.labelling.examples import read_labelled_demo
 from vmci_stream.labelling.gallery import UNKNOWN, Gallery
 from vmci_stream.model.baselines import LocalMinimumDetector
 from vmci_stream.model.reference import paper_speed
 from vmci_stream.stream.history import SampleHistory
-from vmci_stream.stream.pipeline import SegmenterParams, segment
+from vmci_stream.stream.pipeline import segment
 from vmci_stream.stream.signal import decimation_factor
 
-if TYPE_CHECKING:
-    from vmci_stream.evaluation.batch import BatchSettings
-
 Method = Literal["vmci", "mci", "locmin", "bparhmm", "probs"]
-
-
-@dataclass(frozen=True)
-class EvaluationProtocol:
-    """The paper's protocol: hand marker, segmentation rate, margin, locMin window."""
-
-    hand_marker: str = HAND_MARKER
-    rate_hz: float = 20.0
-    margin_s: float = 0.3
-    locmin_window_s: float = 0.2
-
-    @property
-    def tolerance(self) -> int:
-        return int(round(self.margin_s * self.rate_hz))
-
-
-@dataclass
-class DemoResult:
-    """One demonstration segmented from its file and scored; ``as_dict`` is its entry in the report."""
-
-    name: str
-    samples: int
-    change_points: list[int]
-    truth: list[int]
-    score: Score
-    delays_s: list[float] = field(default_factory=list)
-    seconds: float = 0.0
-    exact_map_change_points: list[int] | None = None
-    tentative_delays_s: list[float] = field(default_factory=list)
-    retracted: int = 0
-    decision_delays_s: list[float] = field(default_factory=list)
-    """Per inner change point: stream time from it to its decision."""
-    f1_at_delay: dict[str, float] = field(default_factory=dict)
-    labels: dict | None = None
-    """With a gallery: the named true segments and detected segments (see :func:`name_segments`)."""
-
-    def as_dict(self) -> dict:
-        s = self.score
-        return {
-            "name": self.name, "samples": self.samples,
-            "tp": s.tp, "fp": s.fp, "fn": s.fn, "precision": s.precision, "recall": s.recall, "f1": s.f1,
-            "change_points": self.change_points, "ground_truth": self.truth,
-            "matches": [list(m) for m in s.matches], "detection_delays_s": self.delays_s,
-            "decision_delays_s": self.decision_delays_s, "f1_at_delay": self.f1_at_delay, "seconds": self.seconds,
-            **({} if not self.tentative_delays_s else {
-                "tentative_delays_s": self.tentative_delays_s, "retracted": self.retracted}),
-            **({} if self.exact_map_change_points is None else {
-                "exact_map_change_points": self.exact_map_change_points,
-                "same_as_exact_map": self.exact_map_change_points == self.change_points,
-            }),
-            **({} if self.labels is None else {"labels": self.labels}),
-        }
 
 
 def _check_gallery_method(gallery: Gallery | None, method: str, online: bool) -> None:
@@ -99,16 +41,16 @@ def evaluate_demo(
     method: Method = "vmci",
     *,
     online: bool = True,
-    params: SegmenterParams | None = None,
     protocol: EvaluationProtocol = EvaluationProtocol(),
     compare_exact: bool = False,
     gallery: Gallery | None = None,
 ) -> DemoResult:
     """Segment one demonstration (labels from ``<stem>_manually_segmented.json`` beside it) and score it.
 
-    ``compare_exact`` also runs the same preprocessing with the particle filter off, to
-    tell whether the filter kept the exact MAP segmentation. With a ``gallery``, the
-    building blocks are named as well (online vMCI or MCI only: it names what the stream emits).
+    vMCI and MCI run with ``protocol.params``. ``compare_exact`` also runs the same preprocessing with
+    the particle filter off, to tell whether the filter kept the exact MAP segmentation. With a
+    ``gallery``, the building blocks are named as well (online vMCI or MCI only: it names what the
+    stream emits).
     """
     _check_gallery_method(gallery, method, online)
     started = time.perf_counter()
@@ -118,7 +60,7 @@ def evaluate_demo(
     hand = recording.marker(protocol.hand_marker)
     factor = decimation_factor(recording.rate_hz, protocol.rate_hz)
     truth = ground_truth_indices(labels, int(recording.frame_numbers[0]), factor)
-    params = (params or SegmenterParams()).replace(rate_hz=protocol.rate_hz)
+    params = protocol.params
     delays: dict[int, float] = {}
     exact_change_points: list[int] | None = None
     announced: list[ChangePoint] = []
@@ -126,7 +68,7 @@ def evaluate_demo(
     if method == "locmin":
         times, positions = recording.time_s[::factor], hand[::factor]
         speed = paper_speed(times, positions)
-        half = int(round(protocol.locmin_window_s * protocol.rate_hz / 2))
+        half = protocol.half_window(protocol.locmin_window_s)
         detector = LocalMinimumDetector(half)
         hits = [k for v in speed for k in detector.update(float(v))] + detector.finish()
         samples = len(times)
@@ -154,10 +96,9 @@ def evaluate_demo(
             exact = params.replace(particles=None)
             exact_change_points = segment(recording.time_s, hand, exact, source_rate_hz=recording.rate_hz,
                                           reference=not online).change_points
-    score = score_detections(detected, inner(truth), protocol.tolerance)
-    matched_delays = [delays[d] for d, _ in score.matches if d in delays] if online else []
     decision_delays = [delays[k] for k in detected]
-    at_delay = f1_at_delay(list(zip(detected, decision_delays)), inner(truth), protocol.tolerance)
+    score, at_delay = score_change_points(change_points, truth, decision_delays, protocol)
+    matched_delays = [delays[d] for d, _ in score.matches if d in delays] if online else []
     # How early a true positive was first announced: the first tentative within the shortest segment of it.
     reach = params.min_segment_samples
     tentative_delays = []
@@ -206,7 +147,6 @@ def evaluate_demos(
     method: Method = "vmci",
     *,
     online: bool = True,
-    params: SegmenterParams | None = None,
     protocol: EvaluationProtocol = EvaluationProtocol(),
     progress: Callable[[int, int, DemoResult], None] | None = None,
     compare_exact: bool = False,
@@ -221,44 +161,27 @@ def evaluate_demos(
     """
     if method in ("bparhmm", "probs"):
         _check_gallery_method(gallery, method, online)
-        # Imported here: evaluation.batch builds on this module's DemoResult and EvaluationProtocol.
-        from vmci_stream.evaluation.batch import BatchSettings, evaluate_batch_demos
-
         return evaluate_batch_demos(tsv_paths, method, settings=batch or BatchSettings(), protocol=protocol,
                                     progress=progress, log=log)
     started = time.perf_counter()
     results = []
     for i, path in enumerate(tsv_paths, start=1):
-        result = evaluate_demo(path, method, online=online, params=params, protocol=protocol,
-                               compare_exact=compare_exact, gallery=gallery)
+        result = evaluate_demo(path, method, online=online, protocol=protocol, compare_exact=compare_exact,
+                               gallery=gallery)
         results.append(result)
         if progress is not None:
             progress(i, len(tsv_paths), result)
-    scores = [r.score for r in results]
-    delays = [d for r in results for d in r.delays_s]
-    params = params or SegmenterParams()
-    return {
-        "method": method,
-        "online": online,
-        "protocol": {"hand_marker": protocol.hand_marker, "rate_hz": protocol.rate_hz, "margin_s": protocol.margin_s,
-                     "tolerance_samples": protocol.tolerance,
-                     **({"locmin_window_s": protocol.locmin_window_s} if method == "locmin" else {})},
-        "params": msgspec.to_builtins(params) if method != "locmin" else None,
-        "demos": [r.as_dict() for r in results],
-        "mean": mean_scores(scores),
-        "pooled": pooled_scores(scores),
-        "detection_delay_s": delay_summary(delays) if online else {"median": None, "p90": None, "max": None},
-        "decision_delay_s": delay_summary([d for r in results for d in r.decision_delays_s]),
-        "f1_at_delay": {deadline_key(deadline): float(np.mean([r.f1_at_delay[deadline_key(deadline)] for r in results]))
-                        for deadline in DECISION_DEADLINES_S} if results else {},
+    params = protocol.params
+    vmci_or_mci = method != "locmin"  # the methods that run with the segmenter parameters
+    extra = {
         **({"tentative": {
             "announced_true_positives": sum(len(r.tentative_delays_s) for r in results),
             "true_positives": sum(r.score.tp for r in results),
             "retracted": sum(r.retracted for r in results),
             "delay_s": delay_summary([d for r in results for d in r.tentative_delays_s]),
-        }} if online and params.tentative and method != "locmin" else {}),
+        }} if online and params.tentative and vmci_or_mci else {}),
         **({"demos_equal_to_exact_map": sum(r.exact_map_change_points == r.change_points for r in results)}
-           if compare_exact and method != "locmin" and params.particles is not None else {}),
+           if compare_exact and vmci_or_mci and params.particles is not None else {}),
         **({"labels": {
             "gallery": {"classes": gallery.classes, "examples": len(gallery.examples), "distance": gallery.distance,
                         "points": gallery.points, "threshold_mm": gallery.threshold_mm},
@@ -267,8 +190,10 @@ def evaluate_demos(
                             for r in results for d in r.labels["detected_segments"] if d["truth"] is not None],
                            gallery.classes),
         }} if gallery is not None else {}),
-        "seconds": time.perf_counter() - started,
     }
+    return demos_report(method, online, protocol, results, params=msgspec.to_builtins(params) if vmci_or_mci else None,
+                        started=started, locmin_window_s=None if vmci_or_mci else protocol.locmin_window_s,
+                        extra=extra)
 
 
 def format_table(report: dict) -> str:

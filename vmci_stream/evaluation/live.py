@@ -22,9 +22,9 @@ import numpy as np
 from vmci_stream.evaluation.label_scores import (
     accuracy_of, confusion, macro_f1_of, overlapped_class, pooled_confusion,
 )
+from vmci_stream.evaluation.report import PAPER_TOLERANCE_S, summary
 from vmci_stream.evaluation.scoring import (
-    DECISION_DEADLINES_S, deadline_key, f1_at_delay, ground_truth_indices, inner, mean_scores, pooled_scores,
-    score_detections,
+    DECISION_DEADLINES_S, deadline_key, f1_at_delay, ground_truth_indices, inner, score_detections,
 )
 from vmci_stream.io.labels import LabelSegment
 from vmci_stream.labelling.classifier import NearestNeighbour
@@ -38,7 +38,6 @@ from vmci_stream.wire.messages import (
 )
 from vmci_stream.wire.rejections import PayloadError
 
-PAPER_TOLERANCE_S = 0.3
 PLOT_RATE_HZ = 100.0
 SOURCE_END_GRACE_S = 5.0
 """How long a segmenter's end of stream waits for the source's (which only completes the figure) before the
@@ -285,18 +284,14 @@ def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]
     """Mean (per demonstration, the paper's figure) and pooled scores, F1 at each decision deadline
     (as ``vmci evaluate`` reports it), and the latency over all events."""
     scored = [r for r in reports if r.score is not None]
-    scores = [r.score for r in scored]
-    at_delay = {deadline_key(d.deadline_s): sum(x.f1 for r in scored for x in r.f1_at_delay
-                                                 if x.deadline_s == d.deadline_s) / len(scored)
-                for d in (scored[0].f1_at_delay if scored else [])}
+    # Each report has the finite deadlines; at no deadline, F1 is the score's own.
+    at_delay = [{**{deadline_key(x.deadline_s): x.f1 for x in r.f1_at_delay}, "inf": r.score.f1} for r in scored]
     named = [r.labels for r in reports if r.labels is not None]
     return {
         **({"labels": pooled_names(named)} if named else {}),
         "demonstrations": len(reports),
-        "scored": len(scores),
-        "mean": mean_scores(scores),
-        "f1_at_delay": {**at_delay, "inf": mean_scores(scores)["f1"]} if scored else {},
-        "pooled": pooled_scores(scores),
+        "scored": len(scored),
+        **summary([r.score for r in scored], at_delay),
         "events": sum(r.events for r in reports),
         "missing_sequences": sum(r.missing_sequences for r in reports),
         "processing_latency_ms": msgspec.to_builtins(percentiles(list(latencies_ms))),

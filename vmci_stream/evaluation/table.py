@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from vmci_stream.evaluation.batch import BatchSettings
-from vmci_stream.evaluation.demos import DemoResult, EvaluationProtocol, Method, evaluate_demos
-from vmci_stream.stream.pipeline import SegmenterParams
+from vmci_stream.evaluation.demos import Method, evaluate_demos
+from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,6 @@ TABLE_3: tuple[TableRow, ...] = (
 def run_table(
     tsv_paths: Sequence[str | Path],
     *,
-    params: SegmenterParams | None = None,
     protocol: EvaluationProtocol = EvaluationProtocol(),
     batch: BatchSettings = BatchSettings(),
     progress: Callable[[int, int, DemoResult], None] | None = None,
@@ -62,7 +61,7 @@ def run_table(
         if log is not None:
             log(f"table: {row.label}" + (" (from an earlier report)" if earlier else ""))
         report = earlier[-1] if earlier else evaluate_demos(
-            tsv_paths, row.method, online=row.online, params=params, protocol=protocol, progress=progress,
+            tsv_paths, row.method, online=row.online, protocol=protocol, progress=progress,
             batch=batch, log=log)
         mean = report["mean"]
         rows.append({"method": row.label, "command": row.command, "paper_f1": row.paper_f1,

@@ -1,0 +1,146 @@
+"""What an evaluation reports, built in one place for demonstration files (``demos.py``), the batch baselines
+(``batch.py``) and live events (``live.py``): the protocol, each demonstration's scores and the summary.
+
+Examples
+--------
+>>> from vmci_stream.params import SegmenterParams
+>>> protocol = EvaluationProtocol(SegmenterParams(rate_hz=60.0))
+>>> protocol.tolerance, protocol.half_window(protocol.locmin_window_s)
+(18, 6)
+>>> score, at_delay = score_change_points([0, 10, 31, 40], [0, 12, 30, 40], [0.2, 1.5], protocol)
+>>> score.f1, at_delay["0.5"]
+(1.0, 0.6666666666666666)
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vmci_stream.evaluation.scoring import (
+    Score, delay_summary, f1_at_delay, inner, mean_scores, pooled_scores, score_detections,
+)
+from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.params import DEFAULT_PARAMS, SegmenterParams
+from vmci_stream.wire.messages import DemoScore
+
+PAPER_TOLERANCE_S = 0.3
+"""The paper's true-positive margin on the pick-and-place demonstrations."""
+
+
+@dataclass(frozen=True)
+class EvaluationProtocol:
+    """The paper's protocol: hand marker, margin and locMin window, at the segmentation rate of ``params``
+    (the segmenter's parameters, which the online methods run with)."""
+
+    params: SegmenterParams = DEFAULT_PARAMS
+    hand_marker: str = HAND_MARKER
+    margin_s: float = PAPER_TOLERANCE_S
+    locmin_window_s: float = 0.2
+
+    @property
+    def rate_hz(self) -> float:
+        return self.params.rate_hz
+
+    @property
+    def tolerance(self) -> int:
+        """The margin in samples."""
+        return int(round(self.margin_s * self.rate_hz))
+
+    def half_window(self, window_s: float) -> int:
+        """A locMin window of ``window_s`` as the samples on either side of its centre."""
+        return int(round(window_s * self.rate_hz / 2))
+
+    def as_dict(self, locmin_window_s: float | None = None) -> dict:
+        """The report's ``protocol``; with the locMin window where the method used one."""
+        return {"hand_marker": self.hand_marker, "rate_hz": self.rate_hz, "margin_s": self.margin_s,
+                "tolerance_samples": self.tolerance,
+                **({} if locmin_window_s is None else {"locmin_window_s": locmin_window_s})}
+
+
+def score_change_points(change_points: Sequence[int], truth: Sequence[int], decision_delays_s: Sequence[float],
+                        protocol: EvaluationProtocol) -> tuple[Score, dict[str, float]]:
+    """One demonstration scored: its score and its F1 at each decision deadline.
+
+    ``change_points`` and ``truth`` include the sequence start and end; ``decision_delays_s`` gives, per
+    inner change point, the stream time from it to its decision.
+    """
+    detected, true = inner(change_points), inner(truth)
+    return (score_detections(detected, true, protocol.tolerance),
+            f1_at_delay(list(zip(detected, decision_delays_s)), true, protocol.tolerance))
+
+
+@dataclass
+class DemoResult:
+    """One demonstration segmented from its file and scored; ``as_dict`` is its entry in the report."""
+
+    name: str
+    samples: int
+    change_points: list[int]
+    truth: list[int]
+    score: Score
+    delays_s: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+    exact_map_change_points: list[int] | None = None
+    tentative_delays_s: list[float] = field(default_factory=list)
+    retracted: int = 0
+    decision_delays_s: list[float] = field(default_factory=list)
+    """Per inner change point: stream time from it to its decision."""
+    f1_at_delay: dict[str, float] = field(default_factory=dict)
+    labels: dict | None = None
+    """With a gallery: the named true segments and detected segments (``demos.name_segments``)."""
+
+    def as_dict(self) -> dict:
+        s = self.score
+        return {
+            "name": self.name, "samples": self.samples,
+            "tp": s.tp, "fp": s.fp, "fn": s.fn, "precision": s.precision, "recall": s.recall, "f1": s.f1,
+            "change_points": self.change_points, "ground_truth": self.truth,
+            "matches": [list(m) for m in s.matches], "detection_delays_s": self.delays_s,
+            "decision_delays_s": self.decision_delays_s, "f1_at_delay": self.f1_at_delay, "seconds": self.seconds,
+            **({} if not self.tentative_delays_s else {
+                "tentative_delays_s": self.tentative_delays_s, "retracted": self.retracted}),
+            **({} if self.exact_map_change_points is None else {
+                "exact_map_change_points": self.exact_map_change_points,
+                "same_as_exact_map": self.exact_map_change_points == self.change_points,
+            }),
+            **({} if self.labels is None else {"labels": self.labels}),
+        }
+
+
+def summary(scores: Sequence[Score | DemoScore], f1_at_delay: Sequence[Mapping[str, float]]) -> dict:
+    """``mean`` (per demonstration, the paper's figure) and ``pooled`` scores, and ``f1_at_delay``: each
+    deadline's F1 averaged over the demonstrations (``f1_at_delay`` has one mapping per score)."""
+    return {
+        "mean": mean_scores(scores),
+        "pooled": pooled_scores(scores),
+        "f1_at_delay": {key: float(np.mean([at_delay[key] for at_delay in f1_at_delay])) for key in f1_at_delay[0]}
+        if f1_at_delay else {},
+    }
+
+
+def demos_report(method: str, online: bool, protocol: EvaluationProtocol, results: Sequence[DemoResult], *,
+                 params: dict | None, started: float, locmin_window_s: float | None = None,
+                 extra: Mapping[str, object] | None = None) -> dict:
+    """The report of ``vmci evaluate --json``: the protocol, the method's ``params``, every demonstration, the
+    summary, the delays, then the method's ``extra`` sections; ``seconds`` counts from ``started``
+    (``time.perf_counter()``)."""
+    sums = summary([r.score for r in results], [r.f1_at_delay for r in results])
+    return {
+        "method": method,
+        "online": online,
+        "protocol": protocol.as_dict(locmin_window_s),
+        "params": params,
+        "demos": [r.as_dict() for r in results],
+        "mean": sums["mean"],
+        "pooled": sums["pooled"],
+        # Offline, nothing is decided before the recording has ended: no detection delay to speak of.
+        "detection_delay_s": delay_summary([d for r in results for d in r.delays_s] if online else []),
+        "decision_delay_s": delay_summary([d for r in results for d in r.decision_delays_s]),
+        "f1_at_delay": sums["f1_at_delay"],
+        **(extra or {}),
+        "seconds": time.perf_counter() - started,
+    }
