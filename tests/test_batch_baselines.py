@@ -15,7 +15,7 @@ from vmci_stream.evaluation.batch import subject_of
 from vmci_stream.evaluation.scoring import score_detections
 from vmci_stream.evaluation.table import TABLE_3
 from vmci_stream.batch_baselines.bparhmm import BetaProcessARHMM
-from vmci_stream.batch_baselines.probs import ProbabilisticSegmentation
+from vmci_stream.batch_baselines.probs import CandidateSeries, ProbabilisticSegmentation
 
 
 def _rotation(angle: float, axis: int) -> np.ndarray:
@@ -81,7 +81,8 @@ def test_bparhmm_is_deterministic_given_the_seed(switching) -> None:
 def test_bparhmm_progress_reports_every_chain() -> None:
     series, _ = switching_ar_series("ab", 20, 0)
     calls = []
-    BetaProcessARHMM(iterations=6, chains=2, progress_every=3).fit([series], lambda i, n, lp: calls.append((i, n, lp.shape)))
+    BetaProcessARHMM(iterations=6, chains=2, progress_every=3,
+                     progress=lambda i, n, lp: calls.append((i, n, lp.shape))).fit([series])
     assert calls == [(3, 6, (2,)), (6, 6, (2,))]
 
 
@@ -115,7 +116,7 @@ def strokes(order: str, seed: int) -> tuple[np.ndarray, list[int], list[int]]:
 def test_probs_recovers_a_small_primitive_library() -> None:
     orders = ("xxyxyy", "yxxyxy", "xyyxxy")
     data = [strokes(order, seed) for seed, order in enumerate(orders)]
-    result = ProbabilisticSegmentation(primitives=2, seed=0).fit([d[0] for d in data], [d[1] for d in data])
+    result = ProbabilisticSegmentation(primitives=2, seed=0).fit([CandidateSeries(d[0], d[1]) for d in data])
     for (path, _, true), points in zip(data, result.change_points):
         assert points == [0, *true, len(path) - 1]
     # The library: one primitive per stroke direction, the same in every series.
@@ -128,8 +129,8 @@ def test_probs_recovers_a_small_primitive_library() -> None:
 
 def test_probs_is_deterministic_given_the_seed() -> None:
     path, candidates, _ = strokes("xyxyyx", 5)
-    runs = [ProbabilisticSegmentation(primitives=3, max_iterations=5, seed=seed).fit([path], [candidates])
-            for seed in (2, 2)]
+    runs = [ProbabilisticSegmentation(primitives=3, max_iterations=5, seed=seed)
+            .fit([CandidateSeries(path, candidates)]) for seed in (2, 2)]
     assert runs[0].change_points == runs[1].change_points and runs[0].log_likelihood == runs[1].log_likelihood
 
 
@@ -139,9 +140,9 @@ def test_probs_rejects_bad_parameters_and_input() -> None:
             ProbabilisticSegmentation(**bad)
     model = ProbabilisticSegmentation()
     with pytest.raises(InputError):
-        model.fit([np.zeros((10, 3))], [])
+        model.fit([])
     with pytest.raises(InputError):
-        model.fit([np.zeros((10, 3))], [[0, 12]])
+        model.fit([CandidateSeries(np.zeros((10, 3)), [0, 12])])
 
 
 def test_subjects_are_the_names_before_the_run() -> None:

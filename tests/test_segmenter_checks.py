@@ -11,6 +11,7 @@ from vmci_stream.model.baselines import LocalMinimumDetector
 from vmci_stream.model.engine import ModelPriors, VmciSegmenter
 from vmci_stream.model.evidence import RegressionPrior
 from vmci_stream.model.reference import reference_settings
+from vmci_stream.segmenters import run_online
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter, segment
 
@@ -30,43 +31,35 @@ def _engine_samples(demonstration):
     return [(float(t), hand[k] / 15.0, float(speed[k])) for k, t in enumerate(times)]
 
 
+def _frames(demonstration):
+    times, hand, _ = demonstration
+    return [(float(t), hand[k]) for k, t in enumerate(times)]
+
+
 SEGMENTERS = {
     "vmci, bounded lag": (lambda: VmciSegmenter(PRIORS, reference_settings(
-        0.05, 40, min_segment_samples=6, decision_lag=6, decision_reach=3, refine_samples=3, seed=1)),
-                          lambda s, x: s.update(*x), _engine_samples),
+        0.05, 40, min_segment_samples=6, decision_lag=6, decision_reach=3, refine_samples=3, seed=1)), _engine_samples),
     "vmci, agreement, tentative": (lambda: VmciSegmenter(PRIORS, reference_settings(
-        0.05, 40, min_segment_samples=6, tentative=True, tentative_hold=2)),
-                                   lambda s, x: s.update(*x), _engine_samples),
+        0.05, 40, min_segment_samples=6, tentative=True, tentative_hold=2)), _engine_samples),
     "vmci, rest model": (lambda: VmciSegmenter(PRIORS, reference_settings(
-        0.05, 40, min_segment_samples=6, decision_lag=6, rest_model=True)),
-                         lambda s, x: s.update(*x), _engine_samples),
-    "mci": (lambda: VmciSegmenter(ModelPriors(PRIORS.position, None), reference_settings(0.05, 40)),
-            lambda s, x: s.update(*x), _engine_samples),
-    "locmin": (lambda: LocalMinimumDetector(2), lambda s, x: s.update(*x),
-               lambda demo: [(float(v),) for v in demo[2]]),
-    "stream": (lambda: StreamSegmenter(SegmenterParams(), source_rate_hz=20.0), lambda s, x: s.push(*x),
-               lambda demo: [(float(t), demo[1][k]) for k, t in enumerate(demo[0])]),
+        0.05, 40, min_segment_samples=6, decision_lag=6, rest_model=True)), _engine_samples),
+    "mci": (lambda: VmciSegmenter(ModelPriors(PRIORS.position, None), reference_settings(0.05, 40)), _engine_samples),
+    "locmin": (lambda: LocalMinimumDetector(2), lambda demo: [float(v) for v in demo[2]]),
+    "stream": (lambda: StreamSegmenter(SegmenterParams(), source_rate_hz=20.0), _frames),
     "stream, keeping hand positions for naming": (
-        lambda: StreamSegmenter(SegmenterParams(), source_rate_hz=20.0, keep_samples=50), lambda s, x: s.push(*x),
-        lambda demo: [(float(t), demo[1][k]) for k, t in enumerate(demo[0])]),
+        lambda: StreamSegmenter(SegmenterParams(), source_rate_hz=20.0, keep_samples=50), _frames),
     "stream, warm-up, tentative": (
         lambda: StreamSegmenter(SegmenterParams(priors="warmup", warmup_s=2.0, decision_lag_s=None, tentative=True),
-                                source_rate_hz=20.0),
-        lambda s, x: s.push(*x), lambda demo: [(float(t), demo[1][k]) for k, t in enumerate(demo[0])]),
+                                source_rate_hz=20.0), _frames),
 }
 
 
 @pytest.mark.parametrize("name", SEGMENTERS)
 def test_generic_checks(name, demonstration):
-    make, step, samples_of = SEGMENTERS[name]
+    make, samples_of = SEGMENTERS[name]
     samples = samples_of(demonstration)
-    assert _emits(make, step, samples), "the checks need a stream with events"
-    check_segmenter(make, step, samples)
-
-
-def _emits(make, step, samples) -> list:
-    segmenter = make()
-    return [e for sample in samples for e in step(segmenter, sample)] + segmenter.finish()
+    assert run_online(make(), samples), "the checks need a stream with events"
+    check_segmenter(make, samples)
 
 
 def test_state_bytes_check_catches_an_uncounted_list():

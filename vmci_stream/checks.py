@@ -1,14 +1,14 @@
 """Generic checks that every online segmenter of the project must pass (as river's ``checks`` do).
 
-A segmenter is driven through a *step* function that feeds it one sample (a tuple of the
-arguments of its ``update``/``push``) and returns what it emitted; ``finish()`` ends the
-stream. Each check raises ``AssertionError`` naming what went wrong.
+Each check makes segmenters with ``make``, feeds them ``samples`` through the shared shape
+(:class:`~vmci_stream.segmenters.OnlineSegmenter`: ``feed(sample)``, ``finish()``, ``state_bytes``) and
+raises ``AssertionError`` naming what went wrong. A sample is one value or a tuple of values; the arrays
+in it are the caller's.
 
 Examples
 --------
 >>> from vmci_stream.model.baselines import LocalMinimumDetector
->>> samples = [(float(v),) for v in [3, 2, 1, 2, 3, 2, 1, 2, 3]]
->>> check_segmenter(lambda: LocalMinimumDetector(1), lambda s, sample: s.update(*sample), samples)
+>>> check_segmenter(lambda: LocalMinimumDetector(1), [float(v) for v in [3, 2, 1, 2, 3, 2, 1, 2, 3]])
 """
 
 from __future__ import annotations
@@ -20,53 +20,53 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-S = TypeVar("S")
-Step = Callable[[Any, tuple], list]
+from vmci_stream.segmenters import OnlineSegmenter, run_online
+
+SampleT = TypeVar("SampleT")
+Make = Callable[[], OnlineSegmenter[SampleT, Any]]
 
 
-def _run(segmenter: Any, step: Step, samples: Sequence[tuple]) -> list:
-    out: list = []
-    for sample in samples:
-        out += step(segmenter, sample)
-    return out + segmenter.finish()
-
-
-def check_deterministic(make: Callable[[], S], step: Step, samples: Sequence[tuple]) -> None:
+def check_deterministic(make: Make[SampleT], samples: Sequence[SampleT]) -> None:
     """The same input (and seed) gives the same output."""
-    first, second = _run(make(), step, samples), _run(make(), step, samples)
+    first, second = run_online(make(), samples), run_online(make(), samples)
     assert first == second, "two runs over the same samples disagree"
 
 
-def check_inputs_neither_changed_nor_kept(make: Callable[[], S], step: Step, samples: Sequence[tuple]) -> None:
+def _parts(sample: object) -> tuple[Any, ...]:
+    return sample if isinstance(sample, tuple) else (sample,)
+
+
+def check_inputs_neither_changed_nor_kept(make: Make[SampleT], samples: Sequence[SampleT]) -> None:
     """The caller's arrays are not written to, and a caller may reuse one buffer for every sample."""
-    before = [tuple(np.array(a, copy=True) if isinstance(a, np.ndarray) else a for a in s) for s in samples]
-    expected = _run(make(), step, samples)
+    before = [tuple(np.array(a, copy=True) if isinstance(a, np.ndarray) else a for a in _parts(s)) for s in samples]
+    expected = run_online(make(), samples)
     for original, sample in zip(before, samples):
-        for a, b in zip(original, sample):
+        for a, b in zip(original, _parts(sample)):
             if isinstance(a, np.ndarray):
                 assert np.array_equal(a, b, equal_nan=True), "the segmenter wrote to the caller's array"
-    segmenter = make()
     buffers: dict[int, np.ndarray] = {}
-    out: list = []
-    for sample in samples:
-        reused = list(sample)
-        for i, value in enumerate(sample):
+
+    def into_buffers(sample: SampleT) -> Any:
+        """The sample with each of its arrays copied into the one buffer kept for its place."""
+        reused = list(_parts(sample))
+        for i, value in enumerate(reused):
             if isinstance(value, np.ndarray):
                 reused[i] = buffers.setdefault(i, np.empty_like(value))
                 reused[i][...] = value
-        out += step(segmenter, tuple(reused))
-    out += segmenter.finish()
+        return tuple(reused) if isinstance(sample, tuple) else reused[0]
+
+    out = run_online(make(), (into_buffers(sample) for sample in samples))
     assert out == expected, "reusing one input buffer per sample changed the output: the segmenter kept a reference"
 
 
-def check_pickle_mid_stream(make: Callable[[], S], step: Step, samples: Sequence[tuple]) -> None:
+def check_pickle_mid_stream(make: Make[SampleT], samples: Sequence[SampleT]) -> None:
     """A segmenter pickled and restored mid-stream continues with identical output."""
     half = len(samples) // 2
     original = make()
     for sample in samples[:half]:
-        step(original, sample)
+        original.feed(sample)
     restored = pickle.loads(pickle.dumps(original))
-    assert _run(original, step, samples[half:]) == _run(restored, step, samples[half:]), (
+    assert run_online(original, samples[half:]) == run_online(restored, samples[half:]), (
         "a pickled-and-restored segmenter continued differently"
     )
 
@@ -97,7 +97,7 @@ def reachable_state_bytes(obj: Any) -> int:
     return total
 
 
-def check_state_bytes_counts_everything(segmenter: Any) -> None:
+def check_state_bytes_counts_everything(segmenter: OnlineSegmenter[Any, Any]) -> None:
     """``state_bytes`` is at least what its arrays and containers hold."""
     reachable = reachable_state_bytes(segmenter)
     assert segmenter.state_bytes >= reachable, (
@@ -105,13 +105,12 @@ def check_state_bytes_counts_everything(segmenter: Any) -> None:
     )
 
 
-def check_segmenter(make: Callable[[], S], step: Step, samples: Sequence[tuple]) -> None:
-    """Every generic check, on ``samples`` (state_bytes only where the segmenter reports it)."""
-    check_deterministic(make, step, samples)
-    check_inputs_neither_changed_nor_kept(make, step, samples)
-    check_pickle_mid_stream(make, step, samples)
+def check_segmenter(make: Make[SampleT], samples: Sequence[SampleT]) -> None:
+    """Every generic check, on ``samples``."""
+    check_deterministic(make, samples)
+    check_inputs_neither_changed_nor_kept(make, samples)
+    check_pickle_mid_stream(make, samples)
     segmenter = make()
     for sample in samples:
-        step(segmenter, sample)
-        if hasattr(segmenter, "state_bytes"):
-            check_state_bytes_counts_everything(segmenter)
+        segmenter.feed(sample)
+        check_state_bytes_counts_everything(segmenter)

@@ -87,6 +87,9 @@ class BetaProcessARHMM:
         Seed of the sampler's random numbers: the result is a function of the data and the seed.
     progress_every
         Sweeps between ``progress`` calls.
+    progress
+        Called as ``progress(sweep, iterations, log_probability_per_chain)`` every ``progress_every``
+        sweeps and after the last.
 
     Examples
     --------
@@ -115,6 +118,7 @@ class BetaProcessARHMM:
         noise_scale: float = 0.75,
         seed: int = 0,
         progress_every: int = 100,
+        progress: ProgressCallback | None = None,
     ) -> None:
         for name, value in (("iterations", iterations), ("chains", chains), ("max_behaviours", max_behaviours),
                             ("progress_every", progress_every)):
@@ -138,10 +142,11 @@ class BetaProcessARHMM:
         self.noise_scale = float(noise_scale)
         self.seed = seed
         self.progress_every = progress_every
+        self.progress = progress
 
-    def fit(self, series: Sequence[np.ndarray], progress: ProgressCallback | None = None) -> BPARHMMResult:
+    def fit(self, series: Sequence[np.ndarray]) -> BPARHMMResult:
         """Sample every chain for ``iterations`` sweeps over ``series`` (each T_i x d, T_i >= 3)."""
-        return _Sampler(self, series).run(progress)
+        return _Sampler(self, series).run()
 
 
 class _Sampler:
@@ -363,8 +368,8 @@ class _Sampler:
 
     # --- the run ---------------------------------------------------------------------------------------------
 
-    def run(self, progress: ProgressCallback | None) -> BPARHMMResult:
-        iterations = self.model.iterations
+    def run(self) -> BPARHMMResult:
+        iterations, progress = self.model.iterations, self.model.progress
         self.initialise()
         trace = np.empty((self.C, iterations + 1))
         for sweep in range(iterations):

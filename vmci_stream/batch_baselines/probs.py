@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.special import logsumexp
@@ -41,6 +42,16 @@ from vmci_stream.errors import InputError
 
 ProgressCallback = Callable[[int, int, int, float], None]
 """``progress(restart, iteration, max_iterations, log_likelihood)`` after each EM iteration."""
+
+
+class CandidateSeries(NamedTuple):
+    """One series and its candidate boundaries: what ProbS segments (the candidates, e.g. locMin's, propose
+    where a segment may end)."""
+
+    positions: np.ndarray
+    """T x d."""
+    candidates: Sequence[int]
+    """Ascending sample indices; 0 and T - 1 are added when missing."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +102,8 @@ class ProbabilisticSegmentation:
         local optima: one primitive may take strokes of two kinds).
     seed
         Seed of the initial primitive assignment.
+    progress
+        Called as ``progress(restart, iteration, max_iterations, log_likelihood)`` after each EM iteration.
 
     Examples
     --------
@@ -106,7 +119,7 @@ class ProbabilisticSegmentation:
     >>> path = np.array(path) + 0.01 * rng.standard_normal((161, 3))
     >>> spurious = [20 * j + int(rng.integers(5, 15)) for j in range(8)]
     >>> candidates = sorted({0, 160, *range(20, 160, 20), *spurious})
-    >>> result = ProbabilisticSegmentation(primitives=2, seed=0).fit([path], [candidates])
+    >>> result = ProbabilisticSegmentation(primitives=2, seed=0).fit([CandidateSeries(path, candidates)])
     >>> result.change_points[0]
     [0, 20, 40, 60, 80, 100, 120, 140, 160]
     >>> result.primitives[0] == [result.primitives[0][0 if axis == "x" else 1] for axis in "xyyxyxxy"]
@@ -122,6 +135,7 @@ class ProbabilisticSegmentation:
         max_span: int = 8,
         restarts: int = 3,
         seed: int = 0,
+        progress: ProgressCallback | None = None,
     ) -> None:
         for name, value in (("primitives", primitives), ("n_basis", n_basis), ("max_iterations", max_iterations),
                             ("max_span", max_span), ("restarts", restarts)):
@@ -138,6 +152,7 @@ class ProbabilisticSegmentation:
         self.max_span = max_span
         self.restarts = restarts
         self.seed = seed
+        self.progress = progress
 
     # --- the model's pieces ------------------------------------------------------------------------------
 
@@ -258,17 +273,16 @@ class ProbabilisticSegmentation:
             b = int(start[choice])
         return path[::-1]
 
-    def fit(self, series: Sequence[np.ndarray], candidates: Sequence[Sequence[int]],
-            progress: ProgressCallback | None = None) -> ProbSResult:
+    def fit(self, series: Sequence[CandidateSeries]) -> ProbSResult:
         """Learn the library and the segmentation of ``series`` (each T_i x d) from their candidate boundaries.
 
         Each candidate list is ascending and starts at 0 and ends at T_i - 1 (added when missing).
         """
-        if not series or len(series) != len(candidates):
-            raise InputError("ProbS needs one candidate list per series, and at least one series")
-        arrays = [np.asarray(y, dtype=np.float64) for y in series]
+        if not series:
+            raise InputError("ProbS needs at least one series")
+        arrays = [np.asarray(y, dtype=np.float64) for y, _ in series]
         points_per_series = []
-        for i, (y, points) in enumerate(zip(arrays, candidates)):
+        for i, (y, (_, points)) in enumerate(zip(arrays, series)):
             if y.ndim != 2 or y.shape[0] < 2 or not np.all(np.isfinite(y)):
                 raise InputError(f"series {i}: need T >= 2 finite samples, got shape {y.shape}")
             points = sorted({0, len(y) - 1, *(int(k) for k in points)})
@@ -279,7 +293,7 @@ class ProbabilisticSegmentation:
         spans = self._spans(arrays, points_per_series)
         groups = self._by_series(spans, len(arrays))
         lengths = [len(points) for points in points_per_series]
-        runs = [self._run_em(spans, groups, lengths, arrays[0].shape[1], rng, restart, progress)
+        runs = [self._run_em(spans, groups, lengths, arrays[0].shape[1], rng, restart)
                 for restart in range(self.restarts)]
         params, history, iteration = max(runs, key=lambda run: run[1][-1])
         score = self._span_log_likelihood(spans, params)
@@ -292,8 +306,7 @@ class ProbabilisticSegmentation:
                            [run[1][-1] for run in runs])
 
     def _run_em(self, spans: _Spans, groups: list[np.ndarray], lengths: list[int], d: int,
-                rng: np.random.Generator, restart: int, progress: ProgressCallback | None
-                ) -> tuple[dict, list[float], int]:
+                rng: np.random.Generator, restart: int) -> tuple[dict, list[float], int]:
         """One EM run from a random start; its parameters, log-likelihood per iteration, iterations."""
         K, B = self.primitives, self.n_basis
         # Start: the over-segmentation itself, each piece a random primitive, fitted from broad priors.
@@ -308,8 +321,8 @@ class ProbabilisticSegmentation:
             score = self._span_log_likelihood(spans, params)
             responsibility, log_likelihood = self._expectation(spans, score, groups, lengths)
             history.append(float(log_likelihood))
-            if progress is not None:
-                progress(restart, iteration, self.max_iterations, float(log_likelihood))
+            if self.progress is not None:
+                self.progress(restart, iteration, self.max_iterations, float(log_likelihood))
             params = self._maximise(spans, responsibility, params)
             if len(history) > 1 and history[-1] - history[-2] < self.tolerance:
                 break

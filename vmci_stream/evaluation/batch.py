@@ -16,23 +16,28 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
 from vmci_stream.batch_baselines.bparhmm import BetaProcessARHMM
-from vmci_stream.batch_baselines.probs import ProbabilisticSegmentation
+from vmci_stream.batch_baselines.probs import CandidateSeries, ProbabilisticSegmentation
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol, demos_report, score_change_points
 from vmci_stream.evaluation.scoring import ground_truth_indices
 from vmci_stream.io.labels import labels_path_for, read_labels
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.model.baselines import local_minima
 from vmci_stream.model.reference import paper_speed, reference_inputs
+from vmci_stream.segmenters import BatchSegmentation, BatchSegmenter
 from vmci_stream.stream.signal import decimation_factor
 
 BATCH_METHODS = ("bparhmm", "probs")
 
 PROBS_LOCMIN_WINDOW_S = 0.1
 """The paper's initial over-segmentation for ProbS."""
+
+SeriesT = TypeVar("SeriesT")
+ResultT = TypeVar("ResultT", bound=BatchSegmentation)
 
 
 @dataclass(frozen=True)
@@ -85,6 +90,16 @@ def _thinned(trace: np.ndarray, points: int = 1000) -> dict:
     return {"iteration": steps.tolist(), "chains": trace[:, steps].tolist()}
 
 
+def _segment(model: BatchSegmenter[SeriesT, ResultT], group: Sequence[_Demo], series: Sequence[SeriesT],
+             change_points: dict[str, list[int]], seconds: dict[str, float]) -> ResultT:
+    """One fit of ``model`` over ``group``, the demonstrations given to it as ``series``; each one's change
+    points and the seconds the fit took (one fit segments them all) go into ``change_points`` and ``seconds``."""
+    started = time.perf_counter()
+    fit = model.fit(series)
+    for demo, points in zip(group, fit.change_points):
+        change_points[demo.name] = points
+        seconds[demo.name] = time.perf_counter() - started
+    return fit
 def evaluate_batch_demos(
     tsv_paths: Sequence[str | Path],
     method: str,
@@ -106,46 +121,33 @@ def evaluate_batch_demos(
     change_points: dict[str, list[int]] = {}
     seconds: dict[str, float] = {}
     if method == "bparhmm":
-        model = BetaProcessARHMM(iterations=settings.bparhmm_iterations, chains=settings.chains, seed=settings.seed,
-                                 progress_every=settings.progress_every)
-
         def sweeps(done: int, total: int, log_probability: np.ndarray) -> None:
             say(f"bparhmm sweep {done}/{total} ({time.perf_counter() - started:.0f} s): joint log p per chain "
                 + " ".join(f"{value:.1f}" for value in log_probability))
 
-        fit = model.fit([d.position for d in demos], sweeps)
-        for demo, points in zip(demos, fit.change_points):
-            change_points[demo.name] = points
-            seconds[demo.name] = time.perf_counter() - started  # one fit segments every demonstration
+        model = BetaProcessARHMM(iterations=settings.bparhmm_iterations, chains=settings.chains, seed=settings.seed,
+                                 progress_every=settings.progress_every, progress=sweeps)
+        fit = _segment(model, demos, [demo.position for demo in demos], change_points, seconds)
         extra: dict = {"best_chain": fit.best_chain, "behaviours_used": int(fit.features.any(0).sum()),
                        "log_probability": _thinned(fit.log_probability)}
         params = {"iterations": model.iterations, "chains": model.chains, "max_behaviours": model.max_behaviours,
                   "alpha": model.alpha, "gamma": model.gamma, "kappa": model.kappa,
                   "prior_precision": model.prior_precision, "noise_scale": model.noise_scale, "seed": model.seed}
     else:
-        model = ProbabilisticSegmentation(max_iterations=settings.probs_iterations, seed=settings.seed)
         half = protocol.half_window(PROBS_LOCMIN_WINDOW_S)
         extra = {"subjects": {}}
         for subject in sorted({subject_of(d.name) for d in demos}):
             group = [d for d in demos if subject_of(d.name) == subject]
-            group_started = time.perf_counter()
-
-            def iterations(restart: int, done: int, total: int, log_likelihood: float, subject: str = subject) -> None:
-                if done % 10 == 0 or done == 1:
-                    say(f"probs {subject} restart {restart + 1}/{model.restarts}, EM iteration {done}/{total}: "
-                        f"log-likelihood {log_likelihood:.1f}")
-
-            candidates = [local_minima(d.speed, half) for d in group]
-            fit = model.fit([d.position for d in group], candidates, iterations)
-            for demo, points in zip(group, fit.change_points):
-                change_points[demo.name] = points
-                seconds[demo.name] = time.perf_counter() - group_started
+            probs = _probs(settings, subject, say)
+            series = [CandidateSeries(d.position, local_minima(d.speed, half)) for d in group]
+            fit = _segment(probs, group, series, change_points, seconds)
             extra["subjects"][subject] = {"demos": [d.name for d in group], "iterations": fit.iterations,
                                           "log_likelihood": fit.log_likelihood,
                                           "restart_log_likelihoods": fit.restart_log_likelihoods,
-                                          "candidates": int(sum(len(c) for c in candidates))}
-        params = {"primitives": model.primitives, "n_basis": model.n_basis, "max_iterations": model.max_iterations,
-                  "tolerance": model.tolerance, "max_span": model.max_span, "restarts": model.restarts, "seed": model.seed}
+                                          "candidates": int(sum(len(c.candidates) for c in series))}
+        params = {"primitives": probs.primitives, "n_basis": probs.n_basis, "max_iterations": probs.max_iterations,
+                  "tolerance": probs.tolerance, "max_span": probs.max_span, "restarts": probs.restarts,
+                  "seed": probs.seed}
     results = []
     for i, demo in enumerate(demos, start=1):
         results.append(_result(demo, change_points[demo.name], protocol, seconds[demo.name]))
@@ -154,3 +156,16 @@ def evaluate_batch_demos(
     return demos_report(method, False, protocol, results, params=params, started=started,
                         locmin_window_s=PROBS_LOCMIN_WINDOW_S if method == "probs" else None,
                         extra={"settings": asdict(settings), method: extra})
+
+
+def _probs(settings: BatchSettings, subject: str, say: Callable[[str], None]) -> ProbabilisticSegmentation:
+    """ProbS for one subject's demonstrations, saying how its EM goes."""
+
+    def iterations(restart: int, done: int, total: int, log_likelihood: float) -> None:
+        if done % 10 == 0 or done == 1:
+            say(f"probs {subject} restart {restart + 1}/{model.restarts}, EM iteration {done}/{total}: "
+                f"log-likelihood {log_likelihood:.1f}")
+
+    model = ProbabilisticSegmentation(max_iterations=settings.probs_iterations, seed=settings.seed,
+                                      progress=iterations)
+    return model

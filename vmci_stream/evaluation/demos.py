@@ -22,6 +22,7 @@ from vmci_stream.labelling.examples import read_labelled_demo
 from vmci_stream.labelling.gallery import UNKNOWN, Gallery
 from vmci_stream.model.baselines import LocalMinimumDetector
 from vmci_stream.model.reference import paper_speed
+from vmci_stream.segmenters import run_online
 from vmci_stream.stream.history import SampleHistory
 from vmci_stream.stream.pipeline import segment
 from vmci_stream.stream.signal import decimation_factor
@@ -69,8 +70,7 @@ def evaluate_demo(
         times, positions = recording.time_s[::factor], hand[::factor]
         speed = paper_speed(times, positions)
         half = protocol.half_window(protocol.locmin_window_s)
-        detector = LocalMinimumDetector(half)
-        hits = [k for v in speed for k in detector.update(float(v))] + detector.finish()
+        hits = run_online(LocalMinimumDetector(half), speed.tolist())
         samples = len(times)
         detected = [k for k in hits if 0 < k < samples - 1]
         change_points = [0, *detected, samples - 1]

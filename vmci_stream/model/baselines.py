@@ -64,6 +64,10 @@ class LocalMinimumDetector:
         k = self._t - 1 - self.half_window
         return self._decide(k) if k >= 0 else []
 
+    def feed(self, hand_speed: float) -> list[int]:
+        """:meth:`update`, as every online segmenter takes a sample (vmci_stream.segmenters)."""
+        return self.update(hand_speed)
+
     def finish(self) -> list[int]:
         hits = []
         for _ in range(min(self.half_window, self._t)):

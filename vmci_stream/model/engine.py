@@ -152,6 +152,11 @@ class VmciSegmenter:
             emitted += self._readout.announce(self._t, self._decision.floor)
         return emitted
 
+    def feed(self, sample: tuple[float, np.ndarray, float]) -> list[ChangePoint]:
+        """:meth:`update` with ``(time, hand position, hand speed)`` as one sample, as every online segmenter
+        takes one (vmci_stream.segmenters)."""
+        return self.update(*sample)
+
     def finish(self) -> list[ChangePoint]:
         """End of stream: the MAP traceback from the last sample makes every remaining change point final."""
         if self._finished:

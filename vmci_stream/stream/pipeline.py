@@ -36,6 +36,7 @@ from vmci_stream.model.engine import ModelPriors, VmciSegmenter, speed_tables
 from vmci_stream.model.evidence import RegressionPrior
 from vmci_stream.model.reference import reference_inputs, reference_settings
 from vmci_stream.params import SegmenterParams
+from vmci_stream.segmenters import run_online
 from vmci_stream.stream.history import SampleHistory
 from vmci_stream.stream.signal import Downsampler
 
@@ -253,6 +254,11 @@ class StreamSegmenter:
             emitted += self._drain(time_s, self._samples - samples_before + CATCH_UP_SAMPLES_PER_FRAME)
         return emitted
 
+    def feed(self, frame: tuple[float, Sequence[float]]) -> list[ChangePoint]:
+        """:meth:`push` with ``(time, hand position)`` as one sample, as every online segmenter takes one
+        (vmci_stream.segmenters)."""
+        return self.push(*frame)
+
     def finish(self) -> list[ChangePoint]:
         """End of stream: flush every remaining change point as final."""
         if self._finished:
@@ -375,8 +381,7 @@ def segment(
         raise InputError(f"a recording needs at least 2 frames, got {time_s.size}")
     if not reference:
         seg = StreamSegmenter(params, source_rate_hz=source_rate_hz, keep_samples=keep_samples)
-        events = [cp for t, p in zip(time_s, hand_position_mm) for cp in seg.push(float(t), p)]
-        events += seg.finish()
+        events = run_online(seg, ((float(t), p) for t, p in zip(time_s, hand_position_mm)))
         finals = [cp.sample_index for cp in events if cp.status == "final"]
         samples = seg.samples
         times = time_s[:: seg._downsampler.factor][:samples]
@@ -387,6 +392,6 @@ def segment(
     T = times.size
     engine = VmciSegmenter(inputs.priors, reference_settings(inputs.hazard, T, particles=params.particles,
                                                              alpha=params.alpha, seed=params.seed))
-    events = [cp for k in range(T - 1) for cp in engine.update(times[k], inputs.position[k], inputs.speed_scaled[k])]
-    events += engine.finish()
+    # The reference leaves its last sample unused.
+    events = run_online(engine, zip(times[: T - 1], inputs.position[: T - 1], inputs.speed_scaled[: T - 1]))
     return Segmentation([engine.segmentation_start, *[cp.sample_index for cp in events], T - 1], events, T, times)
