@@ -29,6 +29,7 @@ from pathlib import Path
 from vmci_services.harness.stream_bench import PUBLISHER_SLACK_S
 from vmci_services.transport.zenoh_config import free_loopback_endpoint, session_config
 from vmci_stream.bench.paced import paced_costs
+from vmci_stream.bench.soak import rss_bytes
 from vmci_stream.wire.frames import BATCH_HOLD_S
 
 _PREFIX = "vmci"
@@ -45,14 +46,6 @@ _SETTLE_S = 2.0
 
 
 # ---------------------------------------------------------------- one process, seen from /proc
-def rss_mb(pid: int) -> float:
-    """Resident set size of a process in MB (10^6 bytes), from ``/proc``."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) * 1024 / 1e6
-    raise RuntimeError(f"process {pid} reports no VmRSS")
-
-
 def _cpu_ticks(stat: str) -> int:
     fields = stat.rsplit(")", 1)[1].split()
     return int(fields[11]) + int(fields[12])
@@ -136,7 +129,7 @@ def _under_load(pid: int, endpoint: str, rigs: int, seconds: float, hold_s: floa
     sent = json.loads(out.strip().splitlines()[-1])
     fraction = cpu / wall
     return {"rigs": rigs, "cpu_fraction": round(fraction, 4), "cpu_fraction_per_rig": round(fraction / rigs, 4),
-            "rss_mb": round(rss_mb(pid), 1), "published": sent["published"],
+            "rss_mb": round(rss_bytes(pid) / 1e6, 1), "published": sent["published"],
             "frames_per_message": sent["frames_per_message"],
             "cpu_fraction_by_thread": {name: round(share, 4) for name, share in
                                        sorted(threads.items(), key=lambda item: -item[1]) if share >= 5e-4},
@@ -155,7 +148,7 @@ def _idle_and_one_rig(python: str, wrap: list[str], seconds: float, idle_s: floa
     service = ServiceProcess(python, wrap)
     try:
         time.sleep(1.0)
-        idle_rss = rss_mb(service.pid)
+        idle_rss = rss_bytes(service.pid) / 1e6
         cpu_before = cpu_s(service.pid)
         time.sleep(idle_s)
         idle_cpu = (cpu_s(service.pid) - cpu_before) / idle_s
