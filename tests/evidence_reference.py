@@ -6,16 +6,18 @@ import numpy as np
 import pytest
 
 from vmci_stream.model.evidence import reference_log_evidence
-from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors
+from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors, StepScores
 
 
-def assert_potentials_equal_the_formula(hypotheses: HypothesisSet, priors: ModelPriors, table: np.ndarray,
-                                        positions: np.ndarray, speeds: np.ndarray, goal: np.ndarray) -> None:
-    """After ``T = len(positions)`` samples, each alive hypothesis' potential is its model prior plus the
-    reference evidence of its segment's positions (AR(1), centred on ``goal``) and speeds (bell ``table``)."""
+def assert_potentials_equal_the_formula(hypotheses: HypothesisSet, scores: StepScores, priors: ModelPriors,
+                                        table: np.ndarray, positions: np.ndarray, speeds: np.ndarray,
+                                        goal: np.ndarray) -> None:
+    """After ``T = len(positions)`` samples, each alive hypothesis' potential (in ``scores``, the step's) is its
+    model prior plus the reference evidence of its segment's positions (AR(1), centred on ``goal``) and speeds
+    (bell ``table``)."""
     T = len(positions)
     regressors = np.vstack([positions[:1], positions[:-1]])
-    for start, model, potential in zip(hypotheses.starts(), hypotheses.models_of(), hypotheses.potential):
+    for start, model, potential in zip(hypotheses.starts(), hypotheses.models_of(), scores.potential):
         n = T - int(start)
         H, Y = regressors[start:] - goal, positions[start:] - goal
         position, _ = reference_log_evidence(priors.position, H.T @ H, H.T @ Y, Y.T @ Y, np.array(n))

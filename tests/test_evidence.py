@@ -114,7 +114,7 @@ def test_engine_fast_path_equals_the_reference_formula(position_frame):
     for t in range(T):
         hypotheses.open_segment(t, 0.0)
         hypotheses.absorb(t, positions[max(t - 1, 0)], positions[t], float(speeds[t]))
-        hypotheses.score(t, log_hazard=0.0, log_stay=0.0)
+        scores = hypotheses.score(t, log_hazard=0.0, log_stay=0.0)
     table = speed_basis_table(40, peaks, "minimum_jerk")
     goal = positions[-1] if position_frame == "goal" else np.zeros(3)
-    assert_potentials_equal_the_formula(hypotheses, priors, table, positions, speeds, goal)
+    assert_potentials_equal_the_formula(hypotheses, scores, priors, table, positions, speeds, goal)

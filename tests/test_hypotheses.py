@@ -12,7 +12,7 @@ import pytest
 from evidence_reference import assert_potentials_equal_the_formula
 from vmci_stream.model.evidence import RegressionPrior, speed_basis_table
 from vmci_stream.model import hypotheses
-from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors, _mniw_half_log_dets
+from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors, StepScores, _mniw_half_log_dets
 
 PRIORS = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.diag([1.0, 2.0, 0.5])),
                      RegressionPrior(4 * np.eye(2), 3.0, 0.3 * np.eye(1)))
@@ -73,7 +73,8 @@ def test_the_cholesky_gufunc_gives_np_linalg_cholesky_bit_for_bit_and_it_stands_
         assert np.array_equal(ours, theirs)
 
 
-def _drive(T: int, max_len: int, particles: int | None, seed: int = 0) -> tuple[HypothesisSet, np.ndarray, np.ndarray]:
+def _drive(T: int, max_len: int, particles: int | None,
+           seed: int = 0) -> tuple[HypothesisSet, StepScores, np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     positions = np.cumsum(rng.normal(0, 1, (T, 3)), axis=0)
     speeds = np.abs(rng.normal(1, 0.5, T))
@@ -82,43 +83,42 @@ def _drive(T: int, max_len: int, particles: int | None, seed: int = 0) -> tuple[
     for t in range(T):
         hypotheses.open_segment(t, 0.0)
         hypotheses.absorb(t, positions[max(t - 1, 0)], positions[t], float(speeds[t]))
-        hypotheses.drop_full_segments(hypotheses.score(t, log_hazard=0.0, log_stay=0.0))
-        hypotheses.resample(particles, np.log(1e-20), rng)
-    return hypotheses, positions, speeds
+        scores = hypotheses.drop_full_segments(t, hypotheses.score(t, log_hazard=0.0, log_stay=0.0))
+        scores = hypotheses.resample(scores, particles, np.log(1e-20), rng)
+    return hypotheses, scores, positions, speeds
 
 
 def test_evidence_past_the_ring_and_after_dropping_full_segments_equals_the_formula():
     """Longer than L_max: the newest-first speeds wrap around their ring, and full segments are dropped."""
     T, max_len = 31, 10
-    hypotheses, positions, speeds = _drive(T, max_len, particles=None)
+    hypotheses, scores, positions, speeds = _drive(T, max_len, particles=None)
     table = speed_basis_table(max_len, (0.25, 0.5, 0.75), "minimum_jerk")
     assert hypotheses.starts().min() == T - max_len + 1 and hypotheses.n_slots == max_len - 1
-    assert_potentials_equal_the_formula(hypotheses, PRIORS, table, positions, speeds, goal=positions[-1])
+    assert_potentials_equal_the_formula(hypotheses, scores, PRIORS, table, positions, speeds, goal=positions[-1])
 
 
 def test_a_segment_whose_speed_residual_is_not_positive_gets_no_support_and_the_others_keep_their_scores():
     """The step takes log(post) unguarded when every residual is positive; one that is not (rounding) takes
     the guarded path, where that segment gets no support and the rest the same bits."""
-    hypotheses, positions, speeds = _drive(9, 20, particles=None)
+    hypotheses, _, positions, speeds = _drive(9, 20, particles=None)
     t = 9
     hypotheses.open_segment(t, 0.0)
     hypotheses.absorb(t, positions[-1], positions[-1] + 0.5, 1.0)
-    hypotheses.score(t, log_hazard=-1.0, log_stay=-0.1)
-    usual = (hypotheses.viterbi.copy(), hypotheses.potential.copy())
+    usual = hypotheses.score(t, log_hazard=-1.0, log_stay=-0.1)
     hypotheses.slot_speed[4, 1] = -1e6  # sum v^2 far below what the fit explains: post < 0
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        hypotheses.score(t, log_hazard=-1.0, log_stay=-0.1)
+        guarded = hypotheses.score(t, log_hazard=-1.0, log_stay=-0.1)
     degenerate = hypotheses.part_slot[: hypotheses.n_parts] == 4
     assert degenerate.any()
-    for ours, theirs in zip((hypotheses.viterbi, hypotheses.potential), usual):
+    for ours, theirs in zip(guarded, usual):
         assert np.all(ours[degenerate] == -np.inf)
         assert np.array_equal(ours[~degenerate], theirs[~degenerate])
 
 
 def test_each_hypothesis_row_is_its_segment_length_times_the_bells_plus_its_bell():
     """The bell-table row moves on by Q with every sample instead of being computed from the length."""
-    hypotheses, _, _ = _drive(25, 10, particles=4)
+    hypotheses, _, _, _ = _drive(25, 10, particles=4)
     P = hypotheses.n_parts
     lengths = 25 - hypotheses.starts()
     assert np.array_equal(hypotheses.part_row[:P], lengths * hypotheses.bells + hypotheses.models_of())
@@ -128,44 +128,48 @@ def test_each_hypothesis_row_is_its_segment_length_times_the_bells_plus_its_bell
 def test_resampling_below_the_budget_keeps_exactly_the_hypotheses_within_alpha(log_alpha):
     """The usual step skips the mask when the lowest potential is within alpha; either way it keeps
     what the plain rule keeps (-20: some go)."""
-    hypotheses, _, _ = _drive(15, 30, particles=None)
-    hypotheses.keep(np.isfinite(hypotheses.potential))
+    hypotheses, scores, _, _ = _drive(15, 30, particles=None)
+    scores = hypotheses.keep(np.isfinite(scores.potential), scores)
     plain, before = copy.deepcopy(hypotheses), hypotheses.n_parts
-    hypotheses.resample(10_000, log_alpha, np.random.default_rng(0))
-    plain.keep(plain.potential >= plain.potential.max() + log_alpha)
-    assert _state(hypotheses) == _state(plain)
+    resampled = hypotheses.resample(scores, 10_000, log_alpha, np.random.default_rng(0))
+    kept = plain.keep(scores.potential >= scores.potential.max() + log_alpha, scores)
+    assert _state(hypotheses, resampled) == _state(plain, kept)
     assert (hypotheses.n_parts == before) == (log_alpha == -1000.0)
 
 
-def _state(hypotheses: HypothesisSet) -> tuple:
+def _state(hypotheses: HypothesisSet, scores: StepScores) -> tuple:
     S, P = hypotheses.n_slots, hypotheses.n_parts
+    assert scores.viterbi.shape == scores.potential.shape == (P,)
     return (S, P, hypotheses.slot_start[:S].tolist(), hypotheses.slot_moments[:S].tolist(),
             hypotheses.slot_prior[:S].tolist(), hypotheses.slot_speed[:S].tolist(), hypotheses.part_slot[:P].tolist(),
-            hypotheses.part_model[:P].tolist(), hypotheses.part_row[:P].tolist(), hypotheses.viterbi.tolist(),
-            hypotheses.potential.tolist())
+            hypotheses.part_model[:P].tolist(), hypotheses.part_row[:P].tolist(), scores.viterbi.tolist(),
+            scores.potential.tolist())
 
 
 @pytest.mark.parametrize("dropped", [[0], [3], [2, 3, 7], [11]])
 def test_dropping_slots_by_slices_equals_keeping_the_rest(dropped):
-    hypotheses, _, _ = _drive(12, 40, particles=None)
+    hypotheses, scores, _, _ = _drive(12, 40, particles=None)
     # Some slots with fewer hypotheses than models, as after pruning.
-    hypotheses.keep(~np.isin(np.arange(hypotheses.n_parts), [1, 5, 6, 20]))
+    scores = hypotheses.keep(~np.isin(np.arange(hypotheses.n_parts), [1, 5, 6, 20]), scores)
+    step = _state(hypotheses, scores)
     by_slices, by_mask = copy.deepcopy(hypotheses), copy.deepcopy(hypotheses)
-    by_slices.drop_slots(dropped)
-    by_mask.keep(~np.isin(by_mask.part_slot[: by_mask.n_parts], dropped))
-    assert _state(by_slices) == _state(by_mask)
+    sliced = by_slices.drop_slots(dropped, scores)
+    masked = by_mask.keep(~np.isin(by_mask.part_slot[: by_mask.n_parts], dropped), scores)
+    assert _state(by_slices, sliced) == _state(by_mask, masked)
     assert by_slices.n_slots == hypotheses.n_slots - len(dropped)
+    assert _state(hypotheses, scores) == step  # the step's scores are a value: pruning returns new ones
 
 
 def test_a_restored_set_keeps_its_views_on_its_own_arrays():
     """Unpickling copies views: the named views must be bound again to the restored arrays."""
-    hypotheses, positions, speeds = _drive(8, 20, particles=5)
+    hypotheses, _, positions, speeds = _drive(8, 20, particles=5)
     restored = pickle.loads(pickle.dumps(hypotheses))
+    scores: list[StepScores] = []
     for h in (hypotheses, restored):
         h.open_segment(8, 0.0)
         assert h.n_parts <= 5 + h.models
         h.absorb(8, positions[-1], positions[-1] + 0.5, 1.0)
-        h.score(8, log_hazard=-1.0, log_stay=-0.1)
-    assert _state(restored) == _state(hypotheses)
+        scores.append(h.score(8, log_hazard=-1.0, log_stay=-0.1))
+    assert _state(restored, scores[1]) == _state(hypotheses, scores[0])
     assert np.shares_memory(restored.slot_moments, restored._slots)
     assert np.shares_memory(restored.part_slot, restored._parts)

@@ -22,11 +22,12 @@ dropped, so a final event is never contradicted later. When no change point was 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from vmci_stream.model.backpointers import BackPointerWindow
-from vmci_stream.model.hypotheses import HypothesisSet
+from vmci_stream.model.hypotheses import HypothesisSet, StepScores
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,6 +38,14 @@ class Decision:
     forced: bool = False
     reach: int = 0
     """Change points up to this many samples after the newest one belong to the same boundary."""
+
+
+class StepDecisions(NamedTuple):
+    """What one step decided, and the horizon of what is decided: every change point at or before
+    ``floor`` is final or rejected, and none is ever announced there later."""
+
+    decisions: list[Decision]
+    floor: int
 
 
 class DecisionRule:
@@ -59,81 +68,88 @@ class DecisionRule:
         self.lag = lag
         self.epsilon = epsilon
         self.reach = reach
-        self.floor = 0  # every change point at or before this sample is decided
+        self._floor = 0  # every change point at or before this sample is decided
         self.last_boundary = 0  # the newest final change point, as inferred
 
-    def decide(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> list[Decision]:
-        """Decisions after sample ``t - 1`` (``t`` samples seen)."""
+    def decide(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow,
+               scores: StepScores) -> StepDecisions:
+        """Decisions after sample ``t - 1`` (``t`` samples seen), from the step's ``scores`` of ``hypotheses``."""
         decisions: list[Decision] = []
         # Every chain passes through the oldest alive start or an older change point: when that start is
         # decided already, so is their common ancestor (skip the search).
-        if not hypotheses.n_slots or hypotheses.slot_start[0] > self.floor:
+        if not hypotheses.n_slots or hypotheses.slot_start[0] > self._floor:
             members = set(hypotheses.slot_start[: hypotheses.n_slots].tolist())
             members.add(t)
-            common = backpointers.common_ancestor(members, self.floor)
+            common = backpointers.common_ancestor(members, self._floor)
         else:
-            common = self.floor
-        if common > self.floor:
-            chain = backpointers.chain(common, stop=self.floor) + [common]
+            common = self._floor
+        if common > self._floor:
+            chain = backpointers.chain(common, stop=self._floor) + [common]
             decisions.append(Decision(chain))
-            self.floor = self.last_boundary = common
+            self._floor = self.last_boundary = common
         if self.lag is not None:
-            decisions += self._commit(t, hypotheses, backpointers)
-            self._settle_older_than_lag(t, hypotheses, backpointers)
+            committed, scores = self._commit(t, hypotheses, backpointers, scores)
+            decisions += committed
+            scores = self._settle_older_than_lag(t, hypotheses, backpointers, scores)
         if t - self.last_boundary >= self.max_len:
-            decisions += self._force(t, hypotheses, backpointers)
-        return decisions
+            decisions += self._force(t, hypotheses, backpointers, scores)
+        return StepDecisions(decisions, self._floor)
 
-    def remaining(self, t: int, backpointers: BackPointerWindow) -> Decision:
+    def remaining(self, t: int, backpointers: BackPointerWindow) -> StepDecisions:
         """End of stream: the MAP traceback from the last sample decides every change point still open."""
-        chain = backpointers.chain(t, stop=self.floor)
-        self.floor = t
-        return Decision(chain)
+        chain = backpointers.chain(t, stop=self._floor)
+        self._floor = t
+        return StepDecisions([Decision(chain)], self._floor)
 
-    def _commit(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> list[Decision]:
+    def _commit(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow,
+                scores: StepScores) -> tuple[list[Decision], StepScores]:
         decisions: list[Decision] = []
         newest = t - 1
         while True:
-            chain = backpointers.chain(t, stop=self.floor)
+            chain = backpointers.chain(t, stop=self._floor)
             if not chain:
-                return decisions
+                return decisions, scores
             c = chain[0]
-            weight = hypotheses.viterbi
+            weight = scores.viterbi
             finite = np.isfinite(weight)
             if not finite.any():
-                return decisions
+                return decisions, scores
             weight = np.where(finite, np.exp(weight - weight[finite].max()), 0.0)
             landed = backpointers.landing(hypotheses.slot_start[: hypotheses.n_slots], c + self.reach)
-            near = (landed >= max(c - self.reach, self.floor + 1))[hypotheses.part_slot[: hypotheses.n_parts]]
+            near = (landed >= max(c - self.reach, self._floor + 1))[hypotheses.part_slot[: hypotheses.n_parts]]
             share = weight[near].sum() / weight.sum()
             due = newest - c >= self.lag
             if not (share >= 1.0 - self.epsilon or (due and share >= 0.5)):
-                return decisions
-            hypotheses.keep(near)
+                return decisions, scores
+            scores = hypotheses.keep(near, scores)
             decisions.append(Decision([c], reach=self.reach))
             self.last_boundary = c
-            self.floor = min(c + self.reach, newest)
+            self._floor = min(c + self.reach, newest)
 
-    def _settle_older_than_lag(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> None:
+    def _settle_older_than_lag(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow,
+                               scores: StepScores) -> StepScores:
         """Whatever is older than the lag and not final is no change point: drop hypotheses that say otherwise."""
         horizon = t - 1 - self.lag
-        floor = self.floor
+        floor = self._floor
         if horizon <= floor:
-            return
+            return scores
         # A typical step drops one slot (the one that just passed the horizon undecided), if any.
         landed = backpointers.land(hypotheses.slot_start[: hypotheses.n_slots].tolist(), horizon)
         unsettled = [slot for slot, change_point in enumerate(landed) if change_point > floor]
         if unsettled:
-            hypotheses.drop_slots(unsettled)
-        self.floor = horizon
+            scores = hypotheses.drop_slots(unsettled, scores)
+        self._floor = horizon
+        return scores
 
-    def _force(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow) -> list[Decision]:
+    def _force(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow,
+               scores: StepScores) -> list[Decision]:
         """Nothing was final within L_max: make the MAP chain's oldest undecided change point final."""
-        chain = backpointers.chain(t, stop=self.floor)
+        chain = backpointers.chain(t, stop=self._floor)
         if not chain:  # the MAP segment itself starts at the last decision: nothing to force
             return []
         forced = chain[0]
         landed = backpointers.landing(hypotheses.slot_start[: hypotheses.n_slots], forced)
-        hypotheses.keep((landed == forced)[hypotheses.part_slot[: hypotheses.n_parts]])
-        self.floor = self.last_boundary = forced
+        # The last pruning of the step: nothing reads the scores after it.
+        hypotheses.keep((landed == forced)[hypotheses.part_slot[: hypotheses.n_parts]], scores)
+        self._floor = self.last_boundary = forced
         return [Decision([forced], forced=True)]

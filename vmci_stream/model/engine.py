@@ -29,7 +29,7 @@ from vmci_stream.model.evidence import PAPER_PEAKS, SpeedProfile
 from vmci_stream.model.backpointers import BackPointerWindow
 from vmci_stream.model.decision import Decision, DecisionRule
 from vmci_stream.model.pcg64 import Pcg64
-from vmci_stream.model.hypotheses import ModelPriors, HypothesisSet, speed_tables
+from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors, StepScores, speed_tables
 from vmci_stream.model.readout import ChangePointReadout
 
 __all__ = ["ModelPriors", "VmciSegmenter", "speed_tables"]
@@ -234,14 +234,15 @@ class VmciSegmenter:
         hypotheses.open_segment(t, backpointers.log_map[t % backpointers.window])
         hypotheses.absorb(t, position if t == 0 else self._previous_position, position, float(hand_speed))
         self._previous_position = position
-        slot_length = hypotheses.score(t, self._log_hazard, self._log_stay)
-        self._record_map(t)
-        hypotheses.drop_full_segments(slot_length)
-        hypotheses.resample(self.particles, self._log_alpha, self._rng)
+        scores = hypotheses.score(t, self._log_hazard, self._log_stay)
+        self._record_map(t, scores)
+        scores = hypotheses.drop_full_segments(t, scores)
+        scores = hypotheses.resample(scores, self.particles, self._log_alpha, self._rng)
         self._t = t + 1
-        emitted = self._read(self._decision.decide(self._t, hypotheses, backpointers))
+        decided = self._decision.decide(self._t, hypotheses, backpointers, scores)
+        emitted = self._read(decided.decisions)
         if self._readout.tentative:
-            emitted += self._readout.announce(self._t, self._decision.floor)
+            emitted += self._readout.announce(self._t, decided.floor)
         return emitted
 
     def finish(self) -> list[ChangePoint]:
@@ -251,10 +252,11 @@ class VmciSegmenter:
         self._finished = True
         if self._t == 0:
             return []
-        emitted = self._read([self._decision.remaining(self._t, self._backpointers)])
+        decided = self._decision.remaining(self._t, self._backpointers)
+        emitted = self._read(decided.decisions)
         emitted += self._readout.release_held(end=self._t)
         if self._readout.tentative:
-            emitted += self._readout.resolve(self._decision.floor, everything=True, now=self._t)
+            emitted += self._readout.resolve(decided.floor, everything=True, now=self._t)
         return emitted
 
     def map_trace(self) -> tuple[float, int, int]:
@@ -264,16 +266,16 @@ class VmciSegmenter:
         return bp.log_map[k], bp.segment_start[k], bp.model[k] + 1
 
     # ---------------------------------------------------------------- the step
-    def _record_map(self, t: int) -> None:
+    def _record_map(self, t: int, scores: StepScores) -> None:
         """``log P_{t+1}^MAP``: the best hypothesis whose segment is long enough ends a segment at t."""
         hypotheses = self._hypotheses
-        viterbi = hypotheses.viterbi
+        viterbi = scores.viterbi
         # Slots go oldest first and hypotheses by slot, so those long enough to end a segment are a prefix.
         long_enough = int(hypotheses.slot_start[: hypotheses.n_slots].searchsorted(t + 1 - self.min_len, "right"))
         eligible = viterbi[: int(hypotheses.part_slot[: hypotheses.n_parts].searchsorted(long_enough))]
         best = int(eligible.argmax()) if eligible.size else 0  # first maximum: smallest start, then smallest model
         top = float(eligible[best]) if eligible.size else NEG_INF
-        if not math.isfinite(top) and not np.isfinite(hypotheses.potential).any():
+        if not math.isfinite(top) and not np.isfinite(scores.potential).any():
             # No change point at t+1 is possible (-inf is the exact answer) and no alive hypothesis
             # has any weight left: every later one would inherit -inf. Start afresh from here,
             # from the oldest alive start, as at the stream's first sample.

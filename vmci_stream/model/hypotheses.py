@@ -13,6 +13,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
@@ -59,6 +60,25 @@ class ModelPriors:
             raise ValueError("the AR(1) position model needs D of the same size as S (d x d)")
         if self.speed is not None and (self.speed.D.shape != (2, 2) or self.speed.d != 1):
             raise ValueError("the speed model needs D of shape (2, 2) and S of shape (1, 1)")
+
+
+class StepScores(NamedTuple):
+    """The scores of one step, entry i for hypothesis i of the set they were made for: a value, passed from
+    :meth:`HypothesisSet.score` to the MAP record, the resampling and the decision rule.
+
+    Pruning the set never changes them: it returns the scores of the hypotheses it keeps as new ones.
+
+    Attributes
+    ----------
+    viterbi
+        ``log P_t(j, q)``, the hypothesis' Viterbi score for its segment ending at the newest sample.
+    potential
+        The same with the speed evidence taken without the no-bell rejection (a segment still growing is
+        often not bell-shaped yet): what resampling weighs hypotheses by.
+    """
+
+    viterbi: np.ndarray
+    potential: np.ndarray
 
 
 @lru_cache(maxsize=8)
@@ -148,9 +168,8 @@ class HypothesisSet:
     position_frame
         ``"origin"``: AR(1) in the coordinates given; ``"goal"``: centred on the newest sample.
 
-    After :meth:`score`, ``viterbi[i]`` is hypothesis i's Viterbi score ``log P_t(j, q)`` and
-    ``potential[i]`` the same with the speed evidence taken without the no-bell rejection
-    (a segment still growing is often not bell-shaped yet); :meth:`keep` keeps both aligned.
+    :meth:`score` returns the step's :class:`StepScores`; every method that prunes hypotheses takes them and
+    returns those of the hypotheses it keeps, so that scores and hypotheses stay aligned.
 
     Slots are ordered by start (oldest first) and hypotheses by (slot, model): a new slot is the
     newest and its hypotheses go last, and pruning preserves the order. The step relies on it
@@ -228,8 +247,6 @@ class HypothesisSet:
         self._new_parts[0] = np.arange(self.models)
         # The rest model takes the (unused) constants of the last bell from the table, as n Q + Q - 1.
         self._new_parts[1] = np.minimum(self._new_parts[0], self.bells - 1) if self.rest_model else self._new_parts[0]
-        # Viterbi scores and potentials (rows).
-        self._scores = np.zeros((2, capacity))
         self.speed_ring = np.zeros(self.max_len)
         # The speeds newest first: each is written twice, at w and w + L, so that the newest L of them are
         # always the contiguous slice [w, w + L) (w steps down by one per sample).
@@ -240,8 +257,6 @@ class HypothesisSet:
         self._renumber = np.zeros(slots, dtype=np.int64)
         self._slot_numbers = np.arange(slots)
         self._bind_views()
-        self.viterbi = self._scores[0, :0]
-        self.potential = self._scores[1, :0]
 
     def _bind_views(self) -> None:
         """Named views of the state arrays (made again after unpickling, which copies views)."""
@@ -261,19 +276,17 @@ class HypothesisSet:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "part_row", "_goal_column",
-                     "_goal_row", "_moment_column", "_moment_increment", "viterbi", "potential"):
+                     "_goal_row", "_moment_column", "_moment_increment"):
             del state[view]
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._bind_views()
-        self.viterbi = self._scores[0, : self.n_parts]
-        self.potential = self._scores[1, : self.n_parts]
 
     @property
     def state_bytes(self) -> int:
-        arrays = [self.slot_start, self._slots, self._parts, self._new_parts, self._scores, self.speed_ring,
+        arrays = [self.slot_start, self._slots, self._parts, self._new_parts, self.speed_ring,
                   self._newest_first, self._increment, self._renumber, self._slot_numbers,
                   self._moment, self._centring, self._centring_T, self._prior_block,
                   self.priors.position.D, self.priors.position.S]
@@ -325,9 +338,8 @@ class HypothesisSet:
         w = L - 1 - t % L
         self._newest_first[w] = self._newest_first[w + L] = speed
 
-    def score(self, t: int, log_hazard: float, log_stay: float) -> np.ndarray:
-        """Viterbi score and potential of every hypothesis for its segment ending at t; returns the
-        length of each slot's segment (oldest slot first, so decreasing).
+    def score(self, t: int, log_hazard: float, log_stay: float) -> StepScores:
+        """Viterbi score and potential of every hypothesis for its segment ending at t.
 
         One function (the position evidence per slot, then the speed evidence per hypothesis): at
         tens of entries per array every numpy call costs about the same, so what counts is how many.
@@ -353,11 +365,8 @@ class HypothesisSet:
         parts = self._parts[:, :P]
         slot = parts[0]
         scores = slot_score.take(slot)
-        self.viterbi = viterbi = self._scores[0, :P]
-        self.potential = potential = self._scores[1, :P]
-        if self.priors.speed is None:
-            viterbi[:] = potential[:] = scores
-            return slot_length
+        if self.priors.speed is None:  # MCI: no bell to reject, so the potential is the Viterbi score
+            return StepScores(scores, scores)
         row = parts[2]
         longest = int(slot_length[0])
         w = self.max_len - 1 - t % self.max_len
@@ -390,9 +399,7 @@ class HypothesisSet:
             rest_log_p = self._speed_log_evidence(n, a, self._speed_S + yy - hy_one * hy_one / a, self._rest_constant)
             log_p = np.where(rest, rest_log_p, log_p)
             bell |= rest
-        np.add(scores, np.where(bell, log_p, NEG_INF), out=viterbi)
-        np.add(scores, log_p, out=potential)
-        return slot_length
+        return StepScores(np.add(scores, np.where(bell, log_p, NEG_INF)), np.add(scores, log_p))
 
     def _speed_log_evidence(self, n: np.ndarray, det: np.ndarray, post: np.ndarray, constant: float) -> np.ndarray:
         nu = self.priors.speed.nu
@@ -402,10 +409,13 @@ class HypothesisSet:
         return np.where(post > 0, log_p, NEG_INF)
 
     # ------------------------------------------------------------ pruning
-    def keep(self, keep: np.ndarray) -> None:
-        """Keep the hypotheses where ``keep`` is true (order preserved); drop slots no hypothesis uses."""
+    def keep(self, keep: np.ndarray, scores: StepScores) -> StepScores:
+        """Keep the hypotheses where ``keep`` is true (order preserved); drop slots no hypothesis uses.
+
+        Returns the kept hypotheses' ``scores``.
+        """
         if not keep.size or keep[keep.argmin()]:  # all kept (argmin: a fraction of all()'s cost). Every slot
-            return  # is always in use by some hypothesis, so keeping all changes nothing.
+            return scores  # is always in use by some hypothesis, so keeping all changes nothing.
         index = keep.nonzero()[0]
         slot = self.part_slot.take(index)
         # part_slot never decreases (a new slot is the highest and its hypotheses go last; keeping preserves the
@@ -414,15 +424,18 @@ class HypothesisSet:
         first_of_run[:1] = True
         np.not_equal(slot[1:], slot[:-1], out=first_of_run[1:])
         self._compact(index, slot[first_of_run])
+        viterbi, potential = scores
+        return StepScores(viterbi[index], potential[index])
 
-    def drop_slots(self, slots: list[int]) -> None:
-        """Drop the slots ``slots`` (ascending) with all their hypotheses.
+    def drop_slots(self, slots: list[int], scores: StepScores) -> StepScores:
+        """Drop the slots ``slots`` (ascending) with all their hypotheses; returns the rest's ``scores``.
 
         A slot's hypotheses are contiguous, so each slot goes by shifting what follows it down by
         slices: cheaper than the gathers of a general compaction for the one or two slots that
         the decision rule drops in a typical step.
         """
-        parts, scores, slot_start, rows = self._parts, self._scores, self.slot_start, self._slots
+        parts, slot_start, rows = self._parts, self.slot_start, self._slots
+        viterbi, potential = scores
         for slot in reversed(slots):
             S, P = self.n_slots, self.n_parts
             part_slot = parts[0, :P].tolist()
@@ -431,18 +444,17 @@ class HypothesisSet:
             stop = first + P - end
             parts[:, first:end] = parts[:, stop:P]
             parts[0, first:end] -= 1
-            scores[:, first:end] = scores[:, stop:P]
+            viterbi = np.concatenate((viterbi[:first], viterbi[stop:]))
+            potential = np.concatenate((potential[:first], potential[stop:]))
             slot_start[slot : S - 1] = slot_start[slot + 1 : S]
             rows[slot : S - 1] = rows[slot + 1 : S]
             self.n_slots, self.n_parts = S - 1, end
-        self.viterbi = scores[0, : self.n_parts]
-        self.potential = scores[1, : self.n_parts]
+        return StepScores(viterbi, potential)
 
     def _compact(self, index: np.ndarray, used: np.ndarray) -> None:
         """Move the hypotheses ``index`` and the slots ``used`` (both ascending) to the front, renumbering slots."""
         n, s = index.size, used.size
         parts = self._parts.take(index, axis=1)
-        self._scores[:, :n] = self._scores.take(index, axis=1)
         if s < self.n_slots:  # some slot lost its last hypothesis: close the gaps
             self.slot_start[:s] = self.slot_start.take(used)
             self._slots[:s] = self._slots.take(used, axis=0)
@@ -452,26 +464,25 @@ class HypothesisSet:
         self.n_slots = s
         self.n_parts = n
         self._parts[:, :n] = parts
-        self.viterbi = self._scores[0, :n]
-        self.potential = self._scores[1, :n]
 
-    def drop_full_segments(self, slot_length: np.ndarray) -> None:
-        """Drop the hypotheses whose segment reached ``L_max`` (``slot_length`` as :meth:`score` returned it)."""
-        if self.n_slots and slot_length[0] >= self.max_len:  # only the oldest slot can be (one slot a step)
-            self.drop_slots([0])
+    def drop_full_segments(self, t: int, scores: StepScores) -> StepScores:
+        """Drop the hypotheses whose segment reached ``L_max`` at sample t; returns the rest's ``scores``."""
+        if self.n_slots and t + 1 - self.slot_start[0] >= self.max_len:  # only the oldest slot can be (one a step)
+            return self.drop_slots([0], scores)
+        return scores
 
-    def resample(self, particles: int | None, log_alpha: float, rng: Pcg64) -> None:
+    def resample(self, scores: StepScores, particles: int | None, log_alpha: float, rng: Pcg64) -> StepScores:
         """Stratified rejection control: drop hypotheses below relative weight alpha, and keep at
-        most N, the heaviest outright and the rest by stratified resampling.
+        most N, the heaviest outright and the rest by stratified resampling; returns the kept ones' ``scores``.
 
         Weights are the *potentials*, so that a segment on the final MAP path that is not a
         bell yet is not dropped for it (the reference's filter does, and loses the MAP there).
         Kept hypotheses keep their exact Viterbi scores (no reweighting).
         """
         N = particles
-        potential = self.potential
+        potential = scores.potential
         if N is None:  # no filter: the exact MAP recursion
-            return
+            return scores
         top = float(potential[potential.argmax()]) if self.n_parts else NEG_INF
         if self.n_parts <= N and math.isfinite(top):
             # The usual step: the best potential is finite, so the rest are finite or -inf (no NaN: argmax would
@@ -479,20 +490,18 @@ class HypothesisSet:
             # lowest is not, none: one reduction instead of the mask keep would test).
             threshold = top + log_alpha
             if not np.minimum.reduce(potential) >= threshold:
-                self.keep(potential >= threshold)
-            return
+                return self.keep(potential >= threshold, scores)
+            return scores
         finite = np.isfinite(potential)
         if not finite.any():  # nothing to weigh by (numerically degenerate): keep the newest hypotheses
             if self.n_parts > N:
                 keep = np.zeros(self.n_parts, dtype=bool)
                 keep[-N:] = True
-                self.keep(keep)
-            return
+                return self.keep(keep, scores)
+            return scores
         alive = finite & (potential >= potential[finite].max() + log_alpha)
         if alive.sum() <= N:
-            if not alive.all():
-                self.keep(alive)
-            return
+            return self.keep(alive, scores)
         weights = np.where(alive, np.exp(potential - potential[finite].max()), 0.0)
         weights /= weights.sum()
         threshold = _stratified_threshold(weights, N)
@@ -510,7 +519,7 @@ class HypothesisSet:
             if chosen.size > budget:
                 chosen = np.sort(chosen[np.argsort(-potential[chosen], kind="stable")[:budget]])
             keep[chosen] = True
-        self.keep(keep)
+        return self.keep(keep, scores)
 
 
 def _mniw_half_log_dets(joint: np.ndarray, d: int) -> np.ndarray:
