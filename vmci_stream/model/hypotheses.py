@@ -106,6 +106,18 @@ def speed_tables(
     return reversed_phi, sum_phi, sum_phi_sq
 
 
+# The rows of bell_evidence_table: adj(A) by columns (the one that multiplies H'phi y, then the one that multiplies
+# H'1 y, two rows each: one per posterior weight, so that both weights are two products of row pairs), then
+# the per-(length, bell) terms of the evidence.
+_ADJ_A_BY_HY_PHI = slice(0, 2)
+_ADJ_A_BY_HY_ONE = slice(2, 4)
+_DET_A = 4
+_LOG_DET_TERM = 5
+_HALF_N_PLUS_NU = 6
+_LOG_GAMMA = 7
+_BELL_ROWS = 8
+
+
 @lru_cache(maxsize=8)
 def bell_evidence_table(
     max_length: int, peaks: tuple[float, ...], profile: SpeedProfile, speed_D_inv: tuple[float, float, float],
@@ -115,10 +127,11 @@ def bell_evidence_table(
 
     Column ``n Q + q`` (the layout of :func:`speed_tables`' ``reversed_phi``) holds, for bell q and an n-sample
     segment, with ``a11, a12, a22`` the posterior precision ``A = H'H + D^-1`` of bump weight and constant:
-    the adjugate of A by rows ``a22, -a12, -a12, a11`` (posterior weights ``adj(A) H'y / |A|``), ``|A|``,
-    ``-n/2 log(pi) - log|A|/2``, ``(n + nu)/2`` and ``log Gamma((n + nu)/2)``; ``speed_D_inv`` is ``D^-1``'s
-    entries ``(0, 0), (0, 1), (1, 1)``. The same arithmetic in the same order as a step would do it, so the
-    scores are bit for bit those of computing them per hypothesis.
+    the adjugate of A, ``a22, -a12`` (``_ADJ_A_BY_HY_PHI``) and ``-a12, a11`` (``_ADJ_A_BY_HY_ONE``; posterior
+    weights ``adj(A) H'y / |A|``), ``|A|`` (``_DET_A``), ``-n/2 log(pi) - log|A|/2`` (``_LOG_DET_TERM``),
+    ``(n + nu)/2`` (``_HALF_N_PLUS_NU``) and ``log Gamma((n + nu)/2)`` (``_LOG_GAMMA``); ``speed_D_inv`` is
+    ``D^-1``'s entries ``(0, 0), (0, 1), (1, 1)``. The same arithmetic in the same order as a step would do it,
+    so the scores are bit for bit those of computing them per hypothesis.
     """
     _, sum_phi, sum_phi_sq = speed_tables(max_length, peaks, profile)
     lengths = np.arange(max_length + 1)
@@ -126,11 +139,15 @@ def bell_evidence_table(
     a12 = sum_phi + speed_D_inv[1]
     a22 = np.broadcast_to(lengths + speed_D_inv[2], a11.shape)
     det = a11 * a22 - a12 * a12
+    rows = np.empty((_BELL_ROWS, *a11.shape))
+    rows[_ADJ_A_BY_HY_PHI] = a22, -a12
+    rows[_ADJ_A_BY_HY_ONE] = -a12, a11
+    rows[_DET_A] = det
     with np.errstate(invalid="ignore", divide="ignore"):
-        log_det_term = -lengths / 2 * LOG_PI - 0.5 * np.log(det)
-    per_length = [np.broadcast_to(column, a11.shape)
-                  for column in ((lengths + nu) / 2, log_multivariate_gamma((lengths + nu) / 2, 1))]
-    table = np.stack([a22, -a12, -a12, a11, det, log_det_term, *per_length]).transpose(0, 2, 1).reshape(8, -1)
+        rows[_LOG_DET_TERM] = -lengths / 2 * LOG_PI - 0.5 * np.log(det)
+    rows[_HALF_N_PLUS_NU] = (lengths + nu) / 2
+    rows[_LOG_GAMMA] = log_multivariate_gamma((lengths + nu) / 2, 1)
+    table = rows.transpose(0, 2, 1).reshape(_BELL_ROWS, -1)
     table.setflags(write=False)
     return table
 
@@ -373,11 +390,10 @@ class HypothesisSet:
         hy_phi = self._phi_rows[row, :longest] @ self._newest_first[w : w + longest]
         hy_one, yy = self.slot_speed[:S].take(slot, axis=0).T
         table = self._bell_columns.take(row, axis=1)
-        det, log_det_term, half, gamma = table[4:]
         # Both posterior weights at once, (a22 hy_phi - a12 hy_one, a11 hy_one - a12 hy_phi) / |A|, as rows.
-        weights = table[0:2] * hy_phi
-        weights += np.multiply(table[2:4], hy_one, out=table[2:4])
-        w1, w2 = np.divide(weights, det, out=weights)
+        weights = table[_ADJ_A_BY_HY_PHI] * hy_phi
+        weights += np.multiply(table[_ADJ_A_BY_HY_ONE], hy_one, out=table[_ADJ_A_BY_HY_ONE])
+        w1, w2 = np.divide(weights, table[_DET_A], out=weights)
         post = self._speed_S + yy
         post -= np.add(np.multiply(hy_phi, w1, out=hy_phi), hy_one * w2, out=hy_phi)
         if np.minimum.reduce(post) > 0:  # the usual step: log(post) needs no guard
@@ -387,9 +403,9 @@ class HypothesisSet:
             # where it is not, +inf in place of its log gives the segment no support (-inf) below.
             log_p = np.log(np.maximum(post, _SMALLEST_SUBNORMAL))
             log_p[~(post > 0)] = np.inf
-        log_p *= half
-        log_p = np.subtract(log_det_term, log_p, out=log_p)
-        log_p += gamma
+        log_p *= table[_HALF_N_PLUS_NU]
+        log_p = np.subtract(table[_LOG_DET_TERM], log_p, out=log_p)
+        log_p += table[_LOG_GAMMA]
         log_p += self._speed_constant
         bell = w1 >= self._zero  # a negative bump weight is no bell
         if self.rest_model:
