@@ -109,7 +109,7 @@ def test_engine_fast_path_equals_the_reference_formula(position_frame):
     priors = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.diag([1.0, 2.0, 0.5])),
                          RegressionPrior(4 * np.eye(2), 3.0, 0.3 * np.eye(1)))
     peaks = (0.25, 0.5, 0.75)
-    hypotheses = HypothesisSet(priors, max_segment_samples=40, particles=None, peaks=peaks,
+    hypotheses = HypothesisSet(priors, max_segment_samples=40, most_kept=None, peaks=peaks,
                                speed_profile="minimum_jerk", rest_model=False, position_frame=position_frame)
     for t in range(T):
         hypotheses.open_segment(t, 0.0)

@@ -116,7 +116,7 @@ class DecisionRule:
                 return decisions, scores
             weight = np.where(finite, np.exp(weight - weight[finite].max()), 0.0)
             landed = backpointers.landing(hypotheses.slot_start[: hypotheses.n_slots], c + self.reach)
-            near = (landed >= max(c - self.reach, self._floor + 1))[hypotheses.part_slot[: hypotheses.n_parts]]
+            near = (landed >= max(c - self.reach, self._floor + 1))[hypotheses.slots_of()]
             share = weight[near].sum() / weight.sum()
             due = newest - c >= self.lag
             if not (share >= 1.0 - self.epsilon or (due and share >= 0.5)):
@@ -150,6 +150,6 @@ class DecisionRule:
         forced = chain[0]
         landed = backpointers.landing(hypotheses.slot_start[: hypotheses.n_slots], forced)
         # The last pruning of the step: nothing reads the scores after it.
-        hypotheses.keep((landed == forced)[hypotheses.part_slot[: hypotheses.n_parts]], scores)
+        hypotheses.keep((landed == forced)[hypotheses.slots_of()], scores)
         self._floor = self.last_boundary = forced
         return [Decision([forced], forced=True)]

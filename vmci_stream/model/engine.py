@@ -1,11 +1,12 @@
-"""Online vMCI: Fearnhead & Liu's change-point Viterbi recursion with a bounded particle set.
+"""Online vMCI: Fearnhead & Liu's change-point Viterbi recursion with a bounded set of hypotheses.
 
 One :class:`VmciSegmenter` per stream. It takes samples at the segmentation rate
 (normalised hand position and hand speed) and returns the change points that became
-final with each sample (docs/design.md §3, online and fixed memory). It is a facade over four parts with one job each:
+final with each sample (docs/design.md §3, online and fixed memory). It is a facade over four components
+with one job each:
 
 - :class:`~vmci_stream.model.hypotheses.HypothesisSet`: the alive hypotheses (last change
-  point, speed model) as arrays, their evidence, and the particle filter;
+  point, speed model) as arrays, their evidence, and their resampling (the filter);
 - :class:`~vmci_stream.model.backpointers.BackPointerWindow`: per sample, where the MAP's
   last segment started (chains, common ancestors);
 - :class:`~vmci_stream.model.decision.DecisionRule`: which change points are final;
@@ -177,7 +178,7 @@ class VmciSegmenter:
         self._log_hazard = float(np.log(self.hazard))
         self._log_stay = float(np.log1p(-self.hazard))
         self._hypotheses = HypothesisSet(
-            priors, max_segment_samples=max_segment_samples, particles=particles, peaks=peaks,
+            priors, max_segment_samples=max_segment_samples, most_kept=particles, peaks=peaks,
             speed_profile=speed_profile, rest_model=rest_model, position_frame=position_frame,
         )
         # Back-pointers cover the undecided window (at most max_len deep, then forced) plus the
@@ -204,7 +205,8 @@ class VmciSegmenter:
 
     @property
     def alive_particles(self) -> int:
-        return self._hypotheses.n_parts
+        """Alive hypotheses (the filter's word in the name: services and their messages report it)."""
+        return self._hypotheses.n_hypotheses
 
     @property
     def state_bytes(self) -> int:
@@ -272,7 +274,7 @@ class VmciSegmenter:
         viterbi = scores.viterbi
         # Slots go oldest first and hypotheses by slot, so those long enough to end a segment are a prefix.
         long_enough = int(hypotheses.slot_start[: hypotheses.n_slots].searchsorted(t + 1 - self.min_len, "right"))
-        eligible = viterbi[: int(hypotheses.part_slot[: hypotheses.n_parts].searchsorted(long_enough))]
+        eligible = viterbi[: int(hypotheses.slots_of().searchsorted(long_enough))]
         best = int(eligible.argmax()) if eligible.size else 0  # first maximum: smallest start, then smallest model
         top = float(eligible[best]) if eligible.size else NEG_INF
         if not math.isfinite(top) and not np.isfinite(scores.potential).any():
@@ -286,8 +288,8 @@ class VmciSegmenter:
             posterior = 1.0 / float(np.add.reduce(np.exp(finite - top)))  # ndarray.sum's own, without its wrapper
         self._backpointers.record(
             t + 1, log_map=top,
-            segment_start=int(hypotheses.slot_start[hypotheses.part_slot[best]]),
-            model=int(hypotheses.part_model[best]),
+            segment_start=int(hypotheses.slot_start[hypotheses.hypothesis_slot[best]]),
+            model=int(hypotheses.hypothesis_model[best]),
             posterior=posterior,
         )
 

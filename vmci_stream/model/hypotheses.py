@@ -106,6 +106,12 @@ def speed_tables(
     return reversed_phi, sum_phi, sum_phi_sq
 
 
+# The rows of HypothesisSet's per-hypothesis table: its slot, its model q and its row n Q + q of the bell tables.
+_SLOT = 0
+_MODEL = 1
+_BELL_ROW = 2
+_HYPOTHESIS_ROWS = 3
+
 # The rows of bell_evidence_table: adj(A) by columns (the one that multiplies H'phi y, then the one that multiplies
 # H'1 y, two rows each: one per posterior weight, so that both weights are two products of row pairs), then
 # the per-(length, bell) terms of the evidence.
@@ -176,7 +182,7 @@ class HypothesisSet:
     max_segment_samples
         ``L_max``: a hypothesis whose segment reaches this length is dropped; also the length of
         the speed ring buffer.
-    particles
+    most_kept
         ``N``: most hypotheses kept by :meth:`resample`; ``None`` keeps all (the exact MAP).
     peaks, speed_profile
         The speed bells (see :func:`~vmci_stream.model.evidence.speed_basis_table`).
@@ -201,7 +207,7 @@ class HypothesisSet:
         priors: ModelPriors,
         *,
         max_segment_samples: int,
-        particles: int | None,
+        most_kept: int | None,
         peaks: tuple[float, ...],
         speed_profile: SpeedProfile,
         rest_model: bool,
@@ -247,8 +253,8 @@ class HypothesisSet:
             self._rest_D_inv = 1.0 / rest_D
             self._rest_constant = float(-0.5 * np.log(rest_D) + priors.speed.nu / 2 * np.log(self._speed_S)
                                         - log_multivariate_gamma(priors.speed.nu / 2, 1))
-        slots = self.max_len if particles is None else min(particles + 1, self.max_len)
-        capacity = slots * self.models if particles is None else particles + self.models
+        slots = self.max_len if most_kept is None else min(most_kept + 1, self.max_len)
+        capacity = slots * self.models if most_kept is None else most_kept + self.models
         self.slot_start = np.zeros(slots, dtype=np.int64)
         # Per slot, one row: the position statistics as one moment matrix sum z z' of z = [h, y, 1] (regressor,
         # target, 1; H'H, H'Y, Y'Y are its blocks, and the sums in the last row re-centre them on the goal), then
@@ -258,12 +264,15 @@ class HypothesisSet:
         self.n_slots = 0
         # Slot, model and bell-table row (n Q + q, n its segment's length) of each hypothesis as the rows of one
         # array: pruning gathers all at once, and a sample moves every row on by Q in one addition.
-        self._parts = np.zeros((3, capacity), dtype=np.int64)
-        self.n_parts = 0
-        self._new_parts = np.zeros((2, self.models), dtype=np.int64)
-        self._new_parts[0] = np.arange(self.models)
+        self._hypothesis_table = np.zeros((_HYPOTHESIS_ROWS, capacity), dtype=np.int64)
+        self.n_hypotheses = 0
+        # A new slot's hypotheses: one per model, at bell-table row q (length 0: absorb makes it 1); open_segment
+        # writes their slot.
+        self._new_hypotheses = np.zeros((_HYPOTHESIS_ROWS, self.models), dtype=np.int64)
+        models = np.arange(self.models)
+        self._new_hypotheses[_MODEL] = models
         # The rest model takes the (unused) constants of the last bell from the table, as n Q + Q - 1.
-        self._new_parts[1] = np.minimum(self._new_parts[0], self.bells - 1) if self.rest_model else self._new_parts[0]
+        self._new_hypotheses[_BELL_ROW] = np.minimum(models, self.bells - 1) if self.rest_model else models
         self.speed_ring = np.zeros(self.max_len)
         # The speeds newest first: each is written twice, at w and w + L, so that the newest L of them are
         # always the contiguous slice [w, w + L) (w steps down by one per sample).
@@ -281,9 +290,9 @@ class HypothesisSet:
         self.slot_moments = self._slots[:, :size].reshape(-1, 2 * d + 1, 2 * d + 1)
         self.slot_prior = self._slots[:, size]
         self.slot_speed = self._slots[:, size + 1 : size + 3]
-        self.part_slot = self._parts[0]
-        self.part_model = self._parts[1]
-        self.part_row = self._parts[2]
+        self.hypothesis_slot = self._hypothesis_table[_SLOT]
+        self.hypothesis_model = self._hypothesis_table[_MODEL]
+        self.hypothesis_row = self._hypothesis_table[_BELL_ROW]
         # -g in K's last column and K''s last row, as (2, d): one write each per sample.
         self._goal_column = self._centring[:, -1].reshape(2, d)
         self._goal_row = self._centring_T[-1].reshape(2, d)
@@ -292,8 +301,8 @@ class HypothesisSet:
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "part_row", "_goal_column",
-                     "_goal_row", "_moment_column", "_moment_increment"):
+        for view in ("slot_moments", "slot_prior", "slot_speed", "hypothesis_slot", "hypothesis_model",
+                     "hypothesis_row", "_goal_column", "_goal_row", "_moment_column", "_moment_increment"):
             del state[view]
         return state
 
@@ -303,7 +312,7 @@ class HypothesisSet:
 
     @property
     def state_bytes(self) -> int:
-        arrays = [self.slot_start, self._slots, self._parts, self._new_parts, self.speed_ring,
+        arrays = [self.slot_start, self._slots, self._hypothesis_table, self._new_hypotheses, self.speed_ring,
                   self._newest_first, self._increment, self._renumber, self._slot_numbers,
                   self._moment, self._centring, self._centring_T, self._prior_block,
                   self.priors.position.D, self.priors.position.S]
@@ -313,10 +322,15 @@ class HypothesisSet:
 
     def starts(self) -> np.ndarray:
         """Segment start of every alive hypothesis."""
-        return self.slot_start[self.part_slot[: self.n_parts]]
+        return self.slot_start[self.slots_of()]
 
     def models_of(self) -> np.ndarray:
-        return self.part_model[: self.n_parts]
+        """Speed model of every alive hypothesis."""
+        return self.hypothesis_model[: self.n_hypotheses]
+
+    def slots_of(self) -> np.ndarray:
+        """Slot of every alive hypothesis (ascending: a slot's hypotheses are contiguous)."""
+        return self.hypothesis_slot[: self.n_hypotheses]
 
     # ------------------------------------------------------------ the step
     def open_segment(self, t: int, log_prior: float) -> None:
@@ -327,11 +341,11 @@ class HypothesisSet:
         row[:] = 0.0
         row[self._moment_size] = log_prior + self.log_model_prior
         self.n_slots = s + 1
-        p = self.n_parts
-        parts = self._parts[:, p : p + self.models]
-        parts[0] = s
-        parts[1:] = self._new_parts  # length 0: absorb makes it 1
-        self.n_parts = p + self.models
+        h = self.n_hypotheses
+        new = self._new_hypotheses
+        new[_SLOT] = s
+        self._hypothesis_table[:, h : h + self.models] = new
+        self.n_hypotheses = h + self.models
 
     def absorb(self, t: int, regressor: np.ndarray, position: np.ndarray, speed: float) -> None:
         """Add sample t to the statistics of every alive segment."""
@@ -349,7 +363,7 @@ class HypothesisSet:
         increment[size + 2] = speed * speed
         self._slots[:s] += increment
         if self.bells:
-            self.part_row[: self.n_parts] += self.bells
+            self.hypothesis_row[: self.n_hypotheses] += self.bells
         L = self.max_len
         self.speed_ring[t % L] = speed
         w = L - 1 - t % L
@@ -361,7 +375,7 @@ class HypothesisSet:
         One function (the position evidence per slot, then the speed evidence per hypothesis): at
         tens of entries per array every numpy call costs about the same, so what counts is how many.
         """
-        S, P, d = self.n_slots, self.n_parts, self.d
+        S, H, d = self.n_slots, self.n_hypotheses, self.d
         slot_length = t + 1 - self.slot_start[:S]
         moments = self.slot_moments[:S]
         if self.position_frame == "goal":
@@ -379,12 +393,11 @@ class HypothesisSet:
         slot_score = np.add(self.slot_prior[:S], position, out=position)
         slot_score += log_hazard
         slot_score += np.multiply(stay, log_stay, out=stay)
-        parts = self._parts[:, :P]
-        slot = parts[0]
+        slot = self.hypothesis_slot[:H]
         scores = slot_score.take(slot)
         if self.priors.speed is None:  # MCI: no bell to reject, so the potential is the Viterbi score
             return StepScores(scores, scores)
-        row = parts[2]
+        row = self.hypothesis_row[:H]
         longest = int(slot_length[0])
         w = self.max_len - 1 - t % self.max_len
         hy_phi = self._phi_rows[row, :longest] @ self._newest_first[w : w + longest]
@@ -409,7 +422,7 @@ class HypothesisSet:
         log_p += self._speed_constant
         bell = w1 >= self._zero  # a negative bump weight is no bell
         if self.rest_model:
-            rest = parts[1] == self.bells
+            rest = self.hypothesis_model[:H] == self.bells
             n = slot_length.take(slot)
             a = n + self._rest_D_inv
             rest_log_p = self._speed_log_evidence(n, a, self._speed_S + yy - hy_one * hy_one / a, self._rest_constant)
@@ -433,9 +446,9 @@ class HypothesisSet:
         if not keep.size or keep[keep.argmin()]:  # all kept (argmin: a fraction of all()'s cost). Every slot
             return scores  # is always in use by some hypothesis, so keeping all changes nothing.
         index = keep.nonzero()[0]
-        slot = self.part_slot.take(index)
-        # part_slot never decreases (a new slot is the highest and its hypotheses go last; keeping preserves the
-        # order), so the slots still used are where a run of equal slots starts: np.unique without its sort.
+        slot = self.hypothesis_slot.take(index)
+        # hypothesis_slot never decreases (a new slot is the highest and its hypotheses go last; keeping preserves
+        # the order), so the slots still used are where a run of equal slots starts: np.unique without its sort.
         first_of_run = np.empty(index.size, dtype=bool)
         first_of_run[:1] = True
         np.not_equal(slot[1:], slot[:-1], out=first_of_run[1:])
@@ -450,36 +463,36 @@ class HypothesisSet:
         slices: cheaper than the gathers of a general compaction for the one or two slots that
         the decision rule drops in a typical step.
         """
-        parts, slot_start, rows = self._parts, self.slot_start, self._slots
+        table, slot_start, rows = self._hypothesis_table, self.slot_start, self._slots
         viterbi, potential = scores
         for slot in reversed(slots):
-            S, P = self.n_slots, self.n_parts
-            part_slot = parts[0, :P].tolist()
-            first = part_slot.index(slot)
-            end = P - part_slot.count(slot)
-            stop = first + P - end
-            parts[:, first:end] = parts[:, stop:P]
-            parts[0, first:end] -= 1
+            S, H = self.n_slots, self.n_hypotheses
+            slot_of = table[_SLOT, :H].tolist()
+            first = slot_of.index(slot)
+            end = H - slot_of.count(slot)
+            stop = first + H - end
+            table[:, first:end] = table[:, stop:H]
+            table[_SLOT, first:end] -= 1
             viterbi = np.concatenate((viterbi[:first], viterbi[stop:]))
             potential = np.concatenate((potential[:first], potential[stop:]))
             slot_start[slot : S - 1] = slot_start[slot + 1 : S]
             rows[slot : S - 1] = rows[slot + 1 : S]
-            self.n_slots, self.n_parts = S - 1, end
+            self.n_slots, self.n_hypotheses = S - 1, end
         return StepScores(viterbi, potential)
 
     def _compact(self, index: np.ndarray, used: np.ndarray) -> None:
         """Move the hypotheses ``index`` and the slots ``used`` (both ascending) to the front, renumbering slots."""
         n, s = index.size, used.size
-        parts = self._parts.take(index, axis=1)
+        kept = self._hypothesis_table.take(index, axis=1)
         if s < self.n_slots:  # some slot lost its last hypothesis: close the gaps
             self.slot_start[:s] = self.slot_start.take(used)
             self._slots[:s] = self._slots.take(used, axis=0)
             renumber = self._renumber
             renumber[used] = self._slot_numbers[:s]
-            parts[0] = renumber.take(parts[0])
+            kept[_SLOT] = renumber.take(kept[_SLOT])
         self.n_slots = s
-        self.n_parts = n
-        self._parts[:, :n] = parts
+        self.n_hypotheses = n
+        self._hypothesis_table[:, :n] = kept
 
     def drop_full_segments(self, t: int, scores: StepScores) -> StepScores:
         """Drop the hypotheses whose segment reached ``L_max`` at sample t; returns the rest's ``scores``."""
@@ -487,7 +500,7 @@ class HypothesisSet:
             return self.drop_slots([0], scores)
         return scores
 
-    def resample(self, scores: StepScores, particles: int | None, log_alpha: float, rng: Pcg64) -> StepScores:
+    def resample(self, scores: StepScores, most_kept: int | None, log_alpha: float, rng: Pcg64) -> StepScores:
         """Stratified rejection control: drop hypotheses below relative weight alpha, and keep at
         most N, the heaviest outright and the rest by stratified resampling; returns the kept ones' ``scores``.
 
@@ -495,12 +508,12 @@ class HypothesisSet:
         bell yet is not dropped for it (the reference's filter does, and loses the MAP there).
         Kept hypotheses keep their exact Viterbi scores (no reweighting).
         """
-        N = particles
+        N = most_kept
         potential = scores.potential
         if N is None:  # no filter: the exact MAP recursion
             return scores
-        top = float(potential[potential.argmax()]) if self.n_parts else NEG_INF
-        if self.n_parts <= N and math.isfinite(top):
+        top = float(potential[potential.argmax()]) if self.n_hypotheses else NEG_INF
+        if self.n_hypotheses <= N and math.isfinite(top):
             # The usual step: the best potential is finite, so the rest are finite or -inf (no NaN: argmax would
             # have found it); nothing to resample, only the hypotheses below relative weight alpha go (when the
             # lowest is not, none: one reduction instead of the mask keep would test).
@@ -510,8 +523,8 @@ class HypothesisSet:
             return scores
         finite = np.isfinite(potential)
         if not finite.any():  # nothing to weigh by (numerically degenerate): keep the newest hypotheses
-            if self.n_parts > N:
-                keep = np.zeros(self.n_parts, dtype=bool)
+            if self.n_hypotheses > N:
+                keep = np.zeros(self.n_hypotheses, dtype=bool)
                 keep[-N:] = True
                 return self.keep(keep, scores)
             return scores
@@ -543,7 +556,7 @@ def _mniw_half_log_dets(joint: np.ndarray, d: int) -> np.ndarray:
     of each of a batch.
 
     ``S + Y'PY`` is the Schur complement of ``A = H'H + D^-1`` in the joint matrix, so one
-    Cholesky factor gives both determinants: the sums of the logs of its diagonal's two parts.
+    Cholesky factor gives both determinants: the sums of the logs of its diagonal's two halves.
     Where rounding made a block indefinite (near-stationary segments cancel ~11 digits) the
     segment gets no support (+inf).
     """

@@ -1,4 +1,4 @@
-"""numpy's default random generator, for the one number a step of the particle filter draws.
+"""numpy's default random generator, for the one number a step's resampling draws.
 
 The stratified resampling of :class:`~vmci_stream.model.hypotheses.HypothesisSet` draws one uniform per
 step. Importing ``numpy.random`` for it costs every process that segments 6.7 MB of RSS (``vmci serve``

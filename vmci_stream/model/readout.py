@@ -1,6 +1,6 @@
 """From decided change points to the events a user sees: final, tentative and retracted.
 
-The decision rule says which inferred change points are final; this part says where and
+The decision rule says which inferred change points are final; the read-out says where and
 how they are reported: at the slowest sample near the inferred boundary (boundary
 refinement), with the closed segment's start, its winning speed model and that model's
 posterior share, and with the reference's length-1 merge when segments may be one sample
