@@ -41,8 +41,16 @@ class Decision:
 
 
 class StepDecisions(NamedTuple):
-    """What one step decided, and the horizon of what is decided: every change point at or before
-    ``floor`` is final or rejected, and none is ever announced there later."""
+    """What one step decided, for the read-out.
+
+    Attributes
+    ----------
+    decisions
+        The change points that became final, oldest first, in the groups they were decided in.
+    floor
+        The decided horizon: every change point at or before this sample is final or rejected, and none is
+        ever announced there later.
+    """
 
     decisions: list[Decision]
     floor: int
