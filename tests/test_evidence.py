@@ -109,12 +109,12 @@ def test_engine_fast_path_equals_the_reference_formula(position_frame):
     priors = ModelPriors(RegressionPrior(100 * np.eye(3), 5.0, np.diag([1.0, 2.0, 0.5])),
                          RegressionPrior(4 * np.eye(2), 3.0, 0.3 * np.eye(1)))
     peaks = (0.25, 0.5, 0.75)
-    hypotheses = HypothesisSet(priors, max_segment_samples=40, particles=None, peaks=peaks,
+    hypotheses = HypothesisSet(priors, max_segment_samples=40, most_kept=None, peaks=peaks,
                                speed_profile="minimum_jerk", rest_model=False, position_frame=position_frame)
     for t in range(T):
         hypotheses.open_segment(t, 0.0)
         hypotheses.absorb(t, positions[max(t - 1, 0)], positions[t], float(speeds[t]))
-        hypotheses.score(t, log_hazard=0.0, log_stay=0.0)
+        scores = hypotheses.score(t, log_hazard=0.0, log_stay=0.0)
     table = speed_basis_table(40, peaks, "minimum_jerk")
     goal = positions[-1] if position_frame == "goal" else np.zeros(3)
-    assert_potentials_equal_the_formula(hypotheses, priors, table, positions, speeds, goal)
+    assert_potentials_equal_the_formula(hypotheses, scores, priors, table, positions, speeds, goal)

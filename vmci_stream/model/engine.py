@@ -1,11 +1,12 @@
-"""Online vMCI: Fearnhead & Liu's change-point Viterbi recursion with a bounded particle set.
+"""Online vMCI: Fearnhead & Liu's change-point Viterbi recursion with a bounded set of hypotheses.
 
 One :class:`VmciSegmenter` per stream. It takes samples at the segmentation rate
 (normalised hand position and hand speed) and returns the change points that became
-final with each sample (docs/design.md §3, online and fixed memory). It is a facade over four parts with one job each:
+final with each sample (docs/design.md §3, online and fixed memory). It is a facade over four components
+with one job each:
 
 - :class:`~vmci_stream.model.hypotheses.HypothesisSet`: the alive hypotheses (last change
-  point, speed model) as arrays, their evidence, and the particle filter;
+  point, speed model) as arrays, their evidence, and their resampling (the filter);
 - :class:`~vmci_stream.model.backpointers.BackPointerWindow`: per sample, where the MAP's
   last segment started (chains, common ancestors);
 - :class:`~vmci_stream.model.decision.DecisionRule`: which change points are final;
@@ -28,7 +29,7 @@ from vmci_stream.events import ChangePoint
 from vmci_stream.model.backpointers import BackPointerWindow
 from vmci_stream.model.decision import Decision, DecisionRule
 from vmci_stream.model.pcg64 import Pcg64
-from vmci_stream.model.hypotheses import ModelPriors, HypothesisSet, speed_tables
+from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors, StepScores, speed_tables
 from vmci_stream.model.readout import ChangePointReadout
 from vmci_stream.params import DEFAULT_PARAMS, EngineSettings
 
@@ -83,7 +84,7 @@ class VmciSegmenter:
         self._log_hazard = float(np.log(self.hazard))
         self._log_stay = float(np.log1p(-self.hazard))
         self._hypotheses = HypothesisSet(
-            priors, max_segment_samples=self.max_len, particles=settings.particles, peaks=settings.peaks,
+            priors, max_segment_samples=self.max_len, most_kept=settings.particles, peaks=settings.peaks,
             speed_profile=settings.speed_profile, rest_model=settings.rest_model,
             position_frame=settings.position_frame,
         )
@@ -112,7 +113,8 @@ class VmciSegmenter:
 
     @property
     def alive_particles(self) -> int:
-        return self._hypotheses.n_parts
+        """Alive hypotheses (the filter's word in the name: services and their messages report it)."""
+        return self._hypotheses.n_hypotheses
 
     @property
     def state_bytes(self) -> int:
@@ -142,14 +144,15 @@ class VmciSegmenter:
         hypotheses.open_segment(t, backpointers.log_map[t % backpointers.window])
         hypotheses.absorb(t, position if t == 0 else self._previous_position, position, float(hand_speed))
         self._previous_position = position
-        slot_length = hypotheses.score(t, self._log_hazard, self._log_stay)
-        self._record_map(t)
-        hypotheses.drop_full_segments(slot_length)
-        hypotheses.resample(self.particles, self._log_alpha, self._rng)
+        scores = hypotheses.score(t, self._log_hazard, self._log_stay)
+        self._record_map(t, scores)
+        scores = hypotheses.drop_full_segments(t, scores)
+        scores = hypotheses.resample(scores, self.particles, self._log_alpha, self._rng)
         self._t = t + 1
-        emitted = self._read(self._decision.decide(self._t, hypotheses, backpointers))
+        decided = self._decision.decide(self._t, hypotheses, backpointers, scores)
+        emitted = self._read(decided.decisions)
         if self._readout.tentative:
-            emitted += self._readout.announce(self._t, self._decision.floor)
+            emitted += self._readout.announce(self._t, decided.floor)
         return emitted
 
     def feed(self, sample: tuple[float, np.ndarray, float]) -> list[ChangePoint]:
@@ -164,10 +167,11 @@ class VmciSegmenter:
         self._finished = True
         if self._t == 0:
             return []
-        emitted = self._read([self._decision.remaining(self._t, self._backpointers)])
+        decided = self._decision.remaining(self._t, self._backpointers)
+        emitted = self._read(decided.decisions)
         emitted += self._readout.release_held(end=self._t)
         if self._readout.tentative:
-            emitted += self._readout.resolve(self._decision.floor, everything=True, now=self._t)
+            emitted += self._readout.resolve(decided.floor, everything=True, now=self._t)
         return emitted
 
     def map_trace(self) -> tuple[float, int, int]:
@@ -177,16 +181,16 @@ class VmciSegmenter:
         return bp.log_map[k], bp.segment_start[k], bp.model[k] + 1
 
     # ---------------------------------------------------------------- the step
-    def _record_map(self, t: int) -> None:
+    def _record_map(self, t: int, scores: StepScores) -> None:
         """``log P_{t+1}^MAP``: the best hypothesis whose segment is long enough ends a segment at t."""
         hypotheses = self._hypotheses
-        viterbi = hypotheses.viterbi
+        viterbi = scores.viterbi
         # Slots go oldest first and hypotheses by slot, so those long enough to end a segment are a prefix.
         long_enough = int(hypotheses.slot_start[: hypotheses.n_slots].searchsorted(t + 1 - self.min_len, "right"))
-        eligible = viterbi[: int(hypotheses.part_slot[: hypotheses.n_parts].searchsorted(long_enough))]
+        eligible = viterbi[: int(hypotheses.slots_of().searchsorted(long_enough))]
         best = int(eligible.argmax()) if eligible.size else 0  # first maximum: smallest start, then smallest model
         top = float(eligible[best]) if eligible.size else NEG_INF
-        if not math.isfinite(top) and not np.isfinite(hypotheses.potential).any():
+        if not math.isfinite(top) and not np.isfinite(scores.potential).any():
             # No change point at t+1 is possible (-inf is the exact answer) and no alive hypothesis
             # has any weight left: every later one would inherit -inf. Start afresh from here,
             # from the oldest alive start, as at the stream's first sample.
@@ -197,8 +201,8 @@ class VmciSegmenter:
             posterior = 1.0 / float(np.add.reduce(np.exp(finite - top)))  # ndarray.sum's own, without its wrapper
         self._backpointers.record(
             t + 1, log_map=top,
-            segment_start=int(hypotheses.slot_start[hypotheses.part_slot[best]]),
-            model=int(hypotheses.part_model[best]),
+            segment_start=int(hypotheses.slot_start[hypotheses.hypothesis_slot[best]]),
+            model=int(hypotheses.hypothesis_model[best]),
             posterior=posterior,
         )
 

@@ -13,6 +13,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
@@ -61,6 +62,25 @@ class ModelPriors:
             raise ValueError("the speed model needs D of shape (2, 2) and S of shape (1, 1)")
 
 
+class StepScores(NamedTuple):
+    """The scores of one step, entry i for hypothesis i of the set they were made for: a value, passed from
+    :meth:`HypothesisSet.score` to the MAP record, the resampling and the decision rule.
+
+    Pruning the set never changes them: it returns the scores of the hypotheses it keeps as new ones.
+
+    Attributes
+    ----------
+    viterbi
+        ``log P_t(j, q)``, the hypothesis' Viterbi score for its segment ending at the newest sample.
+    potential
+        The same with the speed evidence taken without the no-bell rejection (a segment still growing is
+        often not bell-shaped yet): what resampling weighs hypotheses by.
+    """
+
+    viterbi: np.ndarray
+    potential: np.ndarray
+
+
 @lru_cache(maxsize=8)
 def speed_tables(
     max_length: int, peaks: tuple[float, ...], profile: SpeedProfile
@@ -86,6 +106,24 @@ def speed_tables(
     return reversed_phi, sum_phi, sum_phi_sq
 
 
+# The rows of HypothesisSet's per-hypothesis table: its slot, its model q and its row n Q + q of the bell tables.
+_SLOT = 0
+_MODEL = 1
+_BELL_ROW = 2
+_HYPOTHESIS_ROWS = 3
+
+# The rows of bell_evidence_table: adj(A) by columns (the one that multiplies H'phi y, then the one that multiplies
+# H'1 y, two rows each: one per posterior weight, so that both weights are two products of row pairs), then
+# the per-(length, bell) terms of the evidence.
+_ADJ_A_BY_HY_PHI = slice(0, 2)
+_ADJ_A_BY_HY_ONE = slice(2, 4)
+_DET_A = 4
+_LOG_DET_TERM = 5
+_HALF_N_PLUS_NU = 6
+_LOG_GAMMA = 7
+_BELL_ROWS = 8
+
+
 @lru_cache(maxsize=8)
 def bell_evidence_table(
     max_length: int, peaks: tuple[float, ...], profile: SpeedProfile, speed_D_inv: tuple[float, float, float],
@@ -95,10 +133,11 @@ def bell_evidence_table(
 
     Column ``n Q + q`` (the layout of :func:`speed_tables`' ``reversed_phi``) holds, for bell q and an n-sample
     segment, with ``a11, a12, a22`` the posterior precision ``A = H'H + D^-1`` of bump weight and constant:
-    the adjugate of A by rows ``a22, -a12, -a12, a11`` (posterior weights ``adj(A) H'y / |A|``), ``|A|``,
-    ``-n/2 log(pi) - log|A|/2``, ``(n + nu)/2`` and ``log Gamma((n + nu)/2)``; ``speed_D_inv`` is ``D^-1``'s
-    entries ``(0, 0), (0, 1), (1, 1)``. The same arithmetic in the same order as a step would do it, so the
-    scores are bit for bit those of computing them per hypothesis.
+    the adjugate of A, ``a22, -a12`` (``_ADJ_A_BY_HY_PHI``) and ``-a12, a11`` (``_ADJ_A_BY_HY_ONE``; posterior
+    weights ``adj(A) H'y / |A|``), ``|A|`` (``_DET_A``), ``-n/2 log(pi) - log|A|/2`` (``_LOG_DET_TERM``),
+    ``(n + nu)/2`` (``_HALF_N_PLUS_NU``) and ``log Gamma((n + nu)/2)`` (``_LOG_GAMMA``); ``speed_D_inv`` is
+    ``D^-1``'s entries ``(0, 0), (0, 1), (1, 1)``. The same arithmetic in the same order as a step would do it,
+    so the scores are bit for bit those of computing them per hypothesis.
     """
     _, sum_phi, sum_phi_sq = speed_tables(max_length, peaks, profile)
     lengths = np.arange(max_length + 1)
@@ -106,11 +145,15 @@ def bell_evidence_table(
     a12 = sum_phi + speed_D_inv[1]
     a22 = np.broadcast_to(lengths + speed_D_inv[2], a11.shape)
     det = a11 * a22 - a12 * a12
+    rows = np.empty((_BELL_ROWS, *a11.shape))
+    rows[_ADJ_A_BY_HY_PHI] = a22, -a12
+    rows[_ADJ_A_BY_HY_ONE] = -a12, a11
+    rows[_DET_A] = det
     with np.errstate(invalid="ignore", divide="ignore"):
-        log_det_term = -lengths / 2 * LOG_PI - 0.5 * np.log(det)
-    per_length = [np.broadcast_to(column, a11.shape)
-                  for column in ((lengths + nu) / 2, log_multivariate_gamma((lengths + nu) / 2, 1))]
-    table = np.stack([a22, -a12, -a12, a11, det, log_det_term, *per_length]).transpose(0, 2, 1).reshape(8, -1)
+        rows[_LOG_DET_TERM] = -lengths / 2 * LOG_PI - 0.5 * np.log(det)
+    rows[_HALF_N_PLUS_NU] = (lengths + nu) / 2
+    rows[_LOG_GAMMA] = log_multivariate_gamma((lengths + nu) / 2, 1)
+    table = rows.transpose(0, 2, 1).reshape(_BELL_ROWS, -1)
     table.setflags(write=False)
     return table
 
@@ -139,7 +182,7 @@ class HypothesisSet:
     max_segment_samples
         ``L_max``: a hypothesis whose segment reaches this length is dropped; also the length of
         the speed ring buffer.
-    particles
+    most_kept
         ``N``: most hypotheses kept by :meth:`resample`; ``None`` keeps all (the exact MAP).
     peaks, speed_profile
         The speed bells (see :func:`~vmci_stream.model.evidence.speed_basis_table`).
@@ -148,9 +191,8 @@ class HypothesisSet:
     position_frame
         ``"origin"``: AR(1) in the coordinates given; ``"goal"``: centred on the newest sample.
 
-    After :meth:`score`, ``viterbi[i]`` is hypothesis i's Viterbi score ``log P_t(j, q)`` and
-    ``potential[i]`` the same with the speed evidence taken without the no-bell rejection
-    (a segment still growing is often not bell-shaped yet); :meth:`keep` keeps both aligned.
+    :meth:`score` returns the step's :class:`StepScores`; every method that prunes hypotheses takes them and
+    returns those of the hypotheses it keeps, so that scores and hypotheses stay aligned.
 
     Slots are ordered by start (oldest first) and hypotheses by (slot, model): a new slot is the
     newest and its hypotheses go last, and pruning preserves the order. The step relies on it
@@ -165,7 +207,7 @@ class HypothesisSet:
         priors: ModelPriors,
         *,
         max_segment_samples: int,
-        particles: int | None,
+        most_kept: int | None,
         peaks: tuple[float, ...],
         speed_profile: SpeedProfile,
         rest_model: bool,
@@ -211,8 +253,8 @@ class HypothesisSet:
             self._rest_D_inv = 1.0 / rest_D
             self._rest_constant = float(-0.5 * np.log(rest_D) + priors.speed.nu / 2 * np.log(self._speed_S)
                                         - log_multivariate_gamma(priors.speed.nu / 2, 1))
-        slots = self.max_len if particles is None else min(particles + 1, self.max_len)
-        capacity = slots * self.models if particles is None else particles + self.models
+        slots = self.max_len if most_kept is None else min(most_kept + 1, self.max_len)
+        capacity = slots * self.models if most_kept is None else most_kept + self.models
         self.slot_start = np.zeros(slots, dtype=np.int64)
         # Per slot, one row: the position statistics as one moment matrix sum z z' of z = [h, y, 1] (regressor,
         # target, 1; H'H, H'Y, Y'Y are its blocks, and the sums in the last row re-centre them on the goal), then
@@ -222,14 +264,15 @@ class HypothesisSet:
         self.n_slots = 0
         # Slot, model and bell-table row (n Q + q, n its segment's length) of each hypothesis as the rows of one
         # array: pruning gathers all at once, and a sample moves every row on by Q in one addition.
-        self._parts = np.zeros((3, capacity), dtype=np.int64)
-        self.n_parts = 0
-        self._new_parts = np.zeros((2, self.models), dtype=np.int64)
-        self._new_parts[0] = np.arange(self.models)
+        self._hypothesis_table = np.zeros((_HYPOTHESIS_ROWS, capacity), dtype=np.int64)
+        self.n_hypotheses = 0
+        # A new slot's hypotheses: one per model, at bell-table row q (length 0: absorb makes it 1); open_segment
+        # writes their slot.
+        self._new_hypotheses = np.zeros((_HYPOTHESIS_ROWS, self.models), dtype=np.int64)
+        models = np.arange(self.models)
+        self._new_hypotheses[_MODEL] = models
         # The rest model takes the (unused) constants of the last bell from the table, as n Q + Q - 1.
-        self._new_parts[1] = np.minimum(self._new_parts[0], self.bells - 1) if self.rest_model else self._new_parts[0]
-        # Viterbi scores and potentials (rows).
-        self._scores = np.zeros((2, capacity))
+        self._new_hypotheses[_BELL_ROW] = np.minimum(models, self.bells - 1) if self.rest_model else models
         self.speed_ring = np.zeros(self.max_len)
         # The speeds newest first: each is written twice, at w and w + L, so that the newest L of them are
         # always the contiguous slice [w, w + L) (w steps down by one per sample).
@@ -240,8 +283,6 @@ class HypothesisSet:
         self._renumber = np.zeros(slots, dtype=np.int64)
         self._slot_numbers = np.arange(slots)
         self._bind_views()
-        self.viterbi = self._scores[0, :0]
-        self.potential = self._scores[1, :0]
 
     def _bind_views(self) -> None:
         """Named views of the state arrays (made again after unpickling, which copies views)."""
@@ -249,9 +290,9 @@ class HypothesisSet:
         self.slot_moments = self._slots[:, :size].reshape(-1, 2 * d + 1, 2 * d + 1)
         self.slot_prior = self._slots[:, size]
         self.slot_speed = self._slots[:, size + 1 : size + 3]
-        self.part_slot = self._parts[0]
-        self.part_model = self._parts[1]
-        self.part_row = self._parts[2]
+        self.hypothesis_slot = self._hypothesis_table[_SLOT]
+        self.hypothesis_model = self._hypothesis_table[_MODEL]
+        self.hypothesis_row = self._hypothesis_table[_BELL_ROW]
         # -g in K's last column and K''s last row, as (2, d): one write each per sample.
         self._goal_column = self._centring[:, -1].reshape(2, d)
         self._goal_row = self._centring_T[-1].reshape(2, d)
@@ -260,20 +301,18 @@ class HypothesisSet:
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for view in ("slot_moments", "slot_prior", "slot_speed", "part_slot", "part_model", "part_row", "_goal_column",
-                     "_goal_row", "_moment_column", "_moment_increment", "viterbi", "potential"):
+        for view in ("slot_moments", "slot_prior", "slot_speed", "hypothesis_slot", "hypothesis_model",
+                     "hypothesis_row", "_goal_column", "_goal_row", "_moment_column", "_moment_increment"):
             del state[view]
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._bind_views()
-        self.viterbi = self._scores[0, : self.n_parts]
-        self.potential = self._scores[1, : self.n_parts]
 
     @property
     def state_bytes(self) -> int:
-        arrays = [self.slot_start, self._slots, self._parts, self._new_parts, self._scores, self.speed_ring,
+        arrays = [self.slot_start, self._slots, self._hypothesis_table, self._new_hypotheses, self.speed_ring,
                   self._newest_first, self._increment, self._renumber, self._slot_numbers,
                   self._moment, self._centring, self._centring_T, self._prior_block,
                   self.priors.position.D, self.priors.position.S]
@@ -283,10 +322,15 @@ class HypothesisSet:
 
     def starts(self) -> np.ndarray:
         """Segment start of every alive hypothesis."""
-        return self.slot_start[self.part_slot[: self.n_parts]]
+        return self.slot_start[self.slots_of()]
 
     def models_of(self) -> np.ndarray:
-        return self.part_model[: self.n_parts]
+        """Speed model of every alive hypothesis."""
+        return self.hypothesis_model[: self.n_hypotheses]
+
+    def slots_of(self) -> np.ndarray:
+        """Slot of every alive hypothesis (ascending: a slot's hypotheses are contiguous)."""
+        return self.hypothesis_slot[: self.n_hypotheses]
 
     # ------------------------------------------------------------ the step
     def open_segment(self, t: int, log_prior: float) -> None:
@@ -297,11 +341,11 @@ class HypothesisSet:
         row[:] = 0.0
         row[self._moment_size] = log_prior + self.log_model_prior
         self.n_slots = s + 1
-        p = self.n_parts
-        parts = self._parts[:, p : p + self.models]
-        parts[0] = s
-        parts[1:] = self._new_parts  # length 0: absorb makes it 1
-        self.n_parts = p + self.models
+        h = self.n_hypotheses
+        new = self._new_hypotheses
+        new[_SLOT] = s
+        self._hypothesis_table[:, h : h + self.models] = new
+        self.n_hypotheses = h + self.models
 
     def absorb(self, t: int, regressor: np.ndarray, position: np.ndarray, speed: float) -> None:
         """Add sample t to the statistics of every alive segment."""
@@ -319,20 +363,19 @@ class HypothesisSet:
         increment[size + 2] = speed * speed
         self._slots[:s] += increment
         if self.bells:
-            self.part_row[: self.n_parts] += self.bells
+            self.hypothesis_row[: self.n_hypotheses] += self.bells
         L = self.max_len
         self.speed_ring[t % L] = speed
         w = L - 1 - t % L
         self._newest_first[w] = self._newest_first[w + L] = speed
 
-    def score(self, t: int, log_hazard: float, log_stay: float) -> np.ndarray:
-        """Viterbi score and potential of every hypothesis for its segment ending at t; returns the
-        length of each slot's segment (oldest slot first, so decreasing).
+    def score(self, t: int, log_hazard: float, log_stay: float) -> StepScores:
+        """Viterbi score and potential of every hypothesis for its segment ending at t.
 
         One function (the position evidence per slot, then the speed evidence per hypothesis): at
         tens of entries per array every numpy call costs about the same, so what counts is how many.
         """
-        S, P, d = self.n_slots, self.n_parts, self.d
+        S, H, d = self.n_slots, self.n_hypotheses, self.d
         slot_length = t + 1 - self.slot_start[:S]
         moments = self.slot_moments[:S]
         if self.position_frame == "goal":
@@ -350,25 +393,20 @@ class HypothesisSet:
         slot_score = np.add(self.slot_prior[:S], position, out=position)
         slot_score += log_hazard
         slot_score += np.multiply(stay, log_stay, out=stay)
-        parts = self._parts[:, :P]
-        slot = parts[0]
+        slot = self.hypothesis_slot[:H]
         scores = slot_score.take(slot)
-        self.viterbi = viterbi = self._scores[0, :P]
-        self.potential = potential = self._scores[1, :P]
-        if self.priors.speed is None:
-            viterbi[:] = potential[:] = scores
-            return slot_length
-        row = parts[2]
+        if self.priors.speed is None:  # MCI: no bell to reject, so the potential is the Viterbi score
+            return StepScores(scores, scores)
+        row = self.hypothesis_row[:H]
         longest = int(slot_length[0])
         w = self.max_len - 1 - t % self.max_len
         hy_phi = self._phi_rows[row, :longest] @ self._newest_first[w : w + longest]
         hy_one, yy = self.slot_speed[:S].take(slot, axis=0).T
         table = self._bell_columns.take(row, axis=1)
-        det, log_det_term, half, gamma = table[4:]
         # Both posterior weights at once, (a22 hy_phi - a12 hy_one, a11 hy_one - a12 hy_phi) / |A|, as rows.
-        weights = table[0:2] * hy_phi
-        weights += np.multiply(table[2:4], hy_one, out=table[2:4])
-        w1, w2 = np.divide(weights, det, out=weights)
+        weights = table[_ADJ_A_BY_HY_PHI] * hy_phi
+        weights += np.multiply(table[_ADJ_A_BY_HY_ONE], hy_one, out=table[_ADJ_A_BY_HY_ONE])
+        w1, w2 = np.divide(weights, table[_DET_A], out=weights)
         post = self._speed_S + yy
         post -= np.add(np.multiply(hy_phi, w1, out=hy_phi), hy_one * w2, out=hy_phi)
         if np.minimum.reduce(post) > 0:  # the usual step: log(post) needs no guard
@@ -378,21 +416,19 @@ class HypothesisSet:
             # where it is not, +inf in place of its log gives the segment no support (-inf) below.
             log_p = np.log(np.maximum(post, _SMALLEST_SUBNORMAL))
             log_p[~(post > 0)] = np.inf
-        log_p *= half
-        log_p = np.subtract(log_det_term, log_p, out=log_p)
-        log_p += gamma
+        log_p *= table[_HALF_N_PLUS_NU]
+        log_p = np.subtract(table[_LOG_DET_TERM], log_p, out=log_p)
+        log_p += table[_LOG_GAMMA]
         log_p += self._speed_constant
         bell = w1 >= self._zero  # a negative bump weight is no bell
         if self.rest_model:
-            rest = parts[1] == self.bells
+            rest = self.hypothesis_model[:H] == self.bells
             n = slot_length.take(slot)
             a = n + self._rest_D_inv
             rest_log_p = self._speed_log_evidence(n, a, self._speed_S + yy - hy_one * hy_one / a, self._rest_constant)
             log_p = np.where(rest, rest_log_p, log_p)
             bell |= rest
-        np.add(scores, np.where(bell, log_p, NEG_INF), out=viterbi)
-        np.add(scores, log_p, out=potential)
-        return slot_length
+        return StepScores(np.add(scores, np.where(bell, log_p, NEG_INF)), np.add(scores, log_p))
 
     def _speed_log_evidence(self, n: np.ndarray, det: np.ndarray, post: np.ndarray, constant: float) -> np.ndarray:
         nu = self.priors.speed.nu
@@ -402,97 +438,99 @@ class HypothesisSet:
         return np.where(post > 0, log_p, NEG_INF)
 
     # ------------------------------------------------------------ pruning
-    def keep(self, keep: np.ndarray) -> None:
-        """Keep the hypotheses where ``keep`` is true (order preserved); drop slots no hypothesis uses."""
+    def keep(self, keep: np.ndarray, scores: StepScores) -> StepScores:
+        """Keep the hypotheses where ``keep`` is true (order preserved); drop slots no hypothesis uses.
+
+        Returns the kept hypotheses' ``scores``.
+        """
         if not keep.size or keep[keep.argmin()]:  # all kept (argmin: a fraction of all()'s cost). Every slot
-            return  # is always in use by some hypothesis, so keeping all changes nothing.
+            return scores  # is always in use by some hypothesis, so keeping all changes nothing.
         index = keep.nonzero()[0]
-        slot = self.part_slot.take(index)
-        # part_slot never decreases (a new slot is the highest and its hypotheses go last; keeping preserves the
-        # order), so the slots still used are where a run of equal slots starts: np.unique without its sort.
+        slot = self.hypothesis_slot.take(index)
+        # hypothesis_slot never decreases (a new slot is the highest and its hypotheses go last; keeping preserves
+        # the order), so the slots still used are where a run of equal slots starts: np.unique without its sort.
         first_of_run = np.empty(index.size, dtype=bool)
         first_of_run[:1] = True
         np.not_equal(slot[1:], slot[:-1], out=first_of_run[1:])
         self._compact(index, slot[first_of_run])
+        viterbi, potential = scores
+        return StepScores(viterbi[index], potential[index])
 
-    def drop_slots(self, slots: list[int]) -> None:
-        """Drop the slots ``slots`` (ascending) with all their hypotheses.
+    def drop_slots(self, slots: list[int], scores: StepScores) -> StepScores:
+        """Drop the slots ``slots`` (ascending) with all their hypotheses; returns the rest's ``scores``.
 
         A slot's hypotheses are contiguous, so each slot goes by shifting what follows it down by
         slices: cheaper than the gathers of a general compaction for the one or two slots that
         the decision rule drops in a typical step.
         """
-        parts, scores, slot_start, rows = self._parts, self._scores, self.slot_start, self._slots
+        table, slot_start, rows = self._hypothesis_table, self.slot_start, self._slots
+        viterbi, potential = scores
         for slot in reversed(slots):
-            S, P = self.n_slots, self.n_parts
-            part_slot = parts[0, :P].tolist()
-            first = part_slot.index(slot)
-            end = P - part_slot.count(slot)
-            stop = first + P - end
-            parts[:, first:end] = parts[:, stop:P]
-            parts[0, first:end] -= 1
-            scores[:, first:end] = scores[:, stop:P]
+            S, H = self.n_slots, self.n_hypotheses
+            slot_of = table[_SLOT, :H].tolist()
+            first = slot_of.index(slot)
+            end = H - slot_of.count(slot)
+            stop = first + H - end
+            table[:, first:end] = table[:, stop:H]
+            table[_SLOT, first:end] -= 1
+            viterbi = np.concatenate((viterbi[:first], viterbi[stop:]))
+            potential = np.concatenate((potential[:first], potential[stop:]))
             slot_start[slot : S - 1] = slot_start[slot + 1 : S]
             rows[slot : S - 1] = rows[slot + 1 : S]
-            self.n_slots, self.n_parts = S - 1, end
-        self.viterbi = scores[0, : self.n_parts]
-        self.potential = scores[1, : self.n_parts]
+            self.n_slots, self.n_hypotheses = S - 1, end
+        return StepScores(viterbi, potential)
 
     def _compact(self, index: np.ndarray, used: np.ndarray) -> None:
         """Move the hypotheses ``index`` and the slots ``used`` (both ascending) to the front, renumbering slots."""
         n, s = index.size, used.size
-        parts = self._parts.take(index, axis=1)
-        self._scores[:, :n] = self._scores.take(index, axis=1)
+        kept = self._hypothesis_table.take(index, axis=1)
         if s < self.n_slots:  # some slot lost its last hypothesis: close the gaps
             self.slot_start[:s] = self.slot_start.take(used)
             self._slots[:s] = self._slots.take(used, axis=0)
             renumber = self._renumber
             renumber[used] = self._slot_numbers[:s]
-            parts[0] = renumber.take(parts[0])
+            kept[_SLOT] = renumber.take(kept[_SLOT])
         self.n_slots = s
-        self.n_parts = n
-        self._parts[:, :n] = parts
-        self.viterbi = self._scores[0, :n]
-        self.potential = self._scores[1, :n]
+        self.n_hypotheses = n
+        self._hypothesis_table[:, :n] = kept
 
-    def drop_full_segments(self, slot_length: np.ndarray) -> None:
-        """Drop the hypotheses whose segment reached ``L_max`` (``slot_length`` as :meth:`score` returned it)."""
-        if self.n_slots and slot_length[0] >= self.max_len:  # only the oldest slot can be (one slot a step)
-            self.drop_slots([0])
+    def drop_full_segments(self, t: int, scores: StepScores) -> StepScores:
+        """Drop the hypotheses whose segment reached ``L_max`` at sample t; returns the rest's ``scores``."""
+        if self.n_slots and t + 1 - self.slot_start[0] >= self.max_len:  # only the oldest slot can be (one a step)
+            return self.drop_slots([0], scores)
+        return scores
 
-    def resample(self, particles: int | None, log_alpha: float, rng: Pcg64) -> None:
+    def resample(self, scores: StepScores, most_kept: int | None, log_alpha: float, rng: Pcg64) -> StepScores:
         """Stratified rejection control: drop hypotheses below relative weight alpha, and keep at
-        most N, the heaviest outright and the rest by stratified resampling.
+        most N, the heaviest outright and the rest by stratified resampling; returns the kept ones' ``scores``.
 
         Weights are the *potentials*, so that a segment on the final MAP path that is not a
         bell yet is not dropped for it (the reference's filter does, and loses the MAP there).
         Kept hypotheses keep their exact Viterbi scores (no reweighting).
         """
-        N = particles
-        potential = self.potential
+        N = most_kept
+        potential = scores.potential
         if N is None:  # no filter: the exact MAP recursion
-            return
-        top = float(potential[potential.argmax()]) if self.n_parts else NEG_INF
-        if self.n_parts <= N and math.isfinite(top):
+            return scores
+        top = float(potential[potential.argmax()]) if self.n_hypotheses else NEG_INF
+        if self.n_hypotheses <= N and math.isfinite(top):
             # The usual step: the best potential is finite, so the rest are finite or -inf (no NaN: argmax would
             # have found it); nothing to resample, only the hypotheses below relative weight alpha go (when the
             # lowest is not, none: one reduction instead of the mask keep would test).
             threshold = top + log_alpha
             if not np.minimum.reduce(potential) >= threshold:
-                self.keep(potential >= threshold)
-            return
+                return self.keep(potential >= threshold, scores)
+            return scores
         finite = np.isfinite(potential)
         if not finite.any():  # nothing to weigh by (numerically degenerate): keep the newest hypotheses
-            if self.n_parts > N:
-                keep = np.zeros(self.n_parts, dtype=bool)
+            if self.n_hypotheses > N:
+                keep = np.zeros(self.n_hypotheses, dtype=bool)
                 keep[-N:] = True
-                self.keep(keep)
-            return
+                return self.keep(keep, scores)
+            return scores
         alive = finite & (potential >= potential[finite].max() + log_alpha)
         if alive.sum() <= N:
-            if not alive.all():
-                self.keep(alive)
-            return
+            return self.keep(alive, scores)
         weights = np.where(alive, np.exp(potential - potential[finite].max()), 0.0)
         weights /= weights.sum()
         threshold = _stratified_threshold(weights, N)
@@ -510,7 +548,7 @@ class HypothesisSet:
             if chosen.size > budget:
                 chosen = np.sort(chosen[np.argsort(-potential[chosen], kind="stable")[:budget]])
             keep[chosen] = True
-        self.keep(keep)
+        return self.keep(keep, scores)
 
 
 def _mniw_half_log_dets(joint: np.ndarray, d: int) -> np.ndarray:
@@ -518,7 +556,7 @@ def _mniw_half_log_dets(joint: np.ndarray, d: int) -> np.ndarray:
     of each of a batch.
 
     ``S + Y'PY`` is the Schur complement of ``A = H'H + D^-1`` in the joint matrix, so one
-    Cholesky factor gives both determinants: the sums of the logs of its diagonal's two parts.
+    Cholesky factor gives both determinants: the sums of the logs of its diagonal's two halves.
     Where rounding made a block indefinite (near-stationary segments cancel ~11 digits) the
     segment gets no support (+inf).
     """
