@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
-import pytest
+import time
 
-from vmci_stream.evaluation.live import RigEvaluation
+import pytest
+import zenoh
+
+from vmci_services.programs.evaluator import FORGET_AFTER_S, MAX_RIGS, LiveEvaluator
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, session_config
+
+from vmci_stream.evaluation.live import MAX_OPEN_STREAMS, MAX_TRAJECTORY_POINTS, RigEvaluation, Trajectory
+from vmci_stream.events import ChangePoint
 from vmci_stream.wire.frames import MocapFrame, encode_frame
-from vmci_stream.wire.messages import EndOfStream, LabelSegmentModel, Labels, encode_message
+from vmci_stream.wire.messages import EndOfStream, LabelSegmentModel, Labels, SegmentEvent, encode_message
 
 
 def _inputs() -> tuple[bytes, list[bytes], bytes, bytes]:
@@ -61,3 +68,51 @@ def test_a_lost_source_end_delays_the_score_by_the_grace_only_and_is_named_meanw
     result = evaluation.overdue(grace_s=0.0)
     assert result is not None and result.report.demo == "d" and result.trajectory.frames == 50
     assert evaluation.awaiting() is None and evaluation.overdue(grace_s=0.0) is None
+
+
+def test_what_a_sender_never_ends_costs_the_evaluator_a_bounded_amount() -> None:
+    """Labels of demonstrations never streamed, streams whose end never comes, and ends of the source that the
+    segmenter never matches: each kept up to MAX_OPEN_STREAMS, the oldest going first, every one dropped counted."""
+    evaluation = RigEvaluation("r", hand_marker="Hand top", sample_rate_hz=20.0)
+    extra = 5
+    for number in range(MAX_OPEN_STREAMS + extra):
+        evaluation.on_labels(encode_message(Labels(rig="r", demo=f"d{number}", rate_hz=500.0, first_frame=1,
+                                                   segments=[])))
+        evaluation.on_segments(encode_message(_event(epoch=number)))
+        evaluation.on_frame(encode_message(EndOfStream(rig="r", demo=f"d{number}", frames=0)))
+    assert len(evaluation.labels) == MAX_OPEN_STREAMS and f"d{MAX_OPEN_STREAMS + extra - 1}" in evaluation.labels
+    assert "d0" not in evaluation.labels
+    assert evaluation.dropped == 3 * extra
+    assert evaluation.pending
+
+
+def test_a_stream_that_never_ends_keeps_a_bounded_trajectory_that_still_spans_it() -> None:
+    trajectory = Trajectory()
+    frames = 3 * MAX_TRAJECTORY_POINTS
+    for i in range(frames):
+        trajectory.add(i / 100.0, (float(i), 0.0, 0.0), 100.0)
+    assert MAX_TRAJECTORY_POINTS // 2 <= len(trajectory.time_s) <= MAX_TRAJECTORY_POINTS
+    assert trajectory.time_s[0] == 0.0 and trajectory.time_s[-1] > 0.99 * (frames - 1) / 100.0
+    assert trajectory.frames == frames
+
+
+def _event(epoch: int) -> SegmentEvent:
+    point = ChangePoint(status="final", sample_index=3, time_s=0.15, segment_start_index=0, segment_start_s=0.0,
+                        centre=2, posterior=0.9, emitted_at_s=0.4)
+    return SegmentEvent.from_change_point(point, rig="r", sequence=epoch, epoch=epoch, sample_rate_hz=20.0,
+                                          trigger_frame_number=1, processing_latency_ms=0.1)
+
+
+def test_the_evaluator_forgets_silent_rigs_and_holds_at_most_max_rigs() -> None:
+    session = zenoh.open(session_config([ANY_LOOPBACK_PORT], []))
+    try:
+        evaluator = LiveEvaluator(session)
+        for number in range(MAX_RIGS + 10):
+            evaluator._rig(f"flood{number}")
+        assert len(evaluator._rigs) == MAX_RIGS and "flood0" not in evaluator._rigs
+        evaluator._rig("busy").on_labels(encode_message(Labels(rig="busy", demo="d", rate_hz=500.0, first_frame=1,
+                                                              segments=[])))
+        evaluator.forget_silent_rigs(time.monotonic() + FORGET_AFTER_S + 1)
+        assert list(evaluator._rigs) == ["busy"], "a rig with labels waiting for their stream stays"
+    finally:
+        session.close()

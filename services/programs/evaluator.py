@@ -19,6 +19,7 @@ import logging
 import re
 import signal
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,6 +40,10 @@ from vmci_stream.wire.keys import KEY_PREFIX, is_literal_rig, key_for
 from vmci_stream.wire.messages import EvaluationReport, encode_message
 
 log = logging.getLogger("vmci.evaluator")
+MAX_RIGS = 256
+"""Rigs evaluated at once: beyond, the one silent longest is forgotten (rig names come from the network)."""
+FORGET_AFTER_S = 60.0
+"""A rig with nothing waiting to be scored that sent nothing for this long is forgotten, its publisher with it."""
 
 
 @dataclass
@@ -82,10 +87,26 @@ class LiveEvaluator:
     def _rig(self, rig: str) -> RigEvaluation:
         evaluation = self._rigs.get(rig)
         if evaluation is None:
+            if len(self._rigs) >= MAX_RIGS:
+                self._forget(min(self._rigs.values(), key=lambda e: e.last_seen).rig)
             evaluation = RigEvaluation(rig, hand_marker=self.hand_marker, sample_rate_hz=self.sample_rate_hz,
                                        tolerance_s=self.tolerance_s, classifier=self.classifier)
             self._rigs[rig] = evaluation
+        evaluation.last_seen = time.monotonic()
         return evaluation
+
+    def _forget(self, rig: str) -> None:
+        evaluation = self._rigs.pop(rig)
+        if evaluation.pending:
+            log.warning("rig %s: forgotten with a stream not scored (more than %d rigs at once)", rig, MAX_RIGS)
+        publisher = self._report_publishers.pop(rig, None)
+        if publisher is not None:
+            publisher.undeclare()
+
+    def forget_silent_rigs(self, now: float) -> None:
+        """Forget the rigs with nothing to score that sent nothing for ``FORGET_AFTER_S``."""
+        for evaluation in [e for e in self._rigs.values() if not e.pending and now - e.last_seen > FORGET_AFTER_S]:
+            self._forget(evaluation.rig)
 
     async def run(self) -> None:
         """Evaluate until cancelled."""
@@ -104,6 +125,7 @@ class LiveEvaluator:
                         log.warning("rig %s: the source's end of stream did not come; scored without it",
                                     evaluation.rig)
                         await self._report(evaluation.rig, outcome)
+                self.forget_silent_rigs(time.monotonic())
         finally:
             for subscriber in subscribers:
                 subscriber.undeclare()

@@ -15,6 +15,7 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import msgspec
 import numpy as np
@@ -39,6 +40,16 @@ from vmci_stream.wire.messages import (
 from vmci_stream.wire.rejections import PayloadError
 
 PLOT_RATE_HZ = 100.0
+MAX_OPEN_STREAMS = 16
+"""Per rig, the streams (and their labels, trajectories, ends) kept while they wait for their end or their
+scoring: a sender that never ends a stream, labels demonstrations it never streams or sends ends out of order
+costs this many at most, the oldest going first (each dropped one is counted in ``RigEvaluation.dropped``)."""
+MAX_TRAJECTORY_POINTS = 1 << 16
+"""Points of the figure's hand trajectory kept per stream (11 minutes at ``PLOT_RATE_HZ``); beyond, every other
+one, so a stream that never ends costs bounded memory and still draws whole."""
+MAX_SEGMENTATION_SAMPLES = 1 << 16
+"""Filtered samples kept per stream to name its labelled segments (55 minutes at 20 Hz); a longer stream's
+later segments go unnamed."""
 SOURCE_END_GRACE_S = 5.0
 """How long a segmenter's end of stream waits for the source's (which only completes the figure) before the
 stream is scored without it: the source's end can be lost on its own path, and the demonstration must not
@@ -64,11 +75,16 @@ class Trajectory:
     _downsampler: Downsampler | None = None
     _last_seen: tuple[float, float, float] | None = None
 
+    _stride: int = 1
+
     def add(self, time_s: float, position_mm: tuple[float, float, float], rate_hz: float | None) -> None:
-        step = max(1, int((rate_hz or PLOT_RATE_HZ) // PLOT_RATE_HZ))
+        step = max(1, int((rate_hz or PLOT_RATE_HZ) // PLOT_RATE_HZ)) * self._stride
         if self.frames % step == 0:
             self.time_s.append(time_s)
             self.position_mm.append(position_mm)
+            if len(self.time_s) > MAX_TRAJECTORY_POINTS:
+                del self.time_s[1::2], self.position_mm[1::2]
+                self._stride *= 2
         self.frames += 1
         if self.segmentation_rate_hz is not None and rate_hz:
             if self._downsampler is None:
@@ -76,7 +92,8 @@ class Trajectory:
             if position_mm[0] == position_mm[0]:
                 self._last_seen = position_mm
             # An occluded frame holds the last position seen: live, the frames after the gap are not there yet.
-            if self._last_seen is not None and (sample := self._downsampler.push(self._last_seen)) is not None:
+            if (self._last_seen is not None and (sample := self._downsampler.push(self._last_seen)) is not None
+                    and len(self.samples_mm) < MAX_SEGMENTATION_SAMPLES):
                 self.samples_mm.append(sample.tolist())
 
 
@@ -110,11 +127,15 @@ class RigEvaluation:
         self.tolerance_s = tolerance_s
         self.labels: dict[str | None, Labels] = {}
         self.undecodable = 0
+        self.dropped = 0
+        """Streams, labels or ends given up beyond ``MAX_OPEN_STREAMS`` (a sender that never ends what it starts)."""
         self._trajectory = self._new_trajectory()
         self._ended: deque[Trajectory] = deque()
         # The segmenter's end of a stream can overtake the replayer's (another path through Zenoh):
         # it then waits here (with its monotonic arrival) for the trajectory, so that the report's figure has it.
         self._waiting: deque[tuple[EndOfStream, float]] = deque()
+        self.last_seen = time.monotonic()
+        """When this rig last sent anything (an evaluator forgets rigs silent long enough with nothing pending)."""
         self._frames_seen = False
         # By (run_id, epoch): a restarted segmenter counts its epochs and sequence numbers from 0 again.
         self._events: dict[tuple[int, int], list[SegmentEvent]] = {}
@@ -132,7 +153,9 @@ class RigEvaluation:
             self.undecodable += 1
             return
         if isinstance(message, Labels):
+            self.labels.pop(message.demo, None)  # a repeat counts as the newest
             self.labels[message.demo] = message
+            self._bound(self.labels)
 
     def on_frame(self, payload: bytes) -> LiveDemoResult | None:
         """A frame (its hand position kept) or the source's end of a stream (scored if the segmenter's came first)."""
@@ -149,6 +172,7 @@ class RigEvaluation:
         if isinstance(message, EndOfStream):
             self._trajectory.demo = message.demo
             self._ended.append(self._trajectory)
+            self._bound(self._ended)
             self._trajectory = self._new_trajectory()
             if self._waiting:
                 return self._score(self._waiting.popleft()[0])
@@ -168,11 +192,16 @@ class RigEvaluation:
             if self._last_sequence is not None and message.sequence > self._last_sequence + 1:
                 self._missing[stream] = self._missing.get(stream, 0) + message.sequence - self._last_sequence - 1
             self._last_sequence = max(message.sequence, self._last_sequence or 0)
-            self._events.setdefault(stream, []).append(message)
+            if stream not in self._events:
+                self._events[stream] = []
+                self._bound(self._events)
+                self._missing = {key: count for key, count in self._missing.items() if key in self._events}
+            self._events[stream].append(message)
             return None
         if isinstance(message, EndOfStream):
             if self._frames_seen and not self._ended:
                 self._waiting.append((message, time.monotonic()))
+                self._bound(self._waiting)
                 return None
             return self._score(message)
         return None
@@ -185,6 +214,20 @@ class RigEvaluation:
         self._ended.append(self._trajectory)
         self._trajectory = Trajectory()
         return self._score(self._waiting.popleft()[0])
+
+    def _bound(self, pending: dict[Any, Any] | deque[Any]) -> None:
+        """Drop the oldest of ``pending`` beyond ``MAX_OPEN_STREAMS``, counted."""
+        while len(pending) > MAX_OPEN_STREAMS:
+            if isinstance(pending, dict):
+                del pending[next(iter(pending))]
+            else:
+                pending.popleft()
+            self.dropped += 1
+
+    @property
+    def pending(self) -> bool:
+        """Whether anything of this rig waits to be scored (a stream in progress, labels, an end)."""
+        return bool(self._waiting or self._events or self._trajectory.frames or self._ended or self.labels)
 
     def awaiting(self) -> str | None:
         """What this rig's evaluation still waits for, in words (for a timeout's message); None if nothing."""
