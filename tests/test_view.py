@@ -1,34 +1,53 @@
-"""``vmci view`` as a user runs it, watched with a real WebSocket client speaking the Foxglove protocol
-(``foxglove.sdk.v1``, the successor of ``foxglove.websocket.v1``): it subscribes to the channels the server advertises during a replay and receives
-the markers, the hand speed, the segment events (in the log) and the metrics."""
+"""``vmci view`` watched with a WebSocket client written from the Foxglove WebSocket protocol's spec
+(https://github.com/foxglove/ws-protocol, docs/spec.md), not with the SDK's code: it subscribes to the channels
+the server advertises and receives the markers, the hand speed, the segment events (JSON and in the log) and the
+metrics of a replay, in fresh sessions, with the handshake Lichtblick makes, and beside a client that stops
+reading."""
 
 from __future__ import annotations
 
 import asyncio
+import base64
+import contextlib
 import json
 import math
 import re
+import socket
 import struct
 import subprocess
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
 
 import pytest
 import websockets
 import zenoh
+from mcap.records import Schema
 
 from foxglove_reading import protobuf_class
 from service_helpers import running, until
 from vmci_services.programs.replay import replay
 from vmci_services.programs.serve import SegmenterService
+from vmci_services.programs.view import View, channel_specs, topic
 from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_stream.io.foxglove_channels import START_WORDS
 from vmci_stream.io.recording import read_recording, replay_plan
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.sim.default_recording import DEFAULT_RECORDING
-from vmci_stream.wire.messages import SegmentEvent, decode_message
+from vmci_stream.wire.foxglove_rules import schema_problems, value_problems
+from vmci_stream.wire.frames import encode_frame_values
+from vmci_stream.wire.messages import (
+    EndOfStream, Metrics, Percentiles, RejectionCounts, SegmentEvent, StartReason, StreamStarted, decode_message,
+    encode_message,
+)
 
 MESSAGE_DATA = 0x01
+"""Opcode of a server's binary messageData: u32 subscription id, u64 log time (ns), the payload."""
+FOXGLOVE = ["foxglove.sdk.v1"]
+LICHTBLICK = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
+"""What Lichtblick's FoxgloveWebSocketPlayer offers, in its order: the older protocol first."""
+TOPICS = {topic(spec.name) for spec in channel_specs()}
+HAND = "Hand top"
 
 
 @pytest.fixture
@@ -45,111 +64,247 @@ def session() -> Iterator[Callable[..., zenoh.Session]]:
 
 
 class FoxgloveClient:
-    """Subscribes to every channel the server advertises; keeps each message's payload by topic."""
+    """Subscribes to every channel the server advertises, in one request as Foxglove does, as soon as it is
+    advertised; keeps each message's log time and payload by topic, and every status the server sends."""
 
     def __init__(self, socket: websockets.ClientConnection) -> None:
         self.socket = socket
-        self.channels: dict[int, dict[str, object]] = {}
-        self.by_subscription: dict[int, dict[str, object]] = {}
-        self.received: dict[str, list[bytes]] = {}
+        self.server_info: dict[str, object] = {}
+        self.channels: dict[str, dict[str, object]] = {}
+        self.received: dict[str, list[tuple[int, bytes]]] = {}
+        self.statuses: list[dict[str, object]] = []
+        self.subscribed = asyncio.Event()
+        """Set once the server has taken every subscription sent so far."""
+        self._topic_of: dict[int, str] = {}
+        self._pongs: set[asyncio.Task[None]] = set()
 
     async def run(self) -> None:
         async for frame in self.socket:
             if isinstance(frame, str):
                 message = json.loads(frame)
-                if message["op"] == "advertise":
-                    subscriptions = []
-                    for channel in message["channels"]:
-                        if channel["id"] not in self.channels:
-                            subscription = len(self.by_subscription) + 1
-                            self.channels[channel["id"]] = channel
-                            self.by_subscription[subscription] = channel
-                            subscriptions.append({"id": subscription, "channelId": channel["id"]})
-                    if subscriptions:  # one request, as Foxglove sends it
-                        await self.socket.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+                if message["op"] == "serverInfo":
+                    self.server_info = message
+                elif message["op"] == "advertise":
+                    await self._subscribe(message["channels"])
+                elif message["op"] == "status":
+                    self.statuses.append(message)
             elif frame[0] == MESSAGE_DATA:
-                subscription, _ = struct.unpack_from("<IQ", frame, 1)
-                topic = str(self.by_subscription[subscription]["topic"])
-                self.received.setdefault(topic, []).append(bytes(frame[13:]))
+                subscription, log_time_ns = struct.unpack_from("<IQ", frame, 1)
+                self.received.setdefault(self._topic_of[subscription], []).append((log_time_ns, bytes(frame[13:])))
+
+    async def _subscribe(self, channels: list[dict[str, object]]) -> None:
+        subscriptions = []
+        for channel in channels:
+            self.channels[str(channel["topic"])] = channel
+            self._topic_of[len(self._topic_of) + 1] = str(channel["topic"])
+            subscriptions.append({"id": len(self._topic_of), "channelId": channel["id"]})
+        self.subscribed.clear()
+        await self.socket.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+        # The protocol acknowledges no subscription, but the server handles a client's messages in order: the
+        # pong to a ping sent after it says the subscription is in place. Awaited aside, so that reading goes on.
+        pong = asyncio.create_task(self._subscribed_at(await self.socket.ping()))
+        self._pongs.add(pong)
+        pong.add_done_callback(self._pongs.discard)
+
+    async def _subscribed_at(self, pong: asyncio.Future[float]) -> None:
+        await pong
+        self.subscribed.set()
+
+    def payloads(self, topic: str) -> list[bytes]:
+        return [data for _, data in self.received.get(topic, [])]
+
+    def json(self, topic: str) -> list[dict[str, object]]:
+        return [json.loads(data) for data in self.payloads(topic)]
+
+    def decoded(self, topic: str) -> list[object]:
+        """The protobuf messages of ``topic``, decoded with the schema the server advertised, as a reader does."""
+        channel = self.channels[topic]
+        schema = Schema(id=1, name=str(channel["schemaName"]), encoding="protobuf",
+                        data=base64.b64decode(str(channel["schema"])))
+        message_class = protobuf_class(schema)
+        return [message_class.FromString(data) for data in self.payloads(topic)]
 
 
-async def test_view_relays_a_replay_to_a_foxglove_websocket_client(
+@contextlib.asynccontextmanager
+async def watching(port: int, subprotocols: list[str] = FOXGLOVE) -> AsyncIterator[FoxgloveClient]:
+    """A client connected to ``port``, subscribed to every channel advertised at its connection."""
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=subprotocols) as socket:
+        client = FoxgloveClient(socket)
+        reading = asyncio.create_task(client.run())
+        await asyncio.wait_for(client.subscribed.wait(), 20)
+        try:
+            yield client
+        finally:
+            reading.cancel()
+
+
+def _frames(rig: str, count: int, *, first: int = 0) -> list[bytes]:
+    """``count`` 500 Hz frames of a hand moving 1 mm a frame (500 mm/s) and one other marker."""
+    return [encode_frame_values(rig, k, k * 2_000_000, 500.0, (HAND, "Elbow"), [float(k), 0.0, 0.0, 0.0, 100.0, 0.0])
+            for k in range(first, first + count)]
+
+
+async def _publishers(source: zenoh.Session, rig: str) -> dict[str, zenoh.Publisher]:
+    """Publishers of ``rig``'s relayed keys, once the view subscribes to each (publications before are lost)."""
+    publishers = {key: source.declare_publisher(f"vmci/{rig}/{key}", congestion_control=zenoh.CongestionControl.BLOCK)
+                  for key in ("frames", "segments", "metrics")}
+    await until(lambda: all(p.matching_status.matching for p in publishers.values()), 10, f"the view on {rig}'s keys")
+    return publishers
+
+
+def _event(rig: str, sequence: int, *, run_id: int = 1, epoch: int = 0) -> SegmentEvent:
+    return SegmentEvent(rig=rig, sequence=sequence, epoch=epoch, run_id=run_id, status="final",
+                        sample_index=10 * sequence, time_s=sequence / 2, segment_start_index=0, segment_start_s=0.0,
+                        segment_end_index=10 * sequence, segment_end_s=sequence / 2, centre=2, posterior=0.9,
+                        forced=False, emitted_at_s=sequence / 2 + 0.3, detection_delay_s=0.3, sample_rate_hz=20.0,
+                        trigger_frame_number=sequence, processing_latency_ms=1.0)
+
+
+def _metrics(rig: str) -> Metrics:
+    return Metrics(rig=rig, sequence=0, wall_time_ns=1, interval_s=1.0, epoch=0, run_id=1, frames_in=25,
+                   frames_accepted=25, dropped=0, occluded_frames=0, gaps=0, rejected=RejectionCounts(),
+                   queue_depth=0, queue_capacity=1, events_published=1, processing_us=Percentiles(count=0),
+                   frame_latency_ms=Percentiles(count=0), latency_ms=Percentiles(count=0), alive_particles=1,
+                   state_bytes=1)
+
+
+async def test_every_advertised_channel_delivers_in_20_fresh_sessions(
+    session: Callable[..., zenoh.Session]
+) -> None:
+    """A fresh view each time, and a client that subscribes the moment a channel is advertised: no channel is
+    refused (``Unknown channel ID``) and every channel delivers. One payload's 25 frames show 2 ms apart."""
+    endpoint = free_loopback_endpoint()
+    source = session([endpoint])
+    for attempt in range(20):
+        rig = f"fresh{attempt}"
+        viewer = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint], timestamping=True))
+        view = View(viewer, ["*"], port=0)
+        try:
+            async with watching(view.port) as client:
+                assert set(client.channels) == TOPICS
+                publishers = await _publishers(source, rig)
+                publishers["segments"].put(encode_message(StreamStarted(
+                    rig=rig, run_id=1, epoch=0, sequence=0, reason="service_started", first_frame_number=0,
+                    first_time_ns=0)))
+                publishers["frames"].put(b"".join(_frames(rig, 25)))
+                publishers["segments"].put(encode_message(_event(rig, 0)))
+                publishers["metrics"].put(encode_message(_metrics(rig)))
+                publishers["segments"].put(encode_message(EndOfStream(rig=rig, frames=25, run_id=1)))
+                await until(lambda: set(client.received) == TOPICS and len(client.payloads(topic("log"))) == 3,
+                            20, f"every channel of session {attempt}")
+                for publisher in publishers.values():
+                    publisher.undeclare()
+        finally:
+            view.close()
+            viewer.close()
+        assert not client.statuses, f"session {attempt}: {client.statuses}"
+        scene_times = [log_time for log_time, _ in client.received[topic("markers")]]
+        assert [b - a for a, b in zip(scene_times, scene_times[1:])] == [2_000_000] * 24, f"session {attempt}"
+
+
+async def test_lichtblicks_handshake_gets_the_same_session(session: Callable[..., zenoh.Session]) -> None:
+    """Lichtblick offers ``foxglove.websocket.v1`` and ``foxglove.sdk.v1``: the server takes ``foxglove.sdk.v1`` and
+    serves the same channels. Offered ``foxglove.websocket.v1`` alone (older Lichtblick), it refuses the handshake."""
+    endpoint = free_loopback_endpoint()
+    source = session([endpoint])
+    viewer = session(connect=[endpoint])
+    view = View(viewer, ["*"], port=0)
+    try:
+        async with watching(view.port, LICHTBLICK) as client:
+            assert client.socket.subprotocol == "foxglove.sdk.v1"
+            assert client.server_info["name"] == "vmci" and set(client.channels) == TOPICS
+            publishers = await _publishers(source, "lab")
+            publishers["frames"].put(b"".join(_frames("lab", 3)))
+            await until(lambda: len(client.payloads(topic("markers"))) == 3, 20, "the markers of 3 frames")
+            assert not client.statuses
+        with pytest.raises(websockets.InvalidStatus, match="400"):
+            async with websockets.connect(f"ws://127.0.0.1:{view.port}", subprotocols=LICHTBLICK[:1]):
+                pass
+    finally:
+        view.close()
+
+
+def test_every_start_reason_has_its_words() -> None:
+    assert set(START_WORDS) == set(StartReason.__args__)  # type: ignore[attr-defined]
+
+
+def _topics_of_layout() -> set[str]:
+    layout = (Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text()
+    return set(re.findall(r"vmci/\w+", layout))
+
+
+async def test_view_relays_two_streams_of_a_replay_to_a_foxglove_websocket_client(
     session: Callable[..., zenoh.Session], unused_tcp_port: int
 ) -> None:
+    """``vmci view`` as a user runs it, beside the segmenter, watched by a client making Lichtblick's handshake
+    while a recording is replayed twice: each frame shows at its own time, every event arrives (JSON and log
+    line) in order, each stream has one start and one end line, and the second stream's speed is not negative."""
     endpoint = free_loopback_endpoint()
-    serving = session([endpoint])
-    service = SegmenterService(serving, ServiceConfig(metrics_interval_s=0.2))
+    service = SegmenterService(session([endpoint]), ServiceConfig(metrics_interval_s=0.2))
     client = session(connect=[endpoint])
     view = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "view", "--port", str(unused_tcp_port),
                              "--connect", endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    recording = read_recording(DEFAULT_RECORDING)
+    plan = replay_plan(recording, frame_limit=2500)  # 5 s of 500 Hz frames
+    first = recording.frames()[0].frame_number
+    events: list[SegmentEvent] = []
     try:
         line = await asyncio.wait_for(asyncio.to_thread(view.stdout.readline), 30)  # type: ignore[union-attr]
         assert f"on ws://127.0.0.1:{unused_tcp_port}" in line, f"vmci view did not start: {line!r}"
-        # Events published before the view's subscription reaches the service would never reach it: wait until
-        # the service's session sees the view subscribed to the segments keys (nothing else subscribes yet).
-        probe = serving.declare_publisher("vmci/probe/segments")
-        await until(lambda: probe.matching_status.matching, 10)
-        probe.undeclare()
-        async with websockets.connect(f"ws://127.0.0.1:{unused_tcp_port}",
-                                      subprotocols=["foxglove.sdk.v1"]) as socket:
-            watcher = FoxgloveClient(socket)
-            watching = asyncio.create_task(watcher.run())
-            plan = replay_plan(read_recording(DEFAULT_RECORDING), frame_limit=5000)  # 10 s of 500 Hz frames
-            events: list[SegmentEvent] = []
+        async with watching(unused_tcp_port, LICHTBLICK) as watcher:
             sink = client.declare_subscriber("vmci/*/segments", lambda sample: events.append(
                 m) if isinstance(m := decode_message(sample.payload.to_bytes()), SegmentEvent) else None)
+            # The view's subscriptions reach the segmenter's session before any event is published.
+            probe = client.declare_publisher("vmci/probe/segments")
+            await until(lambda: probe.matching_status.matching, 10, "the view subscribed to the segments keys")
+            probe.undeclare()
             async with running(service):
-                await asyncio.sleep(1.0)  # the view's subscriptions reach the replayer's session
-                await replay(client, plan, speed=4.0)
-                await until(lambda: len(events) >= 3 and bool(watcher.received.get("vmci/rig1/metrics")), 20)
-                await until(lambda: bool(watcher.received.get("vmci/rig1/log")), 20)
-                await asyncio.sleep(1.0)  # what the view relays of the stream's end
+                for stream in (1, 2):
+                    await replay(client, plan, speed=4.0)
+                    await until(lambda: sum("end of stream" in line.message  # type: ignore[attr-defined]
+                                            for line in watcher.decoded(topic("log"))) == stream, 30,
+                                f"the end line of stream {stream}")
+                await until(lambda: len(watcher.payloads(topic("segment_events"))) == len(events)
+                            and len(watcher.payloads(topic("markers"))) == 2 * 2500, 20, "every event and frame")
             sink.undeclare()
-            watching.cancel()
     finally:
         view.terminate()
         _, errors = view.communicate(timeout=20)
     assert view.returncode == 0, errors
-    topics = {str(c["topic"]): c for c in watcher.channels.values()}
-    # The saved layout shows channels the view has (its panels name them by topic).
-    layout = (Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text()
-    named = set(re.findall(r"vmci/rig1/\w+", layout))
-    assert named and named <= set(topics), (named, sorted(topics))
-    assert {"vmci/rig1/markers", "vmci/rig1/transforms", "vmci/rig1/hand_speed", "vmci/rig1/log",
-            "vmci/rig1/metrics"} <= set(topics)
-    assert topics["vmci/rig1/markers"]["schemaName"] == "foxglove.SceneUpdate"
-    assert len(events) >= 3
-    # The 3D markers, decoded with the schema the server advertised.
-    scene_class = _class_of(topics["vmci/rig1/markers"])
-    scenes = [scene_class.FromString(data) for data in watcher.received["vmci/rig1/markers"]]
-    assert len(scenes) >= 10 and all(len(s.entities[0].spheres) <= 3 for s in scenes)
-    speeds = [json.loads(data)["speed_mm_s"] for data in watcher.received["vmci/rig1/hand_speed"]]
-    assert len(speeds) > 100 and max(speeds) > 100
-    metrics = [decode_message(data) for data in watcher.received["vmci/rig1/metrics"]]
-    assert all(m.rig == "rig1" for m in metrics) and max(m.frames_in for m in metrics) == 5001  # + end of stream
-    log_class = _class_of(topics["vmci/rig1/log"])
-    lines = [log_class.FromString(data).message for data in watcher.received["vmci/rig1/log"]]
-    expected = [f"final change point at {e.time_s:.2f} s (segment {e.segment_start_s:.2f}-{e.segment_end_s:.2f} s, "
-                f"centre {e.centre}, posterior {e.posterior:.2f}, decided {e.detection_delay_s:.2f} s later"
-                f"{', forced' if e.forced else ''})" for e in events]
+    assert not watcher.statuses
+    assert set(watcher.channels) == TOPICS and _topics_of_layout() <= TOPICS, sorted(_topics_of_layout())
+    assert watcher.channels[topic("markers")]["schemaName"] == "foxglove.SceneUpdate"
+    for name, channel in watcher.channels.items():  # what Foxglove's JSON-schema parser takes
+        if channel["encoding"] == "json":
+            schema = json.loads(str(channel["schema"]))
+            assert not schema_problems(schema), name
+            assert not [p for message in watcher.json(name) for p in value_problems(schema, message)], name
+
+    # Every frame is relayed at its own time: one scene and one speed each, in order.
+    scene_times = [log_time for log_time, _ in watcher.received[topic("markers")]]
+    assert scene_times == sorted(set(scene_times))
+    assert all(len(s.entities[0].spheres) <= 3 for s in watcher.decoded(topic("markers")))  # type: ignore[attr-defined]
+    speeds = watcher.json(topic("hand_speed"))
+    assert len(speeds) > 2 * 2400 and min(s["speed_mm_s"] for s in speeds) >= 0  # type: ignore[operator]
+    assert max(s["speed_mm_s"] for s in speeds) > 100  # type: ignore[operator]
+
+    # Every event arrives as published, in order: as JSON, and as a log line.
+    assert len(events) >= 4 and [SegmentEvent(**e) for e in watcher.json(topic("segment_events"))] == events
+    lines = [line.message for line in watcher.decoded(topic("log"))]  # type: ignore[attr-defined]
     shown = [line for line in lines if "change point at" in line]
-    # Every line shown is an event as published, in order. That every event is shown is not asserted: under load
-    # some runs miss messages derived from the segments key (README, "Viewing in Foxglove"; a cause not found).
-    assert shown and all(line in expected for line in shown) and shown == sorted(shown, key=expected.index)
+    assert shown == [f"final change point at {e.time_s:.2f} s (segment {e.segment_start_s:.2f}-{e.segment_end_s:.2f} s, "
+                     f"centre {e.centre}, posterior {e.posterior:.2f}, decided {e.detection_delay_s:.2f} s later"
+                     f"{', forced' if e.forced else ''})" for e in events]
+    streams = [line for line in lines if "change point at" not in line]
+    assert streams == [f"stream started at frame {first}", "end of stream after 2500 frames",
+                       f"stream restarted after its end of stream at frame {first}", "end of stream after 2500 frames"]
+    metrics = [decode_message(data) for data in watcher.payloads(topic("metrics"))]
+    assert metrics and all(isinstance(m, Metrics) and m.rig == "rig1" for m in metrics)
 
 
-def _class_of(channel: dict[str, object]):  # noqa: ANN202
-    import base64
-
-    from mcap.records import Schema
-
-    schema = Schema(id=1, name=str(channel["schemaName"]), encoding="protobuf",
-                    data=base64.b64decode(str(channel["schema"])))
-    return protobuf_class(schema)
-
-
-def test_view_without_a_free_port_or_with_a_bad_one_says_so(unused_tcp_port: int) -> None:
-    result = subprocess.run([sys.executable, "-m", "vmci_services.cli", "view", "--port", "70000"],
-                            capture_output=True, text=True, timeout=60)
-    assert result.returncode == 2 and "--port must be 1..65535" in result.stderr
-    assert math.isfinite(unused_tcp_port)
+def test_view_with_a_bad_port_or_backlog_says_so() -> None:
+    for option, value, says in (("--port", "70000", "--port must be 1..65535"),
+                                ("--backlog", "0", "--backlog must be 1..1000000")):
+        result = subprocess.run([sys.executable, "-m", "vmci_services.cli", "view", option, value],
+                                capture_output=True, text=True, timeout=60)
+        assert result.returncode == 2 and says in result.stderr

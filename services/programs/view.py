@@ -1,13 +1,20 @@
 """``vmci view [--rig R] [--port 8765]``: a Foxglove WebSocket server showing the rigs live, from Zenoh.
 
-Needs the ``foxglove`` extra. Relays, per rig, what ``vmci import`` and
-``vmci record`` write for Foxglove (the markers in 3D, a frame transform, the
-hand speed, the segment events in the log; ``vmci_stream.io.foxglove_channels``)
-and the metrics as JSON, as they arrive. (The events as a JSON channel too were
-left out: in about a third of the test runs a client subscribed to it received
-none of them while the log channel had every one, a cause not found yet.) Open Foxglove or
-Lichtblick on ``ws://localhost:8765`` (``docs/foxglove-layout.json`` is a layout
-for it).
+Needs the ``foxglove`` extra. Relays what ``vmci import`` and ``vmci record``
+write for Foxglove (the markers in 3D, a frame transform, the hand speed, the
+segment events and stream starts and ends in the log;
+``vmci_stream.io.foxglove_channels``), every frame at its own time, and the
+segment events and metrics as JSON, as they arrive. Open Foxglove or Lichtblick
+on ``ws://localhost:8765`` (``docs/foxglove-layout.json`` is a layout for it).
+
+Each kind has one channel for every rig (``vmci/markers``, ... :func:`topic`;
+the rig is in every message), and every channel exists before the server takes
+its first client, so a client receives them all in its connection's first
+advertisement. A channel made while a client is connected is advertised to it
+before foxglove-sdk (0.30.3) registers it for that client: a client that
+subscribes at once, as Foxglove does, can be answered ``Unknown channel ID``
+and never receives that channel. Made per rig at its first sample, a channel
+was refused so in 3 of 20 fresh sessions.
 """
 
 from __future__ import annotations
@@ -19,62 +26,74 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterable
 from typing import Any
 
 import zenoh
 
 from vmci_services.transport.zenoh_config import add_zenoh_arguments, config_from_args
 from vmci_stream.io import foxglove_channels
-from vmci_stream.io.recording import RecordedMessage, decode_published
-from vmci_stream.wire.keys import KEY_PREFIX, key_for
-from vmci_stream.wire.messages import Metrics, encode_message
+from vmci_stream.io.foxglove_channels import ChannelSpec
+from vmci_stream.io.recording import decode_published
+from vmci_stream.wire.frames import MocapFrame, held_ns
+from vmci_stream.wire.keys import KEY_PREFIX
+from vmci_stream.wire.messages import Metrics, SegmentEvent, encode_message
 from vmci_stream.wire.rejections import PayloadError
 from vmci_stream.wire.schemas import MODELS, schema_bytes
 
 log = logging.getLogger("vmci.view")
 RELAYED = ("frames", "segments", "metrics")
-BACKLOG = 16384
-"""Messages buffered per client before the oldest are dropped (the SDK's default is 1024: 1 s of a loaded rig)."""
+BACKLOG = 4096
+"""Messages queued per client, at most, for one that reads slower than they come: foxglove-sdk then drops the
+oldest (its default is 1024). 4 s of one 500 Hz rig (a scene and a speed per frame); a client that stops reading
+holds the server to at most this many messages (a scene of 255 markers is 36 kB, of 3 markers 0.3 kB) and its
+socket's send buffer, and delays no other client."""
+JSON_CHANNELS = {"segment_events": "segment_event", "metrics": "metrics"}
+"""The view's JSON channels (topic name -> the message kind relayed as published)."""
+
+
+def topic(name: str) -> str:
+    """The view's topic of ``name`` (``vmci/markers``, ...): one for every rig, so that every channel is made
+    before any client connects; the rig is in each message (the scene entity's id, the log's name, JSON ``rig``)."""
+    return f"{KEY_PREFIX}/{name}"
+
+
+def channel_specs() -> list[ChannelSpec]:
+    """Every channel the view has."""
+    return [*foxglove_channels.channel_specs(),
+            *(ChannelSpec(name, f"vmci.{kind}", "jsonschema", schema_bytes(MODELS[kind]), "json")
+              for name, kind in JSON_CHANNELS.items())]
 
 
 class LiveChannels:
-    """A :class:`~vmci_stream.io.foxglove_channels.ViewSink` onto a Foxglove WebSocket server's channels."""
+    """A :class:`~vmci_stream.io.foxglove_channels.ViewSink` onto a Foxglove WebSocket server's channels, all made
+    at once (before the server starts: see the module's docstring)."""
 
-    def __init__(self, context: Any) -> None:
+    def __init__(self, context: Any, specs: Iterable[ChannelSpec]) -> None:
         import foxglove
 
-        self._foxglove = foxglove
-        self._context = context
-        self._channels: dict[tuple[str, str], Any] = {}
-        self._lock = threading.Lock()  # Zenoh calls back from several threads
+        self.channels = {
+            topic(spec.name): foxglove.Channel(
+                topic(spec.name), message_encoding=spec.message_encoding, context=context,
+                schema=foxglove.Schema(name=spec.schema_name, encoding=spec.schema_encoding, data=spec.schema_data))
+            for spec in specs}
 
-    def declare(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
-                message_encoding: str) -> Any:
-        """The channel, advertised to the clients now: a message logged before a client subscribes is lost to it."""
-        with self._lock:
-            channel = self._channels.get((topic, schema_name))
-            if channel is None:
-                schema = self._foxglove.Schema(name=schema_name, encoding=schema_encoding, data=schema_data)
-                channel = self._foxglove.Channel(topic, schema=schema, message_encoding=message_encoding,
-                                                 context=self._context)
-                self._channels[(topic, schema_name)] = channel
-            return channel
+    def log(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        self.channels[topic].log(data, log_time=log_time_ns)
 
     def write_view(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
                    message_encoding: str, data: bytes, log_time_ns: int) -> None:
-        self.declare(topic, schema_name, schema_encoding, schema_data, message_encoding).log(data, log_time=log_time_ns)
+        self.log(topic, data, log_time_ns)
 
 
 class Relay:
     """Zenoh samples of the rigs' frames, segments and metrics keys -> the live channels."""
 
-    def __init__(self, session: zenoh.Session, context: Any, rigs: list[str]) -> None:
-        self._sink = LiveChannels(context)
-        # A slow client loses the oldest messages of its backlog: at most 100 speeds a second per rig keep the
-        # rare segment events from being pushed out by a 500 Hz rig's stream.
-        self._view = foxglove_channels.FoxgloveChannels(self._sink, speed_rate_hz=100.0)
-        self._lock = threading.Lock()
-        self._rigs: set[str] = set()
+    def __init__(self, session: zenoh.Session, sink: LiveChannels, rigs: list[str]) -> None:
+        self._sink = sink
+        self._view = foxglove_channels.FoxgloveChannels(sink, topic=lambda rig, name: topic(name),
+                                                        scene_rate_hz=None)
+        self._lock = threading.Lock()  # Zenoh calls back from several threads; a rig's state takes one at a time
         self.skipped: Counter[str] = Counter()
         self._subscribers = [session.declare_subscriber(f"{KEY_PREFIX}/{rig}/{channel}", self._on_sample)
                              for rig in rigs for channel in RELAYED]
@@ -82,7 +101,7 @@ class Relay:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         stamp = sample.timestamp
-        now_ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else time.time_ns()
+        arrival_ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else time.time_ns()
         try:
             messages = decode_published(key, payload)
         except PayloadError as error:
@@ -90,32 +109,44 @@ class Relay:
                 log.warning("%s: not shown (%s); further ones of this kind are only counted", key, error)
             self.skipped[error.kind] += 1
             return
-        for message in messages:
-            self._show(key, message, now_ns)
-
-    def _show(self, key: str, message: RecordedMessage, now_ns: int) -> None:
-        if message.rig not in self._rigs:
-            self._rigs.add(message.rig)
-            self._advertise(message.rig)
-        with self._lock:  # the speed and scene state of a rig is updated by one sample at a time
-            self._view.add(message, now_ns)
-        if isinstance(message, Metrics):
-            self._sink.write_view(key, "vmci.metrics", "jsonschema", schema_bytes(MODELS["metrics"]), "json",
-                                  encode_message(message), now_ns)
-
-    def _advertise(self, rig: str) -> None:
-        """A rig's log and metrics channels from its first sample on, so that a client watching has subscribed
-        before the first event."""
-        import foxglove.messages
-
-        self._sink.declare(key_for(rig, "metrics"), "vmci.metrics", "jsonschema", schema_bytes(MODELS["metrics"]), "json")
-        log_schema = foxglove.messages.Log.get_schema()
-        self._sink.declare(key_for(rig, "log"), log_schema.name, log_schema.encoding, bytes(log_schema.data),
-                           "protobuf")
+        # A frames payload holds up to 64 frames sent together: each shows at its own time, the last at the
+        # payload's arrival and each earlier one as much before as the source held it.
+        last_ns = messages[-1].time_ns if isinstance(messages[-1], MocapFrame) else 0
+        with self._lock:
+            for message in messages:
+                log_ns = max(arrival_ns - held_ns(message.time_ns, last_ns), 0) if isinstance(
+                    message, MocapFrame) else arrival_ns
+                self._view.add(message, log_ns)
+                if isinstance(message, (SegmentEvent, Metrics)):
+                    name = "segment_events" if isinstance(message, SegmentEvent) else "metrics"
+                    self._sink.log(topic(name), encode_message(message), log_ns)
 
     def close(self) -> None:
         for subscriber in self._subscribers:
             subscriber.undeclare()
+
+
+class View:
+    """What ``vmci view`` runs: a Foxglove WebSocket server on ``host:port`` (0: a free port) with every channel,
+    fed from Zenoh. Raises RuntimeError when it cannot serve there."""
+
+    def __init__(self, session: zenoh.Session, rigs: list[str], *, host: str = "127.0.0.1", port: int = 8765,
+                 backlog: int = BACKLOG) -> None:
+        import foxglove
+
+        self._context = foxglove.Context()  # the server holds it weakly: dropped, no client gets a channel
+        self.channels = LiveChannels(self._context, channel_specs())
+        self._server = foxglove.start_server(name="vmci", host=host, port=port, context=self._context,
+                                             message_backlog_size=backlog)
+        self._relay = Relay(session, self.channels, rigs)
+
+    @property
+    def port(self) -> int:
+        return self._server.port
+
+    def close(self) -> None:
+        self._relay.close()
+        self._server.stop()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -123,6 +154,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rig name or key-expression chunk, repeatable (default: every rig, '*')")
     parser.add_argument("--host", default="127.0.0.1", help="address the WebSocket server binds (default loopback)")
     parser.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765)")
+    parser.add_argument("--backlog", type=int, default=BACKLOG, metavar="MESSAGES",
+                        help=f"messages queued per client that reads slower than they come, beyond which its oldest "
+                             f"are dropped (default {BACKLOG})")
     add_zenoh_arguments(parser, "connects")
 
 
@@ -133,25 +167,23 @@ def main(args: argparse.Namespace) -> int:
     if not 0 < args.port < 65536:
         print(f"vmci view: --port must be 1..65535, got {args.port}", file=sys.stderr)
         return 2
-    import foxglove
-
-    context = foxglove.Context()
+    if not 1 <= args.backlog <= 1_000_000:
+        print(f"vmci view: --backlog must be 1..1000000 messages, got {args.backlog}", file=sys.stderr)
+        return 2
+    session = zenoh.open(config_from_args(args))
     try:
-        server = foxglove.start_server(name="vmci", host=args.host, port=args.port, context=context,
-                                       message_backlog_size=BACKLOG)
+        view = View(session, args.rig or ["*"], host=args.host, port=args.port, backlog=args.backlog)
     except RuntimeError as error:
+        session.close()
         print(f"vmci view: cannot serve on {args.host}:{args.port}: {error}", file=sys.stderr)
         return 1
-    session = zenoh.open(config_from_args(args))
-    relay = Relay(session, context, args.rig or ["*"])
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
-    print(f"showing {', '.join(args.rig or ['every rig'])} on ws://{args.host}:{server.port}", flush=True)
+    print(f"showing {', '.join(args.rig or ['every rig'])} on ws://{args.host}:{view.port}", flush=True)
     try:
         stop.wait()
     finally:
-        relay.close()
-        server.stop()
+        view.close()
         session.close()
     return 0
