@@ -10,7 +10,6 @@ import asyncio
 import base64
 import contextlib
 import json
-import math
 import re
 import socket
 import struct
@@ -30,12 +29,12 @@ from vmci_services.programs.replay import replay
 from vmci_services.programs.serve import SegmenterService
 from vmci_services.programs.view import View, channel_specs, topic
 from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
-from vmci_stream.io.foxglove_channels import START_WORDS
+from vmci_stream.io.foxglove_channels import START_WORDS, FoxgloveChannels
 from vmci_stream.io.recording import read_recording, replay_plan
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.sim.default_recording import DEFAULT_RECORDING
 from vmci_stream.wire.foxglove_rules import schema_problems, value_problems
-from vmci_stream.wire.frames import encode_frame_values
+from vmci_stream.wire.frames import decode_frame, encode_frame_values
 from vmci_stream.wire.messages import (
     EndOfStream, Metrics, Percentiles, RejectionCounts, SegmentEvent, StartReason, StreamStarted, decode_message,
     encode_message,
@@ -138,6 +137,22 @@ async def watching(port: int, subprotocols: list[str] = FOXGLOVE) -> AsyncIterat
             reading.cancel()
 
 
+@contextlib.asynccontextmanager
+async def running_view(endpoint: str, port: int, *options: str) -> AsyncIterator[subprocess.Popen[str]]:
+    """``vmci view`` on ``port``, connected to ``endpoint``, as a user starts it."""
+    view = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "view", "--port", str(port),
+                             "--connect", endpoint, *options], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        line = await asyncio.wait_for(asyncio.to_thread(view.stdout.readline), 30)  # type: ignore[union-attr]
+        assert f"on ws://127.0.0.1:{port}" in line, f"vmci view did not start: {line!r}"
+        yield view
+    finally:
+        view.terminate()
+        _, errors = view.communicate(timeout=20)
+    assert view.returncode == 0, errors
+
+
 def _frames(rig: str, count: int, *, first: int = 0) -> list[bytes]:
     """``count`` 500 Hz frames of a hand moving 1 mm a frame (500 mm/s) and one other marker."""
     return [encode_frame_values(rig, k, k * 2_000_000, 500.0, (HAND, "Elbow"), [float(k), 0.0, 0.0, 0.0, 100.0, 0.0])
@@ -177,9 +192,11 @@ async def test_every_advertised_channel_delivers_in_20_fresh_sessions(
     source = session([endpoint])
     for attempt in range(20):
         rig = f"fresh{attempt}"
-        viewer = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint], timestamping=True))
-        view = View(viewer, ["*"], port=0)
-        try:
+        with contextlib.ExitStack() as stack:
+            viewer = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint], timestamping=True))
+            stack.callback(viewer.close)
+            view = View(viewer, ["*"], port=0)
+            stack.callback(view.close)
             async with watching(view.port) as client:
                 assert set(client.channels) == TOPICS
                 publishers = await _publishers(source, rig)
@@ -194,9 +211,6 @@ async def test_every_advertised_channel_delivers_in_20_fresh_sessions(
                             20, f"every channel of session {attempt}")
                 for publisher in publishers.values():
                     publisher.undeclare()
-        finally:
-            view.close()
-            viewer.close()
         assert not client.statuses, f"session {attempt}: {client.statuses}"
         scene_times = [log_time for log_time, _ in client.received[topic("markers")]]
         assert [b - a for a, b in zip(scene_times, scene_times[1:])] == [2_000_000] * 24, f"session {attempt}"
@@ -228,6 +242,71 @@ def test_every_start_reason_has_its_words() -> None:
     assert set(START_WORDS) == set(StartReason.__args__)  # type: ignore[attr-defined]
 
 
+class Shown:
+    """A :class:`~vmci_stream.io.foxglove_channels.ViewSink` keeping what it is given, by topic."""
+
+    def __init__(self) -> None:
+        self.written: dict[str, list[bytes]] = {}
+
+    def write_view(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                   message_encoding: str, data: bytes, log_time_ns: int) -> None:
+        self.written.setdefault(topic, []).append(data)
+
+    def lines(self, rig: str) -> list[str]:
+        import foxglove.messages
+
+        log_class = protobuf_class(Schema(id=1, name="foxglove.Log", encoding="protobuf",
+                                          data=bytes(foxglove.messages.Log.get_schema().data)))
+        return [log_class.FromString(data).message for data in self.written.get(f"vmci/{rig}/log", [])]
+
+
+def test_a_stream_ends_once_whichever_end_of_stream_comes_first() -> None:
+    """The source's end of stream (run_id 0, on its frames key) and the segmenter's end one stream: one line, in
+    either order, also when the next stream's frames come before the segmenter's end."""
+    shown = Shown()
+    view = FoxgloveChannels(shown)
+    frames = [decode_frame(f) for f in _frames("r", 3)]
+    source_end = EndOfStream(rig="r", frames=3)
+
+    def started(epoch: int, reason: StartReason) -> StreamStarted:
+        return StreamStarted(rig="r", run_id=7, epoch=epoch, sequence=0, reason=reason, first_frame_number=0,
+                             first_time_ns=0)
+
+    def segmenter_end(epoch: int, timed_out: bool = False) -> EndOfStream:
+        return EndOfStream(rig="r", frames=3, run_id=7, epoch=epoch, timed_out=timed_out)
+
+    messages = [*frames, started(0, "service_started"), source_end, segmenter_end(0),  # the source's end first
+                *frames, started(1, "end_of_stream"), segmenter_end(1), source_end,  # the segmenter's first
+                *frames, started(2, "end_of_stream"), source_end, *frames, segmenter_end(2),  # its end comes late
+                started(3, "end_of_stream"), segmenter_end(3, timed_out=True), started(4, "idle_timeout")]
+    for at, message in enumerate(messages):
+        view.add(message, at)
+    again = ["stream restarted after its end of stream at frame 0", "end of stream after 3 frames"]
+    assert shown.lines("r") == ["stream started at frame 0", "end of stream after 3 frames", *again, *again,
+                                again[0], "end of stream after 3 frames (timed out)",
+                                "stream restarted after its frames had stopped (idle timeout) at frame 0"]
+
+
+def test_the_hand_speed_starts_afresh_when_the_source_starts_again() -> None:
+    """A second stream from time 0, without any end of stream between: no speed from the first stream's
+    positions (whose times are later), so none negative."""
+    shown = Shown()
+    view = FoxgloveChannels(shown)
+    again = [encode_frame_values("r", k, k * 2_000_000, 500.0, (HAND,), [1000.0 - k, 0.0, 0.0]) for k in range(50)]
+    for at, frame in enumerate([*_frames("r", 50), *again]):
+        view.add(decode_frame(frame), at)
+    speeds = [json.loads(data)["speed_mm_s"] for data in shown.written["vmci/r/hand_speed"]]
+    assert len(speeds) == 2 * 49 and speeds == pytest.approx([500.0] * 98)
+
+
+def test_rig_names_from_the_network_are_remembered_up_to_a_cap() -> None:
+    view = FoxgloveChannels(Shown(), max_rigs=8)
+    for k in range(1000):
+        view.add(decode_frame(_frames(f"rig{k}", 1)[0]), k)
+        view.add(decode_frame(_frames("watched", 1, first=k + 1)[0]), k)  # heard from all along: kept
+    assert list(view._rigs) == [f"rig{k}" for k in range(993, 1000)] + ["watched"]
+
+
 def _topics_of_layout() -> set[str]:
     layout = (Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text()
     return set(re.findall(r"vmci/\w+", layout))
@@ -242,35 +321,26 @@ async def test_view_relays_two_streams_of_a_replay_to_a_foxglove_websocket_clien
     endpoint = free_loopback_endpoint()
     service = SegmenterService(session([endpoint]), ServiceConfig(metrics_interval_s=0.2))
     client = session(connect=[endpoint])
-    view = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "view", "--port", str(unused_tcp_port),
-                             "--connect", endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     recording = read_recording(DEFAULT_RECORDING)
     plan = replay_plan(recording, frame_limit=2500)  # 5 s of 500 Hz frames
     first = recording.frames()[0].frame_number
     events: list[SegmentEvent] = []
-    try:
-        line = await asyncio.wait_for(asyncio.to_thread(view.stdout.readline), 30)  # type: ignore[union-attr]
-        assert f"on ws://127.0.0.1:{unused_tcp_port}" in line, f"vmci view did not start: {line!r}"
-        async with watching(unused_tcp_port, LICHTBLICK) as watcher:
-            sink = client.declare_subscriber("vmci/*/segments", lambda sample: events.append(
-                m) if isinstance(m := decode_message(sample.payload.to_bytes()), SegmentEvent) else None)
-            # The view's subscriptions reach the segmenter's session before any event is published.
-            probe = client.declare_publisher("vmci/probe/segments")
-            await until(lambda: probe.matching_status.matching, 10, "the view subscribed to the segments keys")
-            probe.undeclare()
-            async with running(service):
-                for stream in (1, 2):
-                    await replay(client, plan, speed=4.0)
-                    await until(lambda: sum("end of stream" in line.message  # type: ignore[attr-defined]
-                                            for line in watcher.decoded(topic("log"))) == stream, 30,
-                                f"the end line of stream {stream}")
-                await until(lambda: len(watcher.payloads(topic("segment_events"))) == len(events)
-                            and len(watcher.payloads(topic("markers"))) == 2 * 2500, 20, "every event and frame")
-            sink.undeclare()
-    finally:
-        view.terminate()
-        _, errors = view.communicate(timeout=20)
-    assert view.returncode == 0, errors
+    async with running_view(endpoint, unused_tcp_port), watching(unused_tcp_port, LICHTBLICK) as watcher:
+        sink = client.declare_subscriber("vmci/*/segments", lambda sample: events.append(
+            m) if isinstance(m := decode_message(sample.payload.to_bytes()), SegmentEvent) else None)
+        # The view's subscriptions reach the segmenter's session before any event is published.
+        probe = client.declare_publisher("vmci/probe/segments")
+        await until(lambda: probe.matching_status.matching, 10, "the view subscribed to the segments keys")
+        probe.undeclare()
+        async with running(service):
+            for stream in (1, 2):
+                await replay(client, plan, speed=4.0)
+                await until(lambda: sum("end of stream" in line.message  # type: ignore[attr-defined]
+                                        for line in watcher.decoded(topic("log"))) == stream, 30,
+                            f"the end line of stream {stream}")
+            await until(lambda: len(watcher.payloads(topic("segment_events"))) == len(events)
+                        and len(watcher.payloads(topic("markers"))) == 2 * 2500, 20, "every event and frame")
+        sink.undeclare()
     assert not watcher.statuses
     assert set(watcher.channels) == TOPICS and _topics_of_layout() <= TOPICS, sorted(_topics_of_layout())
     assert watcher.channels[topic("markers")]["schemaName"] == "foxglove.SceneUpdate"
@@ -292,14 +362,62 @@ async def test_view_relays_two_streams_of_a_replay_to_a_foxglove_websocket_clien
     assert len(events) >= 4 and [SegmentEvent(**e) for e in watcher.json(topic("segment_events"))] == events
     lines = [line.message for line in watcher.decoded(topic("log"))]  # type: ignore[attr-defined]
     shown = [line for line in lines if "change point at" in line]
-    assert shown == [f"final change point at {e.time_s:.2f} s (segment {e.segment_start_s:.2f}-{e.segment_end_s:.2f} s, "
-                     f"centre {e.centre}, posterior {e.posterior:.2f}, decided {e.detection_delay_s:.2f} s later"
-                     f"{', forced' if e.forced else ''})" for e in events]
+    assert shown == [f"final change point at {e.time_s:.2f} s (segment {e.segment_start_s:.2f}-"
+                     f"{e.segment_end_s:.2f} s, centre {e.centre}, posterior {e.posterior:.2f}, decided "
+                     f"{e.detection_delay_s:.2f} s later{', forced' if e.forced else ''})" for e in events]
     streams = [line for line in lines if "change point at" not in line]
     assert streams == [f"stream started at frame {first}", "end of stream after 2500 frames",
                        f"stream restarted after its end of stream at frame {first}", "end of stream after 2500 frames"]
     metrics = [decode_message(data) for data in watcher.payloads(topic("metrics"))]
     assert metrics and all(isinstance(m, Metrics) and m.rig == "rig1" for m in metrics)
+
+
+async def test_a_client_that_stops_reading_holds_a_bounded_backlog_and_holds_back_no_other(
+    session: Callable[..., zenoh.Session], unused_tcp_port: int
+) -> None:
+    """A client stops reading while frames of 255 markers (a 36 kB scene each) stream: the view keeps at most its
+    backlog of messages for it, dropping the oldest, and another client receives every frame and every event.
+
+    What the stalled client finds once it reads again is what the view queued for it (at most ``--backlog``
+    messages) and what the kernel's socket buffers held between them (the view's send buffer, at most the
+    system's ``tcp_wmem`` maximum, and the stalled client's small receive buffer)."""
+    backlog = 128
+    endpoint = free_loopback_endpoint()
+    source = session([endpoint])
+    names = (HAND, *(f"m{k}" for k in range(254)))
+    frames = [encode_frame_values("lab", k, k * 2_000_000, 500.0, names, [float(k), 0.0, 0.0] * 255)
+              for k in range(1200)]
+    events = [_event("lab", k) for k in range(12)]
+    async with running_view(endpoint, unused_tcp_port, "--backlog", str(backlog)):
+        receiving = socket.socket()
+        receiving.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # the kernel holds little on its side
+        receiving.connect(("127.0.0.1", unused_tcp_port))
+        async with websockets.connect(f"ws://127.0.0.1:{unused_tcp_port}", subprotocols=FOXGLOVE, sock=receiving,
+                                      max_queue=1) as socket_of_stalled, watching(unused_tcp_port) as reader:
+            stalled = FoxgloveClient(socket_of_stalled)
+            reading = asyncio.create_task(stalled.run())
+            await asyncio.wait_for(stalled.subscribed.wait(), 20)
+            reading.cancel()  # from now on it reads nothing
+            publishers = await _publishers(source, "lab")
+            for k, frame in enumerate(frames):
+                publishers["frames"].put(frame)
+                if k % 100 == 50:
+                    publishers["segments"].put(encode_message(events[k // 100]))
+            await until(lambda: len(reader.payloads(topic("markers"))) == len(frames)
+                        and len(reader.payloads(topic("segment_events"))) == len(events), 60,
+                        "every scene and event at the client that reads")
+            reading = asyncio.create_task(stalled.run())
+            await until(lambda: any(speed["time_ns"] == (len(frames) - 1) * 2_000_000
+                                    for speed in stalled.json(topic("hand_speed"))), 30, "the newest frame, stalled")
+            reading.cancel()
+    assert [SegmentEvent(**e) for e in reader.json(topic("segment_events"))] == events
+    assert len(reader.payloads(topic("hand_speed"))) == len(frames) - 1 and not reader.statuses
+    scene_bytes = min(len(scene) for scene in reader.payloads(topic("markers")))
+    send_buffer = int(Path("/proc/sys/net/ipv4/tcp_wmem").read_text().split()[2])
+    in_the_kernel = (send_buffer + (1 << 20)) // scene_bytes  # and 1 MiB for the stalled client's own buffers
+    assert backlog + in_the_kernel < len(frames), "too few frames to fill what holds them"
+    kept = len(stalled.payloads(topic("markers")))
+    assert kept <= backlog + in_the_kernel, f"{kept} of {len(frames)} scenes kept for the stalled client"
 
 
 def test_view_with_a_bad_port_or_backlog_says_so() -> None:
@@ -308,3 +426,4 @@ def test_view_with_a_bad_port_or_backlog_says_so() -> None:
         result = subprocess.run([sys.executable, "-m", "vmci_services.cli", "view", option, value],
                                 capture_output=True, text=True, timeout=60)
         assert result.returncode == 2 and says in result.stderr
+

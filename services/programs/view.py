@@ -37,7 +37,7 @@ from vmci_stream.io.foxglove_channels import ChannelSpec
 from vmci_stream.io.recording import decode_published
 from vmci_stream.wire.frames import MocapFrame, held_ns
 from vmci_stream.wire.keys import KEY_PREFIX
-from vmci_stream.wire.messages import Metrics, SegmentEvent, encode_message
+from vmci_stream.wire.messages import Message, Metrics, SegmentEvent, encode_message
 from vmci_stream.wire.rejections import PayloadError
 from vmci_stream.wire.schemas import MODELS, schema_bytes
 
@@ -48,8 +48,9 @@ BACKLOG = 4096
 oldest (its default is 1024). 4 s of one 500 Hz rig (a scene and a speed per frame); a client that stops reading
 holds the server to at most this many messages (a scene of 255 markers is 36 kB, of 3 markers 0.3 kB) and its
 socket's send buffer, and delays no other client."""
-JSON_CHANNELS = {"segment_events": "segment_event", "metrics": "metrics"}
-"""The view's JSON channels (topic name -> the message kind relayed as published)."""
+JSON_CHANNELS: dict[type[Message], tuple[str, str]] = {SegmentEvent: ("segment_events", "segment_event"),
+                                                       Metrics: ("metrics", "metrics")}
+"""The messages the view relays as published, as JSON: message type -> (topic name, message kind)."""
 
 
 def topic(name: str) -> str:
@@ -62,7 +63,7 @@ def channel_specs() -> list[ChannelSpec]:
     """Every channel the view has."""
     return [*foxglove_channels.channel_specs(),
             *(ChannelSpec(name, f"vmci.{kind}", "jsonschema", schema_bytes(MODELS[kind]), "json")
-              for name, kind in JSON_CHANNELS.items())]
+              for name, kind in JSON_CHANNELS.values())]
 
 
 class LiveChannels:
@@ -117,9 +118,8 @@ class Relay:
                 log_ns = max(arrival_ns - held_ns(message.time_ns, last_ns), 0) if isinstance(
                     message, MocapFrame) else arrival_ns
                 self._view.add(message, log_ns)
-                if isinstance(message, (SegmentEvent, Metrics)):
-                    name = "segment_events" if isinstance(message, SegmentEvent) else "metrics"
-                    self._sink.log(topic(name), encode_message(message), log_ns)
+                if (relayed := JSON_CHANNELS.get(type(message))) is not None:
+                    self._sink.log(topic(relayed[0]), encode_message(message), log_ns)
 
     def close(self) -> None:
         for subscriber in self._subscribers:
@@ -135,10 +135,10 @@ class View:
         import foxglove
 
         self._context = foxglove.Context()  # the server holds it weakly: dropped, no client gets a channel
-        self.channels = LiveChannels(self._context, channel_specs())
+        self._channels = LiveChannels(self._context, channel_specs())
         self._server = foxglove.start_server(name="vmci", host=host, port=port, context=self._context,
                                              message_backlog_size=backlog)
-        self._relay = Relay(session, self.channels, rigs)
+        self._relay = Relay(session, self._channels, rigs)
 
     @property
     def port(self) -> int:

@@ -260,8 +260,10 @@ class FoxgloveChannels:
                     HandSpeed(rig=frame.rig, time_ns=frame.time_ns, speed_mm_s=speed)), log_time_ns)
 
     def _event(self, rig: _Rig, event: SegmentEvent, log_time_ns: int) -> None:
-        if rig.segmenter_stream != (event.run_id, event.epoch):  # its stream_started did not come
-            rig.segmenter_stream, rig.stream = (event.run_id, event.epoch), _Stream(self._window_ns)
+        if rig.segmenter_stream != (event.run_id, event.epoch):
+            if rig.segmenter_stream is not None:  # a new stream whose stream_started did not come
+                rig.stream = _Stream(self._window_ns)
+            rig.segmenter_stream = (event.run_id, event.epoch)
         text = (f"{event.status} change point at {event.time_s:.2f} s (segment {event.segment_start_s:.2f}"
                 f"-{event.segment_end_s:.2f} s, centre {event.centre}, posterior {event.posterior:.2f}, "
                 f"decided {event.detection_delay_s:.2f} s later{', forced' if event.forced else ''})")
