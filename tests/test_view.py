@@ -34,7 +34,7 @@ from vmci_stream.io.recording import read_recording, replay_plan
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.sim.default_recording import DEFAULT_RECORDING
 from vmci_stream.wire.foxglove_rules import schema_problems, value_problems
-from vmci_stream.wire.frames import decode_frame, encode_frame_values
+from vmci_stream.wire.frames import MocapFrame, decode_frame, encode_frame_values
 from vmci_stream.wire.messages import (
     EndOfStream, Metrics, Percentiles, RejectionCounts, SegmentEvent, StartReason, StreamStarted, decode_message,
     encode_message,
@@ -159,6 +159,15 @@ def _frames(rig: str, count: int, *, first: int = 0) -> list[bytes]:
             for k in range(first, first + count)]
 
 
+async def _matched(session: zenoh.Session, key: str, what: str) -> None:
+    """Once a publisher on ``key`` in ``session`` has a subscriber."""
+    probe = session.declare_publisher(key)
+    try:
+        await until(lambda: probe.matching_status.matching, 10, what)
+    finally:
+        probe.undeclare()
+
+
 async def _publishers(source: zenoh.Session, rig: str) -> dict[str, zenoh.Publisher]:
     """Publishers of ``rig``'s relayed keys, once the view subscribes to each (publications before are lost)."""
     publishers = {key: source.declare_publisher(f"vmci/{rig}/{key}", congestion_control=zenoh.CongestionControl.BLOCK)
@@ -260,13 +269,16 @@ class Shown:
         return [log_class.FromString(data).message for data in self.written.get(f"vmci/{rig}/log", [])]
 
 
-def test_a_stream_ends_once_whichever_end_of_stream_comes_first() -> None:
-    """The source's end of stream (run_id 0, on its frames key) and the segmenter's end one stream: one line, in
-    either order, also when the next stream's frames come before the segmenter's end."""
+def test_a_stream_ends_once_in_the_log() -> None:
+    """Served by a segmenter, a rig's stream ends with the segmenter's end of stream, after the stream's last
+    event, however late that comes; the source's end of stream (run_id 0, on its frames key) is shown only for a
+    rig that no segmenter serves."""
     shown = Shown()
     view = FoxgloveChannels(shown)
-    frames = [decode_frame(f) for f in _frames("r", 3)]
     source_end = EndOfStream(rig="r", frames=3)
+
+    def frames(rig: str = "r") -> list[MocapFrame]:
+        return [decode_frame(f) for f in _frames(rig, 3)]
 
     def started(epoch: int, reason: StartReason) -> StreamStarted:
         return StreamStarted(rig="r", run_id=7, epoch=epoch, sequence=0, reason=reason, first_frame_number=0,
@@ -275,16 +287,23 @@ def test_a_stream_ends_once_whichever_end_of_stream_comes_first() -> None:
     def segmenter_end(epoch: int, timed_out: bool = False) -> EndOfStream:
         return EndOfStream(rig="r", frames=3, run_id=7, epoch=epoch, timed_out=timed_out)
 
-    messages = [*frames, started(0, "service_started"), source_end, segmenter_end(0),  # the source's end first
-                *frames, started(1, "end_of_stream"), segmenter_end(1), source_end,  # the segmenter's first
-                *frames, started(2, "end_of_stream"), source_end, *frames, segmenter_end(2),  # its end comes late
-                started(3, "end_of_stream"), segmenter_end(3, timed_out=True), started(4, "idle_timeout")]
+    messages = [*frames(), started(0, "service_started"), source_end, segmenter_end(0),  # the source's end first
+                *frames(), started(1, "end_of_stream"), segmenter_end(1), source_end,  # the segmenter's first
+                *frames(), source_end, *frames(),  # the segmenter a stream behind
+                started(2, "end_of_stream"), _event("r", 0, run_id=7, epoch=2), segmenter_end(2),
+                started(3, "end_of_stream"), segmenter_end(3, timed_out=True), started(4, "idle_timeout"),
+                *frames("alone"), EndOfStream(rig="alone", frames=3), *frames("alone"),
+                EndOfStream(rig="alone", frames=3)]
     for at, message in enumerate(messages):
         view.add(message, at)
     again = ["stream restarted after its end of stream at frame 0", "end of stream after 3 frames"]
-    assert shown.lines("r") == ["stream started at frame 0", "end of stream after 3 frames", *again, *again,
+    event = shown.lines("r")[5]
+    assert event.startswith("final change point at 0.00 s")
+    assert shown.lines("r") == ["stream started at frame 0", "end of stream after 3 frames", *again,
+                                again[0], event, again[1],
                                 again[0], "end of stream after 3 frames (timed out)",
                                 "stream restarted after its frames had stopped (idle timeout) at frame 0"]
+    assert shown.lines("alone") == ["end of stream after 3 frames"] * 2
 
 
 def test_the_hand_speed_starts_afresh_when_the_source_starts_again() -> None:
@@ -319,28 +338,35 @@ async def test_view_relays_two_streams_of_a_replay_to_a_foxglove_websocket_clien
     while a recording is replayed twice: each frame shows at its own time, every event arrives (JSON and log
     line) in order, each stream has one start and one end line, and the second stream's speed is not negative."""
     endpoint = free_loopback_endpoint()
-    service = SegmenterService(session([endpoint]), ServiceConfig(metrics_interval_s=0.2))
+    serving = session([endpoint])
+    service = SegmenterService(serving, ServiceConfig(metrics_interval_s=0.2))
     client = session(connect=[endpoint])
     recording = read_recording(DEFAULT_RECORDING)
     plan = replay_plan(recording, frame_limit=2500)  # 5 s of 500 Hz frames
     first = recording.frames()[0].frame_number
     events: list[SegmentEvent] = []
-    async with running_view(endpoint, unused_tcp_port), watching(unused_tcp_port, LICHTBLICK) as watcher:
-        sink = client.declare_subscriber("vmci/*/segments", lambda sample: events.append(
-            m) if isinstance(m := decode_message(sample.payload.to_bytes()), SegmentEvent) else None)
-        # The view's subscriptions reach the segmenter's session before any event is published.
-        probe = client.declare_publisher("vmci/probe/segments")
-        await until(lambda: probe.matching_status.matching, 10, "the view subscribed to the segments keys")
-        probe.undeclare()
-        async with running(service):
+
+    def end_lines() -> list[str]:
+        return [line.message for line in watcher.decoded(topic("log"))  # type: ignore[attr-defined]
+                if line.message.startswith("end of stream")]  # type: ignore[attr-defined]
+
+    sink = client.declare_subscriber("vmci/*/segments", lambda sample: events.append(
+        m) if isinstance(m := decode_message(sample.payload.to_bytes()), SegmentEvent) else None)
+    async with running(service):
+        # Publications before a subscription reaches the publisher's session are lost to it: the segmenter's
+        # reaches the replayer's and the test's reaches the segmenter's (nothing else subscribes yet), then the
+        # view's reach both (it alone subscribes to metrics, which it declares last).
+        await _matched(client, "vmci/probe/frames", "the segmenter subscribed to the frames keys")
+        await _matched(serving, "vmci/probe/segments", "the test subscribed to the segments keys")
+        async with running_view(endpoint, unused_tcp_port), watching(unused_tcp_port, LICHTBLICK) as watcher:
+            await _matched(serving, "vmci/probe/metrics", "the view subscribed, at the segmenter")
+            await _matched(client, "vmci/probe/metrics", "the view subscribed, at the replayer")
             for stream in (1, 2):
                 await replay(client, plan, speed=4.0)
-                await until(lambda: sum("end of stream" in line.message  # type: ignore[attr-defined]
-                                        for line in watcher.decoded(topic("log"))) == stream, 30,
-                            f"the end line of stream {stream}")
+                await until(lambda: len(end_lines()) >= stream, 30, f"the end line of stream {stream}")
             await until(lambda: len(watcher.payloads(topic("segment_events"))) == len(events)
                         and len(watcher.payloads(topic("markers"))) == 2 * 2500, 20, "every event and frame")
-        sink.undeclare()
+    sink.undeclare()
     assert not watcher.statuses
     assert set(watcher.channels) == TOPICS and _topics_of_layout() <= TOPICS, sorted(_topics_of_layout())
     assert watcher.channels[topic("markers")]["schemaName"] == "foxglove.SceneUpdate"
@@ -365,9 +391,14 @@ async def test_view_relays_two_streams_of_a_replay_to_a_foxglove_websocket_clien
     assert shown == [f"final change point at {e.time_s:.2f} s (segment {e.segment_start_s:.2f}-"
                      f"{e.segment_end_s:.2f} s, centre {e.centre}, posterior {e.posterior:.2f}, decided "
                      f"{e.detection_delay_s:.2f} s later{', forced' if e.forced else ''})" for e in events]
-    streams = [line for line in lines if "change point at" not in line]
-    assert streams == [f"stream started at frame {first}", "end of stream after 2500 frames",
-                       f"stream restarted after its end of stream at frame {first}", "end of stream after 2500 frames"]
+    # Each stream: its start line, its events, its end line (after its last event), whatever the segmenter's lag.
+    epochs = iter(e.epoch for e in events)
+    outline = [f"an event of epoch {next(epochs)}" if "change point at" in line else
+               re.sub(r"after \d+ frames", "after N frames", line) for line in lines]  # N: what the segmenter took
+    per_epoch = [sum(e.epoch == epoch for e in events) for epoch in (0, 1)]
+    assert outline == [f"stream started at frame {first}", *["an event of epoch 0"] * per_epoch[0],
+                       "end of stream after N frames", f"stream restarted after its end of stream at frame {first}",
+                       *["an event of epoch 1"] * per_epoch[1], "end of stream after N frames"]
     metrics = [decode_message(data) for data in watcher.payloads(topic("metrics"))]
     assert metrics and all(isinstance(m, Metrics) and m.rig == "rig1" for m in metrics)
 

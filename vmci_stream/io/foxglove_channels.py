@@ -13,8 +13,8 @@ a recording; ``vmci view`` names its topics otherwise):
 - ``hand_speed``: the hand marker's speed in mm/s over the last
   ``speed_window_s`` (JSON, for the plot panel);
 - ``log``: ``foxglove.Log``, one line per segment event, per stream start and
-  per stream end (the source's end of stream and the segmenter's end the same
-  stream: the first to arrive is shown).
+  per stream end (the segmenter's end of stream, after the stream's last event;
+  the source's only for a rig that no segmenter serves).
 
 A rig's state (its hand's speed window, when it last showed each channel)
 starts afresh with each new stream: a ``stream_started``, an event of another
@@ -160,16 +160,14 @@ class _Stream:
 
 
 class _Rig:
-    """One rig's state: its current stream, and which stream's end is shown."""
+    """One rig's state: its current stream, and whether a segmenter serves it."""
 
     def __init__(self, window_ns: int) -> None:
         self.stream = _Stream(window_ns)
         self.segmenter_stream: tuple[int, int] | None = None
-        """(run_id, epoch) of the segmenter's latest stream, from its stream_started or its events."""
-        self.ended: tuple[int, int] | None = None
-        """(run_id, epoch) of the segmenter stream whose end is shown."""
+        """(run_id, epoch) of the segmenter's latest stream, from its messages; None while none came."""
         self.source_ended = False
-        """An end of stream is shown and no frame came after it."""
+        """The source ended its stream and sent no frame since."""
         self.last_log_ns = -1
         """Log time of the rig's latest frame (a new stream's first frames can arrive before its stream_started)."""
 
@@ -271,15 +269,15 @@ class FoxgloveChannels:
         self._log(event.rig, text, level, log_time_ns)
 
     def _end(self, rig: _Rig, end: EndOfStream, log_time_ns: int) -> None:
-        # The source ends a stream on its frames key (run_id 0), the segmenter after the stream's last event:
-        # whichever arrives first is the stream's one end line.
-        if end.run_id == 0:
-            shown, ends = rig.source_ended, rig.segmenter_stream
+        rig.stream = _Stream(self._window_ns)
+        if end.run_id == 0:  # the source's, on its frames key: its next frame starts a stream
+            rig.source_ended = True
+            if rig.segmenter_stream is not None:
+                # The segmenter ends the stream too, after its last event (which can come well after the source's
+                # end): that is the stream's end line.
+                return
         else:
-            shown, ends = rig.ended == (end.run_id, end.epoch), (end.run_id, end.epoch)
-        if shown:
-            return
-        rig.source_ended, rig.ended, rig.stream = True, ends, _Stream(self._window_ns)
+            rig.segmenter_stream = (end.run_id, end.epoch)
         self._log(end.rig, f"end of stream after {end.frames} frames{' (timed out)' if end.timed_out else ''}",
                   self._messages.LogLevel.Info, log_time_ns)
 
