@@ -1,4 +1,4 @@
-"""``vmci view [--rig R] [--port 8765]``: a Foxglove WebSocket server showing the rigs live, from Zenoh.
+"""``vmci view [--rig R] [--port 8765] [--backlog 4096]``: a Foxglove WebSocket server showing the rigs live.
 
 Needs the ``foxglove`` extra. Relays what ``vmci import`` and ``vmci record``
 write for Foxglove (the markers in 3D, a frame transform, the hand speed, the
