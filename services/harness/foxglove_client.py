@@ -23,8 +23,8 @@ from collections.abc import Sequence
 
 import websockets
 
-SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
-"""Offered in Lichtblick's order (its ``FoxgloveWebSocketPlayer``): the SDK's name first, the older one second."""
+SUBPROTOCOLS = ("foxglove.websocket.v1", "foxglove.sdk.v1")
+"""Both names, as Lichtblick's ``FoxgloveWebSocketPlayer`` offers them (the server picks the newest it speaks)."""
 MESSAGE_DATA = 0x01
 _MESSAGE_HEADER = struct.Struct("<BIQ")
 
