@@ -29,17 +29,23 @@ MESSAGE_DATA = 0x01
 _MESSAGE_HEADER = struct.Struct("<BIQ")
 
 
+Where = tuple[str, str | None]
+"""A topic and, for a JSON channel, the ``rig`` of its messages (the view's channels are one for every rig)."""
+
+
 class FoxgloveWatcher:
-    """A client of a Foxglove WebSocket server in its own thread: :meth:`counts` of messages by topic so far."""
+    """A client of a Foxglove WebSocket server in its own thread: :meth:`counts` of messages so far by topic
+    and, on JSON channels, by rig."""
 
     def __init__(self, url: str, subprotocols: Sequence[str] = SUBPROTOCOLS) -> None:
         self.url = url
         self._subprotocols = [websockets.Subprotocol(name) for name in subprotocols]
         self._lock = threading.Lock()
-        self._counts: Counter[str] = Counter()
-        self._last_time_ns: dict[str, int] = {}
+        self._counts: Counter[Where] = Counter()
+        self._last_time_ns: dict[Where, int] = {}
         self._topics: dict[int, str] = {}
-        self._subscribed: dict[int, str] = {}
+        self._subscribed: dict[int, tuple[str, bool]] = {}
+        """Subscription id -> (topic, whether its messages are JSON)."""
         self._subscription_of: dict[int, int] = {}
         self.refused: list[str] = []
         """``status`` messages of level error (e.g. a refused subscription), as the server worded them."""
@@ -60,14 +66,15 @@ class FoxgloveWatcher:
         if self.error is not None:
             raise ConnectionError(f"{self.url}: {self.error}")
 
-    def counts(self) -> Counter[str]:
+    def counts(self) -> Counter[Where]:
+        """Messages by (topic, None) and, on JSON channels, also by (topic, rig)."""
         with self._lock:
             return Counter(self._counts)
 
-    def last_time_ns(self, topic: str) -> int | None:
-        """The log time of the latest message received on ``topic``."""
+    def last_time_ns(self, where: Where) -> int | None:
+        """The log time of the latest message received on a topic (and of a rig)."""
         with self._lock:
-            return self._last_time_ns.get(topic)
+            return self._last_time_ns.get(where)
 
     def topics(self) -> set[str]:
         """Every topic advertised so far (and not withdrawn)."""
@@ -117,11 +124,17 @@ class FoxgloveWatcher:
             if isinstance(frame, bytes):
                 if frame[0] == MESSAGE_DATA and len(frame) >= _MESSAGE_HEADER.size:
                     _, subscription, log_time_ns = _MESSAGE_HEADER.unpack_from(frame)
-                    topic = self._subscribed.get(subscription)
-                    if topic is not None:
+                    subscribed = self._subscribed.get(subscription)
+                    if subscribed is not None:
+                        topic, is_json = subscribed
+                        places: list[Where] = [(topic, None)]
+                        if is_json:
+                            rig = json.loads(frame[_MESSAGE_HEADER.size:]).get("rig")
+                            places.append((topic, rig if isinstance(rig, str) else None))
                         with self._lock:
-                            self._counts[topic] += 1
-                            self._last_time_ns[topic] = log_time_ns
+                            for place in places:
+                                self._counts[place] += 1
+                                self._last_time_ns[place] = log_time_ns
                 continue
             message = json.loads(frame)
             op = message.get("op")
@@ -132,7 +145,7 @@ class FoxgloveWatcher:
                 for channel in message["channels"]:
                     with self._lock:
                         self._topics[channel["id"]] = channel["topic"]
-                    self._subscribed[next_subscription] = channel["topic"]
+                    self._subscribed[next_subscription] = (channel["topic"], channel.get("encoding") == "json")
                     self._subscription_of[channel["id"]] = next_subscription
                     subscriptions.append({"id": next_subscription, "channelId": channel["id"]})
                     next_subscription += 1

@@ -20,7 +20,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +29,7 @@ from typing import TextIO
 import msgspec
 import zenoh
 
-from vmci_services.harness.foxglove_client import FoxgloveWatcher
+from vmci_services.harness.foxglove_client import FoxgloveWatcher, Where
 from vmci_services.harness.soak import START_S, STALL_S, Processes, SoakError, wait_matched
 from vmci_services.transport import encodings
 from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
@@ -56,8 +56,10 @@ RSS_LIMIT_BYTES = 5 * 2**20
 """Acceptance: each process's RSS after the last take within 5 MiB of its RSS after the reference take."""
 RELAY_WAIT_S = 10.0
 """How long the viewer's client may take to receive a take's final metrics after this process did."""
-VIEW_CHANNELS = ("markers", "hand_speed", "log", "metrics")
-"""What ``vmci view`` shows of every rig that streams, each of which the client must receive in every take."""
+VIEW_RIG_CHANNELS = ("hand_speed", "segment_events", "metrics")
+"""``vmci view``'s JSON channels: the client must receive each of them for every rig of every take."""
+VIEW_CHANNELS = ("markers", "transforms", "log")
+"""Its protobuf channels (every rig's on one topic): the client must receive each of them in every take."""
 _EVENT_KINDS = (SegmentEvent, StreamStarted, EndOfStream)
 
 
@@ -337,7 +339,8 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
                           f"take {take.index}: the segmenter's ends and final metrics", alive)
             final = {rig: seen.final_metrics_ns() for rig, seen in observer.seen.items()}
             _wait_relayed(watcher, final, alive)
-            viewed = watcher.counts() - viewed_before
+            viewed_counts, view_missing = _viewed(watcher.counts() - viewed_before, take.rigs, {
+                rig for rig in take.rigs if any(offline[(take.index, rig)])})
             with observer.changed:
                 differences = observer.streams.differences(take.index, list(take.rigs), offline,
                                                            config.segmenter.rate_hz)
@@ -347,9 +350,7 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
                 stream_s=take.duration_s, rss_after=memory,
                 published=KindCounts(frames=sources.published.frames, labels=sources.published.labels,
                                      events=observer.published.events, metrics=observer.published.metrics),
-                recorded=KindCounts(), viewed=_viewed_counts(viewed, take.rigs),
-                view_channels_missing=sorted(f"{KEY_PREFIX}/{rig}/{channel}" for rig in take.rigs
-                                             for channel in VIEW_CHANNELS if not viewed[f"{KEY_PREFIX}/{rig}/{channel}"]),
+                recorded=KindCounts(), viewed=viewed_counts, view_channels_missing=view_missing,
                 events_offline=sum(len(points) for rig in take.rigs for points in offline[(take.index, rig)]),
                 events_match_offline=not differences, recorded_events_match_offline=False,
                 comparison="; ".join(differences) or "every event equal",
@@ -403,8 +404,7 @@ def _wait_relayed(watcher: FoxgloveWatcher, final: dict[str, int | None], alive:
     channel fails the take, not the soak: the report says which channels, take by take."""
     deadline = time.monotonic() + RELAY_WAIT_S
     for rig, stamp_ns in final.items():
-        topic = f"{KEY_PREFIX}/{rig}/metrics"
-        while (watcher.last_time_ns(topic) or 0) < (stamp_ns or 0):
+        while (watcher.last_time_ns((f"{KEY_PREFIX}/metrics", rig)) or 0) < (stamp_ns or 0):
             alive()
             if time.monotonic() > deadline:
                 return False
@@ -412,10 +412,16 @@ def _wait_relayed(watcher: FoxgloveWatcher, final: dict[str, int | None], alive:
     return True
 
 
-def _viewed_counts(viewed: dict[str, int], rigs: tuple[str, ...]) -> KindCounts:
-    return KindCounts(frames=sum(viewed[f"{KEY_PREFIX}/{rig}/markers"] for rig in rigs),
-                      events=sum(viewed[f"{KEY_PREFIX}/{rig}/log"] for rig in rigs),
-                      metrics=sum(viewed[f"{KEY_PREFIX}/{rig}/metrics"] for rig in rigs))
+def _viewed(viewed: Counter[Where], rigs: tuple[str, ...], with_events: set[str]) -> tuple[KindCounts, list[str]]:
+    """What the client received of a take (scenes as frames, JSON events, metrics), and the channels it missed
+    (the segment events only of the rigs ``with_events``: a short take may have no change point)."""
+    counts = KindCounts(frames=viewed[(f"{KEY_PREFIX}/markers", None)],
+                        events=sum(viewed[(f"{KEY_PREFIX}/segment_events", rig)] for rig in rigs),
+                        metrics=sum(viewed[(f"{KEY_PREFIX}/metrics", rig)] for rig in rigs))
+    missing = [f"{KEY_PREFIX}/{channel}" for channel in VIEW_CHANNELS if not viewed[(f"{KEY_PREFIX}/{channel}", None)]]
+    missing += [f"{KEY_PREFIX}/{channel} ({rig})" for rig in rigs for channel in VIEW_RIG_CHANNELS
+                if not viewed[(f"{KEY_PREFIX}/{channel}", rig)] and (channel != "segment_events" or rig in with_events)]
+    return counts, missing
 
 
 def _score_recording(path: Path, takes: list[TakePlan], results: list[TakeResult],

@@ -221,10 +221,11 @@ class TakeResult(msgspec.Struct, kw_only=True):
         "them)"))]
     recorded: Annotated[KindCounts, Meta(description="what vmci record's file holds of this take")]
     viewed: Annotated[KindCounts, Meta(description=(
-        "what the WebSocket client received from vmci view during the take: markers scenes (frames), log lines "
-        "(events), metrics; labels are not relayed"))]
+        "what the WebSocket client received from vmci view during the take: scenes of markers (frames, one per "
+        "frame), segment events (JSON), metrics; labels are not relayed"))]
     view_channels_missing: Annotated[list[str], Meta(description=(
-        "topics of this take's rigs on which the WebSocket client received nothing during the take"))]
+        "channels of vmci view (and rigs, on its JSON channels) of which the WebSocket client received nothing "
+        "during the take"))]
     events_offline: int
     events_match_offline: Annotated[bool, Meta(description=(
         "every event a subscriber beside the recorder received (as a controller would) equals the offline path's"))]
