@@ -231,3 +231,5 @@ class SegmenterParams(ValidatedStruct):
 DEFAULT_PARAMS = SegmenterParams()
 """The product's defaults, for what needs one of them (a command-line default, the engine's own) without
 typing it again."""
+DEFAULT_ENGINE = DEFAULT_PARAMS.engine()
+"""The engine's settings at the product's defaults (frozen, so one object serves every default)."""

@@ -25,10 +25,24 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
+from vmci_services.transport.zenoh_config import (
+    ANY_LOOPBACK_PORT,
+    free_loopback_endpoint,
+    session_config,
+    wait_listening,
+)
 from vmci_stream.bench.drill import (
-    BIG_FLOOD_RIG, BIG_FLOOD_S, BIG_PAYLOAD_BYTES, CPU_AFTER_S, CPU_WINDOW_S, DRILL_RIG, FLOOD_RIGS,
-    HUGE_PAYLOAD_BYTES, WILDCARD_RIGS, DrillReport, nested_json,
+    BIG_FLOOD_RIG,
+    BIG_FLOOD_S,
+    BIG_PAYLOAD_BYTES,
+    CPU_AFTER_S,
+    CPU_WINDOW_S,
+    DRILL_RIG,
+    FLOOD_RIGS,
+    HUGE_PAYLOAD_BYTES,
+    WILDCARD_RIGS,
+    DrillReport,
+    nested_json,
 )
 from vmci_stream.bench.soak import OfflineReference, compare_events, rss_bytes, soak_chunks, soak_simulation
 from vmci_stream.io.qtm_tsv import HAND_MARKER

@@ -30,17 +30,30 @@ import msgspec
 import zenoh
 
 from vmci_services.transport import encodings
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
+from vmci_services.transport.zenoh_config import (
+    ANY_LOOPBACK_PORT,
+    free_loopback_endpoint,
+    session_config,
+    wait_listening,
+)
 from vmci_stream.bench.soak import (
-    DEFAULT_HOURS, DEFAULT_RATE_HZ, OCCLUSION_PROBABILITY, SOAK_RIG, OfflineReference, SoakReport, compare_events,
-    rss_bytes, soak_chunks, soak_simulation,
+    DEFAULT_HOURS,
+    DEFAULT_RATE_HZ,
+    OCCLUSION_PROBABILITY,
+    SOAK_RIG,
+    OfflineReference,
+    SoakReport,
+    compare_events,
+    rss_bytes,
+    soak_chunks,
+    soak_simulation,
 )
 from vmci_stream.bench.takes import DEFAULT_MAX_S, DEFAULT_MIN_S, DEFAULT_TAKES, Stall, TakesReport
 from vmci_stream.errors import InputError
-from vmci_stream.wire.frames import FrameBatcher, frames_per_message
 from vmci_stream.evaluation.event_sequence import EventSequence
 from vmci_stream.io.recording.reader import read_recording
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
+from vmci_stream.wire.frames import FrameBatcher, frames_per_message
 from vmci_stream.wire.keys import frames_key, metrics_key, segments_key
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message
 from vmci_stream.wire.rejections import PayloadError
@@ -203,7 +216,7 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
             for payload in chunk.payloads:
                 if published - watch.frames_in >= lead:
                     send(batcher.flush())  # what is waited for must be out
-                    watch.wait(lambda m: published - m.frames_in <= resume, f"frame {published - resume}",
+                    watch.wait(lambda m, target=published - resume: m.frames_in >= target, f"frame {published - resume}",
                                processes.check_alive)
                 send(batcher.add(payload))
                 published += 1

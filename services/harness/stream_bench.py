@@ -23,13 +23,13 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from vmci_services.transport import encodings
 from vmci_services.programs.serve import SegmenterService
+from vmci_services.transport import encodings
 from vmci_services.transport.zenoh_config import free_loopback_endpoint, session_config, wait_matched
 from vmci_stream.bench.stream_load import LoadSource, difference, merged_percentiles, next_rig_count, per_frame
 from vmci_stream.service.config import ServiceConfig
-from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, frames_per_message
 from vmci_stream.service.percentiles import percentiles
+from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, frames_per_message
 from vmci_stream.wire.messages import EndOfStream, Percentiles, SegmentEvent, decode_message, encode_message
 
 SUSTAINED_BACKLOG_S = 1.0

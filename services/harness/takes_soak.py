@@ -30,20 +30,46 @@ import msgspec
 import zenoh
 
 from vmci_services.harness.foxglove_client import FoxgloveWatcher, Where
-from vmci_services.harness.soak import START_S, STALL_S, Processes, SoakError, wait_matched
+from vmci_services.harness.soak import STALL_S, START_S, Processes, SoakError, wait_matched
 from vmci_services.transport import encodings
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
-from vmci_stream.bench.soak import compare_events, rss_bytes
-from vmci_stream.events import ChangePoint
-from vmci_stream.bench.takes import (
-    EventLatency, KindCounts, ProcessMemory, RigTake, Stall, TakePlan, TakeResult, TakesReport, demo_name, growth, offline_change_points,
-    plan_takes, rss_reference, take_of_time, take_streams,
+from vmci_services.transport.zenoh_config import (
+    ANY_LOOPBACK_PORT,
+    free_loopback_endpoint,
+    session_config,
+    wait_listening,
 )
+from vmci_stream.bench.soak import compare_events, rss_bytes
+from vmci_stream.bench.takes import (
+    EventLatency,
+    KindCounts,
+    ProcessMemory,
+    RigTake,
+    Stall,
+    TakePlan,
+    TakeResult,
+    TakesReport,
+    demo_name,
+    growth,
+    offline_change_points,
+    plan_takes,
+    rss_reference,
+    take_of_time,
+    take_streams,
+)
+from vmci_stream.events import ChangePoint
 from vmci_stream.io.recording.reader import read_recording
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
 from vmci_stream.wire.frames import FrameBatcher, MocapFrame, frames_per_message
-from vmci_stream.wire.keys import KEY_PREFIX, frames_key, labels_key, segments_key
-from vmci_stream.wire.messages import EndOfStream, Labels, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message
+from vmci_stream.wire.keys import KEY_PREFIX, frames_key, labels_key
+from vmci_stream.wire.messages import (
+    EndOfStream,
+    Labels,
+    Metrics,
+    SegmentEvent,
+    StreamStarted,
+    decode_message,
+    encode_message,
+)
 from vmci_stream.wire.rejections import PayloadError
 
 METRICS_INTERVAL_S = 0.2
@@ -334,8 +360,9 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
             for stream in streams:
                 offline[(take.index, stream.rig)] = [
                     offline_change_points(part, config.segmenter, take.rate_hz) for part in stream.parts]
-            observer.wait(lambda: all(seen.ends >= len(s.parts) and seen.final_metrics_ns() is not None
-                                      for s, seen in ((s, observer.seen[s.rig]) for s in streams)),
+            observer.wait(lambda streams=streams: all(
+                              seen.ends >= len(s.parts) and seen.final_metrics_ns() is not None
+                              for s, seen in ((s, observer.seen[s.rig]) for s in streams)),
                           f"take {take.index}: the segmenter's ends and final metrics", alive)
             final = {rig: seen.final_metrics_ns() for rig, seen in observer.seen.items()}
             _wait_relayed(watcher, final, alive)

@@ -49,7 +49,11 @@ from qtm_rt.protocol import QTMProtocol
 
 from vmci_services.transport import encodings
 from vmci_services.transport.zenoh_config import (
-    add_batch_hold_argument, add_zenoh_arguments, config_from_args, open_session, wait_matched,
+    add_batch_hold_argument,
+    add_zenoh_arguments,
+    config_from_args,
+    open_session,
+    wait_matched,
 )
 from vmci_stream.errors import InputError
 from vmci_stream.io.qtm_tsv import HAND_MARKER

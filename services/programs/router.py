@@ -14,7 +14,11 @@ import signal
 import threading
 
 from vmci_services.transport.zenoh_config import (
-    add_zenoh_arguments, given_options, open_session, session_config, zenoh_config_path,
+    add_zenoh_arguments,
+    given_options,
+    open_session,
+    session_config,
+    zenoh_config_path,
 )
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 

@@ -25,7 +25,11 @@ import zenoh
 from vmci_services.transport import encodings
 from vmci_services.transport.queues import FrameQueue
 from vmci_services.transport.zenoh_config import (
-    add_zenoh_arguments, given_options, open_session, session_config, zenoh_config_path,
+    add_zenoh_arguments,
+    given_options,
+    open_session,
+    session_config,
+    zenoh_config_path,
 )
 from vmci_stream.errors import FileFormatError
 from vmci_stream.labelling.classifier import NearestNeighbour

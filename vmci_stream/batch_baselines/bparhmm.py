@@ -342,7 +342,7 @@ class _Sampler:
 
     def log_probability(self, emission: np.ndarray) -> np.ndarray:
         """Per chain: ``log p(y, z | theta, eta, f) + log p(theta_used) + log p(f)``."""
-        C, N, K, d = self.C, self.N, self.K, self.d
+        N, K, d = self.N, self.K, self.d
         z = self.assignments()
         total = np.take_along_axis(emission, z[..., None], axis=-1)[..., 0].sum(-1)
         P = self.transition_matrix()

@@ -205,7 +205,7 @@ class ProbabilisticSegmentation:
 
     def _maximise(self, spans: _Spans, responsibility: np.ndarray, params: dict) -> dict:
         """The M-step: every parameter from the ``gamma``-weighted posterior moments."""
-        K, B = self.primitives, self.n_basis
+        B = self.n_basis
         d = spans.h.shape[-1]
         A_inv, mean, _ = self._weight_posterior(spans, params["mu"], params["Sigma"], params["noise"])
         weight = responsibility + 1e-12

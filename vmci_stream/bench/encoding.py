@@ -18,7 +18,12 @@ import numpy as np
 
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.wire.frames import (
-    MocapFrame, decode_frame, decode_marker, encode_frame, frame_from_json, frame_to_json,
+    MocapFrame,
+    decode_frame,
+    decode_marker,
+    encode_frame,
+    frame_from_json,
+    frame_to_json,
 )
 
 QTM_MARKERS = [HAND_MARKER, "Shoulder", "Elbow", "Hand right", "Hand left", "Thumb", "Index", "Middle",

@@ -81,7 +81,7 @@ def paced_costs(*, seconds: float = 12.0, rate_hz: float = 500.0, hold_s: float 
         stream = RigStream(_RIG, params, HAND_MARKER, rate_hz, run_id=0)
         outcomes: list[Outcome] = []
         payload_costs[name] = _cpu_us(
-            [lambda p=p: outcomes.append(stream.handle(p, time.perf_counter_ns())) for p in payloads], pause)
+            [lambda p=p, s=stream, o=outcomes: o.append(s.handle(p, time.perf_counter_ns())) for p in payloads], pause)
         events[name] = [(e.sample_index, e.time_s) for o in outcomes for part in o.in_order() for e in part.events]
         accepted[name] = stream.frames_accepted
     # The engine alone: one sample of the segmentation rate per call, as the message's last frame brings it.
@@ -90,7 +90,7 @@ def paced_costs(*, seconds: float = 12.0, rate_hz: float = 500.0, hold_s: float 
     step_costs = {}
     for name, pause in (("back_to_back", 0.0), ("paced", 1.0 / params.rate_hz)):
         segmenter = StreamSegmenter(params, source_rate_hz=params.rate_hz)
-        step_costs[name] = _cpu_us([lambda s=s: segmenter.push(*s) for s in samples], pause)
+        step_costs[name] = _cpu_us([lambda s=s, segmenter=segmenter: segmenter.push(*s) for s in samples], pause)
     payload = {name: _summary(costs, 1.0 / period_s) for name, costs in payload_costs.items()}
     engine = {name: _summary(costs, params.rate_hz) for name, costs in step_costs.items()}
     return {

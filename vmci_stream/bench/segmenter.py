@@ -16,7 +16,6 @@ from vmci_stream.sim.simulate import SimulationParams, iter_demonstration_chunks
 from vmci_stream.stream.pipeline import StreamSegmenter
 
 
-
 def time_stream(
     name: str,
     frames: Iterable[tuple[float, np.ndarray]],

@@ -35,7 +35,7 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import encode_frame_values
-from vmci_stream.wire.messages import LabelSegmentModel, Labels
+from vmci_stream.wire.messages import Labels, LabelSegmentModel
 
 TakeEnding = Literal["end_of_stream", "silence", "restart"]
 TAKE_ENDINGS: tuple[TakeEnding, ...] = ("end_of_stream", "silence", "restart")

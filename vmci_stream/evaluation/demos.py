@@ -22,6 +22,7 @@ from vmci_stream.labelling.examples import read_labelled_demo
 from vmci_stream.labelling.gallery import UNKNOWN, Gallery
 from vmci_stream.model.baselines import LocalMinimumDetector
 from vmci_stream.model.reference import paper_speed
+from vmci_stream.params import SegmenterParams
 from vmci_stream.segmenters import run_online
 from vmci_stream.stream.history import SampleHistory
 from vmci_stream.stream.pipeline import segment

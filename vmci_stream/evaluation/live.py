@@ -21,11 +21,20 @@ import msgspec
 import numpy as np
 
 from vmci_stream.evaluation.label_scores import (
-    accuracy_of, confusion, macro_f1_of, overlapped_class, pooled_confusion,
+    accuracy_of,
+    confusion,
+    macro_f1_of,
+    overlapped_class,
+    pooled_confusion,
 )
 from vmci_stream.evaluation.report import PAPER_TOLERANCE_S, summary
 from vmci_stream.evaluation.scoring import (
-    DECISION_DEADLINES_S, deadline_key, f1_at_delay, ground_truth_indices, inner, score_detections,
+    DECISION_DEADLINES_S,
+    deadline_key,
+    f1_at_delay,
+    ground_truth_indices,
+    inner,
+    score_detections,
 )
 from vmci_stream.io.labels import LabelSegment
 from vmci_stream.labelling.classifier import NearestNeighbour
@@ -35,7 +44,14 @@ from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.signal import Downsampler, decimation_factor
 from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder
 from vmci_stream.wire.messages import (
-    DeadlineScore, DemoScore, EndOfStream, EvaluationReport, Labels, NameScores, SegmentEvent, decode_message,
+    DeadlineScore,
+    DemoScore,
+    EndOfStream,
+    EvaluationReport,
+    Labels,
+    NameScores,
+    SegmentEvent,
+    decode_message,
 )
 from vmci_stream.wire.rejections import PayloadError
 

@@ -21,7 +21,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vmci_stream.evaluation.scoring import (
-    Score, delay_summary, f1_at_delay, inner, mean_scores, pooled_scores, score_detections,
+    Score,
+    delay_summary,
+    f1_at_delay,
+    inner,
+    mean_scores,
+    pooled_scores,
+    score_detections,
 )
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.params import DEFAULT_PARAMS, SegmenterParams

@@ -28,10 +28,10 @@ from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
 from vmci_stream.model.backpointers import BackPointerWindow
 from vmci_stream.model.decision import Decision, DecisionRule
-from vmci_stream.model.pcg64 import Pcg64
 from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors, StepScores, speed_tables
+from vmci_stream.model.pcg64 import Pcg64
 from vmci_stream.model.readout import ChangePointReadout
-from vmci_stream.params import DEFAULT_PARAMS, EngineSettings
+from vmci_stream.params import DEFAULT_ENGINE, EngineSettings
 
 __all__ = ["ModelPriors", "VmciSegmenter", "speed_tables"]
 
@@ -67,7 +67,7 @@ class VmciSegmenter:
     True
     """
 
-    def __init__(self, priors: ModelPriors, settings: EngineSettings = DEFAULT_PARAMS.engine()) -> None:
+    def __init__(self, priors: ModelPriors, settings: EngineSettings = DEFAULT_ENGINE) -> None:
         # No checks here: EngineSettings checked every value and every rule between them when it was built,
         # and the priors checked themselves (RegressionPrior); the step below needs nothing else of them.
         self.settings = settings

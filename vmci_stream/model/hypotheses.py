@@ -17,8 +17,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from vmci_stream.model.pcg64 import Pcg64
 from vmci_stream.model.evidence import LOG_PI, RegressionPrior, SpeedProfile, log_multivariate_gamma, speed_basis_table
+from vmci_stream.model.pcg64 import Pcg64
 
 NEG_INF = -np.inf
 

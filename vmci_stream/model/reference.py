@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vmci_stream.model.engine import ModelPriors
 from vmci_stream.errors import InputError
+from vmci_stream.model.engine import ModelPriors
 from vmci_stream.model.evidence import RegressionPrior
 from vmci_stream.params import DEFAULT_PARAMS, EngineSettings
 

@@ -21,7 +21,14 @@ from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.pipeline import StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder, MarkerSample, held_ns
 from vmci_stream.wire.messages import (
-    EndOfStream, Metrics, Percentiles, RejectionCounts, SegmentEvent, ServiceRefusalCounts, StartReason, StreamStarted,
+    EndOfStream,
+    Metrics,
+    Percentiles,
+    RejectionCounts,
+    SegmentEvent,
+    ServiceRefusalCounts,
+    StartReason,
+    StreamStarted,
     decode_message,
 )
 from vmci_stream.wire.rejections import PayloadError

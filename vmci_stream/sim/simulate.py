@@ -18,9 +18,9 @@ stream's memory to one chunk.
 from __future__ import annotations
 
 import math
-from numbers import Integral
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from numbers import Integral
 
 import numpy as np
 

@@ -40,7 +40,6 @@ from vmci_stream.segmenters import run_online
 from vmci_stream.stream.history import SampleHistory
 from vmci_stream.stream.signal import Downsampler
 
-
 CATCH_UP_SAMPLES_PER_FRAME = 2
 # A million kilometres: far beyond any rig, far below where squared sums overflow float64.
 MAX_COORDINATE_MM = 1e12

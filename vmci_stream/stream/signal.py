@@ -7,9 +7,8 @@ gives on the whole recording at once.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import math
+from collections.abc import Sequence
 
 import numpy as np
 

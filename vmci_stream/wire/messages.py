@@ -21,7 +21,6 @@ from msgspec import Meta
 from vmci_stream.events import ChangePoint
 from vmci_stream.wire.rejections import PAYLOAD_ERROR_KINDS, SERVICE_REFUSAL_KINDS, PayloadError
 
-
 JSON_ENCODING = "application/json"
 """The media type every JSON message is published with (Zenoh's predefined ``APPLICATION_JSON`` encoding)."""
 

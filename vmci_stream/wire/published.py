@@ -10,7 +10,15 @@ import msgspec
 
 from vmci_stream.wire.frames import MocapFrame, decode_frames
 from vmci_stream.wire.messages import (
-    JSON_MESSAGES, BridgeStatus, EndOfStream, EvaluationReport, Labels, Metrics, SegmentEvent, StreamStarted, decode_message,
+    JSON_MESSAGES,
+    BridgeStatus,
+    EndOfStream,
+    EvaluationReport,
+    Labels,
+    Metrics,
+    SegmentEvent,
+    StreamStarted,
+    decode_message,
 )
 
 RecordedMessage = (MocapFrame | Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport

@@ -17,7 +17,7 @@ from vmci_stream.io.qtm_tsv import QtmRecording
 from vmci_stream.io.recording import SCHEMA_PREFIX
 from vmci_stream.wire.frames import MocapFrame, frame_to_json
 from vmci_stream.wire.keys import key_for
-from vmci_stream.wire.messages import EndOfStream, LabelSegmentModel, Labels, encode_message
+from vmci_stream.wire.messages import EndOfStream, Labels, LabelSegmentModel, encode_message
 from vmci_stream.wire.published import KIND_OF_MODEL, USUAL_CHANNEL, RecordedMessage
 from vmci_stream.wire.schemas import MODELS, schema_bytes
 
