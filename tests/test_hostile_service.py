@@ -110,12 +110,38 @@ async def test_live_rigs_are_capped_taken_on_at_a_bounded_rate_and_forgotten_onc
         # Ended by the idle limit and silent since: forgotten, publishers and all; their metrics stop.
         await until(lambda: not service.streams, 10)
         assert not service._publishers and not service._routes and service.evicted >= 8
+        # Each forgotten rig's last metrics (its ended stream's) went out before it was forgotten.
+        await until(lambda: len({m.rig for m in metrics.messages if m.epoch >= 1}) == service.evicted, 10)
         seen = len(metrics.messages)
         await asyncio.sleep(0.5)
         assert len(metrics.messages) == seen, "metrics kept going out for forgotten rigs"
         await asyncio.sleep(1.0)  # the admission budget refills
         source.put("vmci/late/frames", frame("late", 1))
         await until(lambda: "late" in service.streams, 10)
+
+
+async def test_a_rig_forgotten_in_the_tick_that_ends_its_stream_still_publishes_its_last_metrics(
+    sessions: Callable[..., zenoh.Session],
+) -> None:
+    """With the idle end and the eviction due together (a service that took in the last frames late, or the two
+    limits alike), the rig is ended and forgotten in one tick: its last metrics, with the ended stream's totals,
+    must still go out, or a consumer never learns what the stream came to."""
+    endpoint = free_loopback_endpoint()
+    config = ServiceConfig(metrics_interval_s=0.1, idle_end_s=0.3, evict_after_s=0.3)
+    service = SegmenterService(sessions([endpoint]), config)
+    controller = sessions(connect=[endpoint])
+    metrics = Received(controller, "vmci/late/metrics")
+    async with running(service):
+        source = sessions(connect=[endpoint])
+        frames = source.declare_publisher("vmci/late/frames", congestion_control=zenoh.CongestionControl.BLOCK)
+        await until(lambda: bool(frames.matching_status.matching), 10)
+        for number in range(1, 31):
+            frames.put(frame("late", number))
+        await until(lambda: service.evicted == 1, 10)
+        await until(lambda: any(isinstance(m, Metrics) and m.epoch == 1 for m in metrics.messages), 10,
+                    "the metrics of the ended stream")
+    last = metrics.messages[-1]
+    assert isinstance(last, Metrics) and (last.epoch, last.frames_in, last.frames_accepted) == (1, 30, 30)
 
 
 async def test_payloads_over_the_size_limit_are_refused_uncopied_and_the_good_rigs_frames_all_come_through(

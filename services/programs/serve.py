@@ -37,7 +37,7 @@ from vmci_stream.labelling.gallery import Gallery, check_rate, read_gallery
 from vmci_stream.service.config import ServiceConfig, parse_config, read_config_payload
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
 from vmci_stream.wire.keys import is_literal_rig, key_for, rig_of_key
-from vmci_stream.wire.messages import encode_message
+from vmci_stream.wire.messages import Metrics, encode_message
 from vmci_stream.wire.ros2 import CDR_ENCODING, ROS2_KEY, ROS2_TOPIC, ROS2_TYPE, encode_string_message
 
 log = logging.getLogger("vmci.serve")
@@ -274,9 +274,13 @@ class SegmenterService:
         horizon = time.perf_counter_ns() - int(self.config.evict_after_s * 1e9)
         silent = [rig for rig, stream in self.streams.items() if not stream.open and stream.last_payload_ns < horizon]
         for rig in silent:
-            del self.streams[rig]
+            stream = self.streams.pop(rig)
             self._routes.pop(key_for(rig, "frames", self.config.key_prefix), None)
             segments, metrics = self._publishers.pop(rig)
+            if not stream.quiet:
+                # A stream that ended late (the service lagging) is forgotten in the tick that ended it: its last
+                # metrics, with the ended stream's totals, go out first.
+                metrics.put(encode_message(self._metrics(stream, self.config.metrics_interval_s)))
             segments.flush(time.monotonic() + MATCH_GRACE_S)
             self._holding.discard(segments)
             segments.publisher.undeclare()
@@ -284,6 +288,11 @@ class SegmenterService:
         if silent:
             self.evicted += len(silent)
             log.info("forgot %d silent rig(s) whose streams had ended; %d live", len(silent), len(self.streams))
+
+    def _metrics(self, stream: RigStream, interval_s: float) -> Metrics:
+        return stream.metrics(interval_s=interval_s, queue_depth=self.queue_depth,
+                              queue_capacity=self.config.queue_capacity, service_refused=dict(self.refused),
+                              live_rigs=len(self.streams))
 
     def end_idle_streams(self) -> None:
         """End the streams of rigs whose frames stopped ``idle_end_s`` ago (see ServiceConfig.idle_end_s)."""
@@ -311,10 +320,7 @@ class SegmenterService:
                 # Evicted meanwhile, or silent: then only its heartbeat, the silent rigs' spread over the intervals.
                 if rig not in self.streams or (stream.quiet and (tick + index) % QUIET_METRICS_EVERY):
                     continue
-                metrics = stream.metrics(interval_s=now - last, queue_depth=self.queue_depth,
-                                         queue_capacity=self.config.queue_capacity,
-                                         service_refused=dict(self.refused), live_rigs=len(self.streams))
-                self._publishers[rig][1].put(encode_message(metrics))
+                self._publishers[rig][1].put(encode_message(self._metrics(stream, now - last)))
                 # One rig per turn: a rig's metrics take ~0.3 ms, and 50 at once held every frame back 15 ms.
                 await asyncio.sleep(0)
             last = now
