@@ -48,7 +48,7 @@ SpeedPeaks = Annotated[tuple[Annotated[float, Meta(gt=0, lt=1)], ...], Meta(
     min_length=1, description="where the Q speed bells peak, as fractions strictly inside the segment's span")]
 
 
-class EngineSettings(ValidatedStruct):
+class EngineSettings(ValidatedStruct, frozen=True):
     """What :class:`~vmci_stream.model.engine.VmciSegmenter` runs with, in samples of its stream.
 
     Built by :meth:`SegmenterParams.engine` (the product's settings at a rate), or by
@@ -129,7 +129,7 @@ class EngineSettings(ValidatedStruct):
                              f" must not exceed decision_lag = {lag} (or decision_lag = None)")
 
 
-class SegmenterParams(ValidatedStruct):
+class SegmenterParams(ValidatedStruct, frozen=True):
     """Model, filter and signal-path parameters of one stream (defaults are the product's defaults).
 
     Checked when constructed (and by :meth:`replace`): a bad value raises a ValueError naming the field.

@@ -16,7 +16,7 @@ from typing import Any, Self
 import msgspec
 
 
-class _ValidatingMeta(type(msgspec.Struct)):  # type: ignore[misc]
+class _ValidatingMeta(msgspec.StructMeta):
     def __call__(cls, *args: object, **fields: Any) -> Any:
         # Positional values are the fields in order: what pickle's reconstruction of a struct passes.
         names: tuple[str, ...] = cls.__struct_fields__
@@ -30,7 +30,10 @@ class _ValidatingMeta(type(msgspec.Struct)):  # type: ignore[misc]
 
 
 class ValidatedStruct(msgspec.Struct, metaclass=_ValidatingMeta, frozen=True, forbid_unknown_fields=True):
-    """A frozen struct checked on construction; :meth:`replace` checks the changed copy too."""
+    """A frozen struct checked on construction; :meth:`replace` checks the changed copy too.
+
+    A subclass says ``frozen=True`` again: msgspec inherits it, but a type checker reads each class's own.
+    """
 
     def replace(self, **changes: Any) -> Self:
         """A copy with ``changes``, validated (``msgspec.structs.replace`` would not check them)."""

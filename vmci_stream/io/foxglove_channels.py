@@ -84,7 +84,7 @@ class ChannelSpec(NamedTuple):
     message_encoding: str
 
 
-class HandSpeed(Message, kw_only=True):
+class HandSpeed(Message, frozen=True, kw_only=True):
     """The hand marker's speed, for Foxglove's plot panel (not a wire message: recordings only)."""
 
     rig: str

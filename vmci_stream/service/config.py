@@ -62,7 +62,7 @@ def _endpoints(endpoints: list[str]) -> None:
             raise ValueError(f"{endpoint!r} is not a Zenoh endpoint like 'tcp/127.0.0.1:7447'")
 
 
-class ZenohSettings(ValidatedStruct):
+class ZenohSettings(ValidatedStruct, frozen=True):
     mode: Literal["peer", "client"] = "peer"
     listen: list[str] = msgspec.field(default_factory=lambda: [DEFAULT_ENDPOINT])
     connect: list[str] = msgspec.field(default_factory=list)
@@ -75,7 +75,7 @@ class ZenohSettings(ValidatedStruct):
         _endpoints(self.connect)
 
 
-class ServiceConfig(ValidatedStruct):
+class ServiceConfig(ValidatedStruct, frozen=True):
     """What ``vmci serve`` runs: which rigs, which marker, how much buffering, which model."""
 
     zenoh: ZenohSettings = msgspec.field(default_factory=ZenohSettings)

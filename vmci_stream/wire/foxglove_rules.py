@@ -84,7 +84,7 @@ def value_problems(schema: Mapping[str, object], value: object, where: str = "$"
         return [f"{where}: null (an absent value must be left out)"]
     if "oneOf" in schema:
         return [] if isinstance(value, (int, float)) and not isinstance(value, bool) else [f"{where}: not a number"]
-    expected = {"boolean": bool, "string": str, "number": (int, float), "integer": int, "object": dict, "array": list}
+    expected: dict[str, type | tuple[type, ...]] = {"boolean": bool, "string": str, "number": (int, float), "integer": int, "object": dict, "array": list}
     python_type = expected.get(str(kind))
     if python_type is None or not isinstance(value, python_type) or (
             kind in ("number", "integer") and isinstance(value, bool)):

@@ -62,8 +62,7 @@ named markers is about 50 kB."""
 
 def _nan_for_null(payload: object) -> object:
     # JSON has no NaN: recordings written before the list form stored occluded coordinates as null.
-    markers = payload.get("markers") if isinstance(payload, dict) else None
-    if not isinstance(markers, dict):
+    if not isinstance(payload, dict) or not isinstance(markers := payload.get("markers"), dict):
         return payload
     return {**payload, "markers": {name: [math.nan if c is None else c for c in xyz] if isinstance(xyz, list) else xyz
                                    for name, xyz in markers.items()}}
@@ -275,7 +274,7 @@ class FrameBatcher:
             fit = (MAX_PAYLOAD_BYTES - MAX_FRAME_BYTES) // len(frame)
             self._group_frames = max(n for n in range(1, self.frames + 1) if self.frames % n == 0 and n <= max(fit, 1))
         frames = self._group_frames
-        offset = number - self._first  # type: ignore[operator]
+        offset = number - self._first
         group = -(-offset // frames)
         # What is held belongs to an earlier grid, or to a group whose last frame was lost: it goes first.
         out = self._held[:] if new_grid or group != self._group else []
@@ -308,7 +307,7 @@ class FrameBatcher:
 class _Names(NamedTuple):
     rig: str
     names: tuple[str, ...]
-    index: dict[str, int]
+    by_name: dict[str, int]
 
 
 # A stream repeats the same rig and marker names in every frame: parsing them once per distinct
@@ -428,12 +427,12 @@ _XYZ = struct.Struct("<3d")
 def _marker_layout(data: bytes, marker: str) -> tuple[MarkerSample, int, _Names, int]:
     """The marker's sample, its byte offset, the name block and where the coordinates start."""
     time_ns, frame_number, rate_hz, names, coordinates_at = _parse_layout(data)
-    index = names.index.get(marker)
+    index = names.by_name.get(marker)
     if index is None:
         raise PayloadError("missing_marker", f"no marker {marker!r} in frame {frame_number}; "
                            f"markers are {list(names.names)}")
     offset = coordinates_at + 24 * index
-    xyz = _XYZ.unpack_from(data, offset)
+    xyz: tuple[float, float, float] = _XYZ.unpack_from(data, offset)
     _check_marker(*xyz, marker)
     return MarkerSample(names.rig, frame_number, time_ns, rate_hz, xyz), offset, names, coordinates_at
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import operator
 from collections.abc import Mapping
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, SupportsIndex, TypeAlias, cast
 
 import msgspec
 from msgspec import Meta
@@ -27,21 +27,22 @@ JSON_ENCODING = "application/json"
 
 class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """What every JSON message and its parts are: frozen, and refused with a field they do not have (each
-    subclass says ``kw_only=True``: msgspec applies it to the fields a class defines, not to inherited ones)."""
+    subclass says ``kw_only=True``: msgspec applies it to the fields a class defines, not to inherited ones; and
+    ``frozen=True``, which msgspec inherits but a type checker does not)."""
 
 
 NonNegative = Annotated[int, Meta(ge=0)]
 RigName = Annotated[str, Meta(min_length=1)]
 
 
-class LabelSegmentModel(Message, kw_only=True):
+class LabelSegmentModel(Message, frozen=True, kw_only=True):
     start_frame: Annotated[int, Meta(description=(
         "first source frame number of the segment (QTM Frame column), inclusive"))]
     end_frame: Annotated[int, Meta(description="last source frame number, inclusive")]
     label: str
 
 
-class Labels(Message, kw_only=True):
+class Labels(Message, frozen=True, kw_only=True):
     """Manual segment labels of one demonstration, published before its frames."""
 
     kind: Literal["labels"] = "labels"
@@ -52,7 +53,7 @@ class Labels(Message, kw_only=True):
     segments: list[LabelSegmentModel]
 
 
-class EndOfStream(Message, kw_only=True):
+class EndOfStream(Message, frozen=True, kw_only=True):
     """Sent after a demonstration's last frame on the frames key, and by the segmenter on the segments key
     once every change point of that stream is published."""
 
@@ -72,7 +73,7 @@ class EndOfStream(Message, kw_only=True):
 StartReason = Literal["service_started", "end_of_stream", "idle_timeout", "segmenter_failed", "clock_changed"]
 
 
-class StreamStarted(Message, kw_only=True):
+class StreamStarted(Message, frozen=True, kw_only=True):
     """Published by the segmenter on the segments key before a stream's first event: from
     ``first_frame_number`` on, the rig is segmented with fresh state (sample indices count from that frame).
 
@@ -93,11 +94,7 @@ class StreamStarted(Message, kw_only=True):
     first_time_ns: Annotated[int, Meta(description="source timestamp of the stream's first frame")]
 
 
-NAME_FIELDS = ("label", "label_distance", "runner_up", "runner_up_distance")
-"""The segment event's naming fields: present together with a gallery (``vmci serve --gallery``), else omitted."""
-
-
-class SegmentEvent(Message, kw_only=True):
+class SegmentEvent(Message, frozen=True, kw_only=True):
     """One change point as the segmenter publishes it (docs/design.md §5, events, metrics and scoring).
 
     With a gallery the closed building block is named (final events; tentative ones provisionally):
@@ -148,6 +145,8 @@ class SegmentEvent(Message, kw_only=True):
         name: tuple[str, float, str, float] | None = None,
     ) -> SegmentEvent:
         """``name``: the closed segment's ``(label, label_distance, runner_up, runner_up_distance)``."""
+        # The naming fields come together with a gallery (``vmci serve --gallery``), else stay None (omitted).
+        label, label_distance, runner_up, runner_up_distance = (None, None, None, None) if name is None else name
         return cls(
             rig=rig, sequence=sequence, epoch=epoch, run_id=run_id, status=point.status,
             sample_index=point.sample_index, time_s=point.time_s, segment_start_index=point.segment_start_index,
@@ -155,19 +154,19 @@ class SegmentEvent(Message, kw_only=True):
             segment_end_s=point.time_s, centre=point.centre, posterior=min(max(point.posterior, 0.0), 1.0),
             forced=point.forced, emitted_at_s=point.emitted_at_s, detection_delay_s=point.detection_delay_s,
             sample_rate_hz=sample_rate_hz, trigger_frame_number=trigger_frame_number,
-            processing_latency_ms=max(processing_latency_ms, 0.0),
-            **({} if name is None else dict(zip(NAME_FIELDS, name))),
+            processing_latency_ms=max(processing_latency_ms, 0.0), label=label, label_distance=label_distance,
+            runner_up=runner_up, runner_up_distance=runner_up_distance,
         )
 
 
-class Percentiles(Message, kw_only=True):
+class Percentiles(Message, frozen=True, kw_only=True):
     count: NonNegative
     p50: float | None = None
     p99: float | None = None
     max: float | None = None
 
 
-class _RejectionCounts(Message, kw_only=True):
+class _RejectionCounts(Message, frozen=True, kw_only=True):
     """Counters by rejection kind that compare, and test true, like the ``{kind: count}`` dict of the kinds that
     occurred (what the service counts in), so a receiver can treat them as one."""
 
@@ -180,7 +179,7 @@ class _RejectionCounts(Message, kw_only=True):
         if isinstance(other, Mapping):
             return self.counts() == dict(other)
         if type(other) is type(self):
-            return self.counts() == other.counts()  # type: ignore[attr-defined]
+            return self.counts() == other.counts()
         return NotImplemented
 
     def __hash__(self) -> int:
@@ -194,20 +193,27 @@ def _counters(name: str, kinds: Mapping[str, str], doc: str) -> type[_RejectionC
     # One counter field per kind (a map of kinds would be a JSON object without ``properties``, which Foxglove
     # cannot read); converts from a {kind: count} dict too.
     fields = [(kind, Annotated[int, Meta(ge=0, description=meaning)], 0) for kind, meaning in kinds.items()]
-    return msgspec.defstruct(name, fields,
-                             bases=(_RejectionCounts,), module=__name__, namespace={"__doc__": doc})
+    counters = msgspec.defstruct(name, fields,
+                                 bases=(_RejectionCounts,), module=__name__, namespace={"__doc__": doc})
+    # defstruct's stub returns type[Struct]; the class it builds subclasses the bases given.
+    return cast("type[_RejectionCounts]", counters)
 
 
-RejectionCounts = _counters("RejectionCounts", PAYLOAD_ERROR_KINDS,
-                            "Rejected payloads by kind (see schemas/README.md).")
-"""One counter field per rejection kind, generated from ``PAYLOAD_ERROR_KINDS``."""
+if TYPE_CHECKING:
+    # The generated classes' fields are not known before they are built: to a type checker they are the base.
+    RejectionCounts: TypeAlias = _RejectionCounts
+    ServiceRefusalCounts: TypeAlias = _RejectionCounts
+else:
+    RejectionCounts = _counters("RejectionCounts", PAYLOAD_ERROR_KINDS,
+                                "Rejected payloads by kind (see schemas/README.md).")
+    """One counter field per rejection kind, generated from ``PAYLOAD_ERROR_KINDS``."""
 
-ServiceRefusalCounts = _counters("ServiceRefusalCounts", SERVICE_REFUSAL_KINDS,
-                                 "Payloads the service refused before any rig, by kind (see schemas/README.md).")
-"""One counter field per service refusal kind (``SERVICE_REFUSAL_KINDS``)."""
+    ServiceRefusalCounts = _counters("ServiceRefusalCounts", SERVICE_REFUSAL_KINDS,
+                                     "Payloads the service refused before any rig, by kind (see schemas/README.md).")
+    """One counter field per service refusal kind (``SERVICE_REFUSAL_KINDS``)."""
 
 
-class Metrics(Message, kw_only=True):
+class Metrics(Message, frozen=True, kw_only=True):
     """Periodic health of one rig's stream in the segmenter; counters are totals since the service started."""
 
     kind: Literal["metrics"] = "metrics"
@@ -224,7 +230,7 @@ class Metrics(Message, kw_only=True):
         "or lost before it"))]
     occluded_frames: Annotated[int, Meta(ge=0, description="accepted frames whose hand marker was occluded (NaN)")]
     gaps: Annotated[int, Meta(ge=0, description="occlusion gaps: bridged, or long enough to restart the segmenter")]
-    rejected: Annotated[RejectionCounts, Meta(  # type: ignore[valid-type]
+    rejected: Annotated[RejectionCounts, Meta(
         description="rejected payloads by kind (see schemas/README.md)")]
     queue_depth: Annotated[int, Meta(ge=0, description=(
         "service-wide frames the segmenter found queued at its latest turn (at most 256, what one turn takes)"))]
@@ -237,13 +243,13 @@ class Metrics(Message, kw_only=True):
         "triggering frame's arrival to event publication over the interval"))]
     alive_particles: Annotated[int, Meta(ge=0, description="hypotheses the rig's segmenter keeps now")]
     state_bytes: Annotated[int, Meta(ge=0, description="segmenter state memory of the rig")]
-    service_refused: Annotated[ServiceRefusalCounts, Meta(description=(  # type: ignore[valid-type]
+    service_refused: Annotated[ServiceRefusalCounts, Meta(description=(
         "service-wide payloads refused before reaching any rig, by kind (non-literal rig keys, rigs beyond the "
         "live-rig cap; schemas/README.md)"))] = msgspec.field(default_factory=ServiceRefusalCounts)
     live_rigs: Annotated[int, Meta(ge=0, description="rigs the service holds state for now")] = 0
 
 
-class DemoScore(Message, kw_only=True):
+class DemoScore(Message, frozen=True, kw_only=True):
     """The paper protocol's counts and ratios of one demonstration (its scoring's ``Score`` without the matches)."""
 
     tp: Annotated[int, Meta(ge=0, description="true positives")]
@@ -254,14 +260,14 @@ class DemoScore(Message, kw_only=True):
     f1: float
 
 
-class DeadlineScore(Message, kw_only=True):
+class DeadlineScore(Message, frozen=True, kw_only=True):
     """F1 of a demonstration when only the final events decided within a deadline count."""
 
     deadline_s: Annotated[float, Meta(gt=0, description="stream seconds from a change point to its decision")]
     f1: float
 
 
-class ConfusionCount(Message, kw_only=True):
+class ConfusionCount(Message, frozen=True, kw_only=True):
     """One cell of a confusion matrix: how many segments of a labelled class were given a name."""
 
     labelled: Annotated[str, Meta(description="the class of the labelled span the segment overlaps most")]
@@ -269,7 +275,7 @@ class ConfusionCount(Message, kw_only=True):
     count: NonNegative
 
 
-class NameScores(Message, kw_only=True):
+class NameScores(Message, frozen=True, kw_only=True):
     """How the building blocks of a demonstration were named: each final segment against the class of the
     labelled span it overlaps most (segments overlapping none, or mostly ``idle``, are not scored)."""
 
@@ -297,7 +303,7 @@ class NameScores(Message, kw_only=True):
         return table
 
 
-class EvaluationReport(Message, kw_only=True):
+class EvaluationReport(Message, frozen=True, kw_only=True):
     """Scores of one demonstration with the paper protocol, published and written by the evaluator."""
 
     kind: Literal["evaluation_report"] = "evaluation_report"
@@ -347,7 +353,7 @@ class BridgeCounters(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     protocol_errors: NonNegative = 0
 
 
-class BridgeStatus(Message, kw_only=True):
+class BridgeStatus(Message, frozen=True, kw_only=True):
     """What ``vmci qualisys`` reports on ``vmci/<rig>/status``: its session with QTM, QTM's measurement, lost
     frames, errors, and its counters every status interval."""
 
@@ -389,10 +395,9 @@ def _json_number(value: object) -> object:
     # written as the number it is, as pydantic's coercion on construction did.
     if isinstance(value, float):
         return float(value)
-    try:
+    if isinstance(value, SupportsIndex):
         return operator.index(value)
-    except TypeError:
-        raise TypeError(f"{type(value).__name__} is not a JSON value") from None
+    raise TypeError(f"{type(value).__name__} is not a JSON value")
 
 
 def to_json_object(message: msgspec.Struct) -> dict[str, Any]:

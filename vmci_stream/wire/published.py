@@ -38,4 +38,4 @@ def decode_published(key: str, payload: bytes) -> list[RecordedMessage]:
     :class:`~vmci_stream.wire.rejections.PayloadError` names what is wrong with a bad one."""
     if key.endswith("/frames") and payload[:1] != b"{":
         return list(decode_frames(payload))
-    return [decode_message(payload)]  # type: ignore[list-item]
+    return [decode_message(payload)]

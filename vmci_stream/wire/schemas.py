@@ -52,9 +52,9 @@ def _foxglove_form(node: Mapping[str, object], definitions: Mapping[str, Mapping
             raise SchemaFormError(f"{where}: an optional field must default to None")
         node.pop("default", None)
         node = {**_foxglove_form(present[0], definitions, where), **node}
-    if isinstance(node.get("description"), str):
+    if isinstance(description := node.get("description"), str):
         # msgspec 0.21 writes a docstring as it is, indentation and all; later ones clean it: stable files.
-        node["description"] = inspect.cleandoc(node["description"])
+        node["description"] = inspect.cleandoc(description)
     values = [node["const"]] if "const" in node else node.get("enum")
     if "type" not in node and isinstance(values, list) and values:
         # msgspec writes a Literal as its enum without the type, which Foxglove needs.
@@ -63,11 +63,11 @@ def _foxglove_form(node: Mapping[str, object], definitions: Mapping[str, Mapping
         raise SchemaFormError(f"{where}: a map (use a list of objects or a model with a field per key)")
     if "prefixItems" in node:
         raise SchemaFormError(f"{where}: a tuple (use an object with named fields)")
-    if isinstance(node.get("properties"), Mapping):
+    if isinstance(properties := node.get("properties"), Mapping):
         node["properties"] = {name: _foxglove_form(field, definitions, f"{where}.{name}")
-                              for name, field in node["properties"].items()}  # type: ignore[union-attr]
-    if isinstance(node.get("items"), Mapping):
-        node["items"] = _foxglove_form(node["items"], definitions, f"{where}[]")  # type: ignore[arg-type]
+                              for name, field in properties.items()}
+    if isinstance(items := node.get("items"), Mapping):
+        node["items"] = _foxglove_form(items, definitions, f"{where}[]")
     return node
 
 
