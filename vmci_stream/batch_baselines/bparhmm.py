@@ -120,10 +120,10 @@ class BetaProcessARHMM:
         progress_every: int = 100,
         progress: ProgressCallback | None = None,
     ) -> None:
-        for name, value in (("iterations", iterations), ("chains", chains), ("max_behaviours", max_behaviours),
+        for name, count in (("iterations", iterations), ("chains", chains), ("max_behaviours", max_behaviours),
                             ("progress_every", progress_every)):
-            if not (isinstance(value, int) and value >= 1):
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            if not (isinstance(count, int) and count >= 1):
+                raise ValueError(f"{name} must be a positive integer, got {count!r}")
         for name, value in (("alpha", alpha), ("gamma", gamma), ("prior_precision", prior_precision),
                             ("noise_scale", noise_scale)):
             if not (np.isfinite(value) and value > 0):

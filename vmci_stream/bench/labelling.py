@@ -44,6 +44,7 @@ def time_labelling(dataset: Path, params: SegmenterParams | None = None) -> list
         classifier = NearestNeighbour(gallery)
         per_event = []
         for result in streams:
+            assert result.history is not None  # segment() kept every sample (keep_samples)
             labellers = [StreamLabeller(classifier, result.history, params.max_segment_samples)
                          for _ in range(REPEATS)]
             for point in result.events:

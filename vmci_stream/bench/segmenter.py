@@ -49,7 +49,7 @@ def time_stream(
         "rate_hz": params.rate_hz,
         "source_rate_hz": source_rate_hz,
         "samples": int(us.size),
-        "stream_s": float(frame_time - first_time) if durations else 0.0,
+        "stream_s": float(frame_time - first_time) if first_time is not None else 0.0,
         "per_sample_us": {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)),
                           "max": float(us.max())},
         "samples_per_s": float(us.size / (us.sum() / 1e6)),

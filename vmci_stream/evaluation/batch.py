@@ -140,10 +140,10 @@ def evaluate_batch_demos(
             group = [d for d in demos if subject_of(d.name) == subject]
             probs = _probs(settings, subject, say)
             series = [CandidateSeries(d.position, local_minima(d.speed, half)) for d in group]
-            fit = _segment(probs, group, series, change_points, seconds)
-            extra["subjects"][subject] = {"demos": [d.name for d in group], "iterations": fit.iterations,
-                                          "log_likelihood": fit.log_likelihood,
-                                          "restart_log_likelihoods": fit.restart_log_likelihoods,
+            subject_fit = _segment(probs, group, series, change_points, seconds)
+            extra["subjects"][subject] = {"demos": [d.name for d in group], "iterations": subject_fit.iterations,
+                                          "log_likelihood": subject_fit.log_likelihood,
+                                          "restart_log_likelihoods": subject_fit.restart_log_likelihoods,
                                           "candidates": int(sum(len(c.candidates) for c in series))}
         params = {"primitives": probs.primitives, "n_basis": probs.n_basis, "max_iterations": probs.max_iterations,
                   "tolerance": probs.tolerance, "max_span": probs.max_span, "restarts": probs.restarts,

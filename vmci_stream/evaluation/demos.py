@@ -109,6 +109,8 @@ def evaluate_demo(
             tentative_delays.append(min(cp.emitted_at_s for cp in near) - result.time_s[d])
     named = None
     if gallery is not None:
+        # With a gallery, segment() above kept the stream's hand positions (keep_samples).
+        assert result.history is not None
         named = name_segments(tsv_path, result.events, result.history, gallery, params, protocol)
     return DemoResult(tsv_path.stem, samples, change_points, truth, score, matched_delays,
                       time.perf_counter() - started, exact_change_points, tentative_delays, retracted,
@@ -133,8 +135,8 @@ def name_segments(tsv_path: Path, events: list[ChangePoint], history: SampleHist
         label = labeller.label(point)
         if point.status != "final":
             continue
-        entry = {"start_index": start, "end_index": point.sample_index,
-                 "truth": overlapped_class(start, point.sample_index, demo.spans)}
+        entry: dict[str, object] = {"start_index": start, "end_index": point.sample_index,
+                                    "truth": overlapped_class(start, point.sample_index, demo.spans)}
         if label is not None:
             entry.update(label=label.label, label_distance=label.label_distance, runner_up=label.runner_up,
                          runner_up_distance=label.runner_up_distance)
@@ -174,6 +176,7 @@ def evaluate_demos(
             progress(i, len(tsv_paths), result)
     params = protocol.params
     vmci_or_mci = method != "locmin"  # the methods that run with the segmenter parameters
+    named = [r.labels for r in results if r.labels is not None]  # every result's, with a gallery
     extra = {
         **({"tentative": {
             "announced_true_positives": sum(len(r.tentative_delays_s) for r in results),
@@ -186,9 +189,9 @@ def evaluate_demos(
         **({"labels": {
             "gallery": {"classes": gallery.classes, "examples": len(gallery.examples), "distance": gallery.distance,
                         "points": gallery.points, "threshold_mm": gallery.threshold_mm},
-            **label_report([tuple(pair) for r in results for pair in r.labels["true_segments"]],
+            **label_report([tuple(pair) for labels in named for pair in labels["true_segments"]],
                            [(d["truth"], d.get("label", UNKNOWN))
-                            for r in results for d in r.labels["detected_segments"] if d["truth"] is not None],
+                            for labels in named for d in labels["detected_segments"] if d["truth"] is not None],
                            gallery.classes),
         }} if gallery is not None else {}),
     }

@@ -342,15 +342,15 @@ def pooled_names(named: Sequence[NameScores]) -> dict[str, object]:
 def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]) -> dict[str, object]:
     """Mean (per demonstration, the paper's figure) and pooled scores, F1 at each decision deadline
     (as ``vmci evaluate`` reports it), and the latency over all events."""
-    scored = [r for r in reports if r.score is not None]
+    scored = [(r, r.score) for r in reports if r.score is not None]
     # Each report has the finite deadlines; at no deadline, F1 is the score's own.
-    at_delay = [{**{deadline_key(x.deadline_s): x.f1 for x in r.f1_at_delay}, "inf": r.score.f1} for r in scored]
+    at_delay = [{**{deadline_key(x.deadline_s): x.f1 for x in r.f1_at_delay}, "inf": score.f1} for r, score in scored]
     named = [r.labels for r in reports if r.labels is not None]
     return {
         **({"labels": pooled_names(named)} if named else {}),
         "demonstrations": len(reports),
         "scored": len(scored),
-        **summary([r.score for r in scored], at_delay),
+        **summary([score for _, score in scored], at_delay),
         "events": sum(r.events for r in reports),
         "missing_sequences": sum(r.missing_sequences for r in reports),
         "processing_latency_ms": msgspec.to_builtins(percentiles(list(latencies_ms))),

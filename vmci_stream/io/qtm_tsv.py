@@ -52,10 +52,10 @@ def read_tsv(path: str | Path) -> QtmRecording:
         raise FileFormatError(path, f"expected {HEADER_LINES} header lines and a column header, found {len(lines)} lines")
     header: dict[str, list[str]] = {}
     for number, line in enumerate(lines[:HEADER_LINES], start=1):
-        key, *values = line.rstrip("\r\n").split("\t")
+        key, *entries = line.rstrip("\r\n").split("\t")
         if not key or not key.isupper():
             raise FileFormatError(path, f"header line should be 'KEY<TAB>value', got {line[:60]!r}", number)
-        header[key] = values
+        header[key] = entries
     for required in ("FREQUENCY", "MARKER_NAMES"):
         if required not in header:
             raise FileFormatError(path, f"header has no {required} line")

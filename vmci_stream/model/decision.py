@@ -96,9 +96,9 @@ class DecisionRule:
             decisions.append(Decision(chain))
             self._floor = self.last_boundary = common
         if self.lag is not None:
-            committed, scores = self._commit(t, hypotheses, backpointers, scores)
+            committed, scores = self._commit(t, self.lag, hypotheses, backpointers, scores)
             decisions += committed
-            scores = self._settle_older_than_lag(t, hypotheses, backpointers, scores)
+            scores = self._settle_older_than_lag(t, self.lag, hypotheses, backpointers, scores)
         if t - self.last_boundary >= self.max_len:
             decisions += self._force(t, hypotheses, backpointers, scores)
         return StepDecisions(decisions, self._floor)
@@ -109,7 +109,7 @@ class DecisionRule:
         self._floor = t
         return StepDecisions([Decision(chain)], self._floor)
 
-    def _commit(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow,
+    def _commit(self, t: int, lag: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow,
                 scores: StepScores) -> tuple[list[Decision], StepScores]:
         decisions: list[Decision] = []
         newest = t - 1
@@ -126,7 +126,7 @@ class DecisionRule:
             landed = backpointers.landing(hypotheses.slot_start[: hypotheses.n_slots], c + self.reach)
             near = (landed >= max(c - self.reach, self._floor + 1))[hypotheses.slots_of()]
             share = weight[near].sum() / weight.sum()
-            due = newest - c >= self.lag
+            due = newest - c >= lag
             if not (share >= 1.0 - self.epsilon or (due and share >= 0.5)):
                 return decisions, scores
             scores = hypotheses.keep(near, scores)
@@ -134,10 +134,10 @@ class DecisionRule:
             self.last_boundary = c
             self._floor = min(c + self.reach, newest)
 
-    def _settle_older_than_lag(self, t: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow,
+    def _settle_older_than_lag(self, t: int, lag: int, hypotheses: HypothesisSet, backpointers: BackPointerWindow,
                                scores: StepScores) -> StepScores:
         """Whatever is older than the lag and not final is no change point: drop hypotheses that say otherwise."""
-        horizon = t - 1 - self.lag
+        horizon = t - 1 - lag
         floor = self._floor
         if horizon <= floor:
             return scores

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import overload
 
 import numpy as np
 
@@ -29,7 +30,11 @@ LOG_PI = float(np.log(np.pi))
 _lgamma = np.frompyfunc(math.lgamma, 1, 1)
 
 
-def log_multivariate_gamma(a: np.ndarray, d: int) -> np.ndarray:
+@overload
+def log_multivariate_gamma(a: float, d: int) -> float: ...
+@overload
+def log_multivariate_gamma(a: np.ndarray, d: int) -> np.ndarray: ...
+def log_multivariate_gamma(a: float | np.ndarray, d: int) -> float | np.ndarray:
     """``log Gamma_d(a) = d(d-1)/4 log(pi) + sum_i lgamma(a + (1 - i)/2)``."""
     a = np.asarray(a, dtype=np.float64)
     return d * (d - 1) / 4 * LOG_PI + sum(np.asarray(_lgamma(a + (1 - i) / 2), dtype=np.float64) for i in range(1, d + 1))

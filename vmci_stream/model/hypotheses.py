@@ -241,6 +241,7 @@ class HypothesisSet:
             self._phi_rows = reversed_phi.reshape(-1, self.max_len)
             self._speed_D_inv = priors.speed.D_inv
             self._speed_S = np.array(priors.speed.S[0, 0])
+            self._speed_nu = priors.speed.nu
             self._speed_constant = np.array(priors.speed.constant())
             self._zero = np.array(0.0)
             self._speed_gamma = log_multivariate_gamma((lengths + priors.speed.nu) / 2, 1)
@@ -431,7 +432,7 @@ class HypothesisSet:
         return StepScores(np.add(scores, np.where(bell, log_p, NEG_INF)), np.add(scores, log_p))
 
     def _speed_log_evidence(self, n: np.ndarray, det: np.ndarray, post: np.ndarray, constant: float) -> np.ndarray:
-        nu = self.priors.speed.nu
+        nu = self._speed_nu
         with np.errstate(invalid="ignore", divide="ignore"):
             log_p = (-n / 2 * LOG_PI - 0.5 * np.log(det) - (n + nu) / 2 * np.log(post)
                      + self._speed_gamma[n] + constant)

@@ -210,7 +210,7 @@ class StreamSegmenter:
     def alive_particles(self) -> int:
         return self._engine.alive_particles if self._engine is not None else 0
 
-    def push(self, time_s: float, hand_position_mm: Sequence[float]) -> list[ChangePoint]:
+    def push(self, time_s: float, hand_position_mm: Sequence[float] | np.ndarray) -> list[ChangePoint]:
         """One source frame; NaN coordinates mark an occluded hand marker."""
         if self._finished:
             raise InputError("push() after finish(): use a new StreamSegmenter for a new stream")
@@ -239,7 +239,7 @@ class StreamSegmenter:
         else:
             if self._last_valid is not None and time_s - self._last_valid[0] > 1.5 * self._frame_period:
                 missing = int(round((time_s - self._last_valid[0]) / self._frame_period)) - 1
-                emitted += self._bridge(time_s, np.array(position), missing)
+                emitted += self._bridge(self._last_valid, time_s, np.array(position), missing)
             elif self._last_valid is None and self._gap_started is not None:
                 # The stream began occluded: sample on the grid of its first frame, as its source groups frames.
                 skipped = int(round((time_s - self._gap_started) / self._frame_period))
@@ -266,8 +266,9 @@ class StreamSegmenter:
         return self._end_engine()
 
     # ----------------------------------------------------------------
-    def _bridge(self, time_s: float, position: np.ndarray, missing: int) -> list[ChangePoint]:
-        last_time, last_position = self._last_valid
+    def _bridge(self, last_valid: tuple[float, tuple[float, float, float]], time_s: float, position: np.ndarray,
+                missing: int) -> list[ChangePoint]:
+        last_time, last_position = last_valid
         if (time_s - last_time) <= self.params.bridge_gap_s + 0.5 * self._frame_period:
             self.gaps_bridged += 1
             self.frames_bridged += missing
@@ -309,7 +310,10 @@ class StreamSegmenter:
 
     def _to_engine(self, time_s: float, position: np.ndarray, speed: float) -> list[ChangePoint]:
         if self._engine is None:
-            self._engine = VmciSegmenter(self._normaliser.priors, self._engine_settings)
+            priors = self._normaliser.priors
+            # Samples come out of the normaliser once it has fixed them (physical ones from the start).
+            assert priors is not None
+            self._engine = VmciSegmenter(priors, self._engine_settings)
         return self._globalise(self._engine.update(time_s, position, speed))
 
     def _end_engine(self) -> list[ChangePoint]:

@@ -96,8 +96,8 @@ class Downsampler:
         if self._filtered:
             self._b0, self._b1, self._b2, self._a1, self._a2 = butterworth_low_pass(0.4 * target_rate_hz, source_rate_hz)
             self._zi = step_steady_state(self._b0, self._b1, self._b2, self._a1, self._a2)
-        self._z1: list[float] | None = None
-        self._z2: list[float] | None = None
+        # The filter's two delay lines, one value per coordinate each; None before the first frame.
+        self._z: tuple[list[float], list[float]] | None = None
         self._phase = phase
 
     @property
@@ -107,24 +107,23 @@ class Downsampler:
 
     @property
     def state_bytes(self) -> int:
-        return 0 if self._z1 is None else 6 * 8
+        return 0 if self._z is None else 6 * 8
 
     def push(self, hand_position: Sequence[float]) -> np.ndarray | None:
         """One source frame in; the (filtered) position when a segmentation-rate sample is due, else None."""
+        out: Sequence[float] = hand_position
         if self._filtered:
-            if self._z1 is None:
+            if self._z is None:
                 # Start in steady state at the first frame, so the filter does not ring up from zero.
-                self._z1 = [self._zi[0] * x for x in hand_position]
-                self._z2 = [self._zi[1] * x for x in hand_position]
-            b0, b1, b2, a1, a2, z1, z2 = self._b0, self._b1, self._b2, self._a1, self._a2, self._z1, self._z2
-            out = []
+                self._z = [self._zi[0] * x for x in hand_position], [self._zi[1] * x for x in hand_position]
+            b0, b1, b2, a1, a2, (z1, z2) = self._b0, self._b1, self._b2, self._a1, self._a2, self._z
+            filtered = []
             for c, x in enumerate(hand_position):
                 y = b0 * x + z1[c]
                 z1[c] = b1 * x - a1 * y + z2[c]
                 z2[c] = b2 * x - a2 * y
-                out.append(y)
-        else:
-            out = hand_position
+                filtered.append(y)
+            out = filtered
         due = self._phase == 0
         self._phase = (self._phase + 1) % self.factor
         return np.array(out, dtype=np.float64) if due else None
