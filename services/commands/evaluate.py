@@ -8,6 +8,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import msgspec
+
 from vmci_services.transport.zenoh_config import add_zenoh_arguments
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings
@@ -103,7 +105,7 @@ def _plot_traces(args: argparse.Namespace, report: dict) -> None:
 
 
 def _table(args: argparse.Namespace, protocol: EvaluationProtocol, batch: BatchSettings) -> int:
-    reuse = []
+    reuse: list[dict] = []
     for path in args.reuse:
         loaded = json.loads(path.read_text())
         reuse += loaded["reports"] if "reports" in loaded else [loaded]
@@ -128,9 +130,10 @@ def main(args: argparse.Namespace) -> int:
         print("vmci evaluate: --reuse needs --table", file=sys.stderr)
         return 2
     try:
-        params = SegmenterParams(particles=args.particles or None, seed=args.seed, rate_hz=args.rate,
-                                 tentative=args.tentative,
-                                 **parse_params(args.param))
+        # What constructing one does (ValidatedStruct): convert checks every field, --param's JSON values too.
+        flags = {"particles": args.particles or None, "seed": args.seed, "rate_hz": args.rate,
+                 "tentative": args.tentative}
+        params = msgspec.convert({**flags, **parse_params(args.param)}, SegmenterParams)
         protocol = EvaluationProtocol(params, args.hand_marker, args.margin, args.window)
         gallery = None if args.gallery is None else check_rate(read_gallery(args.gallery), params.rate_hz, args.gallery)
         batch = BatchSettings(seed=args.seed, bparhmm_iterations=args.bparhmm_iterations, chains=args.chains,

@@ -19,6 +19,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
@@ -72,6 +73,7 @@ class _Watch:
             segments_key(DRILL_RIG), metrics_key(DRILL_RIG), metrics_key(JUMP_RIG))]
 
     def _callback(self, sample: zenoh.Sample) -> None:
+        message: object  # a decoded message, or why the payload was refused
         try:
             message = decode_message(sample.payload.to_bytes())
         except PayloadError as error:
@@ -89,7 +91,8 @@ class _Watch:
             return sum(1 for key, m in self.messages if key.split("/")[1] != JUMP_RIG
                        and getattr(m, "rig", None) != DRILL_RIG)
 
-    def wait(self, condition, what: str, alive, timeout_s: float = START_S) -> None:  # type: ignore[no-untyped-def]
+    def wait(self, condition: Callable[[], bool], what: str, alive: Callable[[], None],
+             timeout_s: float = START_S) -> None:
         deadline = time.monotonic() + timeout_s
         while not condition():
             alive()
@@ -225,8 +228,8 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
         session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
         watch = _Watch(session)
         publisher = session.declare_publisher(frames_key(DRILL_RIG), congestion_control=zenoh.CongestionControl.BLOCK)
-        watch.wait(lambda: bool(publisher.matching_status.matching), "the service's subscription to the good rig's "
-                   "frames", alive)
+        watch.wait(lambda: bool(publisher.matching_status.matching),  # type: ignore[attr-defined]  # stub: bool; it is a MatchingStatus
+                   "the service's subscription to the good rig's frames", alive)
         last_frame_number = [0]
         attack = _Attack(endpoint, service.pid, last_frame_number)
         print(f"drill: {DRILL_RIG} streams {stream_s:g} s at {rate_hz:g} Hz in real time; the attack starts at "

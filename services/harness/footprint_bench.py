@@ -276,7 +276,7 @@ def _ratios(this: dict[str, object], baseline: dict[str, object]) -> dict[str, f
                                     baseline["engine_step"]["p50_us_best"]),  # type: ignore[index]
         "engine_step_p99_us": (this["engine_step"]["p99_us"], baseline["engine_step"]["p99_us"]),  # type: ignore[index]
     }
-    return {name: ratio(float(a), float(b)) for name, (a, b) in pairs.items()}  # type: ignore[arg-type]
+    return {name: ratio(float(a), float(b)) for name, (a, b) in pairs.items()}
 
 
 if __name__ == "__main__":

@@ -73,7 +73,7 @@ async def run_qualisys_bench(seconds: float = 60, rate_hz: float = 500, batch_ho
     finally:
         subscriber_side.close()
         bridge_side.close()
-    received = {}
+    received: dict[int, int] = {}
     for arrival_ns, payload in arrivals:
         if payload.startswith(FRAME_MAGIC):
             received.update((frame.frame_number, arrival_ns) for frame in decode_frames(payload))

@@ -48,7 +48,7 @@ from vmci_stream.bench.soak import (
     soak_chunks,
     soak_simulation,
 )
-from vmci_stream.bench.takes import DEFAULT_MAX_S, DEFAULT_MIN_S, DEFAULT_TAKES, Stall, TakesReport
+from vmci_stream.bench.takes import DEFAULT_MAX_S, DEFAULT_MIN_S, DEFAULT_TAKES, Stall, StalledConsumer, TakesReport
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.event_sequence import EventSequence
 from vmci_stream.io.recording.reader import read_recording
@@ -150,7 +150,7 @@ class Processes:
 
 def wait_matched(publisher: zenoh.Publisher, processes: Processes, what: str) -> None:
     deadline = time.monotonic() + START_S
-    while not publisher.matching_status.matching:
+    while not publisher.matching_status.matching:  # type: ignore[attr-defined]  # stub: bool; it is a MatchingStatus
         processes.check_alive(tuple(processes.started))
         if time.monotonic() > deadline:
             raise SoakError(f"no {what} subscribed within {START_S:g} s")
@@ -216,8 +216,10 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
             for payload in chunk.payloads:
                 if published - watch.frames_in >= lead:
                     send(batcher.flush())  # what is waited for must be out
-                    watch.wait(lambda m, target=published - resume: m.frames_in >= target, f"frame {published - resume}",
-                               processes.check_alive)
+                    def caught_up(metrics: Metrics, target: int = published - resume) -> bool:
+                        return metrics.frames_in >= target
+
+                    watch.wait(caught_up, f"frame {published - resume}", processes.check_alive)
                 send(batcher.add(payload))
                 published += 1
                 if published == checkpoint_frames:
@@ -355,8 +357,9 @@ def _main_takes(args: argparse.Namespace) -> int:
         print(f"vmci soak: --speed must be 0 or more, got {args.speed:g}", file=sys.stderr)
         return 2
 
-    stalls = [Stall(what=what, first_take=args.takes // 2, seconds=seconds)
-              for what, seconds in (("recorder", args.stall_recorder), ("view_client", args.stall_view)) if seconds]
+    asked: tuple[tuple[StalledConsumer, float], ...] = (("recorder", args.stall_recorder),
+                                                         ("view_client", args.stall_view))
+    stalls = [Stall(what=what, first_take=args.takes // 2, seconds=seconds) for what, seconds in asked if seconds]
     if any(stall.seconds < 0 for stall in stalls):
         print("vmci soak: a stall lasts 0 seconds or more", file=sys.stderr)
         return 2

@@ -19,6 +19,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypedDict
 
 import msgspec
 import zenoh
@@ -102,7 +103,37 @@ def _held_ms(frames_per_message: int, rate_hz: float) -> float:
 
 
 # ---------------------------------------------------------------- one trial
-async def _trial(rigs: int, rate_hz: float, duration_s: float) -> dict[str, object]:
+Rounded = dict[str, float | int | None]
+"""A :class:`Percentiles` as plain values, rounded (``_rounded``)."""
+
+
+class Trial(TypedDict):
+    """What one trial measured: a row of the report's ``rig_trials``."""
+
+    rigs: int
+    rate_hz: float
+    duration_s: float
+    frames: int
+    published: int
+    frames_per_message: int
+    dropped: int
+    rejected: int
+    service_refused: dict[str, int]
+    sustained: bool
+    backlog_s: float
+    publisher_max_lag_ms: float
+    publisher_wall_s: float
+    publisher_kept_pace: bool
+    latency_ms: Rounded
+    latency_after_warmup_ms: Rounded
+    frame_latency_ms: Rounded
+    frame_latency_steady_ms: Rounded
+    processing_us: Rounded
+    cpu: dict[str, float | None]
+    events: int
+
+
+async def _trial(rigs: int, rate_hz: float, duration_s: float) -> Trial:
     endpoint = free_loopback_endpoint()
     # The service's defaults (queue, metrics every second) but admission: every rig of a trial starts at once,
     # and at the default 50 new rigs a second the 51st's first frames were refused. The drill measures admission.
@@ -200,7 +231,7 @@ def _keep_event(sample: zenoh.Sample, events: list[SegmentEvent]) -> None:
         events.append(message)
 
 
-def _rounded(summary: Percentiles) -> dict[str, float | int | None]:
+def _rounded(summary: Percentiles) -> Rounded:
     return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in msgspec.structs.asdict(summary).items()}
 
 
@@ -221,7 +252,7 @@ async def run_stream_bench(
     report(f"idle service: {idle:.1%} of a core")
     single = await _trial(1, rate_hz, duration_s)
     report(f"1 rig for {duration_s:g} s: {single['dropped']} dropped, event latency {single['latency_ms']}")
-    trials: dict[int, dict[str, object]] = {}
+    trials: dict[int, Trial] = {}
     if search_rigs:
         sustained: dict[int, bool] = {}
         count = next_rig_count(sustained, max_rigs)

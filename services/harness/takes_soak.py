@@ -360,10 +360,11 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
             for stream in streams:
                 offline[(take.index, stream.rig)] = [
                     offline_change_points(part, config.segmenter, take.rate_hz) for part in stream.parts]
-            observer.wait(lambda streams=streams: all(
-                              seen.ends >= len(s.parts) and seen.final_metrics_ns() is not None
-                              for s, seen in ((s, observer.seen[s.rig]) for s in streams)),
-                          f"take {take.index}: the segmenter's ends and final metrics", alive)
+            def ended(streams: list[RigTake] = streams) -> bool:
+                return all(seen.ends >= len(s.parts) and seen.final_metrics_ns() is not None
+                           for s, seen in ((s, observer.seen[s.rig]) for s in streams))
+
+            observer.wait(ended, f"take {take.index}: the segmenter's ends and final metrics", alive)
             final = {rig: seen.final_metrics_ns() for rig, seen in observer.seen.items()}
             _wait_relayed(watcher, final, alive)
             viewed_counts, view_missing = _viewed(watcher.counts() - viewed_before, take.rigs, {

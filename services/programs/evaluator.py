@@ -197,8 +197,8 @@ class LiveEvaluator:
             return None
         self.output_dir.mkdir(parents=True, exist_ok=True)
         summary = self.result.summary()
-        if "labels" in summary and summary["labels"]["detected_segments_scored"]:
-            plot_confusion(self.output_dir / "confusion.png", summary["labels"]["confusion"],
+        if isinstance(labels := summary.get("labels"), dict) and labels["detected_segments_scored"]:
+            plot_confusion(self.output_dir / "confusion.png", labels["confusion"],
                            f"names of the detected segments, {summary['demonstrations']} demonstrations")
         path = self.output_dir / "summary.json"
         path.write_text(json.dumps({"summary": summary,

@@ -18,6 +18,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
+from typing import cast
 
 import msgspec
 import zenoh
@@ -57,6 +58,11 @@ MATCH_GRACE_S = 2.0
 """How long a new rig's events wait for a subscriber to match before they are published anyway."""
 
 
+def _matched(publisher: zenoh.Publisher) -> bool:
+    """Whether a subscriber matches ``publisher`` now."""
+    return publisher.matching_status.matching  # type: ignore[attr-defined]  # stub: bool; it is a MatchingStatus
+
+
 class EventOutput:
     """A rig's segments publisher that holds events until a subscriber has matched.
 
@@ -76,14 +82,14 @@ class EventOutput:
         return bool(self._pending)
 
     def put(self, payload: bytes, now: float) -> None:
-        if not self._pending and self.publisher.matching_status.matching:
+        if not self._pending and _matched(self.publisher):
             self.publisher.put(payload)
             return
         self._pending.append(payload)
         self.flush(now)
 
     def flush(self, now: float) -> None:
-        if self._pending and (self.publisher.matching_status.matching or now - self._declared > MATCH_GRACE_S):
+        if self._pending and (_matched(self.publisher) or now - self._declared > MATCH_GRACE_S):
             for payload in self._pending:
                 self.publisher.put(payload)
             self._pending.clear()
@@ -343,8 +349,9 @@ def config_with_overrides(args: argparse.Namespace) -> tuple[ServiceConfig, set[
     configuration file)."""
     source = args.config or "command line"
     payload = read_config_payload(args.config) if args.config else {}
-    config = parse_config(payload, source)  # a valid file is a table of tables: its [zenoh] keys are what it sets
-    explicit = set(payload.get("zenoh", {})) | given_options(args)  # type: ignore[union-attr]
+    config = parse_config(payload, source)
+    # A valid file is a table of tables (parse_config accepted it): its [zenoh] keys are what it sets.
+    explicit = set(cast("dict[str, dict[str, object]]", payload).get("zenoh", {})) | given_options(args)
     settings = msgspec.to_builtins(config)
     settings["zenoh"].update({
         name: value for name, value in (("listen", args.listen), ("connect", args.connect), ("mode", args.mode),

@@ -36,8 +36,8 @@ from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import ChannelSpec
 from vmci_stream.wire.frames import MocapFrame, held_ns
 from vmci_stream.wire.keys import KEY_PREFIX
-from vmci_stream.wire.messages import Message, Metrics, SegmentEvent, encode_message
-from vmci_stream.wire.published import decode_published
+from vmci_stream.wire.messages import Metrics, SegmentEvent, encode_message
+from vmci_stream.wire.published import RecordedMessage, decode_published
 from vmci_stream.wire.rejections import PayloadError
 from vmci_stream.wire.schemas import MODELS, schema_bytes
 
@@ -48,8 +48,8 @@ BACKLOG = 4096
 oldest (its default is 1024). 4 s of one 500 Hz rig (a scene and a speed per frame); a client that stops reading
 holds the server to at most this many messages (a scene of 255 markers is 36 kB, of 3 markers 0.3 kB) and its
 socket's send buffer, and delays no other client."""
-JSON_CHANNELS: dict[type[Message], tuple[str, str]] = {SegmentEvent: ("segment_events", "segment_event"),
-                                                       Metrics: ("metrics", "metrics")}
+JSON_CHANNELS: dict[type[RecordedMessage], tuple[str, str]] = {SegmentEvent: ("segment_events", "segment_event"),
+                                                               Metrics: ("metrics", "metrics")}
 """The messages the view relays as published, as JSON: message type -> (topic name, message kind)."""
 
 

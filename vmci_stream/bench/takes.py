@@ -198,11 +198,15 @@ class EventLatency(msgspec.Struct, frozen=True, kw_only=True):
         return cls(events=len(values_ms), p50=round(p50, 3), p99=round(p99, 3), max=round(max(values_ms), 3))
 
 
+StalledConsumer = Literal["recorder", "view_client"]
+"""The consumers a take can stall (see :class:`Stall`)."""
+
+
 class Stall(msgspec.Struct, frozen=True, kw_only=True):
     """A consumer that stopped reading: ``recorder`` (its process stopped, SIGSTOP) or ``view_client`` (the
     WebSocket client stops reading its socket)."""
 
-    what: Literal["recorder", "view_client"]
+    what: StalledConsumer
     first_take: int
     seconds: float
 

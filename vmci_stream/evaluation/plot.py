@@ -18,6 +18,7 @@ matplotlib.use("Agg")  # files only: no display, no GUI toolkit
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from numpy.typing import ArrayLike  # noqa: E402
 
 
 def hand_speed(time_s: np.ndarray, position_mm: np.ndarray, span_s: float = 0.05) -> np.ndarray:
@@ -40,8 +41,8 @@ def hand_speed(time_s: np.ndarray, position_mm: np.ndarray, span_s: float = 0.05
 
 def plot_segmentation(
     path: str | Path,
-    time_s: np.ndarray,
-    position_mm: np.ndarray,
+    time_s: ArrayLike,
+    position_mm: ArrayLike,
     true_boundaries_s: Sequence[float],
     detected_boundaries_s: Sequence[float],
     title: str,
@@ -52,14 +53,14 @@ def plot_segmentation(
     ``detected_boundaries_s[i]`` was decided (stream time); ``named_segments_s`` are
     ``(start, end, name)`` of the named segments."""
     path = Path(path)
-    time_s = np.asarray(time_s, dtype=np.float64)
-    position_mm = np.asarray(position_mm, dtype=np.float64).reshape(-1, 3)
+    times = np.asarray(time_s, dtype=np.float64)
+    positions = np.asarray(position_mm, dtype=np.float64).reshape(-1, 3)
     figure, (speed_axes, position_axes) = plt.subplots(2, 1, sharex=True, figsize=(10, 5.5), dpi=100)
     try:
-        speed_axes.plot(time_s, hand_speed(time_s, position_mm), color="black", linewidth=0.8)
+        speed_axes.plot(times, hand_speed(times, positions), color="black", linewidth=0.8)
         speed_axes.set_ylabel("hand speed (mm/s)")
         for axis, colour in zip(range(3), ("tab:blue", "tab:orange", "tab:green")):
-            position_axes.plot(time_s, position_mm[:, axis], color=colour, linewidth=0.8, label="xyz"[axis])
+            position_axes.plot(times, positions[:, axis], color=colour, linewidth=0.8, label="xyz"[axis])
         position_axes.set_ylabel("hand position (mm)")
         position_axes.set_xlabel("time (s)")
         position_axes.legend(loc="upper right", ncols=3, fontsize="small")
