@@ -107,8 +107,10 @@ class FoxgloveWatcher:
     async def _watch(self) -> None:
         self._stop = asyncio.Event()
         # No size limit on a message: a scene of many markers is large, and losing it would read as the view's loss.
+        # No keepalive pings: a client that stops reading would otherwise miss the pong in its unread backlog and
+        # hang up itself after 20 s, which is not what a frozen tab does.
         async with websockets.connect(self.url, subprotocols=self._subprotocols, max_size=None,
-                                      open_timeout=30) as socket:
+                                      open_timeout=30, ping_interval=None) as socket:
             self.subprotocol = socket.subprotocol
             reader = asyncio.ensure_future(self._read(socket))
             stop = asyncio.ensure_future(self._stop.wait())

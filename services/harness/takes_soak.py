@@ -366,7 +366,8 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
 
             observer.wait(ended, f"take {take.index}: the segmenter's ends and final metrics", alive)
             final = {rig: seen.final_metrics_ns() for rig, seen in observer.seen.items()}
-            _wait_relayed(watcher, final, alive)
+            if "view_client" not in stalled.active(take_started):  # a client that is not reading gets nothing
+                _wait_relayed(watcher, final, alive)
             viewed_counts, view_missing = _viewed(watcher.counts() - viewed_before, take.rigs, {
                 rig for rig in take.rigs if any(offline[(take.index, rig)])})
             with observer.changed:
