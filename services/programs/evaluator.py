@@ -91,7 +91,7 @@ class LiveEvaluator:
         """Evaluate until cancelled."""
         inbox = Inbox(asyncio.get_running_loop(), 1 << 18)
         # One inbox for the three keys keeps their arrival order: labels before frames before events.
-        subscribers = [self.session.declare_subscriber(f"{self.key_prefix}/{rig}/{channel}", inbox.callback)
+        subscribers = [self.session.declare_subscriber(f"{self.key_prefix}/{rig}/{channel}", inbox.handler())
                        for rig in self.rigs for channel in ("labels", "frames", "segments")]
         self.ready.set()
         try:

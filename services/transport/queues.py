@@ -176,30 +176,49 @@ class Inbox:
     """Zenoh callbacks into asyncio without blocking Zenoh's threads, for the low-rate keys of the recorder
     and the evaluator (the segmenter's frames go through :class:`FrameQueue`).
 
-    The callback (on a Zenoh thread) stamps the arrival time and appends the
-    sample to a bounded deque; when the deque is full the oldest sample is
-    dropped and counted by key: under overload the newest data wins, the
-    loss is visible in the metrics, and Zenoh's receive thread never waits
-    for the consumer. The event loop is woken (``call_soon_threadsafe``)
-    only when the consumer is idle: under load one wake-up serves a whole
-    batch, which is most of the bridge's cost per frame.
+    The callback (on a Zenoh thread) stamps the arrival time, copies the
+    payload out of Zenoh's buffer and appends it to a bounded deque: at most
+    ``capacity`` samples and, with ``capacity_bytes``, at most that many
+    payload bytes (and one payload more, if a single one is larger). When a
+    sample would not fit, the oldest are dropped and counted by key: under
+    overload the newest data wins, the loss is visible, and Zenoh's receive
+    thread never waits for the consumer, so a stalled consumer holds up no
+    publisher and grows no memory beyond the bound. The event loop is woken
+    (``call_soon_threadsafe``) only when the consumer is idle: under load one
+    wake-up serves a whole batch, which is most of the bridge's cost per frame.
     """
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, capacity: int) -> None:
+    def __init__(self, loop: asyncio.AbstractEventLoop, capacity: int, capacity_bytes: int | None = None) -> None:
         self.capacity = capacity
+        self.capacity_bytes = capacity_bytes
         self.dropped: Counter[str] = Counter()
         self._loop = loop
         self._items: deque[tuple[str, bytes, int]] = deque()
+        self._bytes = 0
         self._lock = threading.Lock()
         self._ready = asyncio.Event()
         self._idle = False
 
+    def handler(self) -> zenoh.handlers.Callback[zenoh.Sample]:
+        """What to declare a subscription with: :meth:`callback` run on the Zenoh thread that received the sample.
+
+        A plain Python callable would run on a Python thread of its own per subscription (zenoh-python's
+        ``indirect`` callbacks), and the subscriptions' threads interleave as the GIL falls: a replay's labels,
+        published before its frames, were taken in after the first 50 frames in 22 of 100 runs. On Zenoh's
+        thread the samples of one link come in the order they were sent, whatever their key."""
+        return zenoh.handlers.Callback(self.callback, indirect=False)
+
     def callback(self, sample: zenoh.Sample) -> None:
         item = (str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter_ns())
+        size = len(item[1])
         with self._lock:
-            if len(self._items) >= self.capacity:
-                self.dropped[self._items.popleft()[0]] += 1
+            while self._items and (len(self._items) >= self.capacity or (
+                    self.capacity_bytes is not None and self._bytes + size > self.capacity_bytes)):
+                key, payload, _ = self._items.popleft()
+                self._bytes -= len(payload)
+                self.dropped[key] += 1
             self._items.append(item)
+            self._bytes += size
             wake, self._idle = self._idle, False
         if wake:
             try:
@@ -210,6 +229,11 @@ class Inbox:
     def __len__(self) -> int:
         return len(self._items)
 
+    @property
+    def queued_bytes(self) -> int:
+        """Payload bytes waiting for the consumer."""
+        return self._bytes
+
     async def take(self, limit: int, timeout_s: float | None = None) -> list[tuple[str, bytes, int]]:
         """Up to ``limit`` samples (key, payload, arrival perf_counter_ns), waiting for at least one
         (or ``timeout_s``, then none)."""
@@ -217,7 +241,9 @@ class Inbox:
             with self._lock:
                 if self._items:
                     count = min(limit, len(self._items))
-                    return [self._items.popleft() for _ in range(count)]
+                    taken = [self._items.popleft() for _ in range(count)]
+                    self._bytes -= sum(len(payload) for _, payload, _ in taken)
+                    return taken
                 self._idle = True
                 self._ready.clear()
             # Not asyncio.wait_for: on Python 3.11 it swallows a cancellation that arrives as the wake-up
@@ -233,4 +259,5 @@ class Inbox:
         with self._lock:
             items = list(self._items)
             self._items.clear()
+            self._bytes = 0
         return items
