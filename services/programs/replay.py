@@ -14,7 +14,7 @@ import zenoh
 
 from vmci_services.transport import encodings
 from vmci_services.transport.zenoh_config import (
-    add_batch_hold_argument, add_zenoh_arguments, config_from_args, open_session, wait_matched,
+    add_batch_hold_argument, add_zenoh_arguments, config_from_args, open_session, wait_matched, wait_recorders,
 )
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording.reader import read_recording
@@ -50,11 +50,14 @@ async def replay(
     wait_for: tuple[str, ...] = ("frames",),
     wait_s: float = 10.0,
     batch_hold_s: float = BATCH_HOLD_S,
+    recorders: int = 0,
 ) -> ReplaySummary:
     """Publish ``plan`` at ``speed`` x the recorded pace (``math.inf``: as fast as possible).
 
-    First waits up to ``wait_s`` for a subscriber on each rig's ``wait_for``
-    keys (``frames``, ``labels``): publications before that are lost.
+    First waits up to ``wait_s`` for ``recorders`` recorders to have their subscriptions in place here
+    (:func:`~vmci_services.transport.zenoh_config.wait_recorders`: then they receive everything from the
+    labels on), and for a subscriber on each rig's ``wait_for`` keys (``frames``, ``labels``): publications
+    before that are lost to them.
     Publishers block rather than drop under congestion, so every frame arrives.
     Each rig's frames go out as a live source sends them (:class:`FrameBatcher`): several per message,
     none held longer than ``batch_hold_s`` of the replay's time.
@@ -65,9 +68,13 @@ async def replay(
                                                   encoding=encodings.JSON)
                    for rig in {label.rig for label in plan.labels} | set(plan.rigs)}
     try:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + wait_s
+        if recorders and (seen := await wait_recorders(session, recorders, wait_s)) < recorders:
+            raise NoSubscriberError(f"only {seen} of {recorders} recorder(s) ready within {wait_s:g} s")
         required = ([*frames_pubs.values()] if "frames" in wait_for else []) + (
             [*labels_pubs.values()] if "labels" in wait_for else [])
-        if not await wait_matched(required, wait_s):
+        if not await wait_matched(required, max(0.0, deadline - loop.time())):
             raise NoSubscriberError(f"no subscriber on {'/'.join(wait_for)} of rig(s) {plan.rigs} within {wait_s:g} s")
         for labels in plan.labels:
             labels_pubs[labels.rig].put(encode_message(labels))
@@ -82,7 +89,6 @@ async def replay(
             due = [(when, rig) for rig, batcher in batchers.items() if (when := batcher.due(batch_hold_s)) is not None]
             return min(due) if due else None
 
-        loop = asyncio.get_running_loop()
         start = loop.time()
         late = 0.0
         for count, item in enumerate(plan.items):
@@ -129,6 +135,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-for", nargs="+", choices=["frames", "labels"], default=["frames"],
                         help="keys that must have a subscriber before publishing starts (default: frames; "
                              "add labels when an evaluator must get them)")
+    parser.add_argument("--recorders", type=int, default=0, metavar="N",
+                        help="before publishing, wait for N `vmci record`s to be ready here, so that each records "
+                             "the replay whole from its labels on (default 0; within --wait)")
     add_batch_hold_argument(parser)
     add_zenoh_arguments(parser, "connects")
 
@@ -136,6 +145,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     if not args.max and not args.speed > 0:
         print("vmci replay: --speed must be positive", file=sys.stderr)
+        return 2
+    if args.recorders < 0:
+        print("vmci replay: --recorders must be 0 or more", file=sys.stderr)
         return 2
     try:
         recording = read_recording(args.recording)
@@ -153,7 +165,8 @@ def main(args: argparse.Namespace) -> int:
     session = open_session(config_from_args(args))
     try:
         summary = asyncio.run(replay(session, plan, speed=math.inf if args.max else args.speed,
-                                     wait_for=tuple(args.wait_for), wait_s=args.wait, batch_hold_s=args.batch_hold))
+                                     wait_for=tuple(args.wait_for), wait_s=args.wait, batch_hold_s=args.batch_hold,
+                                     recorders=args.recorders))
     except NoSubscriberError as error:
         print(f"vmci replay: {error}", file=sys.stderr)
         return 1

@@ -17,6 +17,7 @@ import zenoh
 
 from vmci_services.transport.session_errors import SessionOpenError, ZenohConfigError
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
+from vmci_stream.wire.keys import RECORDERS
 from vmci_stream.wire.frames import BATCH_HOLD_S
 
 
@@ -229,3 +230,47 @@ async def wait_matched(publishers: list[zenoh.Publisher], timeout_s: float) -> b
             return False
         await asyncio.sleep(0.005)
     return True
+
+
+def linked(session: zenoh.Session) -> int:
+    """How many peers and routers ``session`` has a link to. A peer session opens even when nothing answers at
+    its connect endpoints (Zenoh retries in the background); a peer's ``zenoh.open`` returns once it has tried
+    each of them, so right after it this counts what it reached."""
+    return len(list(session.info.peers_zid())) + len(list(session.info.routers_zid()))
+
+
+def connect_endpoints(config: zenoh.Config) -> str:
+    """The endpoints a configuration connects to, for a message."""
+    endpoints = json.loads(config.get_json("connect/endpoints"))
+    return ", ".join(endpoints) if isinstance(endpoints, list) and endpoints else "none"
+
+
+async def wait_recorders(session: zenoh.Session, count: int, timeout_s: float) -> int:
+    """Wait until ``count`` recorders (``vmci record``) have announced themselves to ``session``; returns how
+    many had after ``timeout_s`` if fewer.
+
+    A recorder declares its liveliness token (:data:`~vmci_stream.wire.keys.RECORDERS`) after its
+    subscriptions, and Zenoh carries one session's declarations over a link in order: once the token is
+    here, so are the subscriptions, and whatever this session publishes from then on reaches the recorder.
+    A publisher's matching status cannot tell that: it turns true with any subscriber (``vmci serve``'s),
+    while the link to a recorder that gossip names is still opening (measured: 3 ms after ``zenoh.open``,
+    long enough for a replay's labels and first frame to miss it).
+    """
+    alive: set[str] = set()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        # On a Zenoh thread; a set's add and discard are atomic under the GIL.
+        if sample.kind == zenoh.SampleKind.PUT:
+            alive.add(str(sample.key_expr))
+        else:
+            alive.discard(str(sample.key_expr))
+
+    subscriber = session.liveliness().declare_subscriber(RECORDERS, on_token, history=True)
+    try:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while len(alive) < count and loop.time() < deadline:
+            await asyncio.sleep(0.005)
+        return len(alive)
+    finally:
+        subscriber.undeclare()

@@ -50,3 +50,13 @@ def segments_key(rig: str) -> str:
 
 def metrics_key(rig: str) -> str:
     return key_for(rig, "metrics")
+
+
+RECORDERS = f"{KEY_PREFIX}/@recorder/*"
+"""The liveliness tokens of the running recorders, one per ``vmci record`` (:func:`recorder_token`). ``@recorder``
+is a verbatim chunk: no wildcard of the data keys (``vmci/*/frames``, ``vmci/**``) matches it."""
+
+
+def recorder_token(zid: str) -> str:
+    """The liveliness token a recorder with Zenoh id ``zid`` declares once its subscriptions are declared."""
+    return f"{KEY_PREFIX}/@recorder/{zid}"
