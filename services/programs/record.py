@@ -4,6 +4,13 @@ Frames, labels, end-of-stream markers, segment events, metrics and reports
 are stored on their keys' topics as JSON with schemas in the form Foxglove reads.
 The file is written chunk by chunk and flushed at least every
 ``--flush-interval`` seconds, so a crash loses at most that much.
+
+Ready: once its subscriptions are declared the recorder declares a liveliness
+token (``vmci/@recorder/<zid>``) and logs ``ready: recording ...``. Zenoh 1.x
+tells no subscriber that its declaration has reached a peer (only the
+publisher's side learns it), so a publisher that must lose nothing waits for
+the token, which travels after the subscriptions on the same links
+(``vmci replay --recorders N``, ``vmci demo --recorders N``).
 """
 
 from __future__ import annotations
@@ -13,30 +20,51 @@ import asyncio
 import contextlib
 import logging
 import signal
+import sys
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
 
 from vmci_services.transport.queues import Inbox
-from vmci_services.transport.zenoh_config import add_zenoh_arguments, config_from_args, open_session
+from vmci_services.transport.session_errors import SessionOpenError
+from vmci_services.transport.zenoh_config import (
+    add_zenoh_arguments, config_from_args, connect_endpoints, linked, open_session,
+)
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import FoxgloveChannels
+from vmci_stream.io.recording.reader import VIEW, message_counts
 from vmci_stream.io.recording.writer import RecordingWriter
-from vmci_stream.wire.published import RecordedMessage, decode_published
-from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX
+from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX, recorder_token
 from vmci_stream.wire.messages import EndOfStream
+from vmci_stream.wire.published import USUAL_CHANNEL, RecordedMessage, decode_published
 from vmci_stream.wire.rejections import PayloadError
 
 log = logging.getLogger("vmci.record")
+
+NOTHING_RECORDED = 3
+"""Exit status when no message came before the end (``--duration`` elapsed, a signal): the empty file is removed."""
+MESSAGES_LOST = 4
+"""Exit status when the recorder fell behind and dropped payloads from its queue: the file is kept, incomplete."""
+
+QUEUE_BYTES = 64 << 20
+"""Most payload bytes waiting between Zenoh's threads and the file (beside at most ``capacity`` payloads): a
+stalled disk or event loop holds about ten minutes of one 500 Hz rig's frames, then the oldest are dropped and
+counted. Zenoh's threads never wait for the recorder, so a stalled recorder holds up no publisher."""
+
+ENDING_CHANNELS = ("frames", "segments")
+"""The channels that carry ends of stream: the source's after its frames, the segmenter's after its events."""
+
+_COUNT_ORDER = (*USUAL_CHANNEL, VIEW, "other")
 
 
 class Recorder:
     """Subscribes to ``vmci/<rig>/<channel>`` for every rig pattern and channel; writes arrivals in order."""
 
     def __init__(self, session: zenoh.Session, writer: RecordingWriter, rigs: list[str],
-                 flush_interval_s: float = 1.0, capacity: int = 1 << 16,
+                 flush_interval_s: float = 1.0, capacity: int = 1 << 16, capacity_bytes: int = QUEUE_BYTES,
                  channels: tuple[str, ...] = CHANNELS, view: FoxgloveChannels | None = None) -> None:
         self.session = session
         self.writer = writer
@@ -46,18 +74,36 @@ class Recorder:
         self.channels = channels
         self.flush_interval_s = flush_interval_s
         self.capacity = capacity
+        self.capacity_bytes = capacity_bytes
         self.skipped: Counter[str] = Counter()
         self.ends: Counter[str] = Counter()
         """End-of-stream markers seen, by channel (``frames``: a replay ended; ``segments``: its events are out)."""
         self.inbox: Inbox | None = None
         self.ready = asyncio.Event()
+        """Set once the subscriptions and, after them, the recorder's liveliness token are declared."""
+
+    @property
+    def key_expressions(self) -> list[str]:
+        return [f"{KEY_PREFIX}/{rig}/{channel}" for rig in self.rigs for channel in self.channels]
+
+    def describe(self) -> str:
+        """The key expressions in short: ``vmci/*/{frames,labels}``."""
+        channels = self.channels[0] if len(self.channels) == 1 else "{" + ",".join(self.channels) + "}"
+        return ", ".join(f"{KEY_PREFIX}/{rig}/{channels}" for rig in self.rigs)
+
+    @property
+    def dropped(self) -> Counter[str]:
+        """Payloads dropped from the full queue, by key."""
+        return Counter() if self.inbox is None else self.inbox.dropped
 
     async def run(self) -> None:
         """Record until cancelled; the caller closes the writer."""
         loop = asyncio.get_running_loop()
-        self.inbox = inbox = Inbox(loop, self.capacity)
-        subscribers = [self.session.declare_subscriber(f"{KEY_PREFIX}/{rig}/{channel}", inbox.callback)
-                       for rig in self.rigs for channel in self.channels]
+        self.inbox = inbox = Inbox(loop, self.capacity, self.capacity_bytes)
+        subscribers = [self.session.declare_subscriber(key, inbox.handler()) for key in self.key_expressions]
+        # After the subscriptions: a session's declarations travel over each link in order, so a peer that has
+        # the token has the subscriptions too (what vmci replay --recorders waits for).
+        token = self.session.liveliness().declare_token(recorder_token(str(self.session.zid())))
         # Arrival stamps are perf_counter_ns (monotonic); MCAP log times are wall-clock ns.
         wall_offset = time.time_ns() - time.perf_counter_ns()
         last_flush = loop.time()
@@ -73,6 +119,7 @@ class Recorder:
                     self.writer.flush()
                     last_flush = loop.time()
         finally:
+            token.undeclare()
             for subscriber in subscribers:
                 subscriber.undeclare()
             for key, payload, arrival in inbox.drain():
@@ -96,16 +143,34 @@ class Recorder:
             return []
 
 
-async def _record_until_done(recorder: Recorder, duration_s: float | None, ends: int | None) -> None:
+async def _record_until_done(recorder: Recorder, duration_s: float | None, ends: int | None,
+                             on_ready: Callable[[], None]) -> str:
+    """Record until ``duration_s`` has elapsed, ``ends`` streams have ended or a signal came; returns which."""
     task = asyncio.create_task(recorder.run())
     loop = asyncio.get_running_loop()
     for signum in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(signum, task.cancel)
-    await recorder.ready.wait()
+    ready = asyncio.create_task(recorder.ready.wait())
+    await asyncio.wait([ready, task], return_when=asyncio.FIRST_COMPLETED)
+    if not ready.done():
+        ready.cancel()
+        if task.cancelled():
+            return "stopped by a signal before it was ready"
+        task.result()  # it failed before it was ready: its own error says why
+    on_ready()
+    stopped = "stopped by a signal"
+    ending = [channel for channel in ENDING_CHANNELS if channel in recorder.channels]
 
     async def watch() -> None:
+        nonlocal stopped
         deadline = None if duration_s is None else loop.time() + duration_s
-        while (deadline is None or loop.time() < deadline) and (ends is None or recorder.ends["segments"] < ends):
+        while True:
+            if deadline is not None and loop.time() >= deadline:
+                stopped = f"its --duration of {duration_s:g} s elapsed"
+                break
+            if ends is not None and all(recorder.ends[channel] >= ends for channel in ending):
+                stopped = f"{ends} stream(s) ended on {' and '.join(ending)}"
+                break
             await asyncio.sleep(0.05)
         task.cancel()
 
@@ -113,9 +178,41 @@ async def _record_until_done(recorder: Recorder, duration_s: float | None, ends:
     with contextlib.suppress(asyncio.CancelledError):
         await task
     watcher.cancel()
+    return stopped
+
+
+def finish(recorder: Recorder, path: Path, stopped: str) -> int:
+    """Say what the closed file holds, counted as an MCAP reader counts it, and return the exit status:
+    0, :data:`NOTHING_RECORDED` (the file is removed) or :data:`MESSAGES_LOST`."""
+    skipped = sum(recorder.skipped.values())
+    skipped_text = f", {skipped} payload(s) skipped {dict(recorder.skipped)}" if skipped else ""
+    if not recorder.writer.messages_written:
+        # A file with no message is no recording: removed, so that nothing mistakes it for one.
+        path.unlink(missing_ok=True)
+        print(f"vmci record: nothing received on {recorder.describe()} before the end ({stopped}{skipped_text}); "
+              f"{path} removed", file=sys.stderr)
+        return NOTHING_RECORDED
+    counts = message_counts(path)
+    kinds = ", ".join(f"{counts[kind]} {kind}" for kind in _COUNT_ORDER if counts[kind])
+    dropped = sum(recorder.dropped.values())
+    dropped_text = f", {dropped} payload(s) dropped {dict(recorder.dropped)}" if dropped else ""
+    print(f"{path}: {counts.total()} messages ({kinds}){skipped_text}{dropped_text}", flush=True)
+    if dropped:
+        print(f"vmci record: the recorder fell behind and dropped {dropped} payload(s) from its queue ({stopped}); "
+              f"{path} is incomplete", file=sys.stderr)
+        return MESSAGES_LOST
+    return 0
+
+
+EPILOG = (f"Logs 'ready: recording ...' on stderr (at the default log level) once a publisher that starts "
+          f"afterwards and waits for it (vmci replay --recorders 1) loses nothing. Exit status: 0 recorded; "
+          f"1 the Zenoh session failed, or nothing to connect to (unless it only listens: --listen without "
+          f"--connect); 2 bad usage; {NOTHING_RECORDED} nothing received before the end (the empty file is removed); "
+          f"{MESSAGES_LOST} the recorder fell behind and dropped payloads (the file is kept, incomplete).")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.epilog = EPILOG
     parser.add_argument("-o", "--output", type=Path, required=True, help="MCAP file to write")
     parser.add_argument("--rig", action="append", metavar="RIG",
                         help="rig name or key-expression chunk, repeatable (default: every rig, '*')")
@@ -124,7 +221,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "without the high-rate frames")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: at Ctrl-C)")
     parser.add_argument("--ends", type=int, metavar="N",
-                        help="stop once N streams have ended on the segments keys (their last events are in)")
+                        help="stop once N streams have ended on each recorded channel that carries ends of stream: "
+                             "frames (the source's, after its last frame) and segments (the segmenter's, after its "
+                             "last events)")
     parser.add_argument("--flush-interval", type=float, default=1.0, metavar="S",
                         help="longest time a message waits in memory before it is on disk (default 1 s)")
     parser.add_argument("--json-only", action="store_true",
@@ -135,19 +234,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    session = open_session(config_from_args(args))
+    channels = tuple(args.channel or CHANNELS)
+    if args.ends is not None and not set(ENDING_CHANNELS) & set(channels):
+        print("vmci record: --ends needs the frames or the segments channel (only they carry ends of stream)",
+              file=sys.stderr)
+        return 2
+    if args.duration is not None and not args.duration > 0:
+        print("vmci record: --duration must be positive", file=sys.stderr)
+        return 2
+    config = config_from_args(args)
+    session = open_session(config)
+    links = linked(session)
+    # Given --listen and no --connect, it waits for publishers to connect to it; otherwise a peer must be there.
+    if not links and not (args.listen is not None and args.connect is None):
+        session.close()
+        raise SessionOpenError(f"nothing to connect to: no peer or router at {connect_endpoints(config)}")
     writer = RecordingWriter(args.output, chunk_bytes=args.chunk_bytes)
     view = None if args.json_only or not foxglove_channels.available() else FoxgloveChannels(writer)
-    recorder = Recorder(session, writer, args.rig or ["*"], args.flush_interval,
-                        channels=tuple(args.channel or CHANNELS), view=view)
+    recorder = Recorder(session, writer, args.rig or ["*"], args.flush_interval, channels=channels, view=view)
+
+    def announce() -> None:
+        where = (f"linked to {links} peer(s) or router(s)" if links
+                 else f"listening on {', '.join(args.listen)} for publishers")
+        log.info("ready: recording %s into %s; %s (vmci replay --recorders 1 waits for this)",
+                 recorder.describe(), args.output, where)
+
     try:
-        asyncio.run(_record_until_done(recorder, args.duration, args.ends))
+        stopped = asyncio.run(_record_until_done(recorder, args.duration, args.ends, announce))
     finally:
         writer.close()
         session.close()
-    assert recorder.inbox is not None
-    dropped = sum(recorder.inbox.dropped.values())
-    print(f"{args.output}: {writer.messages_written} messages"
-          f"{f', {dropped} dropped (recorder too slow)' if dropped else ''}"
-          f"{f', skipped {dict(recorder.skipped)}' if recorder.skipped else ''}")
-    return 0
+    return finish(recorder, args.output, stopped)

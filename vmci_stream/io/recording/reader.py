@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,7 +12,7 @@ from typing import BinaryIO
 import msgspec
 import zstandard
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader
+from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Channel, Schema
 
 from vmci_stream.errors import FileFormatError
@@ -146,3 +147,31 @@ def read_recording(path: str | Path, topics: Iterable[str] | None = None) -> Rec
 def _not_mcap(path: Path) -> bool:
     with path.open("rb") as stream:
         return stream.read(8) != b"\x89MCAP0\r\n"
+
+
+VIEW = "view"
+"""What :func:`message_counts` calls the messages of the channels for people to look at."""
+
+
+def message_counts(path: str | Path) -> Counter[str]:
+    """How many messages a finished MCAP file holds, by vmci kind (``frame``, ``labels``, ...; :data:`VIEW` for
+    the channels for people to look at, ``other`` for any other), as an MCAP reader counts them: from the
+    statistics in the file's summary, without reading the messages. FileFormatError for a file without them (one
+    cut short: :func:`read_recording` reads what it holds)."""
+    path = Path(path)
+    try:
+        with path.open("rb") as stream:
+            summary = make_reader(stream).get_summary()
+    except (OSError, McapError, struct.error, ValueError) as error:
+        raise FileFormatError(path, f"cannot read its summary: {error}") from None
+    if summary is None or summary.statistics is None:
+        raise FileFormatError(path, "no summary statistics (not a finished recording)")
+    counts: Counter[str] = Counter()
+    for channel_id, count in summary.statistics.channel_message_counts.items():
+        channel = summary.channels[channel_id]
+        schema = summary.schemas.get(channel.schema_id)
+        kind = _kind_of(schema, channel)
+        if kind is None:
+            kind = VIEW if schema is not None and schema.name.startswith(VIEW_SCHEMA_PREFIXES) else "other"
+        counts[kind] += count
+    return counts
