@@ -1,10 +1,11 @@
 """``vmci demo``: replayer, segmenter and evaluator together over loopback Zenoh, scores and latency printed.
 
 Three Zenoh sessions in one process, as three services would be: the
-segmenter listens on a free loopback port, the replayer and the evaluator
+segmenter listens on ``--listen`` (default: a free loopback port), the replayer and the evaluator
 connect to it (and find each other by gossip); multicast scouting is off. Replays the embedded recording
 (``recordings/default.mcap``, 75 s at 500 Hz, simulated and labelled) or the
-given ones, one after the other.
+given ones, one after the other. The first line printed names the endpoint, so that ``vmci record`` and
+``vmci view`` can connect to it; with ``--recorders N`` the replay waits for N recorders to be ready.
 """
 
 from __future__ import annotations
@@ -16,14 +17,15 @@ import json
 import logging
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
 
 from vmci_services.programs.evaluator import LiveEvaluationResult, run_live_evaluation
-from vmci_services.programs.replay import ReplaySummary, replay
+from vmci_services.programs.replay import NoSubscriberError, ReplaySummary, replay
 from vmci_services.programs.serve import SegmenterService
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, open_session, session_config
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording.reader import DEFAULT_RECORDING, read_recording
 from vmci_stream.io.recording.replay import ReplayPlan, replay_plan
@@ -33,20 +35,29 @@ from vmci_stream.service.percentiles import percentiles
 log = logging.getLogger("vmci.demo")
 LOG_LEVEL = "warning"
 """The demo prints its own summary: the services' info lines would bury it."""
+ATTACH_WAIT_S = 120.0
+"""How long the replay waits for ``--recorders``: time for a person to start them."""
 
 
 async def run_demo(plans: list[ReplayPlan], *, speed: float, output_dir: Path | None,
                    config: ServiceConfig | None = None, timeout_s: float | None = None,
+                   endpoint: str | None = None, recorders: int = 0,
+                   on_listening: Callable[[str], None] = lambda endpoint: None,
                    ) -> tuple[LiveEvaluationResult, SegmenterService, list[ReplaySummary]]:
     """Segment and score ``plans`` over loopback Zenoh; returns the evaluation, the service and the replays.
 
-    The evaluation stops after ``timeout_s`` (default: a minute more than twice the recordings' duration);
-    the result's ``awaiting`` then names what it still waited for."""
-    endpoint = free_loopback_endpoint()
+    The segmenter listens on ``endpoint`` (default: a free loopback port; ``on_listening`` gets it once the
+    session listens, so that whoever it tells can connect at once); the replay first waits up to
+    ``ATTACH_WAIT_S`` for ``recorders`` recorders to be ready. The evaluation stops after ``timeout_s``
+    (default: a minute more than twice the recordings' duration, plus that wait); the result's ``awaiting``
+    then names what it still waited for."""
+    endpoint = endpoint or free_loopback_endpoint()
     config = (config or ServiceConfig()).replace(zenoh=ZenohSettings(listen=[endpoint], connect=[]))
-    sessions = [zenoh.open(session_config([endpoint], [], timestamping=True)),
-                zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint])),
-                zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))]
+    # The listening session first, and as every program opens one: an endpoint in use is one line and exit 1.
+    sessions = [open_session(session_config([endpoint], [], timestamping=True))]
+    on_listening(endpoint)
+    sessions += [zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint])),
+                 zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))]
     segmenter_session, replay_session, evaluator_session = sessions
     service = SegmenterService(segmenter_session, config)
     service_task = asyncio.create_task(service.run())
@@ -56,12 +67,14 @@ async def run_demo(plans: list[ReplayPlan], *, speed: float, output_dir: Path | 
     evaluation = asyncio.create_task(run_live_evaluation(
         evaluator_session, demos=demos, ready=evaluator_ready, output_dir=output_dir,
         hand_marker=config.hand_marker, sample_rate_hz=config.segmenter.rate_hz,
-        timeout_s=timeout_s or 60.0 + 2 * (duration / speed if math.isfinite(speed) else duration)))
+        timeout_s=timeout_s or 60.0 + 2 * (duration / speed if math.isfinite(speed) else duration)
+        + (ATTACH_WAIT_S if recorders else 0.0)))
     replays = []
     try:
         await asyncio.wait_for(asyncio.gather(service.ready.wait(), evaluator_ready.wait()), 30)
         for plan in plans:
-            replays.append(await replay(replay_session, plan, speed=speed, wait_for=("frames", "labels")))
+            replays.append(await replay(replay_session, plan, speed=speed, wait_for=("frames", "labels"),
+                                        recorders=recorders, wait_s=ATTACH_WAIT_S if recorders else 10.0))
         result = await evaluation
     finally:
         evaluation.cancel()
@@ -85,6 +98,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, metavar="S",
                         help="give up after S seconds, naming what was still awaited (default: a minute more than "
                              "twice the recordings' duration)")
+    parser.add_argument("--listen", metavar="ENDPOINT",
+                        help="where the segmenter listens, for vmci record and vmci view to connect to (default: a "
+                             "free loopback port; printed first)")
+    parser.add_argument("--recorders", type=int, default=0, metavar="N",
+                        help=f"wait up to {ATTACH_WAIT_S:g} s for N `vmci record --connect ENDPOINT`s to be ready "
+                             f"before replaying, so that each records the whole demo (default 0)")
 
 
 def _print_summary(result: LiveEvaluationResult, service: SegmenterService, replays: list[ReplaySummary],
@@ -139,10 +158,25 @@ def main(args: argparse.Namespace) -> int:
     if not any(plan.frames for plan in plans):
         print("vmci demo: no frames to replay", file=sys.stderr)
         return 2
-    print(f"replaying {sum(p.frames for p in plans)} frames of {len(plans)} recording(s) over loopback Zenoh"
-          f"{' as fast as possible' if math.isinf(speed) else f' at {speed:g}x the recorded pace'} ...", flush=True)
-    result, service, replays = asyncio.run(run_demo(plans, speed=speed, output_dir=args.output,
-                                                    timeout_s=args.timeout))
+    if args.recorders < 0:
+        print("vmci demo: --recorders must be 0 or more", file=sys.stderr)
+        return 2
+
+    def announce(endpoint: str) -> None:
+        print(f"demo: Zenoh listening on {endpoint} (vmci record --connect {endpoint} -o demo.mcap; "
+              f"vmci view --connect {endpoint})", flush=True)
+        waiting = f", once {args.recorders} recorder(s) are ready" if args.recorders else ""
+        print(f"replaying {sum(p.frames for p in plans)} frames of {len(plans)} recording(s) over loopback Zenoh"
+              f"{' as fast as possible' if math.isinf(speed) else f' at {speed:g}x the recorded pace'}{waiting} ...",
+              flush=True)
+
+    try:
+        result, service, replays = asyncio.run(run_demo(plans, speed=speed, output_dir=args.output,
+                                                        timeout_s=args.timeout, endpoint=args.listen,
+                                                        recorders=args.recorders, on_listening=announce))
+    except NoSubscriberError as error:
+        print(f"vmci demo: {error}", file=sys.stderr)
+        return 1
     holes = sum(plan.frame_number_holes for plan in plans)
     if args.json:
         print(json.dumps(result.summary(), indent=1))
