@@ -29,6 +29,7 @@ import zenoh
 from vmci_services.transport.zenoh_config import (
     ANY_LOOPBACK_PORT,
     free_loopback_endpoint,
+    is_matched,
     session_config,
     wait_listening,
 )
@@ -228,7 +229,7 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
         session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
         watch = _Watch(session)
         publisher = session.declare_publisher(frames_key(DRILL_RIG), congestion_control=zenoh.CongestionControl.BLOCK)
-        watch.wait(lambda: bool(publisher.matching_status.matching),  # type: ignore[attr-defined]  # stub: bool; it is a MatchingStatus
+        watch.wait(lambda: is_matched(publisher),
                    "the service's subscription to the good rig's frames", alive)
         last_frame_number = [0]
         attack = _Attack(endpoint, service.pid, last_frame_number)

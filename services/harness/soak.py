@@ -33,6 +33,7 @@ from vmci_services.transport import encodings
 from vmci_services.transport.zenoh_config import (
     ANY_LOOPBACK_PORT,
     free_loopback_endpoint,
+    is_matched,
     session_config,
     wait_listening,
 )
@@ -150,7 +151,7 @@ class Processes:
 
 def wait_matched(publisher: zenoh.Publisher, processes: Processes, what: str) -> None:
     deadline = time.monotonic() + START_S
-    while not publisher.matching_status.matching:  # type: ignore[attr-defined]  # stub: bool; it is a MatchingStatus
+    while not is_matched(publisher):
         processes.check_alive(tuple(processes.started))
         if time.monotonic() > deadline:
             raise SoakError(f"no {what} subscribed within {START_S:g} s")

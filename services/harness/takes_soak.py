@@ -13,6 +13,7 @@ metrics this process saw, and each take's events are compared with the offline p
 
 from __future__ import annotations
 
+import asyncio
 import json
 import signal
 import statistics
@@ -30,13 +31,14 @@ import msgspec
 import zenoh
 
 from vmci_services.harness.foxglove_client import FoxgloveWatcher, Where
-from vmci_services.harness.soak import STALL_S, START_S, Processes, SoakError, wait_matched
+from vmci_services.harness.soak import STALL_S, START_S, Processes, SoakError
 from vmci_services.transport import encodings
 from vmci_services.transport.zenoh_config import (
     ANY_LOOPBACK_PORT,
     free_loopback_endpoint,
     session_config,
     wait_listening,
+    wait_recorders,
 )
 from vmci_stream.bench.soak import compare_events, rss_bytes
 from vmci_stream.bench.takes import (
@@ -408,11 +410,12 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
 
 
 def _wait_subscribed(session: zenoh.Session, processes: Processes) -> None:
-    """Until the recorder's subscriptions reach this process: a probe publisher on a labels key, which only the
-    recorder takes (the viewer is waited for by its WebSocket, :func:`_connect`)."""
-    probe = session.declare_publisher(labels_key("probe"))
-    wait_matched(probe, processes, "recorder")
-    probe.undeclare()
+    """Until the recorder's subscriptions reach this process: its liveliness token follows them on the link, so
+    once this session has it, nothing the sources publish can miss the recorder (the viewer is waited for by its
+    WebSocket, :func:`_connect`)."""
+    if asyncio.run(wait_recorders(session, 1, START_S)) < 1:
+        processes.check_alive(("recorder",))
+        raise SoakError(f"the recorder did not announce itself within {START_S:g} s: {processes.log_tail('recorder')}")
 
 
 def _connect(watcher: FoxgloveWatcher, processes: Processes) -> None:

@@ -31,7 +31,11 @@ import zenoh
 from vmci_services.transport.queues import Inbox
 from vmci_services.transport.session_errors import SessionOpenError
 from vmci_services.transport.zenoh_config import (
-    add_zenoh_arguments, config_from_args, connect_endpoints, linked, open_session,
+    add_zenoh_arguments,
+    config_from_args,
+    connect_endpoints,
+    linked,
+    open_session,
 )
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import FoxgloveChannels

@@ -14,7 +14,12 @@ import zenoh
 
 from vmci_services.transport import encodings
 from vmci_services.transport.zenoh_config import (
-    add_batch_hold_argument, add_zenoh_arguments, config_from_args, open_session, wait_matched, wait_recorders,
+    add_batch_hold_argument,
+    add_zenoh_arguments,
+    config_from_args,
+    open_session,
+    wait_matched,
+    wait_recorders,
 )
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording.reader import read_recording

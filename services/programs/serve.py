@@ -28,6 +28,7 @@ from vmci_services.transport.queues import FrameQueue
 from vmci_services.transport.zenoh_config import (
     add_zenoh_arguments,
     given_options,
+    is_matched,
     open_session,
     session_config,
     zenoh_config_path,
@@ -58,11 +59,6 @@ MATCH_GRACE_S = 2.0
 """How long a new rig's events wait for a subscriber to match before they are published anyway."""
 
 
-def _matched(publisher: zenoh.Publisher) -> bool:
-    """Whether a subscriber matches ``publisher`` now."""
-    return publisher.matching_status.matching  # type: ignore[attr-defined]  # stub: bool; it is a MatchingStatus
-
-
 class EventOutput:
     """A rig's segments publisher that holds events until a subscriber has matched.
 
@@ -82,14 +78,14 @@ class EventOutput:
         return bool(self._pending)
 
     def put(self, payload: bytes, now: float) -> None:
-        if not self._pending and _matched(self.publisher):
+        if not self._pending and is_matched(self.publisher):
             self.publisher.put(payload)
             return
         self._pending.append(payload)
         self.flush(now)
 
     def flush(self, now: float) -> None:
-        if self._pending and (_matched(self.publisher) or now - self._declared > MATCH_GRACE_S):
+        if self._pending and (is_matched(self.publisher) or now - self._declared > MATCH_GRACE_S):
             for payload in self._pending:
                 self.publisher.put(payload)
             self._pending.clear()

@@ -13,7 +13,6 @@ import zenoh
 
 from vmci_stream.wire.frames import MAX_PAYLOAD_BYTES
 
-
 POLL_S = 0.001
 """How long the loop sleeps, in polling mode, when it found the queue empty: frames wait at most about this
 long (the event loop's timers have millisecond resolution)."""

@@ -17,9 +17,8 @@ import zenoh
 
 from vmci_services.transport.session_errors import SessionOpenError, ZenohConfigError
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
-from vmci_stream.wire.keys import RECORDERS
 from vmci_stream.wire.frames import BATCH_HOLD_S
-
+from vmci_stream.wire.keys import RECORDERS
 
 ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
 """The environment variable Zenoh's own tools read a configuration file's path from; every vmci program
@@ -228,11 +227,16 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
                           zenoh_config=zenoh_config_path(args.zenoh_config), explicit=given_options(args))
 
 
+def is_matched(publisher: zenoh.Publisher) -> bool:
+    """Whether a subscriber matches ``publisher`` now."""
+    return publisher.matching_status.matching  # type: ignore[attr-defined]  # stub: bool; it is a MatchingStatus
+
+
 async def wait_matched(publishers: list[zenoh.Publisher], timeout_s: float) -> bool:
     """Wait until every publisher has a subscriber: what is published before that is lost."""
     loop = asyncio.get_running_loop()
     deadline = loop.time() + timeout_s
-    while not all(publisher.matching_status.matching for publisher in publishers):
+    while not all(is_matched(publisher) for publisher in publishers):
         if loop.time() >= deadline:
             return False
         await asyncio.sleep(0.005)
