@@ -6,8 +6,8 @@ import argparse
 import asyncio
 import logging
 import math
+import threading
 import time
-from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +15,7 @@ import pytest
 import zenoh
 
 from foxglove_reading import assert_foxglove_reads
-from service_helpers import running, until
+from service_helpers import LoopbackSessions, running, subscribed, until
 from vmci_services.cli import main as vmci
 from vmci_services.programs.evaluator import run_live_evaluation
 from vmci_services.programs.record import Recorder
@@ -23,7 +23,6 @@ from vmci_services.programs.replay import replay
 from vmci_services.programs.serve import SegmenterService, config_with_overrides
 from vmci_services.programs.serve import add_arguments as add_serve_arguments
 from vmci_services.programs.serve import main as serve_main
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
 from vmci_stream.evaluation.demos import evaluate_demo, evaluate_demos
 from vmci_stream.evaluation.plot import hand_speed
 from vmci_stream.evaluation.scoring import inner
@@ -41,33 +40,14 @@ from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, decode
 DEMOS = [f"subject1_run{r}" for r in range(1, 10)] + [f"subject2_run{r}" for r in range(1, 7)]
 
 
-@pytest.fixture
-def endpoint() -> str:
-    return free_loopback_endpoint()
-
-
-@pytest.fixture
-def open_session() -> Iterator[Callable[..., zenoh.Session]]:
-    opened: list[zenoh.Session] = []
-
-    def open_(listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Session:
-        session = zenoh.open(session_config(listen or [ANY_LOOPBACK_PORT], connect or [], timestamping=True))
-        opened.append(session)
-        return session
-
-    yield open_
-    for session in opened:
-        session.close()
-
-
 class Sink:
-    """Every message on ``vmci/*/segments`` and ``vmci/*/metrics``, in arrival order."""
+    """Every message on the segments and metrics keys of ``rigs`` (key-expression chunks), in arrival order."""
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, *rigs: str) -> None:
         self.messages: list[object] = []
         self._loop = asyncio.get_running_loop()
-        self._subscribers = [session.declare_subscriber(key, self._callback)
-                             for key in ("vmci/*/segments", "vmci/*/metrics")]
+        self._subscribers = [session.declare_subscriber(f"vmci/{rig}/{channel}", self._callback)
+                             for rig in rigs or ("*",) for channel in ("segments", "metrics")]
 
     def _callback(self, sample: zenoh.Sample) -> None:
         message = decode_message(sample.payload.to_bytes())
@@ -103,16 +83,22 @@ def imported(dataset_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dic
 
 
 async def test_every_shared_demo_through_zenoh_gives_the_change_points_of_the_tsv(
-    dataset_dir: Path, imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session]
+    dataset_dir: Path, imported: dict[str, Path], endpoint: str, sessions: LoopbackSessions
 ) -> None:
-    service = SegmenterService(open_session([endpoint]), ServiceConfig(queue_capacity=1 << 16))
-    client = open_session(connect=[endpoint])
-    sink = Sink(client)
+    # The service and the sink name their rigs, the evaluator takes every rig: probe keys of another rig match
+    # the evaluator's subscriptions alone, and tell when they have reached the replayer and the service.
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(rigs=["left", "right"], queue_capacity=1 << 16))
+    client = sessions(connect=[endpoint])
+    sink = Sink(client, "left", "right")
     evaluator_ready = asyncio.Event()
-    evaluation = asyncio.create_task(run_live_evaluation(open_session(connect=[endpoint]), demos=len(DEMOS),
-                                                         ready=evaluator_ready, timeout_s=180))
     async with running(service):
+        for rig in ("left", "right"):  # the service's subscriptions: nobody else takes frames yet
+            await subscribed(client, f"vmci/{rig}/frames")
+        evaluation = asyncio.create_task(run_live_evaluation(sessions(connect=[endpoint]), demos=len(DEMOS),
+                                                             ready=evaluator_ready, timeout_s=180))
         await asyncio.wait_for(evaluator_ready.wait(), 10)
+        await subscribed(client, "vmci/probe/frames")
+        await subscribed(service.session, "vmci/probe/segments")
         # Two rigs at once, each with its own segmenter state: demos alternate between them.
         async def replay_all(rig: str, demos: list[str]) -> None:
             for demo in demos:
@@ -165,11 +151,11 @@ def test_holes_in_the_frame_numbers_are_counted_as_dropped_except_rejected_frame
 
 
 async def test_bad_payloads_are_counted_by_kind_logged_once_and_the_service_keeps_running(
-    endpoint: str, open_session: Callable[..., zenoh.Session], caplog: pytest.LogCaptureFixture
+    endpoint: str, sessions: LoopbackSessions, caplog: pytest.LogCaptureFixture
 ) -> None:
     caplog.set_level(logging.WARNING, logger="vmci.serve")
-    service = SegmenterService(open_session([endpoint]), ServiceConfig(metrics_interval_s=0.1))
-    client = open_session(connect=[endpoint])
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1))
+    client = sessions(connect=[endpoint])
     sink = Sink(client)
     good = frame_payload("bad", 0)
     bad = {
@@ -205,37 +191,55 @@ async def test_bad_payloads_are_counted_by_kind_logged_once_and_the_service_keep
 
 
 async def test_full_queue_drops_the_oldest_and_counts_it(
-    endpoint: str, open_session: Callable[..., zenoh.Session]
+    endpoint: str, sessions: LoopbackSessions
 ) -> None:
-    service = SegmenterService(open_session([endpoint]), ServiceConfig(queue_capacity=50, metrics_interval_s=0.1))
-    client = open_session(connect=[endpoint])
+    """A queue of 50 that 300 frames reach while the loop is busy keeps the newest 50 and counts 250 dropped;
+    the time the kept ones waited in the queue is in their latency (it counts from Zenoh's reception stamp)."""
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(queue_capacity=50, metrics_interval_s=0.1))
+    client = sessions(connect=[endpoint])
     sink = Sink(client)
+    delivered = threading.Event()
+    delivered_ns: list[int] = []
+
+    def on_delivered(_sample: zenoh.Sample) -> None:
+        delivered_ns.append(time.perf_counter_ns())
+        delivered.set()
+
+    # On the service's own session: a sample on it is delivered after every sample that came before it on the
+    # same link at the same priority, so once it is here the 300 frames are in the service's ring channel.
+    marker = service.session.declare_subscriber("test/busy/delivered", on_delivered)
     async with running(service):
         publisher = client.declare_publisher("vmci/busy/frames", congestion_control=zenoh.CongestionControl.BLOCK)
         await until(lambda: publisher.matching_status.matching)
+        await subscribed(client, "test/busy/delivered")
         publisher.put(frame_payload("busy", 0))
         await until(lambda: bool(sink.metrics("busy")))
-        # Occupy the event loop as a slow segmenter would, while Zenoh keeps delivering.
+        # Occupy the event loop as a slow segmenter would, while Zenoh keeps delivering (on its own threads).
         for i in range(1, 301):
             publisher.put(frame_payload("busy", i))
-        time.sleep(1.0)
+        client.put("test/busy/delivered", b"", congestion_control=zenoh.CongestionControl.BLOCK)
+        assert delivered.wait(30), "the 300 frames did not reach the service's session within 30 s"
+        time.sleep(0.5)  # the slow segmenter's turn goes on, with the kept frames queued: not a wait for anything
+        held_ms = (time.perf_counter_ns() - delivered_ns[0]) / 1e6
         await until(lambda: bool(sink.metrics("busy")) and sink.metrics("busy")[-1].dropped == 250)
         await until(lambda: sink.metrics("busy")[-1].frames_in == 51)
         publisher.undeclare()
+    marker.undeclare()
     last = sink.metrics("busy")[-1]
     assert (last.frames_in, last.dropped, last.queue_capacity) == (51, 250, 50)
     assert service.streams["busy"].rejected == {}  # only the newest 50 were kept, still in order
-    # Arrival is Zenoh's reception stamp, so the second the kept frames sat in the queue is in their latency.
+    # Arrival is Zenoh's reception stamp (every kept frame had it before the marker came), so the time the loop
+    # stayed busy after the marker is in their latency: counted from when the loop took them, it would be ~0.
     assert service.queue is not None and service.queue.unstamped == 0
-    assert max(m.frame_latency_ms.max or 0.0 for m in sink.metrics("busy")) > 900.0
+    assert max(m.frame_latency_ms.max or 0.0 for m in sink.metrics("busy")) >= held_ms - 1.0
 
 
 async def test_only_configured_rigs_are_segmented_each_with_its_own_state(
-    imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session]
+    imported: dict[str, Path], endpoint: str, sessions: LoopbackSessions
 ) -> None:
     config = ServiceConfig(rigs=["lab-$*"], metrics_interval_s=0.2)
-    service = SegmenterService(open_session([endpoint]), config)
-    client = open_session(connect=[endpoint])
+    service = SegmenterService(sessions([endpoint]), config)
+    client = sessions(connect=[endpoint])
     sink = Sink(client)
     plan = replay_plan(read_recording(imported["subject2_run3"]), rig="lab-a")
     other = replay_plan(read_recording(imported["subject2_run3"]), rig="office")
@@ -248,23 +252,32 @@ async def test_only_configured_rigs_are_segmented_each_with_its_own_state(
 
 
 async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
-    imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session], tmp_path: Path
+    imported: dict[str, Path], endpoint: str, sessions: LoopbackSessions, tmp_path: Path
 ) -> None:
-    service = SegmenterService(open_session([endpoint]), ServiceConfig(metrics_interval_s=0.2))
-    client = open_session(connect=[endpoint])
-    sink = Sink(client)
+    # The service and the sink name their rig, the recorder takes every rig ("*"): a probe key of another rig
+    # then matches the recorder's subscriptions alone, and tells when each has reached the session it must.
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(rigs=["rig1"], metrics_interval_s=0.2))
+    client = sessions(connect=[endpoint])
+    sink = Sink(client, "rig1")
     output = tmp_path / "live.mcap"
     writer = RecordingWriter(output, chunk_bytes=16 * 1024)
-    recorder = Recorder(open_session(connect=[endpoint]), writer, ["*"], flush_interval_s=0.2,
+    recorder = Recorder(sessions(connect=[endpoint]), writer, ["*"], flush_interval_s=0.2,
                         view=FoxgloveChannels(writer))
     source = read_recording(imported["subject2_run1"])
     async with running(service), running(recorder):
-        await asyncio.sleep(0.3)  # let the recorder's subscriptions reach the replayer's session
+        for session, channels in ((client, ("frames", "labels")), (service.session, ("segments", "metrics"))):
+            for channel in channels:
+                await subscribed(session, f"vmci/probe/{channel}")
         await replay(client, replay_plan(source), speed=20.0, wait_for=("frames", "labels"))
         await until(lambda: len(sink.ends()) == 1)
         await until(lambda: any(m.events_published == len(sink.events("rig1")) for m in sink.metrics("rig1")))
-        await asyncio.sleep(0.3)
+        # Each end comes after everything published before it on the same session: the replayer's frames and
+        # labels, the service's events and metrics.
+        await until(lambda: recorder.ends["frames"] == 1 and recorder.ends["segments"] == 1,
+                    what="the recorder to have both ends of stream (frames and segments)")
     writer.close()
+    end_at = next(i for i, m in enumerate(sink.messages) if isinstance(m, EndOfStream))
+    assert any(isinstance(m, Metrics) for m in sink.messages[:end_at]), "no metrics went out before the end"
     recorded = read_recording(output)
     assert not recorded.truncated and recorded.skipped == 0
     assert_foxglove_reads(output, {"vmci/rig1/frames", "vmci/rig1/labels", "vmci/rig1/segments", "vmci/rig1/metrics",
@@ -313,22 +326,29 @@ def test_hand_speed_is_finite_where_the_marker_is_seen() -> None:
 
 
 async def test_every_publication_names_its_encoding(
-    imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session]
+    imported: dict[str, Path], endpoint: str, sessions: LoopbackSessions
 ) -> None:
     """Frames go out as ``application/vnd.vmci.vmf1``, every JSON message as ``application/json``: a receiver
     can tell them apart without looking at the bytes."""
-    service = SegmenterService(open_session([endpoint]), ServiceConfig(metrics_interval_s=0.2))
-    client = open_session(connect=[endpoint])
-    sink = Sink(client)
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(rigs=["rig1"], metrics_interval_s=0.2))
+    client = sessions(connect=[endpoint])
+    sink = Sink(client, "rig1")
     loop = asyncio.get_running_loop()
     seen: list[tuple[str, str, bytes]] = []
-    watcher = client.declare_subscriber("vmci/**", lambda sample: loop.call_soon_threadsafe(
-        seen.append, (str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes()[:4])))
     ready = asyncio.Event()
-    evaluation = asyncio.create_task(run_live_evaluation(open_session(connect=[endpoint]), demos=1, ready=ready,
-                                                         timeout_s=60))
+    evaluator_session = sessions(connect=[endpoint])
     async with running(service):
+        # The watcher below is on the replayer's own session and takes every key: the replay's wait for its
+        # subscribers would end at once. So first the others, each on a probe key only it covers.
+        await subscribed(client, "vmci/rig1/frames")  # the service's: nobody else takes frames yet
+        evaluation = asyncio.create_task(run_live_evaluation(evaluator_session, demos=1, ready=ready, timeout_s=60))
         await asyncio.wait_for(ready.wait(), 10)
+        for session, channel in ((client, "frames"), (client, "labels"), (service.session, "segments")):
+            await subscribed(session, f"vmci/probe/{channel}")  # the evaluator's, on every rig
+        watcher = client.declare_subscriber("vmci/**", lambda sample: loop.call_soon_threadsafe(
+            seen.append, (str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes()[:4])))
+        for session in (service.session, evaluator_session):  # the watcher's: what they publish reaches it
+            await subscribed(session, "vmci/probe/report")
         await replay(client, replay_plan(read_recording(imported["subject2_run1"])), speed=math.inf,
                      wait_for=("frames", "labels"))
         await until(lambda: len(sink.ends()) == 1 and bool(sink.metrics("rig1")))
@@ -347,7 +367,7 @@ async def test_every_publication_names_its_encoding(
 
 
 async def test_with_ros2_on_every_event_also_goes_out_as_a_cdr_string_a_ros2_subscriber_decodes(
-    imported: dict[str, Path], endpoint: str, open_session: Callable[..., zenoh.Session]
+    imported: dict[str, Path], endpoint: str, sessions: LoopbackSessions
 ) -> None:
     """Decoded with rosbags' CDR deserializer and its ROS 2 type store, as a ROS 2 node behind
     zenoh-bridge-ros2dds would receive them; each holds the event that went out on the JSON key."""
@@ -356,8 +376,8 @@ async def test_with_ros2_on_every_event_also_goes_out_as_a_cdr_string_a_ros2_sub
     from vmci_stream.wire.ros2 import ROS2_KEY, ROS2_TYPE
 
     typestore = get_typestore(Stores.ROS2_HUMBLE)
-    service = SegmenterService(open_session([endpoint]), ServiceConfig(), ros2=True)
-    client = open_session(connect=[endpoint])
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(), ros2=True)
+    client = sessions(connect=[endpoint])
     sink = Sink(client)
     loop = asyncio.get_running_loop()
     ros: list[tuple[str, bytes]] = []
@@ -365,6 +385,7 @@ async def test_with_ros2_on_every_event_also_goes_out_as_a_cdr_string_a_ros2_sub
         ros.append, (str(sample.encoding), sample.payload.to_bytes())))
     started_ns = time.time_ns()
     async with running(service):
+        await subscribed(service.session, ROS2_KEY)  # its events are not held for a subscriber, as segments are
         await replay(client, replay_plan(read_recording(imported["subject2_run1"])), speed=math.inf)
         await until(lambda: len(sink.ends()) == 1)
         await until(lambda: len(ros) == len(sink.events("rig1")))
