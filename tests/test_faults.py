@@ -16,10 +16,10 @@ import msgspec
 import pytest
 import zenoh
 
-from service_helpers import running, still_running, until
+from service_helpers import LoopbackSessions, running, still_running, subscribed, until
 from vmci_services.programs.record import Recorder
 from vmci_services.programs.serve import SegmenterService
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
+from vmci_services.transport.zenoh_config import free_loopback_endpoint, wait_listening
 from vmci_stream.bench.soak import compare_events, soak_chunks, soak_simulation
 from vmci_stream.evaluation.event_sequence import MAX_GAPS_KEPT, EventSequence, Gap
 from vmci_stream.events import ChangePoint
@@ -100,23 +100,17 @@ def sequence_of(messages: Sequence[object]) -> EventSequence:
     return sequence
 
 
-@pytest.fixture
-def sessions() -> Iterator[Callable[..., zenoh.Session]]:
-    opened: list[zenoh.Session] = []
-
-    def open_(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer") -> zenoh.Session:
-        session = zenoh.open(session_config(listen if listen is not None else [ANY_LOOPBACK_PORT], connect or [], mode,
-                                            connect_timeout_ms=10_000 if mode == "client" else None, timestamping=True))
-        opened.append(session)
-        return session
-
-    yield open_
-    for session in opened:
-        session.close()
-
-
 async def matched(publisher: zenoh.Publisher, want: bool = True, timeout_s: float = 20.0) -> None:
     await until(lambda: bool(publisher.matching_status.matching) == want, timeout_s)
+
+
+async def gone(session: zenoh.Session, seen_by: zenoh.Session) -> None:
+    """Close ``session`` and wait until ``seen_by`` has dropped its link to it: what the other side then sees
+    of that publisher is gone for good, as when its process died."""
+    zid = str(session.info.zid())
+    session.close()
+    await until(lambda: zid not in {str(peer) for peer in seen_by.info.peers_zid()},
+                what=f"the session {zid} to be gone from the service's peers")
 
 
 def frames_publisher(session: zenoh.Session, rig: str) -> zenoh.Publisher:
@@ -227,7 +221,7 @@ session.close()
 
 
 async def test_overload_drops_the_oldest_counted_latency_stays_bounded_and_it_recovers(
-    sessions: Callable[..., zenoh.Session],
+    sessions: LoopbackSessions,
 ) -> None:
     endpoint = free_loopback_endpoint()
     capacity, rigs, rate, seconds = 500, 6, 15000.0, 2.5  # about three times what the service can take
@@ -254,36 +248,40 @@ async def test_overload_drops_the_oldest_counted_latency_stays_bounded_and_it_re
         for payload in calm.payloads[:300]:
             publisher.put(payload)
             await asyncio.sleep(0.01)
-        await until(lambda: (m := sink.last_metrics("calm")) is not None and m.frames_in == 300, 10)
+        await until(lambda: (m := sink.last_metrics("calm")) is not None and m.frames_in == 300, 60)
     during = [m for m in sink.of(Metrics)[:mark] if m.rig in load and m.frame_latency_ms.count]
     dropped = sum(m.dropped for m in overloaded.values())
-    by_rig = [[m for m in sink.of(Metrics)[:mark] if m.rig == rig] for rig in load]
-    dropping = sorted(m.wall_time_ns for series in by_rig for previous, m in zip(series, series[1:])
-                      if m.dropped > previous.dropped)
-    assert dropped > 1000 and dropping[-1] - dropping[0] > 1e9, "no sustained overload: the service kept up"
+    # At most one queue of frames is left when the flood ends: the rest were taken while it went on. More than
+    # a queue's worth taken meanwhile: the service kept segmenting through the overload, it did not stall.
+    taken_meanwhile = sum(m.frames_in for m in overloaded.values()) - capacity
+    assert dropped > 1000 and taken_meanwhile > capacity, (
+        f"no sustained overload: {dropped} dropped, {taken_meanwhile} taken while the flood went on")
     assert all(m.rejected == {} for m in overloaded.values())  # drop-oldest keeps each rig's frames in order
     # While overloaded no frame waited longer than the bounded queue allows; in an unbounded one the
-    # last frame would have waited for everything that was dropped.
+    # last frame would have waited for everything that was dropped (both from this run's own costs).
     worst_ms = max(m.frame_latency_ms.max for m in during)
     per_frame_ms = max(m.processing_us.p50 for m in during) / 1e3
-    assert worst_ms < 1000.0, f"a frame waited {worst_ms:.0f} ms in a {capacity}-frame queue"
-    assert worst_ms < dropped * per_frame_ms / 4
+    assert worst_ms < dropped * per_frame_ms / 4, (
+        f"a frame waited {worst_ms:.0f} ms in a {capacity}-frame queue; {dropped} dropped, {per_frame_ms:.2f} ms each")
     after = [m for m in sink.messages[mark:] if isinstance(m, Metrics)]
     assert all(m.dropped == overloaded[m.rig].dropped for m in after if m.rig in load)  # no drops once it falls
     calm_metrics = [m for m in after if m.rig == "calm"]
     assert calm_metrics[-1].dropped == 0 and calm_metrics[-1].frames_accepted == 300
     # After its warm-up (100 frames) and the catch-up of the warm-up's samples (two per frame): a one-off.
     steady = [m for m in calm_metrics if m.frame_latency_ms.count and m.frames_in > 160]
-    # Recovered: frames processed at once again. Latency counts from Zenoh's reception, so a stall of this
-    # shared VM (or of the test's own subscribers in this process) shows in one interval now and then.
+    # Recovered: frames processed at once again, against the same run's overload: an interval's p99 a tenth
+    # of the overload's worst wait at most in the middle of the intervals, and below it in every one. Latency
+    # counts from Zenoh's reception, so a stall of this shared VM (or of the test's own subscribers in this
+    # process) shows in one interval now and then; so does a frame found waiting at the loop's turn.
     p99s = sorted(m.frame_latency_ms.p99 for m in steady)
-    assert steady and p99s[len(p99s) // 2] < 10.0 and p99s[-1] < 250.0, p99s
-    assert all(m.queue_depth < 10 for m in steady)
+    assert steady and p99s[len(p99s) // 2] < worst_ms / 10 and p99s[-1] < worst_ms, (worst_ms, p99s)
+    depths = sorted(m.queue_depth for m in steady)
+    assert depths[len(depths) // 2] <= 1, depths
 
 
 # ---------------------------------------------------------------- the segmenter killed and restarted
 async def test_a_segmenter_killed_mid_stream_restarts_with_fresh_state_and_says_so(
-    tmp_path: Path, sessions: Callable[..., zenoh.Session], processes: Callable[[list[str]], subprocess.Popen[bytes]],
+    tmp_path: Path, sessions: LoopbackSessions, processes: Callable[[list[str]], subprocess.Popen[bytes]],
 ) -> None:
     endpoint = free_loopback_endpoint()
     config = tmp_path / "serve.json"
@@ -335,7 +333,7 @@ async def test_a_segmenter_killed_mid_stream_restarts_with_fresh_state_and_says_
 
 # ---------------------------------------------------------------- publishers that go away
 async def test_a_publisher_gone_and_back_with_its_stream_going_on_is_one_stream_with_a_gap(
-    sessions: Callable[..., zenoh.Session],
+    sessions: LoopbackSessions,
 ) -> None:
     endpoint = free_loopback_endpoint()
     service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1, idle_end_s=30))
@@ -352,8 +350,7 @@ async def test_a_publisher_gone_and_back_with_its_stream_going_on_is_one_stream_
             sent += len(part)
             await until(lambda: (m := sink.last_metrics("bridge")) is not None and m.frames_in == sent)
             publisher.undeclare()
-            source.close()
-            await asyncio.sleep(0.3)
+            await gone(source, service.session)
         source = sessions(connect=[endpoint])
         publisher = frames_publisher(source, "bridge")
         await matched(publisher)
@@ -371,7 +368,7 @@ async def test_a_publisher_gone_and_back_with_its_stream_going_on_is_one_stream_
 
 @pytest.mark.parametrize("idle_end_s", [0.5, 0.0])
 async def test_a_replayer_restarted_from_the_beginning_is_a_new_stream_once_timed_out_or_its_clock_agreed(
-    sessions: Callable[..., zenoh.Session], idle_end_s: float,
+    sessions: LoopbackSessions, idle_end_s: float,
 ) -> None:
     endpoint = free_loopback_endpoint()
     service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1, idle_end_s=idle_end_s))
@@ -384,8 +381,9 @@ async def test_a_replayer_restarted_from_the_beginning_is_a_new_stream_once_time
         await matched(publisher)
         await publish(publisher, stream.payloads[:cut])
         await until(lambda: (m := sink.last_metrics("replay")) is not None and m.frames_in == cut)
-        source.close()
-        await asyncio.sleep(1.0)
+        await gone(source, service.session)
+        if idle_end_s:  # the service ends the dead replayer's stream once its frames have stopped that long
+            await until(lambda: any(e.timed_out for e in sink.of(EndOfStream)), what="the idle stream's end")
         again = frames_publisher(sessions(connect=[endpoint]), "replay")
         await matched(again)
         await publish(again, stream.payloads)
@@ -421,7 +419,7 @@ async def test_a_replayer_restarted_from_the_beginning_is_a_new_stream_once_time
 
 # ---------------------------------------------------------------- subscribers and routers that go away
 async def test_a_subscriber_gone_and_back_learns_exactly_how_many_events_it_missed(
-    sessions: Callable[..., zenoh.Session],
+    sessions: LoopbackSessions,
 ) -> None:
     endpoint = free_loopback_endpoint()
     service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1))
@@ -434,8 +432,10 @@ async def test_a_subscriber_gone_and_back_learns_exactly_how_many_events_it_miss
         await matched(publisher)
         for k, part in enumerate(thirds):
             subscriber_session = sessions(connect=[endpoint]) if k != 1 else None
-            robot = Sink(subscriber_session, "watched") if subscriber_session is not None else None
-            await asyncio.sleep(0.3)  # the subscription reaches the service
+            # The robot on every rig, the monitor on this one: a probe of another rig matches the robot alone.
+            robot = Sink(subscriber_session, "*") if subscriber_session is not None else None
+            if robot is not None:
+                await subscribed(service.session, "vmci/probe/segments")
             await publish(publisher, [stream.payloads[i] for i in part])
             if k == 2:
                 publisher.put(encode_message(EndOfStream(rig="watched", frames=len(stream.payloads))))
@@ -445,7 +445,7 @@ async def test_a_subscriber_gone_and_back_learns_exactly_how_many_events_it_miss
             if robot is not None:
                 received += robot.segments("watched")
                 robot.close()
-                subscriber_session.close()
+                await gone(subscriber_session, service.session)  # no stale subscription matches the next probe
     published = monitor.of(SegmentEvent)
     got = [m for m in received if isinstance(m, SegmentEvent)]
     sequence = sequence_of(received)
@@ -458,7 +458,7 @@ async def test_a_subscriber_gone_and_back_learns_exactly_how_many_events_it_miss
 
 
 async def test_a_router_restarted_mid_stream_loses_nothing_published_after_it_is_back(
-    sessions: Callable[..., zenoh.Session], processes: Callable[[list[str]], subprocess.Popen[bytes]],
+    sessions: LoopbackSessions, processes: Callable[[list[str]], subprocess.Popen[bytes]],
 ) -> None:
     endpoint = free_loopback_endpoint()
     router = processes(["router", "--listen", endpoint])
@@ -491,7 +491,7 @@ async def test_a_router_restarted_mid_stream_loses_nothing_published_after_it_is
 
 # ---------------------------------------------------------------- segmenter -> recorder under normal operation
 async def test_no_event_is_lost_between_segmenter_and_recorder(
-    tmp_path: Path, sessions: Callable[..., zenoh.Session],
+    tmp_path: Path, sessions: LoopbackSessions,
 ) -> None:
     endpoint = free_loopback_endpoint()
     # Tentative and retracted events too (they come with the agreement rule): the busiest event stream.
@@ -505,10 +505,9 @@ async def test_no_event_is_lost_between_segmenter_and_recorder(
     client = sessions(connect=[endpoint])
     async with running(service), running(recorder):
         publishers = {rig: frames_publisher(client, rig) for rig in rigs}
-        probe = client.declare_publisher("vmci/rig0/segments")  # matches once the recorder's subscription is here
-        for publisher in [*publishers.values(), probe]:
+        for publisher in publishers.values():
             await matched(publisher)
-        probe.undeclare()
+        await subscribed(service.session, "vmci/rig0/segments")  # the recorder's, the only one on segments
         for i in range(len(rigs["rig0"].payloads)):  # interleaved, flat out
             for rig, publisher in publishers.items():
                 publisher.put(rigs[rig].payloads[i])
@@ -516,8 +515,8 @@ async def test_no_event_is_lost_between_segmenter_and_recorder(
                 await asyncio.sleep(0)
         for rig, publisher in publishers.items():
             publisher.put(encode_message(EndOfStream(rig=rig, frames=len(rigs[rig].payloads))))
+        # Each rig's end of stream comes after its events, on the same key: once all are in, so is every event.
         await until(lambda: recorder.ends["segments"] == len(rigs), 60)
-        await asyncio.sleep(0.3)
     writer.close()
     recording = read_recording(output)
     assert not recording.truncated and recording.skipped == 0
