@@ -8,15 +8,15 @@ import json
 import socket
 import subprocess
 import sys
-from collections.abc import Callable, Iterator
+import time
 from pathlib import Path
 
 import pytest
 import zenoh
 
-from service_helpers import running, until
+from service_helpers import LoopbackSessions, running, until
 from vmci_services.programs.serve import SegmenterService
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.transport.zenoh_config import free_loopback_endpoint
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.io.recording.reader import DEFAULT_RECORDING
 from vmci_stream.service.config import ServiceConfig
@@ -24,25 +24,13 @@ from vmci_stream.wire.frames import FRAME_MAGIC, MAX_PAYLOAD_BYTES, encode_frame
 from vmci_stream.wire.messages import EndOfStream, Metrics, StreamStarted, decode_message, encode_message
 
 VMCI = [sys.executable, "-m", "vmci_services.cli"]
+BLOCK = zenoh.CongestionControl.BLOCK
+"""For every put of the attacker's here: a put's default is to drop under congestion, and on a loaded machine
+128 KiB puts then never left the sender (the service cannot refuse what it never got)."""
 
 
 def frame(rig: str, number: int) -> bytes:
     return encode_frame_values(rig, number, number * 2_000_000, 500.0, (HAND_MARKER,), [float(number), 0.0, 0.0])
-
-
-@pytest.fixture
-def sessions() -> Iterator[Callable[..., zenoh.Session]]:
-    opened: list[zenoh.Session] = []
-
-    def open_(listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Session:
-        session = zenoh.open(session_config(listen if listen is not None else [ANY_LOOPBACK_PORT], connect or [],
-                                            timestamping=True))
-        opened.append(session)
-        return session
-
-    yield open_
-    for session in opened:
-        session.close()
 
 
 class Received:
@@ -56,7 +44,7 @@ class Received:
 
 
 async def test_wildcard_rig_names_are_refused_and_nothing_reaches_another_rigs_keys(
-    sessions: Callable[..., zenoh.Session],
+    sessions: LoopbackSessions,
 ) -> None:
     endpoint = free_loopback_endpoint()
     service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1))
@@ -72,8 +60,8 @@ async def test_wildcard_rig_names_are_refused_and_nothing_reaches_another_rigs_k
         # Zenoh takes a put on a wildcard key; its samples carry the wildcard key to the service.
         for rig in ("*", "**", "a$*", "$*b"):
             for number in range(1, 4):
-                source.put(f"vmci/{rig}/frames", frame(rig, number))
-            source.put(f"vmci/{rig}/frames", encode_message(EndOfStream(rig=rig, frames=3)))
+                source.put(f"vmci/{rig}/frames", frame(rig, number), congestion_control=BLOCK)
+            source.put(f"vmci/{rig}/frames", encode_message(EndOfStream(rig=rig, frames=3)), congestion_control=BLOCK)
         for number in range(2, 50):
             good.put(frame("good", number))
         good.put(encode_message(EndOfStream(rig="good", frames=49)))
@@ -87,39 +75,70 @@ async def test_wildcard_rig_names_are_refused_and_nothing_reaches_another_rigs_k
 
 
 async def test_live_rigs_are_capped_taken_on_at_a_bounded_rate_and_forgotten_once_ended_and_silent(
-    sessions: Callable[..., zenoh.Session],
+    sessions: LoopbackSessions,
 ) -> None:
+    """At most ``max_rigs`` live; new ones taken on at ``new_rigs_per_s`` (a burst of as many), the rest refused
+    and counted; a rig ended by the idle limit and silent since is forgotten and its metrics stop; a rig that
+    comes later is taken on again. The rate is checked against this run's own clock, not a quiet machine's."""
     endpoint = free_loopback_endpoint()
     config = ServiceConfig(metrics_interval_s=0.1, max_rigs=8, new_rigs_per_s=4, idle_end_s=0.3, evict_after_s=0.3)
     service = SegmenterService(sessions([endpoint]), config)
     controller = sessions(connect=[endpoint])
     metrics = Received(controller, "vmci/*/metrics")
+
+    def taken_on() -> int:
+        return len(service.streams) + service.evicted
+
     async with running(service):
         source = sessions(connect=[endpoint])
         probe = source.declare_publisher("vmci/probe/frames")
         await until(lambda: bool(probe.matching_status.matching), 10)
+        started = time.monotonic()
         for i in range(40):  # a flood of fresh names, one frame each
-            source.put(f"vmci/flood{i}/frames", frame(f"flood{i}", 1))
-        await until(lambda: sum(service.refused.values()) + len(service.streams) == 40, 10)
-        assert len(service.streams) == 4 and service.refused == {"admission_limited": 36}  # the burst: 4 a second
+            source.put(f"vmci/flood{i}/frames", frame(f"flood{i}", 1), congestion_control=BLOCK)
+        await until(lambda: sum(service.refused.values()) + taken_on() == 40, 30)
+        # The burst: the 4 a second allows at once, and one more for each quarter second the burst took to go
+        # through (none on a quiet machine, where it takes milliseconds).
+        burst = len(service.streams)
+        assert 4 <= burst <= 4 + 4 * (time.monotonic() - started), burst
+        assert service.refused == {"admission_limited": 40 - burst}
+        live = [burst]
         for i in range(40, 80):  # over the next seconds: taken on at 4 a second up to the cap
-            source.put(f"vmci/flood{i}/frames", frame(f"flood{i}", 1))
-            await asyncio.sleep(0.05)
+            source.put(f"vmci/flood{i}/frames", frame(f"flood{i}", 1), congestion_control=BLOCK)
+            await asyncio.sleep(0.05)  # the flood's pace (20 new names a second), not a wait for anything
+            live.append(len(service.streams))
+        await until(lambda: sum(service.refused.values()) + taken_on() == 80, 30)
+        elapsed = time.monotonic() - started
         refused = service.refused["too_many_rigs"] + service.refused["admission_limited"]
-        assert len(service.streams) <= 8 and refused > 60
+        assert max(live) <= 8 and refused == 80 - taken_on()
+        assert taken_on() <= 4 + 4 * elapsed, (taken_on(), elapsed)  # the burst, then 4 a second
         # Ended by the idle limit and silent since: forgotten, publishers and all; their metrics stop.
-        await until(lambda: not service.streams, 10)
+        await until(lambda: not service.streams, 30)
         assert not service._publishers and not service._routes and service.evicted >= 8
-        seen = len(metrics.messages)
-        await asyncio.sleep(0.5)
-        assert len(metrics.messages) == seen, "metrics kept going out for forgotten rigs"
-        await asyncio.sleep(1.0)  # the admission budget refills
-        source.put("vmci/late/frames", frame("late", 1))
-        await until(lambda: "late" in service.streams, 10)
+        # A rig that comes later is taken on once the budget allows (each refused try is counted first); its
+        # metrics then say the metrics timer is turning: none of a forgotten rig's may come after them. The
+        # service publishes all of them on one session, so they arrive in the order they went out.
+        tries = 0
+        while "late" not in service.streams:
+            refused_before = service.refused["admission_limited"]
+            tries += 1
+            source.put("vmci/late/frames", frame("late", tries), congestion_control=BLOCK)
+            await until(lambda: "late" in service.streams or service.refused["admission_limited"] > refused_before,
+                        30, what="the late rig taken on or refused")
+        def late_metrics() -> int:
+            return sum(isinstance(m, Metrics) and m.rig == "late" for m in metrics.messages)
+
+        for number in range(tries + 1, tries + 4):  # three turns of the metrics timer, each after a new frame
+            before = late_metrics()
+            source.put("vmci/late/frames", frame("late", number), congestion_control=BLOCK)
+            await until(lambda: late_metrics() > before, 30, what="a metrics message of the late rig")
+        first_late = next(k for k, m in enumerate(metrics.messages) if m.rig == "late")
+        forgotten = [m.rig for m in metrics.messages[first_late:] if m.rig != "late"]
+        assert forgotten == [], f"metrics kept going out for forgotten rigs: {sorted(set(forgotten))}"
 
 
 async def test_payloads_over_the_size_limit_are_refused_uncopied_and_the_good_rigs_frames_all_come_through(
-    sessions: Callable[..., zenoh.Session],
+    sessions: LoopbackSessions,
 ) -> None:
     endpoint = free_loopback_endpoint()
     service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1))
@@ -132,10 +151,10 @@ async def test_payloads_over_the_size_limit_are_refused_uncopied_and_the_good_ri
         big = FRAME_MAGIC + bytes(MAX_PAYLOAD_BYTES - len(FRAME_MAGIC) + 1)
         for number in range(1, 21):
             good.put(frame("good", number))
-            source.put("vmci/bulk/frames", big)
-            source.put("vmci/good/frames", big)
-        await until(lambda: service.refused["too_large"] == 40, 10)
-        await until(lambda: any(isinstance(m, Metrics) and m.frames_in == 20 for m in metrics.messages), 10)
+            source.put("vmci/bulk/frames", big, congestion_control=BLOCK)
+            source.put("vmci/good/frames", big, congestion_control=BLOCK)
+        await until(lambda: service.refused["too_large"] == 40, 30, what="40 refused as too large")
+        await until(lambda: any(isinstance(m, Metrics) and m.frames_in == 20 for m in metrics.messages), 30)
     # Refused before any rig: no stream for the big payloads' rig, nothing counted against the good rig.
     assert service.refused == {"too_large": 40} and set(service.streams) == {"good"}
     stream = service.streams["good"]
