@@ -8,6 +8,7 @@ import logging
 import math
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,7 @@ from vmci_stream.service.config import ServiceConfig
 from vmci_stream.service.rig_stream import RigStream
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import MocapFrame, encode_frame
+from vmci_stream.wire.published import RecordedMessage
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, decode_message, encode_message
 
 DEMOS = [f"subject1_run{r}" for r in range(1, 10)] + [f"subject2_run{r}" for r in range(1, 7)]
@@ -61,6 +63,18 @@ class Sink:
 
     def metrics(self, rig: str) -> list[Metrics]:
         return [m for m in self.messages if isinstance(m, Metrics) and m.rig == rig]
+
+
+class CountingWriter(RecordingWriter):
+    """A recording writer that also counts what it wrote on each topic: when the recorder has written what."""
+
+    def __init__(self, path: Path, chunk_bytes: int) -> None:
+        super().__init__(path, chunk_bytes=chunk_bytes)
+        self.topics: Counter[str] = Counter()
+
+    def write(self, message: RecordedMessage, log_time_ns: int, topic: str | None = None) -> None:
+        super().write(message, log_time_ns, topic=topic)
+        self.topics[topic or ""] += 1
 
 
 def direct_change_points(tsv: Path) -> list[tuple[str, int, int, int]]:
@@ -260,7 +274,7 @@ async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
     client = sessions(connect=[endpoint])
     sink = Sink(client, "rig1")
     output = tmp_path / "live.mcap"
-    writer = RecordingWriter(output, chunk_bytes=16 * 1024)
+    writer = CountingWriter(output, chunk_bytes=16 * 1024)
     recorder = Recorder(sessions(connect=[endpoint]), writer, ["*"], flush_interval_s=0.2,
                         view=FoxgloveChannels(writer))
     source = read_recording(imported["subject2_run1"])
@@ -271,13 +285,12 @@ async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
         await replay(client, replay_plan(source), speed=20.0, wait_for=("frames", "labels"))
         await until(lambda: len(sink.ends()) == 1)
         await until(lambda: any(m.events_published == len(sink.events("rig1")) for m in sink.metrics("rig1")))
-        # Each end comes after everything published before it on the same session: the replayer's frames and
-        # labels, the service's events and metrics.
-        await until(lambda: recorder.ends["frames"] == 1 and recorder.ends["segments"] == 1,
-                    what="the recorder to have both ends of stream (frames and segments)")
+        # An end of stream comes after everything before it on its key (frames, events). Each subscription's
+        # callback has a thread of its own, so labels and metrics are awaited in the file itself.
+        await until(lambda: recorder.ends["frames"] == 1 and recorder.ends["segments"] == 1
+                    and writer.topics["vmci/rig1/labels"] >= 1 and writer.topics["vmci/rig1/metrics"] >= 1,
+                    what="the recorder to have written both ends of stream, the labels and metrics")
     writer.close()
-    end_at = next(i for i, m in enumerate(sink.messages) if isinstance(m, EndOfStream))
-    assert any(isinstance(m, Metrics) for m in sink.messages[:end_at]), "no metrics went out before the end"
     recorded = read_recording(output)
     assert not recorded.truncated and recorded.skipped == 0
     assert_foxglove_reads(output, {"vmci/rig1/frames", "vmci/rig1/labels", "vmci/rig1/segments", "vmci/rig1/metrics",
