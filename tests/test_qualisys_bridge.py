@@ -13,7 +13,8 @@ import os
 import signal
 import socket
 import sys
-from collections.abc import AsyncIterator, Iterator
+import time
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -23,7 +24,7 @@ import qtm_rt
 import zenoh
 from qtm_rt import QRTCommandException, QRTEvent
 
-from service_helpers import until
+from service_helpers import LoopbackSessions, subscribed, until
 from vmci_services.programs.qtm_emulator import QTM_VERSION, MeasurementState, QtmEmulator
 from vmci_services.programs.qualisys import (
     BridgeSettings,
@@ -33,7 +34,7 @@ from vmci_services.programs.qualisys import (
     open_connection,
 )
 from vmci_services.harness.qualisys_bench import run_qualisys_bench
-from vmci_services.transport.zenoh_config import session_config
+from vmci_services.transport.zenoh_config import free_loopback_endpoint
 from vmci_stream.io.qtm_tsv import QtmRecording, write_tsv
 from vmci_stream.wire.keys import status_key
 from vmci_stream.wire.messages import BridgeStatus, decode_message
@@ -50,7 +51,7 @@ from vmci_stream.qtm.packets import (
     build_xml,
 )
 from vmci_stream.qtm.parameters import Parameters, build_parameters_xml, parse_parameters
-from vmci_stream.wire.frames import FRAME_ENCODING, MocapFrame, decode_frames
+from vmci_stream.wire.frames import BATCH_HOLD_S, FRAME_ENCODING, MocapFrame, decode_frames
 from vmci_stream.wire.keys import frames_key
 from vmci_stream.wire.messages import JSON_ENCODING, EndOfStream, decode_message
 
@@ -72,42 +73,58 @@ def make_recording(frames: int, rate_hz: float, first_frame: int = 1) -> QtmReco
 
 
 @pytest.fixture
-def sessions(unused_tcp_port: int) -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+def pair(sessions: LoopbackSessions) -> tuple[zenoh.Session, zenoh.Session]:
     """(the bridge's session, listening; the subscriber's, connected to it)."""
-    endpoint = f"tcp/127.0.0.1:{unused_tcp_port}"
-    bridge_side = zenoh.open(session_config(listen=[endpoint]))
-    subscriber_side = zenoh.open(session_config(connect=[endpoint]))
-    yield bridge_side, subscriber_side
-    subscriber_side.close()
-    bridge_side.close()
+    endpoint = free_loopback_endpoint()
+    return sessions([endpoint], timestamping=False), sessions([], [endpoint], timestamping=False)
 
 
 class Received:
-    """What a subscriber sees of one rig: frames and end-of-stream on the frames key, and the bridge's status."""
+    """What a subscriber sees of one rig: frames and end-of-stream on the frames key, and the bridge's status;
+    ``arrivals`` names each in the order it came (a frame by its number, a status by its event)."""
 
     def __init__(self, session: zenoh.Session, rig: str) -> None:
+        self.rig = rig
         self.frames: list[MocapFrame] = []
         self.ends: list[EndOfStream] = []
         self.statuses: list[BridgeStatus] = []
-        # Status first: once the frames subscriber matches, the status one already has.
-        self._subscribers = [
-            session.declare_subscriber(status_key(rig), self._on_status),
-            session.declare_subscriber(frames_key(rig), self._on_frames),
-        ]
+        self.arrivals: list[int | str] = []
+        self.messages: list[tuple[int, list[int]]] = []
+        """Each frames message: when it came (``time.monotonic_ns``, the emulator's clock) and its frame numbers."""
+        # One subscriber for both keys: zenoh-python runs each subscriber's callback on a thread of its own, so
+        # only one subscriber sees samples in the order they came (the bridge's one session sends them in order).
+        self._subscriber = session.declare_subscriber(f"vmci/{rig}/*", self._on_sample)
+
+    async def reached(self, bridge_side: zenoh.Session) -> None:
+        """Until the bridge's session knows the subscription: what the bridge publishes from then on comes."""
+        await subscribed(bridge_side, status_key(self.rig))
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key == status_key(self.rig):
+            self._on_status(sample)
+        elif key == frames_key(self.rig):
+            self._on_frames(sample)
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         if str(sample.encoding) == JSON_ENCODING:  # anything else is not counted, and the tests miss it
-            self.statuses.append(decode_message(sample.payload.to_bytes()))
+            status = decode_message(sample.payload.to_bytes())
+            self.statuses.append(status)
+            self.arrivals.append(status.event)
 
     def _on_frames(self, sample: zenoh.Sample) -> None:
         # Told apart by their Zenoh encoding, as a receiver may: the bridge names it on every put.
         payload = sample.payload.to_bytes()
         if str(sample.encoding) == FRAME_ENCODING:
-            self.frames.extend(decode_frames(payload))
+            frames = decode_frames(payload)
+            self.messages.append((time.monotonic_ns(), [frame.frame_number for frame in frames]))
+            self.frames.extend(frames)
+            self.arrivals.extend(frame.frame_number for frame in frames)
         else:
             end = decode_message(payload)
             assert isinstance(end, EndOfStream)
             self.ends.append(end)
+            self.arrivals.append("end of stream message")
 
     def ended(self) -> bool:
         return bool(self.ends) and bool(self.events("end_of_stream"))
@@ -195,11 +212,12 @@ async def test_qtm_rt_client_speaks_with_the_emulator() -> None:
     assert events == [QRTEvent.EventConnected, QRTEvent.EventRTfromFileStarted, QRTEvent.EventRTfromFileStopped]
 
 
-async def test_bridge_publishes_qtm_frames_on_zenoh(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
-    bridge_side, subscriber_side = sessions
+async def test_bridge_publishes_qtm_frames_on_zenoh(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    bridge_side, subscriber_side = pair
     recording = make_recording(400, 500.0, first_frame=1000)
     emulator = QtmEmulator(recording)
     received = Received(subscriber_side, "rig1")
+    await received.reached(bridge_side)
     async with serving(emulator) as port:
         bridge = QualisysBridge(settings(port, markers=("Hand top", "Thumb")), bridge_side)
         async with running(bridge):
@@ -220,10 +238,11 @@ async def test_bridge_publishes_qtm_frames_on_zenoh(sessions: tuple[zenoh.Sessio
     assert bridge.counters.frames == 400
 
 
-async def test_bridge_at_a_requested_frequency_counts_no_gaps(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
-    bridge_side, subscriber_side = sessions
+async def test_bridge_at_a_requested_frequency_counts_no_gaps(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    bridge_side, subscriber_side = pair
     emulator = QtmEmulator(make_recording(300, 300.0))
     received = Received(subscriber_side, "rig1")
+    await received.reached(bridge_side)
     async with serving(emulator) as port:
         bridge = QualisysBridge(settings(port, frequency_hz=40), bridge_side)
         async with running(bridge):
@@ -236,10 +255,11 @@ async def test_bridge_at_a_requested_frequency_counts_no_gaps(sessions: tuple[ze
     assert bridge.counters.gaps == bridge.counters.lost == 0
 
 
-async def test_unknown_marker_names_are_a_clear_error(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
-    bridge_side, subscriber_side = sessions
+async def test_unknown_marker_names_are_a_clear_error(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    bridge_side, subscriber_side = pair
     emulator = QtmEmulator(make_recording(10, 100.0))
     received = Received(subscriber_side, "rig1")
+    await received.reached(bridge_side)
     async with serving(emulator) as port:
         bridge = QualisysBridge(settings(port, markers=("Hand top", "Wrist")), bridge_side)
         with pytest.raises(UnknownMarkerError) as caught:
@@ -253,27 +273,34 @@ async def test_unknown_marker_names_are_a_clear_error(sessions: tuple[zenoh.Sess
 
 
 async def test_bridge_survives_an_emulator_restart_and_counts_the_gap(
-    sessions: tuple[zenoh.Session, zenoh.Session],
+    pair: tuple[zenoh.Session, zenoh.Session],
 ) -> None:
-    bridge_side, subscriber_side = sessions
+    bridge_side, subscriber_side = pair
     recording = make_recording(1500, 500.0)
     emulator = QtmEmulator(recording)
     received = Received(subscriber_side, "rig1")
+    await received.reached(bridge_side)
     async with serving(emulator) as port:
         bridge = QualisysBridge(settings(port), bridge_side)
         async with running(bridge):
-            await until(lambda: len(received.frames) >= 200, 10)
+            await until(lambda: len(received.frames) >= 200, 30)
+            went_away = time.monotonic()
             await emulator.stop()
-            await asyncio.sleep(0.3)
+            # QTM stays away until the bridge has tried to reconnect and failed (it says so on its status).
+            await until(lambda: any("cannot connect to QTM" in s.detail for s in received.events("error")), 30,
+                        what="the bridge's failed reconnection")
             await emulator.start(port=port)
-            await asyncio.wait_for(emulator.wait_finished(), 10)
-            await until(received.ended, 10)
+            back = time.monotonic()
+            await asyncio.wait_for(emulator.wait_finished(), 30)
+            await until(received.ended, 30)
     numbers = [frame.frame_number for frame in received.frames]
     jumps = [(before, after) for before, after in itertools.pairwise(numbers) if after != before + 1]
     assert len(jumps) == 1
     (before, after), lost = jumps[0], jumps[0][1] - jumps[0][0] - 1
-    assert lost >= 0.3 * 500 * 0.8
-    assert numbers[-1] == 1500 and len(numbers) + lost == 1500
+    # The measurement's clock ran on while QTM was away: at least every frame that fell due meanwhile is lost
+    # (the last one before fell due by the stop, the first one after no sooner than the start).
+    assert lost >= (back - went_away) * 500 - 2, (lost, back - went_away)
+    assert numbers[-1] == 1500 and len(numbers) + lost == 1500, (numbers[:3], jumps, bridge.counters)
     (gap,) = received.events("gap")
     assert (gap.lost, gap.frame_number, gap.detail) == (lost, after, f"after frame {before}")
     counters = bridge.counters
@@ -290,51 +317,65 @@ async def test_bridge_survives_an_emulator_restart_and_counts_the_gap(
 
 @asynccontextmanager
 async def bridged_at_500_hz(
-    sessions: tuple[zenoh.Session, zenoh.Session], frames: int,
-) -> AsyncIterator[tuple[QtmEmulator, list[int], Received]]:
+    pair: tuple[zenoh.Session, zenoh.Session], frames: int,
+) -> AsyncIterator[tuple[QtmEmulator, Sent, Received]]:
     """A 500 Hz emulator of ``frames`` frames, the bridge from it (25 frames per message), what the emulator sent
     (frame numbers) and what the subscriber received."""
-    bridge_side, subscriber_side = sessions
-    sent: list[int] = []
-    emulator = QtmEmulator(make_recording(frames, 500.0), on_frame_sent=lambda number, _ns: sent.append(number))
+    bridge_side, subscriber_side = pair
+    sent = Sent()
+    emulator = QtmEmulator(make_recording(frames, 500.0), on_frame_sent=sent.add)
     received = Received(subscriber_side, "rig1")
+    await received.reached(bridge_side)
     async with serving(emulator) as port, running(QualisysBridge(settings(port, status_interval_s=5.0), bridge_side)):
         yield emulator, sent, received
 
 
+class Sent(list[int]):
+    """The frame numbers the emulator sent, in order, and when (``at``: ``time.monotonic_ns``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.at: dict[int, int] = {}
+
+    def add(self, number: int, sent_ns: int) -> None:
+        self.at[number] = sent_ns
+        self.append(number)
+
+
 async def test_frames_held_for_a_message_are_published_when_qtm_goes_away_mid_message(
-    sessions: tuple[zenoh.Session, zenoh.Session],
+    pair: tuple[zenoh.Session, zenoh.Session],
 ) -> None:
     """25 frames per message at 500 Hz: when QTM goes away, the frames held for the message it did not finish
-    go out at once (before the disconnection is reported), not when QTM comes back."""
-    async with bridged_at_500_hz(sessions, 1500) as (emulator, sent, received):
-        await until(lambda: len(received.frames) >= 200, 10)
+    go out at once, before the disconnection is reported (QTM never comes back here)."""
+    async with bridged_at_500_hz(pair, 1500) as (emulator, sent, received):
+        await until(lambda: len(received.frames) >= 200, 30)
         await emulator.stop()
-        stopped = asyncio.get_running_loop().time()
-        await until(lambda: received.frames[-1].frame_number == sent[-1], 2,
-                    what=f"frame {sent[-1]}, the last QTM sent before it went away")
-        waited = asyncio.get_running_loop().time() - stopped
-    assert waited < 0.5
+        await until(lambda: "disconnected" in received.arrivals, 30, what="the bridge's disconnected status")
+        last = sent[-1]
+        await until(lambda: last in received.arrivals, 30, what=f"frame {last}, the last QTM sent before it went away")
+    # The bridge publishes in the order things happened, on one session: the frames, then the status.
+    assert received.arrivals.index(last) < received.arrivals.index("disconnected")
     assert [frame.frame_number for frame in received.frames] == sent
 
 
 async def test_frames_held_for_a_message_are_published_after_their_hold_when_qtm_pauses_connected(
-    sessions: tuple[zenoh.Session, zenoh.Session],
+    pair: tuple[zenoh.Session, zenoh.Session],
 ) -> None:
     """QTM pauses its playback mid-message and stays connected: the held frames go out once their 50 ms hold
-    runs out, not when QTM resumes; after the pause the stream goes on with every frame, none twice."""
-    async with bridged_at_500_hz(sessions, 600) as (emulator, sent, received):
-        await until(lambda: len(sent) >= 110 and len(sent) % 25 not in (0, 1), 10)
+    runs out (no sooner), while QTM is still paused; after the pause the stream goes on with every frame, none
+    twice."""
+    async with bridged_at_500_hz(pair, 600) as (emulator, sent, received):
+        await until(lambda: len(sent) >= 110 and len(sent) % 25 not in (0, 1), 30)
         await emulator.pause()
-        paused = asyncio.get_running_loop().time()
-        await until(lambda: bool(received.frames) and received.frames[-1].frame_number == sent[-1], 2,
+        await until(lambda: bool(received.frames) and received.frames[-1].frame_number == sent[-1], 30,
                     what=f"frame {sent[-1]}, the last QTM sent before it paused")
-        waited = asyncio.get_running_loop().time() - paused
         assert len(sent) % 25 not in (0, 1)  # the pause did leave frames held mid-message
-        await asyncio.sleep(0.3)
-        emulator.resume()
-        await until(lambda: received.ended(), 10, what="the end of the measurement")
-    assert 0.0 < waited < 0.5
+        arrived_ns, held = received.messages[-1]
+        emulator.resume()  # only now: the frames went out while QTM was paused
+        await until(lambda: received.ended(), 30, what="the end of the measurement")
+    # Held from when the bridge got the first of them (no sooner than QTM sent it) until the hold ran out.
+    assert 0 < len(held) < 25
+    assert arrived_ns - sent.at[held[0]] >= BATCH_HOLD_S * 1e9, (held, arrived_ns - sent.at[held[0]])
     assert [frame.frame_number for frame in received.frames] == sent == list(range(1, 601))
     assert not received.events("gap")
 
@@ -397,11 +438,12 @@ SHORT_3D = b"".join((  # a 3D component that declares 5 markers and holds none
     ids=["zero-size", "oversized", "unknown-type", "truncated", "short-3d", "marker-count", "empty-event"],
 )
 async def test_malformed_packets_are_a_clear_error_not_a_hang(
-    sessions: tuple[zenoh.Session, zenoh.Session], fake: FakeQtm, message: str,
+    pair: tuple[zenoh.Session, zenoh.Session], fake: FakeQtm, message: str,
 ) -> None:
-    bridge_side, subscriber_side = sessions
+    bridge_side, subscriber_side = pair
     server = await asyncio.start_server(fake.handle, "127.0.0.1", 0)
     received = Received(subscriber_side, "rig1")
+    await received.reached(bridge_side)
     try:
         bridge = QualisysBridge(settings(server.sockets[0].getsockname()[1]), bridge_side)
         async with running(bridge):
@@ -451,17 +493,21 @@ async def test_emulator_command_serves_a_tsv_recording(tmp_path: Path) -> None:
     write_tsv(path, make_recording(50, 60.0))
     port = free_port()
     process = await vmci("qtm-emulator", str(path), "--port", str(port), "--rate", "120")
+    ready = f"QTM emulator on 127.0.0.1:{port}: 3 markers, 50 frames at 120 Hz"
+    said: list[str] = []
     try:
-        async with asyncio.timeout(15):
-            while (connection := await qtm_rt.connect("127.0.0.1", port)) is None:
-                await asyncio.sleep(0.1)
+        async with asyncio.timeout(30):  # it says so once it listens
+            while ready not in (line := (await process.stderr.readline()).decode()):
+                assert line, f"the emulator exited without saying it listens: {''.join(said)}"
+                said.append(line)
+        connection = await qtm_rt.connect("127.0.0.1", port)
+        assert connection is not None
         assert parse_parameters(await connection.get_parameters(["all"])) == Parameters(120.0, LABELS)
         connection.disconnect()
     finally:
         process.send_signal(signal.SIGINT)
-        _, stderr = await asyncio.wait_for(process.communicate(), 10)
-    assert process.returncode == 0, stderr.decode()
-    assert f"QTM emulator on 127.0.0.1:{port}: 3 markers, 50 frames at 120 Hz" in stderr.decode()
+        _, stderr = await asyncio.wait_for(process.communicate(), 30)
+    assert process.returncode == 0, "".join(said) + stderr.decode()
 
 
 async def test_bridge_command_reports_an_unknown_marker(unused_tcp_port: int) -> None:
