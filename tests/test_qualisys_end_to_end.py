@@ -6,16 +6,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
+import time
 
 import zenoh
 
-from service_helpers import until
+from service_helpers import LoopbackSessions, subscribed, until
 from vmci_services.programs.qtm_emulator import QtmEmulator
 from vmci_services.programs.qualisys import BridgeSettings, QualisysBridge
 from vmci_stream.wire.keys import status_key
 from vmci_stream.wire.messages import BridgeStatus, decode_message
 from vmci_services.programs.serve import SegmenterService
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.transport.zenoh_config import free_loopback_endpoint
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
@@ -28,7 +29,10 @@ PARAMS = SegmenterParams()
 
 
 class Observer:
-    """Everything of rig1 that crosses Zenoh: frames, status, events, metrics, ends (in arrival order)."""
+    """Everything of rig1 that crosses Zenoh: frames, status, events, metrics, ends (each kind in arrival order).
+
+    Frames on every rig's key: the service takes rig1's alone, so a probe of another rig's frames matches this
+    subscription only (:meth:`reached`)."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self.frames: list[MocapFrame] = []
@@ -36,10 +40,17 @@ class Observer:
         self.messages: list[object] = []
         self._subscribers = [
             session.declare_subscriber(status_key("rig1"), lambda s: self.statuses.append(decode_message(s.payload.to_bytes()))),
-            session.declare_subscriber("vmci/rig1/frames", self._on_frame),
+            session.declare_subscriber("vmci/*/frames", self._on_frame),
             session.declare_subscriber("vmci/rig1/segments", lambda s: self.messages.append(decode_message(s.payload.to_bytes()))),
             session.declare_subscriber("vmci/rig1/metrics", lambda s: self.messages.append(decode_message(s.payload.to_bytes()))),
         ]
+
+    async def reached(self, bridge_side: zenoh.Session, service_side: zenoh.Session) -> None:
+        """Until the bridge's and the service's sessions know these subscriptions: nothing they publish from then
+        on is missed (the bridge starts once the service alone takes its frames)."""
+        for session, key in ((bridge_side, status_key("rig1")), (bridge_side, "vmci/probe/frames"),
+                             (service_side, "vmci/rig1/segments"), (service_side, "vmci/rig1/metrics")):
+            await subscribed(session, key)
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
@@ -50,16 +61,16 @@ class Observer:
         return [m for m in self.messages if isinstance(m, kind)]
 
 
-async def test_emulator_bridge_segmenter_with_a_dropped_connection() -> None:
+async def test_emulator_bridge_segmenter_with_a_dropped_connection(sessions: LoopbackSessions) -> None:
     recording, _ = simulate_demonstration(SimulationParams(rate_hz=RATE_HZ, duration_s=9.0), seed=21)
     endpoint = free_loopback_endpoint()
-    service_side = zenoh.open(session_config(listen=[endpoint], timestamping=True))
+    service_side = sessions([endpoint])
     # Peers do not route for each other: each also listens, so that gossip meshes them.
-    bridge_side = zenoh.open(session_config(listen=[ANY_LOOPBACK_PORT], connect=[endpoint]))
-    observer_side = zenoh.open(session_config(listen=[ANY_LOOPBACK_PORT], connect=[endpoint]))
+    bridge_side = sessions(connect=[endpoint], timestamping=False)
+    observer_side = sessions(connect=[endpoint], timestamping=False)
     emulator = QtmEmulator(recording)
     port = await emulator.start()
-    service = SegmenterService(service_side, ServiceConfig(segmenter=PARAMS, metrics_interval_s=0.2))
+    service = SegmenterService(service_side, ServiceConfig(rigs=["rig1"], segmenter=PARAMS, metrics_interval_s=0.2))
     service_task = asyncio.create_task(service.run())
     bridge = QualisysBridge(BridgeSettings(host="127.0.0.1", port=port, rig="rig1", backoff_initial_s=0.05,
                                            backoff_max_s=0.4, status_interval_s=0.2, wait_for_subscriber_s=5.0,
@@ -67,14 +78,21 @@ async def test_emulator_bridge_segmenter_with_a_dropped_connection() -> None:
     try:
         await asyncio.wait_for(service.ready.wait(), 10)
         observer = Observer(observer_side)
+        await observer.reached(bridge_side, service_side)
         bridge_task = asyncio.create_task(bridge.run())
-        await until(lambda: len(observer.frames) >= 2000, 20)
+        await until(lambda: len(observer.frames) >= 2000, 30)
+        went_away = time.monotonic()
         await emulator.stop()  # QTM goes away mid-stream ...
-        await asyncio.sleep(0.4)
+        await until(lambda: any("cannot connect to QTM" in s.detail for s in observer.statuses if s.event == "error"),
+                    30, what="the bridge's failed reconnection")
         await emulator.start(port=port)  # ... and comes back; the bridge reconnects
-        await asyncio.wait_for(emulator.wait_finished(), 20)
-        await until(lambda: bool(observer.of(EndOfStream)), 20)
-        await asyncio.sleep(0.5)  # the last metrics interval
+        back = time.monotonic()
+        await asyncio.wait_for(emulator.wait_finished(), 30)
+        await until(lambda: bool(observer.of(EndOfStream)), 30)
+        # The metrics that count every frame of the stream (the last interval's, after its end).
+        await until(lambda: bool(metrics := observer.of(Metrics))
+                    and metrics[-1].frames_accepted == observer.of(EndOfStream)[0].frames, 30,
+                    what="metrics with every frame of the stream")
         bridge.stop()
         await asyncio.wait_for(bridge_task, 10)
     finally:
@@ -82,14 +100,13 @@ async def test_emulator_bridge_segmenter_with_a_dropped_connection() -> None:
         with contextlib.suppress(asyncio.CancelledError):
             await service_task
         await emulator.stop()
-        for session in (observer_side, bridge_side, service_side):
-            session.close()
 
     numbers = [frame.frame_number for frame in observer.frames]
     jumps = [(a, b) for a, b in itertools.pairwise(numbers) if b != a + 1]
     assert len(jumps) == 1, jumps
     lost = jumps[0][1] - jumps[0][0] - 1
-    assert lost > 0.3 * RATE_HZ  # the outage is a real hole in the stream ...
+    # The outage is a real hole in the stream (every frame that fell due while QTM was away) ...
+    assert lost > 0 and lost >= (back - went_away) * RATE_HZ - 2, (lost, back - went_away)
     gaps = [s for s in observer.statuses if s.event == "gap"]
     assert len(gaps) == 1 and gaps[0].lost == lost  # ... that the bridge reports ...
     metrics = observer.of(Metrics)[-1]
