@@ -6,18 +6,19 @@ import asyncio
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
 from scipy import signal, special
 
+from service_helpers import LoopbackSessions, Lines, until, wait_for
 from vmci_services.transport.queues import FrameQueue
-from vmci_services.transport.zenoh_config import free_loopback_endpoint, session_config, wait_listening
+from vmci_services.transport.zenoh_config import free_loopback_endpoint, wait_listening
 from vmci_stream.model.evidence import log_multivariate_gamma
+from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.stream.signal import butterworth_low_pass, step_steady_state
+from vmci_stream.wire.messages import Metrics, decode_message
 
 RATES_HZ = [40.0, 60.0, 100.0, 120.0, 200.0, 250.0, 300.0, 500.0, 1000.0, 2000.0, 10_000.0, 100_000.0]
 
@@ -50,66 +51,76 @@ def test_log_multivariate_gamma_from_math_lgamma_equals_scipy(d: int) -> None:
     assert float(log_multivariate_gamma(2.5, d)) == pytest.approx(float(scalar), rel=1e-12)  # scalars work too
 
 
-def test_serve_process_loads_no_scipy_matplotlib_pydantic_ssl_or_numpy_random_while_it_segments() -> None:
+def test_serve_process_loads_no_scipy_matplotlib_pydantic_ssl_or_numpy_random_while_it_segments(
+    sessions: LoopbackSessions,
+) -> None:
     """``-X importtime`` reports every import the process makes, lazy ones while frames flow included.
     pydantic is ~15 MB of RSS and ~100 ms of start-up: the messages and the configuration are msgspec's.
     Python's ssl (4.7 MB) is kept out: Zenoh does its own TLS; so is numpy.random."""
     endpoint = free_loopback_endpoint()
     serve = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "vmci_services.cli", "serve",
                               "--listen", endpoint], stderr=subprocess.PIPE, text=True)
+    log = Lines(serve.stderr)  # read all along: -X importtime alone writes tens of kilobytes
+    rigs = {"r000", "r001"}  # the publisher's two rigs
+    ended: set[str] = set()
+
+    def on_metrics(sample: zenoh.Sample) -> None:
+        metrics = decode_message(sample.payload.to_bytes())
+        if isinstance(metrics, Metrics) and metrics.epoch >= 1:  # published after the rig's stream ended
+            ended.add(metrics.rig)
+
     try:
-        wait_listening(endpoint, 20.0, check=lambda: serve.poll() is None or pytest.fail("vmci serve exited"))
+        wait_listening(endpoint, 30.0, check=lambda: serve.poll() is None or pytest.fail("vmci serve exited"))
+        sessions(connect=[endpoint]).declare_subscriber("vmci/*/metrics", on_metrics)
         published = subprocess.run(
             [sys.executable, "-m", "vmci_services.harness.stream_bench", "--publish", endpoint, "--rigs", "2", "--rate", "500",
-             "--duration", "3", "--prefix", "vmci"], capture_output=True, text=True, timeout=60)
+             "--duration", "3", "--prefix", "vmci"], capture_output=True, text=True, timeout=120)
         assert published.returncode == 0, f"publisher failed: {published.stderr[-500:]}"
-        time.sleep(1.5)  # the metrics timer's first turns, after the last frame
+        # The metrics timer's turns after the last frame: what they import is in the report too.
+        wait_for(lambda: ended >= rigs, 60, what="metrics of both rigs after their streams ended")
     finally:
         serve.terminate()
-        _, log = serve.communicate(timeout=20)
-    imported = {line.split("|")[-1].strip() for line in log.splitlines() if line.startswith("import time:")}
+        serve.wait(timeout=30)
+    lines = log.join()
+    imported = {line.split("|")[-1].strip() for line in lines if line.startswith("import time:")}
     assert "vmci_stream.stream.pipeline" in imported and "numpy.linalg" in imported, "the segmenter never ran"
     # ssl's refused import is listed too; _ssl is the module that loads OpenSSL. numpy.random is 6.7 MB for the
     # one uniform a step draws (vmci_stream.model.pcg64 draws it).
     heavy = sorted(m for m in imported if m.split(".")[0] in ("scipy", "matplotlib", "pydantic", "pydantic_core",
                                                               "_ssl") or m.startswith("numpy.random"))
     assert heavy == [], f"vmci serve imported {heavy[:5]}"
-    assert "end of stream" in log, "the frames did not reach the service"
+    assert any("end of stream" in line for line in lines), "the frames did not reach the service"
 
 
-@pytest.fixture
-def session() -> Iterator[zenoh.Session]:
-    opened = zenoh.open(session_config([free_loopback_endpoint()], [], timestamping=True))
-    yield opened
-    opened.close()
-
-
-async def test_frame_queue_wakes_on_the_doorbell_at_rest_and_polls_under_load(session: zenoh.Session) -> None:
-    queue = FrameQueue(session, ["t/*/frames"], 1000, busy_frames_per_s=400.0, idle_wake_s=5.0)
+async def test_frame_queue_wakes_on_the_doorbell_at_rest_and_polls_under_load(sessions: LoopbackSessions) -> None:
+    """At rest a frame wakes the sleeping loop through the doorbell (the idle timer is an hour: nothing else
+    could); under load the queue polls and loses nothing; quiet again, the doorbell comes back."""
+    session = sessions([free_loopback_endpoint()], [])
+    queue = FrameQueue(session, ["t/*/frames"], 1000, busy_frames_per_s=400.0, idle_wake_s=3600.0)
     publisher = session.declare_publisher("t/a/frames")
     try:
         assert not queue.polling
         # At rest: one frame wakes the sleeping loop at once, not after idle_wake_s.
         waiting = asyncio.create_task(queue.next_batch(10))
-        await asyncio.sleep(0.3)
-        put_at = time.perf_counter()
+        # FrameQueue says nowhere else that the loop sleeps: this is the flag its doorbell reads.
+        await until(lambda: queue._sleeping, what="the loop asleep on the doorbell")
         publisher.put(b"one")
-        batch = await asyncio.wait_for(waiting, 4.0)
+        batch = await asyncio.wait_for(waiting, 30.0)
         assert [payload for _, payload, _ in batch] == [b"one"]
-        assert time.perf_counter() - put_at < 2.0
         # Under load (here above 400 frames/s): the doorbell goes, the loop polls; nothing is lost.
         taken = 0
         for i in range(1500):
             publisher.put(b"x")
             if i % 10 == 0:
-                taken += len(await queue.next_batch(1000))
-                await asyncio.sleep(0.005)
+                taken += len(await queue.next_batch(1000, 1.0))
+                await asyncio.sleep(0.005)  # the load's pace (about 1000 frames/s), not a wait for anything
         assert queue.polling
-        # Quiet again: the doorbell comes back within the rate window.
-        started = time.perf_counter()
-        while queue.polling and time.perf_counter() - started < 3.0:
-            taken += len(await queue.next_batch(1000))
-        assert not queue.polling
+        # Quiet again: the doorbell comes back once a rate window has seen less than half the threshold.
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + 30.0
+        while queue.polling:
+            assert loop.time() < deadline, "the doorbell did not come back within 30 s of quiet"
+            taken += len(await queue.next_batch(1000, 0.01))
         assert taken == 1500
     finally:
         publisher.undeclare()
@@ -122,8 +133,10 @@ def test_paced_costs_pace_in_real_time_and_change_no_event() -> None:
 
     started = time.perf_counter()
     result = paced_costs(seconds=1.5)
-    # Two paced runs of 1.5 s each (payloads, then engine steps), the back-to-back ones on top.
-    assert time.perf_counter() - started >= 2 * 1.5 - 0.1
+    # The paced runs wait for each call's due time, one period after the last one's: they take at least their
+    # calls' periods in real time (a lower bound that load only makes longer, not a timing of this machine).
+    paced_s = result["payloads"] * result["period_s"] + result["engine_steps"] / SegmenterParams().rate_hz
+    assert time.perf_counter() - started >= paced_s
     assert result["frames_accepted"] == {"back_to_back": 750, "paced": 750}
     assert result["frames_per_message"] == 25 and 30 <= result["payloads"] <= 32  # the first alone, the rest by 25
     assert result["engine_steps"] == 30
