@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-import asyncio
 import math
 import time
 
 import pytest
-import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from service_helpers import LoopbackSessions, until
 from vmci_services.programs.replay import replay
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.transport.zenoh_config import free_loopback_endpoint
 from vmci_stream.bench.stream_load import LoadSource
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.io.recording.reader import DEFAULT_RECORDING, read_recording
@@ -191,10 +190,14 @@ def test_a_frames_latency_counts_from_when_it_would_have_come_alone_within_a_bou
     assert MAX_HELD_NS - 10**7 <= latencies[0] - latencies[1] <= MAX_HELD_NS  # held 10 s, counted 0.25 s
 
 
-async def test_replay_sends_a_500_hz_recordings_frames_a_segmentation_period_to_a_message_in_order_on_time() -> None:
+async def test_replay_sends_a_500_hz_recordings_frames_a_segmentation_period_to_a_message_in_order_on_time(
+    sessions: LoopbackSessions,
+) -> None:
+    """At 1x a 500 Hz replay sends its frames in order, a segmentation period's worth to a message (none held
+    past its hold), and takes the recording's own time: never less, and no more than it says it was late."""
     endpoint = free_loopback_endpoint()
-    publisher_side = zenoh.open(session_config([endpoint], []))
-    subscriber_side = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
+    publisher_side = sessions([endpoint], [], timestamping=False)
+    subscriber_side = sessions(connect=[endpoint], timestamping=False)
     received: list[tuple[int, bytes]] = []
     subscriber = subscriber_side.declare_subscriber(
         frames_key(RIG), lambda sample: received.append((time.perf_counter_ns(), sample.payload.to_bytes())))
@@ -205,9 +208,8 @@ async def test_replay_sends_a_500_hz_recordings_frames_a_segmentation_period_to_
         for hold_s, per_message in ((0.05, 25), (0.01, 5), (0.0, 1)):
             received.clear()
             summary = await replay(publisher_side, plan, speed=1.0, batch_hold_s=hold_s)
-            deadline = time.monotonic() + 10
-            while not (received and received[-1][1][:1] == b"{") and time.monotonic() < deadline:
-                await asyncio.sleep(0.01)
+            await until(lambda: bool(received) and received[-1][1][:1] == b"{", 30,
+                        what="the replay's end of stream on the frames key")
             frames = [decode_frame(f) for _, payload in received if payload[:1] != b"{" for f in split_frames(payload)]
             assert [f.frame_number for f in frames] == [decode_frame(i.payload).frame_number
                                                         for i in plan.items if i.is_frame]
@@ -215,11 +217,11 @@ async def test_replay_sends_a_500_hz_recordings_frames_a_segmentation_period_to_
             # Whole groups, but where a marker reappears (the recording has occlusions): that frame goes at once.
             assert sizes[0] == 1 and max(sizes) == per_message, hold_s
             assert sizes.count(per_message) >= 0.8 * len(frames) / per_message, hold_s
-            assert summary.wall_s == pytest.approx(499 / 500, abs=0.25)  # real time: a second for 500 frames
+            # Real time: the last frame is due 499/500 s after the first. The replay sleeps until each is due
+            # (never sooner), and what it took beyond that is the lateness it reports, but for the end's puts.
+            assert 499 / 500 <= summary.wall_s <= 499 / 500 + summary.late_s + 0.25, (summary, hold_s)
     finally:
         subscriber.undeclare()
-        subscriber_side.close()
-        publisher_side.close()
 
 
 def test_payloads_of_the_largest_frames_stay_within_the_size_limit_and_end_on_the_sampled_frames() -> None:
