@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from service_helpers import running, still_running, until
+from service_helpers import LoopbackSessions, running, still_running, subscribed, until
 from vmci_services.cli import main as vmci
 from vmci_services.programs.evaluator import run_live_evaluation
 from vmci_services.programs.replay import replay
 from vmci_services.programs.serve import SegmenterService, add_arguments as add_serve_arguments, config_with_overrides
 from vmci_services.programs.serve import main as serve_main
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config, wait_listening
+from vmci_services.transport.zenoh_config import free_loopback_endpoint, wait_listening
 from vmci_stream.errors import FileFormatError
 from vmci_stream.evaluation.demos import evaluate_demo, evaluate_demos
 from vmci_stream.evaluation.label_scores import confusion, label_report
@@ -225,24 +225,16 @@ def test_label_scores_count_unknown_as_a_wrong_name() -> None:
     assert confusion([("lift", UNKNOWN)], ["lift"]) == {"lift": {"lift": 0, UNKNOWN: 1}}
 
 
-@pytest.fixture
-def sessions() -> Iterator[list[zenoh.Session]]:
-    opened: list[zenoh.Session] = []
-    yield opened
-    for session in opened:
-        session.close()
-
-
 async def test_serve_with_a_gallery_names_segments_as_evaluate_does(
-    subject1_gallery: Path, dataset_dir: Path, tmp_path: Path, sessions: list[zenoh.Session]
+    subject1_gallery: Path, dataset_dir: Path, tmp_path: Path, sessions: LoopbackSessions
 ) -> None:
     endpoint = free_loopback_endpoint()
-    sessions.append(zenoh.open(session_config([endpoint], [], timestamping=True)))
-    for _ in range(2):
-        sessions.append(zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint], timestamping=True)))
-    server, client, evaluator_session = sessions
+    server = sessions([endpoint], [])
+    client, evaluator_session = sessions(connect=[endpoint]), sessions(connect=[endpoint])
     gallery = read_gallery(subject1_gallery)
-    service = SegmenterService(server, ServiceConfig(gallery=str(subject1_gallery)), gallery)
+    # The service takes rig lab alone, the evaluator every rig: a probe of another rig matches the evaluator's
+    # subscriptions only.
+    service = SegmenterService(server, ServiceConfig(rigs=["lab"], gallery=str(subject1_gallery)), gallery)
     received: list[SegmentEvent] = []
     ends: list[object] = []
 
@@ -254,10 +246,14 @@ async def test_serve_with_a_gallery_names_segments_as_evaluate_does(
     demos = SUBJECT2[:3]
     evaluator_ready = asyncio.Event()
     output = tmp_path / "evaluation"
-    evaluation = asyncio.create_task(run_live_evaluation(evaluator_session, demos=len(demos), ready=evaluator_ready,
-                                                         timeout_s=120, output_dir=output, gallery=gallery))
     async with running(service):
+        await subscribed(client, "vmci/lab/frames")  # the service's: nobody else takes frames yet
+        evaluation = asyncio.create_task(run_live_evaluation(
+            evaluator_session, demos=len(demos), ready=evaluator_ready, timeout_s=120, output_dir=output,
+            gallery=gallery))
         await asyncio.wait_for(evaluator_ready.wait(), 10)
+        await subscribed(client, "vmci/probe/frames")
+        await subscribed(server, "vmci/probe/segments")
         for demo in demos:
             mcap = tmp_path / f"{demo}.mcap"
             assert vmci(["import", str(dataset_dir / f"{demo}.tsv"), "-o", str(mcap)]) == 0
@@ -305,7 +301,7 @@ def test_tentative_events_carry_a_provisional_name_and_retracted_ones_none(subje
 
 
 async def test_the_vmci_serve_program_with_gallery_names_a_replayed_demo_as_evaluate_does(
-    subject1_gallery: Path, dataset_dir: Path, tmp_path: Path, sessions: list[zenoh.Session]
+    subject1_gallery: Path, dataset_dir: Path, tmp_path: Path, sessions: LoopbackSessions
 ) -> None:
     """The program itself, as a process: `vmci serve --gallery` over loopback Zenoh."""
     endpoint = free_loopback_endpoint()
@@ -314,8 +310,7 @@ async def test_the_vmci_serve_program_with_gallery_names_a_replayed_demo_as_eval
                                stderr=subprocess.DEVNULL)
     try:
         wait_listening(endpoint, 30.0, check=still_running(process))
-        sessions.append(zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint], timestamping=True)))
-        client = sessions[0]
+        client = sessions(connect=[endpoint])
         received: list[object] = []
         def on_segment(sample: zenoh.Sample) -> None:
             received.append(decode_message(sample.payload.to_bytes()))
