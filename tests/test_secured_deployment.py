@@ -10,13 +10,14 @@ import json
 import shutil
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
 
-from service_helpers import running, until
+from service_helpers import running, subscribed, until
 from vmci_services.programs.serve import SegmenterService
 from vmci_services.transport.session_errors import SessionOpenError, ZenohConfigError
 from vmci_services.transport.zenoh_config import free_loopback_endpoint, open_session, session_config, zenoh_config_path
@@ -29,6 +30,7 @@ from vmci_stream.wire.frames import decode_marker, encode_frame_values
 from vmci_stream.wire.messages import EndOfStream, SegmentEvent, StreamStarted, decode_message, encode_message
 
 PASSWORDS = {"bridge": "bridge-secret", "segmenter": "segmenter-secret", "controller": "controller-secret"}
+PROBE_KEY = "test/probe"
 RATE_HZ = 60.0
 
 
@@ -74,12 +76,15 @@ def router_config(directory: Path, endpoint: str) -> Path:
                  "key_exprs": ["vmci/**"]},
                 {"id": "subscribe", "messages": ["declare_subscriber"], "flows": ["ingress", "egress"],
                  "permission": "allow", "key_exprs": ["vmci/**"]},
+                # The test's own probe, outside vmci/**: it follows the intruder's puts through the router.
+                {"id": "probe", "messages": ["put", "declare_subscriber"], "flows": ["ingress", "egress"],
+                 "permission": "allow", "key_exprs": [PROBE_KEY]},
             ],
             "subjects": [{"id": "bridge", "usernames": ["bridge"]}, {"id": "segmenter", "usernames": ["segmenter"]},
                          {"id": "anyone", "usernames": list(PASSWORDS)}],
             "policies": [{"rules": ["publish-frames"], "subjects": ["bridge"]},
                          {"rules": ["publish-segments"], "subjects": ["segmenter"]},
-                         {"rules": ["receive", "subscribe"], "subjects": ["anyone"]}],
+                         {"rules": ["receive", "subscribe", "probe"], "subjects": ["anyone"]}],
         },
     }
     path = directory / "router.json5"
@@ -146,9 +151,12 @@ async def test_only_credentialed_sessions_allowed_by_the_access_control_get_fram
             received.append, decode_message(sample.payload.to_bytes())))
         service = SegmenterService(segmenter, ServiceConfig(rigs=["*"]))
         frames = good_frames("good")
+        probed = threading.Event()
+        segmenter.declare_subscriber(PROBE_KEY, lambda _sample: probed.set())
         async with running(service):
             publisher = bridge.declare_publisher("vmci/good/frames", congestion_control=zenoh.CongestionControl.BLOCK)
-            await until(lambda: bool(publisher.matching_status.matching), 10)
+            await until(lambda: bool(publisher.matching_status.matching), 30)
+            await subscribed(intruder, PROBE_KEY)
             # The intruder is authenticated, but the access control lets it publish neither frames (a forged end
             # of stream would split the good stream, a frame of its own would start a rig) nor segments.
             intruder.put("vmci/good/frames", encode_message(EndOfStream(rig="good", frames=1)))
@@ -159,7 +167,11 @@ async def test_only_credentialed_sessions_allowed_by_the_access_control_get_fram
             half = len(frames) // 2
             for payload in frames[:half]:
                 publisher.put(payload)
-            await asyncio.sleep(0.5)  # the intruder's puts, had they passed, would have arrived by now
+            # The intruder's probe, put after them, goes the same way through the router (one link each way, one
+            # priority): once it is at the segmenter, the refused puts would have been there before it, and the
+            # service takes them in that order; what the router sends the controller comes in order too.
+            intruder.put(PROBE_KEY, b"", congestion_control=zenoh.CongestionControl.BLOCK)
+            await until(probed.is_set, 30, what="the intruder's probe at the segmenter")
             for payload in frames[half:]:
                 publisher.put(payload)
             publisher.put(encode_message(EndOfStream(rig="good", frames=len(frames))))
