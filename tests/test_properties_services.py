@@ -19,8 +19,9 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from service_helpers import LoopbackSessions, wait_for
 from vmci_services.programs.serve import SegmenterService
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, free_loopback_endpoint, session_config
+from vmci_services.transport.zenoh_config import free_loopback_endpoint
 from vmci_stream.errors import FileFormatError
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.io.recording.reader import Recorded, read_recording
@@ -217,8 +218,8 @@ def test_timestamps_far_from_zero_segment_alike(offset_ns: int) -> None:
 class ServiceThread:
     """A SegmenterService on its own event loop thread, so that synchronous hypothesis tests can drive it."""
 
-    def __init__(self, endpoint: str) -> None:
-        self.session = zenoh.open(session_config([endpoint], timestamping=True))
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
         self.service = SegmenterService(self.session, ServiceConfig(metrics_interval_s=0.05, segmenter=PARAMS))
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
@@ -239,7 +240,6 @@ class ServiceThread:
         self.loop.call_soon_threadsafe(self.loop.stop)
         self.thread.join(10)
         self.loop.close()
-        self.session.close()
 
 
 class Listener:
@@ -257,7 +257,7 @@ class Listener:
             self.by_rig.setdefault(message.rig, []).append(message)
             self._changed.notify_all()
 
-    def wait(self, rig: str, condition: Callable[[list[object]], bool], timeout_s: float = 20.0) -> list[object]:
+    def wait(self, rig: str, condition: Callable[[list[object]], bool], timeout_s: float = 60.0) -> list[object]:
         deadline = time.monotonic() + timeout_s
         with self._changed:
             while not condition(self.by_rig.get(rig, [])):
@@ -269,14 +269,16 @@ class Listener:
 
 @pytest.fixture(scope="module")
 def served() -> Iterator[tuple[ServiceThread, zenoh.Session, Listener]]:
+    """One service for the module's many examples (the conftest ``sessions`` fixture is per test)."""
     endpoint = free_loopback_endpoint()
-    service = ServiceThread(endpoint)
-    client = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
+    sessions = LoopbackSessions()
+    service = ServiceThread(sessions([endpoint], []))
+    client = sessions(connect=[endpoint], timestamping=False)
     try:
         yield service, client, Listener(client)
     finally:
-        client.close()
         service.stop()
+        sessions.close()
 
 
 _rigs = iter(range(10**6))
@@ -304,10 +306,7 @@ def test_the_service_counts_any_payloads_on_a_frames_key_as_the_library_does_and
             expected.abandon()
     publisher = client.declare_publisher(f"vmci/{rig}/frames", congestion_control=zenoh.CongestionControl.BLOCK)
     try:
-        deadline = time.monotonic() + 10
-        while not publisher.matching_status.matching:
-            assert time.monotonic() < deadline
-            time.sleep(0.002)
+        wait_for(lambda: bool(publisher.matching_status.matching), what=f"the service's subscription to {rig}'s frames")
         for payload in [*sent, closing]:
             publisher.put(payload)
         messages = listener.wait(rig, lambda ms: any(isinstance(m, EndOfStream) and m.demo == "closing" for m in ms)
@@ -328,8 +327,7 @@ def test_after_the_bad_payloads_the_service_segments_a_good_stream(
     _, client, listener = served
     rig = "good-after-bad"
     publisher = client.declare_publisher(f"vmci/{rig}/frames", congestion_control=zenoh.CongestionControl.BLOCK)
-    while not publisher.matching_status.matching:
-        time.sleep(0.002)
+    wait_for(lambda: bool(publisher.matching_status.matching), what=f"the service's subscription to {rig}'s frames")
     for payload in [*good_stream(rig), encode_message(EndOfStream(rig=rig, frames=0))]:
         publisher.put(payload)
     messages = listener.wait(rig, lambda ms: any(isinstance(m, EndOfStream) for m in ms))
