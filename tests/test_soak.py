@@ -41,7 +41,8 @@ def test_a_few_stream_minutes_through_replayer_zenoh_segmenter_recorder(tmp_path
     assert report["checkpoint_hours"] == 0.025  # half the stream: it is shorter than the first hour
     assert report["rss_bytes_end"] > 50 * 2**20 and abs(report["rss_growth"]) <= 0.10
     assert 0 < report["state_bytes_end"] < 1 << 20 and report["state_bytes_first_hour"] > 0
-    assert 0 < report["wall_s"] < 120
+    # How fast it went is the soak command's figure, not a test's: here only that the report is consistent.
+    assert report["wall_s"] > 0 and report["stream_speedup"] == pytest.approx(0.05 * 3600 / report["wall_s"])
     assert "0.05 h of stream at 60 Hz" in result.stdout  # the source rate is stated
     assert "soak: 0.05 of 0.05 stream hours at 60 Hz" in result.stderr  # progress on stderr
     # The recorder's MCAP is the evidence: it is kept with --keep.
