@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from vmci_stream.checks import reachable_state_bytes
 from vmci_stream.errors import InputError
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.model.baselines import LocalMinimumDetector
@@ -228,14 +229,33 @@ def test_estimator_refuses_bad_samples_and_use_after_finish(name, samples):
         estimator.update(t + 1, p, v)
 
 
+@pytest.fixture(scope="module")
+def long_samples():
+    """Over ten times the estimators' longest segment (``max_segment_samples=40``), with many segments."""
+    recording, _ = simulate_demonstration(SimulationParams(rate_hz=20, reaches=20), seed=9)
+    hand = recording.marker(HAND_MARKER) / 20.0
+    speed = np.r_[0.0, np.linalg.norm(np.diff(hand, axis=0), axis=1)]
+    samples = [(float(t), hand[k], float(speed[k])) for k, t in enumerate(recording.time_s)]
+    assert len(samples) > 10 * 40
+    return samples
+
+
 @pytest.mark.parametrize("name", ESTIMATORS)
-def test_estimator_state_does_not_grow(name, samples):
+def test_estimator_state_does_not_grow(name, long_samples):
+    """The per-stream state is all there after the first sample and never grows: what the estimator holds,
+    every writable array and container reachable from it (``reachable_state_bytes``, not the estimator's own
+    account of itself), is no larger after a long stream than after one sample, at every tenth sample on the
+    way; and ``state_bytes`` counts all of it. One list that gains an entry per sample fails this."""
     estimator = ESTIMATORS[name]()
-    estimator.update(*samples[0])
-    first = estimator.state_bytes
-    for sample in samples[1:]:
+    estimator.update(*long_samples[0])
+    first = reachable_state_bytes(estimator)
+    held = []
+    for k, sample in enumerate(long_samples[1:], start=1):
         estimator.update(*sample)
-    assert estimator.state_bytes <= 1.1 * first + 16 * 1024
+        if k % 10 == 0:
+            held.append(reachable_state_bytes(estimator))
+    assert max(held) <= first, f"the state grew from {first} to {max(held)} bytes over {len(long_samples)} samples"
+    assert estimator.state_bytes >= max(held)
 
 
 @pytest.mark.parametrize("overrides, message", [
