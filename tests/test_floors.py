@@ -15,7 +15,6 @@ import re
 import subprocess
 import sys
 import tomllib
-import warnings
 from pathlib import Path
 
 from conftest import REPO
@@ -88,14 +87,10 @@ def test_the_suite_passes_on_the_lowest_versions(tmp_path: Path) -> None:
                    "print(' '.join(m.version(n) for n in sys.argv[1:]))", *pins], 60)
     versions = dict(zip(pins, listing.stdout.split()))
     assert versions.keys() == pins.keys() and all(same_version(versions[n], pins[n]) for n in pins), listing.stderr
-    # The tests that use every dependency's API, here on the floors. A timing test that a loaded machine failed
-    # once gets one more try: a floor that is too low fails both times.
-    suite = [python, "-m", "pytest", "-q", "-o", f"cache_dir={tmp_path / 'cache'}", *FLOOR_TESTS]
-    first = run(suite, 540)
-    result = first if first.returncode == 0 else run([*suite, "--last-failed"], 300)
+    # The tests that use every dependency's API, here on the floors, once: they wait on conditions, not on the
+    # clock, so a failure is the floors' (or a defect's), never a loaded machine's.
+    suite = [python, "-m", "pytest", "-q", "-p", "no:cacheprovider", *FLOOR_TESTS]
+    result = run(suite, 540)
     tail = "\n".join(result.stdout.splitlines()[-30:])
     assert result.returncode == 0, f"the suite fails on the floors:\n{tail}\n{result.stderr[-2000:]}"
     assert re.search(r"^\d+ passed", tail.splitlines()[-1]), tail
-    if first.returncode != 0:
-        failed = [line for line in first.stdout.splitlines() if line.startswith("FAILED")]
-        warnings.warn(f"on the floors, passed only when run again: {failed}", stacklevel=1)
