@@ -223,6 +223,10 @@ session.close()
 async def test_overload_drops_the_oldest_counted_latency_stays_bounded_and_it_recovers(
     sessions: LoopbackSessions,
 ) -> None:
+    """A flood about three times what the service takes: every payload is segmented or counted dropped, each
+    rig's kept frames stay in order, no frame waits much longer than a full queue's worth of work (far less
+    than an unbounded queue's), and once the flood stops a calm rig is served at once again. The bounds are
+    this run's own costs and latencies, not a quiet machine's milliseconds."""
     endpoint = free_loopback_endpoint()
     capacity, rigs, rate, seconds = 500, 6, 15000.0, 2.5  # about three times what the service can take
     service = SegmenterService(sessions([endpoint]), ServiceConfig(queue_capacity=capacity, metrics_interval_s=0.1))
