@@ -126,6 +126,15 @@ class Processes:
         self.started[name] = process
         return process
 
+    def start_segmenter(self, config_path: Path, endpoint: str) -> subprocess.Popen[bytes]:
+        """``vmci serve --config config_path``, once it listens on ``endpoint``."""
+        segmenter = self.start("segmenter", ["serve", "--config", str(config_path)])
+        try:
+            wait_listening(endpoint, START_S, check=self.check_alive)
+        except TimeoutError:
+            raise SoakError(f"the segmenter did not listen on {endpoint} within {START_S:g} s") from None
+        return segmenter
+
     def check_alive(self, names: tuple[str, ...] = ("segmenter",)) -> None:
         """SoakError when one of ``names`` has exited (the recorder exits by itself, once the stream has ended)."""
         for name in names:
@@ -176,11 +185,7 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
     processes = Processes(workdir)
     session: zenoh.Session | None = None
     try:
-        segmenter = processes.start("segmenter", ["serve", "--config", str(config_path)])
-        try:
-            wait_listening(endpoint, START_S, check=processes.check_alive)
-        except TimeoutError:
-            raise SoakError(f"the segmenter did not listen on {endpoint} within {START_S:g} s") from None
+        segmenter = processes.start_segmenter(config_path, endpoint)
         recorder = processes.start("recorder", ["record", "-o", str(recording_path), "--rig", rig,
                                                 "--channel", "segments", "--channel", "metrics", "--ends", "1",
                                                 "--connect", endpoint])

@@ -37,7 +37,6 @@ from vmci_services.transport.zenoh_config import (
     ANY_LOOPBACK_PORT,
     free_loopback_endpoint,
     session_config,
-    wait_listening,
     wait_recorders,
 )
 from vmci_stream.bench.soak import compare_events, rss_bytes
@@ -331,11 +330,7 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
     results: list[TakeResult] = []
     offline: dict[tuple[int, str], list[list[ChangePoint]]] = {}
     try:
-        serve = processes.start("segmenter", ["serve", "--config", str(config_path)])
-        try:
-            wait_listening(endpoint, START_S, check=processes.check_alive)
-        except TimeoutError:
-            raise SoakError(f"the segmenter did not listen on {endpoint} within {START_S:g} s") from None
+        serve = processes.start_segmenter(config_path, endpoint)
         record = processes.start("recorder", ["record", "-o", str(recording_path), "--connect", endpoint])
         view = processes.start("viewer", ["view", "--port", str(view_port), "--connect", endpoint])
         session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint], timestamping=True))
