@@ -435,6 +435,10 @@ async def test_a_client_that_stops_reading_holds_a_bounded_backlog_and_holds_bac
                 publishers["frames"].put(frame)
                 if k % 100 == 50:
                     publishers["segments"].put(encode_message(events[k // 100]))
+                if k % 50 == 49:
+                    # The reading client has the same backlog: on a loaded machine it must not fall a backlog
+                    # behind, or the view rightly drops for it too. The stalled one gets no such wait.
+                    await until(lambda k=k: len(reader.payloads(topic("markers"))) > k, 60, "the reader keeping up")
             await until(lambda: len(reader.payloads(topic("markers"))) == len(frames)
                         and len(reader.payloads(topic("segment_events"))) == len(events), 60,
                         "every scene and event at the client that reads")
