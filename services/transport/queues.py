@@ -38,6 +38,10 @@ class FrameQueue:
     samples: Zenoh's threads push into it without taking the GIL and never
     wait for the consumer; when it is full the oldest sample is dropped (the
     consumer counts the drops from the holes in each rig's frame numbers).
+    The ring reserves its ``capacity`` slots at once (256 bytes each, in Zenoh
+    1.10: 8 MiB at the default 32768), and the pages show in the RSS as the
+    ring first goes round: a service's RSS climbs by up to that much over its
+    first ``capacity`` payloads, then stays (bounded; not a leak per take).
     A Python callback per sample, as :class:`Inbox` uses, costs a GIL hand-over
     per frame and, under load, a convoy of them around every numpy call of the
     segmenter: at 40 rigs of 500 Hz it took a third of the process.
