@@ -180,12 +180,14 @@ async def test_payloads_over_the_size_limit_are_refused_uncopied_and_the_good_ri
             source.put("vmci/bulk/frames", big, congestion_control=BLOCK)
             source.put("vmci/good/frames", big, congestion_control=BLOCK)
         await until(lambda: service.refused["too_large"] == 40, 30, what="40 refused as too large")
-        await until(lambda: any(isinstance(m, Metrics) and m.frames_in == 20 for m in metrics.messages), 30)
+        # The metrics that count every refusal: one taken before the last refusal would count fewer.
+        await until(lambda: any(isinstance(m, Metrics) and m.frames_in == 20 and m.service_refused.too_large == 40
+                                for m in metrics.messages), 30, "metrics counting all 40 refusals")
     # Refused before any rig: no stream for the big payloads' rig, nothing counted against the good rig.
     assert service.refused == {"too_large": 40} and set(service.streams) == {"good"}
     stream = service.streams["good"]
     assert (stream.frames_accepted, dict(stream.rejected), stream.dropped) == (20, {}, 0)
-    assert metrics.messages[-1].service_refused == {"too_large": 40}
+    assert metrics.messages[-1].service_refused == {"too_large": 40}  # and none after them counts otherwise
 
 
 
