@@ -320,13 +320,14 @@ async def bridged_at_500_hz(
     pair: tuple[zenoh.Session, zenoh.Session], frames: int,
 ) -> AsyncIterator[tuple[QtmEmulator, Sent, Received]]:
     """A 500 Hz emulator of ``frames`` frames, the bridge from it (25 frames per message), what the emulator sent
-    (frame numbers) and what the subscriber received."""
+    (frame numbers) and what the subscriber received. The bridge publishes the hand marker alone: it is never
+    occluded, so no reappearing marker sends a message early (every message is a whole 25 frames or held)."""
     bridge_side, subscriber_side = pair
     sent = Sent()
     emulator = QtmEmulator(make_recording(frames, 500.0), on_frame_sent=sent.add)
     received = Received(subscriber_side, "rig1")
     await received.reached(bridge_side)
-    async with serving(emulator) as port, running(QualisysBridge(settings(port, status_interval_s=5.0), bridge_side)):
+    async with serving(emulator) as port, running(QualisysBridge(settings(port, status_interval_s=5.0, markers=("Hand top",)), bridge_side)):
         yield emulator, sent, received
 
 

@@ -43,7 +43,8 @@ DEMOS = [f"subject1_run{r}" for r in range(1, 10)] + [f"subject2_run{r}" for r i
 
 
 class Sink:
-    """Every message on the segments and metrics keys of ``rigs`` (key-expression chunks), in arrival order."""
+    """Every message on the segments and metrics keys of ``rigs`` (key-expression chunks); each key's in the
+    order it came (each subscription's callback has a thread of its own, so not across keys)."""
 
     def __init__(self, session: zenoh.Session, *rigs: str) -> None:
         self.messages: list[object] = []
@@ -219,8 +220,9 @@ async def test_full_queue_drops_the_oldest_and_counts_it(
         delivered_ns.append(time.perf_counter_ns())
         delivered.set()
 
-    # On the service's own session: a sample on it is delivered after every sample that came before it on the
-    # same link at the same priority, so once it is here the 300 frames are in the service's ring channel.
+    # On the service's own session: Zenoh's receive thread takes the link's samples in order (one link, one
+    # priority) and puts frames straight into the service's ring channel, so by the time this marker, put after
+    # the 300 frames, reaches its callback, all 300 are in the ring.
     marker = service.session.declare_subscriber("test/busy/delivered", on_delivered)
     async with running(service):
         publisher = client.declare_publisher("vmci/busy/frames", congestion_control=zenoh.CongestionControl.BLOCK)
