@@ -397,6 +397,10 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
         if session is not None:
             session.close()
 
+    # The metrics each take saw, counted at the end: one arriving after a take's line was printed (the service's
+    # timer does not wait for the takes) still belongs to that take, as the recorder's copy of it does.
+    for result in results:
+        result.published.metrics = sum(take == result.index for take in observer.metrics_take.values())
     _score_recording(recording_path, takes, results, offline, observer.metrics_take, config.segmenter.rate_hz)
     reference = rss_reference(count)
     return TakesReport(takes=count, seed=seed, speed=speed, stalls=stalled.stalls, results=results, rss_reference_take=reference,
