@@ -212,6 +212,24 @@ async def test_qtm_rt_client_speaks_with_the_emulator() -> None:
     assert events == [QRTEvent.EventConnected, QRTEvent.EventRTfromFileStarted, QRTEvent.EventRTfromFileStopped]
 
 
+async def test_a_measurement_plays_from_its_first_frame_however_late_its_playback_starts() -> None:
+    """At 100 kHz a frame falls due every 10 us, less than the event loop takes to start the playback task:
+    the frames due by then are sent at once, not skipped (a loaded host used to lose the first frames)."""
+    emulator = QtmEmulator(make_recording(2000, 100_000.0))
+    async with serving(emulator) as port:
+        connection = await asyncio.wait_for(qtm_rt.connect("127.0.0.1", port), 5)
+        assert connection is not None
+        packets: list[qtm_rt.QRTPacket] = []
+        try:
+            await connection.stream_frames(components=["3d"], on_packet=packets.append)
+            await asyncio.wait_for(emulator.wait_finished(), 10)
+            await until(lambda: len(packets) == 2000, 10)
+        finally:
+            connection.disconnect()
+    assert [packet.framenumber for packet in packets] == list(range(1, 2001))
+    assert emulator.frames_played == 2000
+
+
 async def test_bridge_publishes_qtm_frames_on_zenoh(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     bridge_side, subscriber_side = pair
     recording = make_recording(400, 500.0, first_frame=1000)

@@ -140,7 +140,8 @@ class QtmEmulator:
         self._server = await loop.create_server(lambda: _ClientConnection(self), host, port)
         self.port = self._server.sockets[0].getsockname()[1]
         if self.state is MeasurementState.RUNNING:
-            self._playback = asyncio.create_task(self._play())
+            # Restarted mid-measurement: its clock ran on while it was down, so the frames of that time are a gap.
+            self._playback = asyncio.create_task(self._play(self._due_index(time.monotonic_ns())))
         LOG.info("QTM emulator on %s:%d: %d markers, %d frames at %g Hz", host, self.port, len(self.labels),
                  self.frame_count, self.rate_hz)
         return self.port
@@ -182,13 +183,13 @@ class QtmEmulator:
         self._start_ns = time.monotonic_ns()
         self.state = MeasurementState.RUNNING
         self._broadcast(build_event(QtmEvent.RT_FROM_FILE_STARTED))
-        self._playback = asyncio.create_task(self._play())
+        # From the first frame, whenever the task first runs: on a loaded host it may start a few periods after
+        # the measurement did, and the frames due by then are sent at once, as a QTM that fell behind would.
+        self._playback = asyncio.create_task(self._play(0))
 
-    async def _play(self, index: int | None = None) -> None:
-        """Send the frames as they fall due, from ``index`` (default: the one due now) to the end."""
+    async def _play(self, index: int) -> None:
+        """Send the frames as they fall due, from ``index`` to the end."""
         assert self._start_ns is not None
-        if index is None:
-            index = self._due_index(time.monotonic_ns())
         while index < self.frame_count:
             due = self._due_index(time.monotonic_ns())
             while index <= due and index < self.frame_count:
