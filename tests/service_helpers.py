@@ -167,3 +167,8 @@ class Lines:
         self._thread.join(timeout_s)
         return list(self.lines)
 
+
+
+UNPACED = ["*"]
+"""``unpaced_rigs`` for tests whose sources publish faster than real time (replays as fast as the service takes
+them, streams put in a loop): every rig may run ahead of the wall clock. The pace limit has tests of its own."""

@@ -16,7 +16,7 @@ import msgspec
 import pytest
 import zenoh
 
-from service_helpers import LoopbackSessions, running, still_running, subscribed, until
+from service_helpers import UNPACED, LoopbackSessions, running, still_running, subscribed, until
 from vmci_services.programs.record import Recorder
 from vmci_services.programs.serve import SegmenterService
 from vmci_services.transport.zenoh_config import free_loopback_endpoint, wait_listening
@@ -26,6 +26,7 @@ from vmci_stream.events import ChangePoint
 from vmci_stream.io.recording.reader import read_recording
 from vmci_stream.io.recording.writer import RecordingWriter
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
+from vmci_stream.service.rig_queues import payload_cost
 from vmci_stream.stream.pipeline import SegmenterParams, StreamSegmenter
 from vmci_stream.wire.frames import decode_marker
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, StreamStarted, decode_message, encode_message
@@ -228,8 +229,13 @@ async def test_overload_drops_the_oldest_counted_latency_stays_bounded_and_it_re
     than an unbounded queue's), and once the flood stops a calm rig is served at once again. The bounds are
     this run's own costs and latencies, not a quiet machine's milliseconds."""
     endpoint = free_loopback_endpoint()
-    capacity, rigs, rate, seconds = 500, 6, 15000.0, 2.5  # about three times what the service can take
-    service = SegmenterService(sessions([endpoint]), ServiceConfig(queue_capacity=capacity, metrics_interval_s=0.1))
+    rigs, rate, seconds = 6, 15000.0, 2.5  # about three times what the service can take
+    # The rigs' queues hold 256 KiB together, the least they may: some 1200 of these payloads (one frame of one
+    # marker at 20 Hz, an engine step each; ~220 bytes with its overhead), 200 a rig.
+    queue_bytes = 1 << 18
+    capacity = queue_bytes // payload_cost(simulated("load0", 1, seed=0, rate_hz=20.0).payloads[0])
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED, queue_bytes=queue_bytes,
+                                                                   metrics_interval_s=0.1))
     client = sessions(connect=[endpoint])
     sink = Sink(client)
     async with running(service):
@@ -239,9 +245,15 @@ async def test_overload_drops_the_oldest_counted_latency_stays_bounded_and_it_re
         assert flood.returncode == 0
         frames = json.loads(out)["frames_per_rig"]
         load = [f"load{k}" for k in range(rigs)]
-        # Every payload is accounted for: segmented or rejected, or dropped from the full queue.
-        await until(lambda: all((m := sink.last_metrics(rig)) is not None and m.frames_in + m.dropped == frames + 1
-                                for rig in load), 30)
+        # Every payload is accounted for: segmented or rejected, or dropped from the full queues; the first
+        # frames of a rig, dropped while it waited to be taken on, count service-wide (no stream holds them yet).
+        def accounted() -> bool:
+            last = [sink.last_metrics(rig) for rig in load]
+            return all(m is not None and m.queue_bytes == 0 for m in last) and sum(
+                m.frames_in + m.dropped for m in last) + max(
+                m.service_refused.newcomer_queue_full for m in last) == rigs * (frames + 1)
+
+        await until(accounted, 30)
         overloaded = {rig: sink.last_metrics(rig) for rig in load}
         mark = len(sink.messages)
 
@@ -289,7 +301,7 @@ async def test_a_segmenter_killed_mid_stream_restarts_with_fresh_state_and_says_
 ) -> None:
     endpoint = free_loopback_endpoint()
     config = tmp_path / "serve.json"
-    config.write_bytes(msgspec.json.encode(ServiceConfig(rigs=["crash"], metrics_interval_s=0.1,
+    config.write_bytes(msgspec.json.encode(ServiceConfig(unpaced_rigs=UNPACED, rigs=["crash"], metrics_interval_s=0.1,
                                                          zenoh=ZenohSettings(listen=[endpoint]))))
     stream = simulated("crash", 150, seed=5)
     killed_at, back_at = 3600, 4200  # frames: 60 s of stream, then 10 s while no segmenter runs
@@ -340,7 +352,7 @@ async def test_a_publisher_gone_and_back_with_its_stream_going_on_is_one_stream_
     sessions: LoopbackSessions,
 ) -> None:
     endpoint = free_loopback_endpoint()
-    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1, idle_end_s=30))
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED, metrics_interval_s=0.1, idle_end_s=30))
     sink = Sink(sessions(connect=[endpoint]), "bridge")
     stream = simulated("bridge", 120, seed=6)
     lost_from, back_at = 3000, 3600  # a 10 s hole in the stream: longer than any bridged occlusion
@@ -375,7 +387,7 @@ async def test_a_replayer_restarted_from_the_beginning_is_a_new_stream_once_time
     sessions: LoopbackSessions, idle_end_s: float,
 ) -> None:
     endpoint = free_loopback_endpoint()
-    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1, idle_end_s=idle_end_s))
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED, metrics_interval_s=0.1, idle_end_s=idle_end_s))
     sink = Sink(sessions(connect=[endpoint]), "replay")
     stream = simulated("replay", 60, seed=7)
     cut = 2400  # the first replayer dies 40 s into the recording, without an end of stream
@@ -426,7 +438,7 @@ async def test_a_subscriber_gone_and_back_learns_exactly_how_many_events_it_miss
     sessions: LoopbackSessions,
 ) -> None:
     endpoint = free_loopback_endpoint()
-    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1))
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED, metrics_interval_s=0.1))
     stream = simulated("watched", 180, seed=8)
     thirds = [range(0, 3600), range(3600, 7200), range(7200, len(stream.payloads))]
     monitor = Sink(sessions(connect=[endpoint]), "watched")  # stays, to know what the service published
@@ -467,7 +479,7 @@ async def test_a_router_restarted_mid_stream_loses_nothing_published_after_it_is
     endpoint = free_loopback_endpoint()
     router = processes(["router", "--listen", endpoint])
     wait_listening(endpoint, 30.0, check=still_running(router))
-    service = SegmenterService(sessions([], [endpoint], "client"), ServiceConfig(metrics_interval_s=0.1))
+    service = SegmenterService(sessions([], [endpoint], "client"), ServiceConfig(unpaced_rigs=UNPACED, metrics_interval_s=0.1))
     sink = Sink(sessions([], [endpoint], "client"), "routed")
     stream = simulated("routed", 120, seed=10)
     half = len(stream.payloads) // 2
@@ -500,7 +512,7 @@ async def test_no_event_is_lost_between_segmenter_and_recorder(
     endpoint = free_loopback_endpoint()
     # Tentative and retracted events too (they come with the agreement rule): the busiest event stream.
     params = SegmenterParams(tentative=True, decision_lag_s=None)
-    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1, segmenter=params))
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED, metrics_interval_s=0.1, segmenter=params))
     output = tmp_path / "events.mcap"
     writer = RecordingWriter(output, chunk_bytes=8 * 1024)
     recorder = Recorder(sessions(connect=[endpoint]), writer, ["*"], flush_interval_s=0.1,

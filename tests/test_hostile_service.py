@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from service_helpers import LoopbackSessions, running, until
+from service_helpers import UNPACED, LoopbackSessions, running, until
 from vmci_services.programs.serve import SegmenterService
 from vmci_services.transport.zenoh_config import free_loopback_endpoint
 from vmci_stream.io.qtm_tsv import HAND_MARKER
@@ -232,7 +232,7 @@ async def test_takes_from_senders_offering_shared_memory_leave_no_segment_mapped
     """A receiver whose Zenoh takes shared memory maps each sender's pool (of the sender's chosen size) and
     never unmaps it, not even once the sender is gone: ``vmci serve`` kept ~20 MB per replayed take (issue 22)."""
     endpoint = free_loopback_endpoint()
-    service = SegmenterService(sessions([endpoint]), ServiceConfig())
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED))
     before = mapped_zenoh_shared_memory()
     async with running(service):
         for take in range(3):  # a sender process per take, as `vmci replay` is

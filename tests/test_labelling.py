@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from service_helpers import LoopbackSessions, running, still_running, subscribed, until
+from service_helpers import UNPACED, LoopbackSessions, running, still_running, subscribed, until
 from vmci_services.cli import main as vmci
 from vmci_services.programs.evaluator import run_live_evaluation
 from vmci_services.programs.replay import replay
@@ -234,7 +234,7 @@ async def test_serve_with_a_gallery_names_segments_as_evaluate_does(
     gallery = read_gallery(subject1_gallery)
     # The service takes rig lab alone, the evaluator every rig: a probe of another rig matches the evaluator's
     # subscriptions only.
-    service = SegmenterService(server, ServiceConfig(rigs=["lab"], gallery=str(subject1_gallery)), gallery)
+    service = SegmenterService(server, ServiceConfig(unpaced_rigs=UNPACED, rigs=["lab"], gallery=str(subject1_gallery)), gallery)
     received: list[SegmentEvent] = []
     ends: list[object] = []
 
@@ -306,7 +306,7 @@ async def test_the_vmci_serve_program_with_gallery_names_a_replayed_demo_as_eval
     """The program itself, as a process: `vmci serve --gallery` over loopback Zenoh."""
     endpoint = free_loopback_endpoint()
     process = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "serve", "--gallery", str(subject1_gallery),
-                                "--listen", endpoint, "--rig", "lab"], stdout=subprocess.DEVNULL,
+                                "--listen", endpoint, "--rig", "lab", "--unpaced-rig", "lab"], stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)
     try:
         wait_listening(endpoint, 30.0, check=still_running(process))

@@ -220,7 +220,9 @@ class ServiceThread:
 
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
-        self.service = SegmenterService(self.session, ServiceConfig(metrics_interval_s=0.05, segmenter=PARAMS))
+        # The good stream after the bad payloads is put all at once, far ahead of the wall clock.
+        self.service = SegmenterService(self.session, ServiceConfig(metrics_interval_s=0.05, segmenter=PARAMS,
+                                                                    unpaced_rigs=["good-after-bad"]))
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
         self.thread.start()

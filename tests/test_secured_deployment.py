@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from service_helpers import running, subscribed, until
+from service_helpers import UNPACED, running, subscribed, until
 from vmci_services.programs.serve import SegmenterService
 from vmci_services.transport.session_errors import SessionOpenError, ZenohConfigError
 from vmci_services.transport.zenoh_config import free_loopback_endpoint, open_session, session_config, zenoh_config_path
@@ -149,7 +149,7 @@ async def test_only_credentialed_sessions_allowed_by_the_access_control_get_fram
         received: list[object] = []
         controller.declare_subscriber("vmci/**/segments", lambda sample: loop.call_soon_threadsafe(
             received.append, decode_message(sample.payload.to_bytes())))
-        service = SegmenterService(segmenter, ServiceConfig(rigs=["*"]))
+        service = SegmenterService(segmenter, ServiceConfig(unpaced_rigs=UNPACED, rigs=["*"]))
         frames = good_frames("good")
         probed = threading.Event()
         segmenter.declare_subscriber(PROBE_KEY, lambda _sample: probed.set())

@@ -16,7 +16,7 @@ import pytest
 import zenoh
 
 from foxglove_reading import assert_foxglove_reads
-from service_helpers import LoopbackSessions, running, subscribed, until
+from service_helpers import UNPACED, LoopbackSessions, running, subscribed, until
 from vmci_services.cli import main as vmci
 from vmci_services.programs.evaluator import run_live_evaluation
 from vmci_services.programs.record import Recorder
@@ -102,7 +102,7 @@ async def test_every_shared_demo_through_zenoh_gives_the_change_points_of_the_ts
 ) -> None:
     # The service and the sink name their rigs, the evaluator takes every rig: probe keys of another rig match
     # the evaluator's subscriptions alone, and tell when they have reached the replayer and the service.
-    service = SegmenterService(sessions([endpoint]), ServiceConfig(rigs=["left", "right"], queue_capacity=1 << 16))
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED, rigs=["left", "right"], queue_capacity=1 << 16))
     client = sessions(connect=[endpoint])
     sink = Sink(client, "left", "right")
     evaluator_ready = asyncio.Event()
@@ -242,7 +242,8 @@ async def test_full_queue_drops_the_oldest_and_counts_it(
         publisher.undeclare()
     marker.undeclare()
     last = sink.metrics("busy")[-1]
-    assert (last.frames_in, last.dropped, last.queue_capacity) == (51, 250, 50)
+    # Dropped by Zenoh's ring of 50, not from the rig's own queue, which the loop fills from the ring every turn.
+    assert (last.frames_in, last.dropped, last.queue_dropped) == (51, 250, 0)
     assert service.streams["busy"].rejected == {}  # only the newest 50 were kept, still in order
     # Arrival is Zenoh's reception stamp (every kept frame had it before the marker came), so the time the loop
     # stayed busy after the marker is in their latency: counted from when the loop took them, it would be ~0.
@@ -272,7 +273,7 @@ async def test_recorder_writes_what_flows_and_the_recording_replays_the_same(
 ) -> None:
     # The service and the sink name their rig, the recorder takes every rig ("*"): a probe key of another rig
     # then matches the recorder's subscriptions alone, and tells when each has reached the session it must.
-    service = SegmenterService(sessions([endpoint]), ServiceConfig(rigs=["rig1"], metrics_interval_s=0.2))
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED, rigs=["rig1"], metrics_interval_s=0.2))
     client = sessions(connect=[endpoint])
     sink = Sink(client, "rig1")
     output = tmp_path / "live.mcap"
@@ -391,7 +392,7 @@ async def test_with_ros2_on_every_event_also_goes_out_as_a_cdr_string_a_ros2_sub
     from vmci_stream.wire.ros2 import ROS2_KEY, ROS2_TYPE
 
     typestore = get_typestore(Stores.ROS2_HUMBLE)
-    service = SegmenterService(sessions([endpoint]), ServiceConfig(), ros2=True)
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED), ros2=True)
     client = sessions(connect=[endpoint])
     sink = Sink(client)
     loop = asyncio.get_running_loop()

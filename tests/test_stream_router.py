@@ -43,7 +43,7 @@ def test_router_segmenter_evaluator_and_replayer_as_separate_processes(dataset_d
     try:
         router = start([*vmci_command, "router", "--listen", router_endpoint])
         wait_listening(router_endpoint, 30)
-        serve = start([*vmci_command, "serve", *client])
+        serve = start([*vmci_command, "serve", "--unpaced-rig", "*", *client])  # the replay runs --max
         evaluator = start([sys.executable, "-m", "vmci_services.programs.evaluator", *client, "--demos", "1",
                            "--output", str(output), "--timeout", "90"])
         replay = subprocess.run([*vmci_command, "replay", str(recording), "--max", *client,

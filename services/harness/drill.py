@@ -1,7 +1,9 @@
 """``vmci drill``: a good rig streams in real time into ``vmci serve`` while an attacker on the same network
 sends, at the same moment, wildcard rig names, a forged far-future frame, a frame-number jump, 10 000 fresh rig
 names, nested JSON, a 100 MB payload and 2 s of 1 MB payloads as fast as it can; reports what reached the good
-rig and what the service paid.
+rig and what the service paid. With ``--attack rig-flood``, the attacker instead holds valid credentials for
+one rig of its own and sends it as many engine steps as it can (``--flood-seconds``): the good rig's events
+must come as if it were alone.
 
 Two processes on loopback Zenoh, multicast scouting off: ``vmci serve`` with its default limits (the
 production configuration but for the endpoint), and this one, with three sessions: the good rig's source
@@ -19,7 +21,8 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
 
@@ -40,16 +43,21 @@ from vmci_stream.bench.drill import (
     CPU_AFTER_S,
     CPU_WINDOW_S,
     DRILL_RIG,
+    FLOOD_FRAMES_PER_PAYLOAD,
+    FLOOD_RATE_HZ,
+    FLOOD_RIG,
     FLOOD_RIGS,
     HUGE_PAYLOAD_BYTES,
     WILDCARD_RIGS,
     DrillReport,
+    RigFloodReport,
     nested_json,
 )
 from vmci_stream.bench.soak import OfflineReference, compare_events, rss_bytes, soak_chunks, soak_simulation
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
-from vmci_stream.wire.frames import FRAME_MAGIC, encode_frame_values
+from vmci_stream.service.percentiles import percentiles
+from vmci_stream.wire.frames import FRAME_MAGIC, decode_frames, encode_frame_values
 from vmci_stream.wire.keys import frames_key, metrics_key, segments_key
 from vmci_stream.wire.messages import EndOfStream, Metrics, SegmentEvent, decode_message, encode_message
 from vmci_stream.wire.rejections import PayloadError
@@ -67,29 +75,36 @@ class DrillError(RuntimeError):
 class _Watch:
     """Every message on the good rig's segments and metrics keys and the jump rig's metrics (Zenoh threads)."""
 
-    def __init__(self, session: zenoh.Session) -> None:
-        self.messages: list[tuple[str, object]] = []
+    def __init__(self, session: zenoh.Session, other_rig: str = JUMP_RIG) -> None:
+        self.other_rig = other_rig
+        self.messages: list[tuple[str, object, float]] = []
+        """(key, message, arrival ``time.monotonic``)."""
         self._lock = threading.Lock()
         self._subscribers = [session.declare_subscriber(key, self._callback) for key in (
-            segments_key(DRILL_RIG), metrics_key(DRILL_RIG), metrics_key(JUMP_RIG))]
+            segments_key(DRILL_RIG), metrics_key(DRILL_RIG), metrics_key(other_rig))]
 
     def _callback(self, sample: zenoh.Sample) -> None:
+        arrival = time.monotonic()
         message: object  # a decoded message, or why the payload was refused
         try:
             message = decode_message(sample.payload.to_bytes())
         except PayloadError as error:
             message = error
         with self._lock:
-            self.messages.append((str(sample.key_expr), message))
+            self.messages.append((str(sample.key_expr), message, arrival))
 
     def of(self, kind: type, rig: str) -> list:
+        return [m for m, _ in self.arrivals(kind, rig)]
+
+    def arrivals(self, kind: type, rig: str) -> list:
+        """(message, arrival) of each message of ``kind`` from ``rig``."""
         with self._lock:
-            return [m for _, m in self.messages if isinstance(m, kind) and getattr(m, "rig", None) == rig]
+            return [(m, at) for _, m, at in self.messages if isinstance(m, kind) and getattr(m, "rig", None) == rig]
 
     def foreign(self) -> int:
         """Messages on the good rig's keys that are not the good rig's."""
         with self._lock:
-            return sum(1 for key, m in self.messages if key.split("/")[1] != JUMP_RIG
+            return sum(1 for key, m, _ in self.messages if key.split("/")[1] != self.other_rig
                        and getattr(m, "rig", None) != DRILL_RIG)
 
     def wait(self, condition: Callable[[], bool], what: str, alive: Callable[[], None],
@@ -194,23 +209,14 @@ class _Attack(threading.Thread):
             self.rss_peak = max(self.rss_peak, rss_bytes(self.pid))
 
 
-def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> DrillReport:
-    started_at = time.perf_counter()
-    if stream_s < ATTACK_AT_S + CPU_AFTER_S + CPU_WINDOW_S + 5:
-        raise ValueError(f"--seconds must be at least {ATTACK_AT_S + CPU_AFTER_S + CPU_WINDOW_S + 5:g}: the attack "
-                         f"starts at {ATTACK_AT_S:g} s and the CPU is read {CPU_AFTER_S:g} s after it")
-    endpoint = free_loopback_endpoint()
-    config = ServiceConfig(zenoh=ZenohSettings(listen=[endpoint]))
+@contextmanager
+def _serving(config: ServiceConfig, endpoint: str, workdir: Path) -> Iterator[tuple[subprocess.Popen[bytes],
+                                                                                    Callable[[], None]]]:
+    """``vmci serve`` with ``config``, listening on ``endpoint``: (its process, a check that raises DrillError
+    once it has exited); terminated on the way out."""
     config_path = workdir / "serve.json"
     config_path.write_text(json.dumps(msgspec.to_builtins(config), indent=1), encoding="utf-8")
     log_path = workdir / "serve.log"
-    chunks = list(soak_chunks(soak_simulation(stream_s / 3600.0, rate_hz), seed, DRILL_RIG))
-    payloads = [payload for chunk in chunks for payload in chunk.payloads]
-    reference = OfflineReference(config.segmenter, rate_hz)
-    for chunk in chunks:
-        reference.push(chunk)
-    offline = reference.finish()
-
     with log_path.open("wb") as log:
         service = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "serve", "--config", str(config_path)],
                                    stdout=log, stderr=subprocess.STDOUT)
@@ -220,50 +226,13 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
             tail = " | ".join(log_path.read_text(errors="replace").strip().splitlines()[-5:])
             raise DrillError(f"vmci serve exited with code {service.returncode}: {tail}")
 
-    session: zenoh.Session | None = None
     try:
         try:
             wait_listening(endpoint, START_S, check=alive)
         except TimeoutError:
             raise DrillError(f"vmci serve did not listen on {endpoint} within {START_S:g} s") from None
-        session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
-        watch = _Watch(session)
-        publisher = session.declare_publisher(frames_key(DRILL_RIG), congestion_control=zenoh.CongestionControl.BLOCK)
-        watch.wait(lambda: is_matched(publisher),
-                   "the service's subscription to the good rig's frames", alive)
-        last_frame_number = [0]
-        attack = _Attack(endpoint, service.pid, last_frame_number)
-        print(f"drill: {DRILL_RIG} streams {stream_s:g} s at {rate_hz:g} Hz in real time; the attack starts at "
-              f"{ATTACK_AT_S:g} s", file=sys.stderr, flush=True)
-        start = time.monotonic()
-        attack_at = round(ATTACK_AT_S * rate_hz)
-        baseline_from = attack_at - round(CPU_WINDOW_S * rate_hz)
-        cpu_baseline = 0.0
-        for i, payload in enumerate(payloads):
-            ahead = start + i / rate_hz - time.monotonic()
-            if ahead > 0:
-                time.sleep(ahead)
-            publisher.put(payload)
-            last_frame_number[0] += 1
-            if i == baseline_from:
-                cpu_baseline = _cpu_s(service.pid)
-            if i == attack_at:
-                cpu_baseline = (_cpu_s(service.pid) - cpu_baseline) / CPU_WINDOW_S
-                attack.start()
-            if i % round(10 * rate_hz) == 0 and i:
-                alive()
-                print(f"drill: {i / rate_hz:.0f} s of stream", file=sys.stderr, flush=True)
-        attack.join(timeout=START_S)
-        if attack.is_alive() or attack.error is not None:
-            raise DrillError(f"the attacker did not finish: {attack.error or 'still running'}")
-        publisher.put(encode_message(EndOfStream(rig=DRILL_RIG, demo="drill", frames=len(payloads))))
-        watch.wait(lambda: bool(watch.of(EndOfStream, DRILL_RIG)), "the service's end of the good rig's stream", alive)
-        watch.wait(lambda: any(m.epoch >= 1 for m in watch.of(Metrics, DRILL_RIG)),
-                   "the good rig's metrics after its end of stream", alive, timeout_s=10)
-        rss_after = rss_bytes(service.pid)
+        yield service, alive
     finally:
-        if session is not None:
-            session.close()
         if service.poll() is None:
             service.terminate()
             try:
@@ -271,6 +240,73 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
             except subprocess.TimeoutExpired:
                 service.kill()
                 service.wait()
+
+
+def _good_stream(stream_s: float, rate_hz: float, seed: int, config: ServiceConfig) -> tuple[list[bytes], list]:
+    """The good rig's payloads, and the change points the offline path finds in them."""
+    chunks = list(soak_chunks(soak_simulation(stream_s / 3600.0, rate_hz), seed, DRILL_RIG))
+    reference = OfflineReference(config.segmenter, rate_hz)
+    for chunk in chunks:
+        reference.push(chunk)
+    return [payload for chunk in chunks for payload in chunk.payloads], reference.finish()
+
+
+def _check_seconds(stream_s: float, attack_s: float = 0.0) -> None:
+    least = ATTACK_AT_S + attack_s + CPU_AFTER_S + CPU_WINDOW_S + 5
+    if stream_s < least:
+        raise ValueError(f"--seconds must be at least {least:g}: the attack starts at {ATTACK_AT_S:g} s, lasts "
+                         f"{attack_s:g} s, and the CPU is read {CPU_AFTER_S:g} s after it")
+
+
+def _end_good_stream(publisher: zenoh.Publisher, frames: int, watch: _Watch, alive: Callable[[], None]) -> None:
+    publisher.put(encode_message(EndOfStream(rig=DRILL_RIG, demo="drill", frames=frames)))
+    watch.wait(lambda: bool(watch.of(EndOfStream, DRILL_RIG)), "the service's end of the good rig's stream", alive)
+    watch.wait(lambda: any(m.epoch >= 1 for m in watch.of(Metrics, DRILL_RIG)),
+               "the good rig's metrics after its end of stream", alive, timeout_s=10)
+
+
+def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> DrillReport:
+    started_at = time.perf_counter()
+    _check_seconds(stream_s)
+    endpoint = free_loopback_endpoint()
+    config = ServiceConfig(zenoh=ZenohSettings(listen=[endpoint]))
+    payloads, offline = _good_stream(stream_s, rate_hz, seed, config)
+    with _serving(config, endpoint, workdir) as (service, alive):
+        session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
+        try:
+            watch = _Watch(session)
+            publisher = session.declare_publisher(frames_key(DRILL_RIG),
+                                                  congestion_control=zenoh.CongestionControl.BLOCK)
+            watch.wait(lambda: is_matched(publisher), "the service's subscription to the good rig's frames", alive)
+            last_frame_number = [0]
+            attack = _Attack(endpoint, service.pid, last_frame_number)
+            print(f"drill: {DRILL_RIG} streams {stream_s:g} s at {rate_hz:g} Hz in real time; the attack starts at "
+                  f"{ATTACK_AT_S:g} s", file=sys.stderr, flush=True)
+            start = time.monotonic()
+            attack_at = round(ATTACK_AT_S * rate_hz)
+            baseline_from = attack_at - round(CPU_WINDOW_S * rate_hz)
+            cpu_baseline = 0.0
+            for i, payload in enumerate(payloads):
+                ahead = start + i / rate_hz - time.monotonic()
+                if ahead > 0:
+                    time.sleep(ahead)
+                publisher.put(payload)
+                last_frame_number[0] += 1
+                if i == baseline_from:
+                    cpu_baseline = _cpu_s(service.pid)
+                if i == attack_at:
+                    cpu_baseline = (_cpu_s(service.pid) - cpu_baseline) / CPU_WINDOW_S
+                    attack.start()
+                if i % round(10 * rate_hz) == 0 and i:
+                    alive()
+                    print(f"drill: {i / rate_hz:.0f} s of stream", file=sys.stderr, flush=True)
+            attack.join(timeout=START_S)
+            if attack.is_alive() or attack.error is not None:
+                raise DrillError(f"the attacker did not finish: {attack.error or 'still running'}")
+            _end_good_stream(publisher, len(payloads), watch, alive)
+            rss_after = rss_bytes(service.pid)
+        finally:
+            session.close()
 
     metrics = watch.of(Metrics, DRILL_RIG)[-1]
     jump = watch.of(Metrics, JUMP_RIG)
@@ -293,7 +329,146 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
     )
 
 
+FLOODER = """
+import json, sys, time
+import zenoh
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, is_matched, session_config
+from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.wire.frames import encode_frame_values
+endpoint, rig, seconds, per_payload, rate_hz = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5])
+session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
+publisher = session.declare_publisher(f"vmci/{rig}/frames", congestion_control=zenoh.CongestionControl.BLOCK)
+while not is_matched(publisher):
+    time.sleep(0.005)
+print(json.dumps({"ready": time.monotonic()}), flush=True)
+sys.stdin.readline()
+number, payloads, start = 1, 0, time.monotonic()
+while time.monotonic() - start < seconds:
+    frames = []
+    for _ in range(per_payload):
+        frames.append(encode_frame_values(rig, number, round(number * 1e9 / rate_hz), rate_hz, (HAND_MARKER,),
+                                          [float(number % 500), 0.0, 0.0]))
+        number += 1
+    publisher.put(b"".join(frames))
+    payloads += 1
+print(json.dumps({"payloads": payloads, "start": start, "end": time.monotonic()}), flush=True)
+publisher.undeclare()
+session.close()
+"""
+"""The flooder: a process of its own (its puts would otherwise take the drill's GIL from the good rig's source
+and its watcher), with valid credentials for its own rig, sending consecutive frames at a claimed 20 Hz, 64 per
+payload, as fast as its session takes them, once it reads a line on stdin."""
+
+
+def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int, workdir: Path) -> RigFloodReport:
+    """The good rig streams in real time; from ``ATTACK_AT_S`` on, a rig of the attacker's floods for
+    ``flood_s``; the good rig's events are timed from each triggering frame's put to the event's arrival."""
+    started_at = time.perf_counter()
+    _check_seconds(stream_s, flood_s)
+    endpoint = free_loopback_endpoint()
+    config = ServiceConfig(zenoh=ZenohSettings(listen=[endpoint]))
+    payloads, offline = _good_stream(stream_s, rate_hz, seed, config)
+    first_number = decode_frames(payloads[0])[0].frame_number
+    put_at: list[float] = []
+    with _serving(config, endpoint, workdir) as (service, alive):
+        session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
+        flooder = subprocess.Popen(
+            [sys.executable, "-c", FLOODER, endpoint, FLOOD_RIG, str(flood_s), str(FLOOD_FRAMES_PER_PAYLOAD),
+             str(FLOOD_RATE_HZ)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        try:
+            assert flooder.stdin is not None and flooder.stdout is not None
+            watch = _Watch(session, FLOOD_RIG)
+            publisher = session.declare_publisher(frames_key(DRILL_RIG),
+                                                  congestion_control=zenoh.CongestionControl.BLOCK)
+            watch.wait(lambda: is_matched(publisher), "the service's subscription to the good rig's frames", alive)
+            if not flooder.stdout.readline():
+                raise DrillError(f"the flooder exited with code {flooder.wait()} before it was ready")
+            print(f"drill: {DRILL_RIG} streams {stream_s:g} s at {rate_hz:g} Hz in real time; {FLOOD_RIG} floods for "
+                  f"{flood_s:g} s from {ATTACK_AT_S:g} s", file=sys.stderr, flush=True)
+            rss_before = rss_bytes(service.pid)
+            rss_peak = rss_before
+            attack_at = round(ATTACK_AT_S * rate_hz)
+            baseline_from = attack_at - round(CPU_WINDOW_S * rate_hz)
+            cpu_mark, cpu_baseline = 0.0, 0.0
+            flood: dict[str, float] = {}
+            cpu_read_at: float | None = None
+            """When the reading of the CPU after the flood starts (once the flood's end is known)."""
+            cpu_window: tuple[float, float] | None = None
+            """(put time, the service's CPU seconds) when that reading started."""
+            cpu_after: float | None = None
+            start = time.monotonic()
+            for i, payload in enumerate(payloads):
+                ahead = start + i / rate_hz - time.monotonic()
+                if ahead > 0:
+                    time.sleep(ahead)
+                put_at.append(time.monotonic())
+                publisher.put(payload)
+                if i == baseline_from:
+                    cpu_mark = _cpu_s(service.pid)
+                elif i == attack_at:
+                    cpu_baseline = (_cpu_s(service.pid) - cpu_mark) / CPU_WINDOW_S
+                    flooder.stdin.write("go\n")
+                    flooder.stdin.flush()
+                if attack_at < i and not flood:
+                    rss_peak = max(rss_peak, rss_bytes(service.pid)) if i % 6 == 0 else rss_peak
+                    if flooder.poll() is not None:
+                        flood = json.loads(flooder.stdout.readline() or "{}")
+                        if not flood:
+                            raise DrillError(f"the flooder exited with code {flooder.returncode} without its report")
+                        cpu_read_at = flood["end"] + CPU_AFTER_S
+                if cpu_read_at is not None and put_at[-1] >= cpu_read_at:
+                    cpu_window, cpu_read_at = (put_at[-1], _cpu_s(service.pid)), None
+                elif cpu_window is not None and cpu_after is None and put_at[-1] >= cpu_window[0] + CPU_WINDOW_S:
+                    cpu_after = (_cpu_s(service.pid) - cpu_window[1]) / (put_at[-1] - cpu_window[0])
+                if i % round(10 * rate_hz) == 0 and i:
+                    alive()
+                    print(f"drill: {i / rate_hz:.0f} s of stream", file=sys.stderr, flush=True)
+            if cpu_after is None:
+                raise DrillError("the stream ended before the CPU after the flood was read: raise --seconds")
+            _end_good_stream(publisher, len(payloads), watch, alive)
+            rss_after = rss_bytes(service.pid)
+        finally:
+            if flooder.poll() is None:
+                flooder.kill()
+            flooder.wait()
+            session.close()
+
+    metrics = watch.of(Metrics, DRILL_RIG)[-1]
+    flooded = watch.of(Metrics, FLOOD_RIG)
+    arrivals = watch.arrivals(SegmentEvent, DRILL_RIG)
+    events = [event for event, _ in arrivals]
+    latencies = [(put_at[event.trigger_frame_number - first_number], (at - put_at[event.trigger_frame_number
+                                                                                  - first_number]) * 1e3)
+                 for event, at in arrivals]
+    during = [ms for put, ms in latencies if flood["start"] <= put <= flood["end"]]
+    summary = percentiles(sorted(during))
+    comparison = compare_events(events, offline, config.segmenter.rate_hz)
+    last_flood = flooded[-1] if flooded else None
+    return RigFloodReport(
+        good_rig=DRILL_RIG, stream_s=stream_s, rate_hz=rate_hz, frames=len(payloads),
+        frames_accepted=metrics.frames_accepted, good_dropped=metrics.dropped, flood_rig=FLOOD_RIG,
+        flood_s=flood["end"] - flood["start"], flood_payloads=int(flood["payloads"]),
+        flood_frames_in=last_flood.frames_in if last_flood else 0,
+        flood_frames_accepted=last_flood.frames_accepted if last_flood else 0,
+        flood_rejected=last_flood.rejected.counts() if last_flood else {},
+        flood_queue_dropped=last_flood.queue_dropped if last_flood else 0,
+        good_latency_ms_during_flood=[] if not during else [summary.p50 or 0.0, summary.p99 or 0.0,
+                                                            summary.max or 0.0],
+        good_events_during_flood=len(during),
+        good_latency_ms_p99=percentiles(sorted(ms for _, ms in latencies)).p99 or 0.0,
+        cpu_before_attack=cpu_baseline, cpu_after_flood=cpu_after, rss_before_bytes=rss_before,
+        rss_peak_bytes=max(rss_peak, rss_after), rss_after_bytes=rss_after, events=len(events),
+        events_offline=len(offline), change_points_match_offline=comparison.match, comparison=comparison.detail,
+        wall_s=time.perf_counter() - started_at,
+    )
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--attack", choices=("mixed", "rig-flood"), default="mixed",
+                        help="mixed: every attack of a hostile network at once (default); rig-flood: a rig with valid "
+                             "credentials sends as many engine steps as it can")
+    parser.add_argument("--flood-seconds", type=float, default=3.0, metavar="S",
+                        help="how long the rig flood lasts (default 3)")
     parser.add_argument("--seconds", type=float, default=30.0, help="stream time of the good rig (default 30)")
     parser.add_argument("--rate", type=float, default=60.0, metavar="HZ", help="its frame rate (default 60 Hz)")
     parser.add_argument("--seed", type=int, default=0, help="seed of its simulated stream (default 0)")
@@ -301,18 +476,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    report: DrillReport | RigFloodReport
     try:
         with tempfile.TemporaryDirectory(prefix="vmci-drill-") as workdir:
-            report = run_drill(args.seconds, args.rate, seed=args.seed, workdir=Path(workdir))
+            if args.attack == "rig-flood":
+                report = run_rig_flood(args.seconds, args.rate, args.flood_seconds, seed=args.seed,
+                                       workdir=Path(workdir))
+            else:
+                report = run_drill(args.seconds, args.rate, seed=args.seed, workdir=Path(workdir))
     except ValueError as error:
         print(f"vmci drill: {error}", file=sys.stderr)
         return 2
     except DrillError as error:
         print(f"vmci drill: failed: {error}", file=sys.stderr)
         return 1
+    verdict = "passed" if report.passed else "FAILED: " + ", ".join(report.failed_checks)
     if args.json:
-        print(json.dumps({**msgspec.to_builtins(report), "cpu_added_by_flood": report.cpu_added_by_flood,
-                          "failed_checks": report.failed_checks, "passed": report.passed}, indent=1))
+        extra = {"cpu_added_by_flood": report.cpu_added_by_flood} if isinstance(report, DrillReport) else {}
+        print(json.dumps({**msgspec.to_builtins(report), **extra, "failed_checks": report.failed_checks,
+                          "passed": report.passed}, indent=1))
+    elif isinstance(report, RigFloodReport):
+        during = report.good_latency_ms_during_flood
+        print(f"drill: {report.flood_rig} sent {report.flood_payloads} payloads of {FLOOD_FRAMES_PER_PAYLOAD} frames in "
+              f"{report.flood_s:.1f} s ({report.flood_frames_accepted} segmented, refused {report.flood_rejected}); "
+              f"{report.good_rig}'s events during it: {report.good_events_during_flood}, frame put to event p50/p99/max "
+              f"{'/'.join(f'{ms:.1f}' for ms in during) or '-'} ms; CPU {report.cpu_after_flood:.1%} of a core "
+              f"{CPU_AFTER_S:g} s after the flood; change points equal offline: {report.change_points_match_offline} "
+              f"({report.comparison}); {verdict}")
     else:
         print(f"drill: {report.foreign_messages_on_good_keys} foreign messages on {report.good_rig}'s keys; "
               f"{report.good_frames_refused} good frames refused after the forged one ({report.good_refused_s:.2f} s); "
@@ -320,6 +510,5 @@ def main(args: argparse.Namespace) -> int:
               f"{(report.rss_peak_bytes - report.rss_before_bytes) / 2**20:+.1f} MiB, {report.big_flood_payloads} "
               f"payloads of {BIG_PAYLOAD_BYTES / 1e6:g} MB among the attack); CPU {report.cpu_after_flood:.1%} of a core "
               f"{CPU_AFTER_S:g} s after the flood ({report.cpu_before_attack:.1%} before the attack); change points "
-              f"equal offline: {report.change_points_match_offline} "
-              f"({report.comparison}); {'passed' if report.passed else 'FAILED: ' + ', '.join(report.failed_checks)}")
+              f"equal offline: {report.change_points_match_offline} ({report.comparison}); {verdict}")
     return 0 if report.passed else 1

@@ -63,8 +63,8 @@ DEFAULT_SPEED = 20.0
 """The takes soak's sources run this many times real time: a lab day of takes in well under an hour."""
 METRICS_INTERVAL_S = 0.1
 """The replayer's view of the segmenter's progress is at most this old."""
-DEFAULT_LEAD = 8192
-"""Frames in flight: a quarter of the service's default queue, enough for several metrics intervals of work."""
+DEFAULT_LEAD = 1024
+"""Frames in flight: a quarter of the service's default Zenoh ring, enough for several metrics intervals of work."""
 PROGRESS_INTERVAL_S = 10.0
 STALL_S = 60.0
 """No progress of the segmenter for this long (wall) fails the soak instead of hanging it."""
@@ -173,7 +173,9 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
     simulation = soak_simulation(hours, rate_hz)
     endpoint = free_loopback_endpoint()
     rig = SOAK_RIG
-    config = ServiceConfig(rigs=[rig], metrics_interval_s=METRICS_INTERVAL_S, zenoh=ZenohSettings(listen=[endpoint]))
+    # Hours of stream in less wall time: the soak's rig runs ahead of the wall clock on purpose.
+    config = ServiceConfig(rigs=[rig], metrics_interval_s=METRICS_INTERVAL_S, unpaced_rigs=[rig],
+                           zenoh=ZenohSettings(listen=[endpoint]))
     if not 0 < lead <= config.queue_capacity // 2:
         raise InputError(f"--lead must be 1..{config.queue_capacity // 2} (half the segmenter's queue), got {lead}")
     config_path = workdir / "serve.json"

@@ -316,8 +316,9 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
     takes = plan_takes(count, seed, min_s, max_s)
     stalled = _Stalls(stalls or [])
     endpoint = free_loopback_endpoint()
-    config = ServiceConfig(metrics_interval_s=METRICS_INTERVAL_S, idle_end_s=IDLE_END_S,
-                           evict_after_s=EVICT_AFTER_S, zenoh=ZenohSettings(listen=[endpoint]))
+    # The sources run at --speed times real time: their rigs run ahead of the wall clock on purpose.
+    config = ServiceConfig(metrics_interval_s=METRICS_INTERVAL_S, idle_end_s=IDLE_END_S, evict_after_s=EVICT_AFTER_S,
+                           unpaced_rigs=["*"], zenoh=ZenohSettings(listen=[endpoint]))
     config_path = workdir / "serve.json"
     config_path.write_text(json.dumps(msgspec.to_builtins(config), indent=1), encoding="utf-8")
     recording_path = workdir / "takes.mcap"

@@ -53,6 +53,8 @@ async def run_demo(plans: list[ReplayPlan], *, speed: float, output_dir: Path | 
     then names what it still waited for."""
     endpoint = endpoint or free_loopback_endpoint()
     config = (config or ServiceConfig()).replace(zenoh=ZenohSettings(listen=[endpoint], connect=[]))
+    if speed > 1:  # the demo's own recordings, replayed faster than real time on purpose
+        config = config.replace(unpaced_rigs=[*config.unpaced_rigs, *(rig for plan in plans for rig in plan.rigs)])
     # The listening session first, and as every program opens one: an endpoint in use is one line and exit 1.
     sessions = [open_session(session_config([endpoint], [], timestamping=True))]
     on_listening(endpoint)

@@ -2,8 +2,11 @@
 
 Zenoh delivers samples on its own threads into a :class:`~vmci_services.transport.queues.FrameQueue`
 (bounded, drop-oldest, never waiting on the segmenter), which the event loop
-takes them from, woken by a doorbell at low load and polling at high load. Each rig has its own :class:`~vmci_stream.service.rig_stream.RigStream`, which
-also counts the frames dropped (holes in its frame numbers).
+takes them from, woken by a doorbell at low load and polling at high load,
+into each rig's own bounded queue (:class:`~vmci_stream.service.rig_queues.RigQueues`),
+served round-robin. Each rig has its own :class:`~vmci_stream.service.rig_stream.RigStream`, which
+also counts the frames dropped (holes in its frame numbers) and refuses a stream
+that runs ahead of the wall clock (``max_lead_s``, ``unpaced_rigs``).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from vmci_stream.errors import FileFormatError
 from vmci_stream.labelling.classifier import NearestNeighbour
 from vmci_stream.labelling.gallery import Gallery, check_rate, read_gallery
 from vmci_stream.service.config import ServiceConfig, parse_config, read_config_payload
+from vmci_stream.service.rig_queues import RigQueues
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
 from vmci_stream.wire.keys import is_literal_rig, key_for, rig_of_key
 from vmci_stream.wire.messages import Metrics, encode_message
@@ -44,9 +48,12 @@ from vmci_stream.wire.ros2 import CDR_ENCODING, ROS2_KEY, ROS2_TOPIC, ROS2_TYPE,
 
 log = logging.getLogger("vmci.serve")
 
-# Payloads taken from the queue per turn of the event loop: small enough that the metrics timer and the
-# held events get their turn under load.
-_BATCH = 256
+# Payloads moved from Zenoh's ring to the rigs' queues per turn of the event loop: more than arrive during
+# any round, so that the ring (shared by every rig) stays nearly empty and only the rigs' own queues fill.
+_DRAIN = 8192
+TURN_S = 0.005
+"""Most time one turn of the loop spends segmenting (a round more at most) before Zenoh's ring is emptied again
+and the metrics timer and held events get their turn."""
 
 
 QUIET_METRICS_EVERY = 10
@@ -122,6 +129,10 @@ class SegmenterService:
     ``vmci/*/frames`` is refused, or its events would reach every rig's subscribers) and
     :class:`Admission` allows; it is forgotten, publishers and all, ``evict_after_s`` after its stream
     ended and it fell silent. Refusals are counted in ``refused`` and logged once per kind.
+
+    Every turn of the loop moves what Zenoh delivered into the rigs' own queues (:class:`RigQueues`) and
+    then segments one payload of each rig that has one: however much one rig sends, another waits for at
+    most one payload of it.
     """
 
     def __init__(self, session: zenoh.Session, config: ServiceConfig, gallery: Gallery | None = None,
@@ -146,8 +157,7 @@ class SegmenterService:
         self._routes: dict[str, tuple[str, RigStream, EventOutput, zenoh.Publisher]] = {}
         """Frames key -> its rig, stream and publishers: one lookup per frame."""
         self.queue: FrameQueue | None = None
-        self.queue_depth = 0
-        """Frames found queued at the latest turn of the loop."""
+        self.rig_queues = RigQueues(config.queue_bytes)
         self.ready = asyncio.Event()
         """Set once the subscribers are declared: frames published from then on are received."""
 
@@ -162,7 +172,7 @@ class SegmenterService:
             config = self.config
             stream = RigStream(rig, config.segmenter, config.hand_marker, config.source_rate_hz,
                                max_time_jump_s=config.max_time_jump_s, clock_change_frames=config.clock_change_frames,
-                               classifier=self.classifier)
+                               max_lead_s=config.max_lead_s_of(rig), classifier=self.classifier)
             self.streams[rig] = stream
             log.info("rig %s: first payload, segmenting", rig)
         if rig not in self._publishers:
@@ -187,20 +197,32 @@ class SegmenterService:
         # which otherwise walk it every few thousand frames and stall one frame for milliseconds.
         gc.freeze()
         self.ready.set()
+        rig_queues = self.rig_queues
         try:
             while True:
-                # Held events are flushed between batches: while some wait, the loop looks often.
-                batch = await queue.next_batch(_BATCH, HELD_EVENTS_CHECK_S if self._holding else None)
-                self.queue_depth = len(batch)
-                for key, payload, arrival in batch:
-                    self._handle(key, payload, arrival)
+                if rig_queues.waiting:
+                    delivered = queue.take(_DRAIN)
+                else:  # Held events are flushed between turns: while some wait, the loop looks often.
+                    delivered = await queue.next_batch(_DRAIN, HELD_EVENTS_CHECK_S if self._holding else None)
+                for key, payload, arrival in delivered:
+                    rig_queues.put(key, payload, arrival)
+                # Rounds until the queues are empty or the turn has lasted TURN_S: a turn per round cost more
+                # in the loop's own work than a round of light payloads takes.
+                turn_ends = time.perf_counter() + TURN_S
+                handled = False
+                while rig_queues.waiting:
+                    for key, payload, arrival in rig_queues.next_round():
+                        self._handle(key, payload, arrival)
+                    handled = True
+                    if time.perf_counter() >= turn_ends:
+                        break
                 if self._holding:
                     now = time.monotonic()
                     for output in list(self._holding):
                         output.flush(now)
                         if not output.holding:
                             self._holding.discard(output)
-                if batch:
+                if handled:
                     await asyncio.sleep(0)  # the metrics timer and held events get their turn under load
         finally:
             metrics_task.cancel()
@@ -230,6 +252,7 @@ class SegmenterService:
                     self._refuse(refusal, key)
                     return
             route = self._routes[key] = (rig, *self._stream(rig))
+            self.rig_queues.admit(key)
         rig, stream, segments, _ = route
         try:
             outcome = stream.handle(payload, arrival)
@@ -277,7 +300,9 @@ class SegmenterService:
         silent = [rig for rig, stream in self.streams.items() if not stream.open and stream.last_payload_ns < horizon]
         for rig in silent:
             stream = self.streams.pop(rig)
-            self._routes.pop(key_for(rig, "frames", self.config.key_prefix), None)
+            key = key_for(rig, "frames", self.config.key_prefix)
+            self._routes.pop(key, None)
+            self.rig_queues.forget(key)
             segments, metrics = self._publishers.pop(rig)
             if not stream.quiet:
                 # A stream that ended late (the service lagging) is forgotten in the tick that ended it: its last
@@ -292,9 +317,15 @@ class SegmenterService:
             log.info("forgot %d silent rig(s) whose streams had ended; %d live", len(silent), len(self.streams))
 
     def _metrics(self, stream: RigStream, interval_s: float) -> Metrics:
-        return stream.metrics(interval_s=interval_s, queue_depth=self.queue_depth,
-                              queue_capacity=self.config.queue_capacity, service_refused=dict(self.refused),
-                              live_rigs=len(self.streams))
+        key = key_for(stream.rig, "frames", self.config.key_prefix)
+        queues = self.rig_queues
+        refused = dict(self.refused)
+        if queues.newcomers_dropped:
+            refused["newcomer_queue_full"] = queues.newcomers_dropped
+        return stream.metrics(interval_s=interval_s, queue_depth=queues.backlog(key),
+                              queue_capacity=self.config.queue_bytes, queue_bytes=queues.queued_bytes,
+                              queue_dropped=queues.dropped(key),
+                              service_refused=refused, live_rigs=len(self.streams))
 
     def end_idle_streams(self) -> None:
         """End the streams of rigs whose frames stopped ``idle_end_s`` ago (see ServiceConfig.idle_end_s)."""
@@ -337,6 +368,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="service configuration (.toml or .json); default: defaults")
     parser.add_argument("--rig", action="append", metavar="RIG",
                         help="rig name or key-expression chunk, repeatable (overrides the config's rigs)")
+    parser.add_argument("--unpaced-rig", action="append", metavar="RIG",
+                        help="rig name or key-expression chunk whose stream may run ahead of the wall clock (a "
+                             "recording replayed faster than real time), repeatable (adds to the config's "
+                             "unpaced_rigs)")
     parser.add_argument("--gallery", metavar="GALLERY.json",
                         help="name each building block against this gallery (`vmci gallery`; overrides the config's)")
     parser.add_argument("--ros2", action="store_true",
@@ -359,6 +394,8 @@ def config_with_overrides(args: argparse.Namespace) -> tuple[ServiceConfig, set[
         name: value for name, value in (("listen", args.listen), ("connect", args.connect), ("mode", args.mode),
                                         ("config_file", args.zenoh_config and str(args.zenoh_config)))
         if value is not None})
+    if getattr(args, "unpaced_rig", None):
+        settings["unpaced_rigs"] = [*settings["unpaced_rigs"], *args.unpaced_rig]
     return parse_config({**settings, **({"rigs": args.rig} if args.rig else {}),
                          **({"gallery": args.gallery} if getattr(args, "gallery", None) else {})}, source), explicit
 

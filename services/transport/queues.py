@@ -38,9 +38,12 @@ class FrameQueue:
     wait for the consumer; when it is full the oldest sample is dropped (the
     consumer counts the drops from the holes in each rig's frame numbers).
     The ring reserves its ``capacity`` slots at once (256 bytes each, in Zenoh
-    1.10: 8 MiB at the default 32768), and the pages show in the RSS as the
+    1.10: 1 MiB at the default 4096), and the pages show in the RSS as the
     ring first goes round: a service's RSS climbs by up to that much over its
-    first ``capacity`` payloads, then stays (bounded; not a leak per take).
+    first ``capacity`` payloads, then stays (bounded; not a leak per take). At
+    32768 that was 8 MiB, still climbing after 200 takes of a lab day; the
+    segmenter empties the ring every turn into its rigs' own queues, so it
+    needs only what arrives during one turn.
     A Python callback per sample, as :class:`Inbox` uses, costs a GIL hand-over
     per frame and, under load, a convoy of them around every numpy call of the
     segmenter: at 40 rigs of 500 Hz it took a third of the process.
@@ -101,8 +104,8 @@ class FrameQueue:
                 if stamp is None:
                     self.unstamped += 1
                     arrival = time.perf_counter_ns()
-                else:
-                    arrival = stamp.get_time_as_ntp64().as_nanos() + clock_offset  # since 1970, wall clock
+                else:  # since 1970, wall clock; a stamp from upstream may be forged, but none lies in the future
+                    arrival = min(stamp.get_time_as_ntp64().as_nanos() + clock_offset, time.perf_counter_ns())
                 taken.append((str(sample.key_expr), sample.payload.to_bytes(), arrival))
         self._window_frames += len(taken)
         return taken

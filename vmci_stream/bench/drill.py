@@ -96,3 +96,67 @@ class DrillReport(msgspec.Struct, frozen=True, kw_only=True):
 def nested_json(levels: int = NESTING) -> bytes:
     """``{"a":`` nested ``levels`` deep: what made the parser recurse until RecursionError."""
     return b'{"a":' * levels + b"0" + b"}" * levels
+
+
+FLOOD_RIG = "flooder"
+FLOOD_FRAMES_PER_PAYLOAD = 64
+"""As many frames as one payload may hold (``MAX_FRAMES_PER_PAYLOAD``), each a step of the engine at 20 Hz."""
+FLOOD_RATE_HZ = 20.0
+"""The flooder's claimed rate: the segmentation rate, so that every frame it sends is an engine step."""
+MAX_GOOD_LATENCY_P99_MS = 50.0
+MAX_CPU_AFTER_RIG_FLOOD = 0.10
+
+
+class RigFloodReport(msgspec.Struct, frozen=True, kw_only=True):
+    """What ``vmci drill --attack rig-flood --json`` prints: a good rig in real time beside a rig with valid
+    credentials that sends as many engine steps as it can."""
+
+    good_rig: str
+    stream_s: Annotated[float, Meta(description="stream time of the good rig, published in real time")]
+    rate_hz: float
+    frames: Annotated[int, Meta(description="good frames published")]
+    frames_accepted: int
+    good_dropped: int
+    flood_rig: str
+    flood_s: Annotated[float, Meta(description="how long the flooder published, as fast as its session took it")]
+    flood_payloads: Annotated[int, Meta(description=(
+        f"payloads of {FLOOD_FRAMES_PER_PAYLOAD} frames at a claimed {FLOOD_RATE_HZ:g} Hz, consecutive in number and "
+        "time"))]
+    flood_frames_in: Annotated[int, Meta(description="of their frames, those the service took in")]
+    flood_frames_accepted: Annotated[int, Meta(description="of those, segmented (engine steps)")]
+    flood_rejected: Annotated[dict[str, int], Meta(description="the flooder's refused frames, by kind")]
+    flood_queue_dropped: Annotated[int, Meta(description="payloads dropped from the flooder's own full queue")]
+    good_latency_ms_during_flood: Annotated[list[float], Meta(description=(
+        "p50, p99 and max of frame put to event arrival, for the good rig's events triggered while the flood ran"))]
+    good_events_during_flood: int
+    good_latency_ms_p99: Annotated[float, Meta(description="p99 of frame put to event arrival over the whole stream")]
+    cpu_before_attack: Annotated[float, Meta(description=(
+        f"service CPU, fraction of a core, over the good rig's stream alone ({CPU_WINDOW_S:g} s before the flood)"))]
+    cpu_after_flood: Annotated[float, Meta(description=(
+        f"service CPU, fraction of a core, {CPU_AFTER_S:g} s after the flood (over {CPU_WINDOW_S:g} s)"))]
+    rss_before_bytes: int
+    rss_peak_bytes: Annotated[int, Meta(description="the service's largest RSS seen during the flood")]
+    rss_after_bytes: int
+    events: int
+    events_offline: int
+    change_points_match_offline: bool
+    comparison: str
+    wall_s: float
+
+    @property
+    def failed_checks(self) -> list[str]:
+        """The limits the run broke, by name (none: the drill passed)."""
+        during = self.good_latency_ms_during_flood
+        checks = {
+            "change_points_match_offline": self.change_points_match_offline,
+            "good_events_during_flood": self.good_events_during_flood > 0,
+            "good_latency_ms_during_flood": bool(during) and during[1] <= MAX_GOOD_LATENCY_P99_MS,
+            "cpu_after_flood": self.cpu_after_flood < MAX_CPU_AFTER_RIG_FLOOD,
+            "good_dropped": self.good_dropped == 0,
+            "rss_peak_bytes": self.rss_peak_bytes - self.rss_before_bytes < MAX_RSS_GROWTH_BYTES,
+        }
+        return [name for name, ok in checks.items() if not ok]
+
+    @property
+    def passed(self) -> bool:
+        return not self.failed_checks

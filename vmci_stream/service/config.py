@@ -44,7 +44,7 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.params import SegmenterParams
 from vmci_stream.validated import ValidatedStruct
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
-from vmci_stream.wire.keys import KEY_PREFIX
+from vmci_stream.wire.keys import KEY_PREFIX, chunk_matches
 from vmci_stream.wire.messages import MAX_MESSAGE_BYTES, check_json_bounds
 from vmci_stream.wire.rejections import PayloadError
 
@@ -87,9 +87,25 @@ class ServiceConfig(ValidatedStruct, frozen=True):
     source_rate_hz: Annotated[float, Meta(gt=0, le=100_000, description=(
         "source rate for frames that do not carry it"))] | None = None
     queue_capacity: Annotated[int, Meta(ge=1, le=1 << 20, description=(
-        "payloads buffered between Zenoh and the segmenter per key expression of `rigs` (all rigs it matches "
-        "together; a payload is a frame or several of one rig): 0.65 s of 50 rigs at 500 Hz sending each frame "
-        "alone; when full the oldest is dropped"))] = 32768
+        "payloads buffered in Zenoh's ring per key expression of `rigs` (all rigs it matches together; a payload is "
+        "a frame or several of one rig) until the service moves them to each rig's own queue, every turn of its "
+        "loop: 0.16 s of 50 rigs at 500 Hz sending each frame alone; when full the oldest is dropped. Each slot "
+        "costs 256 bytes once the ring has gone round"))] = 4096
+    queue_bytes: Annotated[int, Meta(ge=1 << 18, le=1 << 34, description=(
+        "bytes (each payload counted with ~160 bytes of overhead) all rigs' own queues hold together: the service "
+        "moves what Zenoh delivers into each rig's queue every turn and serves the queues round-robin, one payload "
+        "of each per round, so a busy rig delays another by one payload at most. When full, the oldest payloads of "
+        "the queue holding the most are dropped: a rig within its share never loses one to another's flood, and "
+        "one rig alone (a replay as fast as possible) may use all of it. Payloads of rigs not taken on yet share "
+        "one queue"))] = 32 << 20
+    max_lead_s: Annotated[float, Meta(gt=0, le=86_400, description=(
+        "how far a rig's stream time may run ahead of the wall clock, over the rig's life (each 1/20 s of stream is "
+        "an engine step): frames beyond it are refused (ahead_of_wall_clock). A live source stays near 0; this "
+        "covers the bursts a network or bridge holds back"))] = 2.0
+    unpaced_rigs: Annotated[list[str], Meta(description=(
+        "rig names or key-expression chunks ('replay-$*', '*') whose stream time may run ahead of the wall clock "
+        "without bound: recordings replayed faster than real time (vmci replay --max, --speed above 1)"))] = (
+        msgspec.field(default_factory=list))
     metrics_interval_s: Annotated[float, Meta(ge=0.01, le=3600)] = 1.0
     idle_end_s: Annotated[float, Meta(ge=0, le=86_400, description=(
         "a rig whose frames stop this long (wall clock) without an end of stream has its stream ended by the "
@@ -117,9 +133,13 @@ class ServiceConfig(ValidatedStruct, frozen=True):
         "from the working directory"))] | None = None
 
     def __post_init__(self) -> None:
-        for rig in self.rigs:
+        for rig in (*self.rigs, *self.unpaced_rigs):
             if not rig or not _RIG.match(rig):
                 raise ValueError(f"{rig!r} is not a rig name or a one-chunk key expression like '*' or 'lab-$*'")
+
+    def max_lead_s_of(self, rig: str) -> float | None:
+        """The lead ``rig``'s stream time may take over the wall clock; None when it is unpaced."""
+        return None if any(chunk_matches(pattern, rig) for pattern in self.unpaced_rigs) else self.max_lead_s
 
     def frames_key_expressions(self) -> list[str]:
         return [f"{self.key_prefix}/{rig}/frames" for rig in self.rigs]

@@ -17,6 +17,7 @@ from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint
 from vmci_stream.labelling.classifier import NearestNeighbour, StreamLabeller, history_samples
 from vmci_stream.params import SegmenterParams
+from vmci_stream.service.pace import WallClockPace
 from vmci_stream.service.percentiles import percentiles
 from vmci_stream.stream.pipeline import StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder, MarkerSample, held_ns
@@ -124,11 +125,15 @@ class RigStream:
     jumping), the source's clock did change: the stream ends and a new one starts from the latest of them
     (reason ``clock_changed``). So a forged frame whose number agrees with its time costs the rig at most
     ``clock_change_frames - 1`` refused frames and a new stream; only authentication stops it.
+
+    With ``max_lead_s``, frames whose stream time runs further ahead of the wall clock are refused
+    (``ahead_of_wall_clock``, :class:`~vmci_stream.service.pace.WallClockPace`); None lets the stream run at any
+    pace (a recording replayed faster than real time).
     """
 
     def __init__(self, rig: str, params: SegmenterParams, hand_marker: str, default_rate_hz: float | None,
                  run_id: int | None = None, *, max_time_jump_s: float = 1.0, clock_change_frames: int = 10,
-                 classifier: NearestNeighbour | None = None) -> None:
+                 max_lead_s: float | None = None, classifier: NearestNeighbour | None = None) -> None:
         self.rig = rig
         self.classifier = classifier
         self._labeller: StreamLabeller | None = None
@@ -167,6 +172,7 @@ class RigStream:
         self._rejected_since_accepted = 0
         self._max_jump_ns = round(max_time_jump_s * 1e9)
         self._clock_change_frames = clock_change_frames
+        self._pace = None if max_lead_s is None else WallClockPace(max_lead_s)
         self._disagreeing = 0
         """Frames in a row refused by the clock that agree with each other."""
         self._disagreeing_time_ns = 0
@@ -247,6 +253,13 @@ class RigStream:
                                  f"arrived {(arrival_ns - self._last_arrival_ns) / 1e9:.3g} s before it and is "
                                  f"{sample.frame_number - self._last_frame_number} frame(s) earlier"))
         segmenter = self._segmenter_for(sample.rate_hz or self.default_rate_hz)
+        pace = self._pace
+        if pace is not None and not pace.admits(sample.time_ns, arrival_ns=arrival_ns, now_ns=time.perf_counter_ns(),
+                                                period_ns=round(1e9 / segmenter.source_rate_hz)):
+            raise PayloadError("ahead_of_wall_clock", f"frame {sample.frame_number}: the stream's time would run more "
+                                                      f"than {pace.max_lead_ns / 1e9:g} s ahead of the wall clock (max_lead_s; "
+                                                      f"a recording replayed faster than real time needs its rig "
+                                                      f"in unpaced_rigs: vmci serve --unpaced-rig)")
         position = sample.position_mm
         try:
             points = segmenter.push(sample.time_ns / 1e9, position)
@@ -353,6 +366,8 @@ class RigStream:
     def _new_epoch(self, reason: StartReason) -> None:
         self._segmenter, self._labeller, self._last_time_ns, self._epoch_frames = None, None, None, 0
         self._disagreeing = 0
+        if self._pace is not None:
+            self._pace.new_stream()
         self._start_reason, self._announced = reason, False
         self.epoch += 1
 
@@ -399,7 +414,8 @@ class RigStream:
         """Whether a stream is in progress (a frame accepted since the last end)."""
         return self._epoch_frames > 0
 
-    def metrics(self, *, interval_s: float, queue_depth: int, queue_capacity: int,
+    def metrics(self, *, interval_s: float, queue_depth: int, queue_capacity: int, queue_bytes: int = 0,
+                queue_dropped: int = 0,
                 service_refused: dict[str, int] | None = None, live_rigs: int = 1) -> Metrics:
         """The rig's metrics now; starts the next percentile interval. ``service_refused`` and ``live_rigs``
         are the service's, repeated in every rig's metrics."""
@@ -409,7 +425,7 @@ class RigStream:
             epoch=self.epoch, frames_in=self.frames_in, frames_accepted=self.frames_accepted, dropped=self.dropped,
             run_id=self.run_id, occluded_frames=self.occluded_frames, gaps=self._gaps_before + self._segmenter_gaps(),
             rejected=RejectionCounts(**self.rejected), queue_depth=queue_depth, queue_capacity=queue_capacity,
-            events_published=self.events_published, processing_us=self.processing_us.take(),
+            queue_bytes=queue_bytes, queue_dropped=queue_dropped,            events_published=self.events_published, processing_us=self.processing_us.take(),
             frame_latency_ms=self.frame_latency_ms.take(), latency_ms=self.latency_ms.take(),
             alive_particles=0 if segmenter is None else segmenter.alive_particles,
             state_bytes=0 if segmenter is None else segmenter.state_bytes,

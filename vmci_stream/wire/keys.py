@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 KEY_PREFIX = "vmci"
 CHANNELS = ("frames", "labels", "segments", "metrics", "report", "status")
 """Per-rig key layout: ``vmci/<rig>/<channel>`` (Zenoh keys and MCAP topics alike)."""
@@ -16,6 +18,18 @@ and a rig named ``*`` would publish on ``vmci/*/segments``, which every rig's su
 def is_literal_rig(rig: str) -> bool:
     """Whether ``rig`` is one literal key chunk, safe to publish under (no wildcard, no reserved character)."""
     return bool(rig) and NOT_LITERAL.isdisjoint(rig)
+
+
+def chunk_matches(pattern: str, rig: str) -> bool:
+    """Whether the key-expression chunk ``pattern`` (``*``, a name, ``$*`` for any run of characters, as in
+    ``lab-$*``) matches the literal rig name ``rig``, as Zenoh would match the chunk.
+
+    >>> chunk_matches("*", "lab-a"), chunk_matches("lab-$*", "lab-a"), chunk_matches("lab-$*", "bench")
+    (True, True, False)
+    """
+    if pattern == "*":
+        return bool(rig)
+    return re.fullmatch(".*".join(map(re.escape, pattern.split("$*"))), rig) is not None
 
 
 def key_for(rig: str, channel: str, prefix: str = KEY_PREFIX) -> str:

@@ -226,15 +226,21 @@ class Metrics(Message, frozen=True, kw_only=True):
     frames_in: Annotated[int, Meta(ge=0, description="payloads received on the rig's frames key")]
     frames_accepted: NonNegative
     dropped: Annotated[int, Meta(ge=0, description=(
-        "frames missing from the rig's frame-number sequence: dropped from the service's full queue (oldest first), "
+        "frames missing from the rig's frame-number sequence: dropped from a full queue in the service (oldest first), "
         "or lost before it"))]
     occluded_frames: Annotated[int, Meta(ge=0, description="accepted frames whose hand marker was occluded (NaN)")]
     gaps: Annotated[int, Meta(ge=0, description="occlusion gaps: bridged, or long enough to restart the segmenter")]
     rejected: Annotated[RejectionCounts, Meta(
         description="rejected payloads by kind (see schemas/README.md)")]
     queue_depth: Annotated[int, Meta(ge=0, description=(
-        "service-wide frames the segmenter found queued at its latest turn (at most 256, what one turn takes)"))]
-    queue_capacity: Annotated[int, Meta(ge=1)]
+        "payloads of this rig waiting in its own queue in the service now"))]
+    queue_capacity: Annotated[int, Meta(ge=1, description=(
+        "bytes the service's queues hold at most, all rigs together (its queue_bytes)"))]
+    queue_bytes: Annotated[int, Meta(ge=0, description=(
+        "bytes the service's queues hold now, all rigs together, each payload with its overhead"))] = 0
+    queue_dropped: Annotated[int, Meta(ge=0, description=(
+        "payloads of this rig dropped (oldest first) from the service's full queues; their frames count in dropped "
+        "too"))] = 0
     events_published: NonNegative
     processing_us: Annotated[Percentiles, Meta(description="per-frame decode + segmenter time over the interval")]
     frame_latency_ms: Annotated[Percentiles, Meta(description=(

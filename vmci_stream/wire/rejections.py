@@ -12,6 +12,9 @@ PAYLOAD_ERROR_KINDS: dict[str, str] = {
     "time_backwards": "frame time not after the previous frame's time of the same rig",
     "time_jump": "frame time further ahead of the previous frame's than the wall time between their arrivals "
                  "plus max_time_jump_s (a forged far-future frame must not make the real ones look old)",
+    "ahead_of_wall_clock": "the rig's stream time would run further ahead of the wall clock than the configuration's "
+                           "max_lead_s (every 1/20 s of stream time is an engine step): a recording replayed faster "
+                           "than real time needs its rig in unpaced_rigs",
     "rejected_by_engine": "the segmenter refused the sample (its message says why)",
     "segmenter_failed": "the segmenter raised an unexpected error on the payload (a defect, logged with its traceback "
                         "once per rig): the rig's stream restarts with fresh state",
@@ -27,6 +30,9 @@ SERVICE_REFUSAL_KINDS: dict[str, str] = {
     "too_large": "a payload on a frames key over MAX_PAYLOAD_BYTES (128 KiB; a source's frames never are): refused by "
                  "its length alone, before it is copied out of Zenoh, so that a flood of big payloads cannot outrun the "
                  "service and pile up in its queue",
+    "newcomer_queue_full": "a payload of a rig not taken on yet, dropped (oldest first) from the queue such payloads "
+                           "share when the service's queues were full and it held the most: a flood of new names "
+                           "costs the running rigs, each with a queue of its own, nothing",
 }
 """What ``vmci serve`` refuses before any rig's state is touched (``metrics.service_refused``)."""
 
