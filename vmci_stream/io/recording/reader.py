@@ -1,10 +1,11 @@
-"""Reading MCAP recordings: every vmci message, front to back, up to the first damage."""
+"""Reading MCAP recordings: every vmci message, front to back, up to the first damage; all at once
+(:func:`read_recording`) or as a stream over the parts of a split recording (:func:`iter_recording`)."""
 
 from __future__ import annotations
 
 import struct
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
@@ -17,7 +18,7 @@ from mcap.records import Channel, Schema
 
 from vmci_stream.errors import FileFormatError
 from vmci_stream.io.foxglove_channels import VIEW_SCHEMA_PREFIXES
-from vmci_stream.io.recording import SCHEMA_PREFIX
+from vmci_stream.io.recording import REPEATED, SCHEMA_PREFIX
 from vmci_stream.wire.frames import MocapFrame, frame_from_json
 from vmci_stream.wire.messages import JSON_MESSAGES, Labels
 from vmci_stream.wire.published import RecordedMessage
@@ -34,6 +35,9 @@ class Recorded:
     topic: str
     log_time_ns: int
     message: RecordedMessage
+    repeated: bool = False
+    """A message repeated from the part before (a rig's latest labels at the start of a part of a split
+    recording): whoever reads the parts in turn counts it once, by passing over the repeated one."""
 
 
 @dataclass
@@ -107,13 +111,32 @@ def read_recording(path: str | Path, topics: Iterable[str] | None = None) -> Rec
     MCAP, or whose damage comes before its first message, is a :class:`FileFormatError`: a recording that
     yields nothing is not a recording.
     """
-    path = Path(path)
-    recording = Recording(path, [])
+    recording = Recording(Path(path), [])
+    recording.messages.extend(_messages(recording, topics))
+    return recording
+
+
+def iter_recording(paths: Iterable[str | Path], topics: Iterable[str] | None = None) -> Iterator[Recorded]:
+    """The messages :func:`read_recording` gives for each file of ``paths`` in turn (the parts of a split
+    recording, :func:`~vmci_stream.io.recording.recording_parts`), one at a time: at most a chunk of a file is in
+    memory. Each file's in its order (a live recording's arrival order); a truncated file yields what comes before
+    the damage, as :func:`read_recording` does (which tells that it is truncated); a part's repeated labels
+    are marked ``repeated``."""
+    wanted = None if topics is None else list(topics)
+    for path in paths:
+        yield from _messages(Recording(Path(path), []), wanted)
+
+
+def _messages(recording: Recording, topics: Iterable[str] | None) -> Iterator[Recorded]:
+    """The vmci messages of ``recording.path``, front to back; counts what it passes over, and the damage, into
+    ``recording``. The file stays open until the last message is taken or the iterator is closed."""
+    path = recording.path
     try:
         stream = path.open("rb")
         size = path.stat().st_size
     except OSError as error:
         raise FileFormatError(path, f"cannot read: {error}") from None
+    yielded = False
     with stream:
         # The size caps every length field: a damaged one reads short and fails, never allocates gigabytes.
         reader = NonSeekingReader(_Capped(stream, size), validate_crcs=True,  # type: ignore[arg-type]
@@ -131,17 +154,19 @@ def read_recording(path: str | Path, topics: Iterable[str] | None = None) -> Rec
                     recording.skipped += 1
                     continue
                 try:
-                    recording.messages.append(Recorded(channel.topic, message.log_time, _decode(kind, message.data)))
+                    decoded = _decode(kind, message.data)
                 except PayloadError:
                     recording.skipped += 1
+                    continue
+                yielded = True
+                yield Recorded(channel.topic, message.log_time, decoded, REPEATED in channel.metadata)
         except (McapError, struct.error, ValueError, IndexError, KeyError, OverflowError, zstandard.ZstdError) as error:
-            if not recording.messages and _not_mcap(path):
+            if not yielded and _not_mcap(path):
                 raise FileFormatError(path, "not an MCAP file") from None
             recording.truncated, recording.problem = True, f"{type(error).__name__}: {error}"
-    if recording.truncated and not recording.messages and not recording.skipped:
+    if recording.truncated and not yielded and not recording.skipped:
         raise FileFormatError(path, f"no message is readable, the file is damaged before its first one "
                                     f"({recording.problem}); `mcap recover` may save what is left")
-    return recording
 
 
 def _not_mcap(path: Path) -> bool:
@@ -151,11 +176,15 @@ def _not_mcap(path: Path) -> bool:
 
 VIEW = "view"
 """What :func:`message_counts` calls the messages of the channels for people to look at."""
+REPEATED_PREFIX = "repeated_"
+"""What :func:`message_counts` puts before the kind of messages repeated from the part before
+(``repeated_labels``): a count of a part's own labels leaves them out."""
 
 
 def message_counts(path: str | Path) -> Counter[str]:
     """How many messages a finished MCAP file holds, by vmci kind (``frame``, ``labels``, ...; :data:`VIEW` for
-    the channels for people to look at, ``other`` for any other), as an MCAP reader counts them: from the
+    the channels for people to look at, ``other`` for any other, ``repeated_labels`` for the labels a part of a
+    split recording repeats from the part before), as an MCAP reader counts them: from the
     statistics in the file's summary, without reading the messages. FileFormatError for a file without them (one
     cut short: :func:`read_recording` reads what it holds)."""
     path = Path(path)
@@ -173,5 +202,7 @@ def message_counts(path: str | Path) -> Counter[str]:
         kind = _kind_of(schema, channel)
         if kind is None:
             kind = VIEW if schema is not None and schema.name.startswith(VIEW_SCHEMA_PREFIXES) else "other"
+        elif REPEATED in channel.metadata:
+            kind = REPEATED_PREFIX + kind
         counts[kind] += count
     return counts
