@@ -13,6 +13,7 @@ import pytest
 from foxglove_reading import assert_foxglove_reads
 from vmci_services.cli import main as vmci
 from vmci_services.transport.zenoh_config import free_loopback_endpoint
+from vmci_stream.io.recording import recording_parts
 from vmci_stream.io.recording.reader import read_recording
 from vmci_stream.io.recording.replay import replay_plan
 from vmci_stream.io.recording.writer import RecordingWriter
@@ -101,7 +102,8 @@ def test_a_recorder_connected_to_the_endpoint_the_demo_prints_records_the_demo(t
         demo.kill()
     assert record.returncode == 0, record.stderr
     assert demo.returncode == 0, err
-    recording = read_recording(output)
+    (part,) = recording_parts(output)  # vmci record splits into parts: a short demo is one
+    recording = read_recording(part)
     assert recording.labels() == source.labels()
     assert [f.frame_number for f in recording.frames()] == [f.frame_number for f in read_recording(short).frames()]
     assert {item.topic for item in recording.of_type(EndOfStream)} == {f"vmci/{RIG}/frames", f"vmci/{RIG}/segments"}

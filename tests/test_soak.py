@@ -14,6 +14,7 @@ import pytest
 from foxglove_reading import assert_foxglove_reads
 from vmci_stream.bench.soak import OfflineReference, compare_events, soak_chunks, soak_simulation
 from vmci_stream.events import ChangePoint
+from vmci_stream.io.recording import recording_parts
 from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.wire.messages import SegmentEvent, decode_message, encode_message
 
@@ -45,9 +46,9 @@ def test_a_few_stream_minutes_through_replayer_zenoh_segmenter_recorder(tmp_path
     assert report["wall_s"] > 0 and report["stream_speedup"] == pytest.approx(0.05 * 3600 / report["wall_s"])
     assert "0.05 h of stream at 60 Hz" in result.stdout  # the source rate is stated
     assert "soak: 0.05 of 0.05 stream hours at 60 Hz" in result.stderr  # progress on stderr
-    # The recorder's MCAP is the evidence: it is kept with --keep.
-    assert (tmp_path / "work" / "soak.mcap").stat().st_size > 0
-    assert_foxglove_reads(tmp_path / "work" / "soak.mcap", {"vmci/soak/segments"})
+    # The recorder's MCAP is the evidence: it is kept with --keep (one part: the stream is short).
+    assert recording_parts(tmp_path / "work" / "soak.mcap") == [tmp_path / "work" / "soak-0001.mcap"]
+    assert_foxglove_reads(tmp_path / "work" / "soak-0001.mcap", {"vmci/soak/segments"})
 
 
 def test_the_source_rate_is_configurable(tmp_path: Path) -> None:

@@ -52,7 +52,8 @@ from vmci_stream.bench.soak import (
 from vmci_stream.bench.takes import DEFAULT_MAX_S, DEFAULT_MIN_S, DEFAULT_TAKES, Stall, StalledConsumer, TakesReport
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.event_sequence import EventSequence
-from vmci_stream.io.recording.reader import read_recording
+from vmci_stream.io.recording import recording_parts
+from vmci_stream.io.recording.reader import iter_recording
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
 from vmci_stream.wire.frames import FrameBatcher, frames_per_message
 from vmci_stream.wire.keys import frames_key, metrics_key, segments_key
@@ -256,10 +257,10 @@ def run_soak(hours: float, rate_hz: float, *, seed: int, lead: int, checkpoint_h
         if session is not None:
             session.close()
 
-    recording = read_recording(recording_path, topics=[segments_key(rig)])
     sequence = EventSequence()
     events: list[SegmentEvent] = []
-    for item in recording.messages:
+    # The recorder's parts (vmci record splits its recording), in turn: every event is in exactly one.
+    for item in iter_recording(recording_parts(recording_path), topics=[segments_key(rig)]):
         message = item.message
         if isinstance(message, (SegmentEvent, StreamStarted, EndOfStream)):
             sequence.observe(message)

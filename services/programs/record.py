@@ -5,6 +5,22 @@ are stored on their keys' topics as JSON with schemas in the form Foxglove reads
 The file is written chunk by chunk and flushed at least every
 ``--flush-interval`` seconds, so a crash loses at most that much.
 
+Parts: a recorder stays attached all day, and an MCAP writer keeps the file's
+summary (a chunk index per chunk, at least one chunk per flush interval, and
+the channels and statistics) in memory until the file is closed. So the
+recording is split: ``-o takes.mcap`` writes ``takes-0001.mcap``,
+``takes-0002.mcap`` ..., a new part once the current one holds
+``--split-bytes`` of messages (before compression; default 256 MiB) or spans
+``--split-seconds`` (default 10 min), whichever comes first. The recorder
+then holds the summary of one part at a time, of at most 1024 chunks ended by
+size (256 MiB in chunks of 256 KiB) and 600 ended by a flush (one a second),
+and the channels of the rigs seen in that part. Each part is a complete
+MCAP file, each message is in exactly one part, and a part after the first
+begins with the latest labels of every rig whose stream goes on, marked as
+repeated (:mod:`vmci_stream.io.recording`). ``--split-bytes 0 --split-seconds 0``
+writes ``OUT.mcap`` itself, one file however long. The recorder refuses to start
+where parts of an earlier recording of that name are (exit 2): it would mix them.
+
 Ready: once its subscriptions are declared the recorder declares a liveliness
 token (``vmci/@recorder/<zid>``) and logs ``ready: recording ...``. Zenoh 1.x
 tells no subscriber that its declaration has reached a peer (only the
@@ -39,8 +55,9 @@ from vmci_services.transport.zenoh_config import (
 )
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import FoxgloveChannels
-from vmci_stream.io.recording.reader import VIEW, message_counts
-from vmci_stream.io.recording.writer import RecordingWriter
+from vmci_stream.io.recording import recording_parts
+from vmci_stream.io.recording.reader import REPEATED_PREFIX, VIEW, message_counts
+from vmci_stream.io.recording.writer import RecordingWriter, SplitRecordingWriter
 from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX, recorder_token
 from vmci_stream.wire.messages import EndOfStream
 from vmci_stream.wire.published import USUAL_CHANNEL, RecordedMessage, decode_published
@@ -60,14 +77,18 @@ counted. Zenoh's threads never wait for the recorder, so a stalled recorder hold
 
 ENDING_CHANNELS = ("frames", "segments")
 """The channels that carry ends of stream: the source's after its frames, the segmenter's after its events."""
+SPLIT_BYTES = 256 << 20
+"""Default ``--split-bytes``: with 256 KiB chunks, at most 1024 chunk indexes in memory for the size."""
+SPLIT_SECONDS = 600.0
+"""Default ``--split-seconds``: with a flush a second, at most 600 chunk indexes in memory for the time."""
 
-_COUNT_ORDER = (*USUAL_CHANNEL, VIEW, "other")
+_COUNT_ORDER = (*(name for kind in USUAL_CHANNEL for name in (kind, REPEATED_PREFIX + kind)), VIEW, "other")
 
 
 class Recorder:
     """Subscribes to ``vmci/<rig>/<channel>`` for every rig pattern and channel; writes arrivals in order."""
 
-    def __init__(self, session: zenoh.Session, writer: RecordingWriter, rigs: list[str],
+    def __init__(self, session: zenoh.Session, writer: RecordingWriter | SplitRecordingWriter, rigs: list[str],
                  flush_interval_s: float = 1.0, capacity: int = 1 << 16, capacity_bytes: int = QUEUE_BYTES,
                  channels: tuple[str, ...] = CHANNELS, view: FoxgloveChannels | None = None) -> None:
         self.session = session
@@ -185,25 +206,32 @@ async def _record_until_done(recorder: Recorder, duration_s: float | None, ends:
     return stopped
 
 
-def finish(recorder: Recorder, path: Path, stopped: str) -> int:
-    """Say what the closed file holds, counted as an MCAP reader counts it, and return the exit status:
-    0, :data:`NOTHING_RECORDED` (the file is removed) or :data:`MESSAGES_LOST`."""
+def finish(recorder: Recorder, stopped: str) -> int:
+    """Say what the closed file or parts hold (each named), counted together as an MCAP reader counts them, and
+    return the exit status: 0, :data:`NOTHING_RECORDED` (the empty file is removed) or :data:`MESSAGES_LOST`."""
+    paths = recorder.writer.paths
+    names = ", ".join(map(str, paths))
     skipped = sum(recorder.skipped.values())
     skipped_text = f", {skipped} payload(s) skipped {dict(recorder.skipped)}" if skipped else ""
     if not recorder.writer.messages_written:
-        # A file with no message is no recording: removed, so that nothing mistakes it for one.
-        path.unlink(missing_ok=True)
+        # A file with no message is no recording: removed, so that nothing mistakes it for one (with nothing
+        # written no part but the first was made).
+        for path in paths:
+            path.unlink(missing_ok=True)
         print(f"vmci record: nothing received on {recorder.describe()} before the end ({stopped}{skipped_text}); "
-              f"{path} removed", file=sys.stderr)
+              f"{names} removed", file=sys.stderr)
         return NOTHING_RECORDED
-    counts = message_counts(path)
+    counts: Counter[str] = Counter()
+    for path in paths:
+        counts += message_counts(path)
     kinds = ", ".join(f"{counts[kind]} {kind}" for kind in _COUNT_ORDER if counts[kind])
+    files = f" in {len(paths)} files" if len(paths) > 1 else ""
     dropped = sum(recorder.dropped.values())
     dropped_text = f", {dropped} payload(s) dropped {dict(recorder.dropped)}" if dropped else ""
-    print(f"{path}: {counts.total()} messages ({kinds}){skipped_text}{dropped_text}", flush=True)
+    print(f"{names}: {counts.total()} messages{files} ({kinds}){skipped_text}{dropped_text}", flush=True)
     if dropped:
         print(f"vmci record: the recorder fell behind and dropped {dropped} payload(s) from its queue ({stopped}); "
-              f"{path} is incomplete", file=sys.stderr)
+              f"{names} {'is' if len(paths) == 1 else 'are'} incomplete", file=sys.stderr)
         return MESSAGES_LOST
     return 0
 
@@ -212,7 +240,9 @@ EPILOG = (f"Logs 'ready: recording ...' on stderr (at the default log level) onc
           f"afterwards and waits for it (vmci replay --recorders 1) loses nothing. Exit status: 0 recorded; "
           f"1 the Zenoh session failed, or nothing to connect to (unless it only listens: --listen without "
           f"--connect); 2 bad usage; {NOTHING_RECORDED} nothing received before the end (the empty file is removed); "
-          f"{MESSAGES_LOST} the recorder fell behind and dropped payloads (the file is kept, incomplete).")
+          f"{MESSAGES_LOST} the recorder fell behind and dropped payloads (the file is kept, incomplete). Split into "
+          f"parts by default (OUT-0001.mcap, OUT-0002.mcap ...: --split-bytes, --split-seconds); the last line "
+          f"names every part and counts their messages together.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -234,6 +264,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="only the JSON channels, not Foxglove's 3D markers, hand speed and log (those are "
                              "written when the foxglove extra is installed)")
     parser.add_argument("--chunk-bytes", type=int, default=256 * 1024, help="MCAP chunk size (default 256 KiB)")
+    parser.add_argument("--split-bytes", type=int, default=SPLIT_BYTES, metavar="N",
+                        help="start a new part (OUT-0002.mcap ...) once the current one holds N bytes of messages, "
+                             "before compression (default 256 MiB; 0: no limit): the writer keeps a part's index in "
+                             "memory until it closes the part, a record per chunk, so this bounds it to "
+                             "N / --chunk-bytes chunks")
+    parser.add_argument("--split-seconds", type=float, default=SPLIT_SECONDS, metavar="S",
+                        help="start a new part once the current one spans S seconds (default 600; 0: no limit): a "
+                             "chunk ends at least every --flush-interval, so this bounds a part's index to "
+                             "S / --flush-interval chunks. With both 0, one file OUT however long")
     add_zenoh_arguments(parser, "connects")
 
 
@@ -246,6 +285,15 @@ def main(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         print("vmci record: --duration must be positive", file=sys.stderr)
         return 2
+    if args.split_bytes < 0 or args.split_seconds < 0:
+        print("vmci record: --split-bytes and --split-seconds cannot be negative (0: no limit)", file=sys.stderr)
+        return 2
+    splitting = bool(args.split_bytes or args.split_seconds)
+    earlier = recording_parts(args.output) if splitting else []
+    if earlier:
+        print(f"vmci record: {earlier[0]} is a part of an earlier recording ({len(earlier)} part(s)); new parts "
+              f"would mix with them: move them or choose another -o", file=sys.stderr)
+        return 2
     config = config_from_args(args)
     session = open_session(config)
     links = linked(session)
@@ -253,19 +301,27 @@ def main(args: argparse.Namespace) -> int:
     if not links and not (args.listen is not None and args.connect is None):
         session.close()
         raise SessionOpenError(f"nothing to connect to: no peer or router at {connect_endpoints(config)}")
-    writer = RecordingWriter(args.output, chunk_bytes=args.chunk_bytes)
+    writer = SplitRecordingWriter(args.output, split_bytes=args.split_bytes, split_seconds=args.split_seconds,
+                                  chunk_bytes=args.chunk_bytes)
     view = None if args.json_only or not foxglove_channels.available() else FoxgloveChannels(writer)
     recorder = Recorder(session, writer, args.rig or ["*"], args.flush_interval, channels=channels, view=view)
 
     def announce() -> None:
         where = (f"linked to {links} peer(s) or router(s)" if links
                  else f"listening on {', '.join(args.listen)} for publishers")
-        log.info("ready: recording %s into %s; %s (vmci replay --recorders 1 waits for this)",
-                 recorder.describe(), args.output, where)
+        log.info("ready: recording %s into %s%s; %s (vmci replay --recorders 1 waits for this)",
+                 recorder.describe(), writer.path, _parts_text(args.split_bytes, args.split_seconds), where)
 
     try:
         stopped = asyncio.run(_record_until_done(recorder, args.duration, args.ends, announce))
     finally:
         writer.close()
         session.close()
-    return finish(recorder, args.output, stopped)
+    return finish(recorder, stopped)
+
+
+def _parts_text(split_bytes: int, split_seconds: float) -> str:
+    """When the recording goes on in a new part, as the ready line says it."""
+    limits = [f"{split_bytes / 2**20:g} MiB of messages"] if split_bytes else []
+    limits += [f"{split_seconds:g} s"] if split_seconds else []
+    return f" (a new part every {' or '.join(limits)})" if limits else ""
