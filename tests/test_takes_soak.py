@@ -15,6 +15,7 @@ from vmci_stream.bench.takes import (
     LAB_RIGS, TAKE_ENDINGS, EventLatency, KindCounts, ProcessMemory, TakeResult, TakesReport, offline_change_points, plan_takes,
     rss_reference, take_of_time, take_streams,
 )
+from vmci_stream.io.recording import recording_parts
 from vmci_stream.stream.pipeline import SegmenterParams
 from vmci_stream.wire.frames import decode_frames
 
@@ -22,7 +23,7 @@ SHORT_DAY_TAKES = 30
 
 
 def test_a_short_lab_day_loses_nothing_and_keeps_memory_flat(tmp_path: Path) -> None:
-    """30 takes of 2-5 s (every ending, guests coming and going): every take's messages are in the recording,
+    """30 takes of 2-5 s (every ending, guests coming and going): every take's messages are in the recording's parts,
     the viewer's client gets every channel of every rig in every take, and every take's events are the
     offline path's; no process grows by more than the limit from the reference take to the last."""
     report_path = tmp_path / "takes.json"
@@ -42,6 +43,8 @@ def test_a_short_lab_day_loses_nothing_and_keeps_memory_flat(tmp_path: Path) -> 
         assert take["events_match_offline"] and take["recorded_events_match_offline"], take["comparison"]
     assert report["memory_flat"], report["rss_growth_bytes"]
     assert report["passed"] and result.returncode == 0, result.stdout + result.stderr
+    # The recorder's file rotated under the load, and the counts above are across its parts.
+    assert len(recording_parts(tmp_path / "work" / "takes.mcap")) >= 3
     assert f"takes: {SHORT_DAY_TAKES}/{SHORT_DAY_TAKES}" in result.stderr  # progress, take by take
     assert "passed" in result.stdout
 

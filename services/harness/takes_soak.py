@@ -1,14 +1,16 @@
 """``vmci soak --takes N``: a lab day of short takes through serve, with a recorder and a viewer attached.
 
 Processes on loopback Zenoh, multicast scouting off: ``vmci serve`` (listening), ``vmci record`` (every
-rig, every channel, one file for the whole day) and ``vmci view`` (its WebSocket watched by a client
+rig, every channel, split into parts small enough that even a short day rotates several times:
+:data:`RECORDING_SPLIT_BYTES`) and ``vmci view`` (its WebSocket watched by a client
 written from the protocol, :mod:`.foxglove_client`), all started once and kept for every take; this
 process is the sources (the takes of :mod:`vmci_stream.bench.takes`, paced at ``--speed`` times real
 time) and a subscriber of what the segmenter publishes. After each take it waits until the segmenter
 has ended every stream of the take and published its final metrics, and the viewer has relayed them,
-then reads the three processes' RSS. At the end the recorder is stopped and its file read: every
-message is told to its take by its time (frames, events, stream starts), its name (labels) or the
-metrics this process saw, and each take's events are compared with the offline path's.
+then reads the three processes' RSS. At the end the recorder is stopped and its parts read in turn, one
+message at a time: every message is told to its take by its time (frames, events, stream starts), its name
+(labels; a part's repeated labels are passed over) or the metrics this process saw, and each take's events are
+compared with the offline path's.
 """
 
 from __future__ import annotations
@@ -58,7 +60,8 @@ from vmci_stream.bench.takes import (
     take_streams,
 )
 from vmci_stream.events import ChangePoint
-from vmci_stream.io.recording.reader import read_recording
+from vmci_stream.io.recording import recording_parts
+from vmci_stream.io.recording.reader import iter_recording
 from vmci_stream.service.config import ServiceConfig, ZenohSettings
 from vmci_stream.wire.frames import FrameBatcher, MocapFrame, frames_per_message
 from vmci_stream.wire.keys import KEY_PREFIX, frames_key, labels_key
@@ -81,6 +84,9 @@ EVICT_AFTER_S = 2.0
 the next one out)."""
 RSS_LIMIT_BYTES = 5 * 2**20
 """Acceptance: each process's RSS after the last take within 5 MiB of its RSS after the reference take."""
+RECORDING_SPLIT_BYTES = 1 << 20
+"""The recorder's ``--split-bytes``: a new part every MiB of messages, several times in the suite's short day of
+30 takes, so that rotating the file runs under the real load and every take's count spans parts."""
 RELAY_WAIT_S = 10.0
 """How long the viewer's client may take to receive a take's final metrics after this process did."""
 VIEW_RIG_CHANNELS = ("hand_speed", "segment_events", "metrics")
@@ -331,7 +337,8 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
     offline: dict[tuple[int, str], list[list[ChangePoint]]] = {}
     try:
         serve = processes.start_segmenter(config_path, endpoint)
-        record = processes.start("recorder", ["record", "-o", str(recording_path), "--connect", endpoint])
+        record = processes.start("recorder", ["record", "-o", str(recording_path), "--connect", endpoint,
+                                              "--split-bytes", str(RECORDING_SPLIT_BYTES)])
         view = processes.start("viewer", ["view", "--port", str(view_port), "--connect", endpoint])
         session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint], timestamping=True))
         subscribers = [session.declare_subscriber(f"{KEY_PREFIX}/*/{channel}", observer.on_sample)
@@ -458,11 +465,13 @@ def _viewed(viewed: Counter[Where], rigs: tuple[str, ...], with_events: set[str]
 def _score_recording(path: Path, takes: list[TakePlan], results: list[TakeResult],
                      offline: dict[tuple[int, str], list[list[ChangePoint]]],
                      metrics_take: dict[tuple[str, int, int], int], rate_hz: float) -> None:
-    """Each take's recorded messages counted by kind, and its recorded events compared with the offline path's."""
-    recording = read_recording(path)
+    """Each take's recorded messages counted by kind across the recorder's parts of ``path``, and its recorded
+    events compared with the offline path's."""
     streams = _StreamsByTake(takes)
     demos = {demo_name(take, rig): take.index for take in takes for rig in take.rigs}
-    for item in recording.messages:
+    for item in iter_recording(recording_parts(path)):
+        if item.repeated:  # a part's copy of labels recorded in the part before: counted there
+            continue
         message = item.message
         take: int | None = None
         kind = "frames"
