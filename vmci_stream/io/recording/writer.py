@@ -10,6 +10,7 @@ spans ``split_seconds`` of log time, which bounds what it keeps to one part's su
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Iterator
 from datetime import datetime, timezone, tzinfo
 from pathlib import Path
@@ -33,6 +34,12 @@ DEFAULT_CHUNK_BYTES = 1 << 20
 MAX_CARRIED_LABELS = 256
 """Rigs whose latest labels a split recording carries into its next part at most (as many rigs as ``vmci serve``
 segments by default): rig names come from the network, the oldest is forgotten."""
+
+
+@functools.cache
+def _schema_data(kind: str) -> bytes:
+    """The schema of a kind, generated once a process (a split recording registers it again in every part)."""
+    return schema_bytes(MODELS[kind])
 
 
 class RecordingWriter:
@@ -68,7 +75,7 @@ class RecordingWriter:
         if channel is None:
             schema = self._schemas.get(kind)
             if schema is None:
-                schema = self._writer.register_schema(SCHEMA_PREFIX + kind, "jsonschema", schema_bytes(MODELS[kind]))
+                schema = self._writer.register_schema(SCHEMA_PREFIX + kind, "jsonschema", _schema_data(kind))
                 self._schemas[kind] = schema
             metadata = {"vmci_kind": kind, **({REPEATED: "true"} if repeated else {})}
             channel = self._writer.register_channel(topic, "json", schema, metadata)
