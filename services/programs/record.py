@@ -239,7 +239,7 @@ def finish(recorder: Recorder, stopped: str) -> int:
 EPILOG = (f"Logs 'ready: recording ...' on stderr (at the default log level) once a publisher that starts "
           f"afterwards and waits for it (vmci replay --recorders 1) loses nothing. Exit status: 0 recorded; "
           f"1 the Zenoh session failed, or nothing to connect to (unless it only listens: --listen without "
-          f"--connect); 2 bad usage; {NOTHING_RECORDED} nothing received before the end (the empty file is removed); "
+          f"--connect); 2 bad usage, or parts of an earlier recording with these names exist; {NOTHING_RECORDED} nothing received before the end (the empty file is removed); "
           f"{MESSAGES_LOST} the recorder fell behind and dropped payloads (the file is kept, incomplete). Split into "
           f"parts by default (OUT-0001.mcap, OUT-0002.mcap ...: --split-bytes, --split-seconds); the last line "
           f"names every part and counts their messages together.")
@@ -266,8 +266,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chunk-bytes", type=int, default=256 * 1024, help="MCAP chunk size (default 256 KiB)")
     parser.add_argument("--split-bytes", type=int, default=SPLIT_BYTES, metavar="N",
                         help="start a new part (OUT-0002.mcap ...) once the current one holds N bytes of messages, "
-                             "before compression (default 256 MiB; 0: no limit): the writer keeps a part's index in "
-                             "memory until it closes the part, a record per chunk, so this bounds it to "
+                             "before compression (default 256 MiB; 0: no limit): the writer keeps a part's index (an "
+                             "entry per chunk) in memory until it closes the part, and this bounds it to "
                              "N / --chunk-bytes chunks")
     parser.add_argument("--split-seconds", type=float, default=SPLIT_SECONDS, metavar="S",
                         help="start a new part once the current one spans S seconds (default 600; 0: no limit): a "
@@ -322,6 +322,7 @@ def main(args: argparse.Namespace) -> int:
 
 def _parts_text(split_bytes: int, split_seconds: float) -> str:
     """When the recording goes on in a new part, as the ready line says it."""
-    limits = [f"{split_bytes / 2**20:g} MiB of messages"] if split_bytes else []
+    size = f"{split_bytes >> 20} MiB" if split_bytes % 2**20 == 0 else f"{split_bytes} bytes"
+    limits = [f"{size} of messages"] if split_bytes else []
     limits += [f"{split_seconds:g} s"] if split_seconds else []
     return f" (a new part every {' or '.join(limits)})" if limits else ""
