@@ -15,7 +15,7 @@ from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings
 from vmci_stream.evaluation.demos import evaluate_demos, format_table
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol
-from vmci_stream.evaluation.table import format_paper_table, run_table
+from vmci_stream.evaluation.table import format_paper_table, read_reports, run_table
 from vmci_stream.labelling.gallery import check_rate, read_gallery
 from vmci_stream.params import DEFAULT_PARAMS, SegmenterParams
 
@@ -105,10 +105,7 @@ def _plot_traces(args: argparse.Namespace, report: dict) -> None:
 
 
 def _table(args: argparse.Namespace, protocol: EvaluationProtocol, batch: BatchSettings) -> int:
-    reuse: list[dict] = []
-    for path in args.reuse:
-        loaded = json.loads(path.read_text())
-        reuse += loaded["reports"] if "reports" in loaded else [loaded]
+    reuse = [report for path in args.reuse for report in read_reports(path)]
     table = run_table(args.demos, protocol=protocol, batch=batch, progress=_progress, log=_log, reuse=reuse)
     if args.traces is not None:
         _plot_traces(args, next(report for report in table["reports"] if report["method"] == "bparhmm"))

@@ -11,9 +11,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from vmci_stream.errors import FileFormatError
 from vmci_stream.evaluation.batch import BatchSettings
 from vmci_stream.evaluation.demos import Method, evaluate_demos
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol
+from vmci_stream.io.files import read_json_file
+
+MAX_REPORT_BYTES = 16 << 20
+"""The largest earlier report read (``vmci evaluate --table --reuse``): one of two demonstrations is 4 kB."""
+_ROW_FIELDS = ("f1", "tp", "fp", "fn", "precision", "recall")
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,33 @@ def run_table(
                      "reused": bool(earlier)})
         reports.append(report)
     return {"demos": [str(path) for path in tsv_paths], "rows": rows, "reports": reports}
+
+
+def read_reports(path: str | Path) -> list[dict]:
+    """The reports of an earlier ``vmci evaluate --json`` (a report, or a table of them) for ``run_table``'s
+    ``reuse``: read within :data:`MAX_REPORT_BYTES`, and each checked for what a row takes from it, so that
+    any other JSON is a :class:`FileFormatError` naming the file, not a TypeError halfway through a table."""
+    loaded = read_json_file(path, "report", MAX_REPORT_BYTES)
+    reports = loaded["reports"] if isinstance(loaded, dict) and "reports" in loaded else [loaded]
+    if not isinstance(reports, list) or not all(_is_report(report) for report in reports):
+        raise FileFormatError(path, "not a report of `vmci evaluate --json` (method, online, demos with their "
+                                    f"names, seconds, and a mean of {', '.join(_ROW_FIELDS)})")
+    return reports
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _is_report(report: object) -> bool:
+    if not isinstance(report, dict):
+        return False
+    demos, mean = report.get("demos"), report.get("mean")
+    return (isinstance(report.get("method"), str) and isinstance(report.get("online"), bool)
+            and isinstance(demos, list) and all(isinstance(demo, dict) and isinstance(demo.get("name"), str)
+                                                for demo in demos)
+            and _is_number(report.get("seconds"))
+            and isinstance(mean, dict) and all(_is_number(mean.get(field)) for field in _ROW_FIELDS))
 
 
 def format_paper_table(table: dict) -> str:

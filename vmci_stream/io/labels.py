@@ -7,8 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from vmci_stream.errors import FileFormatError
-from vmci_stream.wire.messages import MAX_JSON_DEPTH, check_json_bounds
-from vmci_stream.wire.rejections import PayloadError
+from vmci_stream.io.files import read_json_file
 
 MAX_LABELS_BYTES = 16 << 20
 """The largest label file read: a demonstration's file is a few kB, one of 100 000 segments about 6 MB."""
@@ -51,21 +50,7 @@ def parse_labels(payload: object, source: object = "<labels>") -> list[LabelSegm
 
 def read_labels(path: str | Path) -> list[LabelSegment]:
     """Read a label JSON; errors name the file and the segment."""
-    path = Path(path)
-    try:
-        with path.open("rb") as file:
-            # Read one byte more than allowed: enough to tell a file too large without reading all of it.
-            raw = check_json_bounds(file.read(MAX_LABELS_BYTES + 1), MAX_LABELS_BYTES, MAX_JSON_DEPTH)
-        payload = json.loads(raw)
-    except OSError as error:
-        raise FileFormatError(path, f"cannot read: {error}") from error
-    except PayloadError as error:
-        raise FileFormatError(path, str(error).removeprefix("malformed: ")) from None
-    except json.JSONDecodeError as error:
-        raise FileFormatError(path, f"invalid JSON: {error.msg}", error.lineno) from None
-    except UnicodeDecodeError as error:
-        raise FileFormatError(path, f"not UTF-8: {error}") from None
-    return parse_labels(payload, path)
+    return parse_labels(read_json_file(path, "label file", MAX_LABELS_BYTES), path)
 
 
 def write_labels(path: str | Path, segments: list[LabelSegment]) -> None:

@@ -18,6 +18,7 @@ from typing import TypeGuard
 import numpy as np
 
 from vmci_stream.errors import FileFormatError
+from vmci_stream.io.files import read_json_file
 from vmci_stream.labelling.distance import DISTANCES, Distance, distances
 
 GALLERY_KIND = "vmci_gallery"
@@ -125,21 +126,7 @@ def write_gallery(path: str | Path, gallery: Gallery) -> None:
 
 def read_gallery(path: str | Path) -> Gallery:
     """Read and check a gallery file; :class:`FileFormatError` names the file and what is wrong."""
-    path = Path(path)
-    try:
-        size = path.stat().st_size
-        if size > MAX_GALLERY_BYTES:
-            raise FileFormatError(path, f"{size} bytes: a gallery is at most {MAX_GALLERY_BYTES} bytes")
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as error:
-        raise FileFormatError(path, f"cannot read: {error}") from None
-    try:
-        payload = json.loads(text, parse_constant=_no_constant)
-    except json.JSONDecodeError as error:
-        raise FileFormatError(path, f"invalid JSON: {error.msg}", error.lineno) from None
-    except ValueError as error:
-        raise FileFormatError(path, str(error)) from None
-    return parse_gallery(payload, path)
+    return parse_gallery(read_json_file(path, "gallery", MAX_GALLERY_BYTES, parse_constant=_no_constant), path)
 
 
 def _no_constant(name: str) -> float:

@@ -40,6 +40,7 @@ import msgspec
 from msgspec import Meta
 
 from vmci_stream.errors import FileFormatError
+from vmci_stream.io.files import parse_problem, read_regular_file
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.params import SegmenterParams
 from vmci_stream.validated import ValidatedStruct
@@ -47,6 +48,10 @@ from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 from vmci_stream.wire.keys import KEY_PREFIX
 from vmci_stream.wire.messages import MAX_MESSAGE_BYTES, check_json_bounds
 from vmci_stream.wire.rejections import PayloadError
+
+MAX_CONFIG_BYTES = MAX_MESSAGE_BYTES
+"""The largest service configuration read (1 MiB): a configuration of every field and a thousand rigs is
+about 20 kB."""
 
 _ENDPOINT = re.compile(r"^[a-z0-9]+/\S+$")
 # A rig is one key chunk: no '/', and the wildcards and verbatim marker only as key expressions allow
@@ -163,20 +168,23 @@ def load_config(path: str | Path) -> ServiceConfig:
 
 def read_config_payload(path: str | Path) -> object:
     """The tables and values of a ``.toml`` or ``.json`` file, not yet checked as a configuration (which of
-    them the file sets is the caller's to see); FileFormatError when the file cannot be read or parsed."""
+    them the file sets is the caller's to see); FileFormatError when the file cannot be read or parsed (a FIFO
+    or device, more than :data:`MAX_CONFIG_BYTES`, nested too deep, an integer too long to convert)."""
     path = Path(path)
+    raw = read_regular_file(path, "service configuration", MAX_CONFIG_BYTES)
     try:
-        with path.open("rb") as file:
-            raw = check_json_bounds(file.read(MAX_MESSAGE_BYTES + 1))
-        text = raw.decode("utf-8")
-    except (OSError, UnicodeDecodeError) as error:
+        text = check_json_bounds(raw, MAX_CONFIG_BYTES).decode("utf-8")
+    except UnicodeDecodeError as error:
         raise FileFormatError(path, f"cannot read: {error}") from None
-    except PayloadError as error:  # too large, or nested deeper than any configuration (TOML tables too)
+    except PayloadError as error:  # nested deeper than any configuration (TOML tables too)
         raise FileFormatError(path, str(error).removeprefix("malformed: ").replace("JSON", "text")) from None
+    kind = "JSON" if path.suffix.lower() == ".json" else "TOML"
     try:
-        payload = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+        payload = json.loads(text) if kind == "JSON" else tomllib.loads(text)
     except json.JSONDecodeError as error:
         raise FileFormatError(path, f"invalid JSON: {error.msg}", error.lineno) from None
     except tomllib.TOMLDecodeError as error:
         raise FileFormatError(path, f"invalid TOML: {error}") from None
+    except ValueError as error:
+        raise FileFormatError(path, f"invalid {kind}: {parse_problem(error)}") from None
     return payload
