@@ -16,6 +16,8 @@ from typing import Literal
 import zenoh
 
 from vmci_services.transport.session_errors import SessionOpenError, ZenohConfigError
+from vmci_stream.errors import FileFormatError
+from vmci_stream.io.files import json5_nested_deeper_than, read_regular_file
 from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 from vmci_stream.wire.frames import BATCH_HOLD_S
 from vmci_stream.wire.keys import RECORDERS
@@ -35,6 +37,15 @@ unless the configuration file says otherwise. Zenoh's default is 64 KiB, and eve
 segmenter's queue keeps the whole receive buffer it arrived in: 10 000 payloads of a flood grew the service by
 49 MiB that it never returned (8.5 MiB with 8 KiB). 8 KiB still holds 80 frames, more than 50 rigs at 500 Hz
 put in Zenoh's 1 ms batching window."""
+
+MAX_ZENOH_CONFIG_BYTES = 1 << 20
+"""The largest Zenoh configuration file read: those of the secured deployment (docs/multi-host.md) are under
+1 kB; read whole, ``/dev/zero`` took 24 GB in 20 s and a 200 MB file 12.8 GB."""
+
+MAX_ZENOH_CONFIG_DEPTH = 32
+"""The deepest nesting of objects and arrays read in a Zenoh configuration file: Zenoh's settings nest a few
+levels (``access_control.rules[].key_exprs[]``), and its JSON5 parser recurses once per level without a limit
+(a file nested 40 000 deep, 240 kB, killed ``vmci serve`` with SIGSEGV)."""
 
 _NOT_SET = zenoh.Config()
 """What Zenoh puts where a configuration leaves a setting out: a file's value equal to it counts as unset."""
@@ -86,13 +97,7 @@ def session_config(
     sends the bytes over the link instead, so no sender can grow the receiver that way; off on the sending
     side, no pool is made. Payloads of a few kB gain nothing from it.
     """
-    if zenoh_config is None:
-        config = zenoh.Config()
-    else:
-        try:
-            config = zenoh.Config.from_file(str(zenoh_config))
-        except (zenoh.ZError, OSError, ValueError) as error:
-            raise ZenohConfigError(f"{zenoh_config}: {_zenoh_message(error)}") from None
+    config = zenoh.Config() if zenoh_config is None else read_zenoh_config(Path(zenoh_config))
 
     def unset(key: str) -> bool:
         return config.get_json(key) == _NOT_SET.get_json(key)
@@ -112,6 +117,26 @@ def session_config(
     if connect_timeout_ms is not None and unset("connect/timeout_ms"):
         config.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
     return config
+
+
+def read_zenoh_config(path: Path) -> zenoh.Config:
+    """A Zenoh configuration file (JSON5), read as every file the programs take is (a regular file, at most
+    :data:`MAX_ZENOH_CONFIG_BYTES`) and refused when it nests more than :data:`MAX_ZENOH_CONFIG_DEPTH` deep,
+    before Zenoh's parser sees it; :class:`ZenohConfigError` (exit 2) says what is wrong in one line."""
+    if path.suffix.lower() in (".yaml", ".yml"):
+        raise ZenohConfigError(f"{path}: a Zenoh configuration file is read as JSON5 (docs/multi-host.md), not YAML")
+    try:
+        text = read_regular_file(path, "Zenoh configuration", MAX_ZENOH_CONFIG_BYTES).decode("utf-8")
+    except FileFormatError as error:
+        raise ZenohConfigError(str(error)) from None
+    except UnicodeDecodeError as error:
+        raise ZenohConfigError(f"{path}: not UTF-8: {error}") from None
+    if json5_nested_deeper_than(text, MAX_ZENOH_CONFIG_DEPTH):
+        raise ZenohConfigError(f"{path}: nested more than {MAX_ZENOH_CONFIG_DEPTH} levels deep")
+    try:
+        return zenoh.Config.from_json5(text)
+    except (zenoh.ZError, ValueError) as error:
+        raise ZenohConfigError(f"{path}: {_zenoh_message(error)}") from None
 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:
