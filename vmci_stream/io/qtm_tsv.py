@@ -7,15 +7,27 @@ Layout: 10 ``KEY<TAB>value...`` header lines (``NO_OF_FRAMES``, ``FREQUENCY``,
 
 from __future__ import annotations
 
+import io
+import itertools
+from array import array
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
 from vmci_stream.errors import FileFormatError
+from vmci_stream.io.files import open_regular_file
 
 HEADER_LINES = 10
+MAX_TSV_BYTES = 1 << 30
+"""The largest QTM TSV export read: a 10-minute take of 50 markers at 500 Hz is about 400 MB."""
+MAX_TSV_LINE_CHARS = 1 << 20
+"""The longest line read: a row of :data:`MAX_TSV_MARKERS` markers is about 30 kB."""
+MAX_TSV_MARKERS = 1000
+"""The most markers read from ``MARKER_NAMES``: a full-body marker set has about 60."""
 HAND_MARKER = "Hand top"
 """The hand marker's label in the pick-and-place recordings: what the paper protocol segments."""
 
@@ -42,17 +54,38 @@ class QtmRecording:
 
 
 def read_tsv(path: str | Path) -> QtmRecording:
-    """Read a QTM TSV export; a malformed file raises :class:`FileFormatError` naming file and line."""
+    """Read a QTM TSV export; a malformed file raises :class:`FileFormatError` naming file and line.
+
+    Read line by line, a row's values stored as it is read: what the file costs in memory is its values
+    (8 bytes each), however many lines it has (100 MB of blank lines once allocated 32 GiB up front); and
+    within :data:`MAX_TSV_BYTES`, :data:`MAX_TSV_LINE_CHARS` a line and :data:`MAX_TSV_MARKERS`.
+    """
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8", errors="strict").splitlines()
-    except (OSError, UnicodeDecodeError) as error:
-        raise FileFormatError(path, f"cannot read: {error}") from error
-    if len(lines) < HEADER_LINES + 1:
-        raise FileFormatError(path, f"expected {HEADER_LINES} header lines and a column header, found {len(lines)} lines")
+    file, _ = open_regular_file(path, "QTM TSV export", MAX_TSV_BYTES)
+    with io.TextIOWrapper(file, encoding="utf-8", errors="strict") as text:
+        try:
+            return _read_tsv(path, _numbered_lines(path, text))
+        except (OSError, UnicodeDecodeError) as error:
+            raise FileFormatError(path, f"cannot read: {error}") from None
+
+
+def _numbered_lines(path: Path, text: TextIO) -> Iterator[tuple[int, str]]:
+    for number in itertools.count(1):
+        line = text.readline(MAX_TSV_LINE_CHARS + 1)
+        if not line:
+            return
+        if len(line) > MAX_TSV_LINE_CHARS:
+            raise FileFormatError(path, f"a line of more than {MAX_TSV_LINE_CHARS} characters", number)
+        yield number, line.rstrip("\r\n")
+
+
+def _read_tsv(path: Path, lines: Iterator[tuple[int, str]]) -> QtmRecording:
+    head = [line for _, line in itertools.islice(lines, HEADER_LINES + 1)]
+    if len(head) < HEADER_LINES + 1:
+        raise FileFormatError(path, f"expected {HEADER_LINES} header lines and a column header, found {len(head)} lines")
     header: dict[str, list[str]] = {}
-    for number, line in enumerate(lines[:HEADER_LINES], start=1):
-        key, *entries = line.rstrip("\r\n").split("\t")
+    for number, line in enumerate(head[:HEADER_LINES], start=1):
+        key, *entries = line.split("\t")
         if not key or not key.isupper():
             raise FileFormatError(path, f"header line should be 'KEY<TAB>value', got {line[:60]!r}", number)
         header[key] = entries
@@ -65,9 +98,11 @@ def read_tsv(path: str | Path) -> QtmRecording:
         raise FileFormatError(path, f"FREQUENCY is not a number: {header['FREQUENCY']!r}") from None
     if not rate_hz > 0:
         raise FileFormatError(path, f"FREQUENCY must be positive, got {rate_hz}")
-    measurement_start = _measurement_start(path, header, lines)
+    measurement_start = _measurement_start(path, header, head)
     names = [name for name in header["MARKER_NAMES"] if name]
-    columns = lines[HEADER_LINES].rstrip("\r\n").split("\t")
+    if len(names) > MAX_TSV_MARKERS:
+        raise FileFormatError(path, f"{len(names)} marker names, more than the {MAX_TSV_MARKERS} read")
+    columns = head[HEADER_LINES].split("\t")
     expected = ["Frame", "Time"] + [f"{name} {axis}" for name in names for axis in "XYZ"]
     if columns[: len(expected)] != expected:
         raise FileFormatError(
@@ -75,24 +110,22 @@ def read_tsv(path: str | Path) -> QtmRecording:
             HEADER_LINES + 1,
         )
     width = len(expected)
-    values = np.empty((len(lines) - HEADER_LINES - 1, width), dtype=np.float64)
-    row_count = 0
-    for number, line in enumerate(lines[HEADER_LINES + 1 :], start=HEADER_LINES + 2):
-        cells = line.rstrip("\r\n").split("\t")
-        while cells and cells[-1] == "" and len(cells) > width:
-            cells.pop()
+    row_values = array("d")
+    for number, line in lines:
         if not line.strip():
             continue
+        cells = line.split("\t")
+        while cells and cells[-1] == "" and len(cells) > width:
+            cells.pop()
         if len(cells) != width:
             raise FileFormatError(path, f"expected {width} tab-separated values, found {len(cells)}", number)
         try:
-            values[row_count] = [np.nan if cell == "null" else float(cell) for cell in cells]
+            row_values.extend([np.nan if cell == "null" else float(cell) for cell in cells])
         except ValueError as error:
             raise FileFormatError(path, f"not a number: {error}", number) from None
-        row_count += 1
-    values = values[:row_count]
-    if row_count == 0:
+    if not row_values:
         raise FileFormatError(path, "no data rows")
+    values = np.frombuffer(row_values, dtype=np.float64).reshape(-1, width)
     frames, times = values[:, 0], values[:, 1]
     if not (np.all(np.isfinite(frames)) and np.all(frames == np.round(frames))):
         raise FileFormatError(path, "Frame column must hold integers")
