@@ -2,20 +2,27 @@
 
 from __future__ import annotations
 
+import io
 import struct
+import zlib
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
+import lz4.frame
 import msgspec
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, make_reader
-from mcap.records import Channel, Schema
+from mcap.opcode import Opcode
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, DataEnd, Message, Schema
+from mcap.stream_reader import CRCValidationError, read_magic
 
 from vmci_stream.errors import FileFormatError
+from vmci_stream.io.files import open_regular_file
 from vmci_stream.io.foxglove_channels import VIEW_SCHEMA_PREFIXES
 from vmci_stream.io.recording import SCHEMA_PREFIX
 from vmci_stream.wire.frames import MocapFrame, frame_from_json
@@ -27,6 +34,13 @@ from vmci_stream.wire.schemas import MODELS
 DEFAULT_RECORDING = Path(__file__).resolve().parent.parent / "recordings" / "default.mcap"
 """The embedded recording ``vmci demo`` replays, installed as package data (its recipe:
 :mod:`vmci_stream.sim.default_recording`)."""
+
+MAX_CHUNK_BYTES = 64 << 20
+"""The largest chunk decompressed: vmci's writer ends a chunk at 1 MiB of messages, as mcap's does by default.
+A chunk that says it holds more is damage, refused before anything is decompressed."""
+MAX_CHUNK_RATIO = 100
+"""How many times its compressed size a chunk may say it holds: a recording's chunks hold about 5 times theirs,
+those of a rig whose markers stand still 16 times; an 8 kB zstd bomb held 315 MB (and cost 48 s of CPU)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,18 +91,95 @@ def _decode(kind: str, data: bytes) -> RecordedMessage:
         raise PayloadError("malformed", str(error)) from None
 
 
-class _Capped:
-    """A file whose reads never ask for more than it has left: a damaged length field in a record must read
-    short (and fail to parse), not allocate gigabytes or overflow."""
+class ChunkTooLarge(McapError):
+    """A chunk that says it holds, or turns out to hold, more than :data:`MAX_CHUNK_BYTES` or
+    :data:`MAX_CHUNK_RATIO` times its compressed size."""
 
-    def __init__(self, stream: BinaryIO, size: int) -> None:
-        self._stream = stream
-        self._left = size
 
-    def read(self, size: int = -1) -> bytes:
-        data = self._stream.read(self._left if size < 0 or size > self._left else size)
-        self._left -= len(data)
-        return data
+def _record(stream: ReadDataStream, left: int) -> tuple[int, bytes]:
+    """The opcode and body of the next record, its length checked against the ``left`` bytes it may span
+    before anything is read: a length field beyond them is damage, never an allocation."""
+    opcode, length = stream.read1(), stream.read8()
+    if length > left - 9:
+        raise McapError(f"a record (opcode {opcode:#04x}) of {length} bytes, only {max(0, left - 9)} left")
+    return opcode, stream.read(length)
+
+
+def _parsed(opcode: int, body: bytes) -> Schema | Channel | Message | None:
+    """A schema, channel or message record, parsed from its own bytes: a length field inside it reads no
+    further than the record. None for the other records."""
+    stream = ReadDataStream(io.BytesIO(body))
+    if opcode == Opcode.SCHEMA:
+        return Schema.read(stream)
+    if opcode == Opcode.CHANNEL:
+        return Channel.read(stream)
+    if opcode == Opcode.MESSAGE:
+        return Message.read(stream, len(body))
+    return None
+
+
+def _records(file: BinaryIO, size: int) -> Iterator[Schema | Channel | Message]:
+    """The schemas, channels and messages of an MCAP file of ``size`` bytes front to back, chunks opened, every
+    CRC checked; McapError (or a parse error) at the first damage, as mcap's ``StreamReader`` reads it but for
+    the bounds: every record length against what is left of the file or chunk, every chunk against
+    :data:`MAX_CHUNK_BYTES` and :data:`MAX_CHUNK_RATIO`."""
+    stream = ReadDataStream(file, calculate_crc=True)
+    read_magic(stream)
+    summary = False
+    while True:
+        data_crc = stream.checksum()
+        opcode, body = _record(stream, size - stream.count)
+        if opcode == Opcode.FOOTER:
+            read_magic(stream)
+            return
+        if summary:  # indexes and copies of the schemas and channels: nothing a front-to-back read needs
+            continue
+        if opcode == Opcode.DATA_END:
+            end = DataEnd.read(ReadDataStream(io.BytesIO(body)))
+            if end.data_section_crc and end.data_section_crc != data_crc:
+                raise CRCValidationError(expected=end.data_section_crc, actual=data_crc, record=end)
+            summary = True
+        elif opcode == Opcode.CHUNK:
+            yield from _chunk_records(Chunk.read(ReadDataStream(io.BytesIO(body))))
+        elif (record := _parsed(opcode, body)) is not None:
+            yield record
+
+
+def _chunk_records(chunk: Chunk) -> Iterator[Schema | Channel | Message]:
+    data = _decompressed(chunk)
+    if chunk.uncompressed_crc and (crc := zlib.crc32(data)) != chunk.uncompressed_crc:
+        raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
+    stream = ReadDataStream(io.BytesIO(data))
+    while stream.count < len(data):
+        if (record := _parsed(*_record(stream, len(data) - stream.count))) is not None:
+            yield record
+
+
+def _decompressed(chunk: Chunk) -> bytes:
+    """A chunk's records, checked against the budget by the size it says they have before anything is
+    decompressed, and decompressed to at most that size: a chunk holding more is refused, not unpacked."""
+    declared, compressed = chunk.uncompressed_size, len(chunk.data)
+    what = f"a {chunk.compression} chunk" if chunk.compression else "an uncompressed chunk"
+    if declared > MAX_CHUNK_BYTES or (chunk.compression and declared > MAX_CHUNK_RATIO * compressed):
+        raise ChunkTooLarge(f"{what} of {compressed} bytes says it holds {declared}: chunks are read up to "
+                            f"{MAX_CHUNK_BYTES >> 20} MiB and {MAX_CHUNK_RATIO} times their compressed size")
+    try:
+        if chunk.compression == "zstd":
+            reader = zstandard.ZstdDecompressor().stream_reader(chunk.data, read_across_frames=True)
+            data = reader.read(declared + 1)
+        elif chunk.compression == "lz4":
+            data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=declared + 1)
+        elif not chunk.compression:
+            data = chunk.data
+        else:
+            raise McapError(f"a chunk compressed with {chunk.compression!r}, which no reader here decompresses")
+    except (zstandard.ZstdError, RuntimeError) as error:  # lz4 reports damage as a RuntimeError
+        raise McapError(f"{what} that does not decompress: {error}") from None
+    if len(data) > declared:
+        raise ChunkTooLarge(f"{what} holds more than the {declared} bytes it says")
+    if len(data) < declared:
+        raise McapError(f"{what} holds {len(data)} bytes, it says {declared}")
+    return data
 
 
 def _kind_of(schema: Schema | None, channel: Channel) -> str | None:
@@ -102,40 +193,38 @@ def _kind_of(schema: Schema | None, channel: Channel) -> str | None:
 def read_recording(path: str | Path, topics: Iterable[str] | None = None) -> Recording:
     """Every vmci message of an MCAP file, recovering a truncated or damaged one up to the damage.
 
-    The file is read front to back by ``mcap``'s ``NonSeekingReader`` with every CRC checked, so a damaged
-    byte ends the readable part (a chunk fails as a unit) instead of changing a message. A file that is not
-    MCAP, or whose damage comes before its first message, is a :class:`FileFormatError`: a recording that
-    yields nothing is not a recording.
+    The file is read front to back with every CRC checked, so a damaged byte ends the readable part (a chunk
+    fails as a unit) instead of changing a message; every length field is checked against what is left of
+    the file before anything is read, and every chunk against a budget before it is decompressed
+    (:data:`MAX_CHUNK_BYTES`, :data:`MAX_CHUNK_RATIO`): a file costs the memory of its messages and of one
+    chunk at a time, whatever its length fields say. A
+    file that is not MCAP, not a regular file, or whose damage comes before its first message, is a
+    :class:`FileFormatError`: a recording that yields nothing is not a recording.
     """
     path = Path(path)
     recording = Recording(path, [])
-    try:
-        stream = path.open("rb")
-        size = path.stat().st_size
-    except OSError as error:
-        raise FileFormatError(path, f"cannot read: {error}") from None
-    with stream:
-        # The size caps every length field: a damaged one reads short and fails, never allocates gigabytes.
-        reader = NonSeekingReader(_Capped(stream, size), validate_crcs=True,  # type: ignore[arg-type]
-                                  record_size_limit=size)
+    wanted = None if topics is None else set(topics)
+    file, size = open_regular_file(path, "recording")
+    with file:
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
         kinds: dict[int, str | None] = {}
         try:
-            for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
-                if channel.id not in kinds:
-                    kinds[channel.id] = _kind_of(schema, channel)
-                kind = kinds[channel.id]
-                if kind is None and schema is not None and schema.name.startswith(VIEW_SCHEMA_PREFIXES):
-                    recording.views += 1
-                    continue
-                if kind is None:
-                    recording.skipped += 1
-                    continue
-                try:
-                    recording.messages.append(Recorded(channel.topic, message.log_time, _decode(kind, message.data)))
-                except PayloadError:
-                    recording.skipped += 1
-        except (McapError, struct.error, ValueError, IndexError, KeyError, OverflowError, zstandard.ZstdError) as error:
-            if not recording.messages and _not_mcap(path):
+            for record in _records(file, size):
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    if record.schema_id and record.schema_id not in schemas:
+                        raise McapError(f"channel {record.id} names schema {record.schema_id}, "
+                                        f"which no record before it declares")
+                    channels[record.id] = record
+                    kinds.pop(record.id, None)
+                elif (channel := channels.get(record.channel_id)) is None:
+                    raise McapError(f"a message of channel {record.channel_id}, which no channel record declared")
+                elif wanted is None or channel.topic in wanted:
+                    _add(recording, kinds, schemas.get(channel.schema_id), channel, record)
+        except (McapError, struct.error, ValueError, IndexError, KeyError, OverflowError) as error:
+            if not recording.messages and _not_mcap(file):
                 raise FileFormatError(path, "not an MCAP file") from None
             recording.truncated, recording.problem = True, f"{type(error).__name__}: {error}"
     if recording.truncated and not recording.messages and not recording.skipped:
@@ -144,9 +233,25 @@ def read_recording(path: str | Path, topics: Iterable[str] | None = None) -> Rec
     return recording
 
 
-def _not_mcap(path: Path) -> bool:
-    with path.open("rb") as stream:
-        return stream.read(8) != b"\x89MCAP0\r\n"
+def _add(recording: Recording, kinds: dict[int, str | None], schema: Schema | None, channel: Channel,
+         message: Message) -> None:
+    if channel.id not in kinds:
+        kinds[channel.id] = _kind_of(schema, channel)
+    kind = kinds[channel.id]
+    if kind is None and schema is not None and schema.name.startswith(VIEW_SCHEMA_PREFIXES):
+        recording.views += 1
+    elif kind is None:
+        recording.skipped += 1
+    else:
+        try:
+            recording.messages.append(Recorded(channel.topic, message.log_time, _decode(kind, message.data)))
+        except PayloadError:
+            recording.skipped += 1
+
+
+def _not_mcap(file: BinaryIO) -> bool:
+    file.seek(0)
+    return file.read(8) != b"\x89MCAP0\r\n"
 
 
 VIEW = "view"
