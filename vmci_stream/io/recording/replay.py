@@ -9,7 +9,10 @@ import msgspec
 from vmci_stream.errors import InputError
 from vmci_stream.io.recording.reader import Recording
 from vmci_stream.wire.frames import MocapFrame, encode_frame
+from vmci_stream.wire.keys import NOT_LITERAL, is_literal_rig
 from vmci_stream.wire.messages import EndOfStream, Labels, encode_message
+
+_RIG_NAME = f"one key chunk, not empty, without any of {' '.join(sorted(NOT_LITERAL))}"
 
 
 @dataclass(frozen=True)
@@ -38,8 +41,11 @@ def replay_plan(recording: Recording, rig: str | None = None, frame_limit: int |
 
     ``rig`` renames the rig of a single-rig recording; ``frame_limit`` stops
     after that many frames. Every rig's stream ends with an end-of-stream
-    marker, recorded or added.
+    marker, recorded or added. A rig that is not one literal key chunk (``a//b``, ``*``: a file can hold
+    any string) is an InputError: it would be published on another rig's keys, or on none.
     """
+    if rig is not None and not is_literal_rig(rig):
+        raise InputError(f"--rig {rig!r} is not a rig name ({_RIG_NAME})")
     frame_rigs = list(dict.fromkeys(item.message.rig for item in recording.of_type(MocapFrame)))
     if rig is not None and len(frame_rigs) > 1:
         raise InputError(f"{recording.path}: --rig renames a single rig, the recording has {frame_rigs}")
@@ -76,4 +82,8 @@ def replay_plan(recording: Recording, rig: str | None = None, frame_limit: int |
     for name, count in since_end.items():
         end = EndOfStream(rig=name, demo=demo_of.get(name), frames=count)
         items.append(ReplayItem(items[-1].offset_s, name, encode_message(end), False))
-    return ReplayPlan(labels, items, frames, list(dict.fromkeys(item.rig for item in items)), holes)
+    rigs = list(dict.fromkeys(item.rig for item in items))
+    for name in [*rigs, *(label.rig for label in labels)]:
+        if not is_literal_rig(name):
+            raise InputError(f"{recording.path}: the recording's rig {name!r} is not a rig name ({_RIG_NAME})")
+    return ReplayPlan(labels, items, frames, rigs, holes)
