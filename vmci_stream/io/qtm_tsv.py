@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import itertools
+import re
 from array import array
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -28,6 +29,7 @@ MAX_TSV_LINE_CHARS = 1 << 20
 """The longest line read: a row of :data:`MAX_TSV_MARKERS` markers is about 30 kB."""
 MAX_TSV_MARKERS = 1000
 """The most markers read from ``MARKER_NAMES``: a full-body marker set has about 60."""
+_VISIBLE = re.compile(r"\S")
 HAND_MARKER = "Hand top"
 """The hand marker's label in the pick-and-place recordings: what the paper protocol segments."""
 
@@ -56,9 +58,9 @@ class QtmRecording:
 def read_tsv(path: str | Path) -> QtmRecording:
     """Read a QTM TSV export; a malformed file raises :class:`FileFormatError` naming file and line.
 
-    Read line by line, a row's values stored as it is read: what the file costs in memory is its values
-    (8 bytes each), however many lines it has (100 MB of blank lines once allocated 32 GiB up front); and
-    within :data:`MAX_TSV_BYTES`, :data:`MAX_TSV_LINE_CHARS` a line and :data:`MAX_TSV_MARKERS`.
+    A row's values are stored as it is read: what the file costs in memory is its values (8 bytes each),
+    however many lines it has (100 MB of blank lines once allocated 32 GiB up front); and it is read within
+    :data:`MAX_TSV_BYTES`, :data:`MAX_TSV_LINE_CHARS` a line and :data:`MAX_TSV_MARKERS`.
     """
     path = Path(path)
     file, _ = open_regular_file(path, "QTM TSV export", MAX_TSV_BYTES)
@@ -70,13 +72,37 @@ def read_tsv(path: str | Path) -> QtmRecording:
 
 
 def _numbered_lines(path: Path, text: TextIO) -> Iterator[tuple[int, str]]:
-    for number in itertools.count(1):
-        line = text.readline(MAX_TSV_LINE_CHARS + 1)
-        if not line:
-            return
-        if len(line) > MAX_TSV_LINE_CHARS:
-            raise FileFormatError(path, f"a line of more than {MAX_TSV_LINE_CHARS} characters", number)
-        yield number, line.rstrip("\r\n")
+    """The lines of ``text`` and their numbers: every one of the header, then only those that are not blank.
+    Read a MiB at a time, and blank lines passed over by a search for the next visible character: 100 MB of
+    them took 29 s read line by line, 5 s split and sifted a MiB at a time."""
+    number, pending = 0, ""  # the lines before the block; the unfinished last line of the text read so far
+    while block := text.read(1 << 20):
+        block = pending + block
+        cut = block.rfind("\n") + 1
+        block, pending = block[:cut], block[cut:]
+        start = 0
+        while start < len(block):
+            line_start = start
+            if number >= HEADER_LINES + 1:
+                visible = _VISIBLE.search(block, start)
+                if visible is None:
+                    number += block.count("\n", start)
+                    break
+                line_start = block.rfind("\n", start, visible.start()) + 1 or start
+                number += block.count("\n", start, line_start)
+            end = block.index("\n", line_start)
+            number += 1
+            yield number, _checked_length(path, block[line_start:end], number)
+            start = end + 1
+        _checked_length(path, pending, number + 1)
+    if pending:
+        yield number + 1, pending
+
+
+def _checked_length(path: Path, line: str, number: int) -> str:
+    if len(line) > MAX_TSV_LINE_CHARS:
+        raise FileFormatError(path, f"a line of more than {MAX_TSV_LINE_CHARS} characters", number)
+    return line
 
 
 def _read_tsv(path: Path, lines: Iterator[tuple[int, str]]) -> QtmRecording:
