@@ -36,7 +36,7 @@ def open_regular_file(path: str | Path, what: str, max_bytes: int | None = None)
     try:
         info = os.fstat(descriptor)
         if not stat.S_ISREG(info.st_mode):
-            kind = next((name for test, name in _KINDS if test(info.st_mode)), "not a file")
+            kind = next((name for test, name in _KINDS if test(info.st_mode)), "something else")
             raise FileFormatError(path, f"not a regular file but {kind}: a {what} is read from a file")
         if max_bytes is not None and info.st_size > max_bytes:
             raise FileFormatError(path, f"{info.st_size} bytes, more than the {max_bytes} a {what} may have")
