@@ -118,7 +118,7 @@ async def test_a_replay_started_once_the_recorder_is_ready_is_recorded_whole_eve
 
             published = [*plan.labels, *(decode_frame(item.payload) if item.is_frame else decode_message(item.payload)
                                          for item in plan.items)]
-            assert recording_parts(output) == ([] if one_file else [written])
+            assert recording_parts(output) == [written] == [output]
             recorded = read_recording(written)
             assert not recorded.truncated and recorded.skipped == 0
             assert [wire_form(item.message) for item in recorded.messages] == list(map(wire_form, published)), run
@@ -247,7 +247,7 @@ async def test_a_recording_split_by_size_holds_every_message_in_exactly_one_whol
     assert recorder.returncode == 0, err.decode()
 
     parts = recording_parts(output)
-    assert len(parts) >= 4 and not output.exists()
+    assert len(parts) >= 4 and parts[0] == output and parts[1].name == "day-0002.mcap"
     readings = [read_recording(part) for part in parts]
     own = [item for reading in readings for item in reading.messages if not item.repeated]
     assert [wire_form(item.message) for item in own] == list(map(wire_form, published))
@@ -351,7 +351,7 @@ def test_a_recorder_refuses_to_mix_its_parts_with_an_earlier_recordings(tmp_path
                               capture_output=True, text=True, timeout=60, check=False)
     assert negative.returncode == 2 and "cannot be negative" in negative.stderr
     # Parts are numbered by their number, not sorted as text, past 9999.
-    for number in (10000, 9999, 2):
+    for number in (10000, 9999, 2, 1):
         part_path(output, number).write_bytes(b"")
-    assert part_path(output, 10000).name == "takes-10000.mcap"
-    assert recording_parts(output) == [part_path(output, n) for n in (2, 3, 9999, 10000)]
+    assert part_path(output, 10000).name == "takes-10000.mcap" and part_path(output, 1) == output
+    assert recording_parts(output) == [part_path(output, n) for n in (1, 2, 3, 9999, 10000)]

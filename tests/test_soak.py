@@ -47,8 +47,8 @@ def test_a_few_stream_minutes_through_replayer_zenoh_segmenter_recorder(tmp_path
     assert "0.05 h of stream at 60 Hz" in result.stdout  # the source rate is stated
     assert "soak: 0.05 of 0.05 stream hours at 60 Hz" in result.stderr  # progress on stderr
     # The recorder's MCAP is the evidence: it is kept with --keep (one part: the stream is short).
-    assert recording_parts(tmp_path / "work" / "soak.mcap") == [tmp_path / "work" / "soak-0001.mcap"]
-    assert_foxglove_reads(tmp_path / "work" / "soak-0001.mcap", {"vmci/soak/segments"})
+    assert recording_parts(tmp_path / "work" / "soak.mcap") == [tmp_path / "work" / "soak.mcap"]
+    assert_foxglove_reads(tmp_path / "work" / "soak.mcap", {"vmci/soak/segments"})
 
 
 def test_the_source_rate_is_configurable(tmp_path: Path) -> None:

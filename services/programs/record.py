@@ -8,8 +8,8 @@ The file is written chunk by chunk and flushed at least every
 Parts: a recorder stays attached all day, and an MCAP writer keeps the file's
 summary (a chunk index per chunk, at least one chunk per flush interval, and
 the channels and statistics) in memory until the file is closed. So the
-recording is split: ``-o takes.mcap`` writes ``takes-0001.mcap``,
-``takes-0002.mcap`` ..., a new part once the current one holds
+recording is split: ``-o takes.mcap`` writes ``takes.mcap``, then
+``takes-0002.mcap``, ``takes-0003.mcap`` ..., a new part once the current one holds
 ``--split-bytes`` of messages (before compression; default 256 MiB) or spans
 ``--split-seconds`` (default 10 min), whichever comes first. The recorder
 then holds the summary of one part at a time, of at most 1024 chunks ended by
@@ -55,7 +55,7 @@ from vmci_services.transport.zenoh_config import (
 )
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import FoxgloveChannels
-from vmci_stream.io.recording import recording_parts
+from vmci_stream.io.recording import numbered_parts
 from vmci_stream.io.recording.reader import REPEATED_PREFIX, VIEW, message_counts
 from vmci_stream.io.recording.writer import RecordingWriter, SplitRecordingWriter
 from vmci_stream.wire.keys import CHANNELS, KEY_PREFIX, recorder_token
@@ -241,7 +241,7 @@ EPILOG = (f"Logs 'ready: recording ...' on stderr (at the default log level) onc
           f"1 the Zenoh session failed, or nothing to connect to (unless it only listens: --listen without "
           f"--connect); 2 bad usage, or parts of an earlier recording with these names exist; {NOTHING_RECORDED} nothing received before the end (the empty file is removed); "
           f"{MESSAGES_LOST} the recorder fell behind and dropped payloads (the file is kept, incomplete). Split into "
-          f"parts by default (OUT-0001.mcap, OUT-0002.mcap ...: --split-bytes, --split-seconds); the last line "
+          f"parts by default (OUT.mcap, then OUT-0002.mcap ...: --split-bytes, --split-seconds); the last line "
           f"names every part and counts their messages together.")
 
 
@@ -289,7 +289,7 @@ def main(args: argparse.Namespace) -> int:
         print("vmci record: --split-bytes and --split-seconds cannot be negative (0: no limit)", file=sys.stderr)
         return 2
     splitting = bool(args.split_bytes or args.split_seconds)
-    earlier = recording_parts(args.output) if splitting else []
+    earlier = numbered_parts(args.output) if splitting else []
     if earlier:
         print(f"vmci record: {earlier[0]} is a part of an earlier recording ({len(earlier)} part(s)); new parts "
               f"would mix with them: move them or choose another -o", file=sys.stderr)

@@ -143,7 +143,7 @@ class SplitRecordingWriter:
     """A recording written as parts: :class:`RecordingWriter`'s interface, and each part a complete MCAP file.
 
     With ``split_bytes`` and ``split_seconds`` both 0 it writes ``output`` itself, as one file. Otherwise the
-    parts are ``output``'s name numbered (:func:`~vmci_stream.io.recording.part_path`: ``takes-0001.mcap``,
+    parts are ``output`` itself, then its name numbered (:func:`~vmci_stream.io.recording.part_path`: ``takes.mcap``,
     ``takes-0002.mcap`` ...), and a part ends after the message that brings its messages to ``split_bytes``
     (before compression; 0: no limit), or before the first message logged ``split_seconds`` or more after the
     part's first (0: no limit). A message goes to exactly one part. The first part is created at once (so an
