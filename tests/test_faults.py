@@ -234,8 +234,10 @@ async def test_overload_drops_the_oldest_counted_latency_stays_bounded_and_it_re
     # marker at 20 Hz, an engine step each; ~220 bytes with its overhead), 200 a rig.
     queue_bytes = 1 << 18
     capacity = queue_bytes // payload_cost(simulated("load0", 1, seed=0, rate_hz=20.0).payloads[0])
+    # Zenoh's ring holds the whole flood: a payload it drops before its rig's first frame was taken leaves no
+    # hole in any rig's numbers (a loop stalled 0.3 s by a loaded machine did that at the default 4096).
     service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED, queue_bytes=queue_bytes,
-                                                                   metrics_interval_s=0.1))
+                                                                   queue_capacity=1 << 16, metrics_interval_s=0.1))
     client = sessions(connect=[endpoint])
     sink = Sink(client)
     async with running(service):
