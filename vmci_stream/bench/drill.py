@@ -30,33 +30,17 @@ CPU_AFTER_S = 10.0
 CPU_WINDOW_S = 2.0
 
 
-class DrillReport(msgspec.Struct, frozen=True, kw_only=True):
-    """What ``vmci drill --json`` prints."""
+class _GoodRigReport(msgspec.Struct, frozen=True, kw_only=True):
+    """What both drills report of the good rig and of the service."""
 
     good_rig: str
     stream_s: Annotated[float, Meta(description="stream time of the good rig, published in real time")]
     rate_hz: float
     frames: Annotated[int, Meta(description="good frames published")]
     frames_accepted: int
-    good_rejected: Annotated[dict[str, int], Meta(description=(
-        "payloads refused on the good rig's key, by kind (the attacker's forged and nested ones among them)"))]
-    good_frames_refused: Annotated[int, Meta(description="good frames refused after the forged far-future frame")]
-    good_refused_s: Annotated[float, Meta(description="the same in stream seconds")]
     good_dropped: int
-    foreign_messages_on_good_keys: Annotated[int, Meta(description=(
-        "messages of other rigs received on the good rig's segments and metrics keys"))]
-    service_refused: Annotated[dict[str, int], Meta(description=(
-        "what the service refused before any rig (its metrics)"))]
-    live_rigs_at_end: int
-    jump_rig_dropped: Annotated[int, Meta(description="metrics.dropped of a rig sent one frame numbered 2**32 - 1")]
-    flood_rigs: int
-    flood_s: Annotated[float, Meta(description="wall time to publish the flood of fresh rig names")]
     rss_before_bytes: int
     rss_after_bytes: int
-    rss_growth_bytes: int
-    big_flood_payloads: Annotated[int, Meta(description=(
-        f"payloads of {BIG_PAYLOAD_BYTES} bytes sent on {BIG_FLOOD_RIG}'s frames key for {BIG_FLOOD_S:g} s"))]
-    big_flood_refused: Annotated[int, Meta(description="of them, refused as too_large by the service")]
     rss_peak_bytes: Annotated[int, Meta(description="the service's largest RSS seen during the attack")]
     cpu_before_attack: Annotated[float, Meta(description=(
         f"service CPU, fraction of a core, over the good rig's stream alone ({CPU_WINDOW_S:g} s before the attack)"))]
@@ -67,6 +51,27 @@ class DrillReport(msgspec.Struct, frozen=True, kw_only=True):
     change_points_match_offline: bool
     comparison: str
     wall_s: float
+
+
+class DrillReport(_GoodRigReport, frozen=True, kw_only=True):
+    """What ``vmci drill --json`` prints."""
+
+    good_rejected: Annotated[dict[str, int], Meta(description=(
+        "payloads refused on the good rig's key, by kind (the attacker's forged and nested ones among them)"))]
+    good_frames_refused: Annotated[int, Meta(description="good frames refused after the forged far-future frame")]
+    good_refused_s: Annotated[float, Meta(description="the same in stream seconds")]
+    foreign_messages_on_good_keys: Annotated[int, Meta(description=(
+        "messages of other rigs received on the good rig's segments and metrics keys"))]
+    service_refused: Annotated[dict[str, int], Meta(description=(
+        "what the service refused before any rig (its metrics)"))]
+    live_rigs_at_end: int
+    jump_rig_dropped: Annotated[int, Meta(description="metrics.dropped of a rig sent one frame numbered 2**32 - 1")]
+    flood_rigs: int
+    flood_s: Annotated[float, Meta(description="wall time to publish the flood of fresh rig names")]
+    rss_growth_bytes: int
+    big_flood_payloads: Annotated[int, Meta(description=(
+        f"payloads of {BIG_PAYLOAD_BYTES} bytes sent on {BIG_FLOOD_RIG}'s frames key for {BIG_FLOOD_S:g} s"))]
+    big_flood_refused: Annotated[int, Meta(description="of them, refused as too_large by the service")]
 
     @property
     def cpu_added_by_flood(self) -> float:
@@ -107,16 +112,10 @@ MAX_GOOD_LATENCY_P99_MS = 50.0
 MAX_CPU_AFTER_RIG_FLOOD = 0.10
 
 
-class RigFloodReport(msgspec.Struct, frozen=True, kw_only=True):
+class RigFloodReport(_GoodRigReport, frozen=True, kw_only=True):
     """What ``vmci drill --attack rig-flood --json`` prints: a good rig in real time beside a rig with valid
     credentials that sends as many engine steps as it can."""
 
-    good_rig: str
-    stream_s: Annotated[float, Meta(description="stream time of the good rig, published in real time")]
-    rate_hz: float
-    frames: Annotated[int, Meta(description="good frames published")]
-    frames_accepted: int
-    good_dropped: int
     flood_rig: str
     flood_s: Annotated[float, Meta(description="how long the flooder published, as fast as its session took it")]
     flood_payloads: Annotated[int, Meta(description=(
@@ -130,18 +129,6 @@ class RigFloodReport(msgspec.Struct, frozen=True, kw_only=True):
         "p50, p99 and max of frame put to event arrival, for the good rig's events triggered while the flood ran"))]
     good_events_during_flood: int
     good_latency_ms_p99: Annotated[float, Meta(description="p99 of frame put to event arrival over the whole stream")]
-    cpu_before_attack: Annotated[float, Meta(description=(
-        f"service CPU, fraction of a core, over the good rig's stream alone ({CPU_WINDOW_S:g} s before the flood)"))]
-    cpu_after_flood: Annotated[float, Meta(description=(
-        f"service CPU, fraction of a core, {CPU_AFTER_S:g} s after the flood (over {CPU_WINDOW_S:g} s)"))]
-    rss_before_bytes: int
-    rss_peak_bytes: Annotated[int, Meta(description="the service's largest RSS seen during the flood")]
-    rss_after_bytes: int
-    events: int
-    events_offline: int
-    change_points_match_offline: bool
-    comparison: str
-    wall_s: float
 
     @property
     def failed_checks(self) -> list[str]:
