@@ -4,7 +4,10 @@ The decoder is incremental (feed it whatever the socket delivered) and
 strict: a size below the header's, above the limit, or an unknown type is a
 :class:`QtmProtocolError` at once, because a peer that sent one has lost
 framing and nothing after it can be trusted. (``qtm-rt``'s own receiver spins
-forever on a zero size and buffers without bound on a huge one.)
+forever on a zero size and buffers without bound on a huge one.) The limit
+can be set per packet type (:meth:`PacketDecoder.limit`): a client that knows
+how large a 3D frame of its markers is refuses a larger one on its header,
+before buffering any of it.
 """
 
 from __future__ import annotations
@@ -52,13 +55,16 @@ class PacketDecoder:
 
     ``feed`` bytes as they arrive, then drain complete packets with
     ``packets()``. After a framing error the decoder stays failed: every later
-    call raises the same error.
+    call raises the same error. ``max_packet_size`` bounds every packet type
+    that :meth:`limit` has not bounded on its own.
     """
 
     def __init__(self, max_packet_size: int = DEFAULT_MAX_PACKET_SIZE) -> None:
         if max_packet_size < HEADER.size:
             raise ValueError(f"max_packet_size must be at least {HEADER.size}, got {max_packet_size}")
         self._max_packet_size = max_packet_size
+        self._limits: dict[PacketType, tuple[int, str]] = {}
+        """Per packet type: the largest size accepted, and what that size is for (said in the error)."""
         self._buffer = bytearray()
         self._error: QtmProtocolError | None = None
         self._offset = 0
@@ -68,6 +74,13 @@ class PacketDecoder:
     def buffered(self) -> int:
         """Bytes received that do not yet make a complete packet."""
         return len(self._buffer)
+
+    def limit(self, packet_type: PacketType, max_size: int, what: str) -> None:
+        """Refuse ``packet_type`` packets above ``max_size`` bytes (header included), ``what`` saying why in the
+        error, e.g. "a 3D frame of 2 markers"; checked on each packet's header, before its payload is buffered."""
+        if max_size < HEADER.size:
+            raise ValueError(f"max_size must be at least {HEADER.size}, got {max_size}")
+        self._limits[packet_type] = (max_size, what)
 
     def feed(self, data: bytes) -> None:
         self._raise_if_failed()
@@ -109,12 +122,14 @@ class PacketDecoder:
     def _check_header(self, size: int, type_code: int, at: int) -> None:
         if size < HEADER.size:
             raise self._fail(f"packet at byte {at} declares size {size}, below the {HEADER.size}-byte header")
-        if size > self._max_packet_size:
-            raise self._fail(
-                f"packet at byte {at} declares size {size}, above the limit of {self._max_packet_size} bytes"
-            )
         if type_code not in _PACKET_TYPES:
             raise self._fail(f"packet at byte {at} has unknown type {type_code}")
+        limit, what = self._limits.get(PacketType(type_code), (self._max_packet_size, ""))
+        if size > limit:
+            raise self._fail(
+                f"packet at byte {at} declares size {size}, above the limit of {limit} bytes"
+                + (f" for {what}" if what else "")
+            )
 
     def _fail(self, message: str) -> QtmProtocolError:
         self._error = QtmProtocolError(message)

@@ -14,7 +14,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from vmci_stream.qtm.framing import PacketType, QtmProtocolError, encode_packet
+from vmci_stream.qtm.framing import HEADER, PacketType, QtmProtocolError, encode_packet
 
 DATA_HEADER = struct.Struct("<qII")
 """timestamp (microseconds), frame number, component count."""
@@ -120,14 +120,32 @@ def build_data_3d(frame: Frame3D) -> bytes:
     return encode_packet(PacketType.DATA, payload)
 
 
+def data_3d_packet_size(marker_count: int) -> int:
+    """The size, header included, of a data packet holding one 3D component of ``marker_count`` markers: what
+    QTM sends for ``streamframes ... 3d``."""
+    return HEADER.size + DATA_HEADER.size + COMPONENT_HEADER.size + MARKERS_3D_HEADER.size + marker_count * MARKER_3D.size
+
+
 def parse_data_3d(payload: bytes) -> Frame3D:
-    """The 3D component of a data packet; other components are skipped, a missing 3D one is an error."""
+    """The 3D component of a data packet; other components are skipped, a missing 3D one is an error.
+
+    Every component's header is checked, after the 3D one too: ``qtm-rt``'s ``QRTPacket`` walks them all, and
+    one that declares size 0 would hold it in place for up to 2^32 components. The counts and sizes a payload
+    declares are checked against its length before anything is built from them.
+    """
     if len(payload) < DATA_HEADER.size:
         raise QtmProtocolError(
             f"data payload of {len(payload)} bytes is shorter than its {DATA_HEADER.size}-byte header"
         )
     timestamp_us, frame_number, component_count = DATA_HEADER.unpack_from(payload, 0)
     position = DATA_HEADER.size
+    room = (len(payload) - position) // COMPONENT_HEADER.size
+    if component_count > room:
+        raise QtmProtocolError(
+            f"frame {frame_number}: data payload ends before component {room + 1} of {component_count} "
+            f"(its {len(payload) - position} bytes hold at most {room} component headers)"
+        )
+    frame: Frame3D | None = None
     for index in range(component_count):
         if len(payload) - position < COMPONENT_HEADER.size:
             raise QtmProtocolError(
@@ -139,11 +157,15 @@ def parse_data_3d(payload: bytes) -> Frame3D:
                 f"frame {frame_number}: component {index + 1} (type {component_type}) declares size {size}, "
                 f"but {len(payload) - position} bytes remain"
             )
-        if component_type == COMPONENT_3D:
-            return _parse_markers_3d(payload, position + COMPONENT_HEADER.size, size - COMPONENT_HEADER.size,
-                                     timestamp_us, frame_number)
+        if component_type == COMPONENT_3D and frame is None:
+            frame = _parse_markers_3d(payload, position + COMPONENT_HEADER.size, size - COMPONENT_HEADER.size,
+                                      timestamp_us, frame_number)
         position += size
-    raise QtmProtocolError(f"frame {frame_number}: data packet has no 3D component ({component_count} components)")
+    if frame is None:
+        raise QtmProtocolError(
+            f"frame {frame_number}: data packet has no 3D component ({component_count} components)"
+        )
+    return frame
 
 
 def _parse_markers_3d(payload: bytes, start: int, size: int, timestamp_us: int, frame_number: int) -> Frame3D:

@@ -18,6 +18,13 @@ from xml.sax.saxutils import escape
 from vmci_stream.qtm.framing import QtmProtocolError
 
 ROOT_PREFIX = "QTM_Parameters_Ver_"
+MAX_DOCUMENT_BYTES = 4 << 20
+"""Longest parameters document read. QTM's ``general 3d`` takes about 100 bytes per label and a few kB per
+camera; parsing 4 MiB of the smallest elements took 0.8 s on a loaded 2-core VM, and a client parses on its
+event loop."""
+MAX_LABELS = 10_000
+"""Most 3D labels a document may list: far above a marker set's hundreds, and it bounds what a document costs
+its reader past the parse (the lookups of the markers to publish, a 3D frame of 120 kB)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,7 +60,12 @@ def build_parameters_xml(
 
 
 def parse_parameters(document: str | bytes) -> Parameters:
-    """Read the capture frequency and marker labels; a malformed document raises :class:`QtmProtocolError`."""
+    """Read the capture frequency and marker labels; a malformed document raises :class:`QtmProtocolError`, as
+    does one over :data:`MAX_DOCUMENT_BYTES` (characters of a ``str``), before it is parsed."""
+    if len(document) > MAX_DOCUMENT_BYTES:
+        raise QtmProtocolError(
+            f"parameters document of {len(document)} bytes is over the limit of {MAX_DOCUMENT_BYTES}"
+        )
     try:
         root = ElementTree.fromstring(document)
     except ElementTree.ParseError as error:
@@ -83,6 +95,8 @@ def _labels(the_3d: ElementTree.Element | None) -> tuple[str, ...] | None:
         return None
     names = []
     for index, label in enumerate(the_3d.iterfind("Label"), start=1):
+        if index > MAX_LABELS:
+            raise QtmProtocolError(f"parameters <The_3D> lists more than {MAX_LABELS} labels")
         name = label.findtext("Name")
         if not name:
             raise QtmProtocolError(f"parameters <The_3D> label {index} has no <Name>")
