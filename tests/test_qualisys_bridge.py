@@ -450,8 +450,8 @@ SHORT_3D = b"".join((  # a 3D component that declares 5 markers and holds none
         (FakeQtm(GREETING, GOOD_FRAME[:30], hang_up=True), f"30 of {len(GOOD_FRAME)} bytes received"),
         (FakeQtm(GREETING, GOOD_FRAME + SHORT_3D),
          "frame 2: 3D component declares 5 markers (68 bytes) but holds 8 bytes"),
-        (FakeQtm(GREETING, build_data_3d(Frame3D(0, 3, np.zeros((3, 3), np.float32)))),
-         "frame 3 has 3 3D markers, the parameters label 2"),
+        (FakeQtm(GREETING, build_data_3d(Frame3D(0, 3, np.zeros((1, 3), np.float32)))),
+         "frame 3 has 1 3D markers, the parameters label 2"),
         (FakeQtm(GREETING, HEADER.pack(8, 6)), "malformed packet from QTM: unpack requires a buffer of 1 bytes"),
     ],
     ids=["zero-size", "oversized", "unknown-type", "truncated", "short-3d", "marker-count", "empty-event"],
@@ -483,7 +483,7 @@ async def test_a_silent_qtm_times_out_instead_of_hanging() -> None:
         expected = f"QTM at 127.0.0.1:{port} did not answer 'version 1.25': TimeoutError"
         with pytest.raises(QtmUnavailable, match=expected):
             await asyncio.wait_for(
-                open_connection("127.0.0.1", port, version="1.25", timeout_s=0.2, on_event=print), 5
+                open_connection("127.0.0.1", port, version="1.25", timeout_s=0.2, on_event=print, on_frame=print), 5
             )
     finally:
         server.close()
@@ -491,7 +491,8 @@ async def test_a_silent_qtm_times_out_instead_of_hanging() -> None:
 
 async def test_no_qtm_listening_is_qtm_unavailable(unused_tcp_port: int) -> None:
     with pytest.raises(QtmUnavailable, match=f"cannot connect to QTM at 127.0.0.1:{unused_tcp_port}"):
-        await open_connection("127.0.0.1", unused_tcp_port, version="1.25", timeout_s=1.0, on_event=print)
+        await open_connection("127.0.0.1", unused_tcp_port, version="1.25", timeout_s=1.0, on_event=print,
+                              on_frame=print)
 
 
 def free_port() -> int:

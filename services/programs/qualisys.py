@@ -9,11 +9,11 @@ When QTM goes away it reconnects with exponential backoff and carries on.
 When QTM's measurement ends (capture or RT-from-file stopped, measurement
 closed, QTM shutting down) it publishes :class:`~vmci_stream.wire.messages.EndOfStream`
 on the frames key, as the replayer does; a dropped connection is not an end
-of stream.
+of stream, and neither is a stop with no frame since the start.
 
 It reports on ``vmci/<rig>/status`` (JSON, :class:`~vmci_stream.wire.messages.BridgeStatus`):
-``connected`` / ``disconnected`` (the TCP session with QTM), ``stream_started`` /
-``end_of_stream`` (with the QTM event that caused it),
+``connected`` / ``disconnected`` (the TCP session with QTM), ``stream_started``
+(with the stream's first frame) / ``end_of_stream`` (with the QTM event that caused it),
 ``gap`` (frame numbers skipped: frames lost, ``lost`` says how many; this
 includes the frames QTM produced while the connection was down),
 ``frame_numbers_restarted`` (numbers went backwards without an end of stream),
@@ -28,6 +28,18 @@ has no timeout, and commands pending when the connection drops never finish.
 :func:`open_connection` builds the same ``qtm-rt`` connection on a protocol
 that checks the framing first, times the handshake out and fails pending
 commands on disconnect.
+
+What QTM sends is not trusted (docs/reliability.md, "A hostile QTM"): a packet
+larger than its type can be (a 3D frame of the labelled markers, a parameters
+document of :data:`~vmci_stream.qtm.parameters.MAX_DOCUMENT_BYTES`) is refused on its
+header, before it is buffered; a malformed packet, a timestamp or a marker
+position a frame cannot carry, more markers to publish than a frame holds, or
+a label longer than a frame's names, drop the connection (an ``error`` status,
+``protocol_errors`` counted) and the bridge connects again with its backoff.
+A QTM silent for ``--data-timeout`` seconds is asked for its version, and
+dropped when it does not answer. Log lines of one kind are limited to
+:data:`LOG_LINES_PER_KIND` per :data:`LOG_INTERVAL_S`, the rest counted and
+the count logged.
 """
 
 from __future__ import annotations
@@ -38,7 +50,8 @@ import logging
 import signal
 import struct
 import time
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import msgspec
@@ -57,14 +70,16 @@ from vmci_services.transport.zenoh_config import (
 )
 from vmci_stream.errors import InputError
 from vmci_stream.io.qtm_tsv import HAND_MARKER
-from vmci_stream.qtm.framing import PacketDecoder, QtmProtocolError, encode_packet
-from vmci_stream.qtm.packets import Frame3D, QtmEvent, parse_data_3d
-from vmci_stream.qtm.parameters import parse_parameters
+from vmci_stream.qtm.framing import HEADER, PacketDecoder, PacketType, QtmProtocolError, encode_packet
+from vmci_stream.qtm.packets import Frame3D, QtmEvent, data_3d_packet_size, parse_data_3d
+from vmci_stream.qtm.parameters import MAX_DOCUMENT_BYTES, parse_parameters
 from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, MocapFrame, encode_frame, frames_per_message
 from vmci_stream.wire.keys import frames_key, status_key
 from vmci_stream.wire.messages import BridgeCounters, BridgeEvent, BridgeStatus, EndOfStream, encode_message
 
 LOG = logging.getLogger("vmci.qualisys")
+QTM_RT_LOG = logging.getLogger("qtm_rt")
+"""``qtm-rt`` logs every event QTM sends (info) and every error packet no command waits for (warning)."""
 
 DEFAULT_PORT = 22223
 STREAM_START_EVENTS = frozenset({QtmEvent.CAPTURE_STARTED, QtmEvent.RT_FROM_FILE_STARTED})
@@ -72,12 +87,29 @@ STREAM_END_EVENTS = frozenset(
     {QtmEvent.CAPTURE_STOPPED, QtmEvent.RT_FROM_FILE_STOPPED, QtmEvent.CONNECTION_CLOSED, QtmEvent.QTM_SHUTTING_DOWN}
 )
 EventHandler = Callable[[QRTEvent], None]
+FrameHandler = Callable[[Frame3D], None]
+
+FRAME_MAX_MARKERS = 255
+FRAME_MAX_NAME_BYTES = 255
+"""What one ``VMF1`` frame carries (:mod:`vmci_stream.wire.frames`): it counts its markers, and each name's
+UTF-8 bytes, in one byte."""
+TIMESTAMP_LIMIT_US = (2**63 - 1) // 1000
+"""Largest QTM timestamp, either side of zero, whose nanoseconds fit a frame's i64 ``time_ns``."""
+TEXT_PACKET_LIMIT = 64 << 10
+"""Largest command answer or error message accepted: QTM's are a line of text."""
+LISTED_LABELS = 50
+"""Labels an unknown-marker error lists, of however many QTM has."""
+LOG_LINES_PER_KIND = 20
+LOG_INTERVAL_S = 10.0
+"""At most :data:`LOG_LINES_PER_KIND` log lines of one kind per this many seconds (:class:`LogLimit`)."""
+
+
 class UnknownMarkerError(InputError):
     """A configured marker QTM does not label; the message lists the ones it does."""
 
 
 class QtmUnavailable(ConnectionError):
-    """QTM cannot be reached, or refused the session."""
+    """QTM cannot be reached, refused the session, or went silent and answers nothing."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +123,9 @@ class BridgeSettings:
     """Ask QTM for about this many frames per second (``frequency:N``); None streams ``allframes``."""
     version: str = "1.25"
     command_timeout_s: float = 5.0
+    data_timeout_s: float = 2.0
+    """Seconds QTM may send nothing (no frame, event or answer) before it is asked for its version; no answer
+    within ``command_timeout_s`` drops the connection, which is made again. A paused QTM answers and stays."""
     backoff_initial_s: float = 0.25
     backoff_max_s: float = 8.0
     status_interval_s: float = 1.0
@@ -103,20 +138,49 @@ class BridgeSettings:
 
 
 class _CheckedProtocol(QTMProtocol):
-    """``qtm-rt``'s protocol behind our framing check; fails pending commands when the connection ends."""
+    """``qtm-rt``'s protocol behind our framing check; fails pending commands when the connection ends.
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, on_event: EventHandler) -> None:
+    Data packets are parsed here, once, and their frames handed to ``on_frame`` before ``qtm-rt`` sees the
+    packet (it needs it to know streaming started): its own parse of a packet walks every component a packet
+    declares, without bound when one declares size 0.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, on_event: EventHandler, on_frame: FrameHandler) -> None:
         super().__init__(loop=loop, on_event=on_event)
+        self._on_frame = on_frame
         self._framing = PacketDecoder()
+        # Each packet type no larger than it can be, so that a huge declared size is refused on the header.
+        for packet_type, max_size, what in (
+            (PacketType.COMMAND, TEXT_PACKET_LIMIT, "a command answer"),
+            (PacketType.ERROR, TEXT_PACKET_LIMIT, "an error message"),
+            (PacketType.XML, HEADER.size + MAX_DOCUMENT_BYTES + 1, "a parameters document"),
+            (PacketType.EVENT, HEADER.size + 1, "an event"),
+            (PacketType.NO_MORE_DATA, HEADER.size, "no more data"),
+            (PacketType.DATA, HEADER.size, "data before the bridge asked for frames"),
+            (PacketType.C3D_FILE, HEADER.size, "a C3D file, which the bridge never asks for"),
+            (PacketType.QTM_FILE, HEADER.size, "a QTM file, which the bridge never asks for"),
+            (PacketType.DISCOVER, HEADER.size, "a discovery packet, which QTM sends over UDP"),
+        ):
+            self._framing.limit(packet_type, max_size, what)
         self.error: QtmProtocolError | None = None
         self.closed: asyncio.Future[None] = loop.create_future()
+        self.last_received = loop.time()
+        """When QTM last sent anything (the loop's clock)."""
+
+    def expect_frames(self, marker_count: int) -> None:
+        """Take data packets of one 3D component of ``marker_count`` markers, and no larger."""
+        self._framing.limit(PacketType.DATA, data_3d_packet_size(marker_count),
+                            f"a 3D frame of the {marker_count} labelled markers")
 
     def data_received(self, data: bytes) -> None:
         if self.error is not None:
             return
+        self.last_received = self.loop.time()
         try:
             self._framing.feed(data)
             for packet in self._framing.packets():
+                if packet.type is PacketType.DATA:
+                    self._on_frame(parse_data_3d(packet.payload))
                 super().data_received(encode_packet(packet.type, packet.payload))
         except QtmProtocolError as error:
             self._fail(error)
@@ -146,13 +210,13 @@ class _CheckedProtocol(QTMProtocol):
 
 
 async def open_connection(
-    host: str, port: int, *, version: str, timeout_s: float, on_event: EventHandler
+    host: str, port: int, *, version: str, timeout_s: float, on_event: EventHandler, on_frame: FrameHandler
 ) -> tuple[QRTConnection, _CheckedProtocol]:
     """What ``qtm_rt.connect`` does, on a checked protocol; raises :class:`QtmUnavailable` where it returns None."""
     loop = asyncio.get_running_loop()
     try:
         _, protocol = await asyncio.wait_for(
-            loop.create_connection(lambda: _CheckedProtocol(loop, on_event), host, port), timeout_s
+            loop.create_connection(lambda: _CheckedProtocol(loop, on_event, on_frame), host, port), timeout_s
         )
     except OSError as error:
         raise QtmUnavailable(f"cannot connect to QTM at {host}:{port}: {str(error) or type(error).__name__}") from error
@@ -174,6 +238,82 @@ async def open_connection(
     return QRTConnection(protocol, timeout=timeout_s), protocol
 
 
+def _frames_come_through_on_frame(packet: QRTPacket) -> None:
+    """``qtm-rt``'s streaming callback: it needs one to take data packets for frames rather than for answers to
+    commands, but the bridge takes its frames, parsed once, from the checked protocol's ``on_frame``."""
+
+
+def select_markers(labels: Sequence[str], markers: Sequence[str] | None, where: str) -> tuple[tuple[str, ...], np.ndarray]:
+    """The markers to publish (``markers``, or every label when None) and their indices in QTM's ``labels``.
+
+    One pass over each (a dict of the labels), not one over the labels per marker: 40 000 labels, all to
+    publish, blocked the event loop for 17 s. Raises :class:`UnknownMarkerError` for a marker QTM does not
+    label, and :class:`QtmProtocolError` for markers a frame cannot carry: more than it holds, or a name
+    longer than its names.
+    """
+    names = tuple(markers or labels)
+    index = {label: position for position, label in enumerate(labels)}
+    unknown = [name for name in names if name not in index]
+    if unknown or not names:
+        listed = f"{list(labels[:LISTED_LABELS])}" + (
+            f" and {len(labels) - LISTED_LABELS} more" if len(labels) > LISTED_LABELS else "")
+        raise UnknownMarkerError(
+            f"{where} has no marker(s) {unknown}; its 3D labels are {listed}" if unknown
+            else f"{where} labels no 3D markers"
+        )
+    if len(names) > FRAME_MAX_MARKERS:
+        raise QtmProtocolError(
+            f"{where} labels {len(names)} markers to publish, more than the {FRAME_MAX_MARKERS} a frame carries: "
+            f"name at most {FRAME_MAX_MARKERS} with --markers"
+        )
+    for name in names:
+        size = len(name.encode())
+        if size > FRAME_MAX_NAME_BYTES:
+            raise QtmProtocolError(
+                f"{where} labels a marker to publish with a name of {size} bytes ({name[:40]!r}...), longer than "
+                f"the {FRAME_MAX_NAME_BYTES} of a frame's marker names: leave it out with --markers"
+            )
+    return names, np.array([index[name] for name in names], dtype=np.intp)
+
+
+class LogLimit(logging.Filter):
+    """At most ``lines`` log records of one kind (logger and message template) per ``interval_s``; the rest are
+    counted, and :meth:`summarise` logs how many. A QTM flooding events wrote 84 MB of log in 20 s, a line or
+    two for each."""
+
+    SUMMARY = "held back %d log lines like %r from %s (at most %d of a kind per %g s)"
+
+    def __init__(self, lines: int, interval_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+        super().__init__()
+        self._lines, self._interval_s, self._clock = lines, interval_s, clock
+        self._windows: dict[tuple[str, str], tuple[float, int]] = {}
+        """Per kind: when its current interval began, and the lines let through in it."""
+        self._held_back: Counter[tuple[str, str]] = Counter()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.msg is self.SUMMARY:  # one per kind held back, per summarise()
+            return True
+        kind = (record.name, record.msg if isinstance(record.msg, str) else type(record.msg).__name__)
+        now = self._clock()
+        began, passed = self._windows.get(kind, (now, 0))
+        if now - began >= self._interval_s:
+            began, passed = now, 0
+        if passed >= self._lines:
+            self._held_back[kind] += 1
+            return False
+        self._windows[kind] = (began, passed + 1)
+        return True
+
+    def summarise(self) -> None:
+        """Log, for each kind, how many lines were held back since the last summary; forget finished intervals."""
+        for (name, template), count in self._held_back.items():
+            LOG.warning(self.SUMMARY, count, template, name, self._lines, self._interval_s)
+        self._held_back.clear()
+        now = self._clock()
+        self._windows = {kind: window for kind, window in self._windows.items()
+                         if now - window[0] < self._interval_s}
+
+
 @dataclass(frozen=True, slots=True)
 class _Subscription:
     """What one session asked QTM for: which of its labelled markers, and how many frames per second."""
@@ -189,7 +329,10 @@ class _Subscription:
 
 @dataclass(frozen=True, slots=True)
 class _ReceivedFrame:
-    frame: Frame3D
+    frame_number: int
+    timestamp_us: int
+    positions: np.ndarray
+    """The published markers' positions: a copy, so that a queued frame does not hold QTM's whole packet."""
     subscription: _Subscription
 
 
@@ -221,6 +364,8 @@ class QualisysBridge:
         )
         self._status = session.declare_publisher(status_key(settings.rig), encoding=encodings.JSON)
         self._queue: asyncio.Queue[_ReceivedFrame | _StatusNote | _QtmEventNote | None] = asyncio.Queue()
+        self._queued_frames = 0
+        """The frames in the queue: events and notes beside them (a flood of events) do not crowd frames out."""
         self._stopping = asyncio.Event()
         self._subscription: _Subscription | None = None
         self._last_frame_number: int | None = None
@@ -228,11 +373,16 @@ class QualisysBridge:
         self._stream_frames = 0
         """Frames published since the stream started, for its end-of-stream message."""
         self._batcher: FrameBatcher | None = None
+        self._start_reason: str | None = None
+        """The QTM event that announced a stream not yet started: it starts with its first frame."""
+        self._log_limit = LogLimit(LOG_LINES_PER_KIND, LOG_INTERVAL_S)
 
     def stop(self) -> None:
         self._stopping.set()
 
     async def run(self) -> None:
+        for logger in (LOG, QTM_RT_LOG):
+            logger.addFilter(self._log_limit)
         publishing = asyncio.create_task(self._publish_loop())
         publishing.add_done_callback(self._stop_if_failed)
         reporting = asyncio.create_task(self._report_loop())
@@ -248,6 +398,9 @@ class QualisysBridge:
             finally:
                 self._frames.undeclare()
                 self._status.undeclare()
+                self._log_limit.summarise()
+                for logger in (LOG, QTM_RT_LOG):
+                    logger.removeFilter(self._log_limit)
 
     def _stop_if_failed(self, publishing: asyncio.Task[None]) -> None:
         if not publishing.cancelled() and publishing.exception() is not None:
@@ -285,7 +438,7 @@ class QualisysBridge:
         settings = self.settings
         connection, protocol = await open_connection(
             settings.host, settings.port, version=settings.version, timeout_s=settings.command_timeout_s,
-            on_event=self._on_event,
+            on_event=self._on_event, on_frame=self._on_frame,
         )
         where = f"QTM at {settings.host}:{settings.port}"
         connected = False
@@ -294,6 +447,7 @@ class QualisysBridge:
             if parameters.labels is None or parameters.frequency_hz is None:
                 raise QtmProtocolError(f"{where} sent parameters without a General or a 3D section")
             self._subscription = self._subscribe(parameters.labels, parameters.frequency_hz, where)
+            protocol.expect_frames(len(parameters.labels))
             frames = "allframes" if settings.frequency_hz is None else f"frequency:{settings.frequency_hz}"
             connected = True
             self.counters.connections += 1
@@ -303,9 +457,9 @@ class QualisysBridge:
             # Not qtm-rt's get_state: the state comes back as an event, and on_event is where the bridge
             # follows events; get_state's own wait for it races with cancellation.
             protocol.send_command("getstate", callback=False)
-            await connection.stream_frames(frames=frames, components=["3d"], on_packet=self._on_packet)
+            await connection.stream_frames(frames=frames, components=["3d"], on_packet=_frames_come_through_on_frame)
             LOG.info("streaming %s from %s", frames, where)
-            await protocol.closed
+            await self._until_closed(connection, protocol, where)
             if protocol.error is not None:
                 raise protocol.error
             LOG.warning("%s closed the connection", where)
@@ -316,35 +470,67 @@ class QualisysBridge:
                 self.counters.disconnections += 1
                 self._queue.put_nowait(_StatusNote("disconnected", where))
 
+    async def _until_closed(self, connection: QRTConnection, protocol: _CheckedProtocol, where: str) -> None:
+        """Until the connection ends; raises :class:`QtmUnavailable` when QTM, silent for ``data_timeout_s``,
+        does not answer ``qtmversion`` within ``command_timeout_s`` (hung, or its network gone, the socket
+        open). A QTM that is only paused answers, and the bridge waits on."""
+        settings = self.settings
+        loop = asyncio.get_running_loop()
+        while not protocol.closed.done():
+            quiet_s = loop.time() - protocol.last_received
+            if quiet_s < settings.data_timeout_s:
+                await asyncio.wait([protocol.closed], timeout=settings.data_timeout_s - quiet_s)
+                continue
+            try:
+                await connection.qtm_version()
+            except TimeoutError:
+                raise QtmUnavailable(
+                    f"{where} sent nothing for {quiet_s:.3g} s and did not answer 'qtmversion' within "
+                    f"{settings.command_timeout_s:g} s"
+                ) from None
+            except QRTCommandException:
+                pass  # QTM answered, if with an error: it is there
+            except (QtmProtocolError, ConnectionError):
+                if not protocol.closed.done():
+                    raise
+                # The connection ended meanwhile: the caller says how.
+
     def _subscribe(self, labels: tuple[str, ...], capture_rate_hz: float, where: str) -> _Subscription:
-        names = self.settings.markers or labels
-        unknown = [name for name in names if name not in labels]
-        if unknown or not names:
-            raise UnknownMarkerError(
-                f"{where} has no marker(s) {unknown}; its 3D labels are {list(labels)}"
-                if unknown else f"{where} labels no 3D markers"
-            )
+        names, indices = select_markers(labels, self.settings.markers, where)
         requested = self.settings.frequency_hz
         frame_step = 1.0 if requested is None else max(1.0, capture_rate_hz / requested)
-        return _Subscription(
-            tuple(names), np.array([labels.index(name) for name in names]), len(labels),
-            capture_rate_hz / frame_step, frame_step,
-        )
+        return _Subscription(names, indices, len(labels), capture_rate_hz / frame_step, frame_step)
 
-    def _on_packet(self, packet: QRTPacket) -> None:
-        # Runs inside qtm-rt's data_received on the event loop: decode and queue, nothing more.
-        frame = parse_data_3d(packet.data)
+    def _on_frame(self, frame: Frame3D) -> None:
+        # Runs inside the protocol's data_received on the event loop: check, select and queue, nothing more.
+        # What is refused here drops the connection; the publishing loop then meets only what it can encode.
         subscription = self._subscription
-        assert subscription is not None
+        assert subscription is not None  # the protocol takes no frame before expect_frames, after _subscribe
+        number = frame.frame_number
         if len(frame.positions) != subscription.label_count:
             raise QtmProtocolError(
-                f"frame {frame.frame_number} has {len(frame.positions)} 3D markers, "
-                f"the parameters label {subscription.label_count}"
+                f"frame {number} has {len(frame.positions)} 3D markers, the parameters label {subscription.label_count}"
             )
-        if self._queue.qsize() >= self.settings.max_queued_frames:
+        if not -TIMESTAMP_LIMIT_US <= frame.timestamp_us <= TIMESTAMP_LIMIT_US:
+            raise QtmProtocolError(
+                f"frame {number} has timestamp {frame.timestamp_us} us, beyond the {TIMESTAMP_LIMIT_US} us either "
+                "side of zero that a frame's time in nanoseconds can hold"
+            )
+        positions = frame.positions[subscription.indices]
+        # A marker is seen (three finite coordinates) or occluded (three NaN); receivers refuse a frame with
+        # anything else, and with it every frame of its message.
+        valid = np.isfinite(positions) | np.isnan(positions).all(axis=1, keepdims=True)
+        if not valid.all():
+            bad = int(np.flatnonzero(~valid.all(axis=1))[0])
+            raise QtmProtocolError(
+                f"frame {number}: marker {subscription.names[bad]!r} is at {positions[bad].tolist()}, "
+                "neither a position nor occluded (all NaN)"
+            )
+        if self._queued_frames >= self.settings.max_queued_frames:
             self.counters.dropped += 1
             return
-        self._queue.put_nowait(_ReceivedFrame(frame, subscription))
+        self._queued_frames += 1
+        self._queue.put_nowait(_ReceivedFrame(number, frame.timestamp_us, positions, subscription))
 
     def _on_event(self, event: QRTEvent) -> None:
         self._queue.put_nowait(_QtmEventNote(QtmEvent(event.value)))
@@ -352,6 +538,7 @@ class QualisysBridge:
     async def _publish_loop(self) -> None:
         while (item := await self._next_item()) is not None:
             if isinstance(item, _ReceivedFrame):
+                self._queued_frames -= 1
                 self._publish_frame(item)
                 continue
             self._flush_frames()  # what follows a frame is published after it
@@ -385,16 +572,16 @@ class QualisysBridge:
             self._frames.put(payload, encoding=encodings.FRAME)
 
     def _publish_frame(self, item: _ReceivedFrame) -> None:
-        frame, subscription = item.frame, item.subscription
+        subscription = item.subscription
         if not self._streaming:
-            # Frames without a start event: QTM's preview, or a session joined mid-measurement.
-            self._start_stream("frames arrived")
-        self._account(frame.frame_number, subscription.frame_step)
-        positions = frame.positions[subscription.indices].tolist()
+            # Announced by a start event, or not: QTM's preview, or a session joined mid-measurement.
+            self._start_stream(self._start_reason or "frames arrived")
+        self._account(item.frame_number, subscription.frame_step)
+        positions = item.positions.tolist()
         encoded = encode_frame(MocapFrame(
             rig=self.settings.rig,
-            frame_number=frame.frame_number,
-            time_ns=frame.timestamp_us * 1000,
+            frame_number=item.frame_number,
+            time_ns=item.timestamp_us * 1000,
             markers={name: tuple(xyz) for name, xyz in zip(subscription.names, positions, strict=True)},
             rate_hz=subscription.rate_hz,
         ))
@@ -424,9 +611,15 @@ class QualisysBridge:
 
     def _follow_qtm_event(self, event: QtmEvent) -> None:
         LOG.info("QTM event: %s", event.name)
-        if event in STREAM_START_EVENTS and not self._streaming:
-            self._start_stream(event.name)
-        elif event in STREAM_END_EVENTS and self._streaming:
+        if event in STREAM_START_EVENTS:
+            # The stream starts with its first frame: a start and a stop with no frame between are no stream,
+            # and publish nothing (a flood of them published an end of stream for each).
+            if not self._streaming:
+                self._start_reason = event.name
+        elif event in STREAM_END_EVENTS:
+            self._start_reason = None
+            if not self._streaming:
+                return
             self._end_batch()
             self._streaming = False
             self._frames.put(encode_message(EndOfStream(rig=self.settings.rig, frames=self._stream_frames)),
@@ -437,6 +630,7 @@ class QualisysBridge:
     def _start_stream(self, reason: str) -> None:
         self._end_batch()
         self._streaming = True
+        self._start_reason = None
         self._last_frame_number = None
         self._stream_frames = 0
         self._publish_status("stream_started", reason)
@@ -451,6 +645,7 @@ class QualisysBridge:
         while True:
             await asyncio.sleep(self.settings.status_interval_s)
             self._publish_status("stats")
+            self._log_limit.summarise()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -463,6 +658,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f'comma-separated marker labels to publish, e.g. "{HAND_MARKER},Thumb" (default: all)')
     parser.add_argument("--frequency", type=int, default=None, metavar="N",
                         help="ask QTM for about N frames per second (default: every frame)")
+    parser.add_argument("--data-timeout", type=float, default=BridgeSettings.data_timeout_s, metavar="S",
+                        help="seconds QTM may send nothing before it is asked whether it is there; no answer "
+                             "drops the connection, which is made again (default: %(default)s)")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S",
                         help="seconds between stats messages on vmci/<rig>/status (default: %(default)s)")
     add_batch_hold_argument(parser)
@@ -475,10 +673,14 @@ def main(args: argparse.Namespace) -> int:
     if args.frequency is not None and args.frequency <= 0:
         LOG.error("--frequency must be positive, got %d", args.frequency)
         return 2
+    if not args.data_timeout > 0:
+        LOG.error("--data-timeout must be positive, got %g", args.data_timeout)
+        return 2
     markers = tuple(name.strip() for name in args.markers.split(",") if name.strip()) if args.markers else None
     settings = BridgeSettings(
         host=args.host, port=args.port, rig=args.rig, markers=markers, frequency_hz=args.frequency,
-        status_interval_s=args.status_interval, wait_for_subscriber_s=args.wait_for_subscriber,
+        data_timeout_s=args.data_timeout, status_interval_s=args.status_interval,
+        wait_for_subscriber_s=args.wait_for_subscriber,
         batch_hold_s=args.batch_hold,
     )
     return asyncio.run(_bridge(settings, config_from_args(args)))
