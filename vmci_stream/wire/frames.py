@@ -48,7 +48,11 @@ _FIXED_FIELDS = struct.Struct("<4sqId")
 _NAMES_CACHE_LIMIT = 4096
 MAX_FRAMES_PER_PAYLOAD = 64
 """Most frames one payload may hold: bounds what one message costs the receiver before it is refused."""
-MAX_FRAME_BYTES = _FRAME_HEADER.size + 255 + 255 * (1 + 255) + 255 * 24
+MAX_MARKERS = 255
+MAX_NAME_BYTES = 255
+"""What one ``VMF1`` frame carries: it counts its markers, and the UTF-8 bytes of each name (the rig's too), in
+one byte."""
+MAX_FRAME_BYTES = _FRAME_HEADER.size + MAX_NAME_BYTES + MAX_MARKERS * (1 + MAX_NAME_BYTES) + MAX_MARKERS * 24
 """The largest one ``VMF1`` frame can be: a 255-byte rig name and 255 markers with 255-byte names."""
 MAX_PAYLOAD_BYTES = 128 << 10
 """Most bytes a frames payload may have; a receiver refuses a larger one before copying it out of Zenoh.
