@@ -7,6 +7,9 @@ Two processes on loopback Zenoh, multicast scouting off: ``vmci serve`` with its
 production configuration but for the endpoint), and this one, with three sessions: the good rig's source
 and watcher, the attacker, and the sender of the huge payload. The service's RSS and CPU come from ``/proc``;
 the good rig's change points are compared with one offline segmenter over the same frames. Progress on stderr.
+
+``vmci drill --idle-connections N`` plays another attack instead (issue 23): N plain TCP connections to the
+service's listen endpoint that never send a byte, reopened as it drops them, while new sessions try to join.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from pathlib import Path
 import msgspec
 import zenoh
 
+from vmci_services.harness.idle_connections import IdleConnections, raise_open_file_limit
 from vmci_services.transport.zenoh_config import (
     ANY_LOOPBACK_PORT,
     free_loopback_endpoint,
@@ -42,8 +46,10 @@ from vmci_stream.bench.drill import (
     DRILL_RIG,
     FLOOD_RIGS,
     HUGE_PAYLOAD_BYTES,
+    JOIN_TIMEOUT_S,
     WILDCARD_RIGS,
     DrillReport,
+    IdleConnectionsReport,
     nested_json,
 )
 from vmci_stream.bench.soak import OfflineReference, compare_events, rss_bytes, soak_chunks, soak_simulation
@@ -194,23 +200,12 @@ class _Attack(threading.Thread):
             self.rss_peak = max(self.rss_peak, rss_bytes(self.pid))
 
 
-def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> DrillReport:
-    started_at = time.perf_counter()
-    if stream_s < ATTACK_AT_S + CPU_AFTER_S + CPU_WINDOW_S + 5:
-        raise ValueError(f"--seconds must be at least {ATTACK_AT_S + CPU_AFTER_S + CPU_WINDOW_S + 5:g}: the attack "
-                         f"starts at {ATTACK_AT_S:g} s and the CPU is read {CPU_AFTER_S:g} s after it")
-    endpoint = free_loopback_endpoint()
-    config = ServiceConfig(zenoh=ZenohSettings(listen=[endpoint]))
+def _start_service(config: ServiceConfig, workdir: Path) -> tuple[subprocess.Popen[bytes], Callable[[], None]]:
+    """``vmci serve --config`` with ``config``, as a process logging into ``workdir``; and a check that raises
+    DrillError, with the end of its log, once it has exited."""
     config_path = workdir / "serve.json"
     config_path.write_text(json.dumps(msgspec.to_builtins(config), indent=1), encoding="utf-8")
     log_path = workdir / "serve.log"
-    chunks = list(soak_chunks(soak_simulation(stream_s / 3600.0, rate_hz), seed, DRILL_RIG))
-    payloads = [payload for chunk in chunks for payload in chunk.payloads]
-    reference = OfflineReference(config.segmenter, rate_hz)
-    for chunk in chunks:
-        reference.push(chunk)
-    offline = reference.finish()
-
     with log_path.open("wb") as log:
         service = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "serve", "--config", str(config_path)],
                                    stdout=log, stderr=subprocess.STDOUT)
@@ -220,12 +215,44 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
             tail = " | ".join(log_path.read_text(errors="replace").strip().splitlines()[-5:])
             raise DrillError(f"vmci serve exited with code {service.returncode}: {tail}")
 
+    return service, alive
+
+
+def _wait_listening(endpoint: str, alive: Callable[[], None]) -> None:
+    try:
+        wait_listening(endpoint, START_S, check=alive)
+    except TimeoutError:
+        raise DrillError(f"vmci serve did not listen on {endpoint} within {START_S:g} s") from None
+
+
+def _stop_service(service: subprocess.Popen[bytes]) -> None:
+    if service.poll() is None:
+        service.terminate()
+        try:
+            service.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            service.kill()
+            service.wait()
+
+
+def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> DrillReport:
+    started_at = time.perf_counter()
+    if stream_s < ATTACK_AT_S + CPU_AFTER_S + CPU_WINDOW_S + 5:
+        raise ValueError(f"--seconds must be at least {ATTACK_AT_S + CPU_AFTER_S + CPU_WINDOW_S + 5:g}: the attack "
+                         f"starts at {ATTACK_AT_S:g} s and the CPU is read {CPU_AFTER_S:g} s after it")
+    endpoint = free_loopback_endpoint()
+    config = ServiceConfig(zenoh=ZenohSettings(listen=[endpoint]))
+    chunks = list(soak_chunks(soak_simulation(stream_s / 3600.0, rate_hz), seed, DRILL_RIG))
+    payloads = [payload for chunk in chunks for payload in chunk.payloads]
+    reference = OfflineReference(config.segmenter, rate_hz)
+    for chunk in chunks:
+        reference.push(chunk)
+    offline = reference.finish()
+
+    service, alive = _start_service(config, workdir)
     session: zenoh.Session | None = None
     try:
-        try:
-            wait_listening(endpoint, START_S, check=alive)
-        except TimeoutError:
-            raise DrillError(f"vmci serve did not listen on {endpoint} within {START_S:g} s") from None
+        _wait_listening(endpoint, alive)
         session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
         watch = _Watch(session)
         publisher = session.declare_publisher(frames_key(DRILL_RIG), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -264,13 +291,7 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
     finally:
         if session is not None:
             session.close()
-        if service.poll() is None:
-            service.terminate()
-            try:
-                service.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                service.kill()
-                service.wait()
+        _stop_service(service)
 
     metrics = watch.of(Metrics, DRILL_RIG)[-1]
     jump = watch.of(Metrics, JUMP_RIG)
@@ -293,16 +314,117 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
     )
 
 
+class _NewSession:
+    """A session that joins the service as a bridge that just (re)started would: it connects, sends a short
+    stream of its own rig and waits for the service's end of stream back on the rig's segments key."""
+
+    FRAMES = 3
+
+    def __init__(self, endpoint: str, rig: str) -> None:
+        self.rig = rig
+        self.session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
+        self.ended = threading.Event()
+        self._sent = False
+        self.session.declare_subscriber(segments_key(rig), self._on_segments)
+        self._publisher = self.session.declare_publisher(frames_key(rig),
+                                                         congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def _on_segments(self, sample: zenoh.Sample) -> None:
+        if isinstance(decode_message(sample.payload.to_bytes()), EndOfStream):
+            self.ended.set()
+
+    def send_once_matched(self) -> None:
+        """Send the stream as soon as the service's subscription has reached this session (before, it is lost)."""
+        if not self._sent and is_matched(self._publisher):
+            for number in range(1, self.FRAMES + 1):
+                self._publisher.put(encode_frame_values(self.rig, number, number * 2_000_000, 500.0, (HAND_MARKER,),
+                                                        [float(number), 0.0, 0.0]))
+            self._publisher.put(encode_message(EndOfStream(rig=self.rig, frames=self.FRAMES)))
+            self._sent = True
+
+
+def _joined(endpoint: str, rigs: list[str], alive: Callable[[], None]) -> int:
+    """How many new sessions, one per rig, all trying at once, joined within ``JOIN_TIMEOUT_S``."""
+    joining: list[_NewSession] = []
+    try:
+        for rig in rigs:
+            joining.append(_NewSession(endpoint, rig))
+        deadline = time.monotonic() + JOIN_TIMEOUT_S
+        while not all(new.ended.is_set() for new in joining) and time.monotonic() < deadline:
+            alive()
+            for new in joining:
+                new.send_once_matched()
+            time.sleep(0.01)
+        return sum(new.ended.is_set() for new in joining)
+    finally:
+        for new in joining:
+            new.session.close()
+
+
+def _open_files_limit(pid: int) -> int:
+    """The soft limit of open files of process ``pid`` (``/proc/PID/limits``; -1: unlimited)."""
+    for line in Path(f"/proc/{pid}/limits").read_text().splitlines():
+        if line.startswith("Max open files"):
+            soft = line.split()[3]
+            return -1 if soft == "unlimited" else int(soft)
+    raise DrillError(f"no open-files limit in /proc/{pid}/limits")
+
+
+def run_idle_connections_drill(idle: int, sessions: int, *, workdir: Path) -> IdleConnectionsReport:
+    """``sessions`` new sessions join ``vmci serve`` (its default limits), then as many again while ``idle``
+    plain TCP connections that never send a byte are held open to its listen endpoint (issue 23)."""
+    started_at = time.perf_counter()
+    if idle < 1 or sessions < 1:
+        raise ValueError("--idle-connections and --sessions must be at least 1")
+    endpoint = free_loopback_endpoint()
+    service, alive = _start_service(ServiceConfig(zenoh=ZenohSettings(listen=[endpoint])), workdir)
+    try:
+        _wait_listening(endpoint, alive)
+        print(f"drill: {sessions} new sessions join vmci serve, then {sessions} more while {idle} idle connections "
+              f"are open", file=sys.stderr, flush=True)
+        without_attack = _joined(endpoint, [f"quiet{i}" for i in range(sessions)], alive)
+        rss_before = rss_bytes(service.pid)
+        # Only this process's: the service keeps the limit it started with, as a deployed one would.
+        raise_open_file_limit(idle + 256)
+        try:
+            with IdleConnections(endpoint, idle) as attack:
+                under_attack = _joined(endpoint, [f"attacked{i}" for i in range(sessions)], alive)
+                rss_under_attack = rss_bytes(service.pid)
+        except OSError as error:  # opening them: this process's own limit of open files, or the service is gone
+            raise DrillError(f"cannot open {idle} idle connections: {error}") from None
+        if attack.error is not None:
+            raise DrillError(f"the idle connections could not all be held open: {attack.error}")
+        open_files = _open_files_limit(service.pid)
+    finally:
+        _stop_service(service)
+    return IdleConnectionsReport(
+        idle_connections=idle, sessions=sessions, join_timeout_s=JOIN_TIMEOUT_S,
+        joined_without_attack=without_attack, joined_under_attack=under_attack,
+        idle_connections_reopened=attack.reopened, service_open_files_limit=open_files,
+        rss_before_attack_bytes=rss_before, rss_under_attack_bytes=rss_under_attack,
+        wall_s=time.perf_counter() - started_at,
+    )
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=30.0, help="stream time of the good rig (default 30)")
     parser.add_argument("--rate", type=float, default=60.0, metavar="HZ", help="its frame rate (default 60 Hz)")
     parser.add_argument("--seed", type=int, default=0, help="seed of its simulated stream (default 0)")
+    parser.add_argument("--idle-connections", type=int, metavar="N",
+                        help="instead: hold N idle TCP connections open to the service's endpoint (reopened as it "
+                             "drops them) and count the new sessions that can still join")
+    parser.add_argument("--sessions", type=int, default=7, metavar="M",
+                        help="with --idle-connections: new sessions that try to join, without the attack and under "
+                             "it (default 7)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
 
 
 def main(args: argparse.Namespace) -> int:
     try:
         with tempfile.TemporaryDirectory(prefix="vmci-drill-") as workdir:
+            if args.idle_connections is not None:
+                return _print_idle_connections(
+                    run_idle_connections_drill(args.idle_connections, args.sessions, workdir=Path(workdir)), args.json)
             report = run_drill(args.seconds, args.rate, seed=args.seed, workdir=Path(workdir))
     except ValueError as error:
         print(f"vmci drill: {error}", file=sys.stderr)
@@ -322,4 +444,15 @@ def main(args: argparse.Namespace) -> int:
               f"{CPU_AFTER_S:g} s after the flood ({report.cpu_before_attack:.1%} before the attack); change points "
               f"equal offline: {report.change_points_match_offline} "
               f"({report.comparison}); {'passed' if report.passed else 'FAILED: ' + ', '.join(report.failed_checks)}")
+    return 0 if report.passed else 1
+
+
+def _print_idle_connections(report: IdleConnectionsReport, as_json: bool) -> int:
+    if as_json:
+        print(json.dumps({**msgspec.to_builtins(report), "passed": report.passed}, indent=1))
+    else:
+        print(f"drill: {report.joined_without_attack} of {report.sessions} new sessions joined without the attack, "
+              f"{report.joined_under_attack} of {report.sessions} with {report.idle_connections} idle connections "
+              f"open (the service dropped {report.idle_connections_reopened} of them, each reopened); "
+              f"{'passed' if report.passed else 'FAILED'}")
     return 0 if report.passed else 1

@@ -96,3 +96,33 @@ class DrillReport(msgspec.Struct, frozen=True, kw_only=True):
 def nested_json(levels: int = NESTING) -> bytes:
     """``{"a":`` nested ``levels`` deep: what made the parser recurse until RecursionError."""
     return b'{"a":' * levels + b"0" + b"}" * levels
+
+
+JOIN_TIMEOUT_S = 10.0
+"""How long ``vmci drill --idle-connections`` gives each new session to join: its frames segmented by the
+service and its end of stream back (a reconnecting bridge retries for longer, but a lock-out lasts as long
+as the attack)."""
+
+
+class IdleConnectionsReport(msgspec.Struct, frozen=True, kw_only=True):
+    """What ``vmci drill --idle-connections N --json`` prints."""
+
+    idle_connections: Annotated[int, Meta(description=(
+        "plain TCP connections to the service's listen endpoint that never send a byte, reopened as it drops them"))]
+    sessions: Annotated[int, Meta(description="new Zenoh sessions that try to join, without the attack and then under it")]
+    join_timeout_s: float
+    joined_without_attack: Annotated[int, Meta(description=(
+        "new sessions whose frames the service segmented and whose end of stream came back"))]
+    joined_under_attack: Annotated[int, Meta(description="the same, while the idle connections were open")]
+    idle_connections_reopened: Annotated[int, Meta(description=(
+        "idle connections the service dropped during the attack (each reopened at once)"))]
+    service_open_files_limit: Annotated[int, Meta(description=(
+        "the service's soft limit of open files: past it, it cannot accept a connection"))]
+    rss_before_attack_bytes: Annotated[int, Meta(description="the service's RSS after the sessions without the attack")]
+    rss_under_attack_bytes: Annotated[int, Meta(description=(
+        "its RSS after the sessions under the attack, the idle connections still open"))]
+    wall_s: float
+
+    @property
+    def passed(self) -> bool:
+        return self.joined_without_attack == self.joined_under_attack == self.sessions
