@@ -195,8 +195,8 @@ def test_a_broken_zenoh_config_file_is_a_usage_error(tmp_path: Path) -> None:
 
 def test_a_zenoh_config_file_keeps_our_safe_defaults_where_it_says_nothing(tmp_path: Path) -> None:
     path = tmp_path / "zenoh.json5"
-    path.write_text('{transport: {auth: {usrpwd: {user: "bridge", password: "x"}}, shared_memory: {enabled: true}}, '
-                    'connect: {endpoints: ["tcp/10.0.0.1:7447"]}}')
+    path.write_text('{transport: {auth: {usrpwd: {user: "bridge", password: "x"}}, shared_memory: {enabled: true}, '
+                    'unicast: {accept_timeout: 5000}}, connect: {endpoints: ["tcp/10.0.0.1:7447"]}}')
     config = session_config(["tcp/127.0.0.1:1"], ["tcp/127.0.0.1:2"], zenoh_config=path, explicit=("listen",))
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
     # Always off: a receiver maps each sender's pool for good (issue 22).
@@ -208,6 +208,9 @@ def test_a_zenoh_config_file_keeps_our_safe_defaults_where_it_says_nothing(tmp_p
     assert json.loads(config.get_json("transport/link/rx/buffer_size")) == 8192
     assert json.loads(config.get_json("transport/link/tx/batch_size")) == 8192
     assert json.loads(config.get_json("transport/auth/usrpwd/user")) == "bridge"
+    # Idle connections must not lock new sessions out (issue 23): ours where the file says nothing, else the file's.
+    assert json.loads(config.get_json("transport/unicast/accept_pending")) == 1000
+    assert json.loads(config.get_json("transport/unicast/accept_timeout")) == 5000
 
 
 def test_every_program_reads_the_zenoh_config_file_from_the_flag_or_zenoh_config(

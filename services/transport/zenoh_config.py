@@ -36,6 +36,16 @@ segmenter's queue keeps the whole receive buffer it arrived in: 10 000 payloads 
 49 MiB that it never returned (8.5 MiB with 8 KiB). 8 KiB still holds 80 frames, more than 50 rigs at 500 Hz
 put in Zenoh's 1 ms batching window."""
 
+ACCEPT_LIMITS: dict[str, int] = {"transport/unicast/accept_pending": 1000, "transport/unicast/accept_timeout": 2000}
+"""How many connections a listening session holds that have not finished Zenoh's handshake, and how long it
+waits for one to finish (ms), unless the configuration file says otherwise. Past ``accept_pending`` Zenoh
+closes every new connection at once, before any authentication: with its defaults (100 for 10 s) anyone who
+reaches the port and keeps 120 idle TCP connections open, reopening those dropped, let 0 of 7 new sessions join
+``vmci serve`` (``vmci drill --idle-connections 120``; 7 of 7 with ours, up to 900). A pending connection costs
+the service about 12 KiB and a file descriptor (900 took 11 MB), so 1000 stays under the usual limit of 1024
+open files. A loopback handshake takes milliseconds; 2 s leaves a slow network's round trips a wide margin and
+drops an idle connection five times sooner (docs/multi-host.md, "Accept limits")."""
+
 _NOT_SET = zenoh.Config()
 """What Zenoh puts where a configuration leaves a setting out: a file's value equal to it counts as unset."""
 
@@ -76,7 +86,7 @@ def session_config(
     ``zenoh_config`` is a full Zenoh configuration file (JSON5, as ``zenohd`` reads): TLS, user/password
     authentication, access control, anything Zenoh offers. Our safe defaults fill what it leaves unset:
     no multicast scouting (always: vmci never scouts), no shared memory (always: see below),
-    ``MAX_MESSAGE_BYTES``, ``BATCH_BYTES``, the connect timeout, and
+    ``MAX_MESSAGE_BYTES``, ``BATCH_BYTES``, ``ACCEPT_LIMITS``, the connect timeout, and
     ``mode``, ``listen`` and ``connect`` unless they are ``explicit`` (given on the command line, which
     wins over the file). ``timestamping`` is always ours: the segmenter's latencies depend on it.
 
@@ -109,6 +119,9 @@ def session_config(
     for key in ("transport/link/tx/batch_size", "transport/link/rx/buffer_size"):
         if unset(key):
             config.insert_json5(key, json.dumps(BATCH_BYTES))
+    for key, limit in ACCEPT_LIMITS.items():
+        if unset(key):
+            config.insert_json5(key, json.dumps(limit))
     if connect_timeout_ms is not None and unset("connect/timeout_ms"):
         config.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
     return config
