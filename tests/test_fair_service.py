@@ -7,9 +7,15 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from functools import partial
 
 import pytest
+import zenoh
 
+from service_helpers import LoopbackSessions, running, subscribed, until
+from vmci_services.programs.replay import _PaceWatch
+from vmci_services.programs.serve import SegmenterService
+from vmci_services.transport.zenoh_config import free_loopback_endpoint, is_matched
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.params import DEFAULT_PARAMS
 from vmci_stream.service.config import ServiceConfig
@@ -17,6 +23,7 @@ from vmci_stream.service.pace import WallClockPace
 from vmci_stream.service.rig_queues import RigQueues, payload_cost
 from vmci_stream.service.rig_stream import RigStream
 from vmci_stream.wire.frames import encode_frame_values
+from vmci_stream.wire.keys import frames_key, metrics_key
 from vmci_stream.wire.messages import EndOfStream, encode_message
 
 VMCI = [sys.executable, "-m", "vmci_services.cli"]
@@ -148,3 +155,30 @@ def test_a_rig_flooding_engine_steps_costs_the_good_rig_nothing(flood_s: float) 
     # The lead (2 s at 20 Hz: 40 steps) plus the wall time of the flood and of its backlog, at 20 steps a second.
     assert report["flood_frames_accepted"] <= 40 + 20 * (report["flood_s"] + 30)
     assert set(report["flood_rejected"]) == {"ahead_of_wall_clock"}
+
+
+async def test_a_replay_faster_than_real_time_learns_that_the_service_refuses_it(
+    sessions: LoopbackSessions, caplog: pytest.LogCaptureFixture,
+) -> None:
+    """The service says it refuses a paced rig's frames only in its log and metrics: the replay watches the
+    metrics and tells its user what to do."""
+    endpoint = free_loopback_endpoint()
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(metrics_interval_s=0.1, unpaced_rigs=["fast"]))
+    client = sessions(connect=[endpoint])
+    async with running(service):
+        watches = {rig: _PaceWatch(client, [rig]) for rig in ("paced", "fast")}
+        for rig in watches:
+            await subscribed(service.session, metrics_key(rig))  # the watch's subscription reached the service
+            publisher = client.declare_publisher(frames_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
+            await until(partial(is_matched, publisher), 10)
+            for first in range(1, 64 * 20, 64):  # 64 s of stream at 20 Hz, at once
+                publisher.put(frames(rig, first, 64))
+            publisher.undeclare()
+        await until(lambda: watches["paced"].refused > 0, 30, "the paced rig's refusals in its metrics")
+        await until(lambda: (m := service.streams.get("fast")) is not None and m.frames_in == 64 * 20, 30)
+    for watch in watches.values():
+        watch.close()
+    assert watches["fast"].refused == 0
+    assert [record.getMessage() for record in caplog.records if record.name == "vmci.replay"] == [
+        "the service refuses rig paced's frames as running ahead of the wall clock: a replay faster than real time "
+        "needs `vmci serve --unpaced-rig paced` (or replay at --speed 1)"]

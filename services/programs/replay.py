@@ -7,6 +7,7 @@ import asyncio
 import logging
 import math
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,8 +26,9 @@ from vmci_stream.errors import InputError
 from vmci_stream.io.recording.reader import read_recording
 from vmci_stream.io.recording.replay import ReplayPlan, replay_plan
 from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, decode_frame, frames_per_message
-from vmci_stream.wire.keys import frames_key, labels_key
-from vmci_stream.wire.messages import encode_message
+from vmci_stream.wire.keys import frames_key, labels_key, metrics_key
+from vmci_stream.wire.messages import Metrics, decode_message, encode_message
+from vmci_stream.wire.rejections import PayloadError
 
 log = logging.getLogger("vmci.replay")
 
@@ -45,6 +47,46 @@ class ReplaySummary:
     wall_s: float
     late_s: float
     """How far the last frame was behind its schedule (0 when the replayer kept up)."""
+    refused_ahead: int = 0
+    """Frames the service said, in its metrics during the replay, it refused as running ahead of the wall clock."""
+
+
+class _PaceWatch:
+    """The service's metrics of the replayed rigs while a replay runs faster than real time: a service that does
+    not name a rig in its ``unpaced_rigs`` refuses its frames beyond a 2 s lead on the wall clock, and says so
+    only in its log and metrics, which the user of the replay may never see."""
+
+    def __init__(self, session: zenoh.Session, rigs: list[str]) -> None:
+        self._lock = threading.Lock()
+        self._first: dict[str, int] = {}
+        self._latest: dict[str, int] = {}
+        self._subscribers = [session.declare_subscriber(metrics_key(rig), self._on_metrics) for rig in rigs]
+
+    def _on_metrics(self, sample: zenoh.Sample) -> None:
+        try:
+            metrics = decode_message(sample.payload.to_bytes())
+        except PayloadError:
+            return
+        if not isinstance(metrics, Metrics):
+            return
+        refused = metrics.rejected.counts().get("ahead_of_wall_clock", 0)
+        with self._lock:
+            first = self._first.setdefault(metrics.rig, refused)  # totals since the service started: ours are new
+            warn = refused > first and self._latest.get(metrics.rig, first) == first
+            self._latest[metrics.rig] = refused
+        if warn:
+            log.warning("the service refuses rig %s's frames as running ahead of the wall clock: a replay faster "
+                        "than real time needs `vmci serve --unpaced-rig %s` (or replay at --speed 1)",
+                        metrics.rig, metrics.rig)
+
+    @property
+    def refused(self) -> int:
+        with self._lock:
+            return sum(latest - self._first[rig] for rig, latest in self._latest.items())
+
+    def close(self) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
 
 
 async def replay(
@@ -69,6 +111,7 @@ async def replay(
     """
     frames_pubs = {rig: session.declare_publisher(frames_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
                    for rig in plan.rigs}
+    pace = _PaceWatch(session, plan.rigs) if speed > 1 else None
     labels_pubs = {rig: session.declare_publisher(labels_key(rig), congestion_control=zenoh.CongestionControl.BLOCK,
                                                   encoding=encodings.JSON)
                    for rig in {label.rig for label in plan.labels} | set(plan.rigs)}
@@ -115,8 +158,11 @@ async def replay(
             put_frames(item.rig, batcher.add(item.payload, due))
         for rig, batcher in batchers.items():
             put_frames(rig, batcher.end_stream())
-        return ReplaySummary(plan.frames, plan.rigs, loop.time() - start, late if math.isfinite(speed) else 0.0)
+        return ReplaySummary(plan.frames, plan.rigs, loop.time() - start, late if math.isfinite(speed) else 0.0,
+                             0 if pace is None else pace.refused)
     finally:
+        if pace is not None:
+            pace.close()
         for publisher in [*frames_pubs.values(), *labels_pubs.values()]:
             publisher.undeclare()
 
@@ -178,5 +224,6 @@ def main(args: argparse.Namespace) -> int:
     finally:
         session.close()
     print(f"replayed {summary.frames} frames of {', '.join(summary.rigs)} in {summary.wall_s:.2f} s"
-          f"{f' (last frame {summary.late_s * 1e3:.1f} ms late)' if summary.late_s > 0.001 else ''}")
+          f"{f' (last frame {summary.late_s * 1e3:.1f} ms late)' if summary.late_s > 0.001 else ''}"
+          f"{f'; the service refused {summary.refused_ahead} as ahead of the wall clock' if summary.refused_ahead else ''}")
     return 0
