@@ -11,7 +11,15 @@ from vmci_services.cli import main as vmci
 from vmci_stream.bench.segmenter import run_engine_bench
 from vmci_stream.evaluation.demos import evaluate_demos
 from vmci_stream.evaluation.report import EvaluationProtocol
-from vmci_stream.evaluation.scoring import ground_truth_indices, inner, score_detections
+from vmci_stream.evaluation.scoring import (
+    after_boundary_s,
+    f1_at_deadline,
+    f1_at_delay,
+    ground_truth_indices,
+    inner,
+    label_delays_s,
+    score_detections,
+)
 from vmci_stream.io.labels import labels_path_for, read_labels
 from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.model.baselines import LocalMinimumDetector, local_minima
@@ -93,6 +101,39 @@ def test_f1_at_delay_keeps_only_what_was_decided_in_time(dataset_dir, method):
         assert set(at_delay.values()) == {at_delay["inf"]}
 
 
+def test_deadlines_from_the_label_count_the_lag_of_the_reported_boundary() -> None:
+    """By hand: at 20 Hz a boundary labelled at sample 10 and reported at 12 (0.1 s late), decided 0.2 s after
+    its report, is emitted 0.3 s after the label: it counts from the 0.3 s deadline on, though measured from
+    its own reported boundary it was in by 0.25 s. One matching no label (at 40) is judged by its own delay."""
+    decisions = [(12, 0.2), (40, 0.1)]
+    assert after_boundary_s(decisions, [10], tolerance=6, rate_hz=20.0) == [
+        (12, pytest.approx(0.3), True), (40, 0.1, False)]
+    at_label = f1_at_deadline(decisions, [10], tolerance=6, rate_hz=20.0)
+    # The false positive at 40 counts from 0.1 s on: precision 1/2 once the true one is in.
+    assert at_label["0.25"] == score_detections([40], [10], 6).f1 == 0.0
+    assert at_label["0.3"] == at_label["inf"] == score_detections([12, 40], [10], 6).f1 == pytest.approx(2 / 3)
+    assert f1_at_delay(decisions, [10], tolerance=6)["0.25"] == pytest.approx(2 / 3)  # the old measure: in time
+    assert label_delays_s(decisions, [10], tolerance=6, rate_hz=20.0) == [pytest.approx(0.3)]
+
+
+@pytest.mark.parametrize("method", ["vmci", "locmin"])
+def test_f1_at_deadline_keeps_only_what_was_emitted_in_time_after_its_label(dataset_dir, method):
+    demos = [dataset_dir / f"{name}.tsv" for name in ("subject1_run1", "subject2_run4")]
+    report = evaluate_demos(demos, method, online=True)
+    for demo in report["demos"]:
+        decided = list(zip(inner(demo["change_points"]), demo["decision_delays_s"]))
+        truth = inner(demo["ground_truth"])
+        matched = dict(demo["matches"])
+        for key, deadline in (("0.1", 0.1), ("0.25", 0.25), ("0.5", 0.5)):
+            kept = [k for k, delay in decided if (k - matched.get(k, k)) / 20.0 + delay <= deadline + 1e-9]
+            assert demo["f1_at_deadline"][key] == score_detections(kept, truth, 6).f1
+        assert demo["f1_at_deadline"]["inf"] == demo["f1"]
+        assert demo["label_delays_s"] == pytest.approx(
+            [(k - matched[k]) / 20.0 + delay for k, delay in decided if k in matched])
+    delays = [d for demo in report["demos"] for d in demo["label_delays_s"]]
+    assert report["label_delay_s"]["max"] == pytest.approx(max(delays))
+
+
 def test_offline_mode_decides_nothing_before_the_recording_ends(dataset_dir):
     report = evaluate_demos([dataset_dir / "subject2_run4.tsv"], "vmci", online=False)
     (demo,) = report["demos"]
@@ -112,7 +153,10 @@ def test_evaluate_command_writes_the_report(tmp_path, dataset_dir, capsys):
     assert {"0.25", "0.5", "1", "2", "inf"} == report["f1_at_delay"].keys()
     captured = capsys.readouterr()
     assert "subject2_run1" in captured.out and "[2/2]" in captured.err
-    assert "F1 of the change points decided within 0.25 s" in captured.out
+    assert "F1 of the change points decided within B s of their reported boundary: 0.25 s" in captured.out
+    assert "F1 of the change points emitted within B s of the labelled boundary: 0.1 s" in captured.out
+    assert {"0.1", "0.15", "0.2", "0.25", "0.3", "0.5", "1", "inf"} == report["f1_at_deadline"].keys()
+    assert {"median", "p90", "max"} == report["label_delay_s"].keys()
 
 
 def test_evaluate_command_reports_bad_input(tmp_path, capsys):

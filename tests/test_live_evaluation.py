@@ -43,6 +43,7 @@ def test_report_has_the_trajectory_in_either_order(segmenter_first: bool) -> Non
     assert result.trajectory.frames == 50 and result.trajectory.time_s and result.report.demo == "d"
     assert result.report.score is not None and result.report.score.fn == 0  # no inner true boundary
     assert [d.deadline_s for d in result.report.f1_at_delay] == [0.25, 0.5, 1.0, 2.0]
+    assert [d.deadline_s for d in result.report.f1_at_deadline] == [0.1, 0.15, 0.2, 0.25, 0.3, 0.5, 1.0]
 
 
 def test_without_frames_the_segmenter_end_is_scored_at_once() -> None:

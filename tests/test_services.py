@@ -129,6 +129,8 @@ async def test_every_shared_demo_through_zenoh_gives_the_change_points_of_the_ts
     summary = live.summary()
     assert summary["mean"] == pytest.approx(offline["mean"]) and summary["pooled"] == offline["pooled"]
     assert summary["f1_at_delay"] == pytest.approx(offline["f1_at_delay"])
+    assert summary["f1_at_deadline"] == pytest.approx(offline["f1_at_deadline"])
+    assert summary["label_delay_s"] == pytest.approx(offline["label_delay_s"])
     for rig, demos in (("left", DEMOS[0::2]), ("right", DEMOS[1::2])):
         ends = sink.ends(rig)
         assert [end.demo for end in ends] == demos and [end.epoch for end in ends] == list(range(len(demos)))

@@ -119,10 +119,16 @@ def _print_summary(result: LiveEvaluationResult, service: SegmenterService, repl
     mean = summary["mean"]
     assert isinstance(mean, dict)
     print(f"mean F1 over {summary['scored']} demonstration(s): {mean['f1']:.3f}")
-    at_delay = summary["f1_at_delay"]
-    assert isinstance(at_delay, dict)
+    at_deadline, label_delay, at_delay = summary["f1_at_deadline"], summary["label_delay_s"], summary["f1_at_delay"]
+    assert isinstance(at_deadline, dict) and isinstance(label_delay, dict) and isinstance(at_delay, dict)
+    if at_deadline:
+        print("F1 of the change points emitted within B s of the labelled boundary: " + ", ".join(
+            f"{key} s: {value:.3f}" for key, value in at_deadline.items() if key != "inf"))
+    if label_delay["median"] is not None:
+        print(f"emission after the labelled boundary (s): median {label_delay['median']:.2f}  p90 "
+              f"{label_delay['p90']:.2f}  max {label_delay['max']:.2f}")
     if at_delay:
-        print("F1 of the change points decided within " + ", ".join(
+        print("F1 of the change points decided within B s of their reported boundary: " + ", ".join(
             f"{key} s: {value:.3f}" for key, value in at_delay.items() if key != "inf"))
     frames = sum(s.frames_accepted for s in service.streams.values())
     dropped = service.dropped

@@ -79,9 +79,10 @@ def subject_of(name: str) -> str:
 def _result(demo: _Demo, change_points: list[int], protocol: EvaluationProtocol, seconds: float) -> DemoResult:
     # Nothing is decided before the recording has ended: each decision comes at its end.
     delays = [float(demo.time_s[-1] - demo.time_s[k]) for k in change_points[1:-1]]
-    score, at_delay = score_change_points(change_points, demo.truth, delays, protocol)
-    return DemoResult(demo.name, len(demo.time_s), change_points, demo.truth, score, [], seconds,
-                      decision_delays_s=delays, f1_at_delay=at_delay)
+    scored = score_change_points(change_points, demo.truth, delays, protocol)
+    return DemoResult(demo.name, len(demo.time_s), change_points, demo.truth, scored.score, [], seconds,
+                      decision_delays_s=delays, f1_at_delay=scored.f1_at_delay, f1_at_deadline=scored.f1_at_deadline,
+                      label_delays_s=scored.label_delays_s)
 
 
 def _thinned(trace: np.ndarray, points: int = 1000) -> dict:

@@ -98,7 +98,8 @@ def evaluate_demo(
             exact_change_points = segment(recording.time_s, hand, exact, source_rate_hz=recording.rate_hz,
                                           reference=not online).change_points
     decision_delays = [delays[k] for k in detected]
-    score, at_delay = score_change_points(change_points, truth, decision_delays, protocol)
+    scored = score_change_points(change_points, truth, decision_delays, protocol)
+    score = scored.score
     matched_delays = [delays[d] for d, _ in score.matches if d in delays] if online else []
     # How early a true positive was first announced: the first tentative within the shortest segment of it.
     reach = params.min_segment_samples
@@ -114,7 +115,7 @@ def evaluate_demo(
         named = name_segments(tsv_path, result.events, result.history, gallery, params, protocol)
     return DemoResult(tsv_path.stem, samples, change_points, truth, score, matched_delays,
                       time.perf_counter() - started, exact_change_points, tentative_delays, retracted,
-                      decision_delays, at_delay, named)
+                      decision_delays, scored.f1_at_delay, scored.f1_at_deadline, scored.label_delays_s, named)
 
 
 def name_segments(tsv_path: Path, events: list[ChangePoint], history: SampleHistory, gallery: Gallery,
@@ -217,8 +218,16 @@ def format_table(report: dict) -> str:
                      f" of {len(report['demos'])} demos")
     if delay["median"] is not None:
         lines.append(f"detection delay s: median {delay['median']:.2f}, p90 {delay['p90']:.2f}, max {delay['max']:.2f}")
+    if report["f1_at_deadline"]:
+        lines.append("F1 of the change points emitted within B s of the labelled boundary: " + ", ".join(
+            f"{key} s: {value:.3f}" if key != "inf" else f"any delay: {value:.3f}"
+            for key, value in report["f1_at_deadline"].items()))
+    label_delay = report["label_delay_s"]
+    if label_delay["median"] is not None:
+        lines.append(f"emission after the labelled boundary s: median {label_delay['median']:.2f}, p90 "
+                     f"{label_delay['p90']:.2f}, max {label_delay['max']:.2f}")
     if report["f1_at_delay"]:
-        lines.append("F1 of the change points decided within " + ", ".join(
+        lines.append("F1 of the change points decided within B s of their reported boundary: " + ", ".join(
             f"{key} s: {value:.3f}" if key != "inf" else f"any delay: {value:.3f}"
             for key, value in report["f1_at_delay"].items()))
     if "labels" in report:

@@ -30,10 +30,13 @@ from vmci_stream.evaluation.label_scores import (
 from vmci_stream.evaluation.report import PAPER_TOLERANCE_S, summary
 from vmci_stream.evaluation.scoring import (
     DECISION_DEADLINES_S,
+    LABEL_DEADLINES_S,
     deadline_key,
+    f1_at_deadline,
     f1_at_delay,
     ground_truth_indices,
     inner,
+    label_delays_s,
     score_detections,
 )
 from vmci_stream.io.labels import LabelSegment
@@ -268,15 +271,21 @@ class RigEvaluation:
         truth: list[int] = []
         score = None
         deadline_scores: list[DeadlineScore] = []
+        label_deadline_scores: list[DeadlineScore] = []
+        after_labels: list[float] = []
         true_times: list[float] = []
         if labels is not None:
             segments = [LabelSegment(s.start_frame, s.end_frame, s.label) for s in labels.segments]
             truth = inner(ground_truth_indices(segments, labels.first_frame, decimation_factor(labels.rate_hz, rate)))
             result = score_detections(detected, truth, tolerance)
             score = msgspec.convert(result, DemoScore, from_attributes=True)
-            at_delay = f1_at_delay([(e.sample_index, e.detection_delay_s) for e in events], truth, tolerance,
-                                   [d for d in DECISION_DEADLINES_S if math.isfinite(d)])
+            decisions = [(e.sample_index, e.detection_delay_s) for e in events]
+            at_delay = f1_at_delay(decisions, truth, tolerance, [d for d in DECISION_DEADLINES_S if math.isfinite(d)])
             deadline_scores = [DeadlineScore(deadline_s=float(key), f1=f1) for key, f1 in at_delay.items()]
+            at_deadline = f1_at_deadline(decisions, truth, tolerance, rate,
+                                         [d for d in LABEL_DEADLINES_S if math.isfinite(d)])
+            label_deadline_scores = [DeadlineScore(deadline_s=float(key), f1=f1) for key, f1 in at_deadline.items()]
+            after_labels = label_delays_s(decisions, truth, tolerance, rate)
             start = trajectory.time_s[0] if trajectory.time_s else 0.0
             true_times = sorted({start + (frame - labels.first_frame) / labels.rate_hz
                                  for s in labels.segments for frame in (s.start_frame, s.end_frame)})
@@ -298,7 +307,7 @@ class RigEvaluation:
             missing_sequences=self._missing.pop((end.run_id, end.epoch), 0),
             processing_latency_ms=percentiles([e.processing_latency_ms for e in events]),
             detection_delay_s=percentiles([e.detection_delay_s for e in events]), f1_at_delay=deadline_scores,
-            labels=name_scores,
+            f1_at_deadline=label_deadline_scores, label_delays_s=after_labels, labels=name_scores,
         )
         by_index = {e.sample_index: e.time_s for e in events}
         return LiveDemoResult(report, trajectory, true_times, [e.time_s for e in events],
@@ -345,12 +354,15 @@ def summarise(reports: Sequence[EvaluationReport], latencies_ms: Sequence[float]
     scored = [(r, r.score) for r in reports if r.score is not None]
     # Each report has the finite deadlines; at no deadline, F1 is the score's own.
     at_delay = [{**{deadline_key(x.deadline_s): x.f1 for x in r.f1_at_delay}, "inf": score.f1} for r, score in scored]
+    at_deadline = [{**{deadline_key(x.deadline_s): x.f1 for x in r.f1_at_deadline}, "inf": score.f1}
+                   for r, score in scored]
     named = [r.labels for r in reports if r.labels is not None]
     return {
         **({"labels": pooled_names(named)} if named else {}),
         "demonstrations": len(reports),
         "scored": len(scored),
-        **summary([score for _, score in scored], at_delay),
+        **summary([score for _, score in scored], at_delay, at_deadline,
+                  [d for r, _ in scored for d in r.label_delays_s]),
         "events": sum(r.events for r in reports),
         "missing_sequences": sum(r.missing_sequences for r in reports),
         "processing_latency_ms": msgspec.to_builtins(percentiles(list(latencies_ms))),

@@ -7,9 +7,9 @@ Examples
 >>> protocol = EvaluationProtocol(SegmenterParams(rate_hz=60.0))
 >>> protocol.tolerance, protocol.half_window(protocol.locmin_window_s)
 (18, 6)
->>> score, at_delay = score_change_points([0, 10, 31, 40], [0, 12, 30, 40], [0.2, 1.5], protocol)
->>> score.f1, at_delay["0.5"]
-(1.0, 0.6666666666666666)
+>>> scored = score_change_points([0, 10, 31, 40], [0, 12, 30, 40], [0.2, 1.5], protocol)
+>>> scored.score.f1, scored.f1_at_delay["0.5"], scored.f1_at_deadline["0.5"]
+(1.0, 0.6666666666666666, 0.6666666666666666)
 """
 
 from __future__ import annotations
@@ -23,8 +23,10 @@ import numpy as np
 from vmci_stream.evaluation.scoring import (
     Score,
     delay_summary,
+    f1_at_deadline,
     f1_at_delay,
     inner,
+    label_delays_s,
     mean_scores,
     pooled_scores,
     score_detections,
@@ -67,16 +69,31 @@ class EvaluationProtocol:
                 **({} if locmin_window_s is None else {"locmin_window_s": locmin_window_s})}
 
 
+@dataclass(frozen=True)
+class DemoScoring:
+    """One demonstration's scores: the protocol's, F1 at each deadline from the reported boundaries
+    (``f1_at_delay``) and from the labelled ones (``f1_at_deadline``), and each matched decision's emission
+    after its label (``label_delays_s``)."""
+
+    score: Score
+    f1_at_delay: dict[str, float]
+    f1_at_deadline: dict[str, float]
+    label_delays_s: list[float]
+
+
 def score_change_points(change_points: Sequence[int], truth: Sequence[int], decision_delays_s: Sequence[float],
-                        protocol: EvaluationProtocol) -> tuple[Score, dict[str, float]]:
-    """One demonstration scored: its score and its F1 at each decision deadline.
+                        protocol: EvaluationProtocol) -> DemoScoring:
+    """One demonstration scored.
 
     ``change_points`` and ``truth`` include the sequence start and end; ``decision_delays_s`` gives, per
     inner change point, the stream time from it to its decision.
     """
     detected, true = inner(change_points), inner(truth)
-    return (score_detections(detected, true, protocol.tolerance),
-            f1_at_delay(list(zip(detected, decision_delays_s)), true, protocol.tolerance))
+    decisions = list(zip(detected, decision_delays_s))
+    return DemoScoring(score_detections(detected, true, protocol.tolerance),
+                       f1_at_delay(decisions, true, protocol.tolerance),
+                       f1_at_deadline(decisions, true, protocol.tolerance, protocol.rate_hz),
+                       label_delays_s(decisions, true, protocol.tolerance, protocol.rate_hz))
 
 
 @dataclass
@@ -96,6 +113,11 @@ class DemoResult:
     decision_delays_s: list[float] = field(default_factory=list)
     """Per inner change point: stream time from it to its decision."""
     f1_at_delay: dict[str, float] = field(default_factory=dict)
+    """F1 at each deadline counted from the reported boundaries."""
+    f1_at_deadline: dict[str, float] = field(default_factory=dict)
+    """F1 at each deadline counted from the labelled boundaries (``scoring.f1_at_deadline``)."""
+    label_delays_s: list[float] = field(default_factory=list)
+    """Per matched change point: its decision's time less the matched label's."""
     labels: dict | None = None
     """With a gallery: the named true segments and detected segments (``demos.name_segments``)."""
 
@@ -106,7 +128,8 @@ class DemoResult:
             "tp": s.tp, "fp": s.fp, "fn": s.fn, "precision": s.precision, "recall": s.recall, "f1": s.f1,
             "change_points": self.change_points, "ground_truth": self.truth,
             "matches": [list(m) for m in s.matches], "detection_delays_s": self.delays_s,
-            "decision_delays_s": self.decision_delays_s, "f1_at_delay": self.f1_at_delay, "seconds": self.seconds,
+            "decision_delays_s": self.decision_delays_s, "f1_at_delay": self.f1_at_delay,
+            "f1_at_deadline": self.f1_at_deadline, "label_delays_s": self.label_delays_s, "seconds": self.seconds,
             **({} if not self.tentative_delays_s else {
                 "tentative_delays_s": self.tentative_delays_s, "retracted": self.retracted}),
             **({} if self.exact_map_change_points is None else {
@@ -117,15 +140,22 @@ class DemoResult:
         }
 
 
-def summary(scores: Sequence[Score | DemoScore], f1_at_delay: Sequence[Mapping[str, float]]) -> dict:
-    """``mean`` (per demonstration, the paper's figure) and ``pooled`` scores, and ``f1_at_delay``: each
-    deadline's F1 averaged over the demonstrations (``f1_at_delay`` has one mapping per score)."""
+def summary(scores: Sequence[Score | DemoScore], f1_at_delay: Sequence[Mapping[str, float]],
+            f1_at_deadline: Sequence[Mapping[str, float]] = (), label_delays: Sequence[float] = ()) -> dict:
+    """``mean`` (per demonstration, the paper's figure) and ``pooled`` scores; ``f1_at_delay`` and
+    ``f1_at_deadline``: each deadline's F1 averaged over the demonstrations (one mapping per score); and the
+    median, p90 and max of ``label_delays`` (``label_delay_s``)."""
     return {
         "mean": mean_scores(scores),
         "pooled": pooled_scores(scores),
-        "f1_at_delay": {key: float(np.mean([at_delay[key] for at_delay in f1_at_delay])) for key in f1_at_delay[0]}
-        if f1_at_delay else {},
+        "f1_at_delay": _mean_by_key(f1_at_delay),
+        "f1_at_deadline": _mean_by_key(f1_at_deadline),
+        "label_delay_s": delay_summary(list(label_delays)),
     }
+
+
+def _mean_by_key(mappings: Sequence[Mapping[str, float]]) -> dict[str, float]:
+    return {key: float(np.mean([mapping[key] for mapping in mappings])) for key in mappings[0]} if mappings else {}
 
 
 def demos_report(method: str, online: bool, protocol: EvaluationProtocol, results: Sequence[DemoResult], *,
@@ -134,7 +164,8 @@ def demos_report(method: str, online: bool, protocol: EvaluationProtocol, result
     """The report of ``vmci evaluate --json``: the protocol, the method's ``params``, every demonstration, the
     summary, the delays, then the method's ``extra`` sections; ``seconds`` counts from ``started``
     (``time.perf_counter()``)."""
-    sums = summary([r.score for r in results], [r.f1_at_delay for r in results])
+    sums = summary([r.score for r in results], [r.f1_at_delay for r in results], [r.f1_at_deadline for r in results],
+                   [d for r in results for d in r.label_delays_s])
     return {
         "method": method,
         "online": online,
@@ -147,6 +178,8 @@ def demos_report(method: str, online: bool, protocol: EvaluationProtocol, result
         "detection_delay_s": delay_summary([d for r in results for d in r.delays_s] if online else []),
         "decision_delay_s": delay_summary([d for r in results for d in r.decision_delays_s]),
         "f1_at_delay": sums["f1_at_delay"],
+        "f1_at_deadline": sums["f1_at_deadline"],
+        "label_delay_s": sums["label_delay_s"],
         **(extra or {}),
         "seconds": time.perf_counter() - started,
     }

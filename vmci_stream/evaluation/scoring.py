@@ -136,3 +136,50 @@ def f1_at_delay(
         deadline_key(deadline): score_detections([k for k, delay in decisions if delay <= deadline], truth, tolerance).f1
         for deadline in deadlines_s
     }
+
+
+LABEL_DEADLINES_S = (0.1, 0.15, 0.2, 0.25, 0.3, 0.5, 1.0, math.inf)
+"""Deadlines of ``f1_at_deadline``, counted from the human's movement boundary (the label): what a robot
+controller that must react within a hand-over's fraction of a second lives by."""
+
+
+def after_boundary_s(decisions: Sequence[tuple[int, float]], truth: Sequence[int], tolerance: int,
+                     rate_hz: float) -> list[tuple[int, float, bool]]:
+    """Each decision ``(sample_index, delay_s)`` (``delay_s`` from its reported boundary to its emission) as
+    ``(sample_index, seconds, matched)``: how long after the labelled boundary it matches (the protocol's
+    matching) it was emitted, or, matching none, after its own reported boundary.
+
+    Examples
+    --------
+    A boundary reported 2 samples (0.1 s at 20 Hz) after the label, and decided 0.2 s after that:
+
+    >>> after_boundary_s([(12, 0.2), (40, 0.1)], [10], tolerance=6, rate_hz=20.0)
+    [(12, 0.30000000000000004, True), (40, 0.1, False)]
+    """
+    matched = dict(score_detections([k for k, _ in decisions], truth, tolerance).matches)
+    return [(k, (k - matched.get(k, k)) / rate_hz + delay, k in matched) for k, delay in decisions]
+
+
+def f1_at_deadline(decisions: Sequence[tuple[int, float]], truth: Sequence[int], tolerance: int, rate_hz: float,
+                   deadlines_s: Sequence[float] = LABEL_DEADLINES_S) -> dict[str, float]:
+    """F1 when only the change points emitted within each deadline of the labelled boundary they match (of
+    their own reported boundary, matching none) count (both lists already inner).
+
+    Examples
+    --------
+    >>> f1_at_deadline([(12, 0.2)], [10], tolerance=6, rate_hz=20.0, deadlines_s=(0.25, 0.3, math.inf))
+    {'0.25': 0.0, '0.3': 1.0, 'inf': 1.0}
+    """
+    timed = after_boundary_s(decisions, truth, tolerance, rate_hz)
+    # A nanosecond's grace: a delay of samples over the rate plus seconds is a sum of floats (2/20 + 0.2).
+    return {
+        deadline_key(deadline): score_detections([k for k, seconds, _ in timed if seconds <= deadline + 1e-9],
+                                                 truth, tolerance).f1
+        for deadline in deadlines_s
+    }
+
+
+def label_delays_s(decisions: Sequence[tuple[int, float]], truth: Sequence[int], tolerance: int,
+                   rate_hz: float) -> list[float]:
+    """Emission time minus the matched label's time, for each decision that matches a label."""
+    return [seconds for _, seconds, matched in after_boundary_s(decisions, truth, tolerance, rate_hz) if matched]

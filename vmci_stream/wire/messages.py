@@ -269,7 +269,9 @@ class DemoScore(Message, frozen=True, kw_only=True):
 class DeadlineScore(Message, frozen=True, kw_only=True):
     """F1 of a demonstration when only the final events decided within a deadline count."""
 
-    deadline_s: Annotated[float, Meta(gt=0, description="stream seconds from a change point to its decision")]
+    deadline_s: Annotated[float, Meta(gt=0, description=(
+        "stream seconds to a decision: from its change point (f1_at_delay), or from the labelled boundary it "
+        "matches (f1_at_deadline)"))]
     f1: float
 
 
@@ -329,7 +331,13 @@ class EvaluationReport(Message, frozen=True, kw_only=True):
     processing_latency_ms: Percentiles
     detection_delay_s: Percentiles
     f1_at_delay: Annotated[list[DeadlineScore], Meta(description=(
-        "F1 at each decision deadline ([] unlabelled); at any delay it is score.f1"))] = msgspec.field(
+        "F1 at each decision deadline counted from the reported boundaries ([] unlabelled); at any delay it is "
+        "score.f1"))] = msgspec.field(default_factory=list)
+    f1_at_deadline: Annotated[list[DeadlineScore], Meta(description=(
+        "F1 at each deadline counted from the labelled boundary an event matches (from its own reported one, "
+        "matching none; [] unlabelled); at any delay it is score.f1"))] = msgspec.field(default_factory=list)
+    label_delays_s: Annotated[list[float], Meta(description=(
+        "per final event that matches a label: its emission less the label's time"))] = msgspec.field(
         default_factory=list)
     plot: Annotated[str, Meta(description="path of the PNG the evaluator wrote")] | None = None
     labels: Annotated[NameScores | None, Meta(description=(
