@@ -303,7 +303,11 @@ async def test_a_segmenter_killed_mid_stream_restarts_with_fresh_state_and_says_
 ) -> None:
     endpoint = free_loopback_endpoint()
     config = tmp_path / "serve.json"
+    # The stream goes out as fast as the link takes it, 4800 payloads at once after the restart, to a service in
+    # another process: Zenoh's ring must hold them all while a loaded machine starves that process (at the
+    # default 4096, a starved turn let it drop frames, counted, and the events after them differed).
     config.write_bytes(msgspec.json.encode(ServiceConfig(unpaced_rigs=UNPACED, rigs=["crash"], metrics_interval_s=0.1,
+                                                         queue_capacity=1 << 15,
                                                          zenoh=ZenohSettings(listen=[endpoint]))))
     stream = simulated("crash", 150, seed=5)
     killed_at, back_at = 3600, 4200  # frames: 60 s of stream, then 10 s while no segmenter runs

@@ -217,8 +217,9 @@ async def test_every_advertised_channel_delivers_in_20_fresh_sessions(
                 publishers["segments"].put(encode_message(_event(rig, 0)))
                 publishers["metrics"].put(encode_message(_metrics(rig)))
                 publishers["segments"].put(encode_message(EndOfStream(rig=rig, frames=25, run_id=1)))
-                await until(lambda: set(client.received) == TOPICS and len(client.payloads(topic("log"))) == 3,
-                            20, f"every channel of session {attempt}")
+                await until(lambda: set(client.received) == TOPICS and len(client.payloads(topic("log"))) == 3
+                            and len(client.payloads(topic("markers"))) == 25,
+                            20, f"every channel of session {attempt}, and all 25 frames")
                 for publisher in publishers.values():
                     publisher.undeclare()
         assert not client.statuses, f"session {attempt}: {client.statuses}"
