@@ -392,6 +392,13 @@ def run_takes(count: int, *, seed: int, min_s: float, max_s: float, speed: float
             _progress(progress, take, count, memory, started_at, results[-1])
         for subscriber in subscribers:
             subscriber.undeclare()
+        # The service first: a metrics message it published after the recorder was told to stop reached the
+        # observer and was counted as published, not recorded (the last take of a suite run, 1 run in 5).
+        serve.terminate()
+        try:
+            serve.wait(timeout=STALL_S)
+        except subprocess.TimeoutExpired:
+            raise SoakError(f"the segmenter did not stop within {STALL_S:g} s: {processes.log_tail('segmenter')}") from None
         record.send_signal(signal.SIGINT)
         try:
             record.wait(timeout=STALL_S)
