@@ -180,3 +180,5 @@ def test_bench_reports_the_required_fields(dataset_dir):
         assert {"name", "rate_hz", "samples", "per_sample_us", "samples_per_s", "state_bytes_start", "state_bytes_end"} <= run.keys()
         assert run["samples"] > 0 and run["state_bytes_end"] > 0
         assert run["per_sample_us"]["p50"] <= run["per_sample_us"]["p99"] <= run["per_sample_us"]["max"]
+    # a speed ratio holds only between codes timed in one run: no ratio to the reference's stored wall times
+    assert not [key for key in result if "speedup" in key or "reference" in key]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -80,23 +79,16 @@ def _simulated_frames(hours: float, rate_hz: float, seed: int) -> Iterator[tuple
             yield float(t), p
 
 
-def reference_per_sample_ms(reference_runs: Path) -> float | None:
-    """The published implementation's wall time per 20 Hz sample, from ``reference_runs.json`` (informational)."""
-    if not reference_runs.is_file():
-        return None
-    runs = json.loads(reference_runs.read_text())
-    seconds = sum(d["wall_s"]["vmci_seed0"] for d in runs["demos"])
-    samples = sum(d["T"] for d in runs["demos"])
-    return 1000.0 * seconds / samples
-
-
 def run_engine_bench(
     dataset: Path,
     hours: float = 1.0,
     progress: Callable[[str, float], None] | None = None,
 ) -> dict:
     """The three runs of ``vmci bench``: shared demos at 20 Hz, the same at 60 Hz, a simulated hour at 20 Hz;
-    and what naming the segments adds to each event (``labelling``)."""
+    and what naming the segments adds to each event (``labelling``).
+
+    No ratio to the published implementation: its only timings here are stored wall times from another day and
+    machine, and a speed ratio holds only between two codes timed side by side in one run."""
     paths = sorted(dataset.glob("*.tsv"))
     runs = []
     if paths:
@@ -106,11 +98,7 @@ def run_engine_bench(
                                 SegmenterParams(rate_hz=60.0), 60.0, progress=progress))
     runs.append(time_stream(f"simulated {hours:g} h, 20 Hz", _simulated_frames(hours, 20.0, seed=0),
                             SegmenterParams(rate_hz=20.0), 20.0, progress=progress))
-    reference_ms = reference_per_sample_ms(dataset.parent.parent / "reference" / "reference_runs.json")
     result: dict = {"runs": runs}
     if paths:
         result["labelling"] = time_labelling(dataset)
-    if reference_ms is not None:
-        result["reference_ms_per_sample_20hz"] = reference_ms
-        result["speedup_vs_reference_p50"] = 1000.0 * reference_ms / runs[0]["per_sample_us"]["p50"]
     return result
