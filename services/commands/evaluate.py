@@ -14,6 +14,7 @@ from vmci_services.transport.zenoh_config import add_zenoh_arguments
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings
 from vmci_stream.evaluation.demos import evaluate_demos, format_table
+from vmci_stream.evaluation.occlusion import Occlusion
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol
 from vmci_stream.evaluation.table import format_paper_table, read_reports, run_table
 from vmci_stream.labelling.gallery import check_rate, read_gallery
@@ -41,7 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="marker used as the hand (default '%(default)s')")
     parser.add_argument("--particles", type=int, default=DEFAULT_PARAMS.particles,
                         help="particles N; 0 keeps all (exact MAP) (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=DEFAULT_PARAMS.seed)
+    parser.add_argument("--seed", type=int, default=DEFAULT_PARAMS.seed,
+                        help="the particle filter's seed, and the occlusions' (default %(default)s)")
+    parser.add_argument("--occlude", metavar="FRACTION:MIN_S:MAX_S",
+                        help="hide the hand in bursts before segmenting: FRACTION of each demonstration's frames, in "
+                             "bursts of MIN_S to MAX_S seconds drawn from --seed (e.g. 0.05:0.1:0.3); vmci and mci")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="set a segmenter parameter (JSON value or plain string), e.g. decision_lag_s=null "
                              "(the agreement rule), priors=warmup, speed_profile=rbf, position_frame=origin; repeatable")
@@ -131,7 +136,8 @@ def main(args: argparse.Namespace) -> int:
         flags = {"particles": args.particles or None, "seed": args.seed, "rate_hz": args.rate,
                  "tentative": args.tentative}
         params = msgspec.convert({**flags, **parse_params(args.param)}, SegmenterParams)
-        protocol = EvaluationProtocol(params, args.hand_marker, args.margin, args.window)
+        occlusion = None if args.occlude is None else Occlusion.parse(args.occlude)
+        protocol = EvaluationProtocol(params, args.hand_marker, args.margin, args.window, occlusion, args.seed)
         gallery = None if args.gallery is None else check_rate(read_gallery(args.gallery), params.rate_hz, args.gallery)
         batch = BatchSettings(seed=args.seed, bparhmm_iterations=args.bparhmm_iterations, chains=args.chains,
                               probs_iterations=args.probs_iterations)

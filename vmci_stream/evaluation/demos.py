@@ -8,10 +8,12 @@ from pathlib import Path
 from typing import Literal
 
 import msgspec
+import numpy as np
 
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings, evaluate_batch_demos
 from vmci_stream.evaluation.label_scores import label_report, overlapped_class
+from vmci_stream.evaluation.occlusion import occlusion_mask
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol, demos_report, score_change_points
 from vmci_stream.evaluation.scoring import delay_summary, ground_truth_indices, inner
 from vmci_stream.events import ChangePoint
@@ -38,6 +40,12 @@ def _check_gallery_method(gallery: Gallery | None, method: str, online: bool) ->
                          f"without --offline (got {method}{'' if online else ', offline'})")
 
 
+def _check_occlusion_method(protocol: EvaluationProtocol, method: str) -> None:
+    """Occluded frames are NaN, which only the online segmenter's signal path takes (as the service does)."""
+    if protocol.occlusion is not None and method not in ("vmci", "mci"):
+        raise InputError(f"occlusion (--occlude) needs a method that takes occluded frames: vmci or mci, not {method}")
+
+
 def evaluate_demo(
     tsv_path: str | Path,
     method: Method = "vmci",
@@ -60,6 +68,11 @@ def evaluate_demo(
     recording = read_tsv(tsv_path)
     labels = read_labels(labels_path_for(tsv_path))
     hand = recording.marker(protocol.hand_marker)
+    if protocol.occlusion is not None:
+        _check_occlusion_method(protocol, method)
+        hidden = occlusion_mask(len(hand), recording.rate_hz, protocol.occlusion, protocol.occlusion_seed,
+                                tsv_path.name)
+        hand = np.where(hidden[:, None], np.nan, hand)
     factor = decimation_factor(recording.rate_hz, protocol.rate_hz)
     truth = ground_truth_indices(labels, int(recording.frame_numbers[0]), factor)
     params = protocol.params
@@ -165,6 +178,7 @@ def evaluate_demos(
     """
     if method in ("bparhmm", "probs"):
         _check_gallery_method(gallery, method, online)
+        _check_occlusion_method(protocol, method)
         return evaluate_batch_demos(tsv_paths, method, settings=batch or BatchSettings(), protocol=protocol,
                                     progress=progress, log=log)
     started = time.perf_counter()

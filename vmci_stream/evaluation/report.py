@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vmci_stream.evaluation.occlusion import Occlusion
 from vmci_stream.evaluation.scoring import (
     Score,
     delay_summary,
@@ -48,6 +49,9 @@ class EvaluationProtocol:
     hand_marker: str = HAND_MARKER
     margin_s: float = PAPER_TOLERANCE_S
     locmin_window_s: float = 0.2
+    occlusion: Occlusion | None = None
+    """Hide the hand in bursts before segmenting (``vmci evaluate --occlude``), drawn from ``occlusion_seed``."""
+    occlusion_seed: int = 0
 
     @property
     def rate_hz(self) -> float:
@@ -66,7 +70,8 @@ class EvaluationProtocol:
         """The report's ``protocol``; with the locMin window where the method used one."""
         return {"hand_marker": self.hand_marker, "rate_hz": self.rate_hz, "margin_s": self.margin_s,
                 "tolerance_samples": self.tolerance,
-                **({} if locmin_window_s is None else {"locmin_window_s": locmin_window_s})}
+                **({} if locmin_window_s is None else {"locmin_window_s": locmin_window_s}),
+                **({} if self.occlusion is None else {"occlusion": self.occlusion.as_dict(self.occlusion_seed)})}
 
 
 @dataclass(frozen=True)
