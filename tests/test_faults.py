@@ -249,13 +249,22 @@ async def test_overload_drops_the_oldest_counted_latency_stays_bounded_and_it_re
         load = [f"load{k}" for k in range(rigs)]
         # Every payload is accounted for: segmented or rejected, or dropped from the full queues; the first
         # frames of a rig, dropped while it waited to be taken on, count service-wide (no stream holds them yet).
+        # Each rig's own queue, not queue_bytes: that is all rigs' together, and a rig that ended while the others
+        # still queued can be forgotten (evict_after_s) before a heartbeat shows the others' queues empty.
         def accounted() -> bool:
             last = [sink.last_metrics(rig) for rig in load]
-            return all(m is not None and m.queue_bytes == 0 for m in last) and sum(
+            return all(m is not None and m.queue_depth == 0 for m in last) and sum(
                 m.frames_in + m.dropped for m in last) + max(
                 m.service_refused.newcomer_queue_full for m in last) == rigs * (frames + 1)
 
-        await until(accounted, 30)
+        try:
+            await until(accounted, 30)
+        except TimeoutError:
+            last = {rig: sink.last_metrics(rig) for rig in load}
+            raise AssertionError(f"{rigs * (frames + 1)} payloads sent, not all accounted: " + "; ".join(
+                f"{rig}: in {m.frames_in} dropped {m.dropped} queued {m.queue_depth}/{m.queue_bytes} B refused "
+                f"{m.service_refused} rejected {m.rejected} run {m.run_id}" if m is not None else f"{rig}: no metrics"
+                for rig, m in last.items())) from None
         overloaded = {rig: sink.last_metrics(rig) for rig in load}
         mark = len(sink.messages)
 
