@@ -168,13 +168,15 @@ def test_at_500_hz_every_frame_that_triggers_events_ends_its_message_even_after_
     hand = recording.marker(HAND_MARKER).copy()
     hand[:occluded_at_start] = math.nan
     middle = len(hand) // 2
-    hand[middle : middle + 251] = math.nan  # 0.5 s: longer than the 0.25 s bridged
+    gap = 751  # 1.5 s: longer than the 1 s bridged
+    assert len(hand) > middle + gap + 3000
+    hand[middle : middle + gap] = math.nan
     payloads = [encode_frame_values(RIG, k + 1, k * PERIOD_NS, 500.0, (HAND_MARKER,), list(map(float, hand[k])))
                 for k in range(len(hand))]
     stream, outcomes, arrivals = _run(frames_per_message(500.0), payloads)
     assert stream.metrics(interval_s=1.0, queue_depth=0, queue_capacity=1).gaps == 1
     triggering = [(o.events[0].trigger_frame_number, o.arrival_ns) for o in outcomes if o.events and o.end is None]
-    after = [frame for frame, _ in triggering if frame > middle + 251]
+    after = [frame for frame, _ in triggering if frame > middle + gap]
     assert len(triggering) > 10 and len(after) > 3
     assert {arrival for _, arrival in triggering} <= set(arrivals)
 

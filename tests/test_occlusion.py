@@ -72,3 +72,17 @@ def test_evaluate_occlude_reports_the_occlusion_and_refuses_what_it_cannot_occlu
     assert vmci(["evaluate", demo, "--occlude", "5%"]) == 2
     errors = capsys.readouterr().err.splitlines()
     assert len(errors) == 2 and all(line.startswith("vmci evaluate: occlusion") for line in errors)
+
+
+def test_the_report_says_what_was_hidden(dataset_dir, tmp_path) -> None:
+    """Bursts longer than a fraction of a short demonstration allows hide nothing there: the report says so."""
+    demos = [str(dataset_dir / name) for name in ("subject1_run1.tsv", "subject2_run1.tsv")]
+    out = tmp_path / "occluded.json"
+    assert vmci(["evaluate", *demos, "--occlude", "0.1:0.2:0.4", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    per_demo = [demo["occluded"] for demo in report["demos"]]
+    assert report["occlusion"]["hidden"] == sum(d["hidden"] for d in per_demo) > 0
+    assert report["occlusion"]["bursts"] == sum(d["bursts"] for d in per_demo) >= 2
+    assert 0.08 <= report["occlusion"]["hidden_fraction"] <= 0.1  # to within one shortest burst a demonstration
+    assert vmci(["evaluate", demos[0], "--occlude", "0.01:2:3", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["occlusion"]["hidden"] == 0

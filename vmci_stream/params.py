@@ -180,7 +180,8 @@ class SegmenterParams(ValidatedStruct, frozen=True):
     )] = "minimum_jerk"
     speed_peaks: SpeedPeaks = PAPER_PEAKS
     downsample: DownsampleMode = "filter"
-    bridge_gap_s: Annotated[float, Meta(ge=0, description="occlusion gaps up to this long are interpolated")] = 0.25
+    bridge_gap_s: Annotated[float, Meta(ge=0, description=(
+        "occlusion gaps up to this long are interpolated; a longer one restarts the segmenter"))] = 1.0
     boundary_refine_s: Annotated[float, Meta(
         ge=0, description="report each boundary at the slowest sample within this distance of the MAP one"
     )] = 0.15

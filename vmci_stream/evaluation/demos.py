@@ -68,11 +68,14 @@ def evaluate_demo(
     recording = read_tsv(tsv_path)
     labels = read_labels(labels_path_for(tsv_path))
     hand = recording.marker(protocol.hand_marker)
+    occluded = None
     if protocol.occlusion is not None:
         _check_occlusion_method(protocol, method)
         hidden = occlusion_mask(len(hand), recording.rate_hz, protocol.occlusion, protocol.occlusion_seed,
                                 tsv_path.name)
         hand = np.where(hidden[:, None], np.nan, hand)
+        occluded = {"frames": len(hidden), "hidden": int(hidden.sum()),
+                    "bursts": int(np.count_nonzero(np.diff(hidden.astype(np.int8)) == 1))}
     factor = decimation_factor(recording.rate_hz, protocol.rate_hz)
     truth = ground_truth_indices(labels, int(recording.frame_numbers[0]), factor)
     params = protocol.params
@@ -128,7 +131,8 @@ def evaluate_demo(
         named = name_segments(tsv_path, result.events, result.history, gallery, params, protocol)
     return DemoResult(tsv_path.stem, samples, change_points, truth, score, matched_delays,
                       time.perf_counter() - started, exact_change_points, tentative_delays, retracted,
-                      decision_delays, scored.f1_at_delay, scored.f1_at_deadline, scored.label_delays_s, named)
+                      decision_delays, scored.f1_at_delay, scored.f1_at_deadline, scored.label_delays_s, named,
+                      occluded)
 
 
 def name_segments(tsv_path: Path, events: list[ChangePoint], history: SampleHistory, gallery: Gallery,
@@ -201,6 +205,8 @@ def evaluate_demos(
         }} if online and params.tentative and vmci_or_mci else {}),
         **({"demos_equal_to_exact_map": sum(r.exact_map_change_points == r.change_points for r in results)}
            if compare_exact and vmci_or_mci and params.particles is not None else {}),
+        **({"occlusion": {**totals, "hidden_fraction": totals["hidden"] / max(1, totals["frames"])}}
+           if (totals := _occlusion_totals(results)) else {}),
         **({"labels": {
             "gallery": {"classes": gallery.classes, "examples": len(gallery.examples), "distance": gallery.distance,
                         "points": gallery.points, "threshold_mm": gallery.threshold_mm},
@@ -213,6 +219,12 @@ def evaluate_demos(
     return demos_report(method, online, protocol, results, params=msgspec.to_builtins(params) if vmci_or_mci else None,
                         started=started, locmin_window_s=None if vmci_or_mci else protocol.locmin_window_s,
                         extra=extra)
+
+
+def _occlusion_totals(results: Sequence[DemoResult]) -> dict[str, int]:
+    """The source frames, hidden frames and bursts of every occluded demonstration; empty without occlusion."""
+    occluded = [r.occluded for r in results if r.occluded is not None]
+    return {key: sum(o[key] for o in occluded) for key in ("frames", "hidden", "bursts")} if occluded else {}
 
 
 def format_table(report: dict) -> str:

@@ -125,6 +125,8 @@ class DemoResult:
     """Per matched change point: its decision's time less the matched label's."""
     labels: dict | None = None
     """With a gallery: the named true segments and detected segments (``demos.name_segments``)."""
+    occluded: dict[str, int] | None = None
+    """With an occlusion: the source frames, those hidden and the bursts hiding them."""
 
     def as_dict(self) -> dict:
         s = self.score
@@ -142,6 +144,7 @@ class DemoResult:
                 "same_as_exact_map": self.exact_map_change_points == self.change_points,
             }),
             **({} if self.labels is None else {"labels": self.labels}),
+            **({} if self.occluded is None else {"occluded": self.occluded}),
         }
 
 
