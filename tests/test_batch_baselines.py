@@ -11,7 +11,7 @@ import pytest
 
 from vmci_services.cli import main as vmci
 from vmci_stream.errors import InputError
-from vmci_stream.evaluation.batch import subject_of
+from vmci_stream.evaluation.report import subject_of
 from vmci_stream.evaluation.scoring import score_detections
 from vmci_stream.evaluation.table import TABLE_3
 from vmci_stream.batch_baselines.bparhmm import BetaProcessARHMM

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Callable
@@ -16,6 +17,7 @@ from vmci_stream.evaluation.batch import BatchSettings
 from vmci_stream.evaluation.demos import evaluate_demos, format_table
 from vmci_stream.evaluation.occlusion import Occlusion
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol
+from vmci_stream.evaluation.sweep import SELECTIONS, parse_sweep, run_sweep
 from vmci_stream.evaluation.table import format_paper_table, read_reports, run_table
 from vmci_stream.labelling.gallery import check_rate, read_gallery
 from vmci_stream.params import DEFAULT_PARAMS, SegmenterParams
@@ -50,6 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="set a segmenter parameter (JSON value or plain string), e.g. decision_lag_s=null "
                              "(the agreement rule), priors=warmup, speed_profile=rbf, position_frame=origin; repeatable")
+    parser.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
+                        help="evaluate every combination of these parameter values (repeatable) and choose one by "
+                             "leave-one-subject-out: the report's 'sweep'")
+    parser.add_argument("--select", default="f1", choices=SELECTIONS,
+                        help="with --sweep: what the choice maximises, mean F1 or F1 within B s of the labelled "
+                             "boundary (default %(default)s)")
     parser.add_argument("--tentative", action="store_true",
                         help="also announce tentative change points and report how early they come")
     parser.add_argument("--compare-exact", action="store_true",
@@ -117,6 +125,36 @@ def _table(args: argparse.Namespace, protocol: EvaluationProtocol, batch: BatchS
     return _write(args, table, format_paper_table)
 
 
+def _sweep(args: argparse.Namespace, protocol: EvaluationProtocol, base: dict[str, object]) -> int:
+    if args.method not in ("vmci", "mci") or args.compare_exact or args.gallery is not None:
+        print("vmci evaluate: --sweep runs --method vmci or mci, without --compare-exact or --gallery",
+              file=sys.stderr)
+        return 2
+    grid = parse_sweep(args.sweep)
+    # Every point is checked before the first runs: a bad value late in the grid must not cost the ones before.
+    points = {i: msgspec.convert({**base, **overrides}, SegmenterParams) for i, overrides in enumerate(grid)}
+
+    def evaluate(overrides: dict[str, object]) -> dict:
+        params = points[grid.index(overrides)]
+        return evaluate_demos(args.demos, args.method, online=not args.offline,
+                              protocol=dataclasses.replace(protocol, params=params))
+
+    def progress(i: int, total: int, overrides: dict[str, object], point: dict) -> None:
+        print(f"[{i}/{total}] {overrides}: {args.select} {point['all']:.3f}", file=sys.stderr, flush=True)
+
+    return _write(args, {"sweep": run_sweep(grid, evaluate, args.select, progress)}, _format_sweep)
+
+
+def _format_sweep(result: dict) -> str:
+    sweep = result["sweep"]
+    lines = [f"{point['params']}: {sweep['select']} {point['all']:.3f} "
+             + " ".join(f"{s} {v:.3f}" for s, v in point["subjects"].items()) for point in sweep["grid"]]
+    lines.append(f"best on all: {sweep['best']} ({sweep['best_score']:.3f})")
+    lines += [f"held out {s}: chosen {e['chosen']} on the others ({e['others']:.3f}), {e['held_out']:.3f} on {s}"
+              for s, e in sweep["leave_one_subject_out"].items()]
+    return "\n".join(lines)
+
+
 def main(args: argparse.Namespace) -> int:
     if args.live:
         from vmci_services.programs.evaluator import main_live
@@ -143,6 +181,8 @@ def main(args: argparse.Namespace) -> int:
                               probs_iterations=args.probs_iterations)
         if args.table:
             return _table(args, protocol, batch)
+        if args.sweep:
+            return _sweep(args, protocol, {**flags, **parse_params(args.param)})
         report = evaluate_demos(args.demos, args.method, online=not args.offline,
                                 protocol=protocol, progress=_progress,
                                 compare_exact=args.compare_exact, gallery=gallery, batch=batch, log=_log)

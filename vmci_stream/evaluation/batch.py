@@ -22,7 +22,13 @@ import numpy as np
 
 from vmci_stream.batch_baselines.bparhmm import BetaProcessARHMM
 from vmci_stream.batch_baselines.probs import CandidateSeries, ProbabilisticSegmentation
-from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol, demos_report, score_change_points
+from vmci_stream.evaluation.report import (
+    DemoResult,
+    EvaluationProtocol,
+    demos_report,
+    score_change_points,
+    subject_of,
+)
 from vmci_stream.evaluation.scoring import ground_truth_indices
 from vmci_stream.io.labels import labels_path_for, read_labels
 from vmci_stream.io.qtm_tsv import read_tsv
@@ -69,11 +75,6 @@ def _read_demo(tsv_path: Path, protocol: EvaluationProtocol) -> _Demo:
     inputs = reference_inputs(time_s, hand, with_speed=False)
     truth = ground_truth_indices(labels, int(recording.frame_numbers[0]), factor)
     return _Demo(tsv_path.stem, time_s, inputs.position, paper_speed(time_s, hand), truth)
-
-
-def subject_of(name: str) -> str:
-    """``subject1_run3`` -> ``subject1``: the demonstrations ProbS learns one library from."""
-    return name.split("_", 1)[0]
 
 
 def _result(demo: _Demo, change_points: list[int], protocol: EvaluationProtocol, seconds: float) -> DemoResult:

@@ -162,6 +162,29 @@ def summary(scores: Sequence[Score | DemoScore], f1_at_delay: Sequence[Mapping[s
     }
 
 
+def subject_of(name: str) -> str:
+    """``subject1_run3`` -> ``subject1``: a subject's demonstrations (the library ProbS learns, a report's rows).
+
+    Examples
+    --------
+    >>> subject_of("subject2_run5"), subject_of("take")
+    ('subject2', 'take')
+    """
+    return name.split("_", 1)[0]
+
+
+def by_subject(results: Sequence[DemoResult]) -> dict[str, dict]:
+    """Each subject's demonstrations summarised alone (``subjects`` in a report of several subjects): a default
+    chosen on all demonstrations must hold for each person, not on average over people."""
+    subjects: dict[str, list[DemoResult]] = {}
+    for result in results:
+        subjects.setdefault(subject_of(result.name), []).append(result)
+    return {subject: {"demos": len(group), **{key: value for key, value in summary(
+        [r.score for r in group], [r.f1_at_delay for r in group], [r.f1_at_deadline for r in group],
+        [d for r in group for d in r.label_delays_s]).items() if key != "f1_at_delay"}}
+        for subject, group in sorted(subjects.items())} if len(subjects) > 1 else {}
+
+
 def _mean_by_key(mappings: Sequence[Mapping[str, float]]) -> dict[str, float]:
     return {key: float(np.mean([mapping[key] for mapping in mappings])) for key in mappings[0]} if mappings else {}
 
@@ -174,6 +197,7 @@ def demos_report(method: str, online: bool, protocol: EvaluationProtocol, result
     (``time.perf_counter()``)."""
     sums = summary([r.score for r in results], [r.f1_at_delay for r in results], [r.f1_at_deadline for r in results],
                    [d for r in results for d in r.label_delays_s])
+    subjects = by_subject(results)
     return {
         "method": method,
         "online": online,
@@ -188,6 +212,7 @@ def demos_report(method: str, online: bool, protocol: EvaluationProtocol, result
         "f1_at_delay": sums["f1_at_delay"],
         "f1_at_deadline": sums["f1_at_deadline"],
         "label_delay_s": sums["label_delay_s"],
+        **({"subjects": subjects} if subjects else {}),
         **(extra or {}),
         "seconds": time.perf_counter() - started,
     }
