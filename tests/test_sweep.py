@@ -51,5 +51,12 @@ def test_evaluate_sweep_on_real_demonstrations(dataset_dir, tmp_path, capsys) ->
     # the points differ: the grid's values reached the segmenter
     assert len({json.dumps(point["label_delay_s"]) + str(point["mean_f1"]) for point in sweep["grid"]}) == 2
     capsys.readouterr()
-    assert vmci(["evaluate", *demos, "--sweep", "bridge_gap_s=0.25,-1"]) == 2
-    assert "bridge_gap_s" in capsys.readouterr().err
+    assert vmci(["evaluate", *demos, "--sweep", "bridge_gap_s=-1,-2"]) == 2
+    assert "no valid combination" in capsys.readouterr().err
+    # A combination the rules between settings refuse is skipped, named, and the others run.
+    assert vmci(["evaluate", demos[0], "--sweep", "decision_lag_s=0.25,0.3", "--sweep", "min_segment_s=0.3",
+                 "--json", str(out)]) == 0
+    sweep = json.loads(out.read_text())["sweep"]
+    assert [point["params"] for point in sweep["grid"]] == [{"decision_lag_s": 0.3, "min_segment_s": 0.3}]
+    assert [entry["params"] for entry in sweep["skipped"]] == [{"decision_lag_s": 0.25, "min_segment_s": 0.3}]
+    assert "decision_lag" in capsys.readouterr().err

@@ -130,9 +130,19 @@ def _sweep(args: argparse.Namespace, protocol: EvaluationProtocol, base: dict[st
         print("vmci evaluate: --sweep runs --method vmci or mci, without --compare-exact or --gallery",
               file=sys.stderr)
         return 2
-    grid = parse_sweep(args.sweep)
     # Every point is checked before the first runs: a bad value late in the grid must not cost the ones before.
-    points = {i: msgspec.convert({**base, **overrides}, SegmenterParams) for i, overrides in enumerate(grid)}
+    # A combination the rules between settings refuse (a decision lag below the shortest segment) is skipped.
+    grid, points, skipped = [], [], []
+    for overrides in parse_sweep(args.sweep):
+        try:
+            points.append(msgspec.convert({**base, **overrides}, SegmenterParams))
+            grid.append(overrides)
+        except msgspec.ValidationError as error:
+            skipped.append({"params": overrides, "reason": str(error)})
+            print(f"vmci evaluate: --sweep skips {overrides}: {error}", file=sys.stderr)
+    if not grid:
+        print("vmci evaluate: --sweep has no valid combination", file=sys.stderr)
+        return 2
 
     def evaluate(overrides: dict[str, object]) -> dict:
         params = points[grid.index(overrides)]
@@ -142,7 +152,8 @@ def _sweep(args: argparse.Namespace, protocol: EvaluationProtocol, base: dict[st
     def progress(i: int, total: int, overrides: dict[str, object], point: dict) -> None:
         print(f"[{i}/{total}] {overrides}: {args.select} {point['all']:.3f}", file=sys.stderr, flush=True)
 
-    return _write(args, {"sweep": run_sweep(grid, evaluate, args.select, progress)}, _format_sweep)
+    return _write(args, {"sweep": {**run_sweep(grid, evaluate, args.select, progress), "skipped": skipped}},
+                  _format_sweep)
 
 
 def _format_sweep(result: dict) -> str:
