@@ -61,7 +61,10 @@ def test_engine_respects_the_particle_budget():
 
 
 def test_long_idle_forces_change_points_and_stays_finite():
-    segmenter = StreamSegmenter(SegmenterParams(max_segment_s=3.0), source_rate_hz=20)
+    # Segments of at least 0.3 s: with the default 0.15 s the MAP cuts a minute of rest tremor before any
+    # segment reaches max_segment_s, and forcing is what this checks.
+    params = SegmenterParams(max_segment_s=3.0, min_segment_s=0.3, decision_lag_s=0.3)
+    segmenter = StreamSegmenter(params, source_rate_hz=20)
     rng = np.random.default_rng(0)
     events = []
     for k in range(20 * 60):  # a minute of a hand at rest

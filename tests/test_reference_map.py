@@ -16,7 +16,7 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
 from vmci_stream.model.engine import VmciSegmenter
 from vmci_stream.model.evidence import speed_basis_table
 from vmci_stream.model.reference import ReferenceInputs, reference_inputs, reference_settings
-from vmci_stream.params import PAPER_PEAKS
+from vmci_stream.params import DEFAULT_ENGINE, PAPER_PEAKS
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import SegmenterParams, segment
 
@@ -63,11 +63,11 @@ CONFIGURATIONS = {
     # The paper's model (the reference mode): RBF bells, AR(1) in the given coordinates, segments of any length.
     "paper": dict(speed=True, speed_profile="rbf", position_frame="origin", min_segment_samples=1, hazard=None),
     # The product's model (SegmenterParams' defaults at 20 Hz): minimum-jerk bells, goal-centred AR(1),
-    # segments of at least 0.3 s with a 2 s mean.
-    "product": dict(speed=True, speed_profile="minimum_jerk", position_frame="goal", min_segment_samples=6,
-                    hazard=1 / 40),
-    "product, MCI": dict(speed=False, speed_profile="minimum_jerk", position_frame="goal", min_segment_samples=6,
-                         hazard=1 / 40),
+    # segments of at least 0.15 s with a 2 s mean.
+    "product": dict(speed=True, speed_profile="minimum_jerk", position_frame="goal",
+                    min_segment_samples=DEFAULT_ENGINE.min_segment_samples, hazard=DEFAULT_ENGINE.hazard),
+    "product, MCI": dict(speed=False, speed_profile="minimum_jerk", position_frame="goal",
+                         min_segment_samples=DEFAULT_ENGINE.min_segment_samples, hazard=DEFAULT_ENGINE.hazard),
 }
 
 

@@ -15,7 +15,7 @@ Examples
 >>> params = SegmenterParams(max_segment_s=3.0)
 >>> engine = params.engine()
 >>> engine.max_segment_samples, engine.decision_lag, engine.speed_profile
-(60, 6, 'minimum_jerk')
+(60, 4, 'minimum_jerk')
 >>> SegmenterParams(min_segment_s=0.5, decision_lag_s=0.3)  # doctest: +ELLIPSIS
 Traceback (most recent call last):
 ...
@@ -145,7 +145,7 @@ class SegmenterParams(ValidatedStruct, frozen=True):
     max_segment_s: Annotated[float, Meta(gt=0, le=60, description="L_max: longest segment, also the settling "
                                                                   "horizon")] = 10.0
     min_segment_s: Annotated[float, Meta(ge=0, description="shortest segment the MAP may choose (a reach lasts "
-                                                           "longer)")] = 0.3
+                                                           "longer)")] = 0.15
     priors: Annotated[Literal["physical", "warmup"], Meta(
         description="normalisation and priors: physical units from the first sample, or fixed from a buffered warm-up"
     )] = "physical"
@@ -169,8 +169,8 @@ class SegmenterParams(ValidatedStruct, frozen=True):
     )] = "goal"
     decision_lag_s: Annotated[float, Meta(
         gt=0, description="every change point is decided this long after it (None: when all hypotheses agree)"
-    )] | None = 0.3
-    decision_epsilon: DecisionEpsilon = 0.1
+    )] | None = 0.2
+    decision_epsilon: DecisionEpsilon = 0.3
     decision_reach_s: Annotated[float, Meta(
         ge=0, description="change points this near each other are one boundary when weighing agreement"
     )] = 0.15

@@ -10,10 +10,15 @@ confirms (by a final event near it) or retracts it.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from vmci_stream.events import ChangePoint
 from vmci_stream.model.backpointers import BackPointerWindow
+
+RECENT_FINALS = 16
+"""Final events kept to confirm announcements by (bounded: the few since the oldest unresolved one)."""
 
 
 class ChangePointReadout:
@@ -54,27 +59,32 @@ class ChangePointReadout:
         self.bells = bells
         self.tentative = tentative
         self.tentative_hold = tentative_hold
-        self.last_final = 0  # the newest final change point as inferred
         # A final change point waiting for the length-1 merge; the stream start (0) is held
         # too, so that a first segment of length 1 moves the start rather than adding a boundary.
         self._held: int | None = 0 if self.min_len == 1 else None
         self.start = 0
         self._anchor = (0, 0)  # the newest reported final change point's inferred cluster [low, high] ...
         self._reported_final = 0  # ... and where it was reported (after refinement)
-        self._announced: list[int] = []  # tentative change points neither confirmed nor retracted yet
+        # Tentative change points neither confirmed nor retracted yet: where inferred, and the event announcing
+        # it, whose reported sample a retraction repeats (refined again later, it could land elsewhere).
+        self._announced: list[tuple[int, ChangePoint]] = []
+        # The newest final events' reported samples: what confirms an announcement. Announcements are resolved
+        # once the decided horizon passes them, so only the last few finals can be near one.
+        # A ring allocated whole: the state is all there from the first sample (far-off samples until filled).
+        self._recent_finals = np.full(RECENT_FINALS, -(1 << 40), dtype=np.int64)
+        self._finals_written = 0
         self._candidate = 0
         self._candidate_steps = 0
 
     @property
     def state_bytes(self) -> int:
-        return 8 * (len(self._announced) + 10)
+        return 8 * (len(self._announced) * 12 + 10) + self._recent_finals.nbytes
 
     def finals(self, change_points: list[int], *, now: int, forced: bool, reach: int = 0) -> list[ChangePoint]:
         """Events for change points that became final, oldest first; ``reach``: the decision treated every
         change point within that many samples of the newest one as the same boundary."""
         emitted: list[ChangePoint] = []
         for c in change_points:
-            self.last_final = c
             if self.min_len > 1:
                 emitted.append(self._change_point(c, "final", forced, now, reach))
                 continue
@@ -102,25 +112,23 @@ class ChangePointReadout:
         else:
             self._candidate, self._candidate_steps = newest, 1
         if (self._candidate_steps == self.tentative_hold and newest > floor
-                and not any(abs(newest - a) <= reach for a in self._announced)):
-            emitted.append(self._change_point(newest, "tentative", False, now, 0))
-            self._announced.append(newest)
+                and not any(abs(newest - a) <= reach for a, _ in self._announced)):
+            announced = self._change_point(newest, "tentative", False, now, 0)
+            emitted.append(announced)
+            self._announced.append((newest, announced))
         return emitted
 
     def resolve(self, floor: int, *, now: int, everything: bool = False) -> list[ChangePoint]:
         """Retract each tentative change point the decided horizon has passed without a final one near it."""
         reach = self.min_len
-        settled = [a for a in self._announced if everything or a + reach <= floor]
+        settled = [(a, event) for a, event in self._announced if everything or a + reach <= floor]
         if not settled:
             return []
-        self._announced = [a for a in self._announced if a not in settled]
-        finals = set()
-        c = self.last_final
-        while c > 0 and c >= settled[0] - reach:
-            finals.add(c)
-            c = self._bp.start_of(c)
-        return [self._change_point(a, "retracted", False, now, 0) for a in settled
-                if not any(abs(f - a) <= reach for f in finals)]
+        self._announced = [entry for entry in self._announced if entry not in settled]
+        # Confirmed or not as a user sees it: by the reported samples of the final events, both refined.
+        emitted_at_s = float(self._bp.time_s[(now - 1) % self._bp.window])
+        return [dataclasses.replace(event, status="retracted", emitted_at_s=emitted_at_s) for _, event in settled
+                if not bool((np.abs(self._recent_finals - event.sample_index) <= reach).any())]
 
     def _refined(self, c: int, floor: int, now: int) -> int:
         """The slowest sample within ``refine_samples`` of c that is after ``floor`` and still buffered."""
@@ -145,6 +153,8 @@ class ChangePointReadout:
         reported = self._refined(c, reported_start, now)
         if status == "final":
             self._anchor, self._reported_final = (c - reach, c + reach), reported
+            self._recent_finals[self._finals_written % RECENT_FINALS] = reported
+            self._finals_written += 1
         model = int(bp.model[c % bp.window])
         return ChangePoint(
             status=status,  # type: ignore[arg-type]
