@@ -16,7 +16,7 @@ import logging
 import sys
 
 from vmci_services.transport.session_errors import SessionStartError
-from vmci_stream.errors import InputError
+from vmci_stream.errors import InputError, MissingExtraError
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("vmci_services.commands.simulate", "write labelled synthetic demonstrations (QTM TSV + label JSON)"),
@@ -87,7 +87,11 @@ def main(argv: list[str] | None = None) -> int:
     name = argv[0]
     if name in WITHOUT_PYTHON_SSL:
         sys.modules.setdefault("ssl", None)  # type: ignore[arg-type]
-    module = importlib.import_module(COMMANDS[name][0])
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+    except MissingExtraError as error:  # an extra the command needs (plots, baselines) is not installed
+        print(f"vmci {name}: {error}", file=sys.stderr)
+        return 2
     parser = argparse.ArgumentParser(prog=f"vmci {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
     parser.add_argument("--log-level", choices=LOG_LEVELS, default=getattr(module, "LOG_LEVEL", "info"),
@@ -99,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     except SessionStartError as error:
         print(f"vmci {name}: {error}", file=sys.stderr)
         return error.exit_code
-    except InputError as error:  # bad input that a command did not catch itself still gets the conventions
+    except (InputError, MissingExtraError) as error:  # what a command did not catch itself gets the conventions
         print(f"vmci {name}: {error}", file=sys.stderr)
         return 2
 

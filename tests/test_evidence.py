@@ -40,7 +40,7 @@ def test_evidences_match_the_reference(cases, demo):
         j, t, q = case["j"], case["t"], case["q"]
         H, Y = _design(position, j, t)
         log_p, beta = reference_log_evidence(position_prior, H.T @ H, H.T @ Y, Y.T @ Y, np.array(t - j))
-        # The README's tolerance: 1e-6 absolute for the ill-conditioned position model.
+        # 1e-6 absolute: the tolerance of the ill-conditioned position model.
         assert abs(float(log_p) - case["exact_log_evidence_position"]) < 1e-6
         assert np.allclose(beta, case["beta_position"], atol=1e-9, rtol=1e-9)
         Hv = rbf_design(x[j:t], q)

@@ -139,7 +139,7 @@ def test_a_rig_flooding_engine_steps_costs_the_good_rig_nothing(flood_s: float) 
     """``vmci drill --attack rig-flood``: a rig with valid credentials sends 64-frame payloads at a claimed 20 Hz
     as fast as it can. The good rig's events are the offline path's, none of its frames is lost, and the
     flooder's frames beyond the lead are refused before the engine. Its latency and CPU limits are for a quiet
-    machine (the report's verdict, the README's runs); under the rest of the suite the test holds the
+    machine (the report's verdict, docs/reliability.md's runs); under the rest of the suite the test holds the
     structure: the flood's frames were almost all refused, so the service did not segment them."""
     seconds = 25 if flood_s < 5 else 32
     done = subprocess.run([*VMCI, "drill", "--attack", "rig-flood", "--seconds", str(seconds), "--flood-seconds",

@@ -250,7 +250,7 @@ async def test_takes_from_senders_offering_shared_memory_leave_no_segment_mapped
 
 def test_the_drill_runs_end_to_end_and_its_big_payloads_are_refused_by_size() -> None:
     """``vmci drill`` at its shortest: every attack at once, the good rig's events those of the offline path.
-    Its RSS and CPU limits are for a quiet machine (the README's runs); under the rest of the suite the
+    Its RSS and CPU limits are for a quiet machine (docs/benchmarks.md's runs); under the rest of the suite the
     test holds the service's peak RSS growth to 256 MiB, which the big payloads broke by far before they
     were refused by their length (+521 MB)."""
     done = subprocess.run([*VMCI, "drill", "--seconds", "20", "--json"], capture_output=True, text=True, timeout=120)

@@ -109,7 +109,7 @@ def test_the_plain_recursion_reproduces_the_published_exact_map(unfiltered: list
     T = demo["T"]
     # The published implementation leaves out the last sample: its trace is the first T steps.
     for t, step in enumerate(steps[:T]):
-        # The README's tolerance of the ill-conditioned position evidence.
+        # 1e-6 absolute: the tolerance of the ill-conditioned position evidence.
         assert abs(step.log_map - demo["log_map"][t]) < 1e-6, t
         if t:
             assert (step.start, step.model + 1) == (demo["argmax_j"][t], demo["argmax_q"][t]), t

@@ -126,6 +126,8 @@ def main(args: argparse.Namespace) -> int:
     if args.reuse and not args.table:
         print("vmci evaluate: --reuse needs --table", file=sys.stderr)
         return 2
+    if args.traces is not None:  # where matplotlib is absent, say so now rather than after the sweeps
+        import vmci_stream.evaluation.plot  # noqa: F401
     try:
         # What constructing one does (ValidatedStruct): convert checks every field, --param's JSON values too.
         flags = {"particles": args.particles or None, "seed": args.seed, "rate_hz": args.rate,

@@ -43,9 +43,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import gammaln, multigammaln
 
-from vmci_stream.errors import InputError
+from vmci_stream.errors import InputError, MissingExtraError
+
+try:
+    from scipy.special import gammaln, multigammaln
+except ModuleNotFoundError as missing:  # scipy is the baselines extra: a plain install serves without it
+    raise MissingExtraError("scipy", "baselines", "the batch baselines (BP-AR-HMM)") from missing
 
 ProgressCallback = Callable[[int, int, np.ndarray], None]
 """``progress(iteration, iterations, log_probability_per_chain)``, called every ``progress_every`` sweeps."""

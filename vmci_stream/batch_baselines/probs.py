@@ -36,9 +36,13 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from scipy.special import logsumexp
 
-from vmci_stream.errors import InputError
+from vmci_stream.errors import InputError, MissingExtraError
+
+try:
+    from scipy.special import logsumexp
+except ModuleNotFoundError as missing:  # scipy is the baselines extra: a plain install serves without it
+    raise MissingExtraError("scipy", "baselines", "the batch baselines (ProbS)") from missing
 
 ProgressCallback = Callable[[int, int, int, float], None]
 """``progress(restart, iteration, max_iterations, log_likelihood)`` after each EM iteration."""

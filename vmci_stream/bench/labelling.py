@@ -17,7 +17,7 @@ from vmci_stream.stream.pipeline import segment
 GALLERY_DEMOS = ("subject1_run1", "subject1_run2", "subject1_run3")
 CONFIGURATIONS: tuple[tuple[Distance, int, int], ...] = (("euclidean", 2, 1), ("euclidean", 2, 3),
                                                          ("euclidean", 16, 3), ("dtw", 16, 3))
-"""(distance, points, examples per class): the default first, then the others measured for the README."""
+"""(distance, points, examples per class): the default first, then the others measured in docs/benchmarks.md."""
 REPEATS = 20
 """Each event is named this many times, its time the median: one call takes microseconds, below what a
 single clock reading on a shared VM resolves reliably."""

@@ -16,12 +16,10 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
-from vmci_stream.batch_baselines.bparhmm import BetaProcessARHMM
-from vmci_stream.batch_baselines.probs import CandidateSeries, ProbabilisticSegmentation
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol, demos_report, score_change_points
 from vmci_stream.evaluation.scoring import ground_truth_indices
 from vmci_stream.io.labels import labels_path_for, read_labels
@@ -30,6 +28,9 @@ from vmci_stream.model.baselines import local_minima
 from vmci_stream.model.reference import paper_speed, reference_inputs
 from vmci_stream.segmenters import BatchSegmentation, BatchSegmenter
 from vmci_stream.stream.signal import decimation_factor
+
+if TYPE_CHECKING:
+    from vmci_stream.batch_baselines.probs import ProbabilisticSegmentation
 
 BATCH_METHODS = ("bparhmm", "probs")
 
@@ -116,6 +117,10 @@ def evaluate_batch_demos(
     """
     if method not in BATCH_METHODS:
         raise ValueError(f"not a batch method: {method!r} (one of {', '.join(BATCH_METHODS)})")
+    # Imported here: the baselines need scipy (the baselines extra), which vmci's own methods never do.
+    from vmci_stream.batch_baselines.bparhmm import BetaProcessARHMM
+    from vmci_stream.batch_baselines.probs import CandidateSeries
+
     started = time.perf_counter()
     demos = [_read_demo(Path(path), protocol) for path in tsv_paths]
     say = log or (lambda line: None)
@@ -161,6 +166,7 @@ def evaluate_batch_demos(
 
 def _probs(settings: BatchSettings, subject: str, say: Callable[[str], None]) -> ProbabilisticSegmentation:
     """ProbS for one subject's demonstrations, saying how its EM goes."""
+    from vmci_stream.batch_baselines.probs import ProbabilisticSegmentation
 
     def iterations(restart: int, done: int, total: int, log_likelihood: float) -> None:
         if done % 10 == 0 or done == 1:

@@ -12,13 +12,19 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from numpy.typing import ArrayLike
+
+from vmci_stream.errors import MissingExtraError
+
+try:
+    import matplotlib
+except ModuleNotFoundError as missing:  # matplotlib is the plots extra: a plain install serves without it
+    raise MissingExtraError("matplotlib", "plots", "the figures") from missing
 
 matplotlib.use("Agg")  # files only: no display, no GUI toolkit
 
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from numpy.typing import ArrayLike  # noqa: E402
 
 
 def hand_speed(time_s: np.ndarray, position_mm: np.ndarray, span_s: float = 0.05) -> np.ndarray:

@@ -6,7 +6,7 @@ import numpy as np
 
 DEFAULT_POINTS = 2
 """Points per resampled trajectory. Two is the start (the origin) and the end: the displacement to the
-movement's goal; chosen by measurement against 16 (README, "Naming building blocks")."""
+movement's goal; chosen by measurement against 16 (docs/benchmarks.md, "Naming building blocks")."""
 
 
 def trajectory_features(positions_mm: np.ndarray, points: int = DEFAULT_POINTS) -> np.ndarray:
