@@ -2,7 +2,7 @@
 
 ``constraints-floors.txt`` pins each floor of pyproject.toml (its ``>=`` bound);
 the first test keeps the two in step, the second installs the project with
-those pins into a fresh venv (the README's install command, constrained) and
+those pins into a fresh venv (the README's test command's install, constrained) and
 runs the suite there. A feature used from a newer release than the floor
 (``Writer.flush`` of mcap 1.5, ``Timestamp.get_time_as_ntp64`` of
 eclipse-zenoh 1.7) fails it.
@@ -24,7 +24,7 @@ FLOOR_TESTS = [f"tests/{name}.py" for name in (
     "test_messages",          # msgspec, hypothesis: the wire messages and their schemas
     "test_recording",         # mcap, zstandard: writing, flushing, CRC-checked reading
     "test_services",          # eclipse-zenoh, pytest-asyncio: the services over loopback
-    "test_demo",              # all of them end to end, matplotlib's figures included
+    "test_demo",              # all of them end to end, matplotlib's figures included (the plots extra)
     "test_evidence",          # numpy, scipy: the model's maths against the reference
     "test_qualisys_bridge",   # qtm-rt against the emulator
     "test_live_evaluation",
@@ -36,13 +36,16 @@ REQUIREMENT = re.compile(r"^([A-Za-z0-9_.-]+)\s*>=\s*([0-9][0-9.]*)")
 
 
 def pyproject_floors() -> dict[str, str]:
-    """Distribution name -> its ``>=`` bound, for the dependencies and the test extra."""
+    """Distribution name -> its ``>=`` bound, for the dependencies and every extra (one floor per name: an
+    extra that names a dependency another names too gives it the same floor)."""
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
-    floors = {}
-    for requirement in [*project["dependencies"], *project["optional-dependencies"]["test"]]:
+    floors: dict[str, str] = {}
+    extras = [requirement for group in project["optional-dependencies"].values() for requirement in group]
+    for requirement in [*project["dependencies"], *extras]:
         match = REQUIREMENT.match(requirement)
         assert match, f"{requirement!r} has no >= floor: every dependency names the lowest version it works with"
-        floors[match.group(1).lower()] = match.group(2)
+        name, floor = match.group(1).lower(), match.group(2)
+        assert floors.setdefault(name, floor) == floor, f"{name}: two floors in pyproject.toml, {floors[name]} and {floor}"
     return floors
 
 

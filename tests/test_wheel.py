@@ -1,10 +1,13 @@
-"""The wheel works outside the checkout: built, installed into a fresh virtual environment, run from another
-folder, ``vmci`` finds its package data (the schemas, the embedded recording) and runs its demo."""
+"""The wheel works outside the checkout: built without a warning, installed into a fresh virtual environment,
+run from another folder, ``vmci`` finds its package data (the schemas, the embedded recording) and runs its
+demo; its metadata is what PyPI shows (an SPDX license, the short PyPI page, the extras)."""
 
 from __future__ import annotations
 
+import email
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -15,27 +18,43 @@ from pathlib import Path
 from conftest import REPO
 
 
-def run(command: list[str], cwd: Path, timeout: float) -> subprocess.CompletedProcess[str]:
-    environment = {key: value for key, value in os.environ.items() if key not in ("PYTHONPATH", "VIRTUAL_ENV")}
+def run(command: list[str], cwd: Path, timeout: float, drop: tuple[str, ...] = ()) -> subprocess.CompletedProcess[str]:
+    environment = {key: value for key, value in os.environ.items()
+                   if key not in ("PYTHONPATH", "VIRTUAL_ENV", *drop)}
     return subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=environment,
                           check=False)
 
 
-def test_a_wheel_in_a_fresh_venv_runs_its_demo_from_another_folder(tmp_path: Path) -> None:
+def test_a_wheel_built_without_a_warning_runs_its_demo_in_a_fresh_venv_from_another_folder(tmp_path: Path) -> None:
     # Built from a copy of what the wheel is made of, so the build leaves nothing in the checkout.
     source = tmp_path / "source"
     ignore = shutil.ignore_patterns("__pycache__", "*.egg-info")
     for folder in ("vmci_stream", "services"):
         shutil.copytree(REPO / folder, source / folder, ignore=ignore)
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "LICENSE", "docs/pypi.md"):
+        (source / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(REPO / name, source / name)
-    built = run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
-                 "-w", str(tmp_path / "dist"), str(source)], tmp_path, 300)
+    # -v shows what the build backend prints, its warnings included (as `python -m build` does). Without
+    # PYTHONDONTWRITEBYTECODE: setuptools warns that it skips byte-compiling where the environment forbids it.
+    built = run([sys.executable, "-m", "pip", "wheel", "-v", "--no-deps", "--no-build-isolation", "--no-index",
+                 "-w", str(tmp_path / "dist"), str(source)], tmp_path, 300, drop=("PYTHONDONTWRITEBYTECODE",))
     assert built.returncode == 0, built.stdout + built.stderr
+    warnings = [line.strip() for line in (built.stdout + built.stderr).splitlines() if re.search("warn", line, re.I)]
+    assert not warnings, warnings
     (wheel,) = (tmp_path / "dist").glob("vmci_stream-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert "vmci_stream/io/recordings/default.mcap" in names
     assert "vmci_stream/wire/json_schemas/frame.schema.json" in names
+
+    (metadata_name,) = [name for name in names if name.endswith(".dist-info/METADATA")]
+    metadata = email.message_from_bytes(zipfile.ZipFile(wheel).read(metadata_name))
+    assert metadata["License-Expression"] == "BSD-3-Clause" and metadata.get_all("License-File") == ["LICENSE"]
+    assert metadata_name.replace("METADATA", "licenses/LICENSE") in names
+    assert metadata["Description-Content-Type"] == "text/markdown"
+    assert metadata.get_payload().strip() == (REPO / "docs" / "pypi.md").read_text(encoding="utf-8").strip()
+    # A plain install pulls neither matplotlib nor scipy: they come with an extra only.
+    unconditional = [r for r in metadata.get_all("Requires-Dist") if "extra ==" not in r]
+    assert not [r for r in unconditional if r.startswith(("matplotlib", "scipy"))], unconditional
 
     # A fresh venv; the dependencies come from this one's site-packages (a path line, not its .pth files, so
     # the checkout's editable install stays out of it): only the wheel is installed.
