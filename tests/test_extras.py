@@ -42,7 +42,8 @@ def test_the_plain_install_pulls_neither_matplotlib_nor_scipy() -> None:
     assert not names & {"matplotlib", "scipy"}, names
     extras = project["optional-dependencies"]
     assert extras["plots"] == ["matplotlib>=3.8"] and extras["baselines"] == ["scipy>=1.11"]
-    assert sorted(extras["all"]) == sorted({*extras["plots"], *extras["baselines"], *extras["foxglove"]})
+    union = {requirement for name, group in extras.items() if name not in ("all", "test") for requirement in group}
+    assert sorted(extras["all"]) == sorted(union), "the all extra is every other extra but test"
     assert set(extras["all"]) <= set(extras["test"]), "the test extra must pull everything the suite runs"
 
 
