@@ -49,7 +49,7 @@ from vmci_stream.errors import InputError, MissingExtraError
 try:
     from scipy.special import gammaln, multigammaln
 except ModuleNotFoundError as missing:  # scipy is the baselines extra: a plain install serves without it
-    raise MissingExtraError("scipy", "baselines", "the batch baselines (BP-AR-HMM)") from missing
+    raise MissingExtraError("scipy", "baselines", "the batch baselines") from missing
 
 ProgressCallback = Callable[[int, int, np.ndarray], None]
 """``progress(iteration, iterations, log_probability_per_chain)``, called every ``progress_every`` sweeps."""

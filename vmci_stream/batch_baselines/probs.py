@@ -42,7 +42,7 @@ from vmci_stream.errors import InputError, MissingExtraError
 try:
     from scipy.special import logsumexp
 except ModuleNotFoundError as missing:  # scipy is the baselines extra: a plain install serves without it
-    raise MissingExtraError("scipy", "baselines", "the batch baselines (ProbS)") from missing
+    raise MissingExtraError("scipy", "baselines", "the batch baselines") from missing
 
 ProgressCallback = Callable[[int, int, int, float], None]
 """``progress(restart, iteration, max_iterations, log_likelihood)`` after each EM iteration."""
