@@ -162,11 +162,6 @@ def test_empty_and_one_sample_streams_give_no_change_points():
         segment(np.arange(5.0), np.zeros((5, 2)), source_rate_hz=20)
 
 
-def test_rates_must_be_integer_multiples():
-    with pytest.raises(InputError, match="integer multiple"):
-        StreamSegmenter(source_rate_hz=50.0)
-
-
 def test_reference_mode_refuses_occluded_recordings():
     t = np.arange(30) / 60
     hand = np.column_stack([t, t, t])

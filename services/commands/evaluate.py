@@ -37,8 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="true-positive margin (default %(default)g s)")
     parser.add_argument("--window", type=float, default=_PROTOCOL.locmin_window_s, metavar="S",
                         help="locMin window (default %(default)g s)")
-    parser.add_argument("--hand-marker", default=_PROTOCOL.hand_marker,
-                        help="marker used as the hand (default '%(default)s')")
+    parser.add_argument("--hand-marker", default=_PROTOCOL.hand_marker, metavar="NAME",
+                        help="the marker segmented as the hand (default '%(default)s'); a name the files do not "
+                             "have is refused with the names they have")
+    parser.add_argument("--resample-to", type=float, metavar="HZ",
+                        help="resample each demonstration (and its labels) to this capture rate before segmenting "
+                             "it, e.g. 240 (an integer multiple of the segmentation rate) against 250 (none): what "
+                             "the signal path at a rate costs (the report's resampled_to_hz)")
     parser.add_argument("--particles", type=int, default=DEFAULT_PARAMS.particles,
                         help="particles N; 0 keeps all (exact MAP) (default %(default)s)")
     parser.add_argument("--seed", type=int, default=DEFAULT_PARAMS.seed)
@@ -136,14 +141,18 @@ def main(args: argparse.Namespace) -> int:
         batch = BatchSettings(seed=args.seed, bparhmm_iterations=args.bparhmm_iterations, chains=args.chains,
                               probs_iterations=args.probs_iterations)
         if args.table:
+            if args.resample_to is not None:
+                raise InputError("--resample-to is for one method's evaluation, not --table")
             return _table(args, protocol, batch)
         report = evaluate_demos(args.demos, args.method, online=not args.offline,
                                 protocol=protocol, progress=_progress,
-                                compare_exact=args.compare_exact, gallery=gallery, batch=batch, log=_log)
+                                compare_exact=args.compare_exact, gallery=gallery, batch=batch, log=_log,
+                                resample_to_hz=args.resample_to)
         if args.traces is not None:
             _plot_traces(args, report)
     except (InputError, KeyError, OSError, ValueError) as error:
-        print(f"vmci evaluate: {error}", file=sys.stderr)
+        # A KeyError's text is its argument quoted: the message alone reads as the others do.
+        print(f"vmci evaluate: {error.args[0] if isinstance(error, KeyError) else error}", file=sys.stderr)
         return 2
     return _write(args, report, format_table)
 

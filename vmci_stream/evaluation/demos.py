@@ -12,6 +12,7 @@ import msgspec
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings, evaluate_batch_demos
 from vmci_stream.evaluation.label_scores import label_report, overlapped_class
+from vmci_stream.evaluation.resampled import resample_labels, resample_recording
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol, demos_report, score_change_points
 from vmci_stream.evaluation.scoring import delay_summary, ground_truth_indices, inner
 from vmci_stream.events import ChangePoint
@@ -26,7 +27,7 @@ from vmci_stream.params import SegmenterParams
 from vmci_stream.segmenters import run_online
 from vmci_stream.stream.history import SampleHistory
 from vmci_stream.stream.pipeline import segment
-from vmci_stream.stream.signal import decimation_factor
+from vmci_stream.stream.signal import decimation_factor, nearest_frames, rate_ratio
 
 Method = Literal["vmci", "mci", "locmin", "bparhmm", "probs"]
 
@@ -46,19 +47,25 @@ def evaluate_demo(
     protocol: EvaluationProtocol = EvaluationProtocol(),
     compare_exact: bool = False,
     gallery: Gallery | None = None,
+    resample_to_hz: float | None = None,
 ) -> DemoResult:
     """Segment one demonstration (labels from ``<stem>_manually_segmented.json`` beside it) and score it.
 
     vMCI and MCI run with ``protocol.params``. ``compare_exact`` also runs the same preprocessing with
     the particle filter off, to tell whether the filter kept the exact MAP segmentation. With a
     ``gallery``, the building blocks are named as well (online vMCI or MCI only: it names what the
-    stream emits).
+    stream emits). With ``resample_to_hz``, the demonstration (its hand marker) and its labels are first
+    resampled to that capture rate (:mod:`vmci_stream.evaluation.resampled`).
     """
     _check_gallery_method(gallery, method, online)
     started = time.perf_counter()
     tsv_path = Path(tsv_path)
     recording = read_tsv(tsv_path)
     labels = read_labels(labels_path_for(tsv_path))
+    if resample_to_hz is not None:
+        captured_hz = recording.rate_hz
+        recording = resample_recording(recording, resample_to_hz, (protocol.hand_marker,))
+        labels = resample_labels(labels, captured_hz, resample_to_hz)
     hand = recording.marker(protocol.hand_marker)
     factor = decimation_factor(recording.rate_hz, protocol.rate_hz)
     truth = ground_truth_indices(labels, int(recording.frame_numbers[0]), factor)
@@ -68,7 +75,8 @@ def evaluate_demo(
     announced: list[ChangePoint] = []
     retracted = 0
     if method == "locmin":
-        times, positions = recording.time_s[::factor], hand[::factor]
+        picked = nearest_frames(rate_ratio(recording.rate_hz, protocol.rate_hz), len(recording.time_s))
+        times, positions = recording.time_s[picked], hand[picked]
         speed = paper_speed(times, positions)
         half = protocol.half_window(protocol.locmin_window_s)
         hits = run_online(LocalMinimumDetector(half), speed.tolist())
@@ -80,7 +88,7 @@ def evaluate_demo(
         params = params.replace(method=method)
         # Naming needs the segments' hand positions: the whole stream's are kept (the labeller itself
         # looks back no further than vmci serve's history holds).
-        keep = len(recording.time_s) // factor + 1 if gallery is not None else 0
+        keep = int(len(recording.time_s) // factor) + 1 if gallery is not None else 0
         result = segment(recording.time_s, hand, params, source_rate_hz=recording.rate_hz, reference=not online,
                          keep_samples=keep)
         samples = result.samples
@@ -157,13 +165,17 @@ def evaluate_demos(
     gallery: Gallery | None = None,
     batch: BatchSettings | None = None,
     log: Callable[[str], None] | None = None,
+    resample_to_hz: float | None = None,
 ) -> dict:
     """Evaluate several demonstrations; returns the report of ``vmci evaluate --json``.
 
     ``bparhmm`` and ``probs`` are batch methods (``evaluation.batch``), run with ``batch``'s settings;
-    ``log`` receives their progress lines.
+    ``log`` receives their progress lines. ``resample_to_hz`` resamples every demonstration to that capture
+    rate first (not the batch methods').
     """
     if method in ("bparhmm", "probs"):
+        if resample_to_hz is not None:
+            raise InputError(f"resampling the demonstrations is for the online methods, not {method}")
         _check_gallery_method(gallery, method, online)
         return evaluate_batch_demos(tsv_paths, method, settings=batch or BatchSettings(), protocol=protocol,
                                     progress=progress, log=log)
@@ -171,7 +183,7 @@ def evaluate_demos(
     results = []
     for i, path in enumerate(tsv_paths, start=1):
         result = evaluate_demo(path, method, online=online, protocol=protocol, compare_exact=compare_exact,
-                               gallery=gallery)
+                               gallery=gallery, resample_to_hz=resample_to_hz)
         results.append(result)
         if progress is not None:
             progress(i, len(tsv_paths), result)
@@ -179,6 +191,7 @@ def evaluate_demos(
     vmci_or_mci = method != "locmin"  # the methods that run with the segmenter parameters
     named = [r.labels for r in results if r.labels is not None]  # every result's, with a gallery
     extra = {
+        **({"resampled_to_hz": resample_to_hz} if resample_to_hz is not None else {}),
         **({"tentative": {
             "announced_true_positives": sum(len(r.tentative_delays_s) for r in results),
             "true_positives": sum(r.score.tp for r in results),

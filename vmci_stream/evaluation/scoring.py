@@ -2,7 +2,7 @@
 
 Ground truth: every labelled start and end frame, deduplicated and sorted,
 mapped to segmentation-rate samples as ``round(F / k) - round(F_0 / k)`` (k the
-decimation factor), last one minus 1. Sequence start and end are not scored.
+source frames per sample: 3 from 60 Hz, 12.5 from 250 Hz), last one minus 1. Sequence start and end are not scored.
 A detection within the tolerance of a true point is a true positive; pairs
 are matched greedily, nearest first, each point at most once.
 """
@@ -33,7 +33,7 @@ class Score:
     matches: tuple[tuple[int, int], ...]
 
 
-def ground_truth_indices(segments: Sequence[LabelSegment], first_frame: int, decimation: int) -> list[int]:
+def ground_truth_indices(segments: Sequence[LabelSegment], first_frame: int, decimation: float) -> list[int]:
     """True change points in segmentation-rate samples (including sequence start and end)."""
     frames = change_point_frames(list(segments))
     if not frames:

@@ -46,7 +46,7 @@ def class_of(label: str) -> str:
     return label.removesuffix(PART_SUFFIX)
 
 
-def labelled_spans(segments: Sequence[LabelSegment], first_frame: int, decimation: int) -> list[LabelledSpan]:
+def labelled_spans(segments: Sequence[LabelSegment], first_frame: int, decimation: float) -> list[LabelledSpan]:
     """The demonstration's labelled spans in time order, parts dropped where a whole label covers them.
 
     Frames map to samples as the paper protocol's ground truth does: ``round(F / k) - round(F_0 / k)``.
@@ -113,7 +113,7 @@ def read_labelled_demo(tsv_path: str | Path, hand_marker: str = HAND_MARKER,
     tsv_path = Path(tsv_path)
     recording = read_tsv(tsv_path)
     labels = read_labels(labels_path_for(tsv_path))
-    decimation = Downsampler(recording.rate_hz, rate_hz).factor
+    decimation = Downsampler(recording.rate_hz, rate_hz).frames_per_sample
     spans = labelled_spans(labels, int(recording.frame_numbers[0]), decimation)
     return LabelledDemo(tsv_path.stem, hand_samples(recording, hand_marker, rate_hz), spans)
 

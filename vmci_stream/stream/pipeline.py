@@ -38,7 +38,7 @@ from vmci_stream.model.reference import reference_inputs, reference_settings
 from vmci_stream.params import SegmenterParams
 from vmci_stream.segmenters import run_online
 from vmci_stream.stream.history import SampleHistory
-from vmci_stream.stream.signal import Downsampler
+from vmci_stream.stream.signal import Downsampler, nearest_frames, rate_ratio, sample_times
 
 CATCH_UP_SAMPLES_PER_FRAME = 2
 # A million kilometres: far beyond any rig, far below where squared sums overflow float64.
@@ -139,7 +139,8 @@ class StreamSegmenter:
     params
         Model and signal-path parameters.
     source_rate_hz
-        Frame rate of the source; an integer multiple of ``params.rate_hz``.
+        Frame rate of the source, at least ``params.rate_hz``; any ratio of the two (250 Hz to 20 Hz: a sample
+        every 12.5 frames, interpolated between the filtered frames around it; docs/design.md §4).
     keep_samples
         With a positive value, the newest that many segmentation-rate hand positions (filtered, in mm)
         are kept in :attr:`history`, for naming the building blocks that the change points close.
@@ -242,9 +243,7 @@ class StreamSegmenter:
                 emitted += self._bridge(self._last_valid, time_s, np.array(position), missing)
             elif self._last_valid is None and self._gap_started is not None:
                 # The stream began occluded: sample on the grid of its first frame, as its source groups frames.
-                skipped = int(round((time_s - self._gap_started) / self._frame_period))
-                self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample,
-                                                phase=skipped % self._downsampler.factor)
+                self._downsampler.skip(int(round((time_s - self._gap_started) / self._frame_period)))
             self._gap_started = None
             self._frame(time_s, position)
         if self._backlog:
@@ -282,8 +281,7 @@ class StreamSegmenter:
         # frame this samples (FrameBatcher), and after the gap it still does.
         self.restarts += 1
         emitted = self._end_engine()
-        phase = (self._downsampler.phase + missing) % self._downsampler.factor
-        self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample, phase=phase)
+        self._downsampler.skip(missing)
         self._normaliser._previous = None
         return emitted
 
@@ -295,7 +293,9 @@ class StreamSegmenter:
             self._samples += 1
             if self.history is not None:
                 self.history.append(sample)
-            self._backlog.extend(self._normaliser.push(time_s, sample))
+            lag = self._downsampler.lag_frames
+            # An instant between two frames (a rate that is no integer multiple) is stamped with its own time.
+            self._backlog.extend(self._normaliser.push(time_s - lag * self._frame_period if lag else time_s, sample))
 
     def _drain(self, now_s: float, limit: int | None) -> list[ChangePoint]:
         """Run backlogged samples through the engine; at most ``limit`` per frame, so that the
@@ -387,10 +387,10 @@ def segment(
         events = run_online(seg, ((float(t), p) for t, p in zip(time_s, hand_position_mm)))
         finals = [cp.sample_index for cp in events if cp.status == "final"]
         samples = seg.samples
-        times = time_s[:: seg._downsampler.factor][:samples]
+        times = sample_times(time_s, seg._downsampler.ratio, samples)
         return Segmentation([0, *finals, samples - 1], events, samples, times, seg.history)
-    factor = Downsampler(source_rate_hz, params.rate_hz, "pick").factor
-    times, hand = time_s[::factor], hand_position_mm[::factor]
+    picked = nearest_frames(rate_ratio(source_rate_hz, params.rate_hz), time_s.size)
+    times, hand = time_s[picked], hand_position_mm[picked]
     inputs = reference_inputs(times, hand, with_speed=params.method == "vmci")
     T = times.size
     engine = VmciSegmenter(inputs.priors, reference_settings(inputs.hazard, T, particles=params.particles,

@@ -3,12 +3,20 @@
 Every stage keeps its own bounded state, so frames can be pushed one at a time
 at the source rate (up to 500 Hz) and the output equals what the same stage
 gives on the whole recording at once.
+
+Any source rate at or above the segmentation rate is taken: the segmentation-rate
+samples are the instants ``m / rate_hz`` after the stream's first frame, which fall on
+frames when the ratio of the rates is an integer (500 Hz to 20 Hz: every 25th frame) and
+between two frames otherwise (250 Hz: every 12.5th). The ratio is kept as a fraction
+``p / q`` and the next instant as an integer count of ``1 / q`` frames, so that the grid
+never drifts however long the stream runs.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from fractions import Fraction
 
 import numpy as np
 
@@ -18,20 +26,69 @@ from vmci_stream.params import DownsampleMode
 MAX_SOURCE_RATE_HZ = 100_000.0
 """Ten times any motion-capture camera's frame rate; far above it the anti-aliasing filter's design degrades
 (its initial state is a singular system at 1e12 Hz), so such a rate is refused as corrupt input."""
+MAX_RATIO_DENOMINATOR = 1000
+"""The finest fraction of a frame the sampling instants are placed on: 29.97 Hz or 119.88 Hz are exact
+(119.88 / 20 = 2997 / 500), and any other ratio is within one part in a million of its fraction."""
+_INTEGER_TOLERANCE = 1e-6
+"""A ratio this close (relatively) to an integer is that integer: a clock's rounding (59.99999 Hz) keeps the
+frames the sampled ones."""
 
 
-def decimation_factor(source_rate_hz: float, target_rate_hz: float) -> int:
-    """Integer ratio of the two rates; other ratios are refused rather than resampled silently."""
-    if not (np.isfinite(source_rate_hz) and 0 < source_rate_hz <= MAX_SOURCE_RATE_HZ):
+def rate_ratio(source_rate_hz: float, target_rate_hz: float) -> Fraction:
+    """Source frames per segmentation-rate sample, as the fraction the sampling grid is counted in.
+
+    Examples
+    --------
+    >>> rate_ratio(500.0, 20.0), rate_ratio(250.0, 20.0), rate_ratio(119.88, 20.0)
+    (Fraction(25, 1), Fraction(25, 2), Fraction(2997, 500))
+    >>> rate_ratio(0.0, 20.0)
+    Traceback (most recent call last):
+    ...
+    vmci_stream.errors.InputError: source rate must be a positive number of Hz up to 100000, got 0
+    """
+    if not (math.isfinite(source_rate_hz) and 0 < source_rate_hz <= MAX_SOURCE_RATE_HZ):
         raise InputError(f"source rate must be a positive number of Hz up to {MAX_SOURCE_RATE_HZ:g}, "
-                         f"got {source_rate_hz}")
+                         f"got {source_rate_hz:g}")
+    if source_rate_hz < target_rate_hz:
+        raise InputError(f"source rate {source_rate_hz:g} Hz is below the segmentation rate {target_rate_hz:g} Hz: "
+                         "frames are downsampled, never invented")
     ratio = source_rate_hz / target_rate_hz
-    factor = int(round(ratio))
-    if factor < 1 or abs(ratio - factor) > 1e-6 * ratio:
-        raise InputError(
-            f"source rate {source_rate_hz:g} Hz is not an integer multiple of the segmentation rate {target_rate_hz:g} Hz"
-        )
-    return factor
+    if abs(ratio - round(ratio)) <= _INTEGER_TOLERANCE * ratio:
+        return Fraction(round(ratio))
+    return Fraction(ratio).limit_denominator(MAX_RATIO_DENOMINATOR)
+
+
+def decimation_factor(source_rate_hz: float, target_rate_hz: float) -> float:
+    """Source frames per segmentation-rate sample (3.0 from 60 Hz to 20 Hz, 12.5 from 250 Hz): the ``k`` of the
+    paper protocol's frame-to-sample map ``round(F / k) - round(F_0 / k)``."""
+    return float(rate_ratio(source_rate_hz, target_rate_hz))
+
+
+def sample_positions(ratio: Fraction, samples: int) -> np.ndarray:
+    """Where the first ``samples`` segmentation-rate samples fall, in source frames from the stream's first
+    (integers when the ratio is one)."""
+    return np.arange(samples) * ratio.numerator / ratio.denominator
+
+
+def sample_times(time_s: np.ndarray, ratio: Fraction, samples: int) -> np.ndarray:
+    """The times of the first ``samples`` samples of a recording of frames ``time_s`` without long gaps: the
+    frames' own times on an integer ratio, else interpolated between the two frames around each instant."""
+    if ratio.denominator == 1:
+        return time_s[:: ratio.numerator][:samples]
+    return np.interp(sample_positions(ratio, samples), np.arange(time_s.size), time_s)
+
+
+def nearest_frames(ratio: Fraction, frames: int) -> np.ndarray:
+    """Index of the frame nearest each sampling instant within ``frames`` frames (every ``k``-th frame on an
+    integer ratio): the paper protocol's plain decimation, at any rate.
+
+    >>> nearest_frames(Fraction(25, 2), 40).tolist()
+    [0, 12, 25, 37]
+    """
+    q, p = ratio.denominator, ratio.numerator
+    count = (frames - 1) * q // p + 1 if frames > 0 else 0
+    # The instant m p / q rounded half down to a frame, as Downsampler's pick mode chooses between two frames.
+    return (np.arange(count) * p + (q - 1) // 2) // q
 
 
 def butterworth_low_pass(cutoff_hz: float, rate_hz: float) -> tuple[float, float, float, float, float]:
@@ -66,14 +123,22 @@ def step_steady_state(b0: float, b1: float, b2: float, a1: float, a2: float) -> 
 
 
 class Downsampler:
-    """Anti-aliasing low-pass + decimation with state across frames, or plain decimation.
+    """Anti-aliasing low-pass + sampling at the segmentation rate with state across frames, or plain decimation.
 
     ``mode="filter"``: a causal 2nd-order Butterworth low-pass at 0.4 x the target
     rate (8 Hz for 20 Hz), one biquad in transposed direct form II (scipy's
-    ``sosfilt`` recurrence) whose state carries over from frame to frame, then
-    every ``factor``-th frame, starting with the first. ``mode="pick"`` keeps every
-    ``factor``-th frame unfiltered: the paper protocol's rows 0, 3, 6, ...
+    ``sosfilt`` recurrence) whose state carries over from frame to frame, then the
+    filtered signal at each sampling instant ``m / target`` after the first frame: the
+    frame's own value where the instant falls on a frame (every ``k``-th frame on an
+    integer ratio), else linear interpolation between the two filtered frames around it,
+    given when the later one arrives. The filter is the same at any ratio, so is the
+    anti-aliasing; the interpolation waits at most one frame and, after a low-pass at
+    0.4 x the target, changes what passes by less than 0.2 % at the cut-off from 125 Hz up.
+    ``mode="pick"`` keeps the frame nearest each instant unfiltered: on an integer ratio
+    the paper protocol's rows 0, 3, 6, ...
 
+    The state is the filter's two delay lines, the previous frame and an integer below
+    the ratio's numerator (where the next instant lies): bounded however long the stream.
     The biquad runs on Python floats: for one 3-D frame that is ~10x cheaper than a
     numpy/scipy call, and at 500 Hz per rig this is the cost of every frame.
 
@@ -82,35 +147,53 @@ class Downsampler:
     >>> down = Downsampler(60.0, 20.0, mode="pick")
     >>> [down.push((float(k), 0.0, 0.0)) is not None for k in range(4)]
     [True, False, False, True]
+    >>> down = Downsampler(50.0, 20.0)  # instants every 2.5 frames: 0, 2.5 (given by frame 3), 5
+    >>> [(k, down.lag_frames) for k in range(6) if down.push((1.0, 2.0, 3.0)) is not None]
+    [(0, 0.0), (3, 0.5), (5, 0.0)]
     """
 
-    def __init__(self, source_rate_hz: float, target_rate_hz: float, mode: DownsampleMode = "filter", *,
-                 phase: int = 0) -> None:
-        self.factor = decimation_factor(source_rate_hz, target_rate_hz)
-        if not (isinstance(phase, int) and 0 <= phase < self.factor):
-            raise ValueError(f"phase must be an integer in [0, {self.factor}), got {phase!r}")
+    def __init__(self, source_rate_hz: float, target_rate_hz: float, mode: DownsampleMode = "filter") -> None:
+        self.ratio = rate_ratio(source_rate_hz, target_rate_hz)
         if mode not in ("filter", "pick"):
             raise ValueError(f"downsample mode must be 'filter' or 'pick', got {mode!r}")
         self.mode = mode
-        self._filtered = mode == "filter" and self.factor > 1
+        self._p, self._q = self.ratio.numerator, self.ratio.denominator
+        self._filtered = mode == "filter" and self.ratio > 1
         if self._filtered:
             self._b0, self._b1, self._b2, self._a1, self._a2 = butterworth_low_pass(0.4 * target_rate_hz, source_rate_hz)
             self._zi = step_steady_state(self._b0, self._b1, self._b2, self._a1, self._a2)
         # The filter's two delay lines, one value per coordinate each; None before the first frame.
         self._z: tuple[list[float], list[float]] | None = None
-        self._phase = phase
+        self._previous: Sequence[float] | None = None
+        """The previous frame's (filtered) position: the earlier end of an instant between two frames."""
+        self._next = self._q
+        """Where the next sampling instant lies after the latest frame pushed, in 1/q frames: the first frame
+        (one frame after none) is sampled."""
+        self.lag_frames = 0.0
+        """How far the latest sample's instant lies before the frame that gave it, in frames (0 on a frame)."""
 
     @property
-    def phase(self) -> int:
-        """Where the next frame falls in the cycle of ``factor`` frames: 0 when it is sampled."""
-        return self._phase
+    def frames_per_sample(self) -> float:
+        return float(self.ratio)
 
     @property
     def state_bytes(self) -> int:
-        return 0 if self._z is None else 6 * 8
+        return 0 if self._previous is None else (9 if self._filtered else 3) * 8
+
+    def skip(self, frames: int) -> None:
+        """``frames`` frames the stream does not have (a long gap): the sampling grid moves on by them without a
+        sample, and the filter starts afresh at the next frame (the movement across the gap is unknown)."""
+        if frames < 0:
+            raise ValueError(f"cannot skip a negative number of frames: {frames}")
+        after = self._next - frames * self._q
+        if after <= 0:  # the instants within the gap are passed over
+            after += (-after // self._p + 1) * self._p
+        self._next = after
+        self._z = None
+        self._previous = None
 
     def push(self, hand_position: Sequence[float]) -> np.ndarray | None:
-        """One source frame in; the (filtered) position when a segmentation-rate sample is due, else None."""
+        """One source frame in; the (filtered) position when a segmentation-rate instant has come, else None."""
         out: Sequence[float] = hand_position
         if self._filtered:
             if self._z is None:
@@ -124,6 +207,22 @@ class Downsampler:
                 z2[c] = b2 * x - a2 * y
                 filtered.append(y)
             out = filtered
-        due = self._phase == 0
-        self._phase = (self._phase + 1) % self.factor
-        return np.array(out, dtype=np.float64) if due else None
+        previous = self._previous
+        self._previous = out
+        due = self._next - self._q  # the instant after this frame, in 1/q frames (<= 0: it has come)
+        if due > 0:
+            self._next = due
+            return None
+        self._next = due + self._p
+        if due == 0 or previous is None:
+            # On this frame, or just after a start: the filter started in steady state, as if the stream had
+            # stood still at this frame before it.
+            self.lag_frames = 0.0
+            return np.array(out, dtype=np.float64)
+        lag = -due / self._q
+        if not self._filtered:
+            # The nearer frame; half way, the earlier one.
+            self.lag_frames = 1.0 if lag >= 0.5 else 0.0
+            return np.array(previous if lag >= 0.5 else out, dtype=np.float64)
+        self.lag_frames = lag
+        return np.array([y + lag * (y0 - y) for y, y0 in zip(out, previous)], dtype=np.float64)
