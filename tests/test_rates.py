@@ -22,7 +22,6 @@ import pytest
 import zenoh
 from scipy import signal as scipy_signal
 
-from service_helpers import UNPACED, LoopbackSessions, running, subscribed, until
 from vmci_services.programs.serve import SegmenterService
 from vmci_stream.errors import InputError
 from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv, write_tsv
@@ -34,6 +33,8 @@ from vmci_stream.stream.pipeline import StreamSegmenter, segment
 from vmci_stream.stream.signal import Downsampler, nearest_frames, rate_ratio, sample_positions
 from vmci_stream.wire.frames import FrameBatcher, encode_frame_values, frames_per_message
 from vmci_stream.wire.messages import EndOfStream, SegmentEvent, decode_message, encode_message
+
+from service_helpers import UNPACED, LoopbackSessions, running, subscribed, until
 
 RATES = [125.0, 150.0, 250.0]
 

@@ -12,8 +12,8 @@ import msgspec
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings, evaluate_batch_demos
 from vmci_stream.evaluation.label_scores import label_report, overlapped_class
-from vmci_stream.evaluation.resampled import resample_labels, resample_recording
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol, demos_report, score_change_points
+from vmci_stream.evaluation.resampled import resample_labels, resample_recording
 from vmci_stream.evaluation.scoring import delay_summary, ground_truth_indices, inner
 from vmci_stream.events import ChangePoint
 from vmci_stream.io.labels import labels_path_for, read_labels
