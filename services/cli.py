@@ -6,6 +6,10 @@ keeps each command's start-up to the modules it uses. Every command follows
 the same conventions: errors go to stderr as ``vmci COMMAND: what went
 wrong``; exit 2 for bad usage or bad input, 1 for a failure while running;
 ``--log-level`` and one log format for all of them.
+
+``--log-level`` and ``--log-level-all`` go before the command (``vmci --log-level debug evaluate ...``) or after
+it; after it wins. ``--log-level`` sets vmci's own loggers (:data:`OWN_LOGGERS`); every other library's
+(matplotlib's font search, PIL, asyncio, ...) stays at WARNING unless ``--log-level-all`` sets them all.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("vmci_services.commands.evaluate", "segment demonstrations and score them with the paper protocol"),
     "gallery": ("vmci_services.commands.gallery", "a gallery of labelled building blocks, for naming segments"),
     "bench": ("vmci_services.commands.bench", "per-sample time and state memory of the online segmenter"),
-    "import": ("vmci_services.commands.import_tsv", "convert a QTM TSV + label JSON into an MCAP recording"),
+    "import": ("vmci_services.commands.import_take", "convert a QTM TSV or C3D take + label JSON into an MCAP recording"),
     "replay": ("vmci_services.programs.replay", "publish a recording's frames and labels over Zenoh"),
     "serve": ("vmci_services.programs.serve", "segmenter service: frames in, segment events and metrics out"),
     "record": ("vmci_services.programs.record", "write what flows on the Zenoh keys into MCAP"),
@@ -45,6 +49,12 @@ EPILOG = "Start with 'vmci demo'. 'vmci COMMAND --help' lists a command's option
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 """The one log format of every service (on stderr)."""
 LOG_LEVELS = ("debug", "info", "warning", "error")
+OWN_LOGGERS = ("vmci", "qtm_rt")
+"""The loggers ``--log-level`` sets: the programs' (``vmci.serve``, ``vmci.replay``, ...) and qtm-rt's, the QTM
+protocol library through which the Qualisys bridge reports its connection. Every other logger has
+``--log-level-all``'s level (default warning): ``vmci demo --log-level debug`` once printed 220 lines of
+matplotlib's font search."""
+log = logging.getLogger("vmci.cli")
 WITHOUT_PYTHON_SSL = frozenset({"serve"})
 """Commands that run beside a rig on small computers and open no TLS stream in Python (Zenoh's TLS is its
 own, in Rust): asyncio imports Python's ssl module for streams they never open, 4.7 MB of RSS, so it is kept
@@ -67,13 +77,47 @@ class _Version(argparse.Action):
         parser.exit()
 
 
+def add_log_arguments(parser: argparse.ArgumentParser, default: str | None) -> None:
+    """``--log-level`` (vmci's loggers) and ``--log-level-all`` (every logger), before or after the command."""
+    shown = f" (default: {default})" if default else ""
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default=None,
+                        help=f"least severe log messages of vmci's own loggers shown on stderr{shown}")
+    parser.add_argument("--log-level-all", choices=LOG_LEVELS, default=None,
+                        help="the same for every logger, third-party libraries' (matplotlib, PIL, asyncio, ...) too, "
+                             "and vmci's own unless --log-level is given (default: warning, or --log-level's if "
+                             "that is less verbose)")
+
+
+def configure_logging(own: str, everything: str | None = None) -> None:
+    """One format on stderr; vmci's loggers at ``own``, all others at ``everything`` (None: warning, or ``own``
+    where that is less verbose: ``--log-level error`` quiets the libraries' warnings too). As
+    ``logging.basicConfig``, nothing where the process has configured logging already (``main()`` called from a
+    program or a test): the loggers' levels are that program's to set."""
+    if logging.getLogger().handlers:
+        return
+    own_level = logging.getLevelName(own.upper())
+    logging.basicConfig(level=max(own_level, logging.WARNING) if everything is None else everything.upper(),
+                        format=LOG_FORMAT, stream=sys.stderr)
+    for name in OWN_LOGGERS:
+        logging.getLogger(name).setLevel(own_level)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vmci", description=DESCRIPTION, epilog=EPILOG)
+    parser = argparse.ArgumentParser(prog="vmci", description=DESCRIPTION, epilog=EPILOG, allow_abbrev=False)
     parser.add_argument("--version", action=_Version)
+    add_log_arguments(parser, None)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_text) in COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
     return parser
+
+
+def _command_at(argv: list[str]) -> int:
+    """Where the command's name is: after the global options (``--log-level LEVEL``, ``--log-level=LEVEL``)."""
+    at = 0
+    while at < len(argv) and argv[at].startswith("-"):
+        at += 2 if argv[at] in ("--log-level", "--log-level-all") else 1
+    return at
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,19 +125,24 @@ def main(argv: list[str] | None = None) -> int:
     if not argv:
         build_parser().print_help(sys.stderr)
         return 2
-    if argv[0] not in COMMANDS:
-        build_parser().parse_args(argv)  # --help and --version exit 0; anything else is a usage error, exit 2
+    at = _command_at(argv)
+    if at >= len(argv) or argv[at] not in COMMANDS:
+        build_parser().parse_args(argv)  # --help and --version exit 0; a bad option or command is a usage error, 2
+        build_parser().print_help(sys.stderr)  # options and no command
         return 2
-    name = argv[0]
+    name = argv[at]
+    before = build_parser().parse_args(argv[:at])  # a bad level exits 2, as after the command
     if name in WITHOUT_PYTHON_SSL:
         sys.modules.setdefault("ssl", None)  # type: ignore[arg-type]
     module = importlib.import_module(COMMANDS[name][0])
     parser = argparse.ArgumentParser(prog=f"vmci {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
-    parser.add_argument("--log-level", choices=LOG_LEVELS, default=getattr(module, "LOG_LEVEL", "info"),
-                        help="least severe log messages shown on stderr (default: %(default)s)")
-    args = parser.parse_args(argv[1:])
-    logging.basicConfig(level=args.log_level.upper(), format=LOG_FORMAT, stream=sys.stderr)
+    default = getattr(module, "LOG_LEVEL", "info")
+    add_log_arguments(parser, default)
+    args = parser.parse_args(argv[at + 1:])
+    everything = args.log_level_all or before.log_level_all
+    configure_logging(args.log_level or before.log_level or everything or default, everything)
+    log.debug("vmci %s %s", name, " ".join(argv[at + 1:]))
     try:
         return int(module.main(args) or 0)
     except SessionStartError as error:

@@ -27,7 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"points of each resampled trajectory (default {DEFAULT_POINTS}: start and end)")
     parser.add_argument("--rate", type=float, default=DEFAULT_PARAMS.rate_hz, metavar="HZ",
                         help="segmentation rate (default %(default)g)")
-    parser.add_argument("--hand-marker", default=HAND_MARKER)
+    parser.add_argument("--hand-marker", default=HAND_MARKER, metavar="NAME",
+                        help="the marker segmented as the hand (default '%(default)s'); a name the files do not "
+                             "have is refused with the names they have")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -36,7 +38,8 @@ def main(args: argparse.Namespace) -> int:
                                      points=args.points, hand_marker=args.hand_marker, rate_hz=args.rate)
         write_gallery(args.output, gallery)
     except (InputError, KeyError, ValueError, OSError) as error:
-        print(f"vmci gallery: {error}", file=sys.stderr)
+        # A KeyError's text is its argument quoted: the message alone reads as the others do.
+        print(f"vmci gallery: {error.args[0] if isinstance(error, KeyError) else error}", file=sys.stderr)
         return 2
     counts = {name: sum(e.label == name for e in gallery.examples) for name in gallery.classes}
     print(f"wrote {args.output}: {len(gallery.examples)} examples of {len(counts)} classes "

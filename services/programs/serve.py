@@ -372,6 +372,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rig name or key-expression chunk whose stream may run ahead of the wall clock (a "
                              "recording replayed faster than real time), repeatable (adds to the config's "
                              "unpaced_rigs)")
+    parser.add_argument("--hand-marker", metavar="NAME",
+                        help="the marker segmented as the hand, by its label in the frames (overrides the config's "
+                             "hand_marker, default 'Hand top'); frames without it are refused, the log naming the "
+                             "markers they have")
     parser.add_argument("--gallery", metavar="GALLERY.json",
                         help="name each building block against this gallery (`vmci gallery`; overrides the config's)")
     parser.add_argument("--ros2", action="store_true",
@@ -397,6 +401,7 @@ def config_with_overrides(args: argparse.Namespace) -> tuple[ServiceConfig, set[
     if getattr(args, "unpaced_rig", None):
         settings["unpaced_rigs"] = [*settings["unpaced_rigs"], *args.unpaced_rig]
     return parse_config({**settings, **({"rigs": args.rig} if args.rig else {}),
+                         **({"hand_marker": args.hand_marker} if getattr(args, "hand_marker", None) else {}),
                          **({"gallery": args.gallery} if getattr(args, "gallery", None) else {})}, source), explicit
 
 

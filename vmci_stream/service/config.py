@@ -7,7 +7,7 @@ configuration. Errors name the file and the bad field, e.g.
 Example (TOML)::
 
     rigs = ["lab-a", "lab-b"]      # or ["*"]: every rig on vmci/*/frames
-    hand_marker = "Hand top"
+    hand_marker = "Hand top"       # the marker segmented, by its label (vmci serve --hand-marker)
     source_rate_hz = 500           # used when frames do not carry their rate
     queue_capacity = 32768
     metrics_interval_s = 1.0
@@ -88,7 +88,10 @@ class ServiceConfig(ValidatedStruct, frozen=True):
     rigs: Annotated[list[str], Meta(min_length=1, description=(
         "rig names or key-expression chunks ('*', 'lab-$*'): one subscriber on <prefix>/<rig>/frames each"
     ))] = msgspec.field(default_factory=lambda: ["*"])
-    hand_marker: Annotated[str, Meta(min_length=1)] = HAND_MARKER
+    hand_marker: Annotated[str, Meta(min_length=1, max_length=255, description=(
+        "the marker segmented as the hand, by its label in the frames (QTM's label, a C3D file's POINT:LABELS); a "
+        "frame without it is refused (missing_marker), the log naming the markers it has. vmci serve --hand-marker "
+        "overrides it"))] = HAND_MARKER
     source_rate_hz: Annotated[float, Meta(gt=0, le=100_000, description=(
         "source rate for frames that do not carry it"))] | None = None
     queue_capacity: Annotated[int, Meta(ge=1, le=1 << 20, description=(

@@ -22,7 +22,7 @@ from mcap.writer import CompressionType, Writer
 from vmci_stream.errors import InputError
 from vmci_stream.io.foxglove_channels import FoxgloveChannels
 from vmci_stream.io.labels import LabelSegment
-from vmci_stream.io.qtm_tsv import QtmRecording
+from vmci_stream.io.qtm_tsv import HAND_MARKER, QtmRecording
 from vmci_stream.io.recording import REPEATED, SCHEMA_PREFIX, part_path
 from vmci_stream.wire.frames import MocapFrame, frame_to_json
 from vmci_stream.wire.keys import key_for
@@ -287,6 +287,7 @@ def write_demonstration(
     chunk_bytes: int = DEFAULT_CHUNK_BYTES,
     time_zone: tzinfo = timezone.utc,
     foxglove_channels: bool = False,
+    hand_marker: str = HAND_MARKER,
 ) -> int:
     """Write one demonstration as an MCAP recording: its labels, its frames, an end-of-stream marker.
 
@@ -294,7 +295,8 @@ def write_demonstration(
     the zone of the PC that ran QTM) plus each frame's time, so Foxglove's timeline shows when it was
     recorded; without a ``TIME_STAMP`` they count from the epoch. The frames' own ``time_ns`` stay the
     recording's times. ``foxglove_channels`` adds Foxglove's well-known channels (the ``foxglove`` extra,
-    :mod:`vmci_stream.io.foxglove_channels`). Returns the number of frames written.
+    :mod:`vmci_stream.io.foxglove_channels`; their hand speed and highlighted marker are ``hand_marker``'s).
+    Returns the number of frames written.
     """
     start = recording.measurement_start
     start_ns = 0 if start is None else _epoch_ns(start.replace(tzinfo=time_zone))
@@ -304,7 +306,7 @@ def write_demonstration(
                          f"after the epoch")
     count, last_ns = 0, first_ns
     with RecordingWriter(path, chunk_bytes=chunk_bytes) as writer:
-        view = FoxgloveChannels(writer) if foxglove_channels else None
+        view = FoxgloveChannels(writer, hand_marker=hand_marker) if foxglove_channels else None
         if labels is not None:
             writer.write(Labels(rig=rig, demo=demo, rate_hz=recording.rate_hz,
                                 first_frame=int(recording.frame_numbers[0]),
