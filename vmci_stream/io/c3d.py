@@ -67,11 +67,12 @@ def read_c3d(path: str | Path) -> QtmRecording:
     """
     path = Path(path)
     c3d = _c3d_package()
-    file, _ = open_regular_file(path, "C3D file", MAX_C3D_BYTES)
+    file, size = open_regular_file(path, "C3D file", MAX_C3D_BYTES)
     with file:
-        data = file.read(MAX_C3D_BYTES + 1)
-    if len(data) > MAX_C3D_BYTES:
-        raise FileFormatError(path, f"more than the {MAX_C3D_BYTES} bytes a C3D file may have")
+        # A read of n bytes allocates n up front: the file's size (and one byte more, to tell that it grew).
+        data = file.read(size + 1)
+    if len(data) > size:
+        raise FileFormatError(path, f"grew while it was read, from {size} bytes")
     if len(data) < 2 * _BLOCK or data[1] != _MAGIC:
         raise FileFormatError(path, "not a C3D file (no C3D header: a 512-byte block with 0x50 as its second byte)")
     # The package reports what it finds odd (no analog channels, padding after the frames) as warnings, which
