@@ -189,6 +189,17 @@ def test_vmci_evaluate_resamples_the_demos_to_a_rate_and_says_so(dataset_dir: Pa
     assert all(d["f1"] > 0.5 for d in reports["250"]["demos"])
 
 
+def test_vmci_evaluate_scores_a_take_captured_at_250_hz(tmp_path: Path) -> None:
+    # A TSV whose FREQUENCY is 250 (simulated, labelled): segmented and scored as it is, not resampled.
+    assert _vmci("simulate", "-o", "take.tsv", "--rate", "250", "--reaches", "6", "--seed", "3",
+                 cwd=tmp_path).returncode == 0
+    result = _vmci("evaluate", "take.tsv", "--json", "-", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    (demo,) = json.loads(result.stdout)["demos"]
+    assert demo["f1"] >= 0.8 and demo["samples"] == math.floor((len(read_tsv(tmp_path / "take.tsv").time_s) - 1)
+                                                                / 12.5) + 1
+
+
 # ------------------------------------------------------------------ the service at 250 Hz
 async def test_a_250_hz_stream_through_the_service_is_accepted_and_segmented_as_offline(
         endpoint: str, sessions: LoopbackSessions) -> None:
