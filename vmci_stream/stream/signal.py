@@ -214,15 +214,15 @@ class Downsampler:
             self._next = due
             return None
         self._next = due + self._p
-        if due == 0 or previous is None:
-            # On this frame, or just after a start: the filter started in steady state, as if the stream had
-            # stood still at this frame before it.
-            self.lag_frames = 0.0
-            return np.array(out, dtype=np.float64)
         lag = -due / self._q
         if not self._filtered:
-            # The nearer frame; half way, the earlier one.
-            self.lag_frames = 1.0 if lag >= 0.5 else 0.0
-            return np.array(previous if lag >= 0.5 else out, dtype=np.float64)
+            # The nearer frame (half way, the earlier one), stamped with its own time.
+            earlier = previous is not None and lag >= 0.5
+            self.lag_frames = 1.0 if earlier else 0.0
+            return np.array(previous if earlier else out, dtype=np.float64)
         self.lag_frames = lag
+        if due == 0 or previous is None:
+            # On this frame, or the first frame after a start: the filter started in steady state, as if the
+            # stream had stood still at this frame before it, so this frame's value is the instant's too.
+            return np.array(out, dtype=np.float64)
         return np.array([y + lag * (y0 - y) for y, y0 in zip(out, previous)], dtype=np.float64)
