@@ -140,7 +140,7 @@ class StreamSegmenter:
         Model and signal-path parameters.
     source_rate_hz
         Frame rate of the source, at least ``params.rate_hz``; any ratio of the two (250 Hz to 20 Hz: a sample
-        every 12.5 frames, interpolated between the filtered frames around it; docs/design.md §4).
+        every 12.5 frames, interpolated between the filtered frames around it; docs/design.md §4, signal path).
     keep_samples
         With a positive value, the newest that many segmentation-rate hand positions (filtered, in mm)
         are kept in :attr:`history`, for naming the building blocks that the change points close.
