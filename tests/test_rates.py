@@ -24,13 +24,14 @@ from scipy import signal as scipy_signal
 
 from vmci_services.programs.serve import SegmenterService
 from vmci_stream.errors import InputError
+from vmci_stream.evaluation.resampled import resample_recording
 from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv, write_tsv
 from vmci_stream.params import SegmenterParams
 from vmci_stream.service.config import ServiceConfig
 from vmci_stream.service.rig_stream import RigStream
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 from vmci_stream.stream.pipeline import StreamSegmenter, segment
-from vmci_stream.stream.signal import Downsampler, nearest_frames, rate_ratio, sample_positions
+from vmci_stream.stream.signal import Downsampler, rate_ratio, sample_positions, sampled_frames
 from vmci_stream.wire.frames import FrameBatcher, encode_frame_values, frames_per_message
 from vmci_stream.wire.messages import EndOfStream, SegmentEvent, decode_message, encode_message
 
@@ -48,31 +49,53 @@ def _walk(frames: int, seed: int = 0) -> np.ndarray:
 @pytest.mark.parametrize("rate_hz", [*RATES, 60.0, 500.0])
 def test_samples_are_the_anti_aliasing_filter_at_each_instant(rate_hz: float) -> None:
     # The filter of the integer path, run by scipy over the whole signal, then read at the instants m / 20 s:
-    # on a frame where the ratio is an integer, linearly between the two frames around it where it is not.
+    # on a frame where the ratio is an integer; else from the last frame before the instant, along the line
+    # through the one before it.
     hand = _walk(2000)
     down = Downsampler(rate_hz, 20.0)
     got = np.array([sample for position in hand.tolist() if (sample := down.push(position)) is not None])
     sos = scipy_signal.butter(2, 8.0, fs=rate_hz, output="sos")
     filtered = scipy_signal.sosfilt(sos, hand, axis=0, zi=scipy_signal.sosfilt_zi(sos)[:, :, None] * hand[0])[0]
     instants = sample_positions(rate_ratio(rate_hz, 20.0), len(got))
-    expected = np.column_stack([np.interp(instants, np.arange(len(hand)), filtered[:, axis]) for axis in range(3)])
-    assert len(got) == math.floor((len(hand) - 1) * 20.0 / rate_hz) + 1
+    before = np.floor(instants).astype(int)
+    lead = (instants - before)[:, None]
+    expected = filtered[before] + lead * (filtered[before] - filtered[np.maximum(before - 1, 0)])
+    assert len(got) == math.ceil(len(hand) * 20.0 / rate_hz)
     assert np.allclose(got, expected, rtol=0, atol=1e-9)
+    # Where an instant falls between two frames, the extrapolated sample is on the filtered path there.
+    between = np.column_stack([np.interp(instants, np.arange(len(hand)), filtered[:, axis]) for axis in range(3)])
+    assert np.abs(got - between).max() < 0.01 * np.abs(np.diff(filtered, axis=0)).max()
+
+
+def test_a_hand_path_sampled_between_frames_is_within_a_tenth_of_a_millimetre(dataset_dir: Path) -> None:
+    # A recorded hand at 60 Hz, made a 250 Hz stream (linear between its frames), sampled at 20 Hz: against the
+    # same stream at 240 Hz, whose instants fall on frames, the samples differ by the filters' discretisation and
+    # by the extrapolation between frames, both far below a marker's noise (0.03 mm here; 120 Hz against 240 Hz,
+    # both on frames, differ by 0.35 mm: the discretisation of the filter at the lower rate).
+    recording = read_tsv(dataset_dir / "subject1_run1.tsv")
+    samples = {}
+    for rate_hz in (240.0, 250.0):
+        stream = resample_recording(recording, rate_hz, (HAND_MARKER,)).marker(HAND_MARKER)
+        down = Downsampler(rate_hz, 20.0)
+        samples[rate_hz] = np.array([s for p in stream.tolist() if (s := down.push(p)) is not None])
+    count = min(len(s) for s in samples.values())
+    assert count > 200
+    assert np.abs(samples[250.0][:count] - samples[240.0][:count]).max() < 0.1
 
 
 @pytest.mark.parametrize("rate_hz", RATES)
-def test_plain_decimation_keeps_the_frame_nearest_each_instant(rate_hz: float) -> None:
+def test_plain_decimation_keeps_the_frame_at_or_before_each_instant(rate_hz: float) -> None:
     hand = _walk(500)
     down = Downsampler(rate_hz, 20.0, mode="pick")
     got = np.array([sample for position in hand.tolist() if (sample := down.push(position)) is not None])
-    picked = nearest_frames(rate_ratio(rate_hz, 20.0), len(hand))
+    picked = sampled_frames(rate_ratio(rate_hz, 20.0), len(hand))
     instants = sample_positions(rate_ratio(rate_hz, 20.0), len(picked))
-    assert np.all(np.abs(picked - instants) <= 0.5)
+    assert np.all((picked <= instants) & (instants < picked + 1))
     assert np.array_equal(got, hand[picked])
 
 
 @pytest.mark.parametrize("rate_hz", RATES)
-def test_the_resampler_is_causal_each_sample_given_by_the_frame_after_its_instant(rate_hz: float) -> None:
+def test_the_resampler_is_causal_and_waits_for_no_frame_after_an_instant(rate_hz: float) -> None:
     ratio = rate_ratio(rate_hz, 20.0)
     hand = _walk(600, seed=1)
     # Two streams that agree up to frame `cut` and differ wildly after it.
@@ -88,9 +111,9 @@ def test_the_resampler_is_causal_each_sample_given_by_the_frame_after_its_instan
         assert frame == other_frame
         if frame <= cut:
             assert np.array_equal(sample, other_sample)  # nothing after its frame changed it
-    # Each sample comes with the first frame at or after its instant: never later, never earlier.
+    # Each sample comes with the last frame at or before its instant: no later frame is waited for.
     frames = [frame for frame, _ in outputs[0]]
-    assert frames == [math.ceil(position) for position in sample_positions(ratio, len(frames))]
+    assert frames == [math.floor(position) for position in sample_positions(ratio, len(frames))]
 
 
 @pytest.mark.parametrize("rate_hz", RATES)
@@ -108,7 +131,7 @@ def test_the_resampler_state_is_bounded_and_its_grid_does_not_drift(rate_hz: flo
     assert sizes[0] == sizes[1]  # no counter or buffer that grows with the stream
     # Exact arithmetic: after 200 000 frames the samples are those of the ratio, not one more or less.
     ratio = rate_ratio(rate_hz, 20.0)
-    assert samples == (frames - 1) * ratio.denominator // ratio.numerator + 1
+    assert samples == (frames * ratio.denominator - 1) // ratio.numerator + 1
 
 
 def test_rates_are_kept_as_exact_fractions_of_a_frame() -> None:
@@ -196,8 +219,7 @@ def test_vmci_evaluate_scores_a_take_captured_at_250_hz(tmp_path: Path) -> None:
     result = _vmci("evaluate", "take.tsv", "--json", "-", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     (demo,) = json.loads(result.stdout)["demos"]
-    assert demo["f1"] >= 0.8 and demo["samples"] == math.floor((len(read_tsv(tmp_path / "take.tsv").time_s) - 1)
-                                                                / 12.5) + 1
+    assert demo["f1"] >= 0.8 and demo["samples"] == math.ceil(len(read_tsv(tmp_path / "take.tsv").time_s) / 12.5)
 
 
 # ------------------------------------------------------------------ the service at 250 Hz

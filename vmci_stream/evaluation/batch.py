@@ -29,7 +29,7 @@ from vmci_stream.io.qtm_tsv import read_tsv
 from vmci_stream.model.baselines import local_minima
 from vmci_stream.model.reference import paper_speed, reference_inputs
 from vmci_stream.segmenters import BatchSegmentation, BatchSegmenter
-from vmci_stream.stream.signal import decimation_factor, nearest_frames, rate_ratio
+from vmci_stream.stream.signal import decimation_factor, rate_ratio, sampled_frames
 
 BATCH_METHODS = ("bparhmm", "probs")
 
@@ -64,7 +64,7 @@ def _read_demo(tsv_path: Path, protocol: EvaluationProtocol) -> _Demo:
     recording = read_tsv(tsv_path)
     labels = read_labels(labels_path_for(tsv_path))
     factor = decimation_factor(recording.rate_hz, protocol.rate_hz)
-    picked = nearest_frames(rate_ratio(recording.rate_hz, protocol.rate_hz), len(recording.time_s))
+    picked = sampled_frames(rate_ratio(recording.rate_hz, protocol.rate_hz), len(recording.time_s))
     time_s = recording.time_s[picked]
     hand = recording.marker(protocol.hand_marker)[picked]
     inputs = reference_inputs(time_s, hand, with_speed=False)

@@ -27,7 +27,7 @@ from vmci_stream.params import SegmenterParams
 from vmci_stream.segmenters import run_online
 from vmci_stream.stream.history import SampleHistory
 from vmci_stream.stream.pipeline import segment
-from vmci_stream.stream.signal import decimation_factor, nearest_frames, rate_ratio
+from vmci_stream.stream.signal import decimation_factor, rate_ratio, sampled_frames
 
 Method = Literal["vmci", "mci", "locmin", "bparhmm", "probs"]
 
@@ -75,7 +75,7 @@ def evaluate_demo(
     announced: list[ChangePoint] = []
     retracted = 0
     if method == "locmin":
-        picked = nearest_frames(rate_ratio(recording.rate_hz, protocol.rate_hz), len(recording.time_s))
+        picked = sampled_frames(rate_ratio(recording.rate_hz, protocol.rate_hz), len(recording.time_s))
         times, positions = recording.time_s[picked], hand[picked]
         speed = paper_speed(times, positions)
         half = protocol.half_window(protocol.locmin_window_s)

@@ -38,7 +38,7 @@ from vmci_stream.model.reference import reference_inputs, reference_settings
 from vmci_stream.params import SegmenterParams
 from vmci_stream.segmenters import run_online
 from vmci_stream.stream.history import SampleHistory
-from vmci_stream.stream.signal import Downsampler, nearest_frames, rate_ratio, sample_times
+from vmci_stream.stream.signal import Downsampler, rate_ratio, sample_times, sampled_frames
 
 CATCH_UP_SAMPLES_PER_FRAME = 2
 # A million kilometres: far beyond any rig, far below where squared sums overflow float64.
@@ -140,7 +140,7 @@ class StreamSegmenter:
         Model and signal-path parameters.
     source_rate_hz
         Frame rate of the source, at least ``params.rate_hz``; any ratio of the two (250 Hz to 20 Hz: a sample
-        every 12.5 frames, interpolated between the filtered frames around it; docs/design.md §4, signal path).
+        every 12.5 frames, extrapolated from the filtered frames before it; docs/design.md §4, signal path).
     keep_samples
         With a positive value, the newest that many segmentation-rate hand positions (filtered, in mm)
         are kept in :attr:`history`, for naming the building blocks that the change points close.
@@ -293,9 +293,9 @@ class StreamSegmenter:
             self._samples += 1
             if self.history is not None:
                 self.history.append(sample)
-            lag = self._downsampler.lag_frames
+            lead = self._downsampler.lead_frames
             # An instant between two frames (a rate that is no integer multiple) is stamped with its own time.
-            self._backlog.extend(self._normaliser.push(time_s - lag * self._frame_period if lag else time_s, sample))
+            self._backlog.extend(self._normaliser.push(time_s + lead * self._frame_period if lead else time_s, sample))
 
     def _drain(self, now_s: float, limit: int | None) -> list[ChangePoint]:
         """Run backlogged samples through the engine; at most ``limit`` per frame, so that the
@@ -389,7 +389,7 @@ def segment(
         samples = seg.samples
         times = sample_times(time_s, seg._downsampler.ratio, samples)
         return Segmentation([0, *finals, samples - 1], events, samples, times, seg.history)
-    picked = nearest_frames(rate_ratio(source_rate_hz, params.rate_hz), time_s.size)
+    picked = sampled_frames(rate_ratio(source_rate_hz, params.rate_hz), time_s.size)
     times, hand = time_s[picked], hand_position_mm[picked]
     inputs = reference_inputs(times, hand, with_speed=params.method == "vmci")
     T = times.size

@@ -7,9 +7,11 @@ gives on the whole recording at once.
 Any source rate at or above the segmentation rate is taken: the segmentation-rate
 samples are the instants ``m / rate_hz`` after the stream's first frame, which fall on
 frames when the ratio of the rates is an integer (500 Hz to 20 Hz: every 25th frame) and
-between two frames otherwise (250 Hz: every 12.5th). The ratio is kept as a fraction
-``p / q`` and the next instant as an integer count of ``1 / q`` frames, so that the grid
-never drifts however long the stream runs.
+between two frames otherwise (250 Hz: every 12.5th). An instant between two frames is
+given by the frame just before it, extrapolated along the filtered signal, so that no
+sample waits for a later frame. The ratio is kept as a fraction ``p / q`` and the next
+instant as an integer count of ``1 / q`` frames, so that the grid never drifts however
+long the stream runs.
 """
 
 from __future__ import annotations
@@ -71,24 +73,26 @@ def sample_positions(ratio: Fraction, samples: int) -> np.ndarray:
 
 
 def sample_times(time_s: np.ndarray, ratio: Fraction, samples: int) -> np.ndarray:
-    """The times of the first ``samples`` samples of a recording of frames ``time_s`` without long gaps: the
-    frames' own times on an integer ratio, else interpolated between the two frames around each instant."""
+    """The times of the first ``samples`` samples of a recording of frames ``time_s`` (two at least) without long
+    gaps: the frames' own times on an integer ratio, else each instant's, between (or, for the last, after) the
+    frames around it."""
     if ratio.denominator == 1:
         return time_s[:: ratio.numerator][:samples]
-    return np.interp(sample_positions(ratio, samples), np.arange(time_s.size), time_s)
+    positions = sample_positions(ratio, samples)
+    before = np.minimum(np.floor(positions).astype(np.int64), time_s.size - 2)
+    return time_s[before] + (positions - before) * (time_s[before + 1] - time_s[before])
 
 
-def nearest_frames(ratio: Fraction, frames: int) -> np.ndarray:
-    """Index of the frame nearest each sampling instant within ``frames`` frames (every ``k``-th frame on an
-    integer ratio): the paper protocol's plain decimation, at any rate.
+def sampled_frames(ratio: Fraction, frames: int) -> np.ndarray:
+    """Index of the frame that gives each sampling instant within ``frames`` frames: the last at or before it
+    (every ``k``-th frame on an integer ratio), the paper protocol's plain decimation at any rate.
 
-    >>> nearest_frames(Fraction(25, 2), 40).tolist()
+    >>> sampled_frames(Fraction(25, 2), 40).tolist()
     [0, 12, 25, 37]
     """
     q, p = ratio.denominator, ratio.numerator
-    count = (frames - 1) * q // p + 1 if frames > 0 else 0
-    # The instant m p / q rounded half down to a frame, as Downsampler's pick mode chooses between two frames.
-    return (np.arange(count) * p + (q - 1) // 2) // q
+    count = (frames * q - 1) // p + 1 if frames > 0 else 0
+    return np.arange(count) * p // q
 
 
 def butterworth_low_pass(cutoff_hz: float, rate_hz: float) -> tuple[float, float, float, float, float]:
@@ -130,12 +134,14 @@ class Downsampler:
     ``sosfilt`` recurrence) whose state carries over from frame to frame, then the
     filtered signal at each sampling instant ``m / target`` after the first frame: the
     frame's own value where the instant falls on a frame (every ``k``-th frame on an
-    integer ratio), else linear interpolation between the two filtered frames around it,
-    given when the later one arrives. The filter is the same at any ratio, so is the
-    anti-aliasing; the interpolation waits at most one frame and, after a low-pass at
-    0.4 x the target, changes what passes by less than 0.2 % at the cut-off from 125 Hz up.
-    ``mode="pick"`` keeps the frame nearest each instant unfiltered: on an integer ratio
-    the paper protocol's rows 0, 3, 6, ...
+    integer ratio), else the last filtered frame before the instant, extrapolated to it
+    along the line through the frame before that one. The sample is given by the frame
+    at or before its instant, never a later one: it waits for nothing, as on an integer
+    ratio. The filter is the same at any ratio, so is the anti-aliasing; the
+    extrapolation reaches less than a frame ahead (8 ms at 125 Hz) along a path
+    low-passed at 0.4 x the target, so it misses the filtered path by a fraction of a
+    millimetre (a hand at 1 m/s turning within a frame). ``mode="pick"`` keeps the frame at or before each instant
+    unfiltered: on an integer ratio the paper protocol's rows 0, 3, 6, ...
 
     The state is the filter's two delay lines, the previous frame and an integer below
     the ratio's numerator (where the next instant lies): bounded however long the stream.
@@ -147,9 +153,9 @@ class Downsampler:
     >>> down = Downsampler(60.0, 20.0, mode="pick")
     >>> [down.push((float(k), 0.0, 0.0)) is not None for k in range(4)]
     [True, False, False, True]
-    >>> down = Downsampler(50.0, 20.0)  # instants every 2.5 frames: 0, 2.5 (given by frame 3), 5
-    >>> [(k, down.lag_frames) for k in range(6) if down.push((1.0, 2.0, 3.0)) is not None]
-    [(0, 0.0), (3, 0.5), (5, 0.0)]
+    >>> down = Downsampler(50.0, 20.0)  # instants every 2.5 frames: 0, 2.5 (given by frame 2), 5
+    >>> [(k, down.lead_frames) for k in range(6) if down.push((1.0, 2.0, 3.0)) is not None]
+    [(0, 0.0), (2, 0.5), (5, 0.0)]
     """
 
     def __init__(self, source_rate_hz: float, target_rate_hz: float, mode: DownsampleMode = "filter") -> None:
@@ -165,12 +171,12 @@ class Downsampler:
         # The filter's two delay lines, one value per coordinate each; None before the first frame.
         self._z: tuple[list[float], list[float]] | None = None
         self._previous: Sequence[float] | None = None
-        """The previous frame's (filtered) position: the earlier end of an instant between two frames."""
+        """The previous frame's (filtered) position: with the latest, the line an instant after it lies on."""
         self._next = self._q
         """Where the next sampling instant lies after the latest frame pushed, in 1/q frames: the first frame
         (one frame after none) is sampled."""
-        self.lag_frames = 0.0
-        """How far the latest sample's instant lies before the frame that gave it, in frames (0 on a frame)."""
+        self.lead_frames = 0.0
+        """How far the latest sample's instant lies after the frame that gave it, in frames (0 on a frame)."""
 
     @property
     def frames_per_sample(self) -> float:
@@ -186,8 +192,8 @@ class Downsampler:
         if frames < 0:
             raise ValueError(f"cannot skip a negative number of frames: {frames}")
         after = self._next - frames * self._q
-        if after <= 0:  # the instants within the gap are passed over
-            after += (-after // self._p + 1) * self._p
+        if after < self._q:  # the instants before the next frame, within the gap, are passed over
+            after += -((after - self._q) // self._p) * self._p
         self._next = after
         self._z = None
         self._previous = None
@@ -209,20 +215,16 @@ class Downsampler:
             out = filtered
         previous = self._previous
         self._previous = out
-        due = self._next - self._q  # the instant after this frame, in 1/q frames (<= 0: it has come)
-        if due > 0:
+        due = self._next - self._q  # the next instant after this frame, in 1/q frames
+        if due >= self._q:  # beyond the next frame: that one (or a later) gives it
             self._next = due
             return None
         self._next = due + self._p
-        lag = -due / self._q
-        if not self._filtered:
-            # The nearer frame (half way, the earlier one), stamped with its own time.
-            earlier = previous is not None and lag >= 0.5
-            self.lag_frames = 1.0 if earlier else 0.0
-            return np.array(previous if earlier else out, dtype=np.float64)
-        self.lag_frames = lag
-        if due == 0 or previous is None:
-            # On this frame, or the first frame after a start: the filter started in steady state, as if the
-            # stream had stood still at this frame before it, so this frame's value is the instant's too.
+        if due == 0 or not self._filtered or previous is None:
+            # On this frame; or the frame itself (plain decimation); or the first frame after a start, where the
+            # filter started in steady state, as if the stream had stood still at this frame before it.
+            self.lead_frames = 0.0 if due == 0 or not self._filtered else due / self._q
             return np.array(out, dtype=np.float64)
-        return np.array([y + lag * (y0 - y) for y, y0 in zip(out, previous)], dtype=np.float64)
+        lead = due / self._q
+        self.lead_frames = lead
+        return np.array([y + lead * (y - y0) for y, y0 in zip(out, previous)], dtype=np.float64)
