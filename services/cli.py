@@ -131,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
         build_parser().print_help(sys.stderr)  # options and no command
         return 2
     name = argv[at]
-    before = build_parser().parse_args(argv[:at])  # a bad level exits 2, as after the command
+    # A bad level exits 2, as after the command; with no option before it, no parser is built (start-up).
+    before = build_parser().parse_args(argv[:at]) if at else argparse.Namespace(log_level=None, log_level_all=None)
     if name in WITHOUT_PYTHON_SSL:
         sys.modules.setdefault("ssl", None)  # type: ignore[arg-type]
     module = importlib.import_module(COMMANDS[name][0])
