@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Callable
@@ -14,7 +15,9 @@ from vmci_services.transport.zenoh_config import add_zenoh_arguments
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings
 from vmci_stream.evaluation.demos import evaluate_demos, format_table
+from vmci_stream.evaluation.occlusion import Occlusion
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol
+from vmci_stream.evaluation.sweep import SELECTIONS, parse_sweep, run_sweep
 from vmci_stream.evaluation.table import format_paper_table, read_reports, run_table
 from vmci_stream.labelling.gallery import check_rate, read_gallery
 from vmci_stream.params import DEFAULT_PARAMS, SegmenterParams
@@ -46,10 +49,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the signal path at a rate costs (the report's resampled_to_hz)")
     parser.add_argument("--particles", type=int, default=DEFAULT_PARAMS.particles,
                         help="particles N; 0 keeps all (exact MAP) (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=DEFAULT_PARAMS.seed)
+    parser.add_argument("--seed", type=int, default=DEFAULT_PARAMS.seed,
+                        help="the particle filter's seed, and the occlusions' (default %(default)s)")
+    parser.add_argument("--occlude", metavar="FRACTION:MIN_S:MAX_S",
+                        help="hide the hand in bursts before segmenting: FRACTION of each demonstration's frames, in "
+                             "bursts of MIN_S to MAX_S seconds drawn from --seed (e.g. 0.05:0.1:0.3); vmci and mci")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="set a segmenter parameter (JSON value or plain string), e.g. decision_lag_s=null "
                              "(the agreement rule), priors=warmup, speed_profile=rbf, position_frame=origin; repeatable")
+    parser.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
+                        help="evaluate every combination of these parameter values (repeatable) and choose one by "
+                             "leave-one-subject-out: the report's 'sweep'")
+    parser.add_argument("--select", default="f1", choices=SELECTIONS,
+                        help="with --sweep: what the choice maximises, mean F1 or F1 within B s of the labelled "
+                             "boundary (default %(default)s)")
     parser.add_argument("--tentative", action="store_true",
                         help="also announce tentative change points and report how early they come")
     parser.add_argument("--compare-exact", action="store_true",
@@ -117,6 +130,47 @@ def _table(args: argparse.Namespace, protocol: EvaluationProtocol, batch: BatchS
     return _write(args, table, format_paper_table)
 
 
+def _sweep(args: argparse.Namespace, protocol: EvaluationProtocol, base: dict[str, object]) -> int:
+    if args.method not in ("vmci", "mci") or args.compare_exact or args.gallery is not None:
+        print("vmci evaluate: --sweep runs --method vmci or mci, without --compare-exact or --gallery",
+              file=sys.stderr)
+        return 2
+    # Every point is checked before the first runs: a bad value late in the grid must not cost the ones before.
+    # A combination the rules between settings refuse (a decision lag below the shortest segment) is skipped.
+    grid, points, skipped = [], [], []
+    for overrides in parse_sweep(args.sweep):
+        try:
+            points.append(msgspec.convert({**base, **overrides}, SegmenterParams))
+            grid.append(overrides)
+        except msgspec.ValidationError as error:
+            skipped.append({"params": overrides, "reason": str(error)})
+            print(f"vmci evaluate: --sweep skips {overrides}: {error}", file=sys.stderr)
+    if not grid:
+        print("vmci evaluate: --sweep has no valid combination", file=sys.stderr)
+        return 2
+
+    def evaluate(overrides: dict[str, object]) -> dict:
+        params = points[grid.index(overrides)]
+        return evaluate_demos(args.demos, args.method, online=not args.offline,
+                              protocol=dataclasses.replace(protocol, params=params))
+
+    def progress(i: int, total: int, overrides: dict[str, object], point: dict) -> None:
+        print(f"[{i}/{total}] {overrides}: {args.select} {point['all']:.3f}", file=sys.stderr, flush=True)
+
+    return _write(args, {"sweep": {**run_sweep(grid, evaluate, args.select, progress), "skipped": skipped}},
+                  _format_sweep)
+
+
+def _format_sweep(result: dict) -> str:
+    sweep = result["sweep"]
+    lines = [f"{point['params']}: {sweep['select']} {point['all']:.3f} "
+             + " ".join(f"{s} {v:.3f}" for s, v in point["subjects"].items()) for point in sweep["grid"]]
+    lines.append(f"best on all: {sweep['best']} ({sweep['best_score']:.3f})")
+    lines += [f"held out {s}: chosen {e['chosen']} on the others ({e['others']:.3f}), {e['held_out']:.3f} on {s}"
+              for s, e in sweep["leave_one_subject_out"].items()]
+    return "\n".join(lines)
+
+
 def main(args: argparse.Namespace) -> int:
     if args.live:
         from vmci_services.programs.evaluator import main_live
@@ -136,7 +190,8 @@ def main(args: argparse.Namespace) -> int:
         flags = {"particles": args.particles or None, "seed": args.seed, "rate_hz": args.rate,
                  "tentative": args.tentative}
         params = msgspec.convert({**flags, **parse_params(args.param)}, SegmenterParams)
-        protocol = EvaluationProtocol(params, args.hand_marker, args.margin, args.window)
+        occlusion = None if args.occlude is None else Occlusion.parse(args.occlude)
+        protocol = EvaluationProtocol(params, args.hand_marker, args.margin, args.window, occlusion, args.seed)
         gallery = None if args.gallery is None else check_rate(read_gallery(args.gallery), params.rate_hz, args.gallery)
         batch = BatchSettings(seed=args.seed, bparhmm_iterations=args.bparhmm_iterations, chains=args.chains,
                               probs_iterations=args.probs_iterations)
@@ -144,6 +199,8 @@ def main(args: argparse.Namespace) -> int:
             if args.resample_to is not None:
                 raise InputError("--resample-to is for one method's evaluation, not --table")
             return _table(args, protocol, batch)
+        if args.sweep:
+            return _sweep(args, protocol, {**flags, **parse_params(args.param)})
         report = evaluate_demos(args.demos, args.method, online=not args.offline,
                                 protocol=protocol, progress=_progress,
                                 compare_exact=args.compare_exact, gallery=gallery, batch=batch, log=_log,

@@ -8,10 +8,12 @@ from pathlib import Path
 from typing import Literal
 
 import msgspec
+import numpy as np
 
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings, evaluate_batch_demos
 from vmci_stream.evaluation.label_scores import label_report, overlapped_class
+from vmci_stream.evaluation.occlusion import occlusion_mask
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol, demos_report, score_change_points
 from vmci_stream.evaluation.resampled import resample_labels, resample_recording
 from vmci_stream.evaluation.scoring import delay_summary, ground_truth_indices, inner
@@ -37,6 +39,12 @@ def _check_gallery_method(gallery: Gallery | None, method: str, online: bool) ->
     if gallery is not None and (method not in ("vmci", "mci") or not online):
         raise InputError(f"naming building blocks (a gallery) needs the online segmenter: --method vmci or mci, "
                          f"without --offline (got {method}{'' if online else ', offline'})")
+
+
+def _check_occlusion_method(protocol: EvaluationProtocol, method: str) -> None:
+    """Occluded frames are NaN, which only the online segmenter's signal path takes (as the service does)."""
+    if protocol.occlusion is not None and method not in ("vmci", "mci"):
+        raise InputError(f"occlusion (--occlude) needs a method that takes occluded frames: vmci or mci, not {method}")
 
 
 def evaluate_demo(
@@ -67,6 +75,14 @@ def evaluate_demo(
         recording = resample_recording(recording, resample_to_hz, (protocol.hand_marker,))
         labels = resample_labels(labels, captured_hz, resample_to_hz)
     hand = recording.marker(protocol.hand_marker)
+    occluded = None
+    if protocol.occlusion is not None:
+        _check_occlusion_method(protocol, method)
+        hidden = occlusion_mask(len(hand), recording.rate_hz, protocol.occlusion, protocol.occlusion_seed,
+                                tsv_path.name)
+        hand = np.where(hidden[:, None], np.nan, hand)
+        occluded = {"frames": len(hidden), "hidden": int(hidden.sum()),
+                    "bursts": int(np.count_nonzero(np.diff(hidden.astype(np.int8)) == 1))}
     factor = decimation_factor(recording.rate_hz, protocol.rate_hz)
     truth = ground_truth_indices(labels, int(recording.frame_numbers[0]), factor)
     params = protocol.params
@@ -123,7 +139,8 @@ def evaluate_demo(
         named = name_segments(tsv_path, result.events, result.history, gallery, params, protocol)
     return DemoResult(tsv_path.stem, samples, change_points, truth, score, matched_delays,
                       time.perf_counter() - started, exact_change_points, tentative_delays, retracted,
-                      decision_delays, scored.f1_at_delay, scored.f1_at_deadline, scored.label_delays_s, named)
+                      decision_delays, scored.f1_at_delay, scored.f1_at_deadline, scored.label_delays_s, named,
+                      occluded)
 
 
 def name_segments(tsv_path: Path, events: list[ChangePoint], history: SampleHistory, gallery: Gallery,
@@ -177,6 +194,7 @@ def evaluate_demos(
         if resample_to_hz is not None:
             raise InputError(f"resampling the demonstrations is for the online methods, not {method}")
         _check_gallery_method(gallery, method, online)
+        _check_occlusion_method(protocol, method)
         return evaluate_batch_demos(tsv_paths, method, settings=batch or BatchSettings(), protocol=protocol,
                                     progress=progress, log=log)
     started = time.perf_counter()
@@ -200,6 +218,8 @@ def evaluate_demos(
         }} if online and params.tentative and vmci_or_mci else {}),
         **({"demos_equal_to_exact_map": sum(r.exact_map_change_points == r.change_points for r in results)}
            if compare_exact and vmci_or_mci and params.particles is not None else {}),
+        **({"occlusion": {**totals, "hidden_fraction": totals["hidden"] / max(1, totals["frames"])}}
+           if (totals := _occlusion_totals(results)) else {}),
         **({"labels": {
             "gallery": {"classes": gallery.classes, "examples": len(gallery.examples), "distance": gallery.distance,
                         "points": gallery.points, "threshold_mm": gallery.threshold_mm},
@@ -212,6 +232,12 @@ def evaluate_demos(
     return demos_report(method, online, protocol, results, params=msgspec.to_builtins(params) if vmci_or_mci else None,
                         started=started, locmin_window_s=None if vmci_or_mci else protocol.locmin_window_s,
                         extra=extra)
+
+
+def _occlusion_totals(results: Sequence[DemoResult]) -> dict[str, int]:
+    """The source frames, hidden frames and bursts of every occluded demonstration; empty without occlusion."""
+    occluded = [r.occluded for r in results if r.occluded is not None]
+    return {key: sum(o[key] for o in occluded) for key in ("frames", "hidden", "bursts")} if occluded else {}
 
 
 def format_table(report: dict) -> str:

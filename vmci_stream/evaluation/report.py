@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vmci_stream.evaluation.occlusion import Occlusion
 from vmci_stream.evaluation.scoring import (
     Score,
     delay_summary,
@@ -48,6 +49,9 @@ class EvaluationProtocol:
     hand_marker: str = HAND_MARKER
     margin_s: float = PAPER_TOLERANCE_S
     locmin_window_s: float = 0.2
+    occlusion: Occlusion | None = None
+    """Hide the hand in bursts before segmenting (``vmci evaluate --occlude``), drawn from ``occlusion_seed``."""
+    occlusion_seed: int = 0
 
     @property
     def rate_hz(self) -> float:
@@ -66,7 +70,8 @@ class EvaluationProtocol:
         """The report's ``protocol``; with the locMin window where the method used one."""
         return {"hand_marker": self.hand_marker, "rate_hz": self.rate_hz, "margin_s": self.margin_s,
                 "tolerance_samples": self.tolerance,
-                **({} if locmin_window_s is None else {"locmin_window_s": locmin_window_s})}
+                **({} if locmin_window_s is None else {"locmin_window_s": locmin_window_s}),
+                **({} if self.occlusion is None else {"occlusion": self.occlusion.as_dict(self.occlusion_seed)})}
 
 
 @dataclass(frozen=True)
@@ -120,6 +125,8 @@ class DemoResult:
     """Per matched change point: its decision's time less the matched label's."""
     labels: dict | None = None
     """With a gallery: the named true segments and detected segments (``demos.name_segments``)."""
+    occluded: dict[str, int] | None = None
+    """With an occlusion: the source frames, those hidden and the bursts hiding them."""
 
     def as_dict(self) -> dict:
         s = self.score
@@ -137,6 +144,7 @@ class DemoResult:
                 "same_as_exact_map": self.exact_map_change_points == self.change_points,
             }),
             **({} if self.labels is None else {"labels": self.labels}),
+            **({} if self.occluded is None else {"occluded": self.occluded}),
         }
 
 
@@ -154,6 +162,29 @@ def summary(scores: Sequence[Score | DemoScore], f1_at_delay: Sequence[Mapping[s
     }
 
 
+def subject_of(name: str) -> str:
+    """``subject1_run3`` -> ``subject1``: a subject's demonstrations (the library ProbS learns, a report's rows).
+
+    Examples
+    --------
+    >>> subject_of("subject2_run5"), subject_of("take")
+    ('subject2', 'take')
+    """
+    return name.split("_", 1)[0]
+
+
+def by_subject(results: Sequence[DemoResult]) -> dict[str, dict]:
+    """Each subject's demonstrations summarised alone (``subjects`` in a report of several subjects): a default
+    chosen on all demonstrations must hold for each person, not on average over people."""
+    subjects: dict[str, list[DemoResult]] = {}
+    for result in results:
+        subjects.setdefault(subject_of(result.name), []).append(result)
+    return {subject: {"demos": len(group), **{key: value for key, value in summary(
+        [r.score for r in group], [r.f1_at_delay for r in group], [r.f1_at_deadline for r in group],
+        [d for r in group for d in r.label_delays_s]).items() if key != "f1_at_delay"}}
+        for subject, group in sorted(subjects.items())} if len(subjects) > 1 else {}
+
+
 def _mean_by_key(mappings: Sequence[Mapping[str, float]]) -> dict[str, float]:
     return {key: float(np.mean([mapping[key] for mapping in mappings])) for key in mappings[0]} if mappings else {}
 
@@ -166,6 +197,7 @@ def demos_report(method: str, online: bool, protocol: EvaluationProtocol, result
     (``time.perf_counter()``)."""
     sums = summary([r.score for r in results], [r.f1_at_delay for r in results], [r.f1_at_deadline for r in results],
                    [d for r in results for d in r.label_delays_s])
+    subjects = by_subject(results)
     return {
         "method": method,
         "online": online,
@@ -180,6 +212,7 @@ def demos_report(method: str, online: bool, protocol: EvaluationProtocol, result
         "f1_at_delay": sums["f1_at_delay"],
         "f1_at_deadline": sums["f1_at_deadline"],
         "label_delay_s": sums["label_delay_s"],
+        **({"subjects": subjects} if subjects else {}),
         **(extra or {}),
         "seconds": time.perf_counter() - started,
     }
