@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("vmci_services.programs.router", "run a Zenoh router for multi-host set-ups"),
     "qualisys": ("vmci_services.programs.qualisys", "bridge a Qualisys QTM real-time stream onto Zenoh"),
     "qtm-emulator": ("vmci_services.programs.qtm_emulator", "serve a recording over the QTM RT protocol"),
+    "ros2-source": ("vmci_services.programs.ros2_source", "a ROS 2 topic of poses as a rig's frames (rmw_zenoh's way)"),
     "soak": ("vmci_services.harness.soak", "hours of accelerated stream through the real service path"),
     "drill": ("vmci_services.harness.drill", "a good rig in real time against a hostile network: what got through, what it cost"),
     "view": ("vmci_services.programs.view", "show the rigs live in Foxglove (a WebSocket server; the foxglove extra)"),

@@ -394,7 +394,9 @@ async def test_with_ros2_on_every_event_also_goes_out_as_a_cdr_string_a_ros2_sub
     from vmci_stream.wire.ros2 import ROS2_KEY, ROS2_TYPE
 
     typestore = get_typestore(Stores.ROS2_HUMBLE)
-    service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED), ros2=True)
+    from vmci_stream.service.config import Ros2Settings
+
+    service = SegmenterService(sessions([endpoint]), ServiceConfig(unpaced_rigs=UNPACED, ros2=Ros2Settings(bridge=True)))
     client = sessions(connect=[endpoint])
     sink = Sink(client)
     loop = asyncio.get_running_loop()

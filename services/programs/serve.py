@@ -28,6 +28,7 @@ import zenoh
 
 from vmci_services.transport import encodings
 from vmci_services.transport.queues import FrameQueue
+from vmci_services.transport.rmw_zenoh import ServiceRos2Output
 from vmci_services.transport.zenoh_config import (
     add_zenoh_arguments,
     given_options,
@@ -44,7 +45,7 @@ from vmci_stream.service.rig_queues import RigQueues
 from vmci_stream.service.rig_stream import NOTHING, Outcome, RigStream
 from vmci_stream.wire.keys import is_literal_rig, key_for, rig_of_key
 from vmci_stream.wire.messages import Metrics, encode_message
-from vmci_stream.wire.ros2 import CDR_ENCODING, ROS2_KEY, ROS2_TOPIC, ROS2_TYPE, encode_string_message
+from vmci_stream.wire.ros2 import ROS2_KEY, ROS2_TOPIC
 
 log = logging.getLogger("vmci.serve")
 
@@ -135,13 +136,11 @@ class SegmenterService:
     most one payload of it.
     """
 
-    def __init__(self, session: zenoh.Session, config: ServiceConfig, gallery: Gallery | None = None,
-                 ros2: bool = False) -> None:
+    def __init__(self, session: zenoh.Session, config: ServiceConfig, gallery: Gallery | None = None) -> None:
         self.session = session
         self.config = config
-        self._ros2 = session.declare_publisher(ROS2_KEY, encoding=zenoh.Encoding(CDR_ENCODING),
-                                               congestion_control=zenoh.CongestionControl.BLOCK) if ros2 else None
-        """Every event also as a CDR std_msgs/String on the key zenoh-bridge-ros2dds maps to ROS2_TOPIC."""
+        self._ros2 = ServiceRos2Output(session, config.ros2) if config.ros2.enabled or config.ros2.bridge else None
+        """Events and metrics also for ROS 2 (config.ros2: natively as rmw_zenoh publishes, and/or the bridge key)."""
         self.classifier = NearestNeighbour(gallery) if gallery is not None else None
         """Names the building blocks (one for all rigs: it holds only the gallery)."""
         self.streams: dict[str, RigStream] = {}
@@ -236,6 +235,8 @@ class SegmenterService:
                 metrics.undeclare()
             self._publishers.clear()
             self._routes.clear()
+            if self._ros2 is not None:
+                self._ros2.close()
 
     def _handle(self, key: str, payload: bytes, arrival: int) -> None:
         route = self._routes.get(key)
@@ -283,7 +284,7 @@ class SegmenterService:
             payload = encode_message(event)
             segments.put(payload, now)
             if self._ros2 is not None:
-                self._ros2.put(encode_string_message(payload.decode()))
+                self._ros2.event(event, payload)
         if outcome.events:
             stream.published(outcome.arrival_ns, len(outcome.events))
         if outcome.end is not None:
@@ -307,7 +308,7 @@ class SegmenterService:
             if not stream.quiet:
                 # A stream that ended late (the service lagging) is forgotten in the tick that ended it: its last
                 # metrics, with the ended stream's totals, go out first.
-                metrics.put(encode_message(self._metrics(stream, self.config.metrics_interval_s)))
+                self._put_metrics(metrics, self._metrics(stream, self.config.metrics_interval_s))
             segments.flush(time.monotonic() + MATCH_GRACE_S)
             self._holding.discard(segments)
             segments.publisher.undeclare()
@@ -315,6 +316,12 @@ class SegmenterService:
         if silent:
             self.evicted += len(silent)
             log.info("forgot %d silent rig(s) whose streams had ended; %d live", len(silent), len(self.streams))
+
+    def _put_metrics(self, publisher: zenoh.Publisher, metrics: Metrics) -> None:
+        payload = encode_message(metrics)
+        publisher.put(payload)
+        if self._ros2 is not None:
+            self._ros2.metrics(metrics, payload)
 
     def _metrics(self, stream: RigStream, interval_s: float) -> Metrics:
         key = key_for(stream.rig, "frames", self.config.key_prefix)
@@ -353,7 +360,7 @@ class SegmenterService:
                 # Evicted meanwhile, or silent: then only its heartbeat, the silent rigs' spread over the intervals.
                 if rig not in self.streams or (stream.quiet and (tick + index) % QUIET_METRICS_EVERY):
                     continue
-                self._publishers[rig][1].put(encode_message(self._metrics(stream, now - last)))
+                self._put_metrics(self._publishers[rig][1], self._metrics(stream, now - last))
                 # One rig per turn: a rig's metrics take ~0.3 ms, and 50 at once held every frame back 15 ms.
                 await asyncio.sleep(0)
             last = now
@@ -374,9 +381,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "unpaced_rigs)")
     parser.add_argument("--gallery", metavar="GALLERY.json",
                         help="name each building block against this gallery (`vmci gallery`; overrides the config's)")
-    parser.add_argument("--ros2", action="store_true",
-                        help=f"also publish every event as a CDR {ROS2_TYPE} (its JSON) on the Zenoh key "
-                             f"{ROS2_KEY}, which zenoh-bridge-ros2dds maps to the ROS 2 topic {ROS2_TOPIC}")
+    ros2 = parser.add_argument_group("ROS 2 (docs/ros2.md; they override the config's [ros2])")
+    ros2.add_argument("--ros2", action="store_true",
+                      help="also publish events and rig status on ROS 2 topics the way rmw_zenoh does: a ROS 2 with "
+                           "RMW_IMPLEMENTATION=rmw_zenoh_cpp reaching this session finds them, no bridge needed")
+    ros2.add_argument("--ros2-domain-id", type=int, metavar="ID", help="the ROS 2 side's ROS_DOMAIN_ID (default: 0)")
+    ros2.add_argument("--ros2-node-name", metavar="NAME", help="the publishing node's name (default: vmci_segmenter)")
+    ros2.add_argument("--ros2-namespace", metavar="NS", help="the node's namespace, the topics' too (default: /)")
+    ros2.add_argument("--ros2-bridge", action="store_true",
+                      help=f"also every event's JSON as a CDR std_msgs/msg/String on the plain Zenoh key {ROS2_KEY}, "
+                           f"which zenoh-bridge-ros2dds maps to the ROS 2 topic {ROS2_TOPIC}")
     add_zenoh_arguments(parser, "overrides_config")
 
 
@@ -396,6 +410,10 @@ def config_with_overrides(args: argparse.Namespace) -> tuple[ServiceConfig, set[
         if value is not None})
     if getattr(args, "unpaced_rig", None):
         settings["unpaced_rigs"] = [*settings["unpaced_rigs"], *args.unpaced_rig]
+    settings["ros2"].update({name: value for name, value in (
+        ("enabled", getattr(args, "ros2", False) or None), ("bridge", getattr(args, "ros2_bridge", False) or None),
+        ("domain_id", getattr(args, "ros2_domain_id", None)), ("node_name", getattr(args, "ros2_node_name", None)),
+        ("namespace", getattr(args, "ros2_namespace", None))) if value is not None})
     return parse_config({**settings, **({"rigs": args.rig} if args.rig else {}),
                          **({"gallery": args.gallery} if getattr(args, "gallery", None) else {})}, source), explicit
 
@@ -407,15 +425,14 @@ def load_service_gallery(config: ServiceConfig) -> Gallery | None:
     return check_rate(read_gallery(config.gallery), config.segmenter.rate_hz, config.gallery)
 
 
-async def _serve_until_signalled(config: ServiceConfig, explicit: set[str], gallery: Gallery | None = None,
-                                 ros2: bool = False) -> None:
+async def _serve_until_signalled(config: ServiceConfig, explicit: set[str], gallery: Gallery | None = None) -> None:
     settings = config.zenoh
     # A client does not listen: it reaches everything through its router.
     listen = settings.listen if settings.mode == "peer" else []
     session = open_session(session_config(listen, settings.connect, settings.mode, timestamping=True,
                                           connect_timeout_ms=10_000 if settings.mode == "client" else None,
                                           zenoh_config=zenoh_config_path(settings.config_file), explicit=explicit))
-    service = SegmenterService(session, config, gallery, ros2=ros2)
+    service = SegmenterService(session, config, gallery)
     task = asyncio.create_task(service.run())
     loop = asyncio.get_running_loop()
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -438,5 +455,5 @@ def main(args: argparse.Namespace) -> int:
     except FileFormatError as error:
         print(f"vmci serve: {error}", file=sys.stderr)
         return 2
-    asyncio.run(_serve_until_signalled(config, explicit, gallery, ros2=args.ros2))
+    asyncio.run(_serve_until_signalled(config, explicit, gallery))
     return 0

@@ -26,6 +26,13 @@ Example (TOML)::
     [segmenter]                    # vmci_stream.params.SegmenterParams
     rate_hz = 20
     tentative = false
+
+    [ros2]                         # ROS 2 over Zenoh, as rmw_zenoh publishes (docs/ros2.md)
+    enabled = false                # or --ros2: events and rig status on ROS 2 topics, no bridge needed
+    domain_id = 0                  # ROS_DOMAIN_ID of the ROS 2 side
+    node_name = "vmci_segmenter"
+    namespace = "/"                # the topics are vmci/... in it
+    bridge = false                 # or --ros2-bridge: also the events on the key zenoh-bridge-ros2dds maps
 """
 
 from __future__ import annotations
@@ -48,6 +55,7 @@ from vmci_stream.wire.endpoints import DEFAULT_ENDPOINT
 from vmci_stream.wire.keys import KEY_PREFIX, chunk_matches
 from vmci_stream.wire.messages import MAX_MESSAGE_BYTES, check_json_bounds
 from vmci_stream.wire.rejections import PayloadError
+from vmci_stream.wire.ros2_graph import MAX_DOMAIN_ID, check_namespace, check_node_name
 
 MAX_CONFIG_BYTES = MAX_MESSAGE_BYTES
 """The largest service configuration read (1 MiB): a configuration of every field and a thousand rigs is
@@ -78,6 +86,27 @@ class ZenohSettings(ValidatedStruct, frozen=True):
     def __post_init__(self) -> None:
         _endpoints(self.listen)
         _endpoints(self.connect)
+
+
+class Ros2Settings(ValidatedStruct, frozen=True):
+    """``vmci serve``'s ROS 2 outputs: one node publishing the way rmw_zenoh does (``enabled``), and the key
+    zenoh-bridge-ros2dds maps (``bridge``); both on the service's Zenoh session."""
+
+    enabled: Annotated[bool, Meta(description=(
+        "publish every segment event (as std_msgs/msg/String JSON and vmci_msgs/msg/SegmentEvent) and every rig's "
+        "status (vmci_msgs/msg/RigStatus, and the metrics JSON) on ROS 2 topics, with rmw_zenoh's keys, attachments "
+        "and liveliness tokens: a ROS 2 with RMW_IMPLEMENTATION=rmw_zenoh_cpp finds them (docs/ros2.md)"))] = False
+    domain_id: Annotated[int, Meta(ge=0, le=MAX_DOMAIN_ID, description="the ROS 2 side's ROS_DOMAIN_ID")] = 0
+    node_name: Annotated[str, Meta(description="the node that publishes, as `ros2 node list` shows it")] = (
+        "vmci_segmenter")
+    namespace: Annotated[str, Meta(description="the node's namespace; the topics are vmci/... in it")] = "/"
+    bridge: Annotated[bool, Meta(description=(
+        "also every event's JSON as a CDR std_msgs/msg/String on the plain key vmci_segment_events, which "
+        "zenoh-bridge-ros2dds maps to the ROS 2 topic /vmci_segment_events"))] = False
+
+    def __post_init__(self) -> None:
+        check_node_name(self.node_name)
+        check_namespace(self.namespace)
 
 
 class ServiceConfig(ValidatedStruct, frozen=True):
@@ -136,6 +165,7 @@ class ServiceConfig(ValidatedStruct, frozen=True):
     gallery: Annotated[str, Meta(min_length=1, description=(
         "gallery file (`vmci gallery`): each segment event names the building block it closes; relative paths "
         "from the working directory"))] | None = None
+    ros2: Ros2Settings = msgspec.field(default_factory=Ros2Settings)
 
     def __post_init__(self) -> None:
         for rig in (*self.rigs, *self.unpaced_rigs):
