@@ -20,7 +20,6 @@ from zenoh_ros2_sdk.keyexpr import endpoint_liveliness_keyexpr, node_liveliness_
 from zenoh_ros2_sdk.qos import QosProfile
 from zenoh_ros2_sdk.utils import get_type_hash
 
-from conftest import REPO
 from vmci_stream.wire.frames import decode_frames
 from vmci_stream.wire.messages import Metrics, Percentiles, RejectionCounts, SegmentEvent
 from vmci_stream.wire.ros2 import RIG_STATUS_TYPE, SEGMENT_EVENT_TYPE, encode_rig_status, encode_segment_event
@@ -45,6 +44,8 @@ from vmci_stream.wire.ros2_types import (
     referenced_types,
     type_hash,
 )
+
+from conftest import REPO
 
 STRING_HASH = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
 """std_msgs/msg/String's hash, as every ROS 2 from Iron on computes it (and rmw_zenoh puts in its keys)."""

@@ -23,8 +23,8 @@ import pytest
 from zenoh_ros2_sdk import ROS2Publisher, ROS2Subscriber, ZenohSession, get_topic_info, get_topic_names_and_types
 from zenoh_ros2_sdk.utils import get_type_hash
 
-from service_helpers import UNPACED, Lines, LoopbackSessions, running, subscribed, until, wait_for
 from vmci_services.cli import main as vmci
+from vmci_services.programs.replay import replay
 from vmci_services.programs.ros2_source import Ros2Source, SourceSettings
 from vmci_services.programs.serve import SegmenterService
 from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, session_config
@@ -38,7 +38,8 @@ from vmci_stream.wire.messages import BridgeStatus, EndOfStream, SegmentEvent, d
 from vmci_stream.wire.ros2_graph import decode_attachment
 from vmci_stream.wire.ros2_poses import POSE_STAMPED, TF_MESSAGE
 from vmci_stream.wire.ros2_types import DEFINITIONS, referenced_types
-from vmci_services.programs.replay import replay
+
+from service_helpers import UNPACED, Lines, LoopbackSessions, running, subscribed, until, wait_for
 
 DEMO = "subject1_run5"
 """A shared demonstration: 18 s at 60 Hz, 1057 frames."""

@@ -40,7 +40,12 @@ import zenoh
 from vmci_services.transport import encodings
 from vmci_services.transport.queues import Inbox
 from vmci_services.transport.rmw_zenoh import PublisherWatch, Ros2Node
-from vmci_services.transport.zenoh_config import add_batch_hold_argument, add_zenoh_arguments, config_from_args, open_session
+from vmci_services.transport.zenoh_config import (
+    add_batch_hold_argument,
+    add_zenoh_arguments,
+    config_from_args,
+    open_session,
+)
 from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.wire.frames import BATCH_HOLD_S, FrameBatcher, frames_per_message
 from vmci_stream.wire.keys import frames_key, is_literal_rig, status_key
@@ -193,7 +198,9 @@ class Ros2Source:
             self._subscribe(type_name, endpoint.type_hash)
         for token in self.publishers.keys() - known.keys():
             self.counters.disconnections += 1
-            self._publish_status("disconnected", f"a publisher of {self.topic} is gone")
+            gone = self.publishers[token]
+            self._publish_status("disconnected", f"{gone.namespace.rstrip('/')}/{gone.node} no longer publishes "
+                                                 f"{self.topic}")
         self.publishers = known
         self._had_publishers = self._had_publishers or bool(known)
 

@@ -21,8 +21,7 @@ A ROS 2 node on rmw_zenoh is a Zenoh session; what ``ros2 topic list`` and
   from ROS 2's default profile, empty otherwise: ``::,10:,:,:,,`` is reliable,
   volatile, keep last 10, no deadline, lifespan or liveliness lease.
 
-Nothing here opens a session: the services declare these keys
-(``vmci_services.transport.rmw_zenoh``).
+Nothing here opens a session: the programs declare these keys and tokens (`services/transport/rmw_zenoh.py`).
 
 Examples
 --------
