@@ -21,12 +21,16 @@ from typing import Any
 
 import pytest
 from zenoh_ros2_sdk import ROS2Publisher, ROS2Subscriber, ZenohSession, get_topic_info, get_topic_names_and_types
+from zenoh_ros2_sdk.entity import EndpointEntity, EntityKind, NodeEntity
+from zenoh_ros2_sdk.keyexpr import endpoint_liveliness_keyexpr
+from zenoh_ros2_sdk.qos import QosProfile
 from zenoh_ros2_sdk.utils import get_type_hash
 
 from vmci_services.cli import main as vmci
 from vmci_services.programs.replay import replay
-from vmci_services.programs.ros2_source import Ros2Source, SourceSettings
+from vmci_services.programs.ros2_source import MAX_SUBSCRIPTIONS, Ros2Source, SourceSettings
 from vmci_services.programs.serve import SegmenterService
+from vmci_services.transport.rmw_zenoh import MAX_PUBLISHERS
 from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, session_config
 from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
 from vmci_stream.io.recording.reader import read_recording
@@ -37,7 +41,7 @@ from vmci_stream.wire.frames import FRAME_MAGIC, MocapFrame, decode_frames
 from vmci_stream.wire.messages import BridgeStatus, EndOfStream, SegmentEvent, decode_message
 from vmci_stream.wire.ros2_graph import decode_attachment
 from vmci_stream.wire.ros2_poses import POSE_STAMPED, TF_MESSAGE
-from vmci_stream.wire.ros2_types import DEFINITIONS, referenced_types
+from vmci_stream.wire.ros2_types import DEFINITIONS, dds_type_name, referenced_types
 
 from service_helpers import UNPACED, Lines, LoopbackSessions, running, subscribed, until, wait_for
 
@@ -280,6 +284,28 @@ async def test_vmci_ros2_source_reads_one_child_frame_of_tf(
     assert [f.frame_number for f in frames] == list(range(50))
     assert [f.markers[HAND_MARKER] for f in frames] == [(k / 1000 * 1000.0, 250.0, 1000.0) for k in range(50)]
     assert {f.rate_hz for f in frames} == {100.0} and frames[0].time_ns == start_ns
+
+
+async def test_a_flood_of_publisher_tokens_costs_the_source_a_bounded_watch(
+    endpoint: str, sessions: LoopbackSessions
+) -> None:
+    """Anyone on the network can declare tokens: 100 publishers of the topic, each with a hash of its own (built
+    by the SDK's code), leave the source watching 64 and subscribed to 8 keys."""
+    flooder = sessions([endpoint])
+    source = Ros2Source(SourceSettings(topic="/mocap/hand/pose", rate_hz=60.0), sessions(connect=[endpoint]))
+    async with running(source):
+        tokens = [flooder.liveliness().declare_token(endpoint_liveliness_keyexpr(EndpointEntity(
+            node=NodeEntity(domain_id=0, session_id="f00d", node_id=k, node_name=f"fake{k}"), entity_id=k,
+            kind=EntityKind.PUBLISHER, name="/mocap/hand/pose", dds_type_name=dds_type_name(POSE_STAMPED),
+            type_hash=f"RIHS01_{k:064x}", qos=QosProfile().encode()))) for k in range(100)]
+        assert source.watch is not None
+        await until(lambda: source.watch is not None and source.watch.ignored == 100 - MAX_PUBLISHERS,
+                    what="the tokens beyond the watch's bound")
+        await until(lambda: len(source.publishers) == MAX_PUBLISHERS, what="the publishers the source knows")
+        assert len(source.subscribed) == MAX_SUBSCRIPTIONS
+        for token in tokens:
+            token.undeclare()
+        await until(lambda: not source.publishers, what="the publishers gone")
 
 
 @pytest.mark.parametrize(("argv", "says"), [

@@ -65,6 +65,9 @@ LOG = logging.getLogger("vmci.ros2_source")
 INBOX_SAMPLES = 8192
 """Samples waiting for the loop at most (16 s of a 500 Hz topic); beyond, the oldest are dropped and counted."""
 INBOX_BYTES = 16 << 20
+MAX_SUBSCRIPTIONS = 8
+"""Keys of the topic subscribed to at most: one per type and hash its publishers announce, which is one in
+practice; a token flood of made-up hashes must not make the source subscribe without end."""
 _HASH = re.compile(r"^(RIHS01_[0-9a-f]{64}|TypeHashNotSupported)$")
 """A type hash chunk of a token we subscribe by: RIHS01, or what rmw_zenoh for Humble (no hashes) writes."""
 
@@ -113,6 +116,8 @@ class Ros2Source:
         self._logged: set[str] = set()
         self._reported: dict[str, int] = {}
         """Refusals already reported on the status key, by kind."""
+        self.watch: PublisherWatch | None = None
+        self._closed = False
         self._inbox: Inbox | None = None
         self._node: Ros2Node | None = None
         self._subscribers: list[zenoh.Subscriber] = []
@@ -128,8 +133,8 @@ class Ros2Source:
         self._node = Ros2Node(self.session, settings.domain_id, settings.namespace, settings.node_name)
         if settings.type_name is not None:
             self._subscribe(settings.type_name, type_hash(settings.type_name))
-        watch = PublisherWatch(self.session, settings.domain_id, self.topic,
-                               lambda known: _call_soon(loop, self._publishers_changed, known))
+        self.watch = watch = PublisherWatch(self.session, settings.domain_id, self.topic,
+                                            lambda known: _call_soon(loop, self._publishers_changed, known))
         self.ready.set()
         LOG.info("node %s in domain %d reading %s at %g Hz as rig %s, marker %r", self._node.topic(settings.node_name),
                  settings.domain_id, self.topic, settings.rate_hz, settings.rig, settings.marker)
@@ -154,6 +159,7 @@ class Ros2Source:
                     self._publish_status("stats")
                     next_status = now + settings.status_interval_s
         finally:
+            self._closed = True  # a change of publishers already on its way to the loop finds nothing to report on
             watch.undeclare()
             for subscriber in self._subscribers:
                 subscriber.undeclare()
@@ -166,6 +172,10 @@ class Ros2Source:
         key = topic_key(self.settings.domain_id, self.topic, type_name, hash_)
         if key in self.subscribed:
             return
+        if len(self.subscribed) >= MAX_SUBSCRIPTIONS:
+            self._log_once("too many", "publishers of %s announce more than %d types or hashes: %s is left alone",
+                           self.topic, MAX_SUBSCRIPTIONS, key)
+            return
         assert self._inbox is not None and self._node is not None
         self._subscribers.append(self.session.declare_subscriber(key, self._inbox.handler()))
         self._node.announce_subscription(self.topic, type_name)
@@ -173,6 +183,8 @@ class Ros2Source:
         LOG.info("subscribed to %s (%s)", self.topic, type_name)
 
     def _publishers_changed(self, known: dict[str, Endpoint]) -> None:
+        if self._closed:
+            return
         settings = self.settings
         for token, endpoint in known.items():
             if token in self.publishers:
@@ -182,17 +194,17 @@ class Ros2Source:
             self.counters.connections += 1
             self._publish_status("connected", where)
             if type_name not in POSE_TYPES or (settings.type_name is not None and type_name != settings.type_name):
-                self._log_once(f"type {endpoint.dds_type}", "%s, which this source does not read (it reads %s)",
+                self._log_once("unread type", "%s, which this source does not read (it reads %s)",
                                where, settings.type_name or ", ".join(POSE_TYPES))
                 continue
             if type_name == TF_MESSAGE and settings.child_frame is None:
                 self._log_once("no child frame", "%s: give --child-frame to say whose transforms are the rig's", where)
                 continue
             if not _HASH.match(endpoint.type_hash):
-                self._log_once(f"hash {endpoint.type_hash}", "%s with a type hash that is none: left alone", where)
+                self._log_once("no hash", "%s with a type hash that is none: left alone", where)
                 continue
             if endpoint.type_hash != type_hash(type_name):
-                self._log_once(f"hash {endpoint.type_hash}", "%s with type hash %s, not ours (%s): another definition "
+                self._log_once(f"hash of {type_name}", "%s with type hash %s, not ours (%s): another definition "
                                "or ROS distribution; its samples are read as ours, those that are not are counted",
                                where, endpoint.type_hash, type_hash(type_name))
             self._subscribe(type_name, endpoint.type_hash)

@@ -111,11 +111,16 @@ class Ros2Node:
         self._token.undeclare()
 
 
+MAX_PUBLISHERS = 64
+"""Publishers of one topic a :class:`PublisherWatch` keeps track of: a topic has one or a few; tokens beyond these
+(anyone on the network can declare them) are counted in ``ignored``, not kept."""
+
+
 class PublisherWatch:
     """The publishers of one topic in a domain, as their liveliness tokens come and go.
 
     ``on_change(publishers)`` runs on a Zenoh thread with every publisher of the topic known now (a token
-    already declared counts: the subscriber asks for the history).
+    already declared counts: the subscriber asks for the history), at most :data:`MAX_PUBLISHERS`.
     """
 
     def __init__(self, session: zenoh.Session, domain_id: int, topic: str,
@@ -125,6 +130,8 @@ class PublisherWatch:
         self._on_change = on_change
         self._lock = threading.Lock()
         self.publishers: dict[str, Endpoint] = {}
+        self.ignored = 0
+        """Tokens of the topic beyond :data:`MAX_PUBLISHERS`."""
         self._subscriber = session.liveliness().declare_subscriber(publishers_of(domain_id), self._on_token,
                                                                    history=True)
 
@@ -135,6 +142,9 @@ class PublisherWatch:
             return
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
+                if key not in self.publishers and len(self.publishers) >= MAX_PUBLISHERS:
+                    self.ignored += 1
+                    return
                 self.publishers[key] = endpoint
             elif self.publishers.pop(key, None) is None:
                 return

@@ -57,6 +57,9 @@ REFUSAL_KINDS: dict[str, str] = {
 """Why a pose is not made a frame."""
 
 MAX_FRAME_NUMBER = 2**32 - 1
+MAX_POSE_MESSAGE_BYTES = 256 << 10
+"""The largest message poses are read from: a ``TFMessage`` of some 2000 transforms with short frame names; what
+a larger one announces would cost tens of milliseconds to decode, each."""
 
 
 class Pose(NamedTuple):
@@ -79,7 +82,7 @@ def _translation(vector: dict[str, Any]) -> tuple[float, float, float]:
 def poses_of(payload: bytes, type_name: str) -> list[Pose]:
     """The poses of one CDR message of a type of :data:`POSE_TYPES`; :class:`~vmci_stream.wire.ros2_cdr.CdrError`
     when it is not one."""
-    message = decode(payload, type_name)
+    message = decode(payload, type_name, MAX_POSE_MESSAGE_BYTES)
     if type_name == POSE_STAMPED:
         return [Pose(_stamp_ns(message["header"]), "", _translation(message["pose"]["position"]))]
     transforms = [message] if type_name == TRANSFORM_STAMPED else message["transforms"]
