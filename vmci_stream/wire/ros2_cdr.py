@@ -103,7 +103,13 @@ class _Writer:
 
 def encode(type_name: str, value: Mapping[str, Any]) -> bytes:
     """``value`` (a mapping of field names to values, nested types as mappings, sequences as lists) as a
-    little-endian CDR payload of ``type_name``. ValueError when a value does not fit its field."""
+    little-endian CDR payload of ``type_name``. ValueError when a value does not fit its field.
+
+    Examples
+    --------
+    >>> encode("builtin_interfaces/msg/Time", {"sec": 1, "nanosec": 2}).hex(" ")
+    '00 01 00 00 01 00 00 00 02 00 00 00'
+    """
     writer = _Writer()
     writer.message(type_name, value)
     return bytes(writer.out)
@@ -193,7 +199,15 @@ def _least_bytes(base: str) -> int:
 
 def decode(data: bytes, type_name: str, max_bytes: int = MAX_CDR_BYTES) -> dict[str, Any]:
     """A CDR payload of ``type_name`` as a mapping of field names to values (nested types as mappings, sequences
-    as lists); :class:`CdrError` for anything else. Bytes after the message (alignment padding) are ignored."""
+    as lists); :class:`CdrError` for anything else. Bytes after the message (alignment padding) are ignored.
+
+    Examples
+    --------
+    >>> decode(bytes.fromhex("0001 0000 ffffff7f"), "tf2_msgs/msg/TFMessage")
+    Traceback (most recent call last):
+    ...
+    vmci_stream.wire.ros2_cdr.CdrError: a count of 2147483647 at offset 4, more than the 0 bytes left hold
+    """
     if len(data) > max_bytes:
         raise CdrError(f"{len(data)} bytes, more than the {max_bytes} a {type_name} is read from")
     if len(data) < 4:

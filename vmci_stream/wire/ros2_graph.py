@@ -58,7 +58,15 @@ _TOPIC = re.compile(rf"^/?{_TOKEN}(/{_TOKEN})*$")
 
 
 def check_node_name(name: str) -> str:
-    """``name`` if it is a valid ROS node name (letters, digits, underscores, not starting with a digit)."""
+    """``name`` if it is a valid ROS node name (letters, digits, underscores, not starting with a digit).
+
+    Examples
+    --------
+    >>> check_node_name("vmci-segmenter")
+    Traceback (most recent call last):
+    ...
+    ValueError: 'vmci-segmenter' is not a ROS node name (letters, digits and '_', not starting with a digit)
+    """
     if not _NODE_NAME.match(name) or len(name) > 255:
         raise ValueError(f"{name!r} is not a ROS node name (letters, digits and '_', not starting with a digit)")
     return name
@@ -94,7 +102,13 @@ def resolve_topic(name: str, namespace: str = "/") -> str:
 
 
 def mangle(name: str) -> str:
-    """A name as one key chunk: ``/`` written ``%`` (``%`` alone for the root namespace)."""
+    """A name as one key chunk: ``/`` written ``%`` (``%`` alone for the root namespace).
+
+    Examples
+    --------
+    >>> mangle("/lab/vmci/segments"), mangle("/"), demangle("%lab")
+    ('%lab%vmci%segments', '%', '/lab')
+    """
     return name.replace("/", "%") if name and name != "/" else "%"
 
 

@@ -81,7 +81,14 @@ def _translation(vector: dict[str, Any]) -> tuple[float, float, float]:
 
 def poses_of(payload: bytes, type_name: str) -> list[Pose]:
     """The poses of one CDR message of a type of :data:`POSE_TYPES`; :class:`~vmci_stream.wire.ros2_cdr.CdrError`
-    when it is not one."""
+    when it is not one.
+
+    Examples
+    --------
+    >>> from vmci_stream.wire.ros2_cdr import encode
+    >>> poses_of(encode(TF_MESSAGE, {"transforms": []}), TF_MESSAGE)
+    []
+    """
     message = decode(payload, type_name, MAX_POSE_MESSAGE_BYTES)
     if type_name == POSE_STAMPED:
         return [Pose(_stamp_ns(message["header"]), "", _translation(message["pose"]["position"]))]

@@ -276,7 +276,14 @@ def referenced_types(type_name: str) -> list[str]:
 
 
 def type_description_json(type_name: str) -> str:
-    """The JSON REP-2011 hashes: the type's description and those of the types it refers to."""
+    """The JSON REP-2011 hashes: the type's description and those of the types it refers to.
+
+    Examples
+    --------
+    >>> print(type_description_json("std_msgs/msg/String"))  # doctest: +NORMALIZE_WHITESPACE
+    {"type_description": {"type_name": "std_msgs/msg/String", "fields": [{"name": "data", "type": {"type_id": 17,
+     "capacity": 0, "string_capacity": 0, "nested_type_name": ""}}]}, "referenced_type_descriptions": []}
+    """
     document = {"type_description": _description(type_name),
                 "referenced_type_descriptions": [_description(name) for name in referenced_types(type_name)]}
     return json.dumps(document, ensure_ascii=True, allow_nan=False, indent=None, separators=(", ", ": "))
