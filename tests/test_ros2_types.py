@@ -10,6 +10,7 @@ from typing import Any
 
 import msgspec
 import pytest
+import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -20,9 +21,17 @@ from zenoh_ros2_sdk.keyexpr import endpoint_liveliness_keyexpr, node_liveliness_
 from zenoh_ros2_sdk.qos import QosProfile
 from zenoh_ros2_sdk.utils import get_type_hash
 
+from vmci_stream.errors import FileFormatError
+from vmci_stream.service.config import parse_config
 from vmci_stream.wire.frames import decode_frames
 from vmci_stream.wire.messages import Metrics, Percentiles, RejectionCounts, SegmentEvent
-from vmci_stream.wire.ros2 import RIG_STATUS_TYPE, SEGMENT_EVENT_TYPE, encode_rig_status, encode_segment_event
+from vmci_stream.wire.ros2 import (
+    RIG_STATUS_TYPE,
+    SEGMENT_EVENT_TYPE,
+    SERVICE_TOPICS,
+    encode_rig_status,
+    encode_segment_event,
+)
 from vmci_stream.wire.ros2_cdr import CdrError, decode, encode
 from vmci_stream.wire.ros2_graph import (
     DEFAULT_QOS,
@@ -281,6 +290,27 @@ def test_attachments_are_those_zenoh_ros2_sdk_reads_and_writes() -> None:
     assert ours == SdkAttachment(sequence_id=41, timestamp_ns=1_766_000_000_000_000_000, gid=gid).to_bytes()
     assert tuple(decode_attachment(ours) or ()) == (41, 1_766_000_000_000_000_000, gid)
     assert decode_attachment(ours[:-1]) is None
+
+
+@FAST
+@given(st.dictionaries(
+    st.sampled_from(["enabled", "domain_id", "node_name", "namespace", "bridge", "bogus"]),
+    st.one_of(st.booleans(), st.integers(-5, 300), st.text(max_size=12),
+              st.sampled_from(["/", "/lab", "/lab/rig_a", "lab", "//", "/a/", "/1a", "vmci_2", "a%b", "a*"])),
+    max_size=4))
+def test_any_ros2_section_is_valid_or_a_clear_error_and_valid_ones_give_valid_keys(section: dict[str, Any]) -> None:
+    try:
+        config = parse_config({"ros2": section}, "serve.toml")
+    except FileFormatError as error:
+        assert str(error).startswith("serve.toml: ros2")
+        return
+    settings = config.ros2
+    zenoh.KeyExpr(node_token(settings.domain_id, "a1b2", 0, settings.namespace, settings.node_name))
+    for topic in SERVICE_TOPICS:
+        qualified = resolve_topic(topic.name, settings.namespace)
+        zenoh.KeyExpr(topic_key(settings.domain_id, qualified, topic.type_name))
+        zenoh.KeyExpr(endpoint_token(settings.domain_id, "a1b2", 0, 1, "MP", settings.namespace, settings.node_name,
+                                     qualified, topic.type_name))
 
 
 def test_names_that_are_not_ros_names_are_refused() -> None:
