@@ -242,12 +242,13 @@ async def test_poses_the_sdk_publishes_give_the_events_of_the_offline_path(
 async def test_vmci_ros2_source_reads_one_child_frame_of_tf(
     sdk: Callable[[], ZenohSession], endpoint: str, sessions: LoopbackSessions
 ) -> None:
-    """The program as users run it, with ``--type``: it subscribes at once, publishers announced or not; of the
-    transforms of /tf it takes those of the child frame asked for; SIGTERM stops it, exit 0."""
+    """The program as users run it, told the type (``--type``): of the transforms of /tf it takes those of the
+    child frame asked for, a stamp that never came is a gap it reports; SIGTERM stops it, exit 0."""
     hub = sessions([endpoint])
     frames: list[MocapFrame] = []
-    received = Received()
+    received, statuses = Received(), Received()
     hub.declare_subscriber("vmci/tf_rig/frames", lambda s: received(s.payload.to_bytes()))
+    hub.declare_subscriber("vmci/tf_rig/status", lambda s: statuses(decode_message(s.payload.to_bytes())))
     process = subprocess.Popen(
         [sys.executable, "-m", "vmci_services.cli", "ros2-source", "--topic", "/tf", "--type", "TFMessage",
          "--child-frame", "hand", "--rate", "100", "--rig", "tf_rig", "--batch-hold", "0", "--connect", endpoint],
@@ -268,11 +269,14 @@ async def test_vmci_ros2_source_reads_one_child_frame_of_tf(
                     rotation=types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
 
         start_ns = 1_766_000_000 * 10**9
-        for k in range(50):
+        published = [k for k in range(51) if k != 25]
+        for count, k in enumerate(published, 1):
             time_ns = start_ns + k * 10_000_000
             publisher.publish(transforms=[transform(time_ns, "elbow", 9.0), transform(time_ns, "hand", k / 1000)])
-            if k % 10 == 9:  # the SDK's publisher drops what its link cannot take at once: a few at a time
-                await until(lambda k=k: len(received.items) == k + 1, what=f"{k + 1} frames of the hand")
+            if count % 10 == 0:  # the SDK's publisher drops what its link cannot take at once: a few at a time
+                await until(lambda count=count: len(received.items) == count, what=f"{count} frames of the hand")
+        await until(lambda: len(received.items) == len(published), what="every frame of the hand")
+        await until(lambda: any(s.event == "gap" for s in statuses.items), what="the gap reported")
         publisher.close()
     finally:
         process.send_signal(signal.SIGTERM)
@@ -281,9 +285,11 @@ async def test_vmci_ros2_source_reads_one_child_frame_of_tf(
     for payload in received.items:
         assert payload.startswith(FRAME_MAGIC)
         frames.extend(decode_frames(payload))
-    assert [f.frame_number for f in frames] == list(range(50))
-    assert [f.markers[HAND_MARKER] for f in frames] == [(k / 1000 * 1000.0, 250.0, 1000.0) for k in range(50)]
+    assert [f.frame_number for f in frames] == published
+    assert [f.markers[HAND_MARKER] for f in frames] == [(k / 1000 * 1000.0, 250.0, 1000.0) for k in published]
     assert {f.rate_hz for f in frames} == {100.0} and frames[0].time_ns == start_ns
+    (gap,) = [s for s in statuses.items if s.event == "gap"]
+    assert (gap.lost, gap.frame_number, gap.counters.lost, gap.counters.gaps) == (1, 26, 1, 1)
 
 
 async def test_a_flood_of_publisher_tokens_costs_the_source_a_bounded_watch(

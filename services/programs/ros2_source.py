@@ -227,6 +227,7 @@ class Ros2Source:
         if self.poses.gaps != gaps:
             self.counters.gaps += 1
             self.counters.lost += self.poses.lost - lost
+            self._publish_status("gap", f"frame numbers skipped on {self.topic}", lost=self.poses.lost - lost)
         for frame in frames:
             if not self._streaming:
                 self._streaming = True
@@ -266,9 +267,10 @@ class Ros2Source:
             self._logged.add(what)
             LOG.warning(message, *args)
 
-    def _publish_status(self, event: BridgeEvent, detail: str = "") -> None:
+    def _publish_status(self, event: BridgeEvent, detail: str = "", *, lost: int = 0) -> None:
         self._status.put(encode_message(BridgeStatus(
-            rig=self.settings.rig, event=event, time_ns=time.time_ns(), frame_number=None, detail=detail,
+            rig=self.settings.rig, event=event, time_ns=time.time_ns(), frame_number=self.poses.frame_number,
+            lost=lost, detail=detail,
             counters=msgspec.structs.replace(self.counters))))
 
 

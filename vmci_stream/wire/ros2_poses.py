@@ -120,6 +120,11 @@ class PoseFrames:
         self._first_ns: int | None = None
         self._last_number = -1
 
+    @property
+    def frame_number(self) -> int | None:
+        """The last frame's number; None before the stream's first."""
+        return self._last_number if self._last_number >= 0 else None
+
     def restart(self) -> None:
         """The next pose starts a new stream: frame 0 again."""
         self._first_ns = None
