@@ -170,6 +170,27 @@ async def test_the_sdk_finds_the_topics_by_liveliness_alone_and_decodes_every_ev
     assert started_ns <= stamps[0] and stamps == sorted(stamps) and stamps[-1] <= time.time_ns()
 
 
+async def test_vmci_serve_with_ros2_is_a_node_a_ros2_graph_lists(sdk: Callable[[], ZenohSession], endpoint: str) -> None:
+    """The command as users run it: its node and topics are in the graph (domain 3 here), and gone once it stops."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", "vmci_services.cli", "serve", "--ros2", "--ros2-domain-id", "3", "--listen", endpoint],
+        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    lines = Lines(process.stderr)  # type: ignore[arg-type]
+    try:
+        lines.wait_for("ROS 2 node /vmci_segmenter in domain 3 publishing /vmci/segment_events")
+        lines.wait_for("segmenting vmci/*/frames")
+        sdk()
+        topics = dict(await asyncio.to_thread(get_topic_names_and_types, 3))
+        assert topics == {"/vmci/segment_events": ["std_msgs/msg/String"], "/vmci/segments": ["vmci_msgs/msg/SegmentEvent"],
+                          "/vmci/rig_status": ["vmci_msgs/msg/RigStatus"], "/vmci/metrics": ["std_msgs/msg/String"]}
+        assert not await asyncio.to_thread(get_topic_names_and_types, 0)  # another domain
+    finally:
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(30) == 0, "\n".join(lines.join())
+    assert "Traceback" not in "\n".join(lines.lines)
+    assert not await asyncio.to_thread(get_topic_names_and_types, 3)
+
+
 def _stamp(session: ZenohSession, time_ns: int) -> Any:
     types = session.store.types
     return types["std_msgs/msg/Header"](stamp=types["builtin_interfaces/msg/Time"](
