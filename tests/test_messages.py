@@ -126,7 +126,7 @@ def test_schema_files_are_up_to_date() -> None:
 
 def test_every_schema_file_parses_in_foxglove() -> None:
     files = sorted(SCHEMA_DIR.glob("*.schema.json"))
-    assert len(files) == len(MODELS) == 8
+    assert len(files) == len(MODELS) == 9
     for path in files:
         assert schema_problems(json.loads(path.read_text(encoding="utf-8"))) == [], path.name
 

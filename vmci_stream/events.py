@@ -35,3 +35,29 @@ class ChangePoint:
     @property
     def detection_delay_s(self) -> float:
         return self.emitted_at_s - self.time_s
+
+
+@dataclass(frozen=True, slots=True)
+class EndForecast:
+    """When the open building block will end, forecast once its speed peak has passed (docs/design.md §5.1).
+
+    Issued at a segmentation step from the samples up to and including ``sample_index`` (stream time
+    ``issued_at_s``) and nothing later. The interval ``[lower_s, upper_s]`` holds the end with probability
+    ``probability`` (calibrated on labelled demonstrations, not guaranteed on every subject).
+    """
+
+    sample_index: int
+    """The newest sample the forecast used: it is issued at that sample."""
+    issued_at_s: float
+    """Stream time of that sample."""
+    segment_start_index: int
+    segment_start_s: float
+    """Where the open building block began (its slowest sample near the MAP's newest change point)."""
+    peak_s: float
+    """Stream time of the block's fastest sample so far (the peak that has passed)."""
+    end_s: float
+    """The forecast end: the posterior mean of where the block's speed bell returns to rest."""
+    lower_s: float
+    upper_s: float
+    probability: float
+    """How often the interval ``[lower_s, upper_s]`` should hold the end (0.8)."""

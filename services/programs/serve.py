@@ -1,4 +1,4 @@
-"""``vmci serve``: the segmenter service. Frames in on ``vmci/<rig>/frames``; segment events and metrics out.
+"""``vmci serve``: the segmenter service. Frames in on ``vmci/<rig>/frames``; events, forecasts and metrics out.
 
 Zenoh delivers samples on its own threads into a :class:`~vmci_services.transport.queues.FrameQueue`
 (bounded, drop-oldest, never waiting on the segmenter), which the event loop
@@ -154,6 +154,8 @@ class SegmenterService:
         """The segments outputs holding events for a subscriber: flushed every turn (a scan of every rig's
         output, every millisecond, cost the service a percent of a core per hundred rigs)."""
         self._publishers: dict[str, tuple[EventOutput, zenoh.Publisher]] = {}
+        self._forecasts: dict[str, zenoh.Publisher] = {}
+        """Each rig's publisher of ``vmci/<rig>/forecasts``, declared with its first forecast."""
         self._routes: dict[str, tuple[str, RigStream, EventOutput, zenoh.Publisher]] = {}
         """Frames key -> its rig, stream and publishers: one lookup per frame."""
         self.queue: FrameQueue | None = None
@@ -235,6 +237,9 @@ class SegmenterService:
                 segments.publisher.undeclare()
                 metrics.undeclare()
             self._publishers.clear()
+            for forecasts in self._forecasts.values():
+                forecasts.undeclare()
+            self._forecasts.clear()
             self._routes.clear()
 
     def _handle(self, key: str, payload: bytes, arrival: int) -> None:
@@ -286,12 +291,23 @@ class SegmenterService:
                 self._ros2.put(encode_string_message(payload.decode()))
         if outcome.events:
             stream.published(outcome.arrival_ns, len(outcome.events))
+        if outcome.forecasts:
+            self._publish_forecasts(rig, outcome)
         if outcome.end is not None:
             segments.put(encode_message(outcome.end), now)
             log.info("rig %s: end of stream %s after %d frames%s", rig, outcome.end.demo or "", outcome.end.frames,
                      " (its frames stopped)" if outcome.end.timed_out else "")
         if segments.holding:
             self._holding.add(segments)
+
+    def _publish_forecasts(self, rig: str, outcome: Outcome) -> None:
+        publisher = self._forecasts.get(rig)
+        if publisher is None:
+            # Congestion drops a forecast rather than wait: the next one, a step later, supersedes it.
+            publisher = self._forecasts[rig] = self.session.declare_publisher(
+                key_for(rig, "forecasts", self.config.key_prefix), encoding=encodings.JSON)
+        for forecast in outcome.forecasts:
+            publisher.put(encode_message(msgspec.structs.replace(forecast, wall_time_ns=time.time_ns())))
 
     def evict_silent_rigs(self) -> None:
         """Forget the rigs whose stream has ended and that sent nothing for ``evict_after_s``: state,
@@ -312,6 +328,8 @@ class SegmenterService:
             self._holding.discard(segments)
             segments.publisher.undeclare()
             metrics.undeclare()
+            if (forecasts := self._forecasts.pop(rig, None)) is not None:
+                forecasts.undeclare()
         if silent:
             self.evicted += len(silent)
             log.info("forgot %d silent rig(s) whose streams had ended; %d live", len(silent), len(self.streams))

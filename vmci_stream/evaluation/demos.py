@@ -12,6 +12,7 @@ import numpy as np
 
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.batch import BatchSettings, evaluate_batch_demos
+from vmci_stream.evaluation.forecast_scores import ForecastPick, labelled_times_s, pick_forecasts
 from vmci_stream.evaluation.label_scores import label_report, overlapped_class
 from vmci_stream.evaluation.occlusion import occlusion_mask
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol, demos_report, score_change_points
@@ -83,6 +84,7 @@ def evaluate_demo(
     exact_change_points: list[int] | None = None
     announced: list[ChangePoint] = []
     retracted = 0
+    picks: tuple[list[ForecastPick], list[ForecastPick]] | None = None
     if method == "locmin":
         times, positions = recording.time_s[::factor], hand[::factor]
         speed = paper_speed(times, positions)
@@ -97,8 +99,15 @@ def evaluate_demo(
         # Naming needs the segments' hand positions: the whole stream's are kept (the labeller itself
         # looks back no further than vmci serve's history holds).
         keep = len(recording.time_s) // factor + 1 if gallery is not None else 0
+        # The posterior's own intervals: the report widens them (and fits the widening leave-one-subject-out).
+        forecast = protocol.forecast.replace(interval_scale=1.0) if (
+            protocol.forecast is not None and online and method == "vmci") else None
         result = segment(recording.time_s, hand, params, source_rate_hz=recording.rate_hz, reference=not online,
-                         keep_samples=keep)
+                         keep_samples=keep, forecast=forecast)
+        if forecast is not None:
+            ends, boundaries = labelled_times_s(labels, recording.frame_numbers, recording.time_s)
+            picks = (pick_forecasts(result.forecasts, ends_s=ends, boundaries_s=boundaries),
+                     pick_forecasts(result.forecasts, ends_s=boundaries[1:-1], boundaries_s=boundaries))
         samples = result.samples
         change_points = result.change_points
         detected = inner(change_points)
@@ -132,7 +141,7 @@ def evaluate_demo(
     return DemoResult(tsv_path.stem, samples, change_points, truth, score, matched_delays,
                       time.perf_counter() - started, exact_change_points, tentative_delays, retracted,
                       decision_delays, scored.f1_at_delay, scored.f1_at_deadline, scored.label_delays_s, named,
-                      occluded)
+                      occluded, *(picks or (None, None)))
 
 
 def name_segments(tsv_path: Path, events: list[ChangePoint], history: SampleHistory, gallery: Gallery,

@@ -18,9 +18,11 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
 
 from vmci_stream.evaluation.occlusion import Occlusion
+from vmci_stream.evaluation.forecast_scores import ForecastPick, forecast_report
 from vmci_stream.evaluation.scoring import (
     Score,
     delay_summary,
@@ -33,6 +35,7 @@ from vmci_stream.evaluation.scoring import (
     score_detections,
 )
 from vmci_stream.io.qtm_tsv import HAND_MARKER
+from vmci_stream.model.forecast import ForecastParams
 from vmci_stream.params import DEFAULT_PARAMS, SegmenterParams
 from vmci_stream.wire.messages import DemoScore
 
@@ -43,7 +46,8 @@ PAPER_TOLERANCE_S = 0.3
 @dataclass(frozen=True)
 class EvaluationProtocol:
     """The paper's protocol: hand marker, margin and locMin window, at the segmentation rate of ``params``
-    (the segmenter's parameters, which the online methods run with)."""
+    (the segmenter's parameters, which the online methods run with); online vMCI also forecasts each segment's
+    end with ``forecast`` (None: not), scored in the report's ``forecast`` block."""
 
     params: SegmenterParams = DEFAULT_PARAMS
     hand_marker: str = HAND_MARKER
@@ -52,6 +56,7 @@ class EvaluationProtocol:
     occlusion: Occlusion | None = None
     """Hide the hand in bursts before segmenting (``vmci evaluate --occlude``), drawn from ``occlusion_seed``."""
     occlusion_seed: int = 0
+    forecast: ForecastParams | None = ForecastParams()
 
     @property
     def rate_hz(self) -> float:
@@ -127,6 +132,11 @@ class DemoResult:
     """With a gallery: the named true segments and detected segments (``demos.name_segments``)."""
     occluded: dict[str, int] | None = None
     """With an occlusion: the source frames, those hidden and the bursts hiding them."""
+    forecast_picks: list[ForecastPick] | None = None
+    """With forecasts: the one scored at each labelled end and lead, its interval the posterior's (not widened;
+    ``evaluation.forecast_scores``)."""
+    boundary_picks: list[ForecastPick] | None = None
+    """The same at every inner labelled boundary."""
 
     def as_dict(self) -> dict:
         s = self.score
@@ -145,6 +155,8 @@ class DemoResult:
             }),
             **({} if self.labels is None else {"labels": self.labels}),
             **({} if self.occluded is None else {"occluded": self.occluded}),
+            **({} if self.forecast_picks is None else {
+                "forecast_picks": [pick.as_dict() for pick in self.forecast_picks]}),
         }
 
 
@@ -213,6 +225,18 @@ def demos_report(method: str, online: bool, protocol: EvaluationProtocol, result
         "f1_at_deadline": sums["f1_at_deadline"],
         "label_delay_s": sums["label_delay_s"],
         **({"subjects": subjects} if subjects else {}),
+        **_forecast_block(protocol, results),
         **(extra or {}),
         "seconds": time.perf_counter() - started,
     }
+
+
+def _forecast_block(protocol: EvaluationProtocol, results: Sequence[DemoResult]) -> dict:
+    """``{"forecast": ...}`` when the demonstrations were forecast (``evaluation.forecast_scores``), else nothing."""
+    forecast = protocol.forecast
+    if forecast is None or not any(r.forecast_picks is not None for r in results):
+        return {}
+    return {"forecast": forecast_report(
+        {r.name: r.forecast_picks or [] for r in results}, {r.name: r.boundary_picks or [] for r in results},
+        interval_scale=forecast.interval_scale, probability=forecast.probability,
+        params=msgspec.to_builtins(forecast))}

@@ -25,9 +25,10 @@ import math
 import numpy as np
 
 from vmci_stream.errors import InputError
-from vmci_stream.events import ChangePoint
+from vmci_stream.events import ChangePoint, EndForecast
 from vmci_stream.model.backpointers import BackPointerWindow
 from vmci_stream.model.decision import Decision, DecisionRule
+from vmci_stream.model.forecast import EndForecaster, ForecastSettings
 from vmci_stream.model.hypotheses import HypothesisSet, ModelPriors, StepScores, speed_tables
 from vmci_stream.model.pcg64 import Pcg64
 from vmci_stream.model.readout import ChangePointReadout
@@ -50,6 +51,9 @@ class VmciSegmenter:
         What it runs with, in samples (:class:`~vmci_stream.params.EngineSettings`, which says what each
         setting does; checked when it was built): by default the product's, ``SegmenterParams().engine()``
         (at 20 Hz); the published implementation's are :func:`~vmci_stream.model.reference.reference_settings`.
+    forecast
+        With settings (:meth:`~vmci_stream.model.forecast.ForecastParams.settings`), :meth:`forecast_end` forecasts
+        the open segment's end after each step (vMCI only); it reads the state and changes nothing in it.
 
     Examples
     --------
@@ -67,7 +71,8 @@ class VmciSegmenter:
     True
     """
 
-    def __init__(self, priors: ModelPriors, settings: EngineSettings = DEFAULT_ENGINE) -> None:
+    def __init__(self, priors: ModelPriors, settings: EngineSettings = DEFAULT_ENGINE, *,
+                 forecast: ForecastSettings | None = None) -> None:
         # No checks here: EngineSettings checked every value and every rule between them when it was built,
         # and the priors checked themselves (RegressionPrior); the step below needs nothing else of them.
         self.settings = settings
@@ -101,6 +106,12 @@ class VmciSegmenter:
             refine_samples=settings.refine_samples, bells=self._hypotheses.bells, tentative=settings.tentative,
             tentative_hold=settings.tentative_hold,
         )
+        self._forecaster: EndForecaster | None = None
+        if forecast is not None:
+            if priors.speed is None:
+                raise InputError("forecasting a segment's end needs the speed model (vMCI, not MCI)")
+            self._forecaster = EndForecaster(forecast, priors.speed, hazard=self.hazard,
+                                             min_segment_samples=self.min_len, profile=settings.speed_profile)
         self._t = 0
         self._previous_position = np.zeros(self.d)
         self._finished = False
@@ -173,6 +184,16 @@ class VmciSegmenter:
         if self._readout.tentative:
             emitted += self._readout.resolve(decided.floor, everything=True, now=self._t)
         return emitted
+
+    def forecast_end(self) -> EndForecast | None:
+        """The open segment's end as forecast from the samples so far (none after the newest), once its speed peak
+        has passed; None before, or without ``forecast`` settings (:mod:`~vmci_stream.model.forecast`)."""
+        if self._forecaster is None or self._t == 0 or self._finished:
+            return None
+        t = self._t - 1
+        backpointers = self._backpointers
+        return self._forecaster.forecast(t, backpointers.start_of(self._t), self._hypotheses.speed_ring,
+                                         backpointers.time_s[t % backpointers.window])
 
     def map_trace(self) -> tuple[float, int, int]:
         """``(log P^MAP, argmax j, argmax q)`` of the newest step, q counted from 1 (checks against the reference)."""

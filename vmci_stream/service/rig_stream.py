@@ -1,4 +1,4 @@
-"""One rig's stream inside the segmenter service: payloads in, segment events and metrics out.
+"""One rig's stream inside the segmenter service: payloads in, segment events, forecasts and metrics out.
 
 Everything ``vmci serve`` computes lives here, free of Zenoh and asyncio, so
 that the service only moves bytes: it hands each payload of
@@ -14,12 +14,13 @@ from collections import Counter
 from dataclasses import dataclass, replace
 
 from vmci_stream.errors import InputError
-from vmci_stream.events import ChangePoint
+from vmci_stream.events import ChangePoint, EndForecast
 from vmci_stream.labelling.classifier import NearestNeighbour, StreamLabeller, history_samples
 from vmci_stream.params import SegmenterParams
 from vmci_stream.service.pace import WallClockPace
 from vmci_stream.service.percentiles import percentiles
-from vmci_stream.stream.pipeline import StreamSegmenter
+# ForecastParams as the stream's StreamSegmenter takes it (service/ reaches the model through stream/).
+from vmci_stream.stream.pipeline import ForecastParams, StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder, MarkerSample, held_ns
 from vmci_stream.wire.messages import (
     EndOfStream,
@@ -27,6 +28,7 @@ from vmci_stream.wire.messages import (
     Percentiles,
     RejectionCounts,
     SegmentEvent,
+    SegmentForecast,
     ServiceRefusalCounts,
     StartReason,
     StreamStarted,
@@ -75,10 +77,11 @@ class Samples:
 @dataclass(frozen=True)
 class Outcome:
     """What one payload produced, to publish in this order: the announcement of a fresh stream, events,
-    the stream's end marker."""
+    the stream's end marker; and the forecasts of the open segment's end (on their own key)."""
 
     started: StreamStarted | None = None
     events: tuple[SegmentEvent, ...] = ()
+    forecasts: tuple[SegmentForecast, ...] = ()
     end: EndOfStream | None = None
     rejected: PayloadError | None = None
     first_of_kind: bool = False
@@ -129,12 +132,19 @@ class RigStream:
     With ``max_lead_s``, frames whose stream time runs further ahead of the wall clock are refused
     (``ahead_of_wall_clock``, :class:`~vmci_stream.service.pace.WallClockPace`); None lets the stream run at any
     pace (a recording replayed faster than real time).
+
+    With ``forecast`` (by default the defaults; None: none), each segmentation step after the open segment's speed
+    peak also forecasts the segment's end (:class:`~vmci_stream.wire.messages.SegmentForecast`, in
+    :attr:`Outcome.forecasts`).
     """
 
     def __init__(self, rig: str, params: SegmenterParams, hand_marker: str, default_rate_hz: float | None,
                  run_id: int | None = None, *, max_time_jump_s: float = 1.0, clock_change_frames: int = 10,
-                 max_lead_s: float | None = None, classifier: NearestNeighbour | None = None) -> None:
+                 max_lead_s: float | None = None, classifier: NearestNeighbour | None = None,
+                 forecast: ForecastParams | None = ForecastParams()) -> None:
         self.rig = rig
+        # MCI has no speed model to forecast with.
+        self.forecast = forecast if params.method == "vmci" else None
         self.classifier = classifier
         self._labeller: StreamLabeller | None = None
         self.run_id = time.time_ns() if run_id is None else run_id
@@ -282,13 +292,17 @@ class RigStream:
         self._epoch_frames += 1
         if position[0] != position[0]:  # NaN: occluded (the decoder admits all three NaN or none)
             self.occluded_frames += 1
+        forecasts = self._forecasts(segmenter.forecasts) if segmenter.forecasts else ()
         if not self._announced:
             self._announced = True
             started = StreamStarted(rig=self.rig, run_id=self.run_id, epoch=self.epoch, sequence=self._sequence,
                                     reason=self._start_reason, first_frame_number=sample.frame_number,
                                     first_time_ns=sample.time_ns)
-            return Outcome(started=started, events=self._events(points, latency_from_ns), arrival_ns=latency_from_ns)
-        return Outcome(events=self._events(points, latency_from_ns), arrival_ns=latency_from_ns) if points else NOTHING
+            return Outcome(started=started, events=self._events(points, latency_from_ns), forecasts=forecasts,
+                           arrival_ns=latency_from_ns)
+        if not points and not forecasts:
+            return NOTHING
+        return Outcome(events=self._events(points, latency_from_ns), forecasts=forecasts, arrival_ns=latency_from_ns)
 
     def _jumps(self, sample: MarkerSample, arrival_ns: int, since_time_ns: int, since_arrival_ns: int,
                since_frame_number: int) -> bool:
@@ -321,7 +335,8 @@ class RigStream:
         if self._segmenter is None:
             keep = history_samples(self.params.max_segment_samples) if self.classifier is not None else 0
             try:
-                self._segmenter = StreamSegmenter(self.params, source_rate_hz=rate_hz, keep_samples=keep)
+                self._segmenter = StreamSegmenter(self.params, source_rate_hz=rate_hz, keep_samples=keep,
+                                                  forecast=self.forecast)
             except InputError as error:
                 raise PayloadError("rejected_by_engine", str(error)) from None
             if self.classifier is not None and self._segmenter.history is not None:
@@ -354,14 +369,16 @@ class RigStream:
     def _end(self, demo: str | None, arrival_ns: int, *, reason: StartReason) -> Outcome:
         """End the stream (its last change points, then its end marker); the next frame starts one for ``reason``."""
         points: list[ChangePoint] = []
+        forecasts: tuple[SegmentForecast, ...] = ()
         if self._segmenter is not None:
             points = self._segmenter.finish()
+            forecasts = self._forecasts(self._segmenter.forecasts)
             self._gaps_before += self._segmenter_gaps()
         events = self._events(points, arrival_ns)
         end = EndOfStream(rig=self.rig, demo=demo, frames=self._epoch_frames, epoch=self.epoch, run_id=self.run_id,
                           sequence=self._sequence, timed_out=reason == "idle_timeout")
         self._new_epoch(reason)
-        return Outcome(events=events, end=end, arrival_ns=arrival_ns)
+        return Outcome(events=events, forecasts=forecasts, end=end, arrival_ns=arrival_ns)
 
     def _new_epoch(self, reason: StartReason) -> None:
         self._segmenter, self._labeller, self._last_time_ns, self._epoch_frames = None, None, None, 0
@@ -384,6 +401,11 @@ class RigStream:
             ))
             self._sequence += 1
         return tuple(events)
+
+    def _forecasts(self, forecasts: list[EndForecast]) -> tuple[SegmentForecast, ...]:
+        return tuple(SegmentForecast.from_forecast(
+            forecast, rig=self.rig, epoch=self.epoch, run_id=self.run_id, sample_rate_hz=self.params.rate_hz,
+            trigger_frame_number=self._last_frame_number) for forecast in forecasts)
 
     # ------------------------------------------------------------ after publication, metrics
     def published(self, arrival_ns: int, events: int) -> None:

@@ -31,9 +31,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from vmci_stream.errors import InputError
-from vmci_stream.events import ChangePoint
+from vmci_stream.events import ChangePoint, EndForecast
 from vmci_stream.model.engine import ModelPriors, VmciSegmenter, speed_tables
 from vmci_stream.model.evidence import RegressionPrior
+from vmci_stream.model.forecast import ForecastParams
 from vmci_stream.model.reference import reference_inputs, reference_settings
 from vmci_stream.params import SegmenterParams
 from vmci_stream.segmenters import run_online
@@ -143,6 +144,10 @@ class StreamSegmenter:
     keep_samples
         With a positive value, the newest that many segmentation-rate hand positions (filtered, in mm)
         are kept in :attr:`history`, for naming the building blocks that the change points close.
+    forecast
+        With parameters, each engine step after the open segment's speed peak forecasts the segment's end
+        (:mod:`~vmci_stream.model.forecast`): :attr:`forecasts` holds those of the latest :meth:`push` or
+        :meth:`finish`. They only read the engine's state: the change points are the same without them.
 
     Occluded frames (NaN) are bridged by linear interpolation when the gap is at most
     ``bridge_gap_s``; a longer gap ends the current segment (its change points are
@@ -163,9 +168,15 @@ class StreamSegmenter:
     True
     """
 
-    def __init__(self, params: SegmenterParams | None = None, *, source_rate_hz: float, keep_samples: int = 0) -> None:
+    def __init__(self, params: SegmenterParams | None = None, *, source_rate_hz: float, keep_samples: int = 0,
+                 forecast: ForecastParams | None = None) -> None:
         self.params = params or SegmenterParams()
         self._engine_settings = self.params.engine()
+        if forecast is not None and self.params.method != "vmci":
+            raise InputError("forecasting a segment's end needs the speed model: method vmci, not mci")
+        self._forecast = forecast
+        self.forecasts: list[EndForecast] = []
+        """The forecasts issued during the latest :meth:`push` or :meth:`finish`, oldest first (a new list then)."""
         self.history: SampleHistory | None = SampleHistory(keep_samples) if keep_samples > 0 else None
         self.source_rate_hz = float(source_rate_hz)
         self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample)
@@ -230,6 +241,8 @@ class StreamSegmenter:
             raise InputError(f"frame time must increase: {time_s} s after {self._last_time} s")
         self._last_time = time_s
         self.frames_in += 1
+        if self.forecasts:
+            self.forecasts = []
         position = (x, y, z)
         samples_before = self._samples
         emitted: list[ChangePoint] = []
@@ -263,6 +276,8 @@ class StreamSegmenter:
         if self._finished:
             return []
         self._finished = True
+        if self.forecasts:
+            self.forecasts = []
         return self._end_engine()
 
     # ----------------------------------------------------------------
@@ -313,8 +328,21 @@ class StreamSegmenter:
             priors = self._normaliser.priors
             # Samples come out of the normaliser once it has fixed them (physical ones from the start).
             assert priors is not None
-            self._engine = VmciSegmenter(priors, self._engine_settings)
-        return self._globalise(self._engine.update(time_s, position, speed))
+            forecast = None
+            if self._forecast is not None:
+                scale = self._normaliser.scale
+                assert scale is not None  # fixed with the priors
+                # A normalised speed of 1 is rate x scale mm/s (per axis with warm-up priors: their geometric mean).
+                mm_s = self.params.rate_hz * float(np.exp(np.log(scale).mean()))
+                forecast = self._forecast.settings(rate_hz=self.params.rate_hz, speed_per_mm_s=1.0 / mm_s)
+            self._engine = VmciSegmenter(priors, self._engine_settings, forecast=forecast)
+        points = self._globalise(self._engine.update(time_s, position, speed))
+        if self._forecast is not None and (ahead := self._engine.forecast_end()) is not None:
+            k = self._engine_offset
+            self.forecasts.append(dataclasses.replace(ahead, sample_index=ahead.sample_index + k,
+                                                      segment_start_index=ahead.segment_start_index + k)
+                                  if k else ahead)
+        return points
 
     def _end_engine(self) -> list[ChangePoint]:
         self._backlog.extend(self._normaliser.fix())
@@ -346,6 +374,8 @@ class Segmentation:
     time_s: np.ndarray
     history: SampleHistory | None = None
     """The stream's kept hand positions (``keep_samples``), else None."""
+    forecasts: tuple[EndForecast, ...] = ()
+    """Every forecast of the stream (``forecast``), oldest first."""
 
 
 def segment(
@@ -356,6 +386,7 @@ def segment(
     source_rate_hz: float,
     reference: bool = False,
     keep_samples: int = 0,
+    forecast: ForecastParams | None = None,
 ) -> Segmentation:
     """Segment a whole recording of source frames.
 
@@ -365,7 +396,8 @@ def segment(
     priors, ``p = 1/T``, no length limit, length-1 merge, the last sample unused;
     ``params.particles``, ``alpha``, ``seed`` and ``method`` still apply
     (``particles=None`` gives the exact MAP of ``reference_unfiltered_map.json``).
-    ``keep_samples`` (online only) keeps that many hand positions in the result's ``history``.
+    ``keep_samples`` (online only) keeps that many hand positions in the result's ``history``; ``forecast``
+    (online only) collects the stream's forecasts of each segment's end in its ``forecasts``.
 
     Examples
     --------
@@ -383,12 +415,23 @@ def segment(
     if time_s.size < 2:
         raise InputError(f"a recording needs at least 2 frames, got {time_s.size}")
     if not reference:
-        seg = StreamSegmenter(params, source_rate_hz=source_rate_hz, keep_samples=keep_samples)
-        events = run_online(seg, ((float(t), p) for t, p in zip(time_s, hand_position_mm)))
+        seg = StreamSegmenter(params, source_rate_hz=source_rate_hz, keep_samples=keep_samples, forecast=forecast)
+        forecasts: list[EndForecast] = []
+        if forecast is None:
+            events = run_online(seg, ((float(t), p) for t, p in zip(time_s, hand_position_mm)))
+        else:
+            events = []
+            for t, p in zip(time_s, hand_position_mm):
+                events += seg.push(float(t), p)
+                forecasts += seg.forecasts
+            events += seg.finish()
+            forecasts += seg.forecasts
         finals = [cp.sample_index for cp in events if cp.status == "final"]
         samples = seg.samples
         times = time_s[:: seg._downsampler.factor][:samples]
-        return Segmentation([0, *finals, samples - 1], events, samples, times, seg.history)
+        return Segmentation([0, *finals, samples - 1], events, samples, times, seg.history, tuple(forecasts))
+    if forecast is not None:
+        raise InputError("forecasts come from the online path: reference=False")
     factor = Downsampler(source_rate_hz, params.rate_hz, "pick").factor
     times, hand = time_s[::factor], hand_position_mm[::factor]
     inputs = reference_inputs(times, hand, with_speed=params.method == "vmci")

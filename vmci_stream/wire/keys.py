@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 
 KEY_PREFIX = "vmci"
-CHANNELS = ("frames", "labels", "segments", "metrics", "report", "status")
+CHANNELS = ("frames", "labels", "segments", "forecasts", "metrics", "report", "status")
 """Per-rig key layout: ``vmci/<rig>/<channel>`` (Zenoh keys and MCAP topics alike)."""
 
 
@@ -60,6 +60,12 @@ def labels_key(rig: str) -> str:
 
 def segments_key(rig: str) -> str:
     return key_for(rig, "segments")
+
+
+def forecasts_key(rig: str) -> str:
+    """Where the segmenter forecasts the open building block's end
+    (:class:`~vmci_stream.wire.messages.SegmentForecast`)."""
+    return key_for(rig, "forecasts")
 
 
 def metrics_key(rig: str) -> str:

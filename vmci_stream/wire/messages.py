@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, SupportsIndex, TypeAl
 import msgspec
 from msgspec import Meta
 
-from vmci_stream.events import ChangePoint
+from vmci_stream.events import ChangePoint, EndForecast
 from vmci_stream.wire.rejections import PAYLOAD_ERROR_KINDS, SERVICE_REFUSAL_KINDS, PayloadError
 
 JSON_ENCODING = "application/json"
@@ -157,6 +157,41 @@ class SegmentEvent(Message, frozen=True, kw_only=True):
             processing_latency_ms=max(processing_latency_ms, 0.0), label=label, label_distance=label_distance,
             runner_up=runner_up, runner_up_distance=runner_up_distance,
         )
+
+
+class SegmentForecast(Message, frozen=True, kw_only=True):
+    """When the open building block will end, published on ``vmci/<rig>/forecasts`` at every segmentation step
+    after its speed peak (docs/design.md §5.1). It used no sample after ``sample_index``; a later forecast of the
+    same segment (same ``segment_start_index``) supersedes it."""
+
+    kind: Literal["segment_forecast"] = "segment_forecast"
+    rig: RigName
+    epoch: Annotated[int, Meta(ge=0, description="segmenter restart counter (see segment_event)")]
+    run_id: Annotated[int, Meta(ge=0, description="segmenter run (see stream_started)")] = 0
+    sample_index: Annotated[int, Meta(ge=0, description=(
+        "segmentation-rate sample the forecast was issued at: the newest it used"))]
+    issued_at_s: Annotated[float, Meta(description="stream time of that sample")]
+    segment_start_index: Annotated[int, Meta(ge=0, description="first sample of the open building block")]
+    segment_start_s: Annotated[float, Meta(description="stream time of the open building block's start")]
+    peak_s: Annotated[float, Meta(description="stream time of its speed peak, which has passed")]
+    end_s: Annotated[float, Meta(description="forecast stream time of its end")]
+    lower_s: Annotated[float, Meta(description="the interval's lower end (not before issued_at_s)")]
+    upper_s: Annotated[float, Meta(description="the interval's upper end")]
+    probability: Annotated[float, Meta(gt=0, lt=1, description=(
+        "how often the interval should hold the end (calibrated on labelled demonstrations)"))]
+    sample_rate_hz: Annotated[float, Meta(gt=0, description="segmentation rate the indices count")]
+    trigger_frame_number: Annotated[int, Meta(ge=0, description="source frame whose arrival completed the sample")]
+    wall_time_ns: Annotated[int, Meta(ge=0, description=(
+        "wall clock (ns since the epoch) just before publication"))] | None = None
+
+    @classmethod
+    def from_forecast(cls, forecast: EndForecast, *, rig: str, epoch: int, run_id: int, sample_rate_hz: float,
+                      trigger_frame_number: int) -> SegmentForecast:
+        return cls(rig=rig, epoch=epoch, run_id=run_id, sample_index=forecast.sample_index,
+                   issued_at_s=forecast.issued_at_s, segment_start_index=forecast.segment_start_index,
+                   segment_start_s=forecast.segment_start_s, peak_s=forecast.peak_s, end_s=forecast.end_s,
+                   lower_s=forecast.lower_s, upper_s=forecast.upper_s, probability=forecast.probability,
+                   sample_rate_hz=sample_rate_hz, trigger_frame_number=trigger_frame_number)
 
 
 class Percentiles(Message, frozen=True, kw_only=True):
@@ -389,6 +424,7 @@ JSON_MESSAGES: dict[str, type[Message]] = {
     "end_of_stream": EndOfStream,
     "stream_started": StreamStarted,
     "segment_event": SegmentEvent,
+    "segment_forecast": SegmentForecast,
     "metrics": Metrics,
     "evaluation_report": EvaluationReport,
     "bridge_status": BridgeStatus,
@@ -471,7 +507,7 @@ def check_json_bounds(data: bytes | str, max_bytes: int = MAX_MESSAGE_BYTES, max
 
 def decode_message(
     data: bytes | str,
-) -> Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport | BridgeStatus:
+) -> Labels | EndOfStream | StreamStarted | SegmentEvent | SegmentForecast | Metrics | EvaluationReport | BridgeStatus:
     """Any JSON message, chosen by its ``kind``; :class:`PayloadError` says why a payload is not one
     (``malformed`` for one too large or nested too deep, refused before parsing)."""
     raw = check_json_bounds(data)

@@ -17,19 +17,20 @@ from vmci_stream.wire.messages import (
     Labels,
     Metrics,
     SegmentEvent,
+    SegmentForecast,
     StreamStarted,
     decode_message,
 )
 
-RecordedMessage = (MocapFrame | Labels | EndOfStream | StreamStarted | SegmentEvent | Metrics | EvaluationReport
-                   | BridgeStatus)
+RecordedMessage = (MocapFrame | Labels | EndOfStream | StreamStarted | SegmentEvent | SegmentForecast | Metrics
+                   | EvaluationReport | BridgeStatus)
 
 KIND_OF_MODEL: dict[type[msgspec.Struct], str] = {**{model: kind for kind, model in JSON_MESSAGES.items()},
                                                   MocapFrame: "frame"}
 """The ``kind`` of each message type (a frame's is ``frame``: it has no JSON ``kind`` field on the wire)."""
 USUAL_CHANNEL = {"frame": "frames", "end_of_stream": "frames", "labels": "labels", "stream_started": "segments",
-                 "segment_event": "segments", "metrics": "metrics", "evaluation_report": "report",
-                 "bridge_status": "status"}
+                 "segment_event": "segments", "segment_forecast": "forecasts", "metrics": "metrics",
+                 "evaluation_report": "report", "bridge_status": "status"}
 """The channel of ``vmci/<rig>/<channel>`` each kind is published on."""
 
 
