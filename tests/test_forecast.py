@@ -43,9 +43,8 @@ def _frames(dataset_dir: Path, demo: str) -> tuple[np.ndarray, np.ndarray, float
     return recording.time_s, recording.marker(HAND_MARKER), recording.rate_hz
 
 
-def _forecasts_per_frame(time_s: np.ndarray, hand: np.ndarray, rate_hz: float,
-                         params: SegmenterParams = SegmenterParams()) -> list[list[EndForecast]]:
-    segmenter = StreamSegmenter(params, source_rate_hz=rate_hz, forecast=ForecastParams())
+def _forecasts_per_frame(time_s: np.ndarray, hand: np.ndarray, rate_hz: float) -> list[list[EndForecast]]:
+    segmenter = StreamSegmenter(source_rate_hz=rate_hz, forecast=ForecastParams())
     per_frame = []
     for t, position in zip(time_s, hand):
         segmenter.push(float(t), position)

@@ -143,7 +143,7 @@ def test_recording_nothing_is_an_error_with_its_own_exit_status(tmp_path: Path) 
                                 capture_output=True, text=True, timeout=60, check=False)
     assert silent.returncode == NOTHING_RECORDED and silent.stdout == "" and recording_parts(output) == []
     assert silent.stderr.splitlines()[-1] == (
-        "vmci record: nothing received on vmci/*/{frames,labels,segments,metrics,report,status} before the end "
+        "vmci record: nothing received on vmci/*/{frames,labels,segments,forecasts,metrics,report,status} before the end "
         f"(its --duration of 0.5 s elapsed); {part_path(output, 1)} removed")
     assert READY in silent.stderr
 

@@ -20,6 +20,7 @@ from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol
 from vmci_stream.evaluation.sweep import SELECTIONS, parse_sweep, run_sweep
 from vmci_stream.evaluation.table import format_paper_table, read_reports, run_table
 from vmci_stream.labelling.gallery import check_rate, read_gallery
+from vmci_stream.model.forecast import ForecastParams
 from vmci_stream.params import DEFAULT_PARAMS, SegmenterParams
 
 # The command's defaults are the library's: one home each.
@@ -58,6 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--select", default="f1", choices=SELECTIONS,
                         help="with --sweep: what the choice maximises, mean F1 or F1 within B s of the labelled "
                              "boundary (default %(default)s)")
+    parser.add_argument("--forecast", action="append", default=[], metavar="NAME=VALUE",
+                        help="set a parameter of the segment-end forecast scored in the report's 'forecast' block "
+                             "(vmci_stream.model.forecast.ForecastParams), e.g. peaks=[0.25,0.5,0.75]; repeatable")
     parser.add_argument("--tentative", action="store_true",
                         help="also announce tentative change points and report how early they come")
     parser.add_argument("--compare-exact", action="store_true",
@@ -186,7 +190,9 @@ def main(args: argparse.Namespace) -> int:
                  "tentative": args.tentative}
         params = msgspec.convert({**flags, **parse_params(args.param)}, SegmenterParams)
         occlusion = None if args.occlude is None else Occlusion.parse(args.occlude)
-        protocol = EvaluationProtocol(params, args.hand_marker, args.margin, args.window, occlusion, args.seed)
+        forecast = msgspec.convert(parse_params(args.forecast), ForecastParams)
+        protocol = EvaluationProtocol(params, args.hand_marker, args.margin, args.window, occlusion, args.seed,
+                                      forecast=forecast)
         gallery = None if args.gallery is None else check_rate(read_gallery(args.gallery), params.rate_hz, args.gallery)
         batch = BatchSettings(seed=args.seed, bparhmm_iterations=args.bparhmm_iterations, chains=args.chains,
                               probs_iterations=args.probs_iterations)

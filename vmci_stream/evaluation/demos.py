@@ -272,6 +272,10 @@ def format_table(report: dict) -> str:
                      f"accuracy on the labelled segments {_ratio(named['accuracy_true_segments'])}, "
                      f"on the detected segments {_ratio(named['accuracy_detected_segments'])}, "
                      f"macro F1 {named['macro_f1']:.3f}")
+    if "forecast" in report:
+        lines.append("forecast of each labelled end, s before it: " + ", ".join(
+            f"{lead}: |error| {_ratio(f['median_abs_error_s'])} s, interval holds {_ratio(f['coverage'])} "
+            f"({f['forecasts']} of {f['ends']})" for lead, f in report["forecast"]["by_lead"].items()))
     if "tentative" in report and report["tentative"]["delay_s"]["median"] is not None:
         t = report["tentative"]
         lines.append(f"tentative: {t['announced_true_positives']} of {t['true_positives']} true positives announced, "

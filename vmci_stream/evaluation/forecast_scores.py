@@ -74,8 +74,8 @@ class ForecastPick:
                 "end_s": self.end_s, "lower_s": self.lower_s, "upper_s": self.upper_s}
 
 
-def labelled_times_s(segments: Sequence[LabelSegment], frame_numbers: Sequence[int],
-                     time_s: Sequence[float]) -> tuple[list[float], list[float]]:
+def labelled_times_s(segments: Sequence[LabelSegment], frame_numbers: np.ndarray,
+                     time_s: np.ndarray) -> tuple[list[float], list[float]]:
     """``(ends, boundaries)``: the stream times of the labelled ends scored (each building block's end frame, not
     the sequence's first or last boundary) and of every labelled boundary, sorted; frames outside the recording
     are left out."""

@@ -35,7 +35,7 @@ from vmci_stream.evaluation.scoring import (
     score_detections,
 )
 from vmci_stream.io.qtm_tsv import HAND_MARKER
-from vmci_stream.model.forecast import ForecastParams
+from vmci_stream.model.forecast import DEFAULT_FORECAST, ForecastParams
 from vmci_stream.params import DEFAULT_PARAMS, SegmenterParams
 from vmci_stream.wire.messages import DemoScore
 
@@ -56,7 +56,7 @@ class EvaluationProtocol:
     occlusion: Occlusion | None = None
     """Hide the hand in bursts before segmenting (``vmci evaluate --occlude``), drawn from ``occlusion_seed``."""
     occlusion_seed: int = 0
-    forecast: ForecastParams | None = ForecastParams()
+    forecast: ForecastParams | None = DEFAULT_FORECAST
 
     @property
     def rate_hz(self) -> float:

@@ -18,13 +18,12 @@ far narrower than how much labelled ends scatter around a bell's end: the interv
 central interval widened about its mean by ``interval_scale``, a factor calibrated on labelled
 demonstrations (``vmci evaluate``'s ``forecast`` block reports it leave-one-subject-out).
 
-What was tried, on the 15 shared demos (``vmci evaluate``, the forecast block): the engine's three bells
-(peaks at 1/4, 1/2, 3/4) give a lumpy posterior (median error 0.18 s at 0.2 s before the labelled end on
-subject 1, 0.09 s on subject 2); nine peaks from 0.1 to 0.9 smooth it (0.12 s, 0.05 s), seventeen do not
-help further. The posterior mean beats its median; the MAP's start unrefined costs 0.05 to 0.1 s; the rule
-"the bell is symmetric" (end = 2 peak - start) misses by 0.22 s. Pinning the constant ``a2`` near zero
-(the speed of a goal-directed movement vanishes at its ends) made it worse: the constant absorbs a slow
-tail that the bell's shape does not have.
+What was tried, on the 15 shared demos (``vmci evaluate ... --forecast NAME=VALUE``, the report's forecast block,
+median error at 0.2 s before the labelled end, subject 1 / subject 2): the engine's three bells (peaks at 1/4, 1/2,
+3/4) give a lumpy posterior (0.18 s / 0.09 s); nine peaks from 0.1 to 0.9 smooth it (0.12 s / 0.05 s); seventeen do
+worse again (0.17 s / 0.07 s); the MAP's start unrefined costs 0.04 s / 0.03 s. In a prototype, not kept: the
+posterior median was worse than its mean, and so were pinning the constant ``a2`` near zero (the constant absorbs
+a slow tail that the bell's shape does not have) and shifting the end by the signal path's delay.
 
 Examples
 --------
@@ -116,6 +115,10 @@ class ForecastParams(ValidatedStruct, frozen=True):
             min_peak_speed=self.min_peak_speed_mm_s * speed_per_mm_s, peak_age=samples(self.peak_age_s),
             start_before=samples(self.start_before_s), start_after=samples(self.start_after_s),
             probability=self.probability, interval_scale=self.interval_scale, period_s=1.0 / rate_hz)
+
+
+DEFAULT_FORECAST = ForecastParams()
+"""The defaults, for what needs one of them (a default argument) without constructing it again."""
 
 
 @dataclass(frozen=True, slots=True)

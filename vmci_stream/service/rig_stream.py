@@ -19,8 +19,7 @@ from vmci_stream.labelling.classifier import NearestNeighbour, StreamLabeller, h
 from vmci_stream.params import SegmenterParams
 from vmci_stream.service.pace import WallClockPace
 from vmci_stream.service.percentiles import percentiles
-# ForecastParams as the stream's StreamSegmenter takes it (service/ reaches the model through stream/).
-from vmci_stream.stream.pipeline import ForecastParams, StreamSegmenter
+from vmci_stream.stream.pipeline import DEFAULT_FORECAST, ForecastParams, StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder, MarkerSample, held_ns
 from vmci_stream.wire.messages import (
     EndOfStream,
@@ -141,7 +140,7 @@ class RigStream:
     def __init__(self, rig: str, params: SegmenterParams, hand_marker: str, default_rate_hz: float | None,
                  run_id: int | None = None, *, max_time_jump_s: float = 1.0, clock_change_frames: int = 10,
                  max_lead_s: float | None = None, classifier: NearestNeighbour | None = None,
-                 forecast: ForecastParams | None = ForecastParams()) -> None:
+                 forecast: ForecastParams | None = DEFAULT_FORECAST) -> None:
         self.rig = rig
         # MCI has no speed model to forecast with.
         self.forecast = forecast if params.method == "vmci" else None

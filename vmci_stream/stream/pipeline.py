@@ -34,7 +34,10 @@ from vmci_stream.errors import InputError
 from vmci_stream.events import ChangePoint, EndForecast
 from vmci_stream.model.engine import ModelPriors, VmciSegmenter, speed_tables
 from vmci_stream.model.evidence import RegressionPrior
-from vmci_stream.model.forecast import ForecastParams
+
+# Re-exported with StreamSegmenter, which takes them: the service reaches the model through the stream.
+from vmci_stream.model.forecast import DEFAULT_FORECAST as DEFAULT_FORECAST
+from vmci_stream.model.forecast import ForecastParams as ForecastParams
 from vmci_stream.model.reference import reference_inputs, reference_settings
 from vmci_stream.params import SegmenterParams
 from vmci_stream.segmenters import run_online
