@@ -28,6 +28,7 @@ from vmci_stream.model.evidence import RegressionPrior
 from vmci_stream.model.forecast import ForecastParams
 from vmci_stream.model.hypotheses import ModelPriors
 from vmci_stream.params import SegmenterParams
+from vmci_stream.service.rig_stream import RigStream
 from vmci_stream.stream.pipeline import StreamSegmenter, segment
 from vmci_stream.wire.foxglove_rules import schema_problems
 from vmci_stream.wire.keys import CHANNELS, forecasts_key
@@ -36,6 +37,7 @@ from vmci_stream.wire.published import USUAL_CHANNEL
 from vmci_stream.wire.schemas import SCHEMA_DIR, schema_of
 
 DEMOS = ("subject1_run2", "subject2_run4")
+MANY_PEAKS = tuple(k / 40 for k in range(1, 40))
 
 
 def _frames(dataset_dir: Path, demo: str) -> tuple[np.ndarray, np.ndarray, float]:
@@ -150,6 +152,24 @@ def test_forecast_settings_are_checked() -> None:
         StreamSegmenter(SegmenterParams(method="mci"), source_rate_hz=60.0, forecast=ForecastParams())
     with pytest.raises(InputError, match="online"):
         segment(np.arange(10) / 60, np.zeros((10, 3)), source_rate_hz=60.0, reference=True, forecast=ForecastParams())
+    # The bell table grows with the square of its samples: a setting is input, and may not cost gigabytes.
+    with pytest.raises(InputError, match="MiB"):
+        StreamSegmenter(SegmenterParams(rate_hz=250.0), source_rate_hz=500.0, forecast=ForecastParams())
+    with pytest.raises(InputError, match="MiB"):
+        StreamSegmenter(source_rate_hz=60.0, forecast=ForecastParams(longest_s=20.0, horizon_s=10.0, peaks=MANY_PEAKS))
+    # The service forecasts where it can, and segments at any rate all the same.
+    assert RigStream("rig", SegmenterParams(rate_hz=250.0), HAND_MARKER, 500.0).forecast is None
+    assert RigStream("rig", SegmenterParams(), HAND_MARKER, 500.0).forecast == ForecastParams()
+    assert RigStream("rig", SegmenterParams(method="mci"), HAND_MARKER, 500.0).forecast is None
+
+
+def test_vmci_evaluate_refuses_bad_forecast_settings(dataset_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    demo = str(dataset_dir / f"{DEMOS[0]}.tsv")
+    for settings, message in ((["nope=1"], "unknown field `nope`"), (["peaks=[1.5]"], "peaks"),
+                              (["longest_s=20", "horizon_s=10", f"peaks={list(MANY_PEAKS)}"], "MiB")):
+        assert vmci(["evaluate", demo, *(f"--forecast={setting}" for setting in settings)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("vmci evaluate: ") and message in err and "Traceback" not in err
 
 
 def _forecast(issued: float, end: float, lower: float, upper: float) -> EndForecast:

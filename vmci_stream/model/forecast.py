@@ -54,6 +54,7 @@ from typing import Annotated
 import numpy as np
 from msgspec import Meta
 
+from vmci_stream.errors import InputError
 from vmci_stream.events import EndForecast
 from vmci_stream.model.evidence import RegressionPrior, speed_basis_table
 from vmci_stream.params import SpeedPeaks, SpeedProfile
@@ -62,6 +63,10 @@ from vmci_stream.validated import ValidatedStruct
 FORECAST_PEAKS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 """Where the forecast's bells peak, as fractions of the segment's span: finer than the engine's three, so that
 the posterior over the end is not lumpy (see the module docstring)."""
+
+MAX_TABLE_BYTES = 64 << 20
+"""The largest bell table a forecast may use: a setting is input, and the table grows with the square of its length
+(870 kB at the defaults and 20 Hz)."""
 
 INTERVAL_SCALE = 6.2
 """How much wider than the posterior's central interval the forecast interval is (``ForecastParams``): the
@@ -104,9 +109,21 @@ class ForecastParams(ValidatedStruct, frozen=True):
     probability: Annotated[float, Meta(gt=0, lt=1)] = 0.8
     interval_scale: Annotated[float, Meta(ge=1, le=100)] = INTERVAL_SCALE
 
+    def table_bytes(self, rate_hz: float) -> int:
+        """Bytes of the bell table these settings need at ``rate_hz`` (one per process, shared by its streams): it
+        grows with the square of the samples in ``longest_s + horizon_s``."""
+        longest = max(3, int(round(self.longest_s * rate_hz))) + max(1, int(round(self.horizon_s * rate_hz)))
+        return 8 * len(self.peaks) * (longest + 1) * longest
+
     def settings(self, *, rate_hz: float, speed_per_mm_s: float) -> ForecastSettings:
         """These in samples at ``rate_hz``, with speeds in the engine's units (``speed_per_mm_s`` of them per
-        mm/s: ``1 / hand_speed_unit_mm_s`` with the physical priors)."""
+        mm/s: ``1 / hand_speed_unit_mm_s`` with the physical priors); an InputError when the bell table would
+        exceed :data:`MAX_TABLE_BYTES` (at the defaults, above a segmentation rate of about 170 Hz)."""
+        if (needed := self.table_bytes(rate_hz)) > MAX_TABLE_BYTES:
+            raise InputError(f"the segment-end forecast's bell table would take {needed / 2**20:.0f} MiB at "
+                             f"{rate_hz:g} Hz (at most {MAX_TABLE_BYTES >> 20} MiB): fewer peaks, a shorter "
+                             "longest_s or horizon_s, or a lower segmentation rate")
+
         def samples(duration_s: float) -> int:
             return int(round(duration_s * rate_hz))
 

@@ -19,7 +19,7 @@ from vmci_stream.labelling.classifier import NearestNeighbour, StreamLabeller, h
 from vmci_stream.params import SegmenterParams
 from vmci_stream.service.pace import WallClockPace
 from vmci_stream.service.percentiles import percentiles
-from vmci_stream.stream.pipeline import DEFAULT_FORECAST, ForecastParams, StreamSegmenter
+from vmci_stream.stream.pipeline import DEFAULT_FORECAST, MAX_TABLE_BYTES, ForecastParams, StreamSegmenter
 from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder, MarkerSample, held_ns
 from vmci_stream.wire.messages import (
     EndOfStream,
@@ -134,7 +134,8 @@ class RigStream:
 
     With ``forecast`` (by default the defaults; None: none), each segmentation step after the open segment's speed
     peak also forecasts the segment's end (:class:`~vmci_stream.wire.messages.SegmentForecast`, in
-    :attr:`Outcome.forecasts`).
+    :attr:`Outcome.forecasts`); not with MCI, nor at a rate where the forecast's table would exceed its limit
+    (:meth:`~vmci_stream.model.forecast.ForecastParams.table_bytes`).
     """
 
     def __init__(self, rig: str, params: SegmenterParams, hand_marker: str, default_rate_hz: float | None,
@@ -142,8 +143,9 @@ class RigStream:
                  max_lead_s: float | None = None, classifier: NearestNeighbour | None = None,
                  forecast: ForecastParams | None = DEFAULT_FORECAST) -> None:
         self.rig = rig
-        # MCI has no speed model to forecast with.
-        self.forecast = forecast if params.method == "vmci" else None
+        # MCI has no speed model to forecast with, and at a high segmentation rate the bell table is too large.
+        self.forecast = forecast if (forecast is not None and params.method == "vmci"
+                                     and forecast.table_bytes(params.rate_hz) <= MAX_TABLE_BYTES) else None
         self.classifier = classifier
         self._labeller: StreamLabeller | None = None
         self.run_id = time.time_ns() if run_id is None else run_id

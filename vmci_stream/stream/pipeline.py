@@ -37,7 +37,9 @@ from vmci_stream.model.evidence import RegressionPrior
 
 # Re-exported with StreamSegmenter, which takes them: the service reaches the model through the stream.
 from vmci_stream.model.forecast import DEFAULT_FORECAST as DEFAULT_FORECAST
+from vmci_stream.model.forecast import MAX_TABLE_BYTES as MAX_TABLE_BYTES
 from vmci_stream.model.forecast import ForecastParams as ForecastParams
+from vmci_stream.model.forecast import forecast_bells
 from vmci_stream.model.reference import reference_inputs, reference_settings
 from vmci_stream.params import SegmenterParams
 from vmci_stream.segmenters import run_online
@@ -175,8 +177,12 @@ class StreamSegmenter:
                  forecast: ForecastParams | None = None) -> None:
         self.params = params or SegmenterParams()
         self._engine_settings = self.params.engine()
-        if forecast is not None and self.params.method != "vmci":
-            raise InputError("forecasting a segment's end needs the speed model: method vmci, not mci")
+        if forecast is not None:
+            if self.params.method != "vmci":
+                raise InputError("forecasting a segment's end needs the speed model: method vmci, not mci")
+            # Checked, and the shared bell table built, now rather than with the stream's first sample.
+            settings = forecast.settings(rate_hz=self.params.rate_hz, speed_per_mm_s=1.0)
+            forecast_bells(settings.longest + settings.horizon, settings.peaks, self._engine_settings.speed_profile)
         self._forecast = forecast
         self.forecasts: list[EndForecast] = []
         """The forecasts issued during the latest :meth:`push` or :meth:`finish`, oldest first (a new list then)."""
