@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
-from vmci_stream.evaluation.occlusion import Occlusion
 from vmci_stream.evaluation.forecast_scores import ForecastPick, forecast_report
+from vmci_stream.evaluation.occlusion import Occlusion
 from vmci_stream.evaluation.scoring import (
     Score,
     delay_summary,

@@ -181,8 +181,8 @@ class StreamSegmenter:
             if self.params.method != "vmci":
                 raise InputError("forecasting a segment's end needs the speed model: method vmci, not mci")
             # Checked, and the shared bell table built, now rather than with the stream's first sample.
-            settings = forecast.settings(rate_hz=self.params.rate_hz, speed_per_mm_s=1.0)
-            forecast_bells(settings.longest + settings.horizon, settings.peaks, self._engine_settings.speed_profile)
+            checked = forecast.settings(rate_hz=self.params.rate_hz, speed_per_mm_s=1.0)
+            forecast_bells(checked.longest + checked.horizon, checked.peaks, self._engine_settings.speed_profile)
         self._forecast = forecast
         self.forecasts: list[EndForecast] = []
         """The forecasts issued during the latest :meth:`push` or :meth:`finish`, oldest first (a new list then)."""
