@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vmci_stream.bench.forecast import time_forecasts
 from vmci_stream.bench.labelling import time_labelling
 from vmci_stream.io.qtm_tsv import HAND_MARKER, read_tsv
 from vmci_stream.params import SegmenterParams
@@ -85,7 +86,8 @@ def run_engine_bench(
     progress: Callable[[str, float], None] | None = None,
 ) -> dict:
     """The three runs of ``vmci bench``: shared demos at 20 Hz, the same at 60 Hz, a simulated hour at 20 Hz;
-    and what naming the segments adds to each event (``labelling``).
+    what naming the segments adds to each event (``labelling``) and forecasting their ends to each step
+    (``forecast``).
 
     No ratio to the published implementation: its only timings here are stored wall times from another day and
     machine, and a speed ratio holds only between two codes timed side by side in one run."""
@@ -101,4 +103,5 @@ def run_engine_bench(
     result: dict = {"runs": runs}
     if paths:
         result["labelling"] = time_labelling(dataset)
+        result["forecast"] = time_forecasts(dataset)
     return result

@@ -97,6 +97,16 @@ class ForecastParams(ValidatedStruct, frozen=True):
         The interval's nominal coverage.
     interval_scale
         The posterior's central interval is widened about its mean by this factor (:data:`INTERVAL_SCALE`).
+
+    Examples
+    --------
+    >>> settings = ForecastParams(horizon_s=1.0).settings(rate_hz=20.0, speed_per_mm_s=1 / 300)
+    >>> settings.horizon, settings.longest, round(settings.min_peak_speed, 3)
+    (20, 80, 0.5)
+    >>> ForecastParams(probability=1.5)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    msgspec.ValidationError: Expected `float` < 1.0 - at `$.probability`
     """
 
     peaks: SpeedPeaks = FORECAST_PEAKS
@@ -178,6 +188,13 @@ def forecast_bells(longest: int, peaks: tuple[float, ...], profile: SpeedProfile
     return table
 
 
+@lru_cache(maxsize=4)
+def _ones(length: int) -> np.ndarray:
+    ones = np.ones(length)
+    ones.setflags(write=False)
+    return ones
+
+
 class EndForecaster:
     """The forecast of one stream's open segment, from the engine's speeds (its state: nothing but settings and
     the shared bell table).
@@ -207,6 +224,7 @@ class EndForecaster:
         self._log_stay = math.log1p(-hazard)
         self._min_len = min_segment_samples
         self._tail = (1.0 - settings.probability) / 2
+        self._ones = _ones(self._bells.shape[2])
 
     def forecast(self, t: int, map_start: int, speed_ring: np.ndarray, time_s: float) -> EndForecast | None:
         """The forecast after sample ``t`` (at stream time ``time_s``), whose MAP segment starts at ``map_start``;
@@ -215,8 +233,12 @@ class EndForecaster:
         s = self.settings
         if t + 1 - map_start > min(s.longest, speed_ring.size):
             return None
-        oldest = max(0, map_start - s.start_before, t + 1 - speed_ring.size)
-        speeds = speed_ring.take(np.arange(oldest, t + 1) % speed_ring.size)
+        size = speed_ring.size
+        oldest = max(0, map_start - s.start_before, t + 1 - size)
+        # Read, never written: a view of the ring where the samples do not wrap around its end.
+        low_slot, high_slot = oldest % size, t % size
+        speeds = (speed_ring[low_slot : high_slot + 1] if low_slot <= high_slot
+                  else np.concatenate((speed_ring[low_slot:], speed_ring[: high_slot + 1])))
         newest = speeds.size - 1
         since = map_start - oldest
         peak = since + int(speeds[since:].argmax())
@@ -227,10 +249,11 @@ class EndForecaster:
         start = before.size - 1 - int(before[::-1].argmin())
         speeds = speeds[start:]
         n = speeds.size
-        lengths = np.arange(max(n, self._min_len), min(n + s.horizon, self._bells.shape[1] - 1) + 1)
-        if n < 3 or not lengths.size:
+        shortest, longest = max(n, self._min_len), min(n + s.horizon, self._bells.shape[1] - 1)
+        if n < 3 or longest < shortest:
             return None
-        log_p = self._log_posterior(self._bells[:, lengths, :n], speeds, n, lengths)
+        lengths = np.arange(shortest, longest + 1)
+        log_p = self._log_posterior(self._bells[:, shortest : longest + 1, :n], speeds, n, lengths)
         top = log_p.max()
         if not math.isfinite(top):
             return None
@@ -257,7 +280,7 @@ class EndForecaster:
         """``log p(L, q | speeds)`` up to a constant, for bells ``(Q, lengths, n)``: the speed model's evidence of the
         first n samples of each L-sample bell (terms alike for every candidate left out) and the length prior."""
         hy_phi = bells @ speeds
-        sum_phi = bells.sum(axis=2)
+        sum_phi = bells @ self._ones[:n]  # a product: summing the strided view directly takes three times longer
         sum_phi_sq = np.einsum("qlk,qlk->ql", bells, bells)
         hy_one = float(speeds.sum())
         yy = float(speeds @ speeds)
