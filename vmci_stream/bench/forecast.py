@@ -57,10 +57,10 @@ def time_forecasts(dataset: Path, params: SegmenterParams | None = None) -> dict
         events_equal &= plain.finish() == forecasting.finish()
     if not plain_us:
         return {"steps": 0}
-    plain, forecasting = np.array(plain_us), np.array(forecasting_us)
+    plain_times, forecasting_times = np.array(plain_us), np.array(forecasting_us)
     return {
-        "steps": int(plain.size), "forecasts": forecasts, "events_equal": bool(events_equal),
-        "plain_us": {"mean": float(plain.mean()), "p50": float(np.median(plain))},
-        "forecasting_us": {"mean": float(forecasting.mean()), "p50": float(np.median(forecasting))},
-        "forecasting_over_plain_mean": float(forecasting.mean() / plain.mean()),
+        "steps": int(plain_times.size), "forecasts": forecasts, "events_equal": bool(events_equal),
+        "plain_us": {"mean": float(plain_times.mean()), "p50": float(np.median(plain_times))},
+        "forecasting_us": {"mean": float(forecasting_times.mean()), "p50": float(np.median(forecasting_times))},
+        "forecasting_over_plain_mean": float(forecasting_times.mean() / plain_times.mean()),
     }
