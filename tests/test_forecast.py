@@ -6,6 +6,7 @@ import json
 import math
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -28,11 +29,12 @@ from vmci_stream.model.evidence import RegressionPrior
 from vmci_stream.model.forecast import ForecastParams
 from vmci_stream.model.hypotheses import ModelPriors
 from vmci_stream.params import SegmenterParams
-from vmci_stream.service.rig_stream import RigStream
+from vmci_stream.service.rig_stream import Outcome, RigStream
 from vmci_stream.stream.pipeline import StreamSegmenter, segment
 from vmci_stream.wire.foxglove_rules import schema_problems
+from vmci_stream.wire.frames import MocapFrame, encode_frame
 from vmci_stream.wire.keys import CHANNELS, forecasts_key
-from vmci_stream.wire.messages import SegmentForecast, decode_message, encode_message
+from vmci_stream.wire.messages import SegmentEvent, SegmentForecast, decode_message, encode_message
 from vmci_stream.wire.published import USUAL_CHANNEL
 from vmci_stream.wire.schemas import SCHEMA_DIR, schema_of
 
@@ -110,6 +112,25 @@ def _run(engine: VmciSegmenter, speed: np.ndarray) -> list[EndForecast | None]:
         engine.update(0.05 * k, np.array([x, 0.0, 0.0]), float(v))
         forecasts.append(engine.forecast_end())
     return forecasts
+
+
+def test_a_service_behind_its_stream_skips_the_forecasts_a_waiting_payload_supersedes(dataset_dir: Path) -> None:
+    time_s, hand, rate_hz = _frames(dataset_dir, DEMOS[1])
+    payloads = [encode_frame(MocapFrame(rig="rig", frame_number=i, time_ns=round(t * 1e9), rate_hz=rate_hz,
+                                        markers={HAND_MARKER: tuple(p)})) for i, (t, p) in enumerate(zip(time_s, hand))]
+    keeping, skipping = (RigStream("rig", SegmenterParams(), HAND_MARKER, None, run_id=0) for _ in range(2))
+    kept, skipped = [], []
+    for i, payload in enumerate(payloads):
+        kept.append(keeping.handle(payload, 0))
+        skipped.append(skipping.handle(payload, 0, forecast=i % 2 == 0))  # every other payload "behind"
+    def forecasts(outcomes: list[Outcome], which: range) -> list[SegmentForecast]:
+        return [f for i in which for part in outcomes[i].in_order() for f in part.forecasts]
+    def events(outcomes: list[Outcome]) -> list[SegmentEvent]:
+        return [e for o in outcomes for part in o.in_order() for e in part.events]
+    assert forecasts(kept, range(0, len(payloads), 2)) == forecasts(skipped, range(0, len(payloads), 2))
+    assert not forecasts(skipped, range(1, len(payloads), 2)) and forecasts(kept, range(1, len(payloads), 2))
+    assert [msgspec.structs.replace(e, processing_latency_ms=0.0) for e in events(kept)] == [
+        msgspec.structs.replace(e, processing_latency_ms=0.0) for e in events(skipped)]
 
 
 def _bell_engine(**changes: object) -> VmciSegmenter:

@@ -91,17 +91,22 @@ async def test_a_forecast_arrives_on_the_forecasts_key_as_the_library_made_it_an
         for key in ("vmci/rig1/forecasts", "vmci/rig1/segments", "vmci/probe/forecasts"):
             await subscribed(service.session, key)
         await subscribed(client, "vmci/probe/frames")
-        await replay(client, replay_plan(source, rig="rig1"), speed=20.0, wait_for=("frames", "labels"))
+        await replay(client, replay_plan(source, rig="rig1"), speed=4.0, wait_for=("frames", "labels"))
         await until(lambda: len(ends) == 1, 60, what="the end of stream on vmci/rig1/segments")
-        await until(lambda: len(forecasts) == len(expected), 60,
-                    what=f"{len(expected)} forecasts on vmci/rig1/forecasts")
-        await until(lambda: writer.topics["vmci/rig1/forecasts"] == len(expected), 60,
+        # A service behind the rig (more of its payloads waiting) skips their forecasts: as many as it made.
+        made = service.streams["rig1"].forecasts_made
+        await until(lambda: len(forecasts) == made, 60, what=f"the {made} forecasts made, on vmci/rig1/forecasts")
+        await until(lambda: writer.topics["vmci/rig1/forecasts"] == made, 60,
                     what="the recorder to have written every forecast")
     writer.close()
     run_id = service.streams["rig1"].run_id
     assert encodings == {str(zenoh.Encoding.APPLICATION_JSON)}
     assert all(f.rig == "rig1" and f.run_id == run_id and f.wall_time_ns for f in forecasts)
-    assert [_content(f) for f in forecasts] == [_content(f) for f in expected]
+    # Each is the library's forecast of its sample, in order (on a quiet machine, every one of them: a loaded one
+    # may leave the service behind the rig for a moment, and it skips what a waiting payload supersedes).
+    by_sample = {f.sample_index: _content(f) for f in expected}
+    assert forecasts and [f.sample_index for f in forecasts] == sorted({f.sample_index for f in forecasts})
+    assert [_content(f) for f in forecasts] == [by_sample[f.sample_index] for f in forecasts]
     recorded = read_recording(output)
     assert [item.message for item in recorded.of_type(SegmentForecast)] == forecasts
     assert {item.topic for item in recorded.of_type(SegmentForecast)} == {"vmci/rig1/forecasts"}

@@ -260,7 +260,8 @@ class SegmenterService:
             self.rig_queues.admit(key)
         rig, stream, segments, _ = route
         try:
-            outcome = stream.handle(payload, arrival)
+            # Behind this rig (more of its payloads wait), its forecasts are superseded before they are out: skip them.
+            outcome = stream.handle(payload, arrival, forecast=not self.rig_queues.backlog(key))
         except Exception:  # a segmenter bug must not take the other rigs down with it
             if "segmenter_failed" not in stream.rejected:
                 log.exception("rig %s: segmenter failed; restarting its stream (further failures are only counted)",

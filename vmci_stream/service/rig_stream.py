@@ -157,6 +157,8 @@ class RigStream:
         self.frames_accepted = 0
         self.occluded_frames = 0
         self.events_published = 0
+        self.forecasts_made = 0
+        """Forecasts in the outcomes so far (none for the payloads handled without ``forecast``)."""
         self.dropped = 0
         """Frames missing from the rig's frame-number sequence: dropped by the service's full queue, or lost
         before it (a source's own holes, such as QTM's, count too)."""
@@ -194,10 +196,12 @@ class RigStream:
         self._at_metrics = (-1, -1)
         """``frames_in`` and ``epoch`` when the last metrics were taken."""
         self._gaps_before = 0
+        self._forecasting = True
 
     # ------------------------------------------------------------ payloads
-    def handle(self, payload: bytes, arrival_ns: int) -> Outcome:
-        """One payload of the rig's frames key, ``arrival_ns`` its ``perf_counter_ns`` arrival stamp.
+    def handle(self, payload: bytes, arrival_ns: int, *, forecast: bool = True) -> Outcome:
+        """One payload of the rig's frames key, ``arrival_ns`` its ``perf_counter_ns`` arrival stamp; without
+        ``forecast``, its steps forecast nothing (the service is behind: a later payload's forecasts supersede them).
 
         A payload of several frames is taken frame by frame, as if each had come alone: the outcomes of its
         frames are chained in order (:attr:`Outcome.previous`). The frames were held by their source, so
@@ -207,6 +211,7 @@ class RigStream:
         """
         started = time.perf_counter_ns()
         self.last_payload_ns = arrival_ns
+        self._forecasting = forecast
         samples: list[MarkerSample] = []
         try:
             if payload[:1] == b"{":
@@ -272,6 +277,7 @@ class RigStream:
                                                       f"a recording replayed faster than real time needs its rig "
                                                       f"in unpaced_rigs: vmci serve --unpaced-rig)")
         position = sample.position_mm
+        segmenter.forecasting = self._forecasting
         try:
             points = segmenter.push(sample.time_ns / 1e9, position)
         except InputError as error:
@@ -404,6 +410,7 @@ class RigStream:
         return tuple(events)
 
     def _forecasts(self, forecasts: list[EndForecast]) -> tuple[SegmentForecast, ...]:
+        self.forecasts_made += len(forecasts)
         return tuple(SegmentForecast.from_forecast(
             forecast, rig=self.rig, epoch=self.epoch, run_id=self.run_id, sample_rate_hz=self.params.rate_hz,
             trigger_frame_number=self._last_frame_number) for forecast in forecasts)

@@ -186,6 +186,9 @@ class StreamSegmenter:
         self._forecast = forecast
         self.forecasts: list[EndForecast] = []
         """The forecasts issued during the latest :meth:`push` or :meth:`finish`, oldest first (a new list then)."""
+        self.forecasting = True
+        """With ``forecast``, whether the next pushes forecast: a service behind its stream skips the forecasts
+        that a newer sample, already waiting, supersedes."""
         self.history: SampleHistory | None = SampleHistory(keep_samples) if keep_samples > 0 else None
         self.source_rate_hz = float(source_rate_hz)
         self._downsampler = Downsampler(self.source_rate_hz, self.params.rate_hz, self.params.downsample)
@@ -346,7 +349,7 @@ class StreamSegmenter:
                 forecast = self._forecast.settings(rate_hz=self.params.rate_hz, speed_per_mm_s=1.0 / mm_s)
             self._engine = VmciSegmenter(priors, self._engine_settings, forecast=forecast)
         points = self._globalise(self._engine.update(time_s, position, speed))
-        if self._forecast is not None and (ahead := self._engine.forecast_end()) is not None:
+        if self._forecast is not None and self.forecasting and (ahead := self._engine.forecast_end()) is not None:
             k = self._engine_offset
             self.forecasts.append(dataclasses.replace(ahead, sample_index=ahead.sample_index + k,
                                                       segment_start_index=ahead.segment_start_index + k)
