@@ -216,9 +216,9 @@ def test_the_forecast_block_on_a_hand_computed_case() -> None:
     assert table[(3.0, 0.1)] == table[(3.0, 0.2)] == (2.75, pytest.approx(0.20), False)
     assert table[(3.0, 0.3)] == (None, None, False)  # nothing was issued 0.3 s before 3 s after 2 s
     summary = by_lead(picks, (0.1, 0.2, 0.3))
-    assert summary["0.2"] == {"ends": 2, "forecasts": 2, "median_abs_error_s": pytest.approx(0.125),
+    assert summary["0.2"] == {"labels": 2, "forecasts": 2, "median_abs_error_s": pytest.approx(0.125),
                               "median_error_s": pytest.approx(0.075), "coverage": 0.5}
-    assert summary["0.3"] == {"ends": 2, "forecasts": 1, "median_abs_error_s": pytest.approx(0.10),
+    assert summary["0.3"] == {"labels": 2, "forecasts": 1, "median_abs_error_s": pytest.approx(0.10),
                               "median_error_s": pytest.approx(0.10), "coverage": 1.0}
     # The widening that covers 80 % at 0.2 s: the 3 s pick's lower end, 0.15 s below 3.2, must reach 3.0: x 4/3.
     assert fit_interval_scale([p for p in picks if p.lead_s == 0.2], 0.8) == pytest.approx(4 / 3, rel=0.01)
@@ -272,10 +272,10 @@ def test_vmci_evaluate_json_has_the_forecast_block(dataset_dir: Path, capsys: py
     assert set(block["by_subject"]) == {"subject1", "subject2"} == set(block["held_out"])
     for lead in ("0.1", "0.2", "0.3"):
         figures = block["by_lead"][lead]
-        assert 0 < figures["forecasts"] <= figures["ends"]
+        assert 0 < figures["forecasts"] <= figures["labels"]
         assert 0 <= figures["median_abs_error_s"] < 1 and 0 <= figures["coverage"] <= 1
     picks = [pick for demo in report["demos"] for pick in demo["forecast_picks"]]
-    assert len(picks) == 3 * sum(block["by_subject"][s]["0.2"]["ends"] for s in block["by_subject"])
+    assert len(picks) == 3 * sum(block["by_subject"][s]["0.2"]["labels"] for s in block["by_subject"])
     assert all(math.isfinite(p["end_s"]) for p in picks if p["end_s"] is not None)
     locmin = json.loads(_evaluate_json(dataset_dir, capsys, "--method", "locmin"))
     assert "forecast" not in locmin

@@ -275,7 +275,7 @@ def format_table(report: dict) -> str:
     if "forecast" in report:
         lines.append("forecast of each labelled end, s before it: " + ", ".join(
             f"{lead}: |error| {_ratio(f['median_abs_error_s'])} s, interval holds {_ratio(f['coverage'])} "
-            f"({f['forecasts']} of {f['ends']})" for lead, f in report["forecast"]["by_lead"].items()))
+            f"({f['forecasts']} of {f['labels']})" for lead, f in report["forecast"]["by_lead"].items()))
     if "tentative" in report and report["tentative"]["delay_s"]["median"] is not None:
         t = report["tentative"]
         lines.append(f"tentative: {t['announced_true_positives']} of {t['true_positives']} true positives announced, "

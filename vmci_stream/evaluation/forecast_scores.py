@@ -120,15 +120,16 @@ def lead_key(lead_s: float) -> str:
 
 
 def by_lead(picks: Iterable[ForecastPick], leads_s: Sequence[float] = FORECAST_LEADS_S) -> dict[str, dict]:
-    """Per lead: the ends scored, how many had a forecast, the median absolute and signed error (s) and the share
-    of intervals holding the end (over the ends with a forecast; None without any)."""
+    """Per lead: the labelled points scored (``labels``: ends, or every boundary), how many had a forecast, the
+    median absolute and signed error (s) and the share of intervals holding the label (over those with a forecast;
+    None without any)."""
     picks = list(picks)
     summary = {}
     for lead in leads_s:
         at_lead = [p for p in picks if p.lead_s == lead]
         errors = np.array([p.error_s for p in at_lead if p.error_s is not None])
         summary[lead_key(lead)] = {
-            "ends": len(at_lead), "forecasts": int(errors.size),
+            "labels": len(at_lead), "forecasts": int(errors.size),
             "median_abs_error_s": float(np.median(np.abs(errors))) if errors.size else None,
             "median_error_s": float(np.median(errors)) if errors.size else None,
             "coverage": float(np.mean([p.covered for p in at_lead if p.error_s is not None])) if errors.size else None,
