@@ -19,7 +19,6 @@ from vmci_stream.evaluation.forecast_scores import (
     forecast_report,
     labelled_times_s,
     pick_forecasts,
-    subject_of,
 )
 from vmci_stream.events import EndForecast
 from vmci_stream.io.labels import LabelSegment
@@ -230,9 +229,9 @@ def test_the_block_is_reported_per_subject_and_leave_one_subject_out() -> None:
         return ForecastPick(boundary, 0.2, boundary - 0.2, end, end - half_width, end + half_width)
 
     # Subject a's labels lie 0.1 s from the forecast ends, b's 0.3 s; every posterior interval is +-0.1 s.
-    posterior = {"a_run1": [pick(2.0, 2.1, 0.1), pick(4.0, 3.9, 0.1)], "b_run1": [pick(2.0, 2.3, 0.1)],
-                 "b_run2": [pick(5.0, 4.7, 0.1)]}
-    report = forecast_report(posterior, posterior, interval_scale=2.0, probability=0.8, params={}, leads_s=(0.2,))
+    posterior = {"a": [pick(2.0, 2.1, 0.1), pick(4.0, 3.9, 0.1)], "b": [pick(2.0, 2.3, 0.1), pick(5.0, 4.7, 0.1)]}
+    report = forecast_report(posterior, [p for picks in posterior.values() for p in picks], interval_scale=2.0,
+                             probability=0.8, params={}, leads_s=(0.2,))
     assert report["by_subject"]["a"]["0.2"]["coverage"] == 1.0 and report["by_subject"]["b"]["0.2"]["coverage"] == 0
     assert report["by_lead"]["0.2"]["median_abs_error_s"] == pytest.approx(0.2)
     assert report["fitted_interval_scale"] == pytest.approx(3.0, rel=0.01)
@@ -241,7 +240,7 @@ def test_the_block_is_reported_per_subject_and_leave_one_subject_out() -> None:
     assert report["held_out"]["a"]["by_lead"]["0.2"]["coverage"] == 1.0
     assert report["held_out"]["b"]["interval_scale"] == 1.0
     assert report["held_out"]["b"]["by_lead"]["0.2"]["coverage"] == 0.0
-    assert subject_of("subject1_run9") == "subject1" and subject_of("demo") == "demo"
+    assert report["all_boundaries"] == report["by_lead"]
 
 
 def test_the_labelled_ends_are_the_blocks_ends_but_the_sequences_last() -> None:

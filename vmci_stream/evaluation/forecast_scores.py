@@ -149,37 +149,24 @@ def fit_interval_scale(picks: Iterable[ForecastPick], probability: float) -> flo
     return SCALE_GRID[-1]
 
 
-def subject_of(demo: str) -> str:
-    """The subject of a demonstration named ``<subject>_run<N>`` (the shared data's names); else the name itself.
-
-    >>> subject_of("subject2_run3"), subject_of("take7")
-    ('subject2', 'take7')
-    """
-    subject, sep, _ = demo.rpartition("_run")
-    return subject if sep and subject else demo
-
-
-def forecast_report(posterior_picks: Mapping[str, Sequence[ForecastPick]],
-                    all_picks: Mapping[str, Sequence[ForecastPick]],
+def forecast_report(subjects: Mapping[str, Sequence[ForecastPick]], all_picks: Sequence[ForecastPick],
                     *, interval_scale: float, probability: float, params: dict,
                     leads_s: Sequence[float] = FORECAST_LEADS_S) -> dict:
-    """The ``forecast`` block of a report from each demonstration's picks (by name) at the labelled ends and at
-    every labelled boundary, their intervals the posterior's (not widened): scored with ``interval_scale`` overall
-    and per subject, with the factor fitted on every demonstration (``fitted_interval_scale``), and, with two
-    subjects or more, each subject's with the factor fitted on the others (``held_out``)."""
+    """The ``forecast`` block of a report from each subject's picks at the labelled ends and every demonstration's
+    at every labelled boundary (``all_picks``), their intervals the posterior's (not widened): scored with
+    ``interval_scale`` overall and per subject, with the factor fitted on every demonstration
+    (``fitted_interval_scale``), and, with two subjects or more, each subject's with the factor fitted on the
+    others (``held_out``)."""
     def widen(picks: Iterable[ForecastPick], scale: float) -> list[ForecastPick]:
         return [p.widened(scale) for p in picks]
 
-    subjects: dict[str, list[ForecastPick]] = {}
-    for demo, picks in posterior_picks.items():
-        subjects.setdefault(subject_of(demo), []).extend(picks)
     everything = [p for picks in subjects.values() for p in picks]
     report: dict[str, object] = {
         "params": params, "leads_s": list(leads_s), "probability": probability, "interval_scale": interval_scale,
         "by_lead": by_lead(widen(everything, interval_scale), leads_s),
         "by_subject": {subject: by_lead(widen(picks, interval_scale), leads_s) for subject, picks in subjects.items()},
         "fitted_interval_scale": fit_interval_scale(everything, probability),
-        "all_boundaries": by_lead(widen((p for picks in all_picks.values() for p in picks), interval_scale), leads_s),
+        "all_boundaries": by_lead(widen(all_picks, interval_scale), leads_s),
     }
     if len(subjects) > 1:
         held_out = {}

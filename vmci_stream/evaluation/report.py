@@ -236,7 +236,10 @@ def _forecast_block(protocol: EvaluationProtocol, results: Sequence[DemoResult])
     forecast = protocol.forecast
     if forecast is None or not any(r.forecast_picks is not None for r in results):
         return {}
+    subjects: dict[str, list[ForecastPick]] = {}
+    for r in results:
+        subjects.setdefault(subject_of(r.name), []).extend(r.forecast_picks or [])
     return {"forecast": forecast_report(
-        {r.name: r.forecast_picks or [] for r in results}, {r.name: r.boundary_picks or [] for r in results},
+        subjects, [pick for r in results for pick in r.boundary_picks or []],
         interval_scale=forecast.interval_scale, probability=forecast.probability,
         params=msgspec.to_builtins(forecast))}
