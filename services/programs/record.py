@@ -35,7 +35,6 @@ import argparse
 import asyncio
 import contextlib
 import logging
-import signal
 import sys
 import time
 from collections import Counter
@@ -46,6 +45,7 @@ import zenoh
 
 from vmci_services.transport.queues import Inbox
 from vmci_services.transport.session_errors import SessionOpenError
+from vmci_services.transport.signals import cancel_on_signals
 from vmci_services.transport.zenoh_config import (
     add_zenoh_arguments,
     config_from_args,
@@ -172,9 +172,7 @@ async def _record_until_done(recorder: Recorder, duration_s: float | None, ends:
                              on_ready: Callable[[], None]) -> str:
     """Record until ``duration_s`` has elapsed, ``ends`` streams have ended or a signal came; returns which."""
     task = asyncio.create_task(recorder.run())
-    loop = asyncio.get_running_loop()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(signum, task.cancel)
+    cancel_on_signals(task)
     ready = asyncio.create_task(recorder.ready.wait())
     await asyncio.wait([ready, task], return_when=asyncio.FIRST_COMPLETED)
     if not ready.done():
@@ -188,6 +186,7 @@ async def _record_until_done(recorder: Recorder, duration_s: float | None, ends:
 
     async def watch() -> None:
         nonlocal stopped
+        loop = asyncio.get_running_loop()
         deadline = None if duration_s is None else loop.time() + duration_s
         while True:
             if deadline is not None and loop.time() >= deadline:

@@ -28,7 +28,6 @@ import argparse
 import asyncio
 import logging
 import re
-import signal
 import sys
 import time
 from collections.abc import Callable
@@ -40,6 +39,7 @@ import zenoh
 from vmci_services.transport import encodings
 from vmci_services.transport.queues import Inbox
 from vmci_services.transport.rmw_zenoh import PublisherWatch, Ros2Node
+from vmci_services.transport.signals import cancel_on_signals, until_signalled
 from vmci_services.transport.zenoh_config import (
     add_batch_hold_argument,
     add_zenoh_arguments,
@@ -362,13 +362,8 @@ async def _source(settings: SourceSettings, config: zenoh.Config) -> int:
     try:
         source = Ros2Source(settings, session)
         task = asyncio.create_task(source.run())
-        loop = asyncio.get_running_loop()
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(signum, task.cancel)
-        try:
-            await task
-        except asyncio.CancelledError:
-            pass
+        cancel_on_signals(task)
+        await until_signalled(task)
     finally:
         session.close()
     return 0

@@ -16,7 +16,6 @@ import asyncio
 import contextlib
 import gc
 import logging
-import signal
 import sys
 import time
 from collections import Counter
@@ -29,6 +28,7 @@ import zenoh
 from vmci_services.transport import encodings
 from vmci_services.transport.queues import FrameQueue
 from vmci_services.transport.rmw_zenoh import ServiceRos2Output
+from vmci_services.transport.signals import cancel_on_signals, until_signalled
 from vmci_services.transport.zenoh_config import (
     add_zenoh_arguments,
     given_options,
@@ -458,16 +458,12 @@ async def _serve_until_signalled(config: ServiceConfig, explicit: set[str], gall
                                           zenoh_config=zenoh_config_path(settings.config_file), explicit=explicit))
     service = SegmenterService(session, config, gallery)
     task = asyncio.create_task(service.run())
-    loop = asyncio.get_running_loop()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(signum, task.cancel)
+    cancel_on_signals(task)
     await service.ready.wait()
     log.info("segmenting %s; listening on %s, connecting to %s", ", ".join(config.frames_key_expressions()),
              listen or "nothing", settings.connect or "nothing")
     try:
-        await task
-    except asyncio.CancelledError:
-        pass
+        await until_signalled(task)
     finally:
         session.close()
 
