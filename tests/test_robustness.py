@@ -49,7 +49,11 @@ def test_constant_signal():
     hand = np.tile([400.0, 250.0, -300.0], (2000, 1))
     events, segmenter = _run(times, hand, SegmenterParams(max_segment_s=5.0), 20)
     _assert_sane(events)
-    assert all(cp.forced for cp in events)  # nothing but L_max-long idle segments
+    # Nothing but L_max-long idle segments (forced, or decided at the lag just before L_max forces them).
+    finals = [cp.sample_index for cp in events if cp.status == "final"]
+    lengths = np.diff([0, *finals])
+    longest = SegmenterParams(max_segment_s=5.0).max_segment_samples
+    assert len(finals) > 10 and all(longest - 6 <= length <= longest for length in lengths), lengths
     assert segmenter.alive_particles == 0  # finished
 
 

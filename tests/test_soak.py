@@ -61,8 +61,8 @@ def test_the_source_rate_is_configurable(tmp_path: Path) -> None:
 def test_bad_arguments_are_refused_before_anything_starts(tmp_path: Path) -> None:
     result, _ = soak(tmp_path, "--hours", "0.01", "--lead", "0")
     assert result.returncode == 2 and "--lead must be" in result.stderr and result.stdout == ""
-    result, _ = soak(tmp_path, "--hours", "0.01", "--rate", "50")  # not a multiple of the 20 Hz segmentation rate
-    assert result.returncode == 2 and "50 Hz" in result.stderr and result.stdout == ""
+    result, _ = soak(tmp_path, "--hours", "0.01", "--rate", "10")  # below the 20 Hz segmentation rate
+    assert result.returncode == 2 and "10 Hz" in result.stderr and result.stdout == ""
 
 
 @pytest.fixture(scope="module")
