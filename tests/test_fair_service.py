@@ -24,7 +24,7 @@ from vmci_stream.service.rig_queues import RigQueues, payload_cost
 from vmci_stream.service.rig_stream import RigStream
 from vmci_stream.wire.frames import encode_frame_values
 from vmci_stream.wire.keys import frames_key, metrics_key
-from vmci_stream.wire.messages import EndOfStream, encode_message
+from vmci_stream.wire.messages import EndOfStream, Metrics, Percentiles, RejectionCounts, encode_message
 
 VMCI = [sys.executable, "-m", "vmci_services.cli"]
 SECOND = 1_000_000_000
@@ -182,3 +182,29 @@ async def test_a_replay_faster_than_real_time_learns_that_the_service_refuses_it
     assert [record.getMessage() for record in caplog.records if record.name == "vmci.replay"] == [
         "the service refuses rig paced's frames as running ahead of the wall clock: a replay faster than real time "
         "needs `vmci serve --unpaced-rig paced` (or replay at --speed 1)"]
+
+
+def _refusals(rig: str, refused: int, wall_time_ns: int) -> bytes:
+    return encode_message(Metrics(
+        rig=rig, sequence=0, wall_time_ns=wall_time_ns, interval_s=1.0, epoch=0, run_id=1, frames_in=refused + 1,
+        frames_accepted=1, dropped=0, occluded_frames=0, gaps=0,
+        rejected=RejectionCounts(ahead_of_wall_clock=refused), queue_depth=0, queue_capacity=1, events_published=0,
+        processing_us=Percentiles(count=0), frame_latency_ms=Percentiles(count=0), latency_ms=Percentiles(count=0),
+        alive_particles=1, state_bytes=1))
+
+
+async def test_the_pace_watch_counts_refusals_already_in_the_first_metrics_it_sees(sessions: LoopbackSessions) -> None:
+    """A quick service counts every refusal of a replay before its first metrics of a new rig go out: they are
+    the replay's all the same. Only what metrics published before the watch began show is not."""
+    endpoint = free_loopback_endpoint()
+    service_side = sessions([endpoint])
+    watch = _PaceWatch(sessions(connect=[endpoint]), ["new", "known"])
+    publishers = {rig: service_side.declare_publisher(metrics_key(rig)) for rig in ("new", "known")}
+    for publisher in publishers.values():
+        await until(partial(is_matched, publisher), 10)
+    begun = watch._started_ns
+    publishers["known"].put(_refusals("known", 5, begun - 1))  # before the replay: not its refusals
+    publishers["known"].put(_refusals("known", 8, begun + 1))
+    publishers["new"].put(_refusals("new", 19, begun + 1))  # the service's first metrics of the rig
+    await until(lambda: watch.refused == 3 + 19, 10, "both rigs' refusals counted")
+    watch.close()

@@ -8,6 +8,7 @@ import logging
 import math
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,7 +59,11 @@ class _PaceWatch:
 
     def __init__(self, session: zenoh.Session, rigs: list[str]) -> None:
         self._lock = threading.Lock()
-        self._first: dict[str, int] = {}
+        # The metrics' counts are totals over the rig's stream in the service: what metrics published before this
+        # watch began show is not ours. A rig the service took on for this replay has none before (its first
+        # metrics may already count every refusal of ours, when the service is quick).
+        self._started_ns = time.time_ns()
+        self._before: dict[str, int] = {}
         self._latest: dict[str, int] = {}
         self._subscribers = [session.declare_subscriber(metrics_key(rig), self._on_metrics) for rig in rigs]
 
@@ -71,8 +76,11 @@ class _PaceWatch:
             return
         refused = metrics.rejected.counts().get("ahead_of_wall_clock", 0)
         with self._lock:
-            first = self._first.setdefault(metrics.rig, refused)  # totals since the service started: ours are new
-            warn = refused > first and self._latest.get(metrics.rig, first) == first
+            if metrics.wall_time_ns < self._started_ns:
+                self._before[metrics.rig] = refused
+                return
+            before = self._before.get(metrics.rig, 0)
+            warn = refused > before and self._latest.get(metrics.rig, before) <= before
             self._latest[metrics.rig] = refused
         if warn:
             log.warning("the service refuses rig %s's frames as running ahead of the wall clock: a replay faster "
@@ -82,7 +90,7 @@ class _PaceWatch:
     @property
     def refused(self) -> int:
         with self._lock:
-            return sum(latest - self._first[rig] for rig, latest in self._latest.items())
+            return sum(latest - self._before.get(rig, 0) for rig, latest in self._latest.items())
 
     def close(self) -> None:
         for subscriber in self._subscribers:
