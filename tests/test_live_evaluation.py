@@ -2,13 +2,7 @@
 
 from __future__ import annotations
 
-import time
-
 import pytest
-import zenoh
-
-from vmci_services.programs.evaluator import FORGET_AFTER_S, MAX_RIGS, LiveEvaluator
-from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, session_config
 
 from vmci_stream.evaluation.live import MAX_OPEN_STREAMS, MAX_TRAJECTORY_POINTS, RigEvaluation, Trajectory
 from vmci_stream.events import ChangePoint
@@ -91,7 +85,7 @@ def test_a_stream_that_never_ends_keeps_a_bounded_trajectory_that_still_spans_it
     trajectory = Trajectory()
     frames = 3 * MAX_TRAJECTORY_POINTS
     for i in range(frames):
-        trajectory.add(i / 100.0, (float(i), 0.0, 0.0), 100.0)
+        trajectory.add(i * 10_000_000, (float(i), 0.0, 0.0), 100.0)
     assert MAX_TRAJECTORY_POINTS // 2 <= len(trajectory.time_s) <= MAX_TRAJECTORY_POINTS
     assert trajectory.time_s[0] == 0.0 and trajectory.time_s[-1] > 0.99 * (frames - 1) / 100.0
     assert trajectory.frames == frames
@@ -104,16 +98,3 @@ def _event(epoch: int) -> SegmentEvent:
                                           trigger_frame_number=1, processing_latency_ms=0.1)
 
 
-def test_the_evaluator_forgets_silent_rigs_and_holds_at_most_max_rigs() -> None:
-    session = zenoh.open(session_config([ANY_LOOPBACK_PORT], []))
-    try:
-        evaluator = LiveEvaluator(session)
-        for number in range(MAX_RIGS + 10):
-            evaluator._rig(f"flood{number}")
-        assert len(evaluator._rigs) == MAX_RIGS and "flood0" not in evaluator._rigs
-        evaluator._rig("busy").on_labels(encode_message(Labels(rig="busy", demo="d", rate_hz=500.0, first_frame=1,
-                                                              segments=[])))
-        evaluator.forget_silent_rigs(time.monotonic() + FORGET_AFTER_S + 1)
-        assert list(evaluator._rigs) == ["busy"], "a rig with labels waiting for their stream stays"
-    finally:
-        session.close()

@@ -26,6 +26,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import msgspec
 import zenoh
@@ -45,6 +46,8 @@ from vmci_stream.bench.drill import (
     CPU_AFTER_S,
     CPU_WINDOW_S,
     DRILL_RIG,
+    EVALUATOR_ATTACKS,
+    EVALUATOR_FLOOD_PAYLOADS,
     FLOOD_FRAMES_PER_PAYLOAD,
     FLOOD_RATE_HZ,
     FLOOD_RIG,
@@ -54,6 +57,7 @@ from vmci_stream.bench.drill import (
     WILDCARD_RIGS,
     DrillReport,
     IdleConnectionsReport,
+    VIEW_FLOOD_RIGS,
     RigFloodReport,
     nested_json,
 )
@@ -121,7 +125,7 @@ class _Watch:
             time.sleep(0.02)
 
 
-def _cpu_s(pid: int) -> float:
+def cpu_seconds(pid: int) -> float:
     """User + system CPU seconds of process ``pid`` so far (``/proc/PID/stat``)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -187,9 +191,9 @@ class _Attack(threading.Thread):
         self._big_payloads()
         flood_end = time.monotonic()
         time.sleep(max(0.0, flood_end + CPU_AFTER_S - time.monotonic()))
-        before = _cpu_s(self.pid)
+        before = cpu_seconds(self.pid)
         time.sleep(CPU_WINDOW_S)
-        self.cpu_after = (_cpu_s(self.pid) - before) / CPU_WINDOW_S
+        self.cpu_after = (cpu_seconds(self.pid) - before) / CPU_WINDOW_S
 
     def _big_payloads(self) -> None:
         """Big payloads on one literal rig's frames key for ``BIG_FLOOD_S``, dropped by Zenoh when it cannot keep
@@ -297,9 +301,9 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
                 publisher.put(payload)
                 last_frame_number[0] += 1
                 if i == baseline_from:
-                    cpu_baseline = _cpu_s(service.pid)
+                    cpu_baseline = cpu_seconds(service.pid)
                 if i == attack_at:
-                    cpu_baseline = (_cpu_s(service.pid) - cpu_baseline) / CPU_WINDOW_S
+                    cpu_baseline = (cpu_seconds(service.pid) - cpu_baseline) / CPU_WINDOW_S
                     attack.start()
                 if i % round(10 * rate_hz) == 0 and i:
                     alive()
@@ -408,9 +412,9 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
                 put_at.append(time.monotonic())
                 publisher.put(payload)
                 if i == baseline_from:
-                    cpu_mark = _cpu_s(service.pid)
+                    cpu_mark = cpu_seconds(service.pid)
                 elif i == attack_at:
-                    cpu_baseline = (_cpu_s(service.pid) - cpu_mark) / CPU_WINDOW_S
+                    cpu_baseline = (cpu_seconds(service.pid) - cpu_mark) / CPU_WINDOW_S
                     flooder.stdin.write("go\n")
                     flooder.stdin.flush()
                 if attack_at < i and not flood:
@@ -421,9 +425,9 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
                             raise DrillError(f"the flooder exited with code {flooder.returncode} without its report")
                         cpu_read_at = flood["end"] + CPU_AFTER_S
                 if cpu_read_at is not None and put_at[-1] >= cpu_read_at:
-                    cpu_window, cpu_read_at = (put_at[-1], _cpu_s(service.pid)), None
+                    cpu_window, cpu_read_at = (put_at[-1], cpu_seconds(service.pid)), None
                 elif cpu_window is not None and cpu_after is None and put_at[-1] >= cpu_window[0] + CPU_WINDOW_S:
-                    cpu_after = (_cpu_s(service.pid) - cpu_window[1]) / (put_at[-1] - cpu_window[0])
+                    cpu_after = (cpu_seconds(service.pid) - cpu_window[1]) / (put_at[-1] - cpu_window[0])
                 if i % round(10 * rate_hz) == 0 and i:
                     alive()
                     print(f"drill: {i / rate_hz:.0f} s of stream", file=sys.stderr, flush=True)
@@ -555,12 +559,26 @@ def run_idle_connections_drill(idle: int, sessions: int, *, workdir: Path) -> Id
     )
 
 
+ATTACKS: dict[str, str] = {
+    "mixed": "every attack of a hostile network on vmci serve at once (default)",
+    "rig-flood": "a rig with valid credentials sends vmci serve as many engine steps as it can",
+    "junk-flood": "1-byte payloads on another rig's frames key as fast as they go, beside the good rig",
+    **{name: f"the live evaluator flooded with {what}" for name, what in EVALUATOR_ATTACKS.items()},
+    "view-flood": "vmci view, watched by a WebSocket client, fed fresh rig names, then SIGTERM",
+    "hostile-files": "files built to exhaust memory or hang their reader, through the vmci commands",
+}
+"""Every ``--attack``, by name, and what it does."""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--attack", choices=("mixed", "rig-flood"), default="mixed",
-                        help="mixed: every attack of a hostile network at once (default); rig-flood: a rig with valid "
-                             "credentials sends as many engine steps as it can")
+    parser.add_argument("--attack", choices=list(ATTACKS), default="mixed", metavar="NAME",
+                        help="; ".join(f"{name}: {what}" for name, what in ATTACKS.items()))
     parser.add_argument("--flood-seconds", type=float, default=3.0, metavar="S",
-                        help="how long the rig flood lasts (default 3)")
+                        help="how long the rig flood or the junk flood lasts (default 3)")
+    parser.add_argument("--payloads", type=int, metavar="N",
+                        help="with an evaluator attack: the flood's payloads (default: "
+                             + ", ".join(f"{name} {count}" for name, count in EVALUATOR_FLOOD_PAYLOADS.items())
+                             + f"); with view-flood: the fresh rig names (default {VIEW_FLOOD_RIGS})")
     parser.add_argument("--seconds", type=float, default=30.0, help="stream time of the good rig (default 30)")
     parser.add_argument("--rate", type=float, default=60.0, metavar="HZ", help="its frame rate (default 60 Hz)")
     parser.add_argument("--seed", type=int, default=0, help="seed of its simulated stream (default 0)")
@@ -573,18 +591,48 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
 
 
+class _Report(Protocol):
+    @property
+    def passed(self) -> bool: ...
+
+    @property
+    def failed_checks(self) -> list[str]: ...
+
+
+@runtime_checkable
+class _Summarised(Protocol):
+    def summary_line(self) -> str: ...
+
+
+def _run_attack(args: argparse.Namespace, workdir: Path) -> _Report:
+    """The report of ``--attack`` (the service's attacks here, the programs' and the files' in their modules)."""
+    if args.attack in EVALUATOR_ATTACKS:
+        from vmci_services.harness.drill_programs import run_evaluator_flood
+
+        payloads = EVALUATOR_FLOOD_PAYLOADS[args.attack] if args.payloads is None else args.payloads
+        return run_evaluator_flood(args.attack, payloads, workdir=workdir)
+    if args.attack == "view-flood":
+        from vmci_services.harness.drill_programs import run_view_flood
+
+        return run_view_flood(VIEW_FLOOD_RIGS if args.payloads is None else args.payloads, workdir=workdir)
+    if args.attack == "hostile-files":
+        from vmci_services.harness.hostile_files import run_hostile_files
+
+        return run_hostile_files(workdir=workdir)
+    if args.attack == "junk-flood":
+        return run_junk_flood(args.seconds, args.rate, args.flood_seconds, seed=args.seed, workdir=workdir)
+    if args.attack == "rig-flood":
+        return run_rig_flood(args.seconds, args.rate, args.flood_seconds, seed=args.seed, workdir=workdir)
+    return run_drill(args.seconds, args.rate, seed=args.seed, workdir=workdir)
+
+
 def main(args: argparse.Namespace) -> int:
-    report: DrillReport | RigFloodReport
     try:
         with tempfile.TemporaryDirectory(prefix="vmci-drill-") as workdir:
             if args.idle_connections is not None:
                 return _print_idle_connections(
                     run_idle_connections_drill(args.idle_connections, args.sessions, workdir=Path(workdir)), args.json)
-            if args.attack == "rig-flood":
-                report = run_rig_flood(args.seconds, args.rate, args.flood_seconds, seed=args.seed,
-                                       workdir=Path(workdir))
-            else:
-                report = run_drill(args.seconds, args.rate, seed=args.seed, workdir=Path(workdir))
+            report = _run_attack(args, Path(workdir))
     except ValueError as error:
         print(f"vmci drill: {error}", file=sys.stderr)
         return 2
@@ -604,7 +652,7 @@ def main(args: argparse.Namespace) -> int:
               f"{'/'.join(f'{ms:.1f}' for ms in during) or '-'} ms; CPU {report.cpu_after_flood:.1%} of a core "
               f"{CPU_AFTER_S:g} s after the flood; change points equal offline: {report.change_points_match_offline} "
               f"({report.comparison}); {verdict}")
-    else:
+    elif isinstance(report, DrillReport):
         print(f"drill: {report.foreign_messages_on_good_keys} foreign messages on {report.good_rig}'s keys; "
               f"{report.good_frames_refused} good frames refused after the forged one ({report.good_refused_s:.2f} s); "
               f"service RSS {report.rss_growth_bytes / 2**20:+.1f} MiB (at most "
@@ -612,6 +660,8 @@ def main(args: argparse.Namespace) -> int:
               f"payloads of {BIG_PAYLOAD_BYTES / 1e6:g} MB among the attack); CPU {report.cpu_after_flood:.1%} of a core "
               f"{CPU_AFTER_S:g} s after the flood ({report.cpu_before_attack:.1%} before the attack); change points "
               f"equal offline: {report.change_points_match_offline} ({report.comparison}); {verdict}")
+    elif isinstance(report, _Summarised):
+        print(f"drill: {args.attack}: {report.summary_line()}; {verdict}")
     return 0 if report.passed else 1
 
 

@@ -14,18 +14,21 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import json
 import logging
 import re
 import signal
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgspec
 import zenoh
 
+from vmci_services.programs.serve import Admission
 from vmci_services.transport import encodings
 from vmci_services.transport.queues import Inbox
 from vmci_services.transport.zenoh_config import add_zenoh_arguments, config_from_args, open_session
@@ -36,14 +39,35 @@ from vmci_stream.io.qtm_tsv import HAND_MARKER
 from vmci_stream.labelling.classifier import NearestNeighbour
 from vmci_stream.labelling.gallery import Gallery, check_rate, read_gallery
 from vmci_stream.stream.pipeline import SegmenterParams
+from vmci_stream.wire.frames import FRAME_MAGIC, MarkerDecoder
 from vmci_stream.wire.keys import KEY_PREFIX, is_literal_rig, key_for
-from vmci_stream.wire.messages import EvaluationReport, encode_message
+from vmci_stream.wire.messages import EvaluationReport, decode_message, encode_message
+from vmci_stream.wire.rejections import PayloadError
 
 log = logging.getLogger("vmci.evaluator")
 MAX_RIGS = 256
-"""Rigs evaluated at once: beyond, the one silent longest is forgotten (rig names come from the network)."""
-FORGET_AFTER_S = 60.0
-"""A rig with nothing waiting to be scored that sent nothing for this long is forgotten, its publisher with it."""
+"""Rigs evaluated at once (as many as ``vmci serve`` takes on by default): a new rig beyond them is refused
+(``too_many_rigs``) until one is forgotten; rig names come from the network."""
+NEW_RIGS_PER_S = 50.0
+"""New rigs taken on per second at most, a burst of as many (``vmci serve``'s default ``new_rigs_per_s``):
+beyond, a new rig's payloads are refused (``admission_limited``) until the rate allows."""
+FORGET_AFTER_S = 10.0
+"""A rig with nothing waiting to be scored that sent nothing for this long is forgotten, its publisher with it
+(``vmci serve``'s ``evict_after_s``)."""
+ABANDON_AFTER_S = 60.0
+"""A rig silent this long is forgotten even with something waiting (``rigs_abandoned``): the service ends a
+stream whose frames stopped after ``idle_end_s`` (30 s) and an end waits ``SOURCE_END_GRACE_S`` for the
+source's, so by then nothing of a real stream is still to come; a sender that starts streams and never ends
+them holds no rig's place for longer."""
+HELD_BYTES = 32 << 20
+"""What all rigs' evaluations hold together at most (``RigEvaluation.held_bytes``): when a payload takes it
+over, the rig holding the most gives some up (``RigEvaluation.shed``), so that a rig within its share (the
+budget over the rigs held) never loses anything to another's flood, and one rig alone may use all of it."""
+INBOX_PAYLOADS = 1 << 14
+INBOX_BYTES = 8 << 20
+"""What waits between Zenoh's threads and the evaluator's loop at most (payloads, and their bytes): beyond,
+the oldest are dropped and counted (``dropped.inbox``). A few seconds of many rigs' frames; a flood the
+evaluator cannot keep up with costs it no more, and leaves it at most this much to catch up on."""
 
 
 @dataclass
@@ -52,12 +76,24 @@ class LiveEvaluationResult:
     latencies_ms: list[float] = field(default_factory=list)
     awaiting: list[str] = field(default_factory=list)
     """What the evaluation still waited for when it stopped (which rig, which key's end of stream)."""
+    dropped: dict[str, int] = field(default_factory=dict)
+    """What the evaluator refused or dropped for all rigs, by kind, when it stopped (``EvaluatorDrops``'s
+    evaluator-wide counts)."""
 
     def summary(self) -> dict[str, object]:
-        return summarise(self.reports, self.latencies_ms)
+        return {**summarise(self.reports, self.latencies_ms), "dropped": self.dropped}
 
 
 class LiveEvaluator:
+    """Scores the streams of every rig matching ``rigs``, each with its own state, within bounds.
+
+    A rig is taken on with its first payload that is a vmci message (junk on a fresh name costs no rig's place)
+    if the :class:`~vmci_services.programs.serve.Admission` of ``vmci serve`` allows: at most ``max_rigs`` at once,
+    ``new_rigs_per_s`` a second. It is forgotten ``FORGET_AFTER_S`` after its last payload with nothing waiting
+    to be scored, ``ABANDON_AFTER_S`` after with something. All rigs together hold at most ``held_bytes``.
+    Every refusal and drop is counted in the reports (``EvaluationReport.dropped``).
+    """
+
     def __init__(
         self,
         session: zenoh.Session,
@@ -69,6 +105,9 @@ class LiveEvaluator:
         tolerance_s: float = PAPER_TOLERANCE_S,
         key_prefix: str = KEY_PREFIX,
         gallery: Gallery | None = None,
+        max_rigs: int = MAX_RIGS,
+        new_rigs_per_s: float = NEW_RIGS_PER_S,
+        held_bytes: int = HELD_BYTES,
     ) -> None:
         self.session = session
         self.rigs = list(rigs)
@@ -81,36 +120,92 @@ class LiveEvaluator:
         self.result = LiveEvaluationResult()
         self.ready = asyncio.Event()
         self.scored = asyncio.Condition()
+        self.max_rigs = max_rigs
+        self.budget_bytes = held_bytes
+        self.held_bytes = 0
+        """What the rigs' evaluations hold, as last counted (each rig's after each of its payloads)."""
+        self.refused: Counter[str] = Counter()
+        """Payloads of rigs not taken on, by kind: ``too_many_rigs``, ``admission_limited``, and
+        ``undecodable_new_rigs`` (no vmci message, so no rig was taken on for it)."""
+        self.abandoned = 0
+        self.failed = 0
+        """Payloads whose handling raised (a defect): logged once, counted, the other rigs untouched."""
+        self.inbox: Inbox | None = None
+        self._admission = Admission(max_rigs, new_rigs_per_s)
+        self._probe = MarkerDecoder(hand_marker)
+        """Decodes the first frames of a rig not taken on yet, to tell a vmci message from junk."""
         self._rigs: dict[str, RigEvaluation] = {}
+        self._counted: dict[str, int] = {}
         self._report_publishers: dict[str, zenoh.Publisher] = {}
 
-    def _rig(self, rig: str) -> RigEvaluation:
-        evaluation = self._rigs.get(rig)
-        if evaluation is None:
-            if len(self._rigs) >= MAX_RIGS:
-                self._forget(min(self._rigs.values(), key=lambda e: e.last_seen).rig)
-            evaluation = RigEvaluation(rig, hand_marker=self.hand_marker, sample_rate_hz=self.sample_rate_hz,
-                                       tolerance_s=self.tolerance_s, classifier=self.classifier)
-            self._rigs[rig] = evaluation
-        evaluation.last_seen = time.monotonic()
+    def _refuse(self, kind: str, key: str) -> None:
+        if kind not in self.refused:
+            log.warning("refused a payload on %s (%s); further ones of this kind are only counted", key, kind)
+        self.refused[kind] += 1
+
+    def _take_on(self, rig: str, key: str, channel: str, payload: bytes) -> RigEvaluation | None:
+        """A new rig's evaluation, if its payload is a vmci message and admission allows; else None, counted."""
+        try:
+            if channel == "frames" and payload[:4] == FRAME_MAGIC:
+                self._probe.decode_all(payload)
+            else:
+                decode_message(payload)
+        except PayloadError:
+            self._refuse("undecodable_new_rigs", key)
+            return None
+        refusal = self._admission.refusal(len(self._rigs))
+        if refusal is not None:
+            self._refuse(refusal, key)
+            return None
+        evaluation = self._rigs[rig] = RigEvaluation(
+            rig, hand_marker=self.hand_marker, sample_rate_hz=self.sample_rate_hz, tolerance_s=self.tolerance_s,
+            classifier=self.classifier)
         return evaluation
+
+    def _account(self, evaluation: RigEvaluation) -> None:
+        """Count what ``evaluation`` holds now; while all rigs hold more than the budget, the one holding the
+        most gives some up (``evaluation`` itself when it holds at least its share: no scan)."""
+        while True:
+            held = evaluation.held_bytes
+            self.held_bytes += held - self._counted.get(evaluation.rig, 0)
+            self._counted[evaluation.rig] = held
+            if self.held_bytes <= self.budget_bytes:
+                return
+            fullest = evaluation if held * len(self._rigs) >= self.held_bytes else self._rigs[
+                max(self._counted, key=self._counted.__getitem__)]
+            if not fullest.shed():
+                return  # only the least is left: over the budget by at most that, until more is scored
+            if fullest is not evaluation:
+                self._account(fullest)
 
     def _forget(self, rig: str) -> None:
         evaluation = self._rigs.pop(rig)
+        self.held_bytes -= self._counted.pop(rig, 0)
         if evaluation.pending:
-            log.warning("rig %s: forgotten with a stream not scored (more than %d rigs at once)", rig, MAX_RIGS)
+            self.abandoned += 1
+            log.warning("rig %s: forgotten with a stream not scored (silent for %g s)", rig, ABANDON_AFTER_S)
         publisher = self._report_publishers.pop(rig, None)
         if publisher is not None:
             publisher.undeclare()
 
     def forget_silent_rigs(self, now: float) -> None:
-        """Forget the rigs with nothing to score that sent nothing for ``FORGET_AFTER_S``."""
-        for evaluation in [e for e in self._rigs.values() if not e.pending and now - e.last_seen > FORGET_AFTER_S]:
+        """Forget the rigs with nothing to score that sent nothing for ``FORGET_AFTER_S``, and any that sent
+        nothing for ``ABANDON_AFTER_S``."""
+        for evaluation in [e for e in self._rigs.values() if now - e.last_seen > (
+                ABANDON_AFTER_S if e.pending else FORGET_AFTER_S)]:
             self._forget(evaluation.rig)
+
+    def drops(self) -> dict[str, int]:
+        """What the evaluator refused or dropped for all rigs so far, by kind."""
+        inbox = 0 if self.inbox is None else sum(self.inbox.dropped.values())
+        return {"inbox": inbox, "too_many_rigs": self.refused["too_many_rigs"],
+                "admission_limited": self.refused["admission_limited"], "rigs_abandoned": self.abandoned,
+                "undecodable_new_rigs": self.refused["undecodable_new_rigs"], "failed": self.failed,
+                "live_rigs": len(self._rigs)}
 
     async def run(self) -> None:
         """Evaluate until cancelled."""
-        inbox = Inbox(asyncio.get_running_loop(), 1 << 18)
+        self.inbox = inbox = Inbox(asyncio.get_running_loop(), INBOX_PAYLOADS, INBOX_BYTES)
         # One inbox for the three keys keeps their arrival order: labels before frames before events.
         subscribers = [self.session.declare_subscriber(f"{self.key_prefix}/{rig}/{channel}", inbox.handler())
                        for rig in self.rigs for channel in ("labels", "frames", "segments")]
@@ -124,6 +219,7 @@ class LiveEvaluator:
                     if outcome is not None:
                         log.warning("rig %s: the source's end of stream did not come; scored without it",
                                     evaluation.rig)
+                        self._account(evaluation)
                         await self._report(evaluation.rig, outcome)
                 self.forget_silent_rigs(time.monotonic())
         finally:
@@ -139,14 +235,24 @@ class LiveEvaluator:
         rig, channel = parts[-2], parts[-1]
         if not is_literal_rig(rig):  # a put on a wildcard key: no rig, and no report key derived from it
             return
-        evaluation = self._rig(rig)
+        evaluation = self._rigs.get(rig) or self._take_on(rig, key, channel, payload)
+        if evaluation is None:
+            return
+        evaluation.last_seen = time.monotonic()
         outcome = None
-        if channel == "labels":
-            evaluation.on_labels(payload)
-        elif channel == "frames":
-            outcome = evaluation.on_frame(payload)
-        elif channel == "segments":
-            outcome = evaluation.on_segments(payload)
+        try:
+            if channel == "labels":
+                evaluation.on_labels(payload)
+            elif channel == "frames":
+                outcome = evaluation.on_frame(payload)
+            elif channel == "segments":
+                outcome = evaluation.on_segments(payload)
+        except Exception:  # a defect, or input no check foresaw: it must not end the evaluation of every rig
+            if not self.failed:
+                log.exception("rig %s: a payload on %s could not be handled (further failures are only counted)",
+                              rig, key)
+            self.failed += 1
+        self._account(evaluation)
         if outcome is not None:
             await self._report(rig, outcome)
 
@@ -155,6 +261,12 @@ class LiveEvaluator:
         return [text for evaluation in self._rigs.values() if (text := evaluation.awaiting()) is not None]
 
     async def _report(self, rig: str, outcome: LiveDemoResult) -> None:
+        drops = self.drops()
+        outcome = dataclasses.replace(outcome, report=msgspec.structs.replace(
+            outcome.report, dropped=msgspec.structs.replace(
+                outcome.report.dropped, **{kind: drops[kind] for kind in (
+                    "inbox", "too_many_rigs", "admission_limited", "rigs_abandoned", "undecodable_new_rigs",
+                    "failed")})))
         # Drawing takes a few hundred ms: off the loop, so that arrivals keep being taken in.
         report = await asyncio.to_thread(self._file, outcome)
         publisher = self._report_publishers.get(rig)
@@ -250,6 +362,7 @@ async def run_live_evaluation(
         with contextlib.suppress(asyncio.CancelledError):
             await task
         evaluator.result.awaiting = evaluator.awaiting()
+        evaluator.result.dropped = evaluator.drops()
         evaluator.write_summary()
     return evaluator.result
 

@@ -27,6 +27,10 @@ per message) the doorbell's Python callback per payload costs more than polling 
 at eight 500 Hz rigs of single frames it took more CPU than the 1 ms poll), so the queue polls. It rings
 again below half of it. The cost is per payload, however many frames it holds."""
 _RATE_WINDOW_S = 0.5
+MAX_DROPPED_KEYS = 1024
+"""Keys an :class:`Inbox` counts its drops under, at most; the drops of any further key are counted under
+``OTHER_KEYS``: keys come from the network, and a flood of fresh rig names would grow the counts without end."""
+OTHER_KEYS = "(other keys)"
 _RING_BEFORE_FRAME_POLLS = 5
 
 
@@ -186,7 +190,7 @@ class Inbox:
     payload out of Zenoh's buffer and appends it to a bounded deque: at most
     ``capacity`` samples and, with ``capacity_bytes``, at most that many
     payload bytes (and one payload more, if a single one is larger). When a
-    sample would not fit, the oldest are dropped and counted by key: under
+    sample would not fit, the oldest are dropped and counted by key (``MAX_DROPPED_KEYS`` of them): under
     overload the newest data wins, the loss is visible, and Zenoh's receive
     thread never waits for the consumer, so a stalled consumer holds up no
     publisher and grows no memory beyond the bound. The event loop is woken
@@ -222,7 +226,7 @@ class Inbox:
                     self.capacity_bytes is not None and self._bytes + size > self.capacity_bytes)):
                 key, payload, _ = self._items.popleft()
                 self._bytes -= len(payload)
-                self.dropped[key] += 1
+                self.dropped[key if key in self.dropped or len(self.dropped) < MAX_DROPPED_KEYS else OTHER_KEYS] += 1
             self._items.append(item)
             self._bytes += size
             wake, self._idle = self._idle, False

@@ -177,3 +177,70 @@ class IdleConnectionsReport(msgspec.Struct, frozen=True, kw_only=True):
     @property
     def passed(self) -> bool:
         return self.joined_without_attack == self.joined_under_attack == self.sessions
+
+
+EVALUATOR_ATTACKS: dict[str, str] = {
+    "evaluator-junk-rigs": "junk payloads on the frames key of a fresh rig name each time",
+    "evaluator-forged-streams": "segment events on one rig's segments key, each of a new (run_id, epoch)",
+    "evaluator-zero-rate": "frames claiming rate_hz=0 on one rig, 64 a payload, 2 ms apart in stream time",
+}
+"""The floods of the live evaluator (``vmci drill --attack NAME``), by name."""
+EVALUATOR_FLOOD_PAYLOADS: dict[str, int] = {
+    "evaluator-junk-rigs": 400_000, "evaluator-forged-streams": 600_000, "evaluator-zero-rate": 100_000}
+"""Each flood's payloads by default: 600k forged events and 6.4M frames as in issue 23; the junk on fresh names
+as many as this machine's sender puts in about 10 s."""
+GOOD_EVENTS = 6
+"""Final events of the good rig's labelled stream, before and after the flood."""
+MAX_RSS_GROWTH_EVALUATOR_BYTES = 64 * 2**20
+MAX_CPU_AFTER_EVALUATOR = 0.10
+
+
+class EvaluatorFloodReport(msgspec.Struct, frozen=True, kw_only=True):
+    """What ``vmci drill --attack evaluator-* --json`` prints: the live evaluator (``vmci evaluate --live``) scores
+    a good rig's stream, then is flooded, then scores the good rig's next stream."""
+
+    attack: str
+    what: str
+    payloads: Annotated[int, Meta(description="payloads the flood put, as fast as its session took them")]
+    frames: Annotated[int, Meta(description="frames in those payloads (0 for events or junk)")]
+    flood_s: Annotated[float, Meta(description="wall time of the flood")]
+    rss_before_bytes: Annotated[int, Meta(description="the evaluator's RSS before the flood (after one stream scored)")]
+    rss_peak_bytes: Annotated[int, Meta(description="its largest RSS seen from the flood's start to the end")]
+    rss_after_bytes: Annotated[int, Meta(description="its RSS once the good rig's stream after the flood is scored")]
+    cpu_after_flood: Annotated[float, Meta(description=(
+        f"its CPU, fraction of a core, over {CPU_WINDOW_S:g} s from {CPU_AFTER_S:g} s after the flood's end"))]
+    good_scored_after_flood: Annotated[bool, Meta(description=(
+        "the good rig's stream after the flood was scored, with every one of its events"))]
+    good_events: Annotated[int, Meta(description=f"events in that report (of {GOOD_EVENTS})")]
+    flood_report_dropped: Annotated[dict[str, int], Meta(description=(
+        "the dropped counts of the report of the flooding rig's stream, ended after the flood (none for junk)"))]
+    dropped: Annotated[dict[str, int], Meta(description=(
+        "what the evaluator refused or dropped for all rigs, from the summary it printed at its exit"))]
+    exit_code: Annotated[int, Meta(description="the evaluator's exit status after SIGTERM")]
+    wall_s: float
+
+    @property
+    def failed_checks(self) -> list[str]:
+        """The limits the run broke, by name (none: the drill passed)."""
+        checks = {
+            "rss_peak_bytes": self.rss_peak_bytes - self.rss_before_bytes < MAX_RSS_GROWTH_EVALUATOR_BYTES,
+            "rss_after_bytes": self.rss_after_bytes - self.rss_before_bytes < MAX_RSS_GROWTH_EVALUATOR_BYTES,
+            "cpu_after_flood": self.cpu_after_flood < MAX_CPU_AFTER_EVALUATOR,
+            "good_scored_after_flood": self.good_scored_after_flood,
+            "exit_code": self.exit_code == 0,
+        }
+        return [name for name, ok in checks.items() if not ok]
+
+    @property
+    def passed(self) -> bool:
+        return not self.failed_checks
+
+    def summary_line(self) -> str:
+        return (f"{self.payloads} payloads of {self.what} in {self.flood_s:.1f} s; the evaluator's RSS "
+                f"{self.rss_before_bytes / 2**20:.0f} MiB before, {self.rss_peak_bytes / 2**20:.0f} at most, "
+                f"{self.rss_after_bytes / 2**20:.0f} after; CPU {self.cpu_after_flood:.1%} of a core {CPU_AFTER_S:g} s "
+                f"after; the good rig scored after it: {self.good_scored_after_flood}; dropped {self.dropped}")
+
+
+VIEW_FLOOD_RIGS = 20_000
+"""Fresh rig names ``vmci drill --attack view-flood`` sends ``vmci view`` (issue 23: 20,000 in 0.8 s)."""

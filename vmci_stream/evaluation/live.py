@@ -12,14 +12,15 @@ from __future__ import annotations
 
 import math
 import time
+from array import array
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import msgspec
 import numpy as np
 
+from vmci_stream.errors import InputError
 from vmci_stream.evaluation.label_scores import (
     accuracy_of,
     confusion,
@@ -51,6 +52,7 @@ from vmci_stream.wire.messages import (
     DemoScore,
     EndOfStream,
     EvaluationReport,
+    EvaluatorDrops,
     Labels,
     NameScores,
     SegmentEvent,
@@ -59,6 +61,7 @@ from vmci_stream.wire.messages import (
 from vmci_stream.wire.rejections import PayloadError
 
 PLOT_RATE_HZ = 100.0
+"""Points per second of stream time the figure's hand trajectory keeps at most, whatever rate the frames claim."""
 MAX_OPEN_STREAMS = 16
 """Per rig, the streams (and their labels, trajectories, ends) kept while they wait for their end or their
 scoring: a sender that never ends a stream, labels demonstrations it never streams or sends ends out of order
@@ -66,54 +69,116 @@ costs this many at most, the oldest going first (each dropped one is counted in 
 MAX_TRAJECTORY_POINTS = 1 << 16
 """Points of the figure's hand trajectory kept per stream (11 minutes at ``PLOT_RATE_HZ``); beyond, every other
 one, so a stream that never ends costs bounded memory and still draws whole."""
+MIN_THINNED_POINTS = 1 << 10
+"""Points a trajectory keeps however the evaluator's budget thins it (:meth:`RigEvaluation.shed`)."""
 MAX_SEGMENTATION_SAMPLES = 1 << 16
 """Filtered samples kept per stream to name its labelled segments (55 minutes at 20 Hz); a longer stream's
 later segments go unnamed."""
+MAX_EVENTS_PER_STREAM = 1 << 13
+"""Final events kept per stream (one segmenter run and epoch): a change point every half second for an hour
+fits; beyond, an event is dropped and counted in its report (``dropped.events``)."""
 SOURCE_END_GRACE_S = 5.0
 """How long a segmenter's end of stream waits for the source's (which only completes the figure) before the
 stream is scored without it: the source's end can be lost on its own path, and the demonstration must not
 wait for it for ever."""
+POINT_BYTES = 32
+"""What a kept trajectory point costs: its time and three coordinates as float64 in arrays."""
+SAMPLE_BYTES = 24
+EVENT_BYTES = 600
+"""What a kept final event costs (a decoded :class:`SegmentEvent`: 550 bytes measured with tracemalloc)."""
+LABEL_SEGMENT_BYTES = 200
+"""What a labelled segment costs (a decoded :class:`LabelSegmentModel`: 175 bytes measured)."""
+RIG_BYTES = 8192
+"""What a rig's evaluation costs with nothing kept (its decoder, queues and counters)."""
 
 
-@dataclass
 class Trajectory:
-    """The hand marker of one demonstration as the frames key carried it, at most ``PLOT_RATE_HZ``.
+    """The hand marker of one demonstration as the frames key carried it, at most ``PLOT_RATE_HZ`` points per
+    second of stream time and ``MAX_TRAJECTORY_POINTS`` in all.
 
-    Enough for the figure (the segmentation itself runs at 20 Hz), and a
-    stream that never ends costs 100 points per second, not 500.
+    Enough for the figure (the segmentation itself runs at 20 Hz): a point is kept only in a time bin of
+    1 / ``PLOT_RATE_HZ`` that holds none yet, so a stream that never ends costs 100 points per second, not 500,
+    and frames claiming no rate, an absurd one, or one time over and over cost no more. Beyond
+    ``MAX_TRAJECTORY_POINTS`` every other point goes and the bins double: the figure still spans the stream.
+    The points are float64 arrays (``time_s``; ``position_mm`` flat, x y z per point).
+
+    Examples
+    --------
+    >>> trajectory = Trajectory()
+    >>> for k in range(1000):  # 2 s of 500 Hz frames that claim no rate
+    ...     trajectory.add(k * 2_000_000, (float(k), 0.0, 0.0), None)
+    >>> len(trajectory.time_s), trajectory.frames, trajectory.points_decimated
+    (200, 1000, 800)
     """
 
-    demo: str | None = None
-    time_s: list[float] = field(default_factory=list)
-    position_mm: list[tuple[float, float, float]] = field(default_factory=list)
-    frames: int = 0
-    segmentation_rate_hz: float | None = None
-    """With a rate: also keep every frame's hand through the stream's anti-aliasing filter at that rate
-    (``samples_mm``), to name the labelled segments as ``vmci evaluate --gallery`` does."""
-    samples_mm: list[list[float]] = field(default_factory=list)
-    _downsampler: Downsampler | None = None
-    _last_seen: tuple[float, float, float] | None = None
+    def __init__(self, demo: str | None = None, segmentation_rate_hz: float | None = None) -> None:
+        self.demo = demo
+        self.time_s = array("d")
+        self.position_mm = array("d")
+        self.frames = 0
+        """Frames seen, kept or not."""
+        self.thinned = 0
+        """Points dropped by thinning (beyond ``MAX_TRAJECTORY_POINTS``, or for the evaluator's budget)."""
+        self.segmentation_rate_hz = segmentation_rate_hz
+        """With a rate: also keep every frame's hand through the stream's anti-aliasing filter at that rate
+        (``samples_mm``, flat), to name the labelled segments as ``vmci evaluate --gallery`` does."""
+        self.samples_mm = array("d")
+        self.unnamed_frames = 0
+        """With a rate: frames whose own rate could not be filtered to it (none, or not a multiple of it)."""
+        self._downsampler: Downsampler | None = None
+        self._last_seen: tuple[float, float, float] | None = None
+        self._bin_ns = round(1e9 / PLOT_RATE_HZ)
+        self._last_bin: int | None = None
 
-    _stride: int = 1
+    @property
+    def points_decimated(self) -> int:
+        """Frames of the stream that are no point of the figure (the rate rule, and thinning)."""
+        return self.frames - len(self.time_s)
 
-    def add(self, time_s: float, position_mm: tuple[float, float, float], rate_hz: float | None) -> None:
-        step = max(1, int((rate_hz or PLOT_RATE_HZ) // PLOT_RATE_HZ)) * self._stride
-        if self.frames % step == 0:
-            self.time_s.append(time_s)
-            self.position_mm.append(position_mm)
-            if len(self.time_s) > MAX_TRAJECTORY_POINTS:
-                del self.time_s[1::2], self.position_mm[1::2]
-                self._stride *= 2
+    @property
+    def held_bytes(self) -> int:
+        return len(self.time_s) * POINT_BYTES + len(self.samples_mm) // 3 * SAMPLE_BYTES
+
+    def add(self, time_ns: int, position_mm: tuple[float, float, float], rate_hz: float | None) -> None:
         self.frames += 1
-        if self.segmentation_rate_hz is not None and rate_hz:
-            if self._downsampler is None:
-                self._downsampler = Downsampler(rate_hz, self.segmentation_rate_hz)
-            if position_mm[0] == position_mm[0]:
-                self._last_seen = position_mm
-            # An occluded frame holds the last position seen: live, the frames after the gap are not there yet.
-            if (self._last_seen is not None and (sample := self._downsampler.push(self._last_seen)) is not None
-                    and len(self.samples_mm) < MAX_SEGMENTATION_SAMPLES):
-                self.samples_mm.append(sample.tolist())
+        time_bin = time_ns // self._bin_ns
+        if self._last_bin is None or time_bin > self._last_bin:
+            self._last_bin = time_bin
+            self.time_s.append(time_ns / 1e9)
+            self.position_mm.extend(position_mm)
+            if len(self.time_s) > MAX_TRAJECTORY_POINTS:
+                self.thin()
+        if self.segmentation_rate_hz is not None:
+            self._filter(position_mm, rate_hz)
+
+    def thin(self) -> bool:
+        """Drop every other point and double the time bins; False (nothing dropped) at ``MIN_THINNED_POINTS``."""
+        if len(self.time_s) <= MIN_THINNED_POINTS:
+            return False
+        before = len(self.time_s)
+        del self.time_s[1::2]
+        kept = array("d")
+        kept.frombytes(np.frombuffer(self.position_mm, dtype=np.float64).reshape(-1, 3)[::2].tobytes())
+        self.position_mm = kept
+        self.thinned += before - len(self.time_s)
+        self._bin_ns *= 2
+        if self._last_bin is not None:
+            self._last_bin //= 2
+        return True
+
+    def _filter(self, position_mm: tuple[float, float, float], rate_hz: float | None) -> None:
+        if self._downsampler is None:
+            try:
+                self._downsampler = Downsampler(rate_hz or 0.0, self.segmentation_rate_hz or 0.0)
+            except InputError:  # no rate, or one the filter cannot take to the segmentation rate
+                self.unnamed_frames += 1
+                return
+        if position_mm[0] == position_mm[0]:
+            self._last_seen = position_mm
+        # An occluded frame holds the last position seen: live, the frames after the gap are not there yet.
+        if (self._last_seen is not None and (sample := self._downsampler.push(self._last_seen)) is not None
+                and len(self.samples_mm) < 3 * MAX_SEGMENTATION_SAMPLES):
+            self.samples_mm.extend(sample.tolist())
 
 
 @dataclass(frozen=True)
@@ -133,7 +198,13 @@ class LiveDemoResult:
 
 
 class RigEvaluation:
-    """Collects one rig's labels, hand trajectory and events; scores each stream at its end."""
+    """Collects one rig's labels, hand trajectory and events; scores each stream at its end.
+
+    What it keeps is bounded per stream (``MAX_TRAJECTORY_POINTS``, ``MAX_EVENTS_PER_STREAM``) and in the number
+    of streams waiting (``MAX_OPEN_STREAMS``); :attr:`held_bytes` says what it holds, and :meth:`shed` gives some
+    of it up when the evaluator's budget for all rigs is spent. Whatever is given up is counted, and each report
+    says so (``EvaluationReport.dropped``).
+    """
 
     def __init__(self, rig: str, *, hand_marker: str, sample_rate_hz: float,
                  tolerance_s: float = PAPER_TOLERANCE_S, classifier: NearestNeighbour | None = None) -> None:
@@ -146,21 +217,41 @@ class RigEvaluation:
         self.tolerance_s = tolerance_s
         self.labels: dict[str | None, Labels] = {}
         self.undecodable = 0
-        self.dropped = 0
-        """Streams, labels or ends given up beyond ``MAX_OPEN_STREAMS`` (a sender that never ends what it starts)."""
+        self.streams_dropped = 0
+        """Streams given up: their events (beyond ``MAX_OPEN_STREAMS`` open, or for the budget), or a segmenter's
+        end that waited for the source's beyond ``MAX_OPEN_STREAMS`` (that stream is never scored)."""
+        self.trajectories_dropped = 0
+        """Trajectories of streams the source ended, given up before their scoring (their figure is empty)."""
+        self.labels_dropped = 0
         self._trajectory = self._new_trajectory()
         self._ended: deque[Trajectory] = deque()
         # The segmenter's end of a stream can overtake the replayer's (another path through Zenoh):
         # it then waits here (with its monotonic arrival) for the trajectory, so that the report's figure has it.
         self._waiting: deque[tuple[EndOfStream, float]] = deque()
         self.last_seen = time.monotonic()
-        """When this rig last sent anything (an evaluator forgets rigs silent long enough with nothing pending)."""
+        """When this rig last sent anything (an evaluator forgets rigs silent long enough)."""
         self._frames_seen = False
         # By (run_id, epoch): a restarted segmenter counts its epochs and sequence numbers from 0 again.
         self._events: dict[tuple[int, int], list[SegmentEvent]] = {}
+        self._events_kept = 0
         self._run_id: int | None = None
         self._last_sequence: int | None = None
         self._missing: dict[tuple[int, int], int] = {}
+        self._events_dropped: dict[tuple[int, int], int] = {}
+        """Final events not kept, by stream: beyond ``MAX_EVENTS_PER_STREAM``, or the whole stream given up (for
+        its report, when its end comes; at most ``2 * MAX_OPEN_STREAMS`` streams remembered)."""
+        self._label_segments = 0
+
+    @property
+    def dropped(self) -> int:
+        """Streams, trajectories and labels given up (a sender that never ends what it starts, or the budget)."""
+        return self.streams_dropped + self.trajectories_dropped + self.labels_dropped
+
+    @property
+    def held_bytes(self) -> int:
+        """About what this rig's evaluation holds (``POINT_BYTES`` a point, ``EVENT_BYTES`` an event, ...)."""
+        return (RIG_BYTES + self._trajectory.held_bytes + sum(t.held_bytes for t in self._ended)
+                + self._events_kept * EVENT_BYTES + self._label_segments * LABEL_SEGMENT_BYTES)
 
     def _new_trajectory(self) -> Trajectory:
         return Trajectory(segmentation_rate_hz=self.sample_rate_hz if self.classifier is not None else None)
@@ -172,9 +263,17 @@ class RigEvaluation:
             self.undecodable += 1
             return
         if isinstance(message, Labels):
-            self.labels.pop(message.demo, None)  # a repeat counts as the newest
+            self._drop_labels(message.demo)  # a repeat counts as the newest
             self.labels[message.demo] = message
-            self._bound(self.labels)
+            self._label_segments += len(message.segments)
+            while len(self.labels) > MAX_OPEN_STREAMS:
+                self._drop_labels(next(iter(self.labels)))
+                self.labels_dropped += 1
+
+    def _drop_labels(self, demo: str | None) -> None:
+        labels = self.labels.pop(demo, None)
+        if labels is not None:
+            self._label_segments -= len(labels.segments)
 
     def on_frame(self, payload: bytes) -> LiveDemoResult | None:
         """A frame (its hand position kept) or the source's end of a stream (scored if the segmenter's came first)."""
@@ -182,7 +281,7 @@ class RigEvaluation:
         try:
             if payload[:4] == FRAME_MAGIC:
                 for sample in self._decoder.decode_all(payload):
-                    self._trajectory.add(sample.time_ns / 1e9, sample.position_mm, sample.rate_hz)
+                    self._trajectory.add(sample.time_ns, sample.position_mm, sample.rate_hz)
                 return None
             message = decode_message(payload)
         except PayloadError:
@@ -191,14 +290,16 @@ class RigEvaluation:
         if isinstance(message, EndOfStream):
             self._trajectory.demo = message.demo
             self._ended.append(self._trajectory)
-            self._bound(self._ended)
+            while len(self._ended) > MAX_OPEN_STREAMS:
+                self._ended.popleft()
+                self.trajectories_dropped += 1
             self._trajectory = self._new_trajectory()
             if self._waiting:
                 return self._score(self._waiting.popleft()[0])
         return None
 
     def on_segments(self, payload: bytes) -> LiveDemoResult | None:
-        """An event (kept) or the segmenter's end of a stream (scored: the result)."""
+        """An event (a final one kept) or the segmenter's end of a stream (scored: the result)."""
         try:
             message = decode_message(payload)
         except PayloadError:
@@ -209,21 +310,60 @@ class RigEvaluation:
             if message.run_id != self._run_id:
                 self._run_id, self._last_sequence = message.run_id, None
             if self._last_sequence is not None and message.sequence > self._last_sequence + 1:
-                self._missing[stream] = self._missing.get(stream, 0) + message.sequence - self._last_sequence - 1
+                self._missing[stream] = self._missing.pop(stream, 0) + message.sequence - self._last_sequence - 1
+                while len(self._missing) > 2 * MAX_OPEN_STREAMS:  # streams of gaps, ended or not: the newest
+                    del self._missing[next(iter(self._missing))]
             self._last_sequence = max(message.sequence, self._last_sequence or 0)
-            if stream not in self._events:
-                self._events[stream] = []
-                self._bound(self._events)
-                self._missing = {key: count for key, count in self._missing.items() if key in self._events}
-            self._events[stream].append(message)
+            if message.status != "final":  # only final events are scored
+                return None
+            events = self._events.get(stream)
+            if events is None:
+                events = self._events[stream] = []
+                while len(self._events) > MAX_OPEN_STREAMS:
+                    self._drop_stream(next(iter(self._events)))
+            if len(events) < MAX_EVENTS_PER_STREAM:
+                events.append(message)
+                self._events_kept += 1
+            else:
+                self._count_dropped_events(stream, 1)
             return None
         if isinstance(message, EndOfStream):
             if self._frames_seen and not self._ended:
                 self._waiting.append((message, time.monotonic()))
-                self._bound(self._waiting)
+                while len(self._waiting) > MAX_OPEN_STREAMS:
+                    self._waiting.popleft()
+                    self.streams_dropped += 1
                 return None
             return self._score(message)
         return None
+
+    def _drop_stream(self, stream: tuple[int, int]) -> None:
+        """Give up the events of ``stream`` (counted; its report, if its end comes, says how many)."""
+        events = self._events.pop(stream)
+        self._events_kept -= len(events)
+        self._count_dropped_events(stream, len(events))
+        self.streams_dropped += 1
+
+    def _count_dropped_events(self, stream: tuple[int, int], count: int) -> None:
+        self._events_dropped[stream] = self._events_dropped.pop(stream, 0) + count
+        while len(self._events_dropped) > 2 * MAX_OPEN_STREAMS:
+            del self._events_dropped[next(iter(self._events_dropped))]
+
+    def shed(self) -> bool:
+        """Give up part of what this rig holds, for the evaluator's budget of all rigs together; False when only
+        the least is left. First the trajectories thin (the figures lose resolution, never a stream), then the
+        oldest streams' events go, then the oldest labels, and last the newest stream's events; each counted."""
+        largest = max((self._trajectory, *self._ended), key=lambda t: len(t.time_s))
+        if largest.thin():
+            return True
+        if self._events:
+            self._drop_stream(next(iter(self._events)))
+            return True
+        if self.labels:
+            self._drop_labels(next(iter(self.labels)))
+            self.labels_dropped += 1
+            return True
+        return False
 
     def overdue(self, grace_s: float = SOURCE_END_GRACE_S) -> LiveDemoResult | None:
         """The oldest stream whose segmenter's end has waited ``grace_s`` for the source's, scored with the
@@ -231,17 +371,8 @@ class RigEvaluation:
         if not self._waiting or time.monotonic() - self._waiting[0][1] < grace_s:
             return None
         self._ended.append(self._trajectory)
-        self._trajectory = Trajectory()
+        self._trajectory = self._new_trajectory()
         return self._score(self._waiting.popleft()[0])
-
-    def _bound(self, pending: dict[Any, Any] | deque[Any]) -> None:
-        """Drop the oldest of ``pending`` beyond ``MAX_OPEN_STREAMS``, counted."""
-        while len(pending) > MAX_OPEN_STREAMS:
-            if isinstance(pending, dict):
-                del pending[next(iter(pending))]
-            else:
-                pending.popleft()
-            self.dropped += 1
 
     @property
     def pending(self) -> bool:
@@ -255,19 +386,21 @@ class RigEvaluation:
             return (f"rig {self.rig}: the source's end of stream on its frames key (the segmenter's end of epoch "
                     f"{end.epoch} came, {self._trajectory.frames} frames seen)")
         if self._events or self._trajectory.frames:
-            events = sum(len(events) for events in self._events.values())
-            return (f"rig {self.rig}: the segmenter's end of stream on its segments key ({events} events and "
-                    f"{self._trajectory.frames} frames of the open stream seen, {len(self._ended)} source end(s))")
+            return (f"rig {self.rig}: the segmenter's end of stream on its segments key ({self._events_kept} events "
+                    f"and {self._trajectory.frames} frames of the open stream seen, {len(self._ended)} source end(s))")
         return None
 
     def _score(self, end: EndOfStream) -> LiveDemoResult:
-        events = [e for e in self._events.pop((end.run_id, end.epoch), []) if e.status == "final"]
+        stream = (end.run_id, end.epoch)
+        events = self._events.pop(stream, [])
+        self._events_kept -= len(events)
         trajectory = self._ended.popleft() if self._ended else Trajectory(demo=end.demo)
         demo = end.demo if end.demo is not None else trajectory.demo
         rate = events[0].sample_rate_hz if events else self.sample_rate_hz
         tolerance = int(round(self.tolerance_s * rate))
         detected = sorted(e.sample_index for e in events)
-        labels = self.labels.pop(demo, None)
+        labels = self.labels.get(demo)
+        self._drop_labels(demo)
         truth: list[int] = []
         score = None
         deadline_scores: list[DeadlineScore] = []
@@ -304,10 +437,14 @@ class RigEvaluation:
         report = EvaluationReport(
             rig=self.rig, demo=demo, epoch=end.epoch, tolerance_samples=tolerance, sample_rate_hz=rate,
             truth=truth, detected=detected, score=score, events=len(events),
-            missing_sequences=self._missing.pop((end.run_id, end.epoch), 0),
+            missing_sequences=self._missing.pop(stream, 0),
             processing_latency_ms=percentiles([e.processing_latency_ms for e in events]),
             detection_delay_s=percentiles([e.detection_delay_s for e in events]), f1_at_delay=deadline_scores,
             f1_at_deadline=label_deadline_scores, label_delays_s=after_labels, labels=name_scores,
+            dropped=EvaluatorDrops(events=self._events_dropped.pop(stream, 0),
+                                   points_decimated=trajectory.points_decimated, streams=self.streams_dropped,
+                                   trajectories=self.trajectories_dropped, labels=self.labels_dropped,
+                                   undecodable=self.undecodable),
         )
         by_index = {e.sample_index: e.time_s for e in events}
         return LiveDemoResult(report, trajectory, true_times, [e.time_s for e in events],

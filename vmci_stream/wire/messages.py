@@ -346,6 +346,44 @@ class NameScores(Message, frozen=True, kw_only=True):
         return table
 
 
+class EvaluatorDrops(Message, frozen=True, kw_only=True):
+    """What the live evaluator gave up or refused, so that a report says what its score could not see: the
+    evaluator's memory is bounded (docs/reliability.md, "A bounded evaluator"), and what did not fit is counted
+    here rather than lost silently."""
+
+    events: Annotated[int, Meta(ge=0, description=(
+        "final events of this stream not scored: beyond MAX_EVENTS_PER_STREAM, or its stream given up (the "
+        "limits are vmci_stream.evaluation.live's)"))] = 0
+    points_decimated: Annotated[int, Meta(ge=0, description=(
+        "frames of this stream that are no point of its figure: at most PLOT_RATE_HZ points a second of stream "
+        "time, whatever rate the frames claim, and every other one dropped beyond MAX_TRAJECTORY_POINTS or for the "
+        "memory budget"))] = 0
+    streams: Annotated[int, Meta(ge=0, description=(
+        "this rig's streams given up since the evaluator took the rig on: beyond MAX_OPEN_STREAMS waiting for "
+        "their end, or for the memory budget"))] = 0
+    trajectories: Annotated[int, Meta(ge=0, description=(
+        "this rig's source-ended trajectories given up before their stream was scored (beyond MAX_OPEN_STREAMS)"))] = 0
+    labels: Annotated[int, Meta(ge=0, description=(
+        "this rig's labels given up before their stream came (beyond MAX_OPEN_STREAMS, or for the memory "
+        "budget)"))] = 0
+    undecodable: Annotated[int, Meta(ge=0, description="this rig's payloads that were no vmci message")] = 0
+    inbox: Annotated[int, Meta(ge=0, description=(
+        "payloads of all rigs dropped, oldest first, from the evaluator's inbox since it started (it fell behind)"))
+    ] = 0
+    too_many_rigs: Annotated[int, Meta(ge=0, description=(
+        "payloads of new rigs refused since the evaluator started, beyond the rigs it holds at most"))] = 0
+    admission_limited: Annotated[int, Meta(ge=0, description=(
+        "payloads of new rigs refused since the evaluator started, beyond the new rigs a second it takes on"))] = 0
+    rigs_abandoned: Annotated[int, Meta(ge=0, description=(
+        "rigs forgotten since the evaluator started with something still waiting to be scored (silent too long)"))
+    ] = 0
+    undecodable_new_rigs: Annotated[int, Meta(ge=0, description=(
+        "payloads of rigs not taken on that were no vmci message, since the evaluator started: they take no rig's "
+        "place"))] = 0
+    failed: Annotated[int, Meta(ge=0, description=(
+        "payloads of any rig whose handling failed (a defect, logged once), since the evaluator started"))] = 0
+
+
 class EvaluationReport(Message, frozen=True, kw_only=True):
     """Scores of one demonstration with the paper protocol, published and written by the evaluator."""
 
@@ -379,6 +417,9 @@ class EvaluationReport(Message, frozen=True, kw_only=True):
         "the names the events carried, scored; omitted when they carried none or no labels came"))] = None
     confusion_plot: Annotated[str, Meta(description=(
         "path of the confusion-matrix PNG the evaluator wrote"))] | None = None
+    dropped: Annotated[EvaluatorDrops, Meta(description=(
+        "what the evaluator gave up or refused: of this stream, of its rig, and of all rigs since it started"))] = (
+        msgspec.field(default_factory=EvaluatorDrops))
 
 
 BridgeEvent = Literal[
