@@ -207,7 +207,7 @@ async def test_every_advertised_channel_delivers_in_20_fresh_sessions(
             stack.callback(viewer.close)
             view = View(viewer, ["*"], port=0)
             stack.callback(view.close)
-            async with watching(view.port) as client:
+            async with running(view), watching(view.port) as client:
                 assert set(client.channels) == TOPICS
                 publishers = await _publishers(source, rig)
                 publishers["segments"].put(encode_message(StreamStarted(
@@ -235,7 +235,7 @@ async def test_lichtblicks_handshake_gets_the_same_session(session: Callable[...
     viewer = session(connect=[endpoint])
     view = View(viewer, ["*"], port=0)
     try:
-        async with watching(view.port, LICHTBLICK) as client:
+        async with running(view), watching(view.port, LICHTBLICK) as client:
             assert client.socket.subprotocol == "foxglove.sdk.v1"
             assert client.server_info["name"] == "vmci" and set(client.channels) == TOPICS
             publishers = await _publishers(source, "lab")

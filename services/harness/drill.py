@@ -26,7 +26,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import msgspec
 import zenoh
@@ -54,9 +54,11 @@ from vmci_stream.bench.drill import (
     FLOOD_RIGS,
     HUGE_PAYLOAD_BYTES,
     JOIN_TIMEOUT_S,
+    JUNK_RIG,
     WILDCARD_RIGS,
     DrillReport,
     IdleConnectionsReport,
+    JunkFloodReport,
     VIEW_FLOOD_RIGS,
     RigFloodReport,
     nested_json,
@@ -368,9 +370,52 @@ and its watcher), with valid credentials for its own rig, sending consecutive fr
 payload, as fast as its session takes them, once it reads a line on stdin."""
 
 
+JUNK_FLOODER = """
+import json, sys, time
+import zenoh
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, is_matched, session_config
+endpoint, rig, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
+publisher = session.declare_publisher(f"vmci/{rig}/frames", congestion_control=zenoh.CongestionControl.DROP)
+while not is_matched(publisher):
+    time.sleep(0.005)
+print(json.dumps({"ready": time.monotonic()}), flush=True)
+sys.stdin.readline()
+payloads, start = 0, time.monotonic()
+while time.monotonic() - start < seconds:
+    for _ in range(1000):
+        publisher.put(b"x")
+    payloads += 1000
+print(json.dumps({"payloads": payloads, "start": start, "end": time.monotonic()}), flush=True)
+publisher.undeclare()
+session.close()
+"""
+"""The junk flooder: a process of its own sending 1-byte payloads on another rig's frames key as fast as its
+session takes them, dropped by Zenoh where a link cannot take them at once (as a flooding source would not
+wait), once it reads a line on stdin."""
+
+
 def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int, workdir: Path) -> RigFloodReport:
     """The good rig streams in real time; from ``ATTACK_AT_S`` on, a rig of the attacker's floods for
     ``flood_s``; the good rig's events are timed from each triggering frame's put to the event's arrival."""
+    measured = _flood_beside_good_rig(
+        stream_s, rate_hz, flood_s, seed=seed, workdir=workdir, flood_rig=FLOOD_RIG,
+        flooder=["-c", FLOODER, str(flood_s), str(FLOOD_FRAMES_PER_PAYLOAD), str(FLOOD_RATE_HZ)])
+    del measured["service_refused"]  # the rig flood's report as it always was
+    return RigFloodReport(**measured)
+
+
+def run_junk_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int, workdir: Path) -> JunkFloodReport:
+    """The good rig streams in real time; from ``ATTACK_AT_S`` on, 1-byte payloads flood another rig's frames key
+    for ``flood_s`` (issue 23: 673k a second for 10 s dropped 404 of 2400 good frames)."""
+    return JunkFloodReport(**_flood_beside_good_rig(stream_s, rate_hz, flood_s, seed=seed, workdir=workdir,
+                                                    flood_rig=JUNK_RIG, flooder=["-c", JUNK_FLOODER, str(flood_s)]))
+
+
+def _flood_beside_good_rig(stream_s: float, rate_hz: float, flood_s: float, *, seed: int, workdir: Path,
+                           flood_rig: str, flooder: list[str]) -> dict[str, Any]:
+    """What both floods report: ``flooder`` (a Python command line after the interpreter, given the endpoint
+    and ``flood_rig`` first) floods ``flood_rig``'s frames key from ``ATTACK_AT_S`` for ``flood_s``."""
     started_at = time.perf_counter()
     _check_seconds(stream_s, flood_s)
     endpoint = free_loopback_endpoint()
@@ -380,18 +425,17 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
     put_at: list[float] = []
     with _serving(config, endpoint, workdir) as (service, alive):
         session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
-        flooder = subprocess.Popen(
-            [sys.executable, "-c", FLOODER, endpoint, FLOOD_RIG, str(flood_s), str(FLOOD_FRAMES_PER_PAYLOAD),
-             str(FLOOD_RATE_HZ)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        flooding = subprocess.Popen([sys.executable, flooder[0], flooder[1], endpoint, flood_rig, *flooder[2:]],
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         try:
-            assert flooder.stdin is not None and flooder.stdout is not None
-            watch = _Watch(session, FLOOD_RIG)
+            assert flooding.stdin is not None and flooding.stdout is not None
+            watch = _Watch(session, flood_rig)
             publisher = session.declare_publisher(frames_key(DRILL_RIG),
                                                   congestion_control=zenoh.CongestionControl.BLOCK)
             watch.wait(lambda: is_matched(publisher), "the service's subscription to the good rig's frames", alive)
-            if not flooder.stdout.readline():
-                raise DrillError(f"the flooder exited with code {flooder.wait()} before it was ready")
-            print(f"drill: {DRILL_RIG} streams {stream_s:g} s at {rate_hz:g} Hz in real time; {FLOOD_RIG} floods for "
+            if not flooding.stdout.readline():
+                raise DrillError(f"the flooder exited with code {flooding.wait()} before it was ready")
+            print(f"drill: {DRILL_RIG} streams {stream_s:g} s at {rate_hz:g} Hz in real time; {flood_rig} floods for "
                   f"{flood_s:g} s from {ATTACK_AT_S:g} s", file=sys.stderr, flush=True)
             rss_before = rss_bytes(service.pid)
             rss_peak = rss_before
@@ -415,14 +459,14 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
                     cpu_mark = cpu_seconds(service.pid)
                 elif i == attack_at:
                     cpu_baseline = (cpu_seconds(service.pid) - cpu_mark) / CPU_WINDOW_S
-                    flooder.stdin.write("go\n")
-                    flooder.stdin.flush()
+                    flooding.stdin.write("go\n")
+                    flooding.stdin.flush()
                 if attack_at < i and not flood:
                     rss_peak = max(rss_peak, rss_bytes(service.pid)) if i % 6 == 0 else rss_peak
-                    if flooder.poll() is not None:
-                        flood = json.loads(flooder.stdout.readline() or "{}")
+                    if flooding.poll() is not None:
+                        flood = json.loads(flooding.stdout.readline() or "{}")
                         if not flood:
-                            raise DrillError(f"the flooder exited with code {flooder.returncode} without its report")
+                            raise DrillError(f"the flooder exited with code {flooding.returncode} without its report")
                         cpu_read_at = flood["end"] + CPU_AFTER_S
                 if cpu_read_at is not None and put_at[-1] >= cpu_read_at:
                     cpu_window, cpu_read_at = (put_at[-1], cpu_seconds(service.pid)), None
@@ -436,13 +480,13 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
             _end_good_stream(publisher, len(payloads), watch, alive)
             rss_after = rss_bytes(service.pid)
         finally:
-            if flooder.poll() is None:
-                flooder.kill()
-            flooder.wait()
+            if flooding.poll() is None:
+                flooding.kill()
+            flooding.wait()
             session.close()
 
     metrics = watch.of(Metrics, DRILL_RIG)[-1]
-    flooded = watch.of(Metrics, FLOOD_RIG)
+    flooded = watch.of(Metrics, flood_rig)
     arrivals = watch.arrivals(SegmentEvent, DRILL_RIG)
     events = [event for event, _ in arrivals]
     latencies = [(put_at[event.trigger_frame_number - first_number], (at - put_at[event.trigger_frame_number
@@ -452,9 +496,9 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
     summary = percentiles(sorted(during))
     comparison = compare_events(events, offline, config.segmenter.rate_hz)
     last_flood = flooded[-1] if flooded else None
-    return RigFloodReport(
+    return dict(
         good_rig=DRILL_RIG, stream_s=stream_s, rate_hz=rate_hz, frames=len(payloads),
-        frames_accepted=metrics.frames_accepted, good_dropped=metrics.dropped, flood_rig=FLOOD_RIG,
+        frames_accepted=metrics.frames_accepted, good_dropped=metrics.dropped, flood_rig=flood_rig,
         flood_s=flood["end"] - flood["start"], flood_payloads=int(flood["payloads"]),
         flood_frames_in=last_flood.frames_in if last_flood else 0,
         flood_frames_accepted=last_flood.frames_accepted if last_flood else 0,
@@ -467,7 +511,7 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
         cpu_before_attack=cpu_baseline, cpu_after_flood=cpu_after, rss_before_bytes=rss_before,
         rss_peak_bytes=max(rss_peak, rss_after), rss_after_bytes=rss_after, events=len(events),
         events_offline=len(offline), change_points_match_offline=comparison.match, comparison=comparison.detail,
-        wall_s=time.perf_counter() - started_at,
+        service_refused=metrics.service_refused.counts(), wall_s=time.perf_counter() - started_at,
     )
 
 

@@ -32,6 +32,7 @@ from vmci_stream.bench.drill import (
     FLOOD_RIG,
     GOOD_EVENTS,
     EvaluatorFloodReport,
+    ViewFloodReport,
 )
 from vmci_stream.bench.soak import rss_bytes
 from vmci_stream.events import ChangePoint
@@ -256,3 +257,94 @@ def run_evaluator_flood(attack: str, payloads: int, *, workdir: Path) -> Evaluat
         good_events=0 if good is None else good.events,
         flood_report_dropped={} if flooded is None else msgspec.structs.asdict(flooded.dropped),
         dropped=dropped, exit_code=exit_code, wall_s=time.perf_counter() - started_at)
+
+
+def _two_frames(rig: str, first: int = 0) -> bytes:
+    return b"".join(encode_frame_values(rig, k, k * 2_000_000, 500.0, (HAND_MARKER,), [float(k), 0.0, 0.0])
+                    for k in (first, first + 1))
+
+
+def run_view_flood(rigs: int, *, workdir: Path) -> ViewFloodReport:
+    """``vmci view`` shows a good rig to a WebSocket client, gets ``rigs`` fresh rig names as fast as they go,
+    shows the good rig's next frame, and is sent SIGTERM."""
+    started_at = time.perf_counter()
+    if rigs < 1:
+        raise ValueError("--payloads must be at least 1")
+    try:
+        from vmci_services.harness.foxglove_client import FoxgloveWatcher
+        from vmci_services.programs.view import MAX_RIGS, channel_specs, topic
+        from vmci_stream.io.foxglove_channels import available
+    except ImportError as error:
+        raise DrillError(f"the view flood needs the test extra (websockets): {error}") from None
+    if not available():
+        raise DrillError("the view flood needs the foxglove extra: pip install 'vmci-stream[foxglove]'")
+    endpoint = free_loopback_endpoint()
+    port = int(free_loopback_endpoint().rsplit(":", 1)[1])
+    session = zenoh.open(session_config([endpoint], []))
+    log_path = workdir / "view.log"
+    with log_path.open("wb") as log:
+        view = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "view", "--port", str(port), "--connect",
+                                 endpoint], stdout=subprocess.PIPE, stderr=log, text=True)
+
+    def alive() -> None:
+        if view.poll() is not None:
+            tail = " | ".join(log_path.read_text(errors="replace").strip().splitlines()[-5:])
+            raise DrillError(f"vmci view exited with code {view.returncode}: {tail}")
+
+    hand_speed = topic("hand_speed")
+    client = FoxgloveWatcher(f"ws://127.0.0.1:{port}")
+    peak: _Peak | None = None
+    try:
+        assert view.stdout is not None
+        if "ws://" not in view.stdout.readline():
+            alive()
+            raise DrillError("vmci view did not say where it serves")
+        client.start(START_S)
+        probe = session.declare_publisher(frames_key("probe"))
+        _wait(lambda: is_matched(probe), "the view's subscriptions", alive, START_S)
+        probe.undeclare()
+        put = lambda key, payload: session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)  # noqa: E731
+        put(frames_key(GOOD_RIG), _two_frames(GOOD_RIG))
+        _wait(lambda: client.counts()[(hand_speed, GOOD_RIG)] >= 1, "the good rig at the client", alive, START_S)
+        print(f"drill: vmci view shows {GOOD_RIG}; now {rigs} fresh rig names", file=sys.stderr, flush=True)
+        rss_before = rss_bytes(view.pid)
+        peak = _Peak(view.pid)
+        peak.start()
+        flood_started = time.perf_counter()
+        for number in range(rigs):
+            put(frames_key(f"fresh{number}"), _two_frames(f"fresh{number}"))
+        flood_s = time.perf_counter() - flood_started
+        put(frames_key(GOOD_RIG), _two_frames(GOOD_RIG, 2))
+        good_after = True
+        try:
+            _wait(lambda: client.counts()[(hand_speed, GOOD_RIG)] >= 2, "the good rig after the flood", alive, 30.0)
+        except DrillError:
+            good_after = False
+        rss_at_sigterm = rss_bytes(view.pid)
+        rss_peak = max(peak.stop(), rss_at_sigterm)
+        signalled = time.perf_counter()
+        view.send_signal(signal.SIGTERM)
+        try:
+            exit_code = view.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            view.kill()
+            exit_code = view.wait()
+        exit_s = time.perf_counter() - signalled
+    finally:
+        if peak is not None:
+            peak.stop()
+        client.close()
+        if view.poll() is None:
+            view.kill()
+            view.wait()
+        session.close()
+    counts = client.counts()
+    return ViewFloodReport(
+        rigs_sent=rigs, flood_s=flood_s, max_rigs=MAX_RIGS, rigs_shown=len(client.rigs(hand_speed)),
+        good_rig_shown_after_flood=good_after, channels_advertised=client.advertised_channels,
+        channels=len(channel_specs()), advertisements=client.advertisements,
+        advertisement_bytes=client.advertisement_bytes,
+        messages_received=sum(count for (_, rig), count in counts.items() if rig is None),
+        rss_before_bytes=rss_before, rss_peak_bytes=rss_peak, rss_at_sigterm_bytes=rss_at_sigterm,
+        exit_code=exit_code, exit_s=exit_s, traceback="Traceback" in log_path.read_text(errors="replace"),
+        wall_s=time.perf_counter() - started_at)

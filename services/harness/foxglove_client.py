@@ -47,6 +47,12 @@ class FoxgloveWatcher:
         self._subscribed: dict[int, tuple[str, bool]] = {}
         """Subscription id -> (topic, whether its messages are JSON)."""
         self._subscription_of: dict[int, int] = {}
+        self.advertisements = 0
+        """``advertise`` messages received."""
+        self.advertisement_bytes = 0
+        """Their size in all: what the server's channels cost this client, however many rigs it shows."""
+        self.advertised_channels = 0
+        """Channels advertised, counting a channel advertised again each time."""
         self.refused: list[str] = []
         """``status`` messages of level error (e.g. a refused subscription), as the server worded them."""
         self.subprotocol: str | None = None
@@ -76,6 +82,11 @@ class FoxgloveWatcher:
         with self._lock:
             return self._last_time_ns.get(where)
 
+    def rigs(self, topic: str) -> set[str]:
+        """The rigs whose messages came on the JSON channel ``topic``."""
+        with self._lock:
+            return {rig for where, rig in self._counts if where == topic and rig is not None}
+
     def topics(self) -> set[str]:
         """Every topic advertised so far (and not withdrawn)."""
         with self._lock:
@@ -89,8 +100,11 @@ class FoxgloveWatcher:
         self._reading.set()
 
     def close(self) -> None:
-        if self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
+        if self._stop is not None and not self._loop.is_closed():  # closed: the server hung up first
+            try:
+                self._loop.call_soon_threadsafe(self._stop.set)
+            except RuntimeError:  # it closed in between
+                pass
         self._reading.set()
         self._thread.join(timeout=10)
 
@@ -143,6 +157,9 @@ class FoxgloveWatcher:
             if op == "serverInfo":
                 self._connected.set()
             elif op == "advertise":
+                self.advertisements += 1
+                self.advertisement_bytes += len(frame.encode())
+                self.advertised_channels += len(message["channels"])
                 subscriptions = []
                 for channel in message["channels"]:
                     with self._lock:

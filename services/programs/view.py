@@ -10,32 +10,44 @@ on ``ws://localhost:8765`` (``docs/foxglove-layout.json`` is a layout for it).
 Each kind has one channel for every rig (``vmci/markers``, ... :func:`topic`;
 the rig is in every message), and every channel exists before the server takes
 its first client, so a client receives them all in its connection's first
-advertisement. A channel made while a client is connected is advertised to it
-before foxglove-sdk (0.30.3) registers it for that client: a client that
-subscribes at once, as Foxglove does, can be answered ``Unknown channel ID``
-and never receives that channel. Made per rig at its first sample, a channel
-was refused so in 3 of 20 fresh sessions.
+advertisement, and never another: a flood of rig names costs a client no
+advertisement (a channel per rig, as before, was 25,813 channels and 109 MB of
+advertisements to one client for 20,000 names). A channel made while a client
+is connected is advertised to it before foxglove-sdk (0.30.3) registers it for
+that client: a client that subscribes at once, as Foxglove does, can be answered
+``Unknown channel ID`` and never receives that channel. Made per rig at its first
+sample, a channel was refused so in 3 of 20 fresh sessions.
+
+Rig names come from the network, so the view takes rigs on as ``vmci serve`` does (the service's
+:class:`~vmci_services.programs.serve.Admission`): at most ``--max-rigs`` at once and ``--new-rigs-per-s`` a second,
+a rig's first payload that is a vmci message taking it on; a rig silent ``FORGET_AFTER_S`` is forgotten. Zenoh
+delivers into bounded rings (:class:`~vmci_services.transport.queues.FrameQueue`, drop-oldest) that the view's event
+loop empties, so a flood costs the view no memory beyond them and SIGTERM ends it at the next turn of its loop:
+with a Python callback per sample, a flood of 20,000 fresh names queued without bound between Zenoh's thread and
+the callback's (RSS 65 -> 218 MB, rising) and the view did not exit within 15 s of SIGTERM.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import logging
 import signal
 import sys
-import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Iterable
 from typing import Any
 
 import zenoh
 
-from vmci_services.transport.zenoh_config import add_zenoh_arguments, config_from_args
+from vmci_services.programs.serve import Admission
+from vmci_services.transport.queues import FrameQueue
+from vmci_services.transport.zenoh_config import add_zenoh_arguments, config_from_args, open_session
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import ChannelSpec
 from vmci_stream.wire.frames import MocapFrame, held_ns
-from vmci_stream.wire.keys import KEY_PREFIX
+from vmci_stream.wire.keys import KEY_PREFIX, is_literal_rig, rig_of_key
 from vmci_stream.wire.messages import Metrics, SegmentEvent, encode_message
 from vmci_stream.wire.published import RecordedMessage, decode_published
 from vmci_stream.wire.rejections import PayloadError
@@ -48,6 +60,17 @@ BACKLOG = 4096
 oldest (its default is 1024). 4 s of one 500 Hz rig (a scene and a speed per frame); a client that stops reading
 holds the server to at most this many messages (a scene of 255 markers is 36 kB, of 3 markers 0.3 kB) and its
 socket's send buffer, and delays no other client."""
+MAX_RIGS = 256
+"""Rigs shown at once at most, as ``vmci serve`` holds by default (``max_rigs``)."""
+NEW_RIGS_PER_S = 50.0
+"""New rigs taken on per second at most, as ``vmci serve`` by default (``new_rigs_per_s``)."""
+FORGET_AFTER_S = 10.0
+"""A rig silent this long is forgotten: its place goes to a new one, and if it comes back its state starts afresh."""
+RING_CAPACITY = 4096
+"""Payloads each Zenoh ring holds for the view's loop (one per relayed key expression), the oldest dropped when
+full: 2 s of 40 rigs' frames at 500 Hz, 25 a payload. 256 bytes a slot once used (1 MiB each)."""
+DRAIN = 1024
+"""Payloads the loop relays per turn at most, before a cancellation or a forgetting gets its turn."""
 JSON_CHANNELS: dict[type[RecordedMessage], tuple[str, str]] = {SegmentEvent: ("segment_events", "segment_event"),
                                                                Metrics: ("metrics", "metrics")}
 """The messages the view relays as published, as JSON: message type -> (topic name, message kind)."""
@@ -88,64 +111,137 @@ class LiveChannels:
 
 
 class Relay:
-    """Zenoh samples of the rigs' frames, segments and metrics keys -> the live channels."""
+    """Payloads of the rigs' frames, segments and metrics keys -> the live channels, for the rigs taken on.
 
-    def __init__(self, session: zenoh.Session, sink: LiveChannels, rigs: list[str]) -> None:
+    A rig is taken on with its first payload that decodes, if the admission allows (refusals counted in
+    :attr:`refused` by kind), and forgotten once silent for ``forget_after_s`` (:meth:`forget_silent_rigs`).
+    """
+
+    def __init__(self, sink: LiveChannels, *, max_rigs: int = MAX_RIGS, new_rigs_per_s: float = NEW_RIGS_PER_S,
+                 forget_after_s: float = FORGET_AFTER_S) -> None:
         self._sink = sink
         self._view = foxglove_channels.FoxgloveChannels(sink, topic=lambda rig, name: topic(name),
-                                                        scene_rate_hz=None)
-        self._lock = threading.Lock()  # Zenoh calls back from several threads; a rig's state takes one at a time
+                                                        scene_rate_hz=None, max_rigs=max_rigs)
+        self._admission = Admission(max_rigs, new_rigs_per_s)
+        self.forget_after_s = forget_after_s
+        self._heard: OrderedDict[str, float] = OrderedDict()
+        """Rigs taken on -> when each was last heard from (``time.monotonic``), least recently first."""
         self.skipped: Counter[str] = Counter()
-        self._subscribers = [session.declare_subscriber(f"{KEY_PREFIX}/{rig}/{channel}", self._on_sample)
-                             for rig in rigs for channel in RELAYED]
+        """Payloads not shown, by what was wrong with them (a rejection kind, ``rig_mismatch``, ``too_large``)."""
+        self.refused: Counter[str] = Counter()
+        """Payloads of rigs not taken on, by kind (``not_literal_rig``, ``too_many_rigs``, ``admission_limited``)."""
+        self.relayed = 0
+        self.forgotten = 0
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        key, payload = str(sample.key_expr), sample.payload.to_bytes()
-        stamp = sample.timestamp
-        arrival_ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else time.time_ns()
+    @property
+    def rigs(self) -> list[str]:
+        """The rigs taken on, least recently heard from first."""
+        return list(self._heard)
+
+    def _skip(self, kind: str, key: str, why: object) -> None:
+        if not self.skipped[kind]:
+            log.warning("%s: not shown (%s); further ones of this kind are only counted", key, why)
+        self.skipped[kind] += 1
+
+    def _refuse(self, kind: str, key: str) -> None:
+        if not self.refused[kind]:
+            log.warning("%s: not shown (%s); further ones of this kind are only counted", key, kind)
+        self.refused[kind] += 1
+
+    def handle(self, key: str, payload: bytes, arrival_ns: int) -> None:
+        """Show what ``payload``, received on ``key`` at ``arrival_ns`` (wall clock), holds."""
+        channel = key.rsplit("/", 1)[-1]
+        rig = rig_of_key(key, channel)
+        if rig is None:
+            return
+        if not is_literal_rig(rig):
+            self._refuse("not_literal_rig", key)
+            return
         try:
             messages = decode_published(key, payload)
         except PayloadError as error:
-            if not self.skipped[error.kind]:
-                log.warning("%s: not shown (%s); further ones of this kind are only counted", key, error)
-            self.skipped[error.kind] += 1
+            self._skip(error.kind, key, error)
             return
+        if any(message.rig != rig for message in messages):  # its state would be another name's, untaken
+            self._skip("rig_mismatch", key, f"a message of another rig than {rig!r}")
+            return
+        if rig not in self._heard:
+            refusal = self._admission.refusal(len(self._heard))
+            if refusal is not None:
+                self._refuse(refusal, key)
+                return
+        self._heard[rig] = time.monotonic()
+        self._heard.move_to_end(rig)
+        self.relayed += 1
         # A frames payload holds up to 64 frames sent together: each shows at its own time, the last at the
         # payload's arrival and each earlier one as much before as the source held it.
         last_ns = messages[-1].time_ns if isinstance(messages[-1], MocapFrame) else 0
-        with self._lock:
-            for message in messages:
-                log_ns = max(arrival_ns - held_ns(message.time_ns, last_ns), 0) if isinstance(
-                    message, MocapFrame) else arrival_ns
-                self._view.add(message, log_ns)
-                if (relayed := JSON_CHANNELS.get(type(message))) is not None:
-                    self._sink.log(topic(relayed[0]), encode_message(message), log_ns)
+        for message in messages:
+            log_ns = max(arrival_ns - held_ns(message.time_ns, last_ns), 0) if isinstance(
+                message, MocapFrame) else arrival_ns
+            self._view.add(message, log_ns)
+            if (relayed := JSON_CHANNELS.get(type(message))) is not None:
+                self._sink.log(topic(relayed[0]), encode_message(message), log_ns)
 
-    def close(self) -> None:
-        for subscriber in self._subscribers:
-            subscriber.undeclare()
+    def forget_silent_rigs(self, now: float) -> None:
+        """Forget the rigs silent for ``forget_after_s`` (their place goes to new ones)."""
+        while self._heard:
+            rig, heard = next(iter(self._heard.items()))
+            if now - heard <= self.forget_after_s:
+                return
+            del self._heard[rig]
+            self._view.forget(rig)
+            self.forgotten += 1
 
 
 class View:
     """What ``vmci view`` runs: a Foxglove WebSocket server on ``host:port`` (0: a free port) with every channel,
-    fed from Zenoh. Raises RuntimeError when it cannot serve there."""
+    fed from Zenoh while :meth:`run` runs. Raises RuntimeError when it cannot serve there."""
 
     def __init__(self, session: zenoh.Session, rigs: list[str], *, host: str = "127.0.0.1", port: int = 8765,
-                 backlog: int = BACKLOG) -> None:
+                 backlog: int = BACKLOG, max_rigs: int = MAX_RIGS, new_rigs_per_s: float = NEW_RIGS_PER_S,
+                 ring_capacity: int = RING_CAPACITY) -> None:
         import foxglove
 
+        self._session = session
+        self._keys = [f"{KEY_PREFIX}/{rig}/{channel}" for rig in rigs for channel in RELAYED]
+        self._ring_capacity = ring_capacity
         self._context = foxglove.Context()  # the server holds it weakly: dropped, no client gets a channel
         self._channels = LiveChannels(self._context, channel_specs())
         self._server = foxglove.start_server(name="vmci", host=host, port=port, context=self._context,
                                              message_backlog_size=backlog)
-        self._relay = Relay(session, self._channels, rigs)
+        self.relay = Relay(self._channels, max_rigs=max_rigs, new_rigs_per_s=new_rigs_per_s)
+        self.ready = asyncio.Event()
+        """Set once the subscriptions are declared."""
 
     @property
     def port(self) -> int:
         return self._server.port
 
+    async def run(self) -> None:
+        """Relay until cancelled: each turn takes what the rings hold (at most ``DRAIN``) and shows it."""
+        relay = self.relay
+        queue = FrameQueue(self._session, self._keys, self._ring_capacity,
+                           on_too_large=lambda key: relay._skip("too_large", key, "over MAX_PAYLOAD_BYTES"))
+        self.ready.set()
+        forget_at = time.monotonic() + 1.0
+        try:
+            while True:
+                delivered = await queue.next_batch(DRAIN)
+                # FrameQueue stamps arrivals on the perf_counter clock; the channels' log times are the wall clock's.
+                to_wall_ns = time.time_ns() - time.perf_counter_ns()
+                for key, payload, arrival in delivered:
+                    relay.handle(key, payload, arrival + to_wall_ns)
+                now = time.monotonic()
+                if now >= forget_at:
+                    relay.forget_silent_rigs(now)
+                    forget_at = now + 1.0
+                if delivered:
+                    await asyncio.sleep(0)  # a cancellation (SIGTERM) gets its turn under a flood
+        finally:
+            queue.undeclare()
+
     def close(self) -> None:
-        self._relay.close()
         self._server.stop()
 
 
@@ -157,33 +253,52 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backlog", type=int, default=BACKLOG, metavar="MESSAGES",
                         help=f"messages queued per client that reads slower than they come, beyond which its oldest "
                              f"are dropped (default {BACKLOG})")
+    parser.add_argument("--max-rigs", type=int, default=MAX_RIGS, metavar="N",
+                        help=f"rigs shown at once at most; a new one beyond is refused until one falls silent for "
+                             f"{FORGET_AFTER_S:g} s (default {MAX_RIGS}, as vmci serve)")
+    parser.add_argument("--new-rigs-per-s", type=float, default=NEW_RIGS_PER_S, metavar="N",
+                        help=f"new rigs taken on per second at most (default {NEW_RIGS_PER_S:g}, as vmci serve)")
     add_zenoh_arguments(parser, "connects")
+
+
+async def _view_until_signalled(view: View, rigs: str, host: str) -> None:
+    task = asyncio.create_task(view.run())
+    loop = asyncio.get_running_loop()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(signum, task.cancel)
+    await view.ready.wait()
+    print(f"showing {rigs} on ws://{host}:{view.port}", flush=True)
+    try:
+        await task
+    except asyncio.CancelledError:
+        pass
+    relay = view.relay
+    log.info("relayed %d payloads; refused %s; not shown %s; %d rigs forgotten", relay.relayed, dict(relay.refused),
+             dict(relay.skipped), relay.forgotten)
 
 
 def main(args: argparse.Namespace) -> int:
     if not foxglove_channels.available():
         print(f"vmci view: {foxglove_channels.EXTRA_HINT}", file=sys.stderr)
         return 2
-    if not 0 < args.port < 65536:
-        print(f"vmci view: --port must be 1..65535, got {args.port}", file=sys.stderr)
-        return 2
-    if not 1 <= args.backlog <= 1_000_000:
-        print(f"vmci view: --backlog must be 1..1000000 messages, got {args.backlog}", file=sys.stderr)
-        return 2
-    session = zenoh.open(config_from_args(args))
+    for option, value, low, high in (("--port", args.port, 1, 65535), ("--backlog", args.backlog, 1, 1_000_000),
+                                     ("--max-rigs", args.max_rigs, 1, 10_000),
+                                     ("--new-rigs-per-s", args.new_rigs_per_s, 0.001, 10_000)):
+        if not low <= value <= high:
+            print(f"vmci view: {option} must be {low}..{high}, got {value}", file=sys.stderr)
+            return 2
+    session = open_session(config_from_args(args))
     try:
-        view = View(session, args.rig or ["*"], host=args.host, port=args.port, backlog=args.backlog)
-    except RuntimeError as error:
-        session.close()
-        print(f"vmci view: cannot serve on {args.host}:{args.port}: {error}", file=sys.stderr)
-        return 1
-    stop = threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop.set())
-    print(f"showing {', '.join(args.rig or ['every rig'])} on ws://{args.host}:{view.port}", flush=True)
-    try:
-        stop.wait()
+        try:
+            view = View(session, args.rig or ["*"], host=args.host, port=args.port, backlog=args.backlog,
+                        max_rigs=args.max_rigs, new_rigs_per_s=args.new_rigs_per_s)
+        except RuntimeError as error:
+            print(f"vmci view: cannot serve on {args.host}:{args.port}: {error}", file=sys.stderr)
+            return 1
+        try:
+            asyncio.run(_view_until_signalled(view, ", ".join(args.rig or ["every rig"]), args.host))
+        finally:
+            view.close()
     finally:
-        view.close()
         session.close()
     return 0

@@ -149,6 +149,45 @@ class RigFloodReport(_GoodRigReport, frozen=True, kw_only=True):
         return not self.failed_checks
 
 
+JUNK_RIG = "junk"
+
+
+class JunkFloodReport(RigFloodReport, frozen=True, kw_only=True):
+    """What ``vmci drill --attack junk-flood --json`` prints: a good rig in real time beside 1-byte payloads on
+    another rig's frames key, as fast as they go (the ``flood_*`` fields are the junk's; each is ``wrong_type``).
+    Every good frame is segmented or, if Zenoh's ring or the rig's queue dropped it, counted in
+    ``good_dropped``."""
+
+    service_refused: Annotated[dict[str, int], Meta(description=(
+        "what the service refused before any rig, by kind (the good rig's last metrics)"))]
+
+    @property
+    def good_frames_uncounted(self) -> int:
+        """Good frames neither segmented nor counted as dropped."""
+        return self.frames - self.frames_accepted - self.good_dropped
+
+    @property
+    def failed_checks(self) -> list[str]:
+        during = self.good_latency_ms_during_flood
+        checks = {
+            "good_dropped": self.good_dropped == 0,
+            "good_frames_uncounted": self.good_frames_uncounted == 0,
+            "change_points_match_offline": self.change_points_match_offline,
+            "good_latency_ms_during_flood": bool(during) and during[1] <= MAX_GOOD_LATENCY_P99_MS,
+            "cpu_after_flood": self.cpu_after_flood < MAX_CPU_AFTER_RIG_FLOOD,
+            "rss_peak_bytes": self.rss_peak_bytes - self.rss_before_bytes < MAX_RSS_GROWTH_BYTES,
+        }
+        return [name for name, ok in checks.items() if not ok]
+
+    def summary_line(self) -> str:
+        return (f"{self.flood_payloads} 1-byte payloads on {self.flood_rig}'s frames key in {self.flood_s:.1f} s "
+                f"({self.flood_frames_in} taken in, refused {self.flood_rejected}, {self.flood_queue_dropped} dropped "
+                f"from its queue); {self.good_rig}: {self.frames_accepted} of {self.frames} frames segmented, "
+                f"{self.good_dropped} dropped, event latency p99 during the flood "
+                f"{self.good_latency_ms_during_flood[1] if self.good_latency_ms_during_flood else '-'} ms; CPU "
+                f"{self.cpu_after_flood:.1%} of a core {CPU_AFTER_S:g} s after")
+
+
 JOIN_TIMEOUT_S = 10.0
 """How long ``vmci drill --idle-connections`` gives each new session to join: its frames segmented by the
 service and its end of stream back (a reconnecting bridge retries for longer, but a lock-out lasts as long
@@ -244,3 +283,105 @@ class EvaluatorFloodReport(msgspec.Struct, frozen=True, kw_only=True):
 
 VIEW_FLOOD_RIGS = 20_000
 """Fresh rig names ``vmci drill --attack view-flood`` sends ``vmci view`` (issue 23: 20,000 in 0.8 s)."""
+VIEW_EXIT_S = 15.0
+"""How soon ``vmci view`` must exit after SIGTERM in the view flood (issue 23: it had not within 15 s)."""
+MAX_RSS_GROWTH_VIEW_BYTES = 64 * 2**20
+
+
+class ViewFloodReport(msgspec.Struct, frozen=True, kw_only=True):
+    """What ``vmci drill --attack view-flood --json`` prints: ``vmci view``, watched by a WebSocket client, shows a
+    good rig, is fed fresh rig names as fast as they go, and is sent SIGTERM as the flood ends."""
+
+    rigs_sent: Annotated[int, Meta(description="fresh rig names, each a payload of two frames")]
+    flood_s: float
+    max_rigs: Annotated[int, Meta(description="the view's cap of rigs shown at once (its default)")]
+    rigs_shown: Annotated[int, Meta(description="rigs whose hand speed the client received")]
+    good_rig_shown_after_flood: Annotated[bool, Meta(description=(
+        "the good rig's frame sent after the flood reached the client"))]
+    channels_advertised: Annotated[int, Meta(description="channels the client was advertised, repeats counted")]
+    channels: Annotated[int, Meta(description="the view's channels (one per kind, for every rig)")]
+    advertisements: Annotated[int, Meta(description="advertise messages the client received")]
+    advertisement_bytes: Annotated[int, Meta(description="their bytes, all together")]
+    messages_received: Annotated[int, Meta(description="messages the client received on every channel")]
+    rss_before_bytes: int
+    rss_peak_bytes: Annotated[int, Meta(description="the view's largest RSS seen during the flood")]
+    rss_at_sigterm_bytes: int
+    exit_code: Annotated[int, Meta(description="the view's exit status after SIGTERM (-9: killed after 60 s)")]
+    exit_s: Annotated[float, Meta(description="seconds from SIGTERM to its exit")]
+    traceback: Annotated[bool, Meta(description="a traceback in its stderr")]
+    wall_s: float
+
+    @property
+    def failed_checks(self) -> list[str]:
+        checks = {
+            "rigs_shown": self.rigs_shown <= self.max_rigs,
+            "good_rig_shown_after_flood": self.good_rig_shown_after_flood,
+            "advertisements": self.advertisements == 1 and self.channels_advertised == self.channels,
+            "rss_peak_bytes": self.rss_peak_bytes - self.rss_before_bytes < MAX_RSS_GROWTH_VIEW_BYTES,
+            "exit_code": self.exit_code == 0 and not self.traceback,
+            "exit_s": self.exit_s < VIEW_EXIT_S,
+        }
+        return [name for name, ok in checks.items() if not ok]
+
+    @property
+    def passed(self) -> bool:
+        return not self.failed_checks
+
+    def summary_line(self) -> str:
+        return (f"{self.rigs_sent} fresh rig names in {self.flood_s:.1f} s; {self.rigs_shown} rigs shown (at most "
+                f"{self.max_rigs}); {self.advertisements} advertisement of {self.channels_advertised} channels, "
+                f"{self.advertisement_bytes} bytes, to the client; RSS {self.rss_before_bytes / 2**20:.0f} -> "
+                f"{self.rss_peak_bytes / 2**20:.0f} MiB at most; exit {self.exit_code} {self.exit_s:.1f} s after "
+                f"SIGTERM")
+
+
+MAX_HOSTILE_RSS_BYTES = 256 * 2**20
+"""What one hostile file may cost the command that reads it, at most (a small file must never cost gigabytes:
+``vmci replay`` of a small recording peaks near 60 MB)."""
+MAX_HOSTILE_CPU_S = 10.0
+HOSTILE_TIMEOUT_S = 60.0
+"""Each command's limit: a FIFO that the old readers opened blocked them for ever."""
+
+
+class HostileFileResult(msgspec.Struct, frozen=True, kw_only=True):
+    """One hostile file through the ``vmci`` command that reads it, as a subprocess."""
+
+    case: Annotated[str, Meta(description="the file, in words")]
+    file_bytes: Annotated[int, Meta(description="its size on disk (-1: not a regular file)")]
+    command: Annotated[str, Meta(description="the vmci command line, with the file's name alone")]
+    exit_code: Annotated[int, Meta(description="its exit status (-9: killed at the time limit)")]
+    expected_exit: int
+    stderr_lines: int
+    first_stderr_line: str
+    says: Annotated[str, Meta(description="what its one line must say")]
+    peak_rss_bytes: Annotated[int, Meta(description="the command's largest RSS (its rusage)")]
+    cpu_s: Annotated[float, Meta(description="its user + system CPU seconds")]
+    wall_s: float
+
+    @property
+    def passed(self) -> bool:
+        one_line = self.expected_exit == 0 or (self.stderr_lines == 1 and self.says in self.first_stderr_line)
+        return (self.exit_code == self.expected_exit and one_line and "Traceback" not in self.first_stderr_line
+                and self.peak_rss_bytes < MAX_HOSTILE_RSS_BYTES and self.cpu_s < MAX_HOSTILE_CPU_S)
+
+
+class HostileFilesReport(msgspec.Struct, frozen=True, kw_only=True):
+    """What ``vmci drill --attack hostile-files --json`` prints: files built to exhaust memory, hang or crash their
+    reader (issue 23, item 5), each through the real command as a user runs it."""
+
+    files: list[HostileFileResult]
+    wall_s: float
+
+    @property
+    def failed_checks(self) -> list[str]:
+        return [result.case for result in self.files if not result.passed]
+
+    @property
+    def passed(self) -> bool:
+        return not self.failed_checks
+
+    def summary_line(self) -> str:
+        worst = max(self.files, key=lambda result: result.peak_rss_bytes)
+        return (f"{len(self.files)} hostile files, {len(self.files) - len(self.failed_checks)} refused as they must "
+                f"be; the most memory any cost: {worst.peak_rss_bytes / 2**20:.0f} MiB ({worst.case}), the most CPU "
+                f"{max(result.cpu_s for result in self.files):.1f} s")

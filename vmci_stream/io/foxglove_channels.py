@@ -205,6 +205,15 @@ class FoxgloveChannels:
             self._rigs.move_to_end(name)
         return rig
 
+    @property
+    def rigs(self) -> list[str]:
+        """The rigs whose state is kept, least recently heard from first."""
+        return list(self._rigs)
+
+    def forget(self, rig: str) -> None:
+        """Drop ``rig``'s state (a viewer's rig fell silent): if it comes back, it starts afresh."""
+        self._rigs.pop(rig, None)
+
     def _write(self, rig: str, name: str, data: bytes, log_time_ns: int) -> None:
         spec = self._specs[name]
         self._writer.write_view(self._topic(rig, name), spec.schema_name, spec.schema_encoding, spec.schema_data,
