@@ -170,8 +170,8 @@ def _flood(session: zenoh.Session, attack: str, payloads: int) -> tuple[int, flo
         return frames, took
     started = time.perf_counter()
     if attack == "evaluator-junk-rigs":
-        for number in range(payloads):
-            session.put(frames_key(f"junk{number}"), JUNK)
+        for number in range(payloads):  # each must arrive: the evaluator's counts are checked against them
+            session.put(frames_key(f"junk{number}"), JUNK, congestion_control=zenoh.CongestionControl.BLOCK)
         return 0, time.perf_counter() - started
     publisher = session.declare_publisher(segments_key(FLOOD_RIG), congestion_control=zenoh.CongestionControl.BLOCK)
     for number in range(payloads):
@@ -279,8 +279,8 @@ def run_view_flood(rigs: int, *, workdir: Path) -> ViewFloodReport:
     if not available():
         raise DrillError("the view flood needs the foxglove extra: pip install 'vmci-stream[foxglove]'")
     endpoint = free_loopback_endpoint()
-    port = int(free_loopback_endpoint().rsplit(":", 1)[1])
     session = zenoh.open(session_config([endpoint], []))
+    port = int(free_loopback_endpoint().rsplit(":", 1)[1])  # once the session holds its own: never the same
     log_path = workdir / "view.log"
     with log_path.open("wb") as log:
         view = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "view", "--port", str(port), "--connect",
@@ -304,8 +304,20 @@ def run_view_flood(rigs: int, *, workdir: Path) -> ViewFloodReport:
         _wait(lambda: is_matched(probe), "the view's subscriptions", alive, START_S)
         probe.undeclare()
         put = lambda key, payload: session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)  # noqa: E731
-        put(frames_key(GOOD_RIG), _two_frames(GOOD_RIG))
-        _wait(lambda: client.counts()[(hand_speed, GOOD_RIG)] >= 1, "the good rig at the client", alive, START_S)
+        sent = [0]
+
+        def good_shown() -> bool:
+            """Whether the good rig's latest frames reached the client; if not, its next ones are sent (the
+            protocol acknowledges no subscription: what comes before the client's is not shown to it)."""
+            if client.counts()[(hand_speed, GOOD_RIG)] >= shown_before[0] + 1:
+                return True
+            put(frames_key(GOOD_RIG), _two_frames(GOOD_RIG, sent[0]))
+            sent[0] += 2
+            time.sleep(0.1)
+            return False
+
+        shown_before = [0]
+        _wait(good_shown, "the good rig at the client", alive, START_S)
         print(f"drill: vmci view shows {GOOD_RIG}; now {rigs} fresh rig names", file=sys.stderr, flush=True)
         rss_before = rss_bytes(view.pid)
         peak = _Peak(view.pid)
@@ -314,10 +326,10 @@ def run_view_flood(rigs: int, *, workdir: Path) -> ViewFloodReport:
         for number in range(rigs):
             put(frames_key(f"fresh{number}"), _two_frames(f"fresh{number}"))
         flood_s = time.perf_counter() - flood_started
-        put(frames_key(GOOD_RIG), _two_frames(GOOD_RIG, 2))
+        shown_before[0] = client.counts()[(hand_speed, GOOD_RIG)]
         good_after = True
         try:
-            _wait(lambda: client.counts()[(hand_speed, GOOD_RIG)] >= 2, "the good rig after the flood", alive, 30.0)
+            _wait(good_shown, "the good rig after the flood", alive, 30.0)
         except DrillError:
             good_after = False
         rss_at_sigterm = rss_bytes(view.pid)
