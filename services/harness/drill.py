@@ -55,11 +55,11 @@ from vmci_stream.bench.drill import (
     HUGE_PAYLOAD_BYTES,
     JOIN_TIMEOUT_S,
     JUNK_RIG,
+    VIEW_FLOOD_RIGS,
     WILDCARD_RIGS,
     DrillReport,
     IdleConnectionsReport,
     JunkFloodReport,
-    VIEW_FLOOD_RIGS,
     RigFloodReport,
     nested_json,
 )

@@ -42,8 +42,8 @@ from vmci_stream.wire.keys import frames_key, key_for, segments_key
 from vmci_stream.wire.messages import (
     EndOfStream,
     EvaluationReport,
-    LabelSegmentModel,
     Labels,
+    LabelSegmentModel,
     SegmentEvent,
     decode_message,
     encode_message,
