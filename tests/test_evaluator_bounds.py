@@ -141,18 +141,24 @@ def test_what_a_rig_holds_is_about_what_it_costs() -> None:
     assert traced / 2 < evaluation.held_bytes < 2 * traced, (evaluation.held_bytes, traced)
 
 
-def test_shedding_thins_the_figures_first_then_gives_up_streams_then_labels() -> None:
+def test_shedding_thins_the_figures_first_then_empties_ended_ones_then_gives_up_streams_then_labels() -> None:
     evaluation = RigEvaluation("r", hand_marker=HAND, sample_rate_hz=20.0)
     evaluation.on_labels(encode_message(Labels(rig="r", demo="d", rate_hz=500.0, first_frame=1, segments=[])))
     evaluation.on_segments(event())
+    for k in range(2 * MIN_THINNED_POINTS):
+        evaluation.on_frame(frame("r", k, k * 10_000_000))
+    evaluation.on_frame(encode_message(EndOfStream(rig="r", demo="ended", frames=2 * MIN_THINNED_POINTS)))
     for k in range(4 * MIN_THINNED_POINTS):
         evaluation.on_frame(frame("r", k, k * 10_000_000))
     sizes = []
     while evaluation.shed():
-        sizes.append((len(evaluation._trajectory.time_s), len(evaluation._events), len(evaluation.labels)))
-    assert sizes == [(2 * MIN_THINNED_POINTS, 1, 1), (MIN_THINNED_POINTS, 1, 1), (MIN_THINNED_POINTS, 0, 1),
-                     (MIN_THINNED_POINTS, 0, 0)]
-    assert (evaluation.streams_dropped, evaluation.labels_dropped) == (1, 1)
+        sizes.append((len(evaluation._trajectory.time_s), len(evaluation._ended[0].time_s), len(evaluation._events),
+                      len(evaluation.labels)))
+    low = MIN_THINNED_POINTS
+    assert sizes == [(2 * low, 2 * low, 1, 1), (low, 2 * low, 1, 1), (low, low, 1, 1), (low, 0, 1, 1),
+                     (low, 0, 0, 1), (low, 0, 0, 0)]
+    assert (evaluation.trajectories_dropped, evaluation.streams_dropped, evaluation.labels_dropped) == (1, 1, 1)
+    assert evaluation._ended[0].demo == "ended", "an emptied trajectory keeps its place for its stream's end"
 
 
 @pytest.fixture

@@ -3,8 +3,15 @@ sends, at the same moment, wildcard rig names, a forged far-future frame, a fram
 names, nested JSON, a 100 MB payload and 2 s of 1 MB payloads as fast as it can; reports what reached the good
 rig and what the service paid. With ``--attack rig-flood``, the attacker instead holds valid credentials for
 one rig of its own and sends it as many engine steps as it can (``--flood-seconds``): the good rig's events
-must come as if it were alone. With ``--idle-connections N``, N plain TCP connections to the service's listen
+must come as if it were alone; with ``--attack junk-flood`` it sends 1-byte payloads on another rig's frames key
+as fast as they go. With ``--idle-connections N``, N plain TCP connections to the service's listen
 endpoint that never send a byte, reopened as it drops them, while new sessions try to join.
+
+The other programs and the files have attacks of their own (issue 23): ``--attack evaluator-junk-rigs``,
+``evaluator-forged-streams`` and ``evaluator-zero-rate`` flood the live evaluator and ``view-flood`` floods
+``vmci view`` (:mod:`vmci_services.harness.drill_programs`); ``hostile-files`` gives the commands files built
+to exhaust memory or hang them (:mod:`vmci_services.harness.hostile_files`). Every attack prints its figures
+and its verdict (``--json``), and exits 1 when a limit was broken.
 
 Two processes on loopback Zenoh, multicast scouting off: ``vmci serve`` with its default limits (the
 production configuration but for the endpoint), and this one, with three sessions: the good rig's source

@@ -165,18 +165,19 @@ class LiveEvaluator:
     def _account(self, evaluation: RigEvaluation) -> None:
         """Count what ``evaluation`` holds now; while all rigs hold more than the budget, the one holding the
         most gives some up (``evaluation`` itself when it holds at least its share: no scan)."""
-        while True:
-            held = evaluation.held_bytes
-            self.held_bytes += held - self._counted.get(evaluation.rig, 0)
-            self._counted[evaluation.rig] = held
-            if self.held_bytes <= self.budget_bytes:
-                return
-            fullest = evaluation if held * len(self._rigs) >= self.held_bytes else self._rigs[
+        self._recount(evaluation)
+        while self.held_bytes > self.budget_bytes:
+            share = self.held_bytes / len(self._rigs)
+            fullest = evaluation if self._counted[evaluation.rig] >= share else self._rigs[
                 max(self._counted, key=self._counted.__getitem__)]
             if not fullest.shed():
                 return  # only the least is left: over the budget by at most that, until more is scored
-            if fullest is not evaluation:
-                self._account(fullest)
+            self._recount(fullest)
+
+    def _recount(self, evaluation: RigEvaluation) -> None:
+        held = evaluation.held_bytes
+        self.held_bytes += held - self._counted.get(evaluation.rig, 0)
+        self._counted[evaluation.rig] = held
 
     def _forget(self, rig: str) -> None:
         evaluation = self._rigs.pop(rig)

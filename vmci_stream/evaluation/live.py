@@ -166,6 +166,11 @@ class Trajectory:
             self._last_bin //= 2
         return True
 
+    def clear(self) -> None:
+        """Drop every point and sample (counted as thinned): the stream is still scored, with an empty figure."""
+        self.thinned += len(self.time_s)
+        self.time_s, self.position_mm, self.samples_mm = array("d"), array("d"), array("d")
+
     def _filter(self, position_mm: tuple[float, float, float], rate_hz: float | None) -> None:
         if self._downsampler is None:
             try:
@@ -352,9 +357,15 @@ class RigEvaluation:
     def shed(self) -> bool:
         """Give up part of what this rig holds, for the evaluator's budget of all rigs together; False when only
         the least is left. First the trajectories thin (the figures lose resolution, never a stream), then the
-        oldest streams' events go, then the oldest labels, and last the newest stream's events; each counted."""
+        oldest trajectory the source ended is emptied (its figure), then the oldest stream's events go, then the
+        oldest labels; each counted."""
         largest = max((self._trajectory, *self._ended), key=lambda t: len(t.time_s))
         if largest.thin():
+            return True
+        emptied = next((t for t in self._ended if t.time_s or t.samples_mm), None)
+        if emptied is not None:  # emptied, not removed: each end of the segmenter takes the next one in order
+            emptied.clear()
+            self.trajectories_dropped += 1
             return True
         if self._events:
             self._drop_stream(next(iter(self._events)))
