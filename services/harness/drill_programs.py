@@ -247,9 +247,10 @@ def run_evaluator_flood(attack: str, payloads: int, *, workdir: Path) -> Evaluat
     good = reports.of(GOOD_RIG, after)
     flooded = reports.of(FLOOD_RIG)
     try:
-        dropped = json.loads(out_path.read_text())["summary"]["dropped"]
+        summary = json.loads(out_path.read_text())["summary"]
     except (ValueError, KeyError, TypeError):
         raise DrillError(f"the evaluator printed no summary at its exit (code {exit_code})") from None
+    dropped = summary.get("dropped", {})  # an evaluator that counts nothing (before issue 23) says nothing
     return EvaluatorFloodReport(
         attack=attack, what=EVALUATOR_ATTACKS[attack], payloads=payloads, frames=frames, flood_s=flood_s,
         rss_before_bytes=rss_before, rss_peak_bytes=rss_peak, rss_after_bytes=rss_after, cpu_after_flood=cpu_after,
