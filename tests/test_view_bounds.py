@@ -59,6 +59,29 @@ def watcher(port: int) -> FoxgloveWatcher:
     return client
 
 
+class GoodRig:
+    """A rig shown before and after a flood: its frames go on where the last ones ended."""
+
+    def __init__(self, source: zenoh.Session, client: FoxgloveWatcher) -> None:
+        self.source, self.client, self.sent = source, client, 0
+
+    def shown(self) -> None:
+        """Send its next frames until the client shows them: the protocol acknowledges no subscription, and what
+        the view relays before a client's subscription reached it is not sent to that client."""
+        before = self.client.counts()[(HAND_SPEED, "good")]
+
+        def arrived() -> bool:
+            if self.client.counts()[(HAND_SPEED, "good")] > before:
+                return True
+            self.source.put("vmci/good/frames", frames("good", self.sent),
+                            congestion_control=zenoh.CongestionControl.BLOCK)
+            self.sent += 2
+            time.sleep(0.2)  # a pace for the sends; the wait is on the client's count
+            return False
+
+        wait_for(arrived, 60, "the good rig's hand speed at the client")
+
+
 def matched(session: zenoh.Session, key: str) -> None:
     probe = session.declare_publisher(key)
     try:
@@ -96,13 +119,12 @@ def test_the_view_shows_at_most_max_rigs_and_each_client_gets_one_advertisement(
     client = watcher(unused_tcp_port)
     first_advertisement = client.advertisement_bytes
     matched(source, "vmci/probe/frames")
-    source.put("vmci/good/frames", frames("good"))
-    wait_for(lambda: "good" in client.rigs(HAND_SPEED), 30, "the good rig's hand speed")
+    good = GoodRig(source, client)
+    good.shown()
     for number in range(2000):
         source.put(f"vmci/fresh{number}/frames", frames(f"fresh{number}"),
                    congestion_control=zenoh.CongestionControl.BLOCK)
-    source.put("vmci/good/frames", frames("good", 2), congestion_control=zenoh.CongestionControl.BLOCK)
-    wait_for(lambda: client.counts()[(HAND_SPEED, "good")] >= 2, 60, "the good rig's next speed, after the flood")
+    good.shown()
     shown = client.rigs(HAND_SPEED)
     client.close()
     assert len(shown) == 8 and "good" in shown, sorted(shown)
