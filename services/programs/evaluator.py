@@ -236,12 +236,12 @@ class LiveEvaluator:
         rig, channel = parts[-2], parts[-1]
         if not is_literal_rig(rig):  # a put on a wildcard key: no rig, and no report key derived from it
             return
-        evaluation = self._rigs.get(rig) or self._take_on(rig, key, channel, payload)
-        if evaluation is None:
-            return
-        evaluation.last_seen = time.monotonic()
         outcome = None
+        evaluation = self._rigs.get(rig)
         try:
+            if evaluation is None and (evaluation := self._take_on(rig, key, channel, payload)) is None:
+                return
+            evaluation.last_seen = time.monotonic()
             if channel == "labels":
                 evaluation.on_labels(payload)
             elif channel == "frames":
@@ -253,6 +253,8 @@ class LiveEvaluator:
                 log.exception("rig %s: a payload on %s could not be handled (further failures are only counted)",
                               rig, key)
             self.failed += 1
+        if evaluation is None:
+            return
         self._account(evaluation)
         if outcome is not None:
             await self._report(rig, outcome)
@@ -269,7 +271,14 @@ class LiveEvaluator:
                     "inbox", "too_many_rigs", "admission_limited", "rigs_abandoned", "undecodable_new_rigs",
                     "failed")})))
         # Drawing takes a few hundred ms: off the loop, so that arrivals keep being taken in.
-        report = await asyncio.to_thread(self._file, outcome)
+        try:
+            report = await asyncio.to_thread(self._file, outcome)
+        except Exception:  # a figure or a file that cannot be written: the score still goes out
+            if not self.failed:
+                log.exception("rig %s: its report's files could not be written (further failures are only counted)",
+                              rig)
+            self.failed += 1
+            report = outcome.report
         publisher = self._report_publishers.get(rig)
         if publisher is None:
             # Declared with the rig's first report, not its first payload: a flood of fresh rig names on the

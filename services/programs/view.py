@@ -127,7 +127,8 @@ class Relay:
         self._heard: OrderedDict[str, float] = OrderedDict()
         """Rigs taken on -> when each was last heard from (``time.monotonic``), least recently first."""
         self.skipped: Counter[str] = Counter()
-        """Payloads not shown, by what was wrong with them (a rejection kind, ``rig_mismatch``, ``too_large``)."""
+        """Payloads not shown, by what was wrong with them (a rejection kind, ``rig_mismatch``, ``too_large``,
+        ``failed``: its relay raised, a defect)."""
         self.refused: Counter[str] = Counter()
         """Payloads of rigs not taken on, by kind (``not_literal_rig``, ``too_many_rigs``, ``admission_limited``)."""
         self.relayed = 0
@@ -138,7 +139,7 @@ class Relay:
         """The rigs taken on, least recently heard from first."""
         return list(self._heard)
 
-    def _skip(self, kind: str, key: str, why: object) -> None:
+    def skip(self, kind: str, key: str, why: object) -> None:
         if not self.skipped[kind]:
             log.warning("%s: not shown (%s); further ones of this kind are only counted", key, why)
         self.skipped[kind] += 1
@@ -160,10 +161,10 @@ class Relay:
         try:
             messages = decode_published(key, payload)
         except PayloadError as error:
-            self._skip(error.kind, key, error)
+            self.skip(error.kind, key, error)
             return
         if any(message.rig != rig for message in messages):  # its state would be another name's, untaken
-            self._skip("rig_mismatch", key, f"a message of another rig than {rig!r}")
+            self.skip("rig_mismatch", key, f"a message of another rig than {rig!r}")
             return
         if rig not in self._heard:
             refusal = self._admission.refusal(len(self._heard))
@@ -222,7 +223,7 @@ class View:
         """Relay until cancelled: each turn takes what the rings hold (at most ``DRAIN``) and shows it."""
         relay = self.relay
         queue = FrameQueue(self._session, self._keys, self._ring_capacity,
-                           on_too_large=lambda key: relay._skip("too_large", key, "over MAX_PAYLOAD_BYTES"))
+                           on_too_large=lambda key: relay.skip("too_large", key, "over MAX_PAYLOAD_BYTES"))
         self.ready.set()
         forget_at = time.monotonic() + 1.0
         try:
@@ -231,7 +232,12 @@ class View:
                 # FrameQueue stamps arrivals on the perf_counter clock; the channels' log times are the wall clock's.
                 to_wall_ns = time.time_ns() - time.perf_counter_ns()
                 for key, payload, arrival in delivered:
-                    relay.handle(key, payload, arrival + to_wall_ns)
+                    try:
+                        relay.handle(key, payload, arrival + to_wall_ns)
+                    except Exception:  # a defect, or input no check foresaw: it must not end the view of every rig
+                        if not relay.skipped["failed"]:
+                            log.exception("%s: not shown (its relay failed); further failures are only counted", key)
+                        relay.skipped["failed"] += 1
                 now = time.monotonic()
                 if now >= forget_at:
                     relay.forget_silent_rigs(now)
