@@ -630,6 +630,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with an evaluator attack: the flood's payloads (default: "
                              + ", ".join(f"{name} {count}" for name, count in EVALUATOR_FLOOD_PAYLOADS.items())
                              + f"); with view-flood: the fresh rig names (default {VIEW_FLOOD_RIGS})")
+    parser.add_argument("--program-python", metavar="PYTHON", default=sys.executable,
+                        help="with an evaluator attack or view-flood: run the attacked program with this interpreter "
+                             "(e.g. an older checkout's .venv/bin/python), to measure it as it was")
     parser.add_argument("--seconds", type=float, default=30.0, help="stream time of the good rig (default 30)")
     parser.add_argument("--rate", type=float, default=60.0, metavar="HZ", help="its frame rate (default 60 Hz)")
     parser.add_argument("--seed", type=int, default=0, help="seed of its simulated stream (default 0)")
@@ -661,11 +664,12 @@ def _run_attack(args: argparse.Namespace, workdir: Path) -> _Report:
         from vmci_services.harness.drill_programs import run_evaluator_flood
 
         payloads = EVALUATOR_FLOOD_PAYLOADS[args.attack] if args.payloads is None else args.payloads
-        return run_evaluator_flood(args.attack, payloads, workdir=workdir)
+        return run_evaluator_flood(args.attack, payloads, workdir=workdir, python=args.program_python)
     if args.attack == "view-flood":
         from vmci_services.harness.drill_programs import run_view_flood
 
-        return run_view_flood(VIEW_FLOOD_RIGS if args.payloads is None else args.payloads, workdir=workdir)
+        return run_view_flood(VIEW_FLOOD_RIGS if args.payloads is None else args.payloads, workdir=workdir,
+                              python=args.program_python)
     if args.attack == "hostile-files":
         from vmci_services.harness.hostile_files import run_hostile_files
 

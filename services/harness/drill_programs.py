@@ -183,9 +183,10 @@ def _flood(session: zenoh.Session, attack: str, payloads: int) -> tuple[int, flo
     return 0, took
 
 
-def run_evaluator_flood(attack: str, payloads: int, *, workdir: Path) -> EvaluatorFloodReport:
-    """``vmci evaluate --live`` scores a good rig's stream, is flooded with ``payloads`` of ``attack``
-    (:data:`~vmci_stream.bench.drill.EVALUATOR_ATTACKS`), then scores the good rig's next stream."""
+def run_evaluator_flood(attack: str, payloads: int, *, workdir: Path, python: str = sys.executable
+                        ) -> EvaluatorFloodReport:
+    """``vmci evaluate --live`` (run by ``python``) scores a good rig's stream, is flooded with ``payloads`` of
+    ``attack`` (:data:`~vmci_stream.bench.drill.EVALUATOR_ATTACKS`), then scores the good rig's next stream."""
     started_at = time.perf_counter()
     if attack not in EVALUATOR_ATTACKS:
         raise ValueError(f"no evaluator attack {attack!r}: one of {', '.join(EVALUATOR_ATTACKS)}")
@@ -195,7 +196,7 @@ def run_evaluator_flood(attack: str, payloads: int, *, workdir: Path) -> Evaluat
     session = zenoh.open(session_config([endpoint], []))
     log_path, out_path = workdir / "evaluator.log", workdir / "evaluator.json"
     with log_path.open("wb") as log, out_path.open("wb") as out:
-        evaluator = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "evaluate", "--live", "--connect",
+        evaluator = subprocess.Popen([python, "-m", "vmci_services.cli", "evaluate", "--live", "--connect",
                                       endpoint, "--output", str(workdir / "evaluation")], stdout=out, stderr=log)
 
     def alive() -> None:
@@ -265,9 +266,9 @@ def _two_frames(rig: str, first: int = 0) -> bytes:
                     for k in (first, first + 1))
 
 
-def run_view_flood(rigs: int, *, workdir: Path) -> ViewFloodReport:
-    """``vmci view`` shows a good rig to a WebSocket client, gets ``rigs`` fresh rig names as fast as they go,
-    shows the good rig's next frame, and is sent SIGTERM."""
+def run_view_flood(rigs: int, *, workdir: Path, python: str = sys.executable) -> ViewFloodReport:
+    """``vmci view`` (run by ``python``) shows a good rig to a WebSocket client, gets ``rigs`` fresh rig names as
+    fast as they go, shows the good rig's next frame, and is sent SIGTERM."""
     started_at = time.perf_counter()
     if rigs < 1:
         raise ValueError("--payloads must be at least 1")
@@ -284,7 +285,7 @@ def run_view_flood(rigs: int, *, workdir: Path) -> ViewFloodReport:
     port = int(free_loopback_endpoint().rsplit(":", 1)[1])  # once the session holds its own: never the same
     log_path = workdir / "view.log"
     with log_path.open("wb") as log:
-        view = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", "view", "--port", str(port), "--connect",
+        view = subprocess.Popen([python, "-m", "vmci_services.cli", "view", "--port", str(port), "--connect",
                                  endpoint], stdout=subprocess.PIPE, stderr=log, text=True)
 
     def alive() -> None:
