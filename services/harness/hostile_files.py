@@ -4,8 +4,8 @@ each given to the ``vmci`` command that reads it, as a subprocess, as a user wou
 The files are made here, in a temporary folder: MCAP recordings with zstd and lz4 bombs (mcap's own record
 classes, written by its ``RecordBuilder``), a chunk that says it holds a terabyte, FIFOs and ``/dev/zero`` for a
 configuration, JSON5 nested 40 000 deep, integers of 5000 digits, a QTM export with 100 MB of blank lines, a
-recording whose rig is ``a//b``. For each, the command's exit status, the first line of its stderr, and its peak
-RSS and CPU seconds from its rusage (``os.wait4``).
+recording whose rig is ``a//b``. For each, the command's exit status, the first line of its stderr, its peak RSS
+(``VmHWM``) and its CPU seconds (its rusage, ``os.wait4``).
 """
 
 from __future__ import annotations
@@ -200,14 +200,29 @@ CASES: list[Case] = [
 ]
 
 
+def _high_water_bytes(pid: int) -> int:
+    """The peak RSS of process ``pid`` so far (``VmHWM``; 0 once it has exited)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
 def _run(arguments: list[str], folder: Path) -> tuple[int, str, int, float, float]:
-    """``vmci ARGUMENTS`` in ``folder``: (exit status, stderr, peak RSS bytes, CPU seconds, wall seconds)."""
+    """``vmci ARGUMENTS`` in ``folder``: (exit status, stderr, peak RSS bytes, CPU seconds, wall seconds).
+
+    The peak RSS is the child's ``VmHWM``, read every 2 ms until it exits: its rusage's ``ru_maxrss`` is no use,
+    since Linux counts in it the memory of the process it was forked from (this one) before its exec."""
     errors = folder / "stderr.txt"
     started = time.perf_counter()
     with errors.open("wb") as stderr:
         process = subprocess.Popen([sys.executable, "-m", "vmci_services.cli", *arguments], stdin=subprocess.DEVNULL,
                                    stdout=subprocess.DEVNULL, stderr=stderr, cwd=folder)
     deadline = time.monotonic() + HOSTILE_TIMEOUT_S
+    peak = 0
     while True:
         pid, status, usage = os.wait4(process.pid, os.WNOHANG)
         if pid:
@@ -216,10 +231,11 @@ def _run(arguments: list[str], folder: Path) -> tuple[int, str, int, float, floa
             process.kill()
             pid, status, usage = os.wait4(process.pid, 0)
             break
-        time.sleep(0.01)
+        peak = max(peak, _high_water_bytes(process.pid))
+        time.sleep(0.002)
     process.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen must not wait for it again
-    return (process.returncode, errors.read_text(errors="replace"), usage.ru_maxrss * 1024,
-            usage.ru_utime + usage.ru_stime, time.perf_counter() - started)
+    return (process.returncode, errors.read_text(errors="replace"), peak, usage.ru_utime + usage.ru_stime,
+            time.perf_counter() - started)
 
 
 def run_hostile_files(*, workdir: Path) -> HostileFilesReport:

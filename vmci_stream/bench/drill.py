@@ -354,7 +354,7 @@ class HostileFileResult(msgspec.Struct, frozen=True, kw_only=True):
     stderr_lines: int
     first_stderr_line: str
     says: Annotated[str, Meta(description="what its one line must say")]
-    peak_rss_bytes: Annotated[int, Meta(description="the command's largest RSS (its rusage)")]
+    peak_rss_bytes: Annotated[int, Meta(description="the command's largest RSS (VmHWM, read every 2 ms)")]
     cpu_s: Annotated[float, Meta(description="its user + system CPU seconds")]
     wall_s: float
 
