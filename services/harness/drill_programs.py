@@ -197,7 +197,8 @@ def run_evaluator_flood(attack: str, payloads: int, *, workdir: Path, python: st
     log_path, out_path = workdir / "evaluator.log", workdir / "evaluator.json"
     with log_path.open("wb") as log, out_path.open("wb") as out:
         evaluator = subprocess.Popen([python, "-m", "vmci_services.cli", "evaluate", "--live", "--connect",
-                                      endpoint, "--output", str(workdir / "evaluation")], stdout=out, stderr=log)
+                                      endpoint, "--output", str(workdir / "evaluation")], stdout=out, stderr=log,
+                                     cwd=workdir)  # not a checkout's root, whose library would shadow another's
 
     def alive() -> None:
         if evaluator.poll() is not None:
@@ -286,7 +287,7 @@ def run_view_flood(rigs: int, *, workdir: Path, python: str = sys.executable) ->
     log_path = workdir / "view.log"
     with log_path.open("wb") as log:
         view = subprocess.Popen([python, "-m", "vmci_services.cli", "view", "--port", str(port), "--connect",
-                                 endpoint], stdout=subprocess.PIPE, stderr=log, text=True)
+                                 endpoint], stdout=subprocess.PIPE, stderr=log, text=True, cwd=workdir)
 
     def alive() -> None:
         if view.poll() is not None:
