@@ -81,9 +81,10 @@ def test_thinning_keeps_every_other_point_and_a_floor() -> None:
 
 
 def test_a_frame_whose_rate_the_naming_filter_cannot_take_costs_a_name_not_the_evaluator() -> None:
-    """With a gallery, a frame claiming 33.3 Hz raised the filter's InputError out of the evaluator's loop."""
+    """With a gallery, a frame claiming a rate above 100 kHz raised the filter's InputError out of the evaluator's
+    loop."""
     trajectory = Trajectory(segmentation_rate_hz=20.0)
-    trajectory.add(0, (0.0, 0.0, 0.0), 33.3)
+    trajectory.add(0, (0.0, 0.0, 0.0), 1e300)
     trajectory.add(30_000_000, (0.0, 0.0, 0.0), None)
     assert trajectory.unnamed_frames == 2 and len(trajectory.time_s) == 2 and not trajectory.samples_mm
 
@@ -228,9 +229,10 @@ async def test_a_budget_for_all_rigs_the_fullest_gives_up_first_never_a_rig_with
 
 async def test_a_payload_that_fails_is_counted_and_the_evaluator_goes_on(
         evaluator: Callable[..., LiveEvaluator]) -> None:
-    """Labels at a rate that is no multiple of the events' raised out of the scoring and ended the evaluator."""
+    """Labels at a rate the protocol cannot map to the events' (above 100 kHz) raised out of the scoring and ended
+    the evaluator."""
     live = evaluator()
-    await live._handle("vmci/r/labels", encode_message(Labels(rig="r", demo="d", rate_hz=33.3, first_frame=1,
+    await live._handle("vmci/r/labels", encode_message(Labels(rig="r", demo="d", rate_hz=1e300, first_frame=1,
                                                                 segments=[])))
     await live._handle("vmci/r/segments", event())
     await live._handle("vmci/r/segments", encode_message(EndOfStream(rig="r", demo="d", frames=1, run_id=7)))

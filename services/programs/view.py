@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
-import signal
 import sys
 import time
 from collections import Counter, OrderedDict
@@ -43,6 +42,7 @@ import zenoh
 
 from vmci_services.programs.serve import Admission
 from vmci_services.transport.queues import FrameQueue
+from vmci_services.transport.signals import cancel_on_signals, until_signalled
 from vmci_services.transport.zenoh_config import add_zenoh_arguments, config_from_args, open_session
 from vmci_stream.io import foxglove_channels
 from vmci_stream.io.foxglove_channels import ChannelSpec
@@ -269,15 +269,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 async def _view_until_signalled(view: View, rigs: str, host: str) -> None:
     task = asyncio.create_task(view.run())
-    loop = asyncio.get_running_loop()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(signum, task.cancel)
+    cancel_on_signals(task)
     await view.ready.wait()
     print(f"showing {rigs} on ws://{host}:{view.port}", flush=True)
-    try:
-        await task
-    except asyncio.CancelledError:
-        pass
+    await until_signalled(task)
     relay = view.relay
     log.info("relayed %d payloads; refused %s; not shown %s; %d rigs forgotten", relay.relayed, dict(relay.refused),
              dict(relay.skipped), relay.forgotten)
