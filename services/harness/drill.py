@@ -3,8 +3,15 @@ sends, at the same moment, wildcard rig names, a forged far-future frame, a fram
 names, nested JSON, a 100 MB payload and 2 s of 1 MB payloads as fast as it can; reports what reached the good
 rig and what the service paid. With ``--attack rig-flood``, the attacker instead holds valid credentials for
 one rig of its own and sends it as many engine steps as it can (``--flood-seconds``): the good rig's events
-must come as if it were alone. With ``--idle-connections N``, N plain TCP connections to the service's listen
+must come as if it were alone; with ``--attack junk-flood`` it sends 1-byte payloads on another rig's frames key
+as fast as they go. With ``--idle-connections N``, N plain TCP connections to the service's listen
 endpoint that never send a byte, reopened as it drops them, while new sessions try to join.
+
+The other programs and the files have attacks of their own (issue 23): ``--attack evaluator-junk-rigs``,
+``evaluator-forged-streams`` and ``evaluator-zero-rate`` flood the live evaluator and ``view-flood`` floods
+``vmci view`` (:mod:`vmci_services.harness.drill_programs`); ``hostile-files`` gives the commands files built
+to exhaust memory or hang them (:mod:`vmci_services.harness.hostile_files`). Every attack prints its figures
+and its verdict (``--json``), and exits 1 when a limit was broken.
 
 Two processes on loopback Zenoh, multicast scouting off: ``vmci serve`` with its default limits (the
 production configuration but for the endpoint), and this one, with three sessions: the good rig's source
@@ -26,6 +33,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
 
 import msgspec
 import zenoh
@@ -45,15 +53,20 @@ from vmci_stream.bench.drill import (
     CPU_AFTER_S,
     CPU_WINDOW_S,
     DRILL_RIG,
+    EVALUATOR_ATTACKS,
+    EVALUATOR_FLOOD_PAYLOADS,
     FLOOD_FRAMES_PER_PAYLOAD,
     FLOOD_RATE_HZ,
     FLOOD_RIG,
     FLOOD_RIGS,
     HUGE_PAYLOAD_BYTES,
     JOIN_TIMEOUT_S,
+    JUNK_RIG,
+    VIEW_FLOOD_RIGS,
     WILDCARD_RIGS,
     DrillReport,
     IdleConnectionsReport,
+    JunkFloodReport,
     RigFloodReport,
     nested_json,
 )
@@ -121,7 +134,7 @@ class _Watch:
             time.sleep(0.02)
 
 
-def _cpu_s(pid: int) -> float:
+def cpu_seconds(pid: int) -> float:
     """User + system CPU seconds of process ``pid`` so far (``/proc/PID/stat``)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -187,9 +200,9 @@ class _Attack(threading.Thread):
         self._big_payloads()
         flood_end = time.monotonic()
         time.sleep(max(0.0, flood_end + CPU_AFTER_S - time.monotonic()))
-        before = _cpu_s(self.pid)
+        before = cpu_seconds(self.pid)
         time.sleep(CPU_WINDOW_S)
-        self.cpu_after = (_cpu_s(self.pid) - before) / CPU_WINDOW_S
+        self.cpu_after = (cpu_seconds(self.pid) - before) / CPU_WINDOW_S
 
     def _big_payloads(self) -> None:
         """Big payloads on one literal rig's frames key for ``BIG_FLOOD_S``, dropped by Zenoh when it cannot keep
@@ -297,9 +310,9 @@ def run_drill(stream_s: float, rate_hz: float, *, seed: int, workdir: Path) -> D
                 publisher.put(payload)
                 last_frame_number[0] += 1
                 if i == baseline_from:
-                    cpu_baseline = _cpu_s(service.pid)
+                    cpu_baseline = cpu_seconds(service.pid)
                 if i == attack_at:
-                    cpu_baseline = (_cpu_s(service.pid) - cpu_baseline) / CPU_WINDOW_S
+                    cpu_baseline = (cpu_seconds(service.pid) - cpu_baseline) / CPU_WINDOW_S
                     attack.start()
                 if i % round(10 * rate_hz) == 0 and i:
                     alive()
@@ -364,9 +377,52 @@ and its watcher), with valid credentials for its own rig, sending consecutive fr
 payload, as fast as its session takes them, once it reads a line on stdin."""
 
 
+JUNK_FLOODER = """
+import json, sys, time
+import zenoh
+from vmci_services.transport.zenoh_config import ANY_LOOPBACK_PORT, is_matched, session_config
+endpoint, rig, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
+publisher = session.declare_publisher(f"vmci/{rig}/frames", congestion_control=zenoh.CongestionControl.DROP)
+while not is_matched(publisher):
+    time.sleep(0.005)
+print(json.dumps({"ready": time.monotonic()}), flush=True)
+sys.stdin.readline()
+payloads, start = 0, time.monotonic()
+while time.monotonic() - start < seconds:
+    for _ in range(1000):
+        publisher.put(b"x")
+    payloads += 1000
+print(json.dumps({"payloads": payloads, "start": start, "end": time.monotonic()}), flush=True)
+publisher.undeclare()
+session.close()
+"""
+"""The junk flooder: a process of its own sending 1-byte payloads on another rig's frames key as fast as its
+session takes them, dropped by Zenoh where a link cannot take them at once (as a flooding source would not
+wait), once it reads a line on stdin."""
+
+
 def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int, workdir: Path) -> RigFloodReport:
     """The good rig streams in real time; from ``ATTACK_AT_S`` on, a rig of the attacker's floods for
     ``flood_s``; the good rig's events are timed from each triggering frame's put to the event's arrival."""
+    measured = _flood_beside_good_rig(
+        stream_s, rate_hz, flood_s, seed=seed, workdir=workdir, flood_rig=FLOOD_RIG,
+        flooder=["-c", FLOODER, str(flood_s), str(FLOOD_FRAMES_PER_PAYLOAD), str(FLOOD_RATE_HZ)])
+    del measured["service_refused"]  # the rig flood's report as it always was
+    return RigFloodReport(**measured)
+
+
+def run_junk_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int, workdir: Path) -> JunkFloodReport:
+    """The good rig streams in real time; from ``ATTACK_AT_S`` on, 1-byte payloads flood another rig's frames key
+    for ``flood_s`` (issue 23: 673k a second for 10 s dropped 404 of 2400 good frames)."""
+    return JunkFloodReport(**_flood_beside_good_rig(stream_s, rate_hz, flood_s, seed=seed, workdir=workdir,
+                                                    flood_rig=JUNK_RIG, flooder=["-c", JUNK_FLOODER, str(flood_s)]))
+
+
+def _flood_beside_good_rig(stream_s: float, rate_hz: float, flood_s: float, *, seed: int, workdir: Path,
+                           flood_rig: str, flooder: list[str]) -> dict[str, Any]:
+    """What both floods report: ``flooder`` (a Python command line after the interpreter, given the endpoint
+    and ``flood_rig`` first) floods ``flood_rig``'s frames key from ``ATTACK_AT_S`` for ``flood_s``."""
     started_at = time.perf_counter()
     _check_seconds(stream_s, flood_s)
     endpoint = free_loopback_endpoint()
@@ -376,18 +432,17 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
     put_at: list[float] = []
     with _serving(config, endpoint, workdir) as (service, alive):
         session = zenoh.open(session_config([ANY_LOOPBACK_PORT], [endpoint]))
-        flooder = subprocess.Popen(
-            [sys.executable, "-c", FLOODER, endpoint, FLOOD_RIG, str(flood_s), str(FLOOD_FRAMES_PER_PAYLOAD),
-             str(FLOOD_RATE_HZ)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        flooding = subprocess.Popen([sys.executable, flooder[0], flooder[1], endpoint, flood_rig, *flooder[2:]],
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         try:
-            assert flooder.stdin is not None and flooder.stdout is not None
-            watch = _Watch(session, FLOOD_RIG)
+            assert flooding.stdin is not None and flooding.stdout is not None
+            watch = _Watch(session, flood_rig)
             publisher = session.declare_publisher(frames_key(DRILL_RIG),
                                                   congestion_control=zenoh.CongestionControl.BLOCK)
             watch.wait(lambda: is_matched(publisher), "the service's subscription to the good rig's frames", alive)
-            if not flooder.stdout.readline():
-                raise DrillError(f"the flooder exited with code {flooder.wait()} before it was ready")
-            print(f"drill: {DRILL_RIG} streams {stream_s:g} s at {rate_hz:g} Hz in real time; {FLOOD_RIG} floods for "
+            if not flooding.stdout.readline():
+                raise DrillError(f"the flooder exited with code {flooding.wait()} before it was ready")
+            print(f"drill: {DRILL_RIG} streams {stream_s:g} s at {rate_hz:g} Hz in real time; {flood_rig} floods for "
                   f"{flood_s:g} s from {ATTACK_AT_S:g} s", file=sys.stderr, flush=True)
             rss_before = rss_bytes(service.pid)
             rss_peak = rss_before
@@ -408,22 +463,22 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
                 put_at.append(time.monotonic())
                 publisher.put(payload)
                 if i == baseline_from:
-                    cpu_mark = _cpu_s(service.pid)
+                    cpu_mark = cpu_seconds(service.pid)
                 elif i == attack_at:
-                    cpu_baseline = (_cpu_s(service.pid) - cpu_mark) / CPU_WINDOW_S
-                    flooder.stdin.write("go\n")
-                    flooder.stdin.flush()
+                    cpu_baseline = (cpu_seconds(service.pid) - cpu_mark) / CPU_WINDOW_S
+                    flooding.stdin.write("go\n")
+                    flooding.stdin.flush()
                 if attack_at < i and not flood:
                     rss_peak = max(rss_peak, rss_bytes(service.pid)) if i % 6 == 0 else rss_peak
-                    if flooder.poll() is not None:
-                        flood = json.loads(flooder.stdout.readline() or "{}")
+                    if flooding.poll() is not None:
+                        flood = json.loads(flooding.stdout.readline() or "{}")
                         if not flood:
-                            raise DrillError(f"the flooder exited with code {flooder.returncode} without its report")
+                            raise DrillError(f"the flooder exited with code {flooding.returncode} without its report")
                         cpu_read_at = flood["end"] + CPU_AFTER_S
                 if cpu_read_at is not None and put_at[-1] >= cpu_read_at:
-                    cpu_window, cpu_read_at = (put_at[-1], _cpu_s(service.pid)), None
+                    cpu_window, cpu_read_at = (put_at[-1], cpu_seconds(service.pid)), None
                 elif cpu_window is not None and cpu_after is None and put_at[-1] >= cpu_window[0] + CPU_WINDOW_S:
-                    cpu_after = (_cpu_s(service.pid) - cpu_window[1]) / (put_at[-1] - cpu_window[0])
+                    cpu_after = (cpu_seconds(service.pid) - cpu_window[1]) / (put_at[-1] - cpu_window[0])
                 if i % round(10 * rate_hz) == 0 and i:
                     alive()
                     print(f"drill: {i / rate_hz:.0f} s of stream", file=sys.stderr, flush=True)
@@ -432,13 +487,13 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
             _end_good_stream(publisher, len(payloads), watch, alive)
             rss_after = rss_bytes(service.pid)
         finally:
-            if flooder.poll() is None:
-                flooder.kill()
-            flooder.wait()
+            if flooding.poll() is None:
+                flooding.kill()
+            flooding.wait()
             session.close()
 
     metrics = watch.of(Metrics, DRILL_RIG)[-1]
-    flooded = watch.of(Metrics, FLOOD_RIG)
+    flooded = watch.of(Metrics, flood_rig)
     arrivals = watch.arrivals(SegmentEvent, DRILL_RIG)
     events = [event for event, _ in arrivals]
     latencies = [(put_at[event.trigger_frame_number - first_number], (at - put_at[event.trigger_frame_number
@@ -448,9 +503,9 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
     summary = percentiles(sorted(during))
     comparison = compare_events(events, offline, config.segmenter.rate_hz)
     last_flood = flooded[-1] if flooded else None
-    return RigFloodReport(
+    return dict(
         good_rig=DRILL_RIG, stream_s=stream_s, rate_hz=rate_hz, frames=len(payloads),
-        frames_accepted=metrics.frames_accepted, good_dropped=metrics.dropped, flood_rig=FLOOD_RIG,
+        frames_accepted=metrics.frames_accepted, good_dropped=metrics.dropped, flood_rig=flood_rig,
         flood_s=flood["end"] - flood["start"], flood_payloads=int(flood["payloads"]),
         flood_frames_in=last_flood.frames_in if last_flood else 0,
         flood_frames_accepted=last_flood.frames_accepted if last_flood else 0,
@@ -463,7 +518,7 @@ def run_rig_flood(stream_s: float, rate_hz: float, flood_s: float, *, seed: int,
         cpu_before_attack=cpu_baseline, cpu_after_flood=cpu_after, rss_before_bytes=rss_before,
         rss_peak_bytes=max(rss_peak, rss_after), rss_after_bytes=rss_after, events=len(events),
         events_offline=len(offline), change_points_match_offline=comparison.match, comparison=comparison.detail,
-        wall_s=time.perf_counter() - started_at,
+        service_refused=metrics.service_refused.counts(), wall_s=time.perf_counter() - started_at,
     )
 
 
@@ -555,12 +610,29 @@ def run_idle_connections_drill(idle: int, sessions: int, *, workdir: Path) -> Id
     )
 
 
+ATTACKS: dict[str, str] = {
+    "mixed": "every attack of a hostile network on vmci serve at once (default)",
+    "rig-flood": "a rig with valid credentials sends vmci serve as many engine steps as it can",
+    "junk-flood": "1-byte payloads on another rig's frames key as fast as they go, beside the good rig",
+    **{name: f"the live evaluator flooded with {what}" for name, what in EVALUATOR_ATTACKS.items()},
+    "view-flood": "vmci view, watched by a WebSocket client, fed fresh rig names, then SIGTERM",
+    "hostile-files": "files built to exhaust memory or hang their reader, through the vmci commands",
+}
+"""Every ``--attack``, by name, and what it does."""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--attack", choices=("mixed", "rig-flood"), default="mixed",
-                        help="mixed: every attack of a hostile network at once (default); rig-flood: a rig with valid "
-                             "credentials sends as many engine steps as it can")
+    parser.add_argument("--attack", choices=list(ATTACKS), default="mixed", metavar="NAME",
+                        help="; ".join(f"{name}: {what}" for name, what in ATTACKS.items()))
     parser.add_argument("--flood-seconds", type=float, default=3.0, metavar="S",
-                        help="how long the rig flood lasts (default 3)")
+                        help="how long the rig flood or the junk flood lasts (default 3)")
+    parser.add_argument("--payloads", type=int, metavar="N",
+                        help="with an evaluator attack: the flood's payloads (default: "
+                             + ", ".join(f"{name} {count}" for name, count in EVALUATOR_FLOOD_PAYLOADS.items())
+                             + f"); with view-flood: the fresh rig names (default {VIEW_FLOOD_RIGS})")
+    parser.add_argument("--program-python", metavar="PYTHON", default=sys.executable,
+                        help="with an evaluator attack or view-flood: run the attacked program with this interpreter "
+                             "(e.g. an older checkout's .venv/bin/python), to measure it as it was")
     parser.add_argument("--seconds", type=float, default=30.0, help="stream time of the good rig (default 30)")
     parser.add_argument("--rate", type=float, default=60.0, metavar="HZ", help="its frame rate (default 60 Hz)")
     parser.add_argument("--seed", type=int, default=0, help="seed of its simulated stream (default 0)")
@@ -573,18 +645,49 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
 
 
+class _Report(Protocol):
+    @property
+    def passed(self) -> bool: ...
+
+    @property
+    def failed_checks(self) -> list[str]: ...
+
+
+@runtime_checkable
+class _Summarised(Protocol):
+    def summary_line(self) -> str: ...
+
+
+def _run_attack(args: argparse.Namespace, workdir: Path) -> _Report:
+    """The report of ``--attack`` (the service's attacks here, the programs' and the files' in their modules)."""
+    if args.attack in EVALUATOR_ATTACKS:
+        from vmci_services.harness.drill_programs import run_evaluator_flood
+
+        payloads = EVALUATOR_FLOOD_PAYLOADS[args.attack] if args.payloads is None else args.payloads
+        return run_evaluator_flood(args.attack, payloads, workdir=workdir, python=args.program_python)
+    if args.attack == "view-flood":
+        from vmci_services.harness.drill_programs import run_view_flood
+
+        return run_view_flood(VIEW_FLOOD_RIGS if args.payloads is None else args.payloads, workdir=workdir,
+                              python=args.program_python)
+    if args.attack == "hostile-files":
+        from vmci_services.harness.hostile_files import run_hostile_files
+
+        return run_hostile_files(workdir=workdir)
+    if args.attack == "junk-flood":
+        return run_junk_flood(args.seconds, args.rate, args.flood_seconds, seed=args.seed, workdir=workdir)
+    if args.attack == "rig-flood":
+        return run_rig_flood(args.seconds, args.rate, args.flood_seconds, seed=args.seed, workdir=workdir)
+    return run_drill(args.seconds, args.rate, seed=args.seed, workdir=workdir)
+
+
 def main(args: argparse.Namespace) -> int:
-    report: DrillReport | RigFloodReport
     try:
         with tempfile.TemporaryDirectory(prefix="vmci-drill-") as workdir:
             if args.idle_connections is not None:
                 return _print_idle_connections(
                     run_idle_connections_drill(args.idle_connections, args.sessions, workdir=Path(workdir)), args.json)
-            if args.attack == "rig-flood":
-                report = run_rig_flood(args.seconds, args.rate, args.flood_seconds, seed=args.seed,
-                                       workdir=Path(workdir))
-            else:
-                report = run_drill(args.seconds, args.rate, seed=args.seed, workdir=Path(workdir))
+            report = _run_attack(args, Path(workdir))
     except ValueError as error:
         print(f"vmci drill: {error}", file=sys.stderr)
         return 2
@@ -604,7 +707,7 @@ def main(args: argparse.Namespace) -> int:
               f"{'/'.join(f'{ms:.1f}' for ms in during) or '-'} ms; CPU {report.cpu_after_flood:.1%} of a core "
               f"{CPU_AFTER_S:g} s after the flood; change points equal offline: {report.change_points_match_offline} "
               f"({report.comparison}); {verdict}")
-    else:
+    elif isinstance(report, DrillReport):
         print(f"drill: {report.foreign_messages_on_good_keys} foreign messages on {report.good_rig}'s keys; "
               f"{report.good_frames_refused} good frames refused after the forged one ({report.good_refused_s:.2f} s); "
               f"service RSS {report.rss_growth_bytes / 2**20:+.1f} MiB (at most "
@@ -612,6 +715,8 @@ def main(args: argparse.Namespace) -> int:
               f"payloads of {BIG_PAYLOAD_BYTES / 1e6:g} MB among the attack); CPU {report.cpu_after_flood:.1%} of a core "
               f"{CPU_AFTER_S:g} s after the flood ({report.cpu_before_attack:.1%} before the attack); change points "
               f"equal offline: {report.change_points_match_offline} ({report.comparison}); {verdict}")
+    elif isinstance(report, _Summarised):
+        print(f"drill: {args.attack}: {report.summary_line()}; {verdict}")
     return 0 if report.passed else 1
 
 
