@@ -13,17 +13,16 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import lz4.frame
 import pytest
 import zstandard
-from mcap.data_stream import RecordBuilder
 from mcap.reader import make_reader
-from mcap.records import Chunk, DataEnd, Footer, Header, McapRecord
 from mcap.writer import CompressionType, Writer
 
+from vmci_services.harness.hostile_files import chunk, lz4_bomb, mcap_file, zstd_bomb
 from vmci_services.transport.session_errors import ZenohConfigError
 from vmci_services.transport.zenoh_config import MAX_ZENOH_CONFIG_DEPTH, free_loopback_endpoint, read_zenoh_config
 from vmci_stream.errors import FileFormatError
@@ -39,7 +38,6 @@ from vmci_stream.io.recording.writer import write_demonstration
 from vmci_stream.service.config import load_config
 from vmci_stream.sim.simulate import SimulationParams, simulate_demonstration
 
-MAGIC = b"\x89MCAP0\r\n"
 LIMIT_BYTES = 1 << 30
 """The address space of a child that reads a hostile file: `vmci replay` of a small file peaks at 180 MB of
 virtual memory, and every file here claims or holds at least this much."""
@@ -91,42 +89,6 @@ def refused_in_one_line(result: subprocess.CompletedProcess[str], *fragments: st
 
 
 # --- MCAP ---------------------------------------------------------------------------------------------------
-
-def mcap_file(path: Path, *records: McapRecord) -> Path:
-    """A real MCAP file: mcap's own records, written by its RecordBuilder, between the magic, a header, a
-    data end and a footer."""
-    builder = RecordBuilder()
-    for record in (Header(profile="vmci", library="hostile"), *records, DataEnd(data_section_crc=0),
-                   Footer(summary_start=0, summary_offset_start=0, summary_crc=0)):
-        record.write(builder)
-    path.write_bytes(MAGIC + builder.end() + MAGIC)
-    return path
-
-
-def chunk(data: bytes, compression: str, says: int) -> Chunk:
-    """A chunk holding ``data`` that says it holds ``says`` bytes once decompressed."""
-    return Chunk(compression=compression, data=data, message_start_time=0, message_end_time=0, uncompressed_crc=0,
-                 uncompressed_size=says)
-
-
-def zeros(size: int) -> Iterator[bytes]:
-    """``size`` zero bytes a MiB at a time: a bomb is made without holding what it holds."""
-    for start in range(0, size, 1 << 20):
-        yield bytes(min(1 << 20, size - start))
-
-
-def zstd_bomb(size: int, *, content_size: bool) -> bytes:
-    """``size`` zero bytes as one zstd frame (1 GiB is 33 kB), its header saying the size or not."""
-    compressor = zstandard.ZstdCompressor(write_content_size=content_size).compressobj(size=size)
-    return b"".join(compressor.compress(part) for part in zeros(size)) + compressor.flush()
-
-
-def lz4_bomb(size: int) -> bytes:
-    """``size`` zero bytes as one lz4 frame whose header says the size (1 GiB is 4 MB)."""
-    compressor = lz4.frame.LZ4FrameCompressor()
-    return (compressor.begin(source_size=size) + b"".join(compressor.compress(part) for part in zeros(size))
-            + compressor.flush())
-
 
 @pytest.mark.parametrize("compression,data", [
     ("zstd", zstandard.ZstdCompressor(write_content_size=False).compress(b"vmci")),

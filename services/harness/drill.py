@@ -85,6 +85,17 @@ ATTACK_AT_S = 3.0
 JUMP_RIG = "jump"
 
 
+def wait_for(condition: Callable[[], bool], what: str, alive: Callable[[], None], timeout_s: float) -> None:
+    """Poll ``condition`` until it holds, checking with ``alive`` that the attacked program still runs; a
+    DrillError naming ``what`` after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        alive()
+        if time.monotonic() > deadline:
+            raise DrillError(f"waited {timeout_s:g} s for {what}")
+        time.sleep(0.02)
+
+
 class DrillError(RuntimeError):
     """The drill could not run to its end (the service died, or never answered); the message says which."""
 
@@ -126,12 +137,7 @@ class _Watch:
 
     def wait(self, condition: Callable[[], bool], what: str, alive: Callable[[], None],
              timeout_s: float = START_S) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not condition():
-            alive()
-            if time.monotonic() > deadline:
-                raise DrillError(f"waited {timeout_s:g} s for {what}")
-            time.sleep(0.02)
+        wait_for(condition, what, alive, timeout_s)
 
 
 def cpu_seconds(pid: int) -> float:

@@ -17,14 +17,14 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import msgspec
 import numpy as np
 import zenoh
 
-from vmci_services.harness.drill import CPU_AFTER_S, CPU_WINDOW_S, START_S, DrillError, cpu_seconds
+from vmci_services.harness.drill import CPU_AFTER_S, CPU_WINDOW_S, START_S, DrillError, cpu_seconds, wait_for
 from vmci_services.transport.zenoh_config import free_loopback_endpoint, is_matched, session_config
 from vmci_stream.bench.drill import (
     EVALUATOR_ATTACKS,
@@ -100,15 +100,6 @@ class _Reports:
     def of(self, rig: str, demo: str | None = None) -> EvaluationReport | None:
         with self._lock:
             return next((r for r in self.reports if r.rig == rig and (demo is None or r.demo == demo)), None)
-
-
-def _wait(condition: Callable[[], bool], what: str, alive: Callable[[], None], timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        alive()
-        if time.monotonic() > deadline:
-            raise DrillError(f"waited {timeout_s:g} s for {what}")
-        time.sleep(0.02)
 
 
 def _event(rig: str, sequence: int, *, run_id: int, epoch: int, sample_index: int) -> SegmentEvent:
@@ -209,12 +200,12 @@ def run_evaluator_flood(attack: str, payloads: int, *, workdir: Path, python: st
     try:
         reports = _Reports(session)
         probe = session.declare_publisher(segments_key("probe"))
-        _wait(lambda: is_matched(probe), "the evaluator's subscriptions", alive, START_S)
+        wait_for(lambda: is_matched(probe), "the evaluator's subscriptions", alive, START_S)
         probe.undeclare()
         print(f"drill: the evaluator scores {GOOD_RIG}'s stream; then {payloads} payloads of "
               f"{EVALUATOR_ATTACKS[attack]}", file=sys.stderr, flush=True)
         warm = _good_stream(session, 0)
-        _wait(lambda: reports.of(GOOD_RIG, warm) is not None, "the good rig's first report", alive, REPORT_WAIT_S)
+        wait_for(lambda: reports.of(GOOD_RIG, warm) is not None, "the good rig's first report", alive, REPORT_WAIT_S)
         rss_before = rss_bytes(evaluator.pid)
         peak = _Peak(evaluator.pid)
         peak.start()
@@ -227,10 +218,10 @@ def run_evaluator_flood(attack: str, payloads: int, *, workdir: Path, python: st
         cpu_after = (cpu_seconds(evaluator.pid) - before) / CPU_WINDOW_S
         alive()
         after = _good_stream(session, 1)
-        _wait(lambda: reports.of(GOOD_RIG, after) is not None, "the good rig's report after the flood", alive,
+        wait_for(lambda: reports.of(GOOD_RIG, after) is not None, "the good rig's report after the flood", alive,
               REPORT_WAIT_S)
         if attack != "evaluator-junk-rigs":
-            _wait(lambda: reports.of(FLOOD_RIG) is not None, "the report of the flooding rig's stream", alive,
+            wait_for(lambda: reports.of(FLOOD_RIG) is not None, "the report of the flooding rig's stream", alive,
                   REPORT_WAIT_S)
         rss_after = rss_bytes(evaluator.pid)
         rss_peak = max(peak.stop(), rss_after)
@@ -304,7 +295,7 @@ def run_view_flood(rigs: int, *, workdir: Path, python: str = sys.executable) ->
             raise DrillError("vmci view did not say where it serves")
         client.start(START_S)
         probe = session.declare_publisher(frames_key("probe"))
-        _wait(lambda: is_matched(probe), "the view's subscriptions", alive, START_S)
+        wait_for(lambda: is_matched(probe), "the view's subscriptions", alive, START_S)
         probe.undeclare()
         put = lambda key, payload: session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)  # noqa: E731
         sent = [0]
@@ -320,7 +311,7 @@ def run_view_flood(rigs: int, *, workdir: Path, python: str = sys.executable) ->
             return False
 
         shown_before = [0]
-        _wait(good_shown, "the good rig at the client", alive, START_S)
+        wait_for(good_shown, "the good rig at the client", alive, START_S)
         print(f"drill: vmci view shows {GOOD_RIG}; now {rigs} fresh rig names", file=sys.stderr, flush=True)
         rss_before = rss_bytes(view.pid)
         peak = _Peak(view.pid)
@@ -332,7 +323,7 @@ def run_view_flood(rigs: int, *, workdir: Path, python: str = sys.executable) ->
         shown_before[0] = client.counts()[(hand_speed, GOOD_RIG)]
         good_after = True
         try:
-            _wait(good_shown, "the good rig after the flood", alive, 30.0)
+            wait_for(good_shown, "the good rig after the flood", alive, 30.0)
         except DrillError:
             good_after = False
         rss_at_sigterm = rss_bytes(view.pid)

@@ -55,9 +55,9 @@ def _zeros(size: int) -> Iterator[bytes]:
         yield bytes(min(1 << 20, size - start))
 
 
-def zstd_bomb(size: int) -> bytes:
-    """``size`` zero bytes as one zstd frame whose header says the size (1 GiB is 33 kB)."""
-    compressor = zstandard.ZstdCompressor(write_content_size=True).compressobj(size=size)
+def zstd_bomb(size: int, *, content_size: bool = True) -> bytes:
+    """``size`` zero bytes as one zstd frame (1 GiB is 33 kB), its header saying the size unless told not to."""
+    compressor = zstandard.ZstdCompressor(write_content_size=content_size).compressobj(size=size)
     return b"".join(compressor.compress(part) for part in _zeros(size)) + compressor.flush()
 
 
