@@ -55,7 +55,8 @@ def read_c3d(path: str | Path) -> QtmRecording:
 
     Examples
     --------
-    >>> import tempfile, c3d, numpy as np
+    >>> import tempfile, warnings, c3d, numpy as np
+    >>> warnings.filterwarnings("ignore", "No analog data", UserWarning)  # the package's writer: points only
     >>> writer = c3d.Writer(point_rate=250.0, point_units="m   ")
     >>> writer.set_point_labels(["Hand top"])
     >>> writer.add_frames([(np.array([[0.1 * k, 0.2, 0.3, 0.0, 0.0]]), np.empty((0, 0))) for k in range(5)])
