@@ -17,7 +17,7 @@ from vmci_stream.evaluation.batch import BatchSettings
 from vmci_stream.evaluation.demos import evaluate_demos, format_table
 from vmci_stream.evaluation.occlusion import Occlusion
 from vmci_stream.evaluation.report import DemoResult, EvaluationProtocol
-from vmci_stream.evaluation.sweep import SELECTIONS, parse_sweep, run_sweep
+from vmci_stream.evaluation.sweep import SELECTIONS, parse_sweep, parse_value, run_sweep
 from vmci_stream.evaluation.table import format_paper_table, read_reports, run_table
 from vmci_stream.labelling.gallery import check_rate, read_gallery
 from vmci_stream.model.forecast import ForecastParams
@@ -102,10 +102,7 @@ def parse_params(assignments: list[str]) -> dict[str, object]:
         name, sep, text = assignment.partition("=")
         if not sep or not name:
             raise InputError(f"--param wants NAME=VALUE, got {assignment!r}")
-        try:
-            values[name] = json.loads(text)
-        except json.JSONDecodeError:
-            values[name] = text
+        values[name] = parse_value(text)
     return values
 
 

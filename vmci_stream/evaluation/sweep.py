@@ -19,15 +19,31 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 from collections.abc import Callable, Sequence
 
 from vmci_stream.errors import InputError
 from vmci_stream.evaluation.report import subject_of
+from vmci_stream.evaluation.scoring import LABEL_DEADLINES_S, deadline_key
 
 MAX_GRID_POINTS = 64
 """Each point is a whole evaluation; beyond this a sweep is a mistake, not a measurement."""
-SELECTIONS = ("f1", "f1@0.1", "f1@0.15", "f1@0.2", "f1@0.25", "f1@0.3", "f1@0.5", "f1@1")
+SELECTIONS = ("f1", *(f"f1@{deadline_key(deadline)}" for deadline in LABEL_DEADLINES_S if math.isfinite(deadline)))
 """What a sweep maximises: mean F1, or mean F1 within B s of the labelled boundary (``f1_at_deadline``)."""
+
+
+def parse_value(text: str) -> object:
+    """A setting's value from the command line: JSON where it parses (numbers, null, lists), else the string.
+
+    Examples
+    --------
+    >>> parse_value("0.2"), parse_value("null"), parse_value("rbf")
+    (0.2, None, 'rbf')
+    """
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
 
 
 def parse_sweep(assignments: Sequence[str]) -> list[dict[str, object]]:
@@ -40,13 +56,7 @@ def parse_sweep(assignments: Sequence[str]) -> list[dict[str, object]]:
             raise InputError(f"--sweep wants NAME=V1,V2,..., got {assignment!r}")
         if name in axes:
             raise InputError(f"--sweep names {name} twice")
-        values: list[object] = []
-        for item in text.split(","):
-            try:
-                values.append(json.loads(item))
-            except json.JSONDecodeError:
-                values.append(item)
-        axes[name] = values
+        axes[name] = [parse_value(item) for item in text.split(",")]
     points = [dict(zip(axes, combination)) for combination in itertools.product(*axes.values())]
     if len(points) > MAX_GRID_POINTS:
         raise InputError(f"--sweep makes {len(points)} evaluations; at most {MAX_GRID_POINTS}")
